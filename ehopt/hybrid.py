@@ -1,0 +1,254 @@
+"""Event-driven stick/slip integration of the exact servo model with CVODES.
+
+Coulomb friction with stiction is a discontinuity no smooth integrator
+should step across. Here the exact model runs in one friction mode at a time
+(slip forward, slip backward, stuck) on CVODES; after each chunk of output
+samples the mode's exit condition is checked, the switching time is located
+to machine precision by root finding on a time-scaled integrator, and the
+integration restarts in the new mode:
+
+- slipping with sign s: exits when ``s*omega`` turns negative; at ``omega = 0``
+  the motor sticks if the drive torque ``|Vm*p_load| <= Tc``, else
+  it reverses.
+- stuck (omega = 0, theta fixed): breaks away when ``|Vm*p_load| > Tc``.
+
+All other nonlinearities (saturation, deadband, sqrt flow law) are
+continuous and handled by CVODES's error control.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy.optimize import brentq
+
+from ehopt.params import Params
+
+_CHUNK = 50  # output samples per CVODES call
+_MAX_EVENTS_PER_SAMPLE = 50
+
+
+class SimulationError(RuntimeError):
+    """Integration failed; ``t_fail`` is the time [s] at which it failed."""
+
+    def __init__(self, message: str, t_fail: float):
+        super().__init__(message)
+        self.t_fail = t_fail
+
+
+@dataclass(frozen=True)
+class FrictionEvent:
+    """A stick/slip transition: time [s], friction mode before and after (-1, 0, +1)."""
+
+    t: float
+    mode_before: int
+    mode_after: int
+
+
+@dataclass(frozen=True)
+class HybridRun:
+    """Raw output of `HybridIntegrator.run`: states (N+1, 4) in SI units on ``t``."""
+
+    t: np.ndarray
+    x: np.ndarray
+    modes: np.ndarray
+    events: tuple[FrictionEvent, ...]
+    stats: dict
+
+
+class HybridIntegrator:
+    """Integrates ``x' = rhs(x, t, mode, w)`` with stick/slip events.
+
+    Parameters
+    ----------
+    rhs : CasADi Function ``(x[4], t, mode, w) -> xdot[4]``, SI units
+    n_w : length of the run-time parameter vector ``w`` (params first, 16 entries)
+    scale : (4,) nominal state magnitudes; CVODES integrates ``x / scale``
+    rtol, atol : CVODES tolerances (atol on the scaled states)
+    breakpoints : times where the input is discontinuous (integration restarts there)
+    events : False for a smooth model (no friction modes)
+    """
+
+    def __init__(
+        self,
+        rhs: ca.Function,
+        n_w: int,
+        scale: np.ndarray,
+        *,
+        rtol: float = 1e-8,
+        atol: float = 1e-9,
+        breakpoints: tuple[float, ...] = (),
+        events: bool = True,
+        max_steps: int = 100_000,
+    ):
+        if not (0 < rtol < 1) or not (0 < atol < 1):
+            raise ValueError(f"rtol = {rtol}, atol = {atol} must lie in (0, 1)")
+        self.scale = np.asarray(scale, dtype=float)
+        self.breakpoints = tuple(sorted(breakpoints))
+        self.events = events
+        self.rtol, self.atol = rtol, atol
+        z, tau = ca.SX.sym("z", 4), ca.SX.sym("tau")
+        mode, w = ca.SX.sym("mode"), ca.SX.sym("w", n_w)
+        t0, h = ca.SX.sym("t0"), ca.SX.sym("h")
+        xdot = rhs(z * self.scale, t0 + h * tau, mode, w)
+        dae = {"x": z, "t": tau, "p": ca.vertcat(mode, w, t0, h), "ode": h * xdot / self.scale}
+        opts = {"abstol": atol, "reltol": rtol, "max_num_steps": max_steps}
+        grid = [float(k) for k in range(1, _CHUNK + 1)]
+        self._grid = ca.integrator("grid", "cvodes", dae, 0.0, grid, opts)
+        self._one = ca.integrator("one", "cvodes", dae, 0.0, 1.0, opts)
+        self.calls = 0
+
+    # --- integrator calls -------------------------------------------------
+    def _call(self, fn: ca.Function, z, t0: float, h: float, mode: int, w) -> np.ndarray:
+        self.calls += 1
+        try:
+            out = fn(x0=z, p=np.concatenate([[mode], w, [t0, h]]))["xf"]
+        except RuntimeError as err:
+            raise SimulationError(
+                f"CVODES failed integrating from t = {t0:.6g} s over {h:.3g} s "
+                f"(friction mode {mode}): {str(err).splitlines()[-1]}",
+                t0,
+            ) from None
+        out = np.asarray(out, dtype=float)
+        if not np.all(np.isfinite(out)):
+            raise SimulationError(f"non-finite state after t = {t0:.6g} s (mode {mode})", t0)
+        return out
+
+    def _to(self, z, t0: float, t1: float, mode: int, w) -> np.ndarray:
+        return self._call(self._one, z, t0, t1 - t0, mode, w)[:, 0]
+
+    # --- friction logic ------------------------------------------------------
+    def _exited(self, mode: int, x: np.ndarray, params: Params) -> np.ndarray:
+        """Boolean per sample: the mode's exit condition holds (x: (..., 4) SI)."""
+        if mode == 0:
+            return np.abs(params.Vm * x[..., 2]) > params.Tc
+        return mode * x[..., 1] < 0
+
+    def _next_mode(self, mode: int, x: np.ndarray, params: Params) -> int:
+        drive = params.Vm * x[2]
+        if mode != 0 and abs(drive) <= params.Tc:
+            return 0
+        return int(np.sign(drive))
+
+    @staticmethod
+    def initial_mode(x0: np.ndarray, params: Params) -> int:
+        """Friction mode at the initial state: slipping if moving or if it breaks away."""
+        if x0[1] != 0:
+            return int(np.sign(x0[1]))
+        drive = params.Vm * x0[2]
+        return 0 if abs(drive) <= params.Tc else int(np.sign(drive))
+
+    def _locate(self, z_a, t_a: float, t_b: float, mode: int, w, params: Params) -> float:
+        """Earliest time in (t_a, t_b] at which the mode's exit condition holds."""
+
+        def exited(t: float) -> bool:
+            return bool(self._exited(mode, self._to(z_a, t_a, t, mode, w) * self.scale, params))
+
+        def margin(t: float) -> float:
+            x = self._to(z_a, t_a, t, mode, w) * self.scale
+            if mode == 0:
+                return abs(params.Vm * x[2]) - params.Tc
+            return -mode * x[1]
+
+        x_a = z_a * self.scale
+        start = (abs(params.Vm * x_a[2]) - params.Tc) if mode == 0 else -mode * x_a[1]
+        lo, hi = t_a, t_b
+        if start < 0:
+            t_root = brentq(margin, t_a, t_b, xtol=1e-14, rtol=4 * np.finfo(float).eps)
+            # brentq may land a hair before the crossing: nudge to the exited side.
+            lo = t_root
+            for nudge in (1e-14, 1e-12, 1e-10):
+                t_try = min(t_root + nudge * max(1.0, abs(t_root)), t_b)
+                if exited(t_try):
+                    return t_try
+        # fresh mode change (start == 0) or no nudge sufficed: bisect on the condition
+        for _ in range(60):
+            if exited(lo) or hi - lo <= 1e-14 * max(1.0, abs(hi)):
+                break
+            mid = 0.5 * (lo + hi)
+            if exited(mid):
+                hi = mid
+            else:
+                lo = mid
+        return lo if exited(lo) else hi
+
+    # --- main loop -------------------------------------------------------------
+    def run(self, x0: np.ndarray, t: np.ndarray, w: np.ndarray, params: Params) -> HybridRun:
+        """Integrate from ``x0`` (SI, (4,)) over the uniform grid ``t`` (N+1,)."""
+        wall = time.perf_counter()
+        self.calls = 0
+        n = len(t) - 1
+        dt = float(t[1] - t[0])
+        w = np.asarray(w, dtype=float)
+        z = np.asarray(x0, dtype=float) / self.scale
+        mode = self.initial_mode(np.asarray(x0, float), params) if self.events else 1
+        if mode == 0:
+            z[1] = 0.0
+        zs = np.empty((n + 1, 4))
+        zs[0] = z
+        modes = np.empty(n + 1, dtype=int)
+        modes[0] = mode
+        events: list[FrictionEvent] = []
+        k = 0
+        while k < n:
+            m = min(_CHUNK, n - k)
+            t_k = float(t[k])
+            bps = [b for b in self.breakpoints if t_k < b <= t_k + m * dt]
+            block = self._call(self._grid, z, t_k, dt, mode, w).T[:m]
+            exited = self._exited(mode, block * self.scale, params) if self.events else np.zeros(m)
+            hits = np.flatnonzero(exited)
+            j = m if hits.size == 0 else int(hits[0]) + 1  # first sample past an event
+            if bps:
+                j = max(1, min(j, math.ceil((bps[0] - t_k) / dt - 1e-9)))
+            if j == m and hits.size == 0 and not bps:
+                zs[k + 1 : k + m + 1] = block
+                modes[k + 1 : k + m + 1] = mode
+                k += m
+                z = block[-1]
+                continue
+            # keep the samples before the interval holding the event, then step through it
+            zs[k + 1 : k + j] = block[: j - 1]
+            modes[k + 1 : k + j] = mode
+            k += j - 1
+            z, mode = self._through_sample(
+                zs[k], float(t[k]), float(t[k + 1]), mode, w, params, events
+            )
+            k += 1
+            zs[k], modes[k] = z, mode
+        stats = {
+            "integrator": "cvodes (BDF), event-driven stick/slip",
+            "rtol": self.rtol,
+            "atol_scaled": self.atol,
+            "integrator_calls": self.calls,
+            "friction_events": len(events),
+            "wall_time_s": time.perf_counter() - wall,
+        }
+        return HybridRun(np.asarray(t, float), zs * self.scale, modes, tuple(events), stats)
+
+    def _through_sample(self, z, t_a: float, t_b: float, mode: int, w, params, events):
+        """Integrate one output interval, handling every event and breakpoint inside it."""
+        for _ in range(_MAX_EVENTS_PER_SAMPLE):
+            bps = [b for b in self.breakpoints if t_a < b < t_b]
+            t_end = bps[0] if bps else t_b
+            z_end = self._to(z, t_a, t_end, mode, w)
+            if self.events and self._exited(mode, z_end * self.scale, params):
+                t_e = self._locate(z, t_a, t_end, mode, w, params)
+                z_e = self._to(z, t_a, t_e, mode, w) if t_e < t_end else z_end
+                new = self._next_mode(mode, z_e * self.scale, params)
+                z_e = z_e.copy()
+                z_e[1] = 0.0  # every transition happens at omega = 0
+                events.append(FrictionEvent(t_e, mode, new))
+                z, t_a, mode = z_e, t_e, new
+                continue
+            if t_end == t_b:
+                return z_end, mode
+            z, t_a = z_end, t_end
+        raise SimulationError(
+            f"more than {_MAX_EVENTS_PER_SAMPLE} friction events between t = {t_a:.6g} s "
+            f"and {t_b:.6g} s (stick-slip chattering)",
+            t_a,
+        )
