@@ -172,7 +172,7 @@ def servo_model(form: str = "flow", smoothing: Smoothing | None = None) -> Servo
     mode = ca.SX.sym("mode")
     p = ca.SX.sym("p", len(Params.names()))
     P = param_symbols(p)
-    theta, omega, p_load, x4 = x[0], x[1], x[2], x[3]
+    omega, p_load, x4 = x[1], x[2], x[3]
     vx = valve_drive(u, P, smoothing)
     omega_dot = _omega_dot(omega, p_load, t_load, mode, P, smoothing)
     c_h = 4 * P["Kh"] / P["Vc"]  # hydraulic capacitance inverse [Pa/m^3]

@@ -83,7 +83,10 @@ class Reference:
         if self.kind == "step":
             return f"step {self.initial:g} -> {self.target:g} rad at t = {self.t_start:g} s"
         if self.kind == "sine":
-            return f"sine {self.amplitude:g} rad at {self.frequency_hz:g} Hz, offset {self.initial:g} rad"
+            return (
+                f"sine {self.amplitude:g} rad at {self.frequency_hz:g} Hz, "
+                f"offset {self.initial:g} rad"
+            )
         if self.kind == "ramp":
             return f"ramp {self.amplitude:g} rad/s from t = {self.t_start:g} s"
         return (
