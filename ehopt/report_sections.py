@@ -77,6 +77,11 @@ def params_rows(values: Mapping[str, float], table: list[Mapping] | None = None)
     return rows
 
 
+def _note(row: Mapping) -> str:
+    """The row's note unless it only repeats the description."""
+    return "" if row["note"] == row["description"] else row["note"]
+
+
 def parameters_section(summary: Mapping) -> Section:
     """Parameter table (value, unit, source) of the run."""
     rows = params_rows(summary["params"], summary.get("params_table"))
@@ -87,7 +92,7 @@ def parameters_section(summary: Mapping) -> Section:
             Table(
                 ("name", "value", "unit", "description", "source", "note"),
                 tuple(
-                    (r["name"], r["value"], r["unit"], r["description"], r["source"], r["note"])
+                    (r["name"], r["value"], r["unit"], r["description"], r["source"], _note(r))
                     for r in rows
                 ),
                 "SI units; source: table1 = Table 1 of the paper, text = stated in the paper's "
