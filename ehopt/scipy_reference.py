@@ -207,7 +207,8 @@ class _ClosedLoop:
 
     def outputs(self, t: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(u_command, u after saturation) [V] on samples ``t`` (N,), ``x`` (N, 4) SI."""
-        u = np.array([self.voltage(tk, th, om) for tk, (th, om) in zip(t, x[:, :2].tolist())])
+        rows = zip(t.tolist(), x[:, :2].tolist(), strict=True)
+        u = np.array([self.voltage(tk, th, om) for tk, (th, om) in rows])
         return u, np.clip(u, -self.p.u_max, self.p.u_max)
 
 
