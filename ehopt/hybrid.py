@@ -116,6 +116,11 @@ class HybridIntegrator:
         out = np.asarray(out, dtype=float)
         if not np.all(np.isfinite(out)):
             raise SimulationError(f"non-finite state after t = {t0:.6g} s (mode {mode})", t0)
+        if mode == 0 and self.events:
+            # stuck: theta' = omega = 0 exactly; CVODES's Newton solve leaves ~1e-20 of
+            # rounding in both, which would make a motor that never moves look like it crept
+            out[0, :] = z[0]
+            out[1, :] = 0.0
         return out
 
     def _to(self, z, t0: float, t1: float, mode: int, w) -> np.ndarray:
