@@ -166,10 +166,8 @@ def test_momentum_balance(paper):
     slip = res.modes != 0
     torque = np.where(slip, paper.Vm * p_load - paper.B * omega - paper.Tc * res.modes, 0.0)
     # the integrand jumps at the events: trapezoid on a fine grid, checked against its scale
-    impulse = np.trapezoid(torque, res.t)
-    assert paper.J * omega[-1] == pytest.approx(
-        impulse, abs=1e-3 * np.trapezoid(abs(torque), res.t)
-    )
+    impulse, scale = np.trapezoid(torque, res.t), np.trapezoid(abs(torque), res.t)
+    assert paper.J * omega[-1] == pytest.approx(impulse, abs=2e-4 * scale)  # measured 2.4e-5
 
 
 def test_steady_state_balances(paper):
