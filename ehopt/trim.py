@@ -327,7 +327,7 @@ def _branch_solver(friction: str, flow_sign: int, conds: tuple[str, ...]) -> ca.
         "trim",
         "newton",
         {"x": z, "p": ca.vertcat(par, vals, linear), "g": g},
-        {"error_on_fail": False, "abstol": 1e-13, "max_iter": 50},
+        {"error_on_fail": False, "abstol": 1e-13, "max_iter": 50, "show_eval_warnings": False},
     )
 
 
@@ -347,7 +347,12 @@ def _branches(cond: dict[str, float]) -> list[tuple[str, tuple[str, ...]]]:
             return [("slip-", names)]
         other = tuple(k for k in names if k != "omega")
         return [("stuck", (*other, "zero_friction"))]
-    return [("stuck", names), ("slip+", names), ("slip-", names)]
+    slips = [("slip+", names), ("slip-", names)]
+    if {"u", "p_load"} <= set(cond):
+        # At rest the valve opening alone fixes the load pressure (Q = Le*p_load):
+        # giving both leaves the stuck branch over-determined, only slipping fits.
+        return slips
+    return [("stuck", names), *slips]
 
 
 def trim(params: Params, spec: OperatingSpec | None = None, **conditions: float) -> OperatingPoint:
@@ -407,6 +412,10 @@ def trim(params: Params, spec: OperatingSpec | None = None, **conditions: float)
             f"({[s[1] for s in unique]}); add a condition"
         )
     (omega, p, q, vx, t), friction, flow_sign = unique[0]
+    # Put the given values back exactly (Newton leaves ~1e-16 relative noise on them).
+    omega = 0.0 if friction == "stuck" else cond.get("omega", omega)
+    p, t = cond.get("p_load", p), cond.get("t_load", t)
+    vx = vx_given if vx_given is not None else vx
     u = cond["u"] if "u" in cond else _voltage_for(vx, params, spec)
     x = np.array([spec.theta, omega, p, q])
     regime = _regime(params, u, x, t, friction)
