@@ -29,8 +29,9 @@ def open_loop_bode_figure(plant: LinearPlant, margins: Margins, w: np.ndarray) -
     fig, axes = new_figure(2, 1, size=(7.2, 6.0))
     ax_m, ax_p = axes[0, 0], axes[1, 0]
     kp, kd = margins.kp, margins.kd
+    sign = plant.params.Kx * plant.valve_slope < 0
     curves = [
-        (plant.siso(), "plant u → θ_load [rad/V]"),
+        (plant.siso(), "plant u → θ_load [rad/V]" + (" (Kx < 0: +90° at low ω)" if sign else "")),
         (loop_transfer(plant, kp, kd), f"loop L at valve input (Kp = {kp:g}, Kd = {kd:g})"),
     ]
     with styled():
@@ -63,7 +64,11 @@ def open_loop_bode_figure(plant: LinearPlant, margins: Margins, w: np.ndarray) -
         ax_p.set_ylabel("phase [deg]")
         ax_p.set_xlabel("frequency ω [rad/s]")
         ax_m.legend(loc="lower left")
-        fig.suptitle(f"Open loop at {plant.op.spec.name}: {plant.op.regime.describe()}")
+        fig.suptitle(
+            f"Open loop at '{plant.op.spec.name}': {plant.op.regime.describe()};\n"
+            f"friction linearised on the {plant.friction} side, dVx/du = {plant.valve_slope:g}",
+            fontsize=10,
+        )
     return fig
 
 

@@ -36,11 +36,12 @@ from ehopt.trim import OperatingSpec, trim
 
 QUICK_SWEEP = {"amplitudes": (0.01, 1.0), "frequencies": (0.5, 3.0, 20.0), "periods": 2}
 FULL_SWEEP = {
-    "amplitudes": (0.005, 0.02, 0.1, 1.0),
-    "frequencies": tuple(float(f) for f in np.round(np.geomspace(0.2, 30.0, 12), 4)),
+    "amplitudes": (0.005, 0.01, 0.03, 0.1, 1.0),
+    "frequencies": tuple(float(f) for f in np.round(np.geomspace(0.2, 40.0, 14), 4)),
     "periods": 3,
 }
-BODE_W = np.geomspace(0.1, 3e4, 500)
+BODE_W = np.geomspace(0.1, 3e4, 500)  # open loop: up to the phase crossover and beyond
+BODE_W_CLOSED = np.geomspace(0.5, 2e3, 400)  # closed loop: where the sweep is
 
 
 @dataclass(frozen=True)
@@ -153,7 +154,7 @@ def run(
         )
     figures = {
         "bode_open_loop": open_loop_bode_figure(plant, margins, BODE_W),
-        "bode_closed_loop": closed_loop_bode_figure(plant, kp, kd, BODE_W, sw),
+        "bode_closed_loop": closed_loop_bode_figure(plant, kp, kd, BODE_W_CLOSED, sw),
         "root_locus_kp": root_locus_figure(loci["kp"], kp),
         "root_locus_kd": root_locus_figure(loci["kd"], kd),
         "pole_zero": pole_zero_figure(plant, kp, kd),

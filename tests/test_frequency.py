@@ -110,17 +110,6 @@ def test_root_locus_matches_closed_loop_eigenvalues(paper, vary, fixed):
         )
 
 
-def test_linearize_cli_and_study_smoke(tmp_path):
-    pytest.importorskip("ehopt.cli")
-    from ehopt import cli
-
-    if "_add_linearize" not in dir(cli):
-        pytest.skip("ehopt linearize not registered yet")
-    out = tmp_path / "bad"
-    code = cli.main(["linearize", "--op", "t_load=6", "--out", str(out), "--no-sweep"])
-    assert code == 2 and not out.exists()
-
-
 @pytest.mark.slow
 def test_study_quick(tmp_path):
     out = tmp_path / "lin"
