@@ -88,7 +88,7 @@ def closed_loop_bode_figure(
                 g = sweep.gain[i]
                 with np.errstate(divide="ignore"):
                     gdb = np.where(g > 0, 20 * np.log10(np.where(g > 0, g, 1.0)), np.nan)
-                label = f"exact model, amplitude {a:g} rad"
+                label = f"exact model about rest, amplitude {a:g} rad"
                 if np.all(~np.isfinite(gdb)):
                     label += " (stuck: no motion)"
                 ax_m.semilogx(ws, gdb, "o--", ms=4, lw=0.8, label=label)

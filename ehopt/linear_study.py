@@ -141,7 +141,12 @@ def run(
     }
     comparisons, labels = [], []
     t_step = 0.3 if quick else 0.6
-    if op.t_load == 0.0 and op.regime.valve not in ("saturated", "saturation edge"):
+    skipped = None
+    if op.t_load != 0.0:
+        skipped = "the exact simulator has no load-torque input (t_load != 0 at this point)"
+    elif op.regime.valve in ("saturated", "saturation edge"):
+        skipped = "the amplifier is saturated at this point: a small step has no linear response"
+    else:
         comparisons.append(step_comparison(params, kp, kd, 0.01, t_step, op))
         labels.append(f"{op.spec.name}, Tc = {params.Tc:g} N m")
     rest = OperatingSpec(name="rest")
@@ -189,6 +194,8 @@ def run(
             }
             for k, v in loci.items()
         },
+        "step_comparison_at_point_skipped": skipped,
+        "sine_sweep_about": "rest (x0 = 0, reference A*sin(2*pi*f*t) from t = 0)",
         "step_comparisons": [
             dict(c.to_dict(), label=lab) for c, lab in zip(comparisons, labels, strict=True)
         ],

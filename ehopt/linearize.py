@@ -285,7 +285,8 @@ class Margins:
     gain_crossover_rad_s : where |L| = 1 (phase margin measured), NaN if none
     phase_crossover_rad_s : where arg L = -180 deg (gain margin measured), NaN if none
     stability_margin : min |1 + L(jw)| (distance of the Nyquist curve from -1)
-    bandwidth_rad_s : -3 dB bandwidth of ref -> theta_load (closed loop)
+    bandwidth_rad_s : -3 dB bandwidth of ref -> theta_load (closed loop); NaN when
+        kp = 0 or the loop is open at the point (shaft stuck or amplifier saturated)
     stable : all closed-loop poles in the open left half plane
     closed_loop_poles : rad/s
     operating_point, regime : text of the point and its regime
@@ -321,7 +322,8 @@ def margins_of(plant: LinearPlant, kp: float, kd: float) -> Margins:
     L = loop_transfer(plant, kp, kd)
     gm, pm, sm, wpc, wgc, _ = ct.stability_margins(L)
     poles = np.linalg.eigvals(closed_loop(plant, kp, kd).A)
-    bw = float(ct.bandwidth(reference_path(plant, kp, kd))) if kp > 0 else math.nan
+    loop_open = plant.valve_slope == 0 or plant.friction == "stuck"
+    bw = math.nan if loop_open or kp == 0 else float(ct.bandwidth(reference_path(plant, kp, kd)))
     gm = float(gm)
     return Margins(
         kp=float(kp),

@@ -20,7 +20,7 @@ from ehopt.linearize import (
 )
 from ehopt.model import controller_voltage, param_symbols, servo_model
 from ehopt.params import load_preset
-from ehopt.trim import trim
+from ehopt.trim import OperatingSpec, trim
 
 
 @pytest.fixture(scope="module")
@@ -217,3 +217,18 @@ def test_poles_do_not_depend_on_scaling(paper):
         za = linearize(paper, op, SCALINGS["MPa_Lmin"]).siso().zeros()
         zb = linearize(paper, op, SCALINGS["bar_1e-4"]).siso().zeros()
         np.testing.assert_allclose(np.sort_complex(za), np.sort_complex(zb), rtol=1e-8)
+
+
+@pytest.mark.parametrize(
+    ("spec", "why"),
+    [
+        (OperatingSpec(friction="stuck"), "stuck side"),
+        (OperatingSpec(u=1.5), "saturated"),
+    ],
+)
+def test_open_loop_points_report_no_margins(paper, spec, why):
+    # stuck shaft or saturated amplifier: the valve input does not reach the load angle
+    m = loop_margins(paper, 3.0, 3.0, spec)
+    assert m.gain_margin == math.inf and m.phase_margin_deg == math.inf
+    assert math.isnan(m.gain_crossover_rad_s) and math.isnan(m.bandwidth_rad_s) and not m.stable
+    assert why in " ".join(m.linearization)
