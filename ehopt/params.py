@@ -240,6 +240,16 @@ def load_preset(name_or_path: str | Path = "paper") -> Params:
 
 
 def list_presets() -> list[str]:
-    """Names of the presets shipped with the package."""
+    """Names of the parameter presets shipped with the package.
+
+    ``ehopt/presets`` also holds other TOML files (operating points,
+    uncertainty); a parameter preset is one whose tables are all parameters.
+    """
     folder = resources.files("ehopt") / "presets"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+    names = []
+    for entry in folder.iterdir():
+        if entry.name.endswith(".toml"):
+            tables = tomllib.loads(entry.read_text())
+            if tables and set(tables) <= set(Params.names()):
+                names.append(entry.name[:-5])
+    return sorted(names)

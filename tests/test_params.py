@@ -50,6 +50,7 @@ def test_paper_preset_is_table1_with_provenance():
         assert p.provenance[name].kind == "assumption"
         assert p.provenance[name].note  # the one-line reason
     assert "paper" in list_presets()
+    assert "operating_points" not in list_presets()  # other shipped TOML is not a preset
 
 
 def test_canonical_names_and_vector_order():
