@@ -315,3 +315,13 @@ def test_bad_arguments(paper, kwargs, needle):
     args = {"kp": 3.0, "kd": 3.0, "reference": refs.step(1.0), "t_final": 1.0, **kwargs}
     with pytest.raises(ValueError, match=needle):
         simulate(paper, **args)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [({"method": "RK45"}, "method"), ({"kp": -1.0}, "kp"), ({"t_final": 1.0005}, "t_final")],
+)
+def test_scipy_reference_bad_arguments(paper, kwargs, needle):
+    args = {"kp": 3.0, "kd": 3.0, "reference": refs.step(1.0), "t_final": 1.0, **kwargs}
+    with pytest.raises(ValueError, match=needle):
+        simulate_scipy(paper, **args)
