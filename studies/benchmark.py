@@ -134,6 +134,10 @@ def bench_single(params, repeats_ehopt: int, repeats_scipy: int) -> dict:
         "scipy": scipy,
         "fastest_scipy_method": fastest,
         "speedup_vs_fastest_scipy": ratio,
+        # CPU-time ratio of the same pair: less sensitive to other jobs on a shared machine
+        "speedup_vs_fastest_scipy_cpu_time": (
+            scipy[fastest]["cpu_median_s"] / ehopt["cpu_median_s"]
+        ),
         "target_speedup": TARGET_RATIO,
         "target_met": bool(ratio >= TARGET_RATIO),
     }
@@ -287,7 +291,8 @@ def run(quick: bool) -> dict:
         f"ehopt {single['ehopt']['wall_median_s'] * 1e3:.2f} ms vs scipy "
         f"{single['fastest_scipy_method']} "
         f"{single['scipy'][single['fastest_scipy_method']]['wall_median_s'] * 1e3:.1f} ms: "
-        f"{ratio:.1f}x faster; target {TARGET_RATIO:g}x "
+        f"{ratio:.1f}x faster (CPU time: "
+        f"{single['speedup_vs_fastest_scipy_cpu_time']:.1f}x); target {TARGET_RATIO:g}x "
         f"{'met' if single['target_met'] else 'NOT met'}"
     )
     return {
