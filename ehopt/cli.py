@@ -5,6 +5,7 @@ Subcommands
 ``ehopt simulate``  closed-loop simulation of the exact model -> CSV + metrics
 ``ehopt params``    the parameter table with units and provenance
 ``ehopt linearize`` trim + exact linearisation: Bode, root loci, margins -> DIR
+``ehopt report``    regenerate report.html + report.md of a saved results folder
 
 Adding a subcommand
 -------------------
@@ -551,7 +552,8 @@ def _add_linearize(subparsers) -> None:
             "scaled states), and write Bode diagrams (the closed loop overlaid with the first "
             "harmonic of exact-model sine sweeps), root loci over Kp and Kd, poles/zeros, a "
             "small-step linear-vs-exact check, summary.json and linearization.json (A, B, C, D, "
-            "names, units, operating point, regime, poles, omega_h, delta_h, margins) to DIR. "
+            "names, units, operating point, regime, poles, omega_h, delta_h, margins) and the "
+            "report (report.html, report.md) to DIR. "
             "An untrimmable point is an error (exit 2) and nothing is written."
         ),
     )
@@ -627,6 +629,10 @@ def _run_linearize(args: argparse.Namespace) -> int:
     except TrimError as err:
         raise UsageError(f"--op {' '.join(args.op) or 'rest'}: {err}") from None
     path = write_results(out, result.summary, result.figures, result.files, study="linearize")
+    from ehopt.report import write_report
+    from ehopt.report_builders import build_report
+
+    write_report(build_report(path), path)  # from the saved folder, as `ehopt report` does
     s, m = result.summary, result.summary["margins"]
     print(f"operating point: {spec.describe()}")
     print(f"regime: {s['regime']}")
@@ -643,12 +649,51 @@ def _run_linearize(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- report
+
+
+def _add_report(subparsers) -> None:
+    from ehopt.report_builders import BUILDERS
+
+    p = subparsers.add_parser(
+        "report",
+        help="regenerate report.html and report.md of a saved results folder (no re-solving)",
+        description=(
+            "Build the design report of a results folder written by a study (summary.json and "
+            "its PNG figures) and write report.html (self-contained: figures and equations "
+            "embedded, viewable offline) and report.md (links the PNGs beside it) into that "
+            "folder. Only saved results are read: nothing is simulated or solved. Studies with "
+            f"a report: {', '.join(sorted(BUILDERS))}."
+        ),
+        epilog="Exit codes: 0 ok, 2 bad input (no folder, no summary.json, unknown study).",
+    )
+    p.add_argument(
+        "results_dir", type=Path, metavar="RESULTS_DIR", help="results folder, e.g. results/paper"
+    )
+    p.set_defaults(handler=_run_report)
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from ehopt.report import write_report
+    from ehopt.report_builders import ReportError, build_report
+
+    try:
+        report = build_report(args.results_dir)
+    except ReportError as err:
+        raise UsageError(f"RESULTS_DIR {args.results_dir}: {err}") from None
+    html_path, md_path = write_report(report, args.results_dir)
+    print(f"wrote {html_path}")
+    print(f"wrote {md_path}")
+    return 0
+
+
 # ----------------------------------------------------------------------------- entry point
 
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_simulate,
     _add_params,
     _add_linearize,
+    _add_report,
 ]
 
 

@@ -111,7 +111,8 @@ _CSS = """
 body{font-family:sans-serif;max-width:60em;margin:2em auto;padding:0 1em;color:#222}
 p,li{line-height:1.45}
 h1{margin-bottom:.1em} .subtitle{color:#555;margin-top:0}
-table{border-collapse:collapse;margin:.6em 0} td,th{border:1px solid #bbb;padding:.2em .5em}
+.table{overflow-x:auto;margin:.6em 0} table{border-collapse:collapse;font-size:.9em}
+td,th{border:1px solid #bbb;padding:.2em .5em;vertical-align:top}
 th{background:#eee} td{font-variant-numeric:tabular-nums}
 figure{margin:1em 0} figure img{max-width:100%} figcaption,caption{color:#555;font-size:.9em}
 nav ol{columns:2} .eq img{display:block;margin:.3em 0}
@@ -131,7 +132,9 @@ def _html_block(block: Block) -> str:
             "<tr>" + "".join(f"<td>{html.escape(format_cell(v))}</td>" for v in row) + "</tr>"
             for row in block.rows
         )
-        return f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+        # wide tables scroll inside their own box instead of overflowing the page
+        table = f"<table>{cap}<thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+        return f'<div class="table">{table}</div>'
     if isinstance(block, Figure):
         alt = html.escape(block.caption or block.file_name)
         cap = f"<figcaption>{html.escape(block.caption)}</figcaption>" if block.caption else ""
@@ -177,7 +180,7 @@ def _md_block(block: Block) -> str:
             return format_cell(v).replace("|", "\\|")
 
         lines = [
-            "| " + " | ".join(block.columns) + " |",
+            "| " + " | ".join(c.replace("|", "\\|") for c in block.columns) + " |",
             "|" + "---|" * len(block.columns),
             *("| " + " | ".join(cell(v) for v in row) + " |" for row in block.rows),
         ]

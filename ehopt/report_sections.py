@@ -102,8 +102,14 @@ def parameters_section(summary: Mapping) -> Section:
     )
 
 
-def assumptions_section(summary: Mapping, effects: list[str] | None = None) -> Section:
-    """The values the paper leaves open, as used, and any computed effect of them."""
+def assumptions_section(
+    summary: Mapping, effects: list[str] | None = None, extra: list[str] | None = None
+) -> Section:
+    """The values the paper leaves open, as used, and any computed effect of them.
+
+    ``extra`` lists study-specific assumptions (e.g. a reference the paper does
+    not specify); ``effects`` lists what the study's own runs show about them.
+    """
     rows = params_rows(summary["params"], summary.get("params_table"))
     open_values = [r for r in rows if r["source"] in ("assumption", "user")]
     blocks = [
@@ -112,6 +118,7 @@ def assumptions_section(summary: Mapping, effects: list[str] | None = None) -> S
                 f"{r['name']} = {r['value']:.4g} {r['unit']} ({r['source']}): {r['note']}"
                 for r in open_values
             )
+            + tuple(extra or ())
         )
     ]
     if effects:

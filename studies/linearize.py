@@ -13,8 +13,8 @@ Usage::
 
     python studies/linearize.py [--quick] [--out DIR] [--kp 3] [--kd 3] [--op NAME|key=value ...]
 
-Writes ``DIR/summary.json``, ``DIR/linearization.json`` and PNG figures
-(default ``results/linearize``).
+Writes ``DIR/summary.json``, ``DIR/linearization.json``, PNG figures and the
+generated report (``DIR/report.html``, ``DIR/report.md``; default ``results/linearize``).
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ from pathlib import Path
 from ehopt.io import write_results
 from ehopt.linear_study import run
 from ehopt.params import load_preset
+from ehopt.report import write_report
+from ehopt.report_builders import build_report
 from ehopt.trim import load_operating_points, parse_op
 
 STUDY = "linearize"
@@ -53,8 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     others = [s for name, s in load_operating_points().items() if name != spec.name]
     out = run(params, spec, args.kp, args.kd, quick=args.quick, extra_points=others)
     path = write_results(
-        args.out, out.summary, out.figures, out.files, study=STUDY, study_file=__file__
+        args.out, out.summary, out.figures, out.files, study=STUDY, study_file=Path(__file__).name
     )
+    write_report(build_report(path), path)  # from the saved folder only, as `ehopt report`
     s = out.summary
     m = s["margins"]
     print(f"operating point: {spec.describe()} -> {s['regime']}")
