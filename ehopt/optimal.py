@@ -49,6 +49,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.optimize import brentq
 
 from ehopt import collocation as col
 from ehopt.bangbang import bang_bang_step
@@ -65,7 +66,9 @@ __all__ = [
     "ExactCheck",
     "OptimalControlError",
     "TimeOptimalResult",
+    "full_drive_speed",
     "slew_rate_bound",
+    "steady_speed_bound",
     "time_optimal_arrival",
     "time_optimal_step",
 ]
@@ -157,6 +160,7 @@ class TimeOptimalResult:
     t_final : upper bound on t_end [s] or None
     monotone : whether ``sign(A)*omega >= 0`` was imposed
     slew_bound_s : ``slew_rate_bound(params, amplitude)`` [s]
+    steady_speed_bound_s : ``steady_speed_bound(params, amplitude)`` [s]
     ocp_metrics : `step_metrics` of the node trajectory (cross-check of t10/t90)
     exact : open-loop replay on the exact plant, or None if not run / not solved
     success : an IPOPT solve at the target smoothing succeeded (its solution is returned)
@@ -186,6 +190,7 @@ class TimeOptimalResult:
     t_final: float | None
     monotone: bool
     slew_bound_s: float
+    steady_speed_bound_s: float
     ocp_metrics: StepMetrics
     exact: ExactCheck | None
     success: bool
@@ -211,6 +216,7 @@ class TimeOptimalResult:
             "arrival_time_s": self.arrival_time_s,
             "slew_bound_s": self.slew_bound_s,
             "ratio_to_slew_bound": self.ratio_to_slew_bound,
+            "steady_speed_bound_s": self.steady_speed_bound_s,
             "u_hold": self.u_hold,
             "n_intervals": list(self.n_intervals),
             "smoothing": vars(self.smoothing),
@@ -248,6 +254,33 @@ def slew_rate_bound(params: Params, amplitude: float) -> float:
     radians takes at least ``0.8*|A|*n*Vm/(|Kx|*u_max)``.
     """
     return 0.8 * abs(amplitude) * params.n * params.Vm / (abs(params.Kx) * params.u_max)
+
+
+def full_drive_speed(params: Params) -> float:
+    """Steady motor speed [rad/s] with the valve held fully open, slipping.
+
+    Solves ``Vm*w = |Kx|*(u_max - beta)*sqrt(1 - p_load/Ps) - Le*p_load`` with the
+    torque balance ``Vm*p_load = Tc + B*w`` (eqs. 1, 4, 5 at steady state).
+    """
+    q = abs(params.Kx) * (params.u_max - params.beta)
+
+    def excess_flow(w: float) -> float:
+        p_load = (params.Tc + params.B * w) / params.Vm
+        return q * math.sqrt(max(1 - p_load / params.Ps, 0.0)) - params.Le * p_load - params.Vm * w
+
+    if excess_flow(0.0) <= 0:
+        return 0.0  # full drive cannot overcome friction and leakage
+    return float(brentq(excess_flow, 0.0, q / params.Vm, xtol=1e-12))
+
+
+def steady_speed_bound(params: Params, amplitude: float) -> float:
+    """Rise time [s] of 80 % of the step at `full_drive_speed` (inf if it is 0).
+
+    The limit tends to it for large steps, where the acceleration transient
+    (time constant ~ J/(Vm^2/Le + B), 0.16 s for Table 1) is short against the slew.
+    """
+    w = full_drive_speed(params)
+    return math.inf if w == 0 else 0.8 * abs(amplitude) * params.n / w
 
 
 def _guess(params: Params, A: float, smoothing: Smoothing):
@@ -473,6 +506,7 @@ def time_optimal_step(
         t_final=t_final,
         monotone=monotone,
         slew_bound_s=slew_rate_bound(params, A),
+        steady_speed_bound_s=steady_speed_bound(params, A),
         ocp_metrics=step_metrics(t, theta_load, A, y_start=0.0),
         exact=exact,
         success=success,

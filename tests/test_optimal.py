@@ -9,8 +9,10 @@ from scipy.optimize import brentq
 
 from ehopt.bangbang import bang_bang_step
 from ehopt.model import Smoothing
+from ehopt.openloop import replay_open_loop
 from ehopt.optimal import (
     OptimalControlError,
+    full_drive_speed,
     slew_rate_bound,
     time_optimal_arrival,
     time_optimal_step,
@@ -44,6 +46,14 @@ def steady_full_drive_speed(p) -> float:
     return brentq(resid, 0.0, q / p.Vm)
 
 
+def test_full_drive_speed_agrees_with_the_balance_and_the_exact_plant():
+    w = full_drive_speed(P)
+    assert w == pytest.approx(steady_full_drive_speed(P), rel=1e-9)
+    # the exact plant under full drive for 1.5 s (~9 mechanical time constants)
+    run = replay_open_loop(P, np.array([0.0, 1.5]), np.array([np.sign(P.Kx) * P.u_max]))
+    assert run.x[-1, 1] == pytest.approx(w, rel=1e-3)
+
+
 @pytest.mark.parametrize("amplitude", [1.0, -0.65])
 def test_solution_is_consistent_and_replays_on_the_exact_plant(amplitude):
     r = solve(amplitude)
@@ -74,8 +84,9 @@ def test_rise_time_respects_flow_bounds_and_approaches_the_steady_speed_bound():
     ratios = []
     for amplitude in (1.0, 30.0):
         r = solve(amplitude)
-        assert r.rise_time_s >= slew_rate_bound(P, amplitude)
+        assert r.rise_time_s >= slew_rate_bound(P, amplitude) == r.slew_bound_s
         bound_ss = 0.8 * amplitude * P.n / w_ss
+        assert r.steady_speed_bound_s == pytest.approx(bound_ss)
         assert r.rise_time_s >= 0.999 * bound_ss  # the motor cannot outrun full drive
         ratios.append(r.rise_time_s / bound_ss)
     # for a large step the acceleration transient is short against the slew
