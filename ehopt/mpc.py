@@ -90,7 +90,8 @@ class MPCConfig:
     on_deadline : ``"fallback"`` (real time: a late result is not applied, the
         shifted plan is) or ``"count"`` (offline ideal: count, apply anyway)
     fallback_kp, fallback_kd : gains of the saturated PD fallback
-    sqp_max_iter, sqp_tol : limits of the ``"sqp"`` solver (max |du| [V])
+    sqp_max_iter, sqp_tol : limits of the ``"sqp"`` solver (max |du| [V]); a sample
+        where it does not converge is finished by IPOPT on the same NLP
     """
 
     ocp: OCPConfig = field(default_factory=OCPConfig)
@@ -102,7 +103,7 @@ class MPCConfig:
     fallback_kp: float = 3.0
     fallback_kd: float = 3.0
     sqp_max_iter: int = 30
-    sqp_tol: float = 1e-7
+    sqp_tol: float = 1e-6
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -204,6 +205,7 @@ class NMPC:
         else:
             self.problem = RTIProblem(params, cfg.ocp, jit=cfg.jit, qp_solver=cfg.qp_solver)
         self.name = {"rti": "nmpc_rti", "ipopt": "nmpc_ipopt", "sqp": "nmpc_sqp"}[cfg.solver]
+        self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
         self.reset(np.zeros(4))
 
@@ -275,7 +277,20 @@ class NMPC:
             if cfg.solver == "sqp" and np.max(np.abs(du)) < cfg.sqp_tol:
                 return True, f"converged in {it} iterations", it
         if cfg.solver == "sqp":
-            return False, f"SQP not converged in {max_iter} iterations", max_iter
+            # full-step Gauss-Newton SQP has no globalisation and can cycle between
+            # active sets: finish this sample with IPOPT on the same NLP
+            if self._ipopt is None:
+                self._ipopt = NLPProblem(self.params, cfg.ocp)
+            Z, U, _, ok, status, iters = self._ipopt.solve(
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev
+            )
+            if ok:
+                self.zbar, self.ubar = Z, U
+            return (
+                ok,
+                f"SQP not converged in {max_iter} iterations; IPOPT: {status}",
+                max_iter + iters,
+            )
         return True, status, 1
 
     def _fallback(self, t: float, x: np.ndarray) -> float:
@@ -293,7 +308,9 @@ class NMPC:
             self.zbar = np.tile(zmeas[:, None], (1, self.N + 1))
             self.ubar = np.zeros(self.N) if self.plan is None else self._shifted_plan()
             return
-        self.zbar = np.concatenate([self.zbar[:, 1:], self.zbar[:, -1:]], axis=1)
+        # last node: one more interval of the model under the last input held
+        z_end = np.asarray(self.problem.phi(self.zbar[:, -1], self.ubar[-1])).ravel()
+        self.zbar = np.concatenate([self.zbar[:, 1:], z_end[:, None]], axis=1)
         self.ubar = np.concatenate([self.ubar[1:], self.ubar[-1:]])
 
     def _shifted_plan(self) -> np.ndarray:

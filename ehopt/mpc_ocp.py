@@ -17,7 +17,8 @@ Optimal control problem over N intervals of Ts (multiple shooting, scaled):
           + (z_N - zr_N)' P (z_N - zr_N) + rho * sigma
     s.t.  z_{k+1} = Phi(z_k, u_k),  z_0 = measured state
           -u_max <= u_k <= u_max                       (hard input bounds)
-          s_k (theta_load(z_k) - r_k) <= sigma, k = 1..N  (no overshoot)
+          s_k (theta_load(z_k) + T_lead omega_load(z_k) - r_k) <= sigma, k = 1..N
+                                                       (no overshoot)
           s_N (theta_load(tail_j(z_N)) - r_N) <= sigma    (terminal brake set)
           sigma >= 0  (soft, exact L-infinity penalty)  or sigma = 0 (hard)
 
@@ -104,9 +105,10 @@ class OCPConfig:
     constraints : ``"soft"`` (exact L-infinity penalty) or ``"hard"``
     tail_time : length of the terminal brake tail [s] (0: no terminal set)
     tail_steps : number of tail points (geometric grid from Ts)
-    margin : back-off of the no-overshoot constraints [rad]: theta_load must stay
-        this far on the near side of the reference, to absorb the prediction
-        model's mismatch with the exact plant (stiction, hard saturation)
+    lead_time : the no-overshoot rows constrain ``theta_load + lead_time*omega_load``
+        [s] (default 2 Ts): a back-off proportional to the speed towards the
+        reference, zero at rest (so no final error), that absorbs the one-sample
+        lag of the real-time iteration when it rides the constraint while braking
     """
 
     dt: float = 2e-3
@@ -118,7 +120,7 @@ class OCPConfig:
     constraints: str = "soft"
     tail_time: float = 0.25
     tail_steps: int = 24
-    margin: float = 0.0
+    lead_time: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and 1e-4 <= self.dt <= 0.05):
@@ -137,8 +139,10 @@ class OCPConfig:
             raise ValueError(f"constraints = {self.constraints!r} must be 'soft' or 'hard'")
         if not (math.isfinite(self.tail_time) and 0 <= self.tail_time <= 5):
             raise ValueError(f"tail_time = {self.tail_time} s must lie in [0, 5] s")
-        if not (math.isfinite(self.margin) and 0 <= self.margin <= 0.1):
-            raise ValueError(f"margin = {self.margin} rad must lie in [0, 0.1] rad")
+        if self.lead_time is not None and not (
+            math.isfinite(self.lead_time) and 0 <= self.lead_time <= 1
+        ):
+            raise ValueError(f"lead_time = {self.lead_time} s must lie in [0, 1] s")
         if not (isinstance(self.tail_steps, int) and 1 <= self.tail_steps <= 100):
             raise ValueError(f"tail_steps = {self.tail_steps!r} must be an integer in 1..100")
 
@@ -149,6 +153,11 @@ class OCPConfig:
             return self.substeps
         per_ms = 1 if self.integrator == "ros2" else 8
         return max(1, math.ceil(self.dt * 1e3 * per_ms - 1e-9))
+
+    @property
+    def lead(self) -> float:
+        """Lead time of the no-overshoot rows actually used [s]."""
+        return 2 * self.dt if self.lead_time is None else self.lead_time
 
     @property
     def tail_grid(self) -> np.ndarray:
@@ -180,10 +189,17 @@ def _geometric_ratio(h0: float, total: float, m: int) -> float:
 
 # --- prediction model and integrators -----------------------------------------------
 def scaled_ode(params: Params, smoothing: Smoothing) -> ca.Function:
-    """``f(z, u) -> dz/dt`` of the smooth model on scaled states, parameters folded in."""
+    """``f(z, u) -> dz/dt`` of the smooth model on scaled states, parameters folded in.
+
+    The amplifier saturation is the NMPC's hard input bound ``|u| <= u_max``, so
+    the model's smooth saturation corner is moved out to ``10*u_max``: left at
+    ``u_max`` it would put a kink of width ``smoothing.voltage`` exactly on the
+    bound, where the optimal inputs sit, and Gauss-Newton SQP cycles across it.
+    """
     model = servo_model("flow", smoothing)
     xdot = ca.substitute(model.xdot, model.t_load, ca.SX(0))
-    xdot = ca.substitute(xdot, model.p, ca.DM(params.to_vector()))
+    values = params.with_(u_max=10 * params.u_max).to_vector()
+    xdot = ca.substitute(xdot, model.p, ca.DM(values))
     z = ca.SX.sym("z", 4)
     zdot = ca.substitute(xdot, model.x, z * SCALE) / SCALE
     return ca.Function("f_scaled", [z, model.u], [zdot], ["z", "u"], ["zdot"])
@@ -409,18 +425,18 @@ class RTIProblem:
         H = ca.blockcat([[Huu, ca.MX.zeros(N, 1)], [ca.MX.zeros(1, N), ca.DM(1e-8)]])
         g = ca.vertcat(J.T @ r0, ca.DM(w.rho))  # the slack enters the cost linearly
         # constraints side*(theta_load - r) - sigma <= 0 on the horizon and the tail
-        ls = SCALE[0] / p.n
-        G_theta = ca.vertcat(*[Gs[k][0, :] for k in range(1, N + 1)])
-        A_rows = [ca.diag(side[1:]) @ G_theta * ls]
-        m = cfg.margin
-        uba = [-side[1:] * ls * e[0, 1:].T - m * side[1:] ** 2]
+        ls, ll = SCALE[0] / p.n, cfg.lead * SCALE[1] / p.n
+        G_theta = ca.vertcat(*[ls * Gs[k][0, :] + ll * Gs[k][1, :] for k in range(1, N + 1)])
+        A_rows = [ca.diag(side[1:]) @ G_theta]
+        omega_lin = e[1, 1:] + zref[1, 1:]
+        uba = [-side[1:] * (ls * e[0, 1:] + ll * omega_lin).T]
         if self.n_tail:
             zs2 = ca.SX.sym("z", 4)
             th = self.tail(zs2, sd)
             tail_lin = ca.Function("rti_tail", [zs2, sd], [th, ca.jacobian(th, zs2)])
             th_t, Jt = tail_lin(zbar[:, N], side[N])
             A_rows.append(side[N] * (Jt @ Gs[N]))
-            uba.append(-side[N] * (th_t + Jt @ cs[N] - zref[0, N] * ls) - m * side[N] ** 2)
+            uba.append(-side[N] * (th_t + Jt @ cs[N] - zref[0, N] * ls))
         A = ca.horzcat(ca.vertcat(*A_rows), -ca.MX.ones(self.nc, 1))
         u_max = p.u_max
         s_hi = 0.0 if cfg.constraints == "hard" else np.inf
@@ -572,14 +588,13 @@ class NLPProblem:
         cost += w.du * ca.sumsqr(U - ca.vertcat(uprev, U[: N - 1]))
         cost += ca.bilin(ca.DM(self.P), E[:, N], E[:, N])
         cost += w.rho * sigma + 0.5e-8 * sigma**2
-        ls = SCALE[0] / params.n
+        ls, ll = SCALE[0] / params.n, config.lead * SCALE[1] / params.n
         dyn = self.phi.map(N)(Z[:, :N], U.T) - Z[:, 1:]
-        m = config.margin
-        over = side[1:] * (E[0, 1:].T * ls) + m * side[1:] ** 2 - sigma
+        over = side[1:] * (E[0, 1:].T * ls + Z[1, 1:].T * ll) - sigma
         g = [Z[:, 0] - zmeas, ca.vec(dyn), over]
         if self.n_tail:
             th_tail = self.tail(Z[:, N], side[N])
-            g.append(side[N] * (th_tail - zref[0, N] * ls) + m * side[N] ** 2 - sigma)
+            g.append(side[N] * (th_tail - zref[0, N] * ls) - sigma)
         g = ca.vertcat(*g)
         n_eq = 4 * (N + 1)
         self.lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
