@@ -507,19 +507,8 @@ def identify(
     r, Jn, Gn, fitvals = (np.asarray(v) for v in aux(x_opt, wts))
     Jn, Gn = _dense(Jn), _dense(Gn)
     n_v = len(x_opt)
-    K = np.zeros((n_v + Gn.shape[0], n_v + Gn.shape[0]))
-    K[:n_v, :n_v] = Jn.T @ Jn
-    K[:n_v, n_v:] = Gn.T
-    K[n_v:, :n_v] = Gn
     k = len(names)
-    rhs = np.zeros((K.shape[0], k))
-    rhs[:k, :k] = np.eye(k)
-    try:
-        A = linalg.solve(K, rhs, assume_a="sym")[:k, :k]
-        singular = False
-    except (linalg.LinAlgError, ValueError):
-        A = np.full((k, k), np.inf)
-        singular = True
+    A, singular = _reduced_covariance(Jn, Gn, k)
     A = 0.5 * (A + A.T)
     est = x_opt[:k] * scales
     cov = A * np.outer(scales, scales)  # SI
@@ -592,6 +581,23 @@ def identify(
         status=status,
         stats=stats,
     )
+
+
+def _reduced_covariance(J: np.ndarray, G: np.ndarray, k: int) -> tuple[np.ndarray, bool]:
+    """Covariance of the first ``k`` unknowns of ``min |r + J dv|^2 s.t. G dv = 0``.
+
+    With ``Z`` an orthonormal basis of the null space of ``G`` (the directions
+    the continuity constraints leave free), the Fisher information reduced to
+    those directions is ``F = Z^T J^T J Z`` and ``cov(v) = Z F^-1 Z^T``; the
+    leading ``k x k`` block belongs to the parameters. Returns (cov, singular).
+    """
+    Z = linalg.null_space(G) if G.shape[0] else np.eye(J.shape[1])
+    JZ = J @ Z
+    w, U = np.linalg.eigh(JZ.T @ JZ)
+    if w[-1] <= 0 or w[0] <= 1e-14 * w[-1]:
+        return np.full((k, k), np.inf), True
+    Zk = Z[:k] @ U
+    return (Zk / w) @ Zk.T, False
 
 
 def _lag1(x: np.ndarray) -> float:

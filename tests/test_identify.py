@@ -1,0 +1,215 @@
+"""Identification: measured-data validation, recovery of known parameters from
+synthetic data made by the EXACT simulator, confidence intervals, bias of the
+smooth-model fit, identifiability warnings."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from ehopt import references
+from ehopt.data import DataError, load_measurement, measurement
+from ehopt.identify import (
+    Experiment,
+    IdentifiabilityWarning,
+    IdentificationError,
+    identify,
+)
+from ehopt.params import load_preset
+from ehopt.simulate import simulate
+
+P = load_preset("paper")
+SIGMA_THETA = 5e-4  # rad: ~ a 12-bit position channel
+SIGMA_U = 2e-3  # V
+
+
+def synthetic(ref, t_final, kp=3.0, kd=3.0, seed=0, noise=True, params=P):
+    """A closed-loop record from the exact (stick/slip) simulator, with white noise."""
+    sim = simulate(params, kp, kd, ref, t_final)
+    rng = np.random.default_rng(seed)
+    s_th, s_u = (SIGMA_THETA, SIGMA_U) if noise else (1e-7, 1e-6)
+    y = sim.theta_load + s_th * rng.standard_normal(len(sim.t))
+    u = sim.u + s_u * rng.standard_normal(len(sim.t))
+    return Experiment(measurement(sim.t, sim.ref, y, u, origin="synthetic"), kp, kd)
+
+
+def start_off(names, factor=1.3):
+    return {n: getattr(P, n) * factor for n in names}
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def write(tmp_path, text, name="d.csv"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def rows(n=30, fmt="{t},{r},{y}"):
+    return "".join(fmt.format(t=i * 1e-3, r=1.0, y=0.01 * i) + "\n" for i in range(n))
+
+
+def test_load_measurement_round_trip(tmp_path):
+    e = synthetic(references.step(0.5), 0.1, noise=True)
+    path = tmp_path / "m.csv"
+    e.data.to_csv(path)
+    m = load_measurement(path)
+    assert m.n == e.data.n
+    np.testing.assert_allclose(m.theta_load, e.data.theta_load, rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(m.u, e.data.u, rtol=1e-11, atol=1e-14)
+
+
+def test_load_measurement_reads_simulate_csv(tmp_path):
+    # the CSV of `ehopt simulate` (extra columns omega, p_load, q) is accepted
+    sim = simulate(P, 3, 3, references.step(0.2), 0.05)
+    path = tmp_path / "sim.csv"
+    sim.to_csv(path)
+    m = load_measurement(path)
+    np.testing.assert_allclose(m.theta_load, sim.theta_load, rtol=1e-9, atol=1e-12)
+    assert m.u is not None
+
+
+def test_missing_column_is_named(tmp_path):
+    path = write(tmp_path, "t,ref,theta\n" + rows())
+    with pytest.raises(DataError, match=r"missing column\(s\) \['theta_load'\]"):
+        load_measurement(path)
+
+
+def test_nan_row_is_named_by_file_line(tmp_path):
+    body = rows().splitlines()
+    body[6] = "0.006,1.0,nan"  # data row 6 is file line 8 (header = line 1)
+    path = write(tmp_path, "t,ref,theta_load\n" + "\n".join(body) + "\n")
+    with pytest.raises(DataError, match=r"column 'theta_load' is not finite .* at line 8"):
+        load_measurement(path)
+
+
+def test_empty_cell_is_nan_and_named(tmp_path):
+    body = rows().splitlines()
+    body[3] = "0.003,,0.03"
+    path = write(tmp_path, "t,ref,theta_load\n" + "\n".join(body) + "\n")
+    with pytest.raises(DataError, match=r"column 'ref' .* at line 5"):
+        load_measurement(path)
+
+
+def test_non_monotonic_time_names_the_line(tmp_path):
+    body = rows().splitlines()
+    body[10] = "0.005,1.0,0.1"
+    path = write(tmp_path, "t,ref,theta_load\n" + "\n".join(body) + "\n")
+    with pytest.raises(DataError, match=r"strictly increasing; line 12 has t = 0.005 s"):
+        load_measurement(path)
+
+
+def test_text_cell_names_line_and_column(tmp_path):
+    body = rows().splitlines()
+    body[2] = "0.002,1.0,abc"
+    path = write(tmp_path, "t,ref,theta_load\n" + "\n".join(body) + "\n")
+    with pytest.raises(DataError, match=r"line 4: column 'theta_load' = 'abc' is not a number"):
+        load_measurement(path)
+
+
+def test_too_short_and_duplicate_and_ragged(tmp_path):
+    with pytest.raises(DataError, match="too short: 5 samples"):
+        load_measurement(write(tmp_path, "t,ref,theta_load\n" + rows(5)))
+    with pytest.raises(DataError, match=r"duplicate column\(s\) \['ref'\]"):
+        load_measurement(write(tmp_path, "t,ref,ref,theta_load\n" + rows(), "b.csv"))
+    with pytest.raises(DataError, match="line 3: 2 fields, the header has 3"):
+        load_measurement(write(tmp_path, "t,ref,theta_load\n0,1,0\n0.001,1\n", "c.csv"))
+    with pytest.raises(DataError, match="does not exist"):
+        load_measurement(tmp_path / "nope.csv")
+    late = "".join(f"{0.5 + i * 1e-3},1.0,0.0\n" for i in range(30))
+    with pytest.raises(DataError, match="must start at 0 s"):
+        load_measurement(write(tmp_path, "t,ref,theta_load\n" + late, "d.csv"))
+
+
+def test_noise_estimate_is_model_free():
+    # third differences cancel the response; the MAD ignores the step corner
+    e = synthetic(references.step(1.0), 0.5, noise=True)
+    assert e.data.noise_estimate() == pytest.approx(SIGMA_THETA, rel=0.1)
+    assert e.data.noise_estimate("u") == pytest.approx(SIGMA_U, rel=0.1)
+
+
+def test_bad_identification_input_is_named():
+    e = synthetic(references.step(1.0), 0.05)
+    with pytest.raises(IdentificationError, match="unknown parameter 'Lx'"):
+        identify(e, P, ["Lx"])
+    with pytest.raises(IdentificationError, match="Ks is an electronics"):
+        identify(e, P, ["Ks"])
+    with pytest.raises(IdentificationError, match="initial Tc = -1"):
+        identify(e, P, ["Tc"], initial={"Tc": -1.0})
+    with pytest.raises(IdentificationError, match="kd = -1"):
+        identify(Experiment(e.data, 3.0, -1.0), P, ["Tc"])
+
+
+# ----------------------------------------------------------------------------- recovery
+
+FIT = ("Le", "Tc", "B")
+RISE = (references.step(2.0), 0.3)  # a large fast step: the saturated slew and the landing
+
+
+def check_recovered(res, names=FIT, z_max=3.0):
+    """Every true value inside the stated interval (z_max standard deviations)."""
+    assert res.success, res.status
+    for name in names:
+        truth = getattr(P, name)
+        z = (res.value(name) - truth) / res.std[res.names.index(name)]
+        assert abs(z) < z_max, (
+            f"{name}: estimate {res.value(name):.5g}, truth {truth:.5g}, z {z:.2f}"
+        )
+        lo, hi = res.interval(name)
+        assert lo < hi
+
+
+def test_recovers_friction_and_leakage_from_a_fast_step():
+    res = identify(synthetic(*RISE), P, FIT, initial=start_off(FIT))
+    check_recovered(res)
+    assert res.all_identifiable and not res.issues
+    # the noise level is re-estimated from the residuals
+    assert res.noise_std["theta_load"] == pytest.approx(SIGMA_THETA, rel=0.15)
+    assert res.noise_std["u"] == pytest.approx(SIGMA_U, rel=0.15)
+    # the estimates moved from the 30 % wrong start to within a few % of the truth
+    assert np.all(np.abs(res.estimate / res.initial - 1 / 1.3) < 0.05)
+
+
+@pytest.mark.slow
+def test_recovers_parameters_from_a_slow_sine():
+    e = synthetic(references.sine(0.2, 1.0), 1.0, seed=1)
+    res = identify(e, P, FIT, initial=start_off(FIT))
+    check_recovered(res)
+    assert res.all_identifiable
+
+
+@pytest.mark.slow
+def test_smooth_model_bias_is_below_the_confidence_interval():
+    # Fit noise-free exact data: what remains is the smooth-vs-exact model bias.
+    clean = identify(synthetic(*RISE, noise=False), P, FIT, initial=start_off(FIT), warn=False)
+    noisy = identify(synthetic(*RISE), P, FIT, initial=start_off(FIT))
+    assert clean.success and noisy.success
+    for name in FIT:
+        i = clean.names.index(name)
+        bias = abs(clean.estimate[i] - getattr(P, name))
+        half_width = 1.96 * noisy.std[i]
+        assert bias < 0.5 * half_width, f"{name}: bias {bias:.3g} vs CI half-width {half_width:.3g}"
+
+
+def test_warns_when_friction_is_not_separable_from_a_fast_step():
+    # During the saturated slew Coulomb and viscous friction act as one torque
+    # Tc + B*omega at nearly one speed: with the leakage known, the step
+    # cannot tell them apart, and the result must say so.
+    names = ("Tc", "B", "Kh", "tau")
+    with pytest.warns(IdentifiabilityWarning, match="Tc and B are not separately identifiable"):
+        res = identify(synthetic(*RISE), P, names)
+    assert res.success
+    flags = dict(zip(res.names, res.identifiable, strict=True))
+    assert not flags["Tc"] and not flags["B"]
+    assert abs(res.correlation[0, 1]) > 0.98
+    assert any("Tc and B" in msg for msg in res.issues)
+
+
+def test_no_warning_escapes_when_disabled():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        res = identify(synthetic(*RISE), P, ("Tc", "B", "Kh", "tau"), warn=False)
+    assert not res.all_identifiable  # still flagged in the result
