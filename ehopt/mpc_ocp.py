@@ -41,10 +41,12 @@ variables) in one code-generated SX function, and solves the dense QP.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
 import subprocess
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -374,7 +376,8 @@ class RTIProblem:
         if jit:
             self.prepare_fn = compile_function(self.prepare_fn)
         sp_h, sp_a = ca.Sparsity.dense(self.nv, self.nv), ca.Sparsity.dense(self.nc, self.nv)
-        self.qp = ca.conic("rti_qp", qp_solver, {"h": sp_h, "a": sp_a}, _qp_options(qp_solver))
+        with _quiet_stdout():  # qpOASES prints its licence banner on construction
+            self.qp = ca.conic("rti_qp", qp_solver, {"h": sp_h, "a": sp_a}, _qp_options(qp_solver))
         self.qp_solver = qp_solver
         self.step_fn = self._build_step()
 
@@ -514,6 +517,20 @@ class RTIProblem:
             return None, 0.0, None, False, f"QP infeasible (violation {viol:.3g})"
         N = self.config.horizon
         return v[:N], float(v[N]), dz, True, "ok"
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Send C-level writes to file descriptor 1 to /dev/null for the duration."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def _qp_options(name: str) -> dict:
