@@ -31,11 +31,14 @@ from ehopt.uncertainty import Samples, Uncertainty
 
 __all__ = [
     "MonteCarloResult",
+    "RobustGains",
     "SweepSpec",
     "evaluate_chunk",
     "metric_summary",
     "monte_carlo",
+    "robust_gains",
     "run_sweep",
+    "summarize",
     "sweep_executor",
     "SCHEDULERS",
 ]
@@ -386,4 +389,150 @@ def monte_carlo(
         out["success"],
         summary,
         stats,
+    )
+
+
+@dataclass(frozen=True)
+class RobustGains:
+    """Result of `robust_gains`: the worst-case-optimal gain pair over a scenario set.
+
+    Attributes
+    ----------
+    kp, kd : the robust gains
+    worst_rise_time_s : largest rise time over the scenarios at these gains [s]
+    worst_overshoot_pct, worst_abs_final_error_pct : largest over the scenarios [% of step]
+    feasible : some grid point met every constraint in every scenario
+    grid : every evaluated point: kp, kd, worst rise, worst overshoot, worst |final error|
+    scenarios : number of parameter scenarios
+    stats : simulations, wall time
+    """
+
+    kp: float
+    kd: float
+    worst_rise_time_s: float
+    worst_overshoot_pct: float
+    worst_abs_final_error_pct: float
+    feasible: bool
+    grid: dict[str, np.ndarray]
+    scenarios: int
+    stats: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "kp": self.kp,
+            "kd": self.kd,
+            "worst_rise_time_s": self.worst_rise_time_s,
+            "worst_overshoot_pct": self.worst_overshoot_pct,
+            "worst_abs_final_error_pct": self.worst_abs_final_error_pct,
+            "feasible": self.feasible,
+            "scenarios": self.scenarios,
+            "grid_points": int(len(self.grid["kp"])),
+            "stats": self.stats,
+        }
+
+
+def _worst_over_scenarios(spec, values, gains, executor, chunk_size):
+    """Worst rise time, overshoot and |final error| of each gain pair over all scenarios."""
+    n_s = values.shape[0]
+    V = np.tile(values, (len(gains), 1))
+    kp = np.repeat([g[0] for g in gains], n_s)
+    kd = np.repeat([g[1] for g in gains], n_s)
+    out = run_sweep(spec, V, kp, kd, executor=executor, chunk_size=chunk_size)
+    rise = np.where(out["rose"], out["rise_time_s"], np.inf).reshape(len(gains), n_s)
+    over = np.nan_to_num(out["overshoot_pct"], nan=np.inf).reshape(len(gains), n_s)
+    fin = np.nan_to_num(np.abs(out["final_error_pct"]), nan=np.inf).reshape(len(gains), n_s)
+    return rise.max(1), over.max(1), fin.max(1), out["wall_time_s"], len(V)
+
+
+def robust_gains(
+    scenarios: np.ndarray,
+    spec: SweepSpec,
+    *,
+    kp_range: tuple[float, float] = (0.5, 12.0),
+    kd_range: tuple[float, float] = (0.2, 12.0),
+    n_grid: int = 10,
+    refine: int = 2,
+    overshoot_limit_pct: float = OVERSHOOT_THRESHOLD_PCT,
+    final_error_limit_pct: float = 5.0,
+    executor: cf.Executor | None = None,
+    chunk_size: int = 64,
+) -> RobustGains:
+    """Gains minimising the worst-case rise time over parameter scenarios.
+
+    min over (kp, kd) of max over scenarios of the 10-90 % rise time, subject
+    to: in EVERY scenario the overshoot stays below ``overshoot_limit_pct`` and
+    the final error below ``final_error_limit_pct`` (% of the step). The
+    worst case over scenarios is a non-smooth function of the gains (the
+    active scenario switches), so it is searched on a log-spaced grid, then
+    refined ``refine`` times on a 5 x 5 grid of half the spacing around the
+    best point; every point is a batch of closed-loop simulations of the
+    exact model (`run_sweep`).
+
+    Parameters
+    ----------
+    scenarios : (n, 16) parameter sets [SI] (e.g. `Samples.values`, or the
+        corners of an identified confidence region)
+    spec : reference (a step) and simulation settings
+    kp_range, kd_range : search box of the gains (log-spaced grid)
+    n_grid : points per gain axis in the coarse grid
+    refine : number of local refinements
+    overshoot_limit_pct, final_error_limit_pct : constraints on the worst case
+    executor, chunk_size : where and how the batches run (see `run_sweep`)
+    """
+    scenarios = np.atleast_2d(np.asarray(scenarios, dtype=float))
+    if spec.reference.kind != "step":
+        raise ValueError("robust_gains needs a step reference")
+    if n_grid < 2 or refine < 0:
+        raise ValueError(f"n_grid = {n_grid} must be >= 2 and refine = {refine} >= 0")
+    for name, (lo, hi) in (("kp_range", kp_range), ("kd_range", kd_range)):
+        if not (0 < lo < hi and math.isfinite(hi)):
+            raise ValueError(f"{name} = {(lo, hi)} must satisfy 0 < low < high")
+    log_kp = np.linspace(math.log(kp_range[0]), math.log(kp_range[1]), n_grid)
+    log_kd = np.linspace(math.log(kd_range[0]), math.log(kd_range[1]), n_grid)
+    step_kp, step_kd = log_kp[1] - log_kp[0], log_kd[1] - log_kd[0]
+    points = [(a, b) for a in log_kp for b in log_kd]
+    rows: list[tuple] = []
+    wall, sims = 0.0, 0
+    best = None
+    for level in range(refine + 1):
+        gains = [(math.exp(a), math.exp(b)) for a, b in points]
+        rise, over, fin, w, n = _worst_over_scenarios(spec, scenarios, gains, executor, chunk_size)
+        wall, sims = wall + w, sims + n
+        rows += [(g[0], g[1], r, o, f) for g, r, o, f in zip(gains, rise, over, fin, strict=True)]
+        ok = [r for r in rows if r[3] <= overshoot_limit_pct and r[4] <= final_error_limit_pct]
+        # infeasible everywhere: fall back to the least overshoot, then rise time
+        best = min(ok, key=lambda r: r[2]) if ok else min(rows, key=lambda r: (r[3], r[2]))
+        if level == refine:
+            break
+        step_kp, step_kd = step_kp / 2, step_kd / 2
+        c_kp, c_kd = math.log(best[0]), math.log(best[1])
+        points = [
+            (c_kp + i * step_kp, c_kd + j * step_kd)
+            for i in (-2, -1, 0, 1, 2)
+            for j in (-2, -1, 0, 1, 2)
+            if (i, j) != (0, 0)
+        ]
+    grid = {
+        key: np.array([r[i] for r in rows])
+        for i, key in enumerate(
+            ("kp", "kd", "worst_rise_time_s", "worst_overshoot_pct", "worst_abs_final_error_pct")
+        )
+    }
+    feasible = bool(best[3] <= overshoot_limit_pct and best[4] <= final_error_limit_pct)
+    return RobustGains(
+        kp=float(best[0]),
+        kd=float(best[1]),
+        worst_rise_time_s=float(best[2]),
+        worst_overshoot_pct=float(best[3]),
+        worst_abs_final_error_pct=float(best[4]),
+        feasible=feasible,
+        grid=grid,
+        scenarios=int(scenarios.shape[0]),
+        stats={
+            "simulations": sims,
+            "sweep_wall_time_s": wall,
+            "overshoot_limit_pct": overshoot_limit_pct,
+            "final_error_limit_pct": final_error_limit_pct,
+            "refinements": refine,
+        },
     )

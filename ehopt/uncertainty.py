@@ -155,6 +155,11 @@ class Uncertainty:
         values = np.tile(nominal.to_vector(), (n, 1))
         names = Params.names()
         for spread in self.spreads:
+            if spread.scale == "relative" and getattr(nominal, spread.name) == 0:
+                raise UncertaintyError(
+                    f"{self.origin}: [parameters.{spread.name}] is a relative spread, but the "
+                    f"nominal {spread.name} is 0, so it cannot vary; use scale = 'absolute'"
+                )
             draw = spread.distribution.sample(rng, n)
             base = draw * getattr(nominal, spread.name) if spread.scale == "relative" else draw
             if spread.scale == "absolute":
@@ -323,7 +328,7 @@ def _spread(name: str, table: object, origin: str, t_range: tuple[float, float],
                 f"over T in [{t_range[0]:g}, {t_range[1]:g}] degC; it must stay > 0"
             )
     if rule in ("positive", "nonnegative"):
-        limit_ok = lo > 0 if (rule == "positive" or scale == "relative") else lo >= 0
+        limit_ok = lo > 0 if rule == "positive" else lo >= 0
         if dist.kind == "lognormal":
             limit_ok = True
         if not limit_ok:
