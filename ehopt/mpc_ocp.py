@@ -42,6 +42,7 @@ variables) in one code-generated SX function, and solves the dense QP.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import hashlib
 import math
 import os
@@ -523,11 +524,13 @@ class RTIProblem:
 def _quiet_stdout():
     """Send C-level writes to file descriptor 1 to /dev/null for the duration."""
     sys.stdout.flush()
+    libc = ctypes.CDLL(None)
     saved = os.dup(1)
     try:
         with open(os.devnull, "w") as devnull:
             os.dup2(devnull.fileno(), 1)
             yield
+            libc.fflush(None)  # C stdio buffers still hold the text: flush it to /dev/null
     finally:
         os.dup2(saved, 1)
         os.close(saved)

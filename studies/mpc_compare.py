@@ -1,0 +1,89 @@
+"""Compare the tuned PD, nonlinear MPC (converged and real-time) and the time-optimal limit.
+
+All closed loops run on the exact plant (stiction, hard saturation,
+deadband). References: step up 1 rad, step down 0.65 rad, sine 1 rad at 0.5 Hz,
+ramp 1 rad/s; then the plant off nominal (Le, Tc, Kh +/- 30 %) with the NMPC's
+model kept nominal. PD gains: ``results/tune_pd/summary.json`` (``pd.kp``,
+``pd.kd``), re-tuned with `ehopt.tune` if that file is absent.
+
+Usage::
+
+    python studies/mpc_compare.py [--quick] [--out DIR] [--no-jit] [--dt 0.002] [--horizon 20]
+                                  [--kp KP --kd KD]
+
+Writes ``DIR/summary.json``, PNG figures and ``DIR/report.md`` + ``report.html``
+(default ``results/mpc_compare``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from ehopt.io import write_results
+from ehopt.mpc_study import pd_gains, run
+from ehopt.params import load_preset
+from ehopt.report import write_report
+from ehopt.report_mpc import build
+
+STUDY = "mpc_compare"
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "results" / STUDY
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="short runs, two mismatch cases")
+    parser.add_argument(
+        "--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})"
+    )
+    parser.add_argument(
+        "--no-jit", action="store_true", help="do not compile the RTI's QP builder to C"
+    )
+    parser.add_argument("--dt", type=float, default=2e-3, help="NMPC sample time Ts [s]")
+    parser.add_argument("--horizon", type=int, default=20, help="NMPC horizon N [intervals]")
+    parser.add_argument(
+        "--kp", type=float, help="PD gain Kp [1] (default: the tuned one, tune_pd results)"
+    )
+    parser.add_argument("--kd", type=float, help="PD gain Kd [1] (give with --kp)")
+    args = parser.parse_args(argv)
+    if (args.kp is None) != (args.kd is None):
+        parser.error("--kp and --kd go together")
+    for name in ("kp", "kd"):
+        value = getattr(args, name)
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            parser.error(f"--{name} {value}: must be finite and >= 0")
+    if not (math.isfinite(args.dt) and 1e-4 <= args.dt <= 0.05):
+        parser.error(f"--dt {args.dt}: must lie in [1e-4, 0.05] s")
+    if not 2 <= args.horizon <= 400:
+        parser.error(f"--horizon {args.horizon}: must lie in 2..400")
+    params = load_preset("paper")
+    if args.kp is not None:
+        kp, kd, source = args.kp, args.kd, "given on the command line"
+    else:
+        kp, kd, source = pd_gains(ROOT / "results", params, args.quick)
+    out = run(
+        params,
+        kp,
+        kd,
+        source,
+        quick=args.quick,
+        jit=not args.no_jit,
+        dt=args.dt,
+        horizon=args.horizon,
+    )
+    path = write_results(
+        args.out, out.summary, out.figures, out.files, study=STUDY, study_file=Path(__file__).name
+    )
+    write_report(build(path), path)
+    print(f"PD gains kp = {kp:.4g}, kd = {kd:.4g} ({source})")
+    for line in out.summary["findings"]:
+        print(f"- {line}")
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
