@@ -37,6 +37,7 @@ __all__ = [
     "metric_summary",
     "monte_carlo",
     "robust_gains",
+    "robust_gains_scenario_loop",
     "run_sweep",
     "summarize",
     "sweep_executor",
@@ -536,3 +537,56 @@ def robust_gains(
             "refinements": refine,
         },
     )
+
+
+def robust_gains_scenario_loop(
+    scenarios: np.ndarray,
+    pool: np.ndarray,
+    spec: SweepSpec,
+    *,
+    rounds: int = 3,
+    add: int = 16,
+    executor: cf.Executor | None = None,
+    chunk_size: int = 64,
+    **kwargs,
+) -> tuple[RobustGains, list[dict]]:
+    """`robust_gains` with scenario generation: add the pool's violators and re-tune.
+
+    A finite scenario set under-represents the tails of the distribution. After
+    each tuning, the gains are checked on a larger ``pool`` of parameter sets;
+    up to ``add`` of the worst violators (largest overshoot, then slowest
+    rise) join the scenarios and the gains are tuned again, for at most
+    ``rounds`` rounds or until no pool member violates the constraints.
+
+    Returns the final `RobustGains` and one record per round (scenario count,
+    gains, violations in the pool).
+    """
+    limit = kwargs.get("overshoot_limit_pct", OVERSHOOT_THRESHOLD_PCT)
+    fin_limit = kwargs.get("final_error_limit_pct", 5.0)
+    scen = np.atleast_2d(np.asarray(scenarios, dtype=float))
+    pool = np.atleast_2d(np.asarray(pool, dtype=float))
+    history: list[dict] = []
+    rg = None
+    for r in range(max(rounds, 1)):
+        rg = robust_gains(scen, spec, executor=executor, chunk_size=chunk_size, **kwargs)
+        out = run_sweep(spec, pool, rg.kp, rg.kd, executor=executor, chunk_size=chunk_size)
+        over = np.nan_to_num(out["overshoot_pct"], nan=np.inf)
+        fin = np.nan_to_num(np.abs(out["final_error_pct"]), nan=np.inf)
+        bad = np.flatnonzero((over > limit) | (fin > fin_limit))
+        history.append(
+            {
+                "round": r,
+                "scenarios": int(scen.shape[0]),
+                "kp": rg.kp,
+                "kd": rg.kd,
+                "worst_rise_time_s": rg.worst_rise_time_s,
+                "pool": int(pool.shape[0]),
+                "pool_violations": int(bad.size),
+                "pool_max_overshoot_pct": float(over.max()),
+            }
+        )
+        if bad.size == 0 or r == rounds - 1:
+            break
+        worst = bad[np.argsort(-over[bad])][:add]
+        scen = np.vstack([scen, pool[worst]])
+    return rg, history

@@ -1,0 +1,386 @@
+"""Robustness of the tuned PD under parameter uncertainty (Monte Carlo) and robust tuning.
+
+Thousands of closed-loop 1 rad step responses of the EXACT model (stiction,
+hard saturation, deadband) with parameters drawn from the uncertainty TOML
+(oil temperature 20-60 degC moving the bulk modulus, leakage and viscous
+friction; Coulomb friction, supply pressure, deadband), simulated in batches
+by `ehopt.batch` (CasADi ``map`` over the cores) and spread over a
+`concurrent.futures` executor: processes (default), this process's threads,
+a local Dask cluster or a Dask scheduler (``--scheduler tcp://host:8786``).
+
+1. Nominal design: the tuned PD gains from ``results/tune_pd/summary.json``
+   (``pd.kp``, ``pd.kd``) when that study has run, else Kp = Kd = 3 (the
+   paper-structure design used elsewhere in the project; recorded as such).
+2. Robust design: gains minimising the worst-case rise time over a set of
+   parameter scenarios drawn from the same distributions (a separate seed),
+   with no overshoot and |final error| <= 5 % in every scenario
+   (`ehopt.robust.robust_gains`).
+3. Both designs under the same Monte-Carlo samples (common random numbers,
+   not the design scenarios): distributions of rise time, overshoot and final
+   error, the probability of overshoot, the worst cases, re-simulated on the
+   event-driven exact simulator as a check of the batch scheme.
+
+Usage::
+
+    python studies/robustness.py [--quick] [--out DIR] [--samples N]
+        [--scheduler threads|processes|dask-local|ADDRESS] [--workers N]
+        [--uncertainty FILE.toml] [--seed N]
+
+Writes ``DIR/summary.json``, ``DIR/report.md`` and figures (default
+``results/robustness``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ehopt.batch import convergence_table
+from ehopt.io import write_results
+from ehopt.params import load_preset
+from ehopt.plots import new_figure, styled
+from ehopt.references import step
+from ehopt.robust import (
+    OVERSHOOT_THRESHOLD_PCT,
+    SweepSpec,
+    monte_carlo,
+    robust_gains_scenario_loop,
+    sweep_executor,
+)
+from ehopt.simulate import simulate
+from ehopt.uncertainty import UncertaintyError, load_uncertainty
+
+STUDY = "robustness"
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "results" / STUDY
+TUNE_SUMMARY = ROOT / "results" / "tune_pd" / "summary.json"
+FALLBACK_GAINS = (3.0, 3.0)
+STEP_RAD, T_FINAL = 1.0, 2.0
+FULL = {"samples": 4000, "scenarios": 48, "pool": 1000, "rounds": 4, "grid": 10, "refine": 2}
+QUICK = {"samples": 200, "scenarios": 8, "pool": 64, "rounds": 2, "grid": 4, "refine": 1}
+
+
+def nominal_gains() -> tuple[float, float, str]:
+    """The tuned PD gains and where they come from."""
+    if TUNE_SUMMARY.is_file():
+        try:
+            pd = json.loads(TUNE_SUMMARY.read_text())["pd"]
+            return float(pd["kp"]), float(pd["kd"]), str(TUNE_SUMMARY.relative_to(ROOT))
+        except (KeyError, TypeError, ValueError, json.JSONDecodeError) as err:
+            raise SystemExit(f"{TUNE_SUMMARY}: no usable pd.kp / pd.kd ({err})") from None
+    return (*FALLBACK_GAINS, "fallback Kp = Kd = 3 (results/tune_pd/summary.json not found)")
+
+
+def _design_block(mc, label: str) -> dict:
+    s = mc.summary
+    return {
+        "label": label,
+        "kp": mc.kp,
+        "kd": mc.kd,
+        "probability_of_overshoot": s["probability_of_overshoot"],
+        "probability_of_overshoot_std_error": s["probability_of_overshoot_std_error"],
+        "probability_of_no_rise": s["probability_of_no_rise"],
+        "failed_simulations": s["failed_simulations"],
+        "distributions": s["distributions"],
+        "worst_case": s["worst_case"],
+        "stats": mc.stats,
+    }
+
+
+def _exact_check(mc, samples, spec) -> dict:
+    """Re-simulate each worst case on the event-driven exact simulator."""
+    out = {}
+    for key, worst in mc.summary["worst_case"].items():
+        i = worst["sample"]
+        res = simulate(samples.params(i), mc.kp, mc.kd, spec.reference, spec.t_final)
+        m = res.step_metrics()
+        batch = {
+            "rise_time_s": mc.metrics["rise_time_s"][i],
+            "overshoot_pct": mc.metrics["overshoot_pct"][i],
+            "final_error_pct": mc.metrics["final_error_pct"][i],
+        }
+        out[key] = {
+            "sample": i,
+            "batch": batch,
+            "exact": {k: getattr(m, k) for k in batch},
+            "difference": {k: batch[k] - getattr(m, k) for k in batch},
+        }
+    return out
+
+
+def _histograms(designs):
+    fig, axes = new_figure(1, 3, size=(12.0, 3.8), sharex=False)
+    keys = (
+        ("rise_time_s", "rise time 10-90 % [s]", 1.0),
+        ("overshoot_pct", "overshoot [% of step]", 1.0),
+        ("final_error_pct", "final error [% of step]", 1.0),
+    )
+    with styled():
+        for ax, (key, label, _) in zip(axes[0], keys, strict=True):
+            data = [mc.metrics[key][np.isfinite(mc.metrics[key])] for mc, _ in designs]
+            lo = min(d.min() for d in data if d.size)
+            hi = max(d.max() for d in data if d.size)
+            bins = np.linspace(lo, hi if hi > lo else lo + 1e-9, 40)
+            for d, (mc, name) in zip(data, designs, strict=True):
+                ax.hist(d, bins=bins, alpha=0.55, label=f"{name} (Kp {mc.kp:.3g}, Kd {mc.kd:.3g})")
+            ax.set_xlabel(label)
+            ax.set_ylabel("samples")
+        axes[0, 0].legend(fontsize=8)
+    return fig
+
+
+def _scatter(designs, samples):
+    fig, axes = new_figure(1, 2, size=(11.0, 3.8), sharex=False)
+    with styled():
+        for mc, name in designs:
+            axes[0, 0].scatter(samples.temperature, mc.metrics["overshoot_pct"], s=4, label=name)
+            axes[0, 1].scatter(samples.column("Tc"), mc.metrics["final_error_pct"], s=4, label=name)
+        axes[0, 0].set_xlabel("oil temperature [degC]")
+        axes[0, 0].set_ylabel("overshoot [% of step]")
+        axes[0, 1].set_xlabel("Coulomb friction Tc [N m]")
+        axes[0, 1].set_ylabel("final error [% of step]")
+        axes[0, 0].legend(fontsize=8, markerscale=3)
+    return fig
+
+
+def _worst_figure(designs, samples, spec):
+    fig, axes = new_figure(1, len(designs), size=(5.5 * len(designs), 3.8), sharex=False)
+    with styled():
+        for ax, (mc, name) in zip(axes[0], designs, strict=True):
+            for key, label in (("overshoot_pct", "max overshoot"), ("rise_time_s", "slowest rise")):
+                i = mc.summary["worst_case"][key]["sample"]
+                res = simulate(samples.params(i), mc.kp, mc.kd, spec.reference, spec.t_final)
+                ax.plot(res.t, res.theta_load, label=f"{label} (sample {i}, exact sim)")
+            ax.axhline(STEP_RAD, color="k", lw=0.6)
+            ax.set_title(f"{name}: Kp {mc.kp:.3g}, Kd {mc.kd:.3g}")
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel("theta_load [rad]")
+            ax.set_xlim(0, 0.8)
+            ax.legend(fontsize=8)
+    return fig
+
+
+def _grid_figure(rg):
+    fig, axes = new_figure(1, 1, size=(6.0, 4.5))
+    g = rg.grid
+    with styled():
+        ax = axes[0, 0]
+        ok = g["worst_overshoot_pct"] <= OVERSHOOT_THRESHOLD_PCT
+        sc = ax.scatter(
+            g["kp"][ok], g["kd"][ok], c=g["worst_rise_time_s"][ok], s=30, cmap="viridis"
+        )
+        ax.scatter(g["kp"][~ok], g["kd"][~ok], marker="x", c="tab:red", s=20, label="overshoots")
+        ax.scatter([rg.kp], [rg.kd], marker="*", s=200, c="k", label="robust gains")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("Kp")
+        ax.set_ylabel("Kd")
+        fig.colorbar(sc, ax=ax, label="worst-case rise time [s]")
+        ax.legend(fontsize=8)
+    return fig
+
+
+def _fmt(v, f=".3g"):
+    return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, f)
+
+
+def report_md(summary: dict) -> str:
+    """The report section (Markdown) from the summary alone."""
+    d = summary["designs"]
+    nom, rob = d["nominal"], d["robust"]
+    lines = [
+        "## Robustness under parameter uncertainty",
+        "",
+        f"Monte Carlo: {summary['samples']} closed-loop {STEP_RAD:g} rad steps of the exact model "
+        f"(stiction, saturation, deadband) per design, parameters drawn from "
+        f"`{summary['uncertainty']['origin']}`:",
+        "",
+        *[f"- {line}" for line in summary["uncertainty_lines"]],
+        "",
+        f"Nominal gains: {summary['nominal_gains_source']}. Robust gains: minimum worst-case "
+        f"rise time over {summary['robust_tuning']['scenarios']} scenarios with no overshoot "
+        f"(< {OVERSHOOT_THRESHOLD_PCT} % of the step) and |final error| <= 5 % in every "
+        f"scenario; the scenarios started as random draws (seed {summary['scenario_seed']}) "
+        "and grew by the violators found in a separate pool of "
+        f"{summary['robust_tuning']['scenario_rounds'][-1]['pool']} draws (seed "
+        f"{summary['robust_tuning']['pool_seed']}), round by round ("
+        + "; ".join(
+            f"round {h['round']}: {h['scenarios']} scenarios, Kp {h['kp']:.3g}, Kd {h['kd']:.3g}, "
+            f"{h['pool_violations']} pool violations"
+            for h in summary["robust_tuning"]["scenario_rounds"]
+        )
+        + f"). The Monte Carlo uses yet another seed ({summary['seed']}).",
+        "",
+        "| design | Kp | Kd | P(overshoot) | overshoot p95 / max [%] | rise median / p95 / max [s] "
+        "| final error p5 / median / p95 [%] |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, b in (("nominal", nom), ("robust", rob)):
+        r, o, f = (
+            b["distributions"][k] for k in ("rise_time_s", "overshoot_pct", "final_error_pct")
+        )
+        lines.append(
+            f"| {name} | {b['kp']:.3g} | {b['kd']:.3g} | "
+            f"{b['probability_of_overshoot']:.3f} "
+            f"+- {b['probability_of_overshoot_std_error']:.3f} | "
+            f"{_fmt(o.get('p95'))} / {_fmt(o.get('max'))} | "
+            f"{_fmt(r.get('median'))} / {_fmt(r.get('p95'))} / {_fmt(r.get('max'))} | "
+            f"{_fmt(f.get('p5'))} / {_fmt(f.get('median'))} / {_fmt(f.get('p95'))} |"
+        )
+    wn = nom["worst_case"]["overshoot_pct"]
+    lines += [
+        "",
+        f"Worst overshoot of the nominal design: {wn['value']:.3g} % at "
+        f"{wn['temperature_degC']:.1f} degC oil ("
+        + ", ".join(f"{k} = {v:.4g}" for k, v in wn["params"].items())
+        + "). "
+        f"The robust design trades a median rise time of "
+        f"{_fmt(rob['distributions']['rise_time_s'].get('median'))} s against "
+        f"{_fmt(nom['distributions']['rise_time_s'].get('median'))} s for the nominal one.",
+        "",
+        f"Batched simulator: fixed step {summary['batch']['h_s']:g} s, "
+        f"{summary['throughput']['simulations_per_s']:.0f} closed-loop simulations per second "
+        f"({summary['executor']['scheduler']}, {summary['executor']['workers']} workers). "
+        "Worst cases re-simulated on the event-driven exact simulator differ by at most "
+        f"{summary['exact_check_max_abs_difference']['rise_time_s']:.2g} s in rise time, "
+        f"{summary['exact_check_max_abs_difference']['overshoot_pct']:.2g} % in overshoot and "
+        f"{summary['exact_check_max_abs_difference']['final_error_pct']:.2g} % in final error.",
+        "",
+        "![histograms](histograms.png)",
+        "",
+        "![scatter](scatter.png)",
+        "",
+        "![worst cases](worst_cases.png)",
+        "",
+        "![robust gain search](robust_grid.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def run(args) -> Path:
+    cfg = QUICK if args.quick else FULL
+    n = args.samples or cfg["samples"]
+    params = load_preset(args.preset)
+    try:
+        unc = load_uncertainty(args.uncertainty)
+        samples = unc.sample(params, n, seed=args.seed)
+        scenarios = unc.sample(params, cfg["scenarios"], seed=args.seed + 1000)
+        pool = unc.sample(params, cfg["pool"], seed=args.seed + 2000)
+    except UncertaintyError as err:
+        raise SystemExit(f"--uncertainty {args.uncertainty}: {err}") from None
+    kp0, kd0, source = nominal_gains()
+    wall = time.perf_counter()
+    with sweep_executor(args.scheduler, args.workers) as (executor, info):
+        spec = SweepSpec(step(STEP_RAD), T_FINAL, threads=info["threads_per_task"])
+        nominal = monte_carlo(params, kp0, kd0, unc, n, spec, samples=samples, executor=executor)
+        rg, rounds = robust_gains_scenario_loop(
+            scenarios.values,
+            pool.values,
+            spec,
+            rounds=cfg["rounds"],
+            kp_range=(0.5, 30.0),
+            kd_range=(0.2, 30.0),
+            n_grid=cfg["grid"],
+            refine=cfg["refine"],
+            executor=executor,
+        )
+        robust = monte_carlo(params, rg.kp, rg.kd, unc, n, spec, samples=samples, executor=executor)
+    wall = time.perf_counter() - wall
+    designs = [(nominal, "nominal"), (robust, "robust")]
+    checks = {name: _exact_check(mc, samples, spec) for mc, name in designs}
+    max_diff = {
+        k: max(
+            abs(c[w]["difference"][k])
+            for c in checks.values()
+            for w in c
+            if np.isfinite(c[w]["difference"][k])
+        )
+        for k in ("rise_time_s", "overshoot_pct", "final_error_pct")
+    }
+    conv = convergence_table(
+        params, kp0, kd0, spec.reference, spec.t_final, substeps=(2, 5, 10, 20)
+    )
+    sims = nominal.n + robust.n + rg.stats["simulations"]
+    sweep_time = (
+        nominal.stats["wall_time_s"] + robust.stats["wall_time_s"] + rg.stats["sweep_wall_time_s"]
+    )
+    summary = {
+        "study": STUDY,
+        "quick": args.quick,
+        "samples": n,
+        "seed": args.seed,
+        "scenario_seed": args.seed + 1000,
+        "reference": spec.reference.describe(),
+        "t_final_s": T_FINAL,
+        "uncertainty": unc.to_dict(),
+        "uncertainty_lines": unc.describe(),
+        "nominal_gains_source": source,
+        "designs": {
+            "nominal": _design_block(nominal, "tuned PD (nominal parameters)"),
+            "robust": _design_block(robust, "worst case over scenarios"),
+        },
+        "robust_tuning": {**rg.to_dict(), "scenario_rounds": rounds, "pool_seed": args.seed + 2000},
+        "exact_check": checks,
+        "exact_check_max_abs_difference": max_diff,
+        "batch": {"dt_s": spec.dt, "substeps": spec.substeps, "h_s": spec.dt / spec.substeps},
+        "batch_convergence_vs_exact": conv,
+        "executor": info,
+        "throughput": {
+            "simulations": sims,
+            "sweep_wall_time_s": sweep_time,
+            "simulations_per_s": sims / sweep_time,
+            "study_wall_time_s": wall,
+        },
+        "success": nominal.ok and robust.ok,
+    }
+    figures = {
+        "histograms": _histograms(designs),
+        "scatter": _scatter(designs, samples),
+        "worst_cases": _worst_figure(designs, samples, spec),
+        "robust_grid": _grid_figure(rg),
+    }
+    return write_results(
+        args.out, summary, figures, {"report.md": report_md(summary)}, study=STUDY
+    ), summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="few samples and a coarse gain grid")
+    ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder ({DEFAULT_OUT})")
+    ap.add_argument("--samples", type=int, default=None, help="Monte-Carlo samples per design")
+    ap.add_argument(
+        "--scheduler",
+        default="processes",
+        metavar="NAME|ADDRESS",
+        help="threads, processes (default), dask-local, or a Dask scheduler address tcp://host:port",
+    )
+    ap.add_argument("--workers", type=int, default=None, help="processes / Dask workers (cores)")
+    ap.add_argument("--uncertainty", default="uncertainty", help="uncertainty preset or TOML file")
+    ap.add_argument("--preset", default="paper", help="nominal parameter preset or TOML file")
+    ap.add_argument("--seed", type=int, default=0, help="Monte-Carlo seed (scenarios: seed + 1000)")
+    args = ap.parse_args(argv)
+    if args.samples is not None and args.samples < 1:
+        ap.error(f"--samples {args.samples}: must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        ap.error(f"--workers {args.workers}: must be >= 1")
+    path, s = run(args)
+    for name, b in s["designs"].items():
+        print(
+            f"{name}: Kp {b['kp']:.3g} Kd {b['kd']:.3g}: P(overshoot) "
+            f"{b['probability_of_overshoot']:.3f}, worst overshoot "
+            f"{b['worst_case']['overshoot_pct']['value']:.3g} %, median rise "
+            f"{_fmt(b['distributions']['rise_time_s'].get('median'))} s"
+        )
+    print(f"{s['throughput']['simulations_per_s']:.0f} simulations/s; wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
