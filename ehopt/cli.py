@@ -6,6 +6,7 @@ Subcommands
 ``ehopt params``    the parameter table with units and provenance
 ``ehopt linearize`` trim + exact linearisation: Bode, root loci, margins -> DIR
 ``ehopt report``    regenerate report.html + report.md of a saved results folder
+``ehopt mpc``       NMPC (real-time iteration or converged) on the exact plant -> CSV + timing
 
 Adding a subcommand
 -------------------
@@ -687,6 +688,26 @@ def _run_report(args: argparse.Namespace) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------- mpc
+
+
+def _add_mpc(subparsers) -> None:
+    from ehopt import cli_mpc  # options and handler live there
+
+    p = subparsers.add_parser(
+        "mpc", help=cli_mpc.HELP, description=cli_mpc.DESCRIPTION, epilog=cli_mpc.EPILOG
+    )
+    cli_mpc.add_arguments(p)
+    _add_param_options(p)
+    p.set_defaults(handler=_run_mpc)
+
+
+def _run_mpc(args: argparse.Namespace) -> int:
+    from ehopt import cli_mpc
+
+    return cli_mpc.run(args)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
@@ -694,6 +715,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_params,
     _add_linearize,
     _add_report,
+    _add_mpc,
 ]
 
 

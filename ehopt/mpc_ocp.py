@@ -44,6 +44,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import hashlib
+import io
 import math
 import os
 import subprocess
@@ -381,6 +382,10 @@ class RTIProblem:
             self.qp = ca.conic("rti_qp", qp_solver, {"h": sp_h, "a": sp_a}, _qp_options(qp_solver))
         self.qp_solver = qp_solver
         self.step_fn = self._build_step()
+        N = config.horizon
+        with _quiet_stdout():  # the first evaluation creates the QP solver's memory (banner)
+            zeros = [np.zeros((4, N + 1)), np.zeros(N), np.zeros(4), np.zeros((4, N + 1))]
+            self.step_fn(*zeros, np.zeros(N), np.zeros(N + 1), 0.0)
 
     # inputs of both functions, in order
     ARGS = ("zbar", "ubar", "zmeas", "zref", "uref", "side", "uprev")
@@ -522,12 +527,12 @@ class RTIProblem:
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """Send C-level writes to file descriptor 1 to /dev/null for the duration."""
+    """Silence stdout for the duration: Python's (CasADi routes C++ messages there) and fd 1."""
     sys.stdout.flush()
     libc = ctypes.CDLL(None)
     saved = os.dup(1)
     try:
-        with open(os.devnull, "w") as devnull:
+        with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(io.StringIO()):
             os.dup2(devnull.fileno(), 1)
             yield
             libc.fflush(None)  # C stdio buffers still hold the text: flush it to /dev/null

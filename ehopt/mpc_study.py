@@ -380,7 +380,8 @@ def _findings(nominal, mismatch, rti_vs, limit, mpc: MPCConfig) -> list[str]:
             )
             + f"; overshoot PD {_fmt(rows['pd']['overshoot_pct'])} %, RTI "
             f"{_fmt(rows['nmpc_rti']['overshoot_pct'])} %; final error PD "
-            f"{_fmt(rows['pd']['final_error_pct'])} %, RTI {_fmt(rows['nmpc_rti']['final_error_pct'])} %."
+            f"{_fmt(rows['pd']['final_error_pct'])} %, RTI "
+            f"{_fmt(rows['nmpc_rti']['final_error_pct'])} %."
         )
     for sc in ("sine", "ramp"):
         if sc in nominal:
@@ -400,7 +401,8 @@ def _findings(nominal, mismatch, rti_vs, limit, mpc: MPCConfig) -> list[str]:
     out.append(
         f"RTI solve time per sample over all nominal scenarios: p50 up to "
         f"{max(r['solve_time_ms_p50'] for r in t):.3g} ms, p99 up to "
-        f"{max(r['solve_time_ms_p99'] for r in t):.3g} ms, max {max(r['solve_time_ms_max'] for r in t):.3g} ms "
+        f"{max(r['solve_time_ms_p99'] for r in t):.3g} ms, max "
+        f"{max(r['solve_time_ms_max'] for r in t):.3g} ms "
         f"against Ts = {1e3 * mpc.dt:g} ms; {sum(r['deadline_misses'] for r in t)} of "
         f"{sum(r['samples'] for r in t)} samples missed the deadline (shared 2-core machine)."
     )
@@ -410,7 +412,8 @@ def _findings(nominal, mismatch, rti_vs, limit, mpc: MPCConfig) -> list[str]:
             parts.append(
                 f"{sc}: overshoot PD {_fmt(rows['pd']['overshoot_pct'])} % / RTI "
                 f"{_fmt(rows['nmpc_rti']['overshoot_pct'])} %, final error PD "
-                f"{_fmt(rows['pd']['final_error_pct'])} % / RTI {_fmt(rows['nmpc_rti']['final_error_pct'])} %"
+                f"{_fmt(rows['pd']['final_error_pct'])} % / RTI "
+                f"{_fmt(rows['nmpc_rti']['final_error_pct'])} %"
                 if rows["pd"]["overshoot_pct"] is not None
                 else f"{sc}: IAE PD {_fmt(rows['pd']['iae'])} / RTI {_fmt(rows['nmpc_rti']['iae'])}"
             )

@@ -1,6 +1,8 @@
 """NMPC: exact sampled plant, discretisation, LQR limit, constraints, failures, closed loop."""
 
+import json
 import math
+import os
 
 import casadi as ca
 import control
@@ -347,3 +349,72 @@ def test_bad_mpc_options_are_rejected():
         Weights(rho=-1.0)
     with pytest.raises(ValueError, match="qp_solver"):
         RTIProblem(PAPER, OCPConfig(), qp_solver="no-such-solver")
+
+
+# --- command line and study ---------------------------------------------------------------------
+def test_cli_mpc_writes_csv_and_json(tmp_path, capsys):
+    from ehopt.cli import main
+
+    out = tmp_path / "run.csv"
+    args = ["mpc", "--t-final", "0.1", "--no-jit", "--amplitude", "0.3", "--out", str(out)]
+    assert main([*args, "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["metrics_kind"] == "step" and data["samples"] == 50
+    assert data["failures"] == 0
+    header = out.read_text().splitlines()[0].split(",")
+    assert header == ["t", "ref", "theta_load", "omega", "p_load", "q", "u", "solve_ms"]
+    assert len(out.read_text().splitlines()) == 52
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--dt", "0"], "--dt"),
+        (["--t-final", "0.1001"], "multiple"),
+        (["--horizon", "1"], "horizon"),
+        (["--set", "Le=-1"], "Le"),
+        (["--kp", "nan"], "--kp"),
+    ],
+)
+def test_cli_mpc_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, match):
+    from ehopt.cli import main
+
+    out = tmp_path / "run.csv"
+    args = ["mpc", "--t-final", "0.1", "--no-jit", "--out", str(out), *extra]
+    assert main(args) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.slow
+def test_mpc_compare_study_quick(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "studies" / "mpc_compare.py"
+    out = tmp_path / "mpc"
+    cmd = [
+        sys.executable,
+        str(script),
+        "--quick",
+        "--no-jit",
+        "--kp",
+        "3",
+        "--kd",
+        "3",
+        "--out",
+        str(out),
+    ]
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=600, env={**os.environ, "MPLBACKEND": "Agg"}
+    )
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["results"]["nominal"]["step_up"]
+    for name in ("pd", "nmpc_converged", "nmpc_rti"):
+        for key in ("rise_time_s", "overshoot_pct", "final_error_pct", "iae"):
+            assert rows[name][key] is not None
+    assert rows["nmpc_rti"]["solve_time_ms_p50"] > 0
+    assert rows["nmpc_rti"]["rise_time_s"] < rows["pd"]["rise_time_s"]
+    assert (out / "report.md").is_file() and (out / "response_step_up.png").is_file()
