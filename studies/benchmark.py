@@ -324,6 +324,82 @@ def run(quick: bool) -> dict:
     }
 
 
+# --- robustness topic: batched Monte-Carlo throughput (issue 7) --------------------------
+
+ROBUST_TOPIC = "robustness"
+
+
+def run_robustness(quick: bool) -> dict:
+    """Closed-loop simulations per second of the batched Monte Carlo (`ehopt.robust`).
+
+    The sweep of `studies/robustness.py`: 1 rad steps, 2 s, kp = kd = 3, parameters
+    drawn from the shipped uncertainty preset, exact friction/saturation/deadband on
+    the fixed-step batched simulator (`ehopt.batch`), chunks of 64 as one CasADi map
+    each; in this process (map threads over all cores) and on a process pool. The
+    event-driven simulator on the same draws gives the per-simulation reference rate.
+    """
+    from ehopt.batch import BatchSimulator
+    from ehopt.robust import SweepSpec, run_sweep, sweep_executor
+    from ehopt.uncertainty import load_uncertainty
+
+    params = load_preset("paper")
+    n = 128 if quick else 2000
+    samples = load_uncertainty().sample(params, n, seed=0)
+    ref = references.step(STEP_RAD)
+    load_before = os.getloadavg()
+    t0 = time.perf_counter()
+    sim = BatchSimulator(ref, T_FINAL, dt=DT)  # build + compile (cached for the sweeps)
+    sim.run(params, KP, KD)
+    build = time.perf_counter() - t0
+    spec = SweepSpec(ref, T_FINAL, dt=DT)
+    threads = run_sweep(spec, samples.values, KP, KD)
+    with sweep_executor("processes", os.cpu_count()) as (pool, info):
+        spec1 = SweepSpec(ref, T_FINAL, dt=DT, threads=1)
+        run_sweep(spec1, samples.values[: 2 * info["workers"]], KP, KD, pool, chunk_size=1)
+        procs = run_sweep(spec1, samples.values, KP, KD, pool)
+    m = min(n, 20 if quick else 50)
+    t0 = time.perf_counter()
+    for i in range(m):
+        simulate(samples.params(i), KP, KD, ref, **_case_kwargs())
+    exact_rate = m / (time.perf_counter() - t0)
+    best = max(threads["simulations_per_s"], procs["simulations_per_s"])
+    return {
+        "quick": quick,
+        "case": {
+            "reference": ref.describe(),
+            "t_final_s": T_FINAL,
+            "kp": KP,
+            "kd": KD,
+            "samples": n,
+            "uncertainty": "ehopt/presets/uncertainty.toml",
+            "model": "exact friction (Moreau stick/slip), hard saturation, deadband",
+            "step_s": DT / spec.substeps,
+            "compiled_c": sim.jit,
+        },
+        "build_and_first_run_s": build,
+        "threads": {
+            "sims_per_s": threads["simulations_per_s"],
+            "wall_s": threads["wall_time_s"],
+            "map_threads": os.cpu_count(),
+        },
+        "processes": {
+            "sims_per_s": procs["simulations_per_s"],
+            "wall_s": procs["wall_time_s"],
+            "workers": info["workers"],
+        },
+        "closed_loop_simulations_per_s": best,
+        "event_driven_exact_serial_sims_per_s": exact_rate,
+        "speedup_vs_event_driven_serial": best / exact_rate,
+        "machine": {
+            "os_cpu_count": os.cpu_count(),
+            "load_average_before": list(load_before),
+            "load_average_after": list(os.getloadavg()),
+            "note": "wall-clock timings on a machine possibly shared with other jobs",
+        },
+        "provenance": provenance(study="benchmark", study_file=None),
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and gain pairs (smoke)")
@@ -333,8 +409,24 @@ def main(argv: list[str] | None = None) -> int:
         default=DEFAULT_OUT,
         help=f"JSON file to merge the '{TOPIC}' key into (default: {DEFAULT_OUT})",
     )
+    ap.add_argument(
+        "--topic",
+        choices=(TOPIC, ROBUST_TOPIC, "all"),
+        default="all",
+        help="which topic(s) to measure and merge (default: all)",
+    )
     args = ap.parse_args(argv)
     read_existing(args.out)  # a bad --out fails now, before minutes of timing
+    if args.topic in (ROBUST_TOPIC, "all"):
+        rb = run_robustness(args.quick)
+        path = merge_write(args.out, ROBUST_TOPIC, rb)
+        print(
+            f"robustness: {rb['closed_loop_simulations_per_s']:.0f} closed-loop simulations/s "
+            f"({rb['speedup_vs_event_driven_serial']:.0f}x the event-driven simulator); "
+            f"wrote key '{ROBUST_TOPIC}' of {path}"
+        )
+        if args.topic == ROBUST_TOPIC:
+            return 0
     block = run(args.quick)
     path = merge_write(args.out, TOPIC, block)
     print(block["verdict"])
