@@ -708,6 +708,49 @@ def _run_mpc(args: argparse.Namespace) -> int:
     return cli_mpc.run(args)
 
 
+# ----------------------------------------------------------------------------- identify, robustness
+
+
+def _add_identify(subparsers) -> None:
+    from ehopt import cli_identify as ci  # options and handler live there
+
+    p = subparsers.add_parser(
+        "identify",
+        help=ci.IDENTIFY_HELP,
+        description=ci.IDENTIFY_DESCRIPTION,
+        epilog=ci.IDENTIFY_EPILOG,
+    )
+    ci.add_identify_arguments(p)
+    _add_param_options(p)
+    p.set_defaults(handler=_run_identify)
+
+
+def _run_identify(args: argparse.Namespace) -> int:
+    from ehopt import cli_identify
+
+    return cli_identify.run_identify(args, _params_from_args(args), UsageError)
+
+
+def _add_robustness(subparsers) -> None:
+    from ehopt import cli_identify as ci
+
+    p = subparsers.add_parser(
+        "robustness",
+        help=ci.ROBUST_HELP,
+        description=ci.ROBUST_DESCRIPTION,
+        epilog=ci.ROBUST_EPILOG,
+    )
+    ci.add_robustness_arguments(p)
+    _add_param_options(p)
+    p.set_defaults(handler=_run_robustness)
+
+
+def _run_robustness(args: argparse.Namespace) -> int:
+    from ehopt import cli_identify
+
+    return cli_identify.run_robustness(args, _params_from_args(args), UsageError)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
@@ -716,6 +759,8 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_linearize,
     _add_report,
     _add_mpc,
+    _add_identify,
+    _add_robustness,
 ]
 
 
