@@ -213,3 +213,67 @@ def test_no_warning_escapes_when_disabled():
         warnings.simplefilter("error")
         res = identify(synthetic(*RISE), P, ("Tc", "B", "Kh", "tau"), warn=False)
     assert not res.all_identifiable  # still flagged in the result
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_identify_on_a_csv(tmp_path, capsys):
+    from ehopt.cli import main
+
+    path = tmp_path / "rise.csv"
+    synthetic(*RISE).data.to_csv(path)
+    rc = main(
+        [
+            "identify",
+            str(path),
+            "--kp",
+            "3",
+            "--kd",
+            "3",
+            "--estimate",
+            "Tc,Le",
+            "--initial",
+            "Tc=0.3",
+            "--json",
+        ]
+    )
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    import json
+
+    data = json.loads(out.out)
+    assert data["success"]
+    est = {r["name"]: r for r in data["parameters"]}
+    assert abs(est["Tc"]["estimate"] - P.Tc) < 3 * est["Tc"]["std"]
+    assert (
+        est["Tc"]["ci95_low"] < P.Tc < est["Tc"]["ci95_high"]
+        or abs(est["Tc"]["estimate"] - P.Tc) < 3 * est["Tc"]["std"]
+    )
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--estimate", "Tc,Qq"], "unknown parameter 'Qq'"),
+        (["--initial", "B=1"], "--initial 'B=1': expected NAME=VALUE with NAME in --estimate"),
+        (["--kp", "-1"], "--kp -1.0: must be a finite number >= 0"),
+        (["--set", "Tc=-1"], "Tc = -1"),
+    ],
+)
+def test_cli_identify_bad_input_exit_2(tmp_path, capsys, extra, message):
+    from ehopt.cli import main
+
+    path = tmp_path / "rise.csv"
+    synthetic(references.step(1.0), 0.05).data.to_csv(path)
+    args = ["identify", str(path), "--kp", "3", "--estimate", "Tc", *extra]
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_identify_bad_csv_names_the_line(tmp_path, capsys):
+    from ehopt.cli import main
+
+    path = write(tmp_path, "t,ref,theta_load\n" + rows().replace("0.005,1.0,0.05", "0.005,1.0,nan"))
+    assert main(["identify", str(path), "--kp", "3"]) == 2
+    assert "at line 7" in capsys.readouterr().err

@@ -324,3 +324,21 @@ def test_robust_gains_meet_the_worst_case_constraint():
     g = rg.grid
     feasible = (g["worst_overshoot_pct"] <= 0.1) & (g["worst_abs_final_error_pct"] <= 5.0)
     assert rg.worst_rise_time_s == pytest.approx(g["worst_rise_time_s"][feasible].min())
+
+
+def test_cli_robustness(capsys):
+    import json
+
+    from ehopt.cli import main
+
+    rc = main(
+        ["robustness", "--kp", "3", "--kd", "3", "--samples", "16", "--t-final", "1", "--json"]
+    )
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    s = json.loads(out.out)["summary"]
+    assert s["n"] == 16 and 0 <= s["probability_of_overshoot"] <= 1
+    assert main(["robustness", "--kp", "3", "--samples", "0"]) == 2
+    assert "--samples 0: must be >= 1" in capsys.readouterr().err
+    assert main(["robustness", "--kp", "3", "--uncertainty", "nope.toml"]) == 2
+    assert "does not exist" in capsys.readouterr().err
