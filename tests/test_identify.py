@@ -246,10 +246,6 @@ def test_cli_identify_on_a_csv(tmp_path, capsys):
     assert data["success"]
     est = {r["name"]: r for r in data["parameters"]}
     assert abs(est["Tc"]["estimate"] - P.Tc) < 3 * est["Tc"]["std"]
-    assert (
-        est["Tc"]["ci95_low"] < P.Tc < est["Tc"]["ci95_high"]
-        or abs(est["Tc"]["estimate"] - P.Tc) < 3 * est["Tc"]["std"]
-    )
 
 
 @pytest.mark.parametrize(
