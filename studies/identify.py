@@ -55,7 +55,7 @@ START_FACTOR = 1.3
 
 def experiments(quick: bool) -> dict[str, tuple]:
     """name -> (reference, record length [s], description)."""
-    sine = (references.sine(0.2, 1.0), 1.0) if quick else (references.sine(0.2, 0.5), 2.0)
+    sine = (references.sine(0.2, 2.0), 0.5) if quick else (references.sine(0.2, 0.5), 2.0)
     out = {
         "fast_step": (references.step(2.0), 0.3, "2 rad step, first 0.3 s"),
         "slow_sine": (*sine, f"0.2 rad sine at {sine[0].frequency_hz:g} Hz, {sine[1]:g} s"),
@@ -223,7 +223,7 @@ def run(quick: bool, out: Path):
     ident = {}
     cases = [("fast_step", WIDE), ("slow_sine", WIDE), ("fast_step", ("Tc", "B", "Kh", "tau"))]
     if quick:
-        cases = [cases[0], cases[2]]
+        cases = [cases[2]]
     for k, (name, names) in enumerate(cases):
         ref, t_final, _ = experiments(quick)[name]
         res, msgs = fit(record(params, ref, t_final, seed=10 + k), params, names)

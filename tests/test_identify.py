@@ -273,3 +273,32 @@ def test_cli_identify_bad_csv_names_the_line(tmp_path, capsys):
     path = write(tmp_path, "t,ref,theta_load\n" + rows().replace("0.005,1.0,0.05", "0.005,1.0,nan"))
     assert main(["identify", str(path), "--kp", "3"]) == 2
     assert "at line 7" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_identify_study_quick(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "ident"
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    done = subprocess.run(
+        [sys.executable, str(root / "studies" / "identify.py"), "--quick", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["success"]
+    assert set(s["experiments"]) == {"fast_step", "slow_sine"}
+    # the written record is a valid measurement for `ehopt identify`
+    assert load_measurement(out / "fast_step.csv").n == 301
+    assert (out / "fits.png").stat().st_size > 1000
+    assert "## Parameter identification" in (out / "report.md").read_text()

@@ -342,3 +342,39 @@ def test_cli_robustness(capsys):
     assert "--samples 0: must be >= 1" in capsys.readouterr().err
     assert main(["robustness", "--kp", "3", "--uncertainty", "nope.toml"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_robustness_study_quick(tmp_path):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "rob"
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    done = subprocess.run(
+        [
+            sys.executable,
+            str(root / "studies" / "robustness.py"),
+            "--quick",
+            "--out",
+            str(out),
+            "--scheduler",
+            "threads",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["success"] and s["samples"] == 200
+    assert set(s["designs"]) == {"nominal", "robust"}
+    for name in ("histograms", "scatter", "worst_cases", "robust_grid"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    assert "## Robustness under parameter uncertainty" in (out / "report.md").read_text()
