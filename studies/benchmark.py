@@ -400,6 +400,18 @@ def run_robustness(quick: bool) -> dict:
     }
 
 
+# --- mpc topic: NMPC solve time per sample, RTI vs converged vs do-mpc (issue 6) ---------
+
+MPC_TOPIC = "mpc"
+
+
+def run_mpc(quick: bool) -> dict:
+    """NMPC per-sample solve times at N = 20, Ts = 2 ms (`ehopt.mpc_bench`; do-mpc optional)."""
+    from ehopt.mpc_bench import benchmark_mpc
+
+    return benchmark_mpc(quick=quick)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and gain pairs (smoke)")
@@ -411,12 +423,18 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--topic",
-        choices=(TOPIC, ROBUST_TOPIC, "all"),
+        choices=(TOPIC, ROBUST_TOPIC, MPC_TOPIC, "all"),
         default="all",
         help="which topic(s) to measure and merge (default: all)",
     )
     args = ap.parse_args(argv)
     read_existing(args.out)  # a bad --out fails now, before minutes of timing
+    if args.topic in (MPC_TOPIC, "all"):
+        mb = run_mpc(args.quick)
+        path = merge_write(args.out, MPC_TOPIC, mb)
+        print(f"mpc: {mb['verdict']}; wrote key '{MPC_TOPIC}' of {path}")
+        if args.topic == MPC_TOPIC:
+            return 0
     if args.topic in (ROBUST_TOPIC, "all"):
         rb = run_robustness(args.quick)
         path = merge_write(args.out, ROBUST_TOPIC, rb)
