@@ -13,13 +13,15 @@ import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from ehopt import report_linear, report_paper
+from ehopt import report_linear, report_mpc, report_optimal, report_paper
 from ehopt.report import Report
 
 # study name -> builder(results_dir, summary) -> Report
 BUILDERS: dict[str, Callable[[Path, Mapping], Report]] = {
     "reproduce_paper": report_paper.build,
     "linearize": report_linear.build,
+    "time_optimal": report_optimal.build,
+    "mpc_compare": report_mpc.build,  # written with the mpc_compare study
 }
 
 

@@ -40,6 +40,10 @@ REQUIRED = {
         "poles", "hydraulics", "margins", "root_locus", "sweep", "step", "operating_points",
         "checks", "provenance",
     ),
+    "time_optimal": (
+        "findings", "model", "parameters", "assumptions", "limit", "constraints", "trajectories",
+        "sweep", "solver", "provenance",
+    ),
 }  # fmt: skip
 
 # Committed results vs a re-run of the code: the exact model is integrated with
@@ -82,6 +86,11 @@ def _copy_results(name: str, dest: Path) -> Path:
     out = dest / name
     shutil.copytree(src, out, ignore=shutil.ignore_patterns("report.html", "report.md"))
     return out
+
+
+def _figures(folder: Path, summary: dict) -> list[str]:
+    """The figure files of a results folder (listed in the summary, else every PNG)."""
+    return summary.get("figures") or sorted(p.name for p in folder.glob("*.png"))
 
 
 def _forbid_solving(monkeypatch) -> None:
@@ -130,9 +139,11 @@ def test_report_has_every_section_and_is_self_contained(regenerated):
     summary = read_summary(folder)
     # every saved figure is embedded once in the HTML and linked in the Markdown twin
     md = (folder / "report.md").read_text()
-    for fig in summary["figures"]:
+    figures = _figures(folder, summary)
+    assert figures, f"{name}: no figures"
+    for fig in figures:
         assert f"]({fig})" in md, fig
-    assert len(parser.imgs) >= len(summary["figures"])
+    assert len(parser.imgs) >= len(figures)
     # provenance of the run is shown
     prov = summary["provenance"]
     for key in ("git_commit", "casadi", "date_utc", "command_line"):
@@ -153,6 +164,11 @@ def test_report_states_the_saved_numbers(regenerated):
                 assert format_cell(sc["metrics"]["rise_time_s"]) in text
         assert format_cell(s["gain_selection"]["pd_control"]["kd"]) in text
         assert f"{s['breakaway_voltage_V']:.4g} V" in text
+    elif name == "time_optimal":
+        for lim in s["time_optimal"]:
+            assert f"{lim['rise_time_s']:.4g} s" in text
+            assert f"{lim['pd_rise_time_ratio']:.3g} x the limit" in text
+        assert "Constraints at the optimum" in text and "saturation bound active" in text
     else:
         m = s["margins"]
         for key in ("gain_margin_db", "phase_margin_deg", "bandwidth_rad_s"):
@@ -213,7 +229,7 @@ def test_chromium_shows_every_figure(regenerated, tmp_path):
     if browser is None:
         pytest.skip("Chromium not installed (apt-get install chromium): figure rendering unchecked")
     name, folder = regenerated
-    n_figures = len(read_summary(folder)["figures"])
+    n_figures = len(_figures(folder, read_summary(folder)))
     probe = tmp_path / "probe.html"
     script = (
         "<script>window.addEventListener('load',()=>{const i=[...document.images];"
@@ -313,3 +329,28 @@ def test_committed_linearization_matches_the_code():
         hyd = hydraulics(plant)
         _close(hyd.omega_h_rad_s, rec["omega_h_rad_s"], 0.0, LINEAR_REL, f"{name} omega_h")
         _close(hyd.delta_h, rec["delta_h"], 0.0, LINEAR_REL, f"{name} delta_h")
+
+
+def test_committed_time_optimal_pd_and_bounds_match_the_code():
+    """The PD comparison re-simulated, and the flow bounds from their stated formulas."""
+    s = read_summary(RESULTS / "time_optimal")
+    params = load_preset("paper")
+    assert params.to_dict() == s["params"]
+    for sc in s["scenarios"]:
+        pd = sc["pd"]
+        res = simulate(params, pd["kp"], pd["kd"], references.step(sc["amplitude"]), 2.0)
+        new, old = res.step_metrics().to_dict(), pd["exact_metrics"]
+        for key in ("rise_time_s", "t10_s", "t90_s", "settling_time_s"):
+            _close(new[key], old[key], TIME_ABS_S, TIME_REL, f"{sc['name']} PD {key}")
+        for key in ("overshoot_pct", "final_error_pct"):
+            _close(new[key], old[key], PCT_ABS, 0.0, f"{sc['name']} PD {key}")
+        ratio = new["rise_time_s"] / sc["rise"]["rise_time_s"]
+        _close(ratio, pd["rise_time_ratio_to_limit"], 0.0, TIME_REL, f"{sc['name']} PD ratio")
+    p = params
+    assert s["no_load_speed_rad_s"] == pytest.approx(abs(p.Kx) * p.u_max / p.Vm, rel=1e-12)
+    for row in s["amplitude_sweep"]:
+        slew = 0.8 * abs(row["amplitude"]) * p.n * p.Vm / (abs(p.Kx) * p.u_max)
+        assert row["slew_bound_s"] == pytest.approx(slew, rel=1e-12)
+        speed = 0.8 * abs(row["amplitude"]) * p.n / s["full_drive_speed_rad_s"]
+        assert row["steady_speed_bound_s"] == pytest.approx(speed, rel=1e-12)
+        assert row["rise_time_s"] >= row["slew_bound_s"]  # the limit respects its lower bound
