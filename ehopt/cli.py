@@ -751,6 +751,25 @@ def _run_robustness(args: argparse.Namespace) -> int:
     return cli_identify.run_robustness(args, _params_from_args(args), UsageError)
 
 
+# ----------------------------------------------------------------------------- tune
+
+
+def _add_tune(subparsers) -> None:
+    from ehopt import cli_tune  # options and handler live there
+
+    p = subparsers.add_parser(
+        "tune", help=cli_tune.HELP, description=cli_tune.DESCRIPTION, epilog=cli_tune.EPILOG
+    )
+    cli_tune.add_arguments(p)
+    p.set_defaults(handler=_run_tune)
+
+
+def _run_tune(args: argparse.Namespace) -> int:
+    from ehopt import cli_tune
+
+    return cli_tune.run(args, UsageError)
+
+
 # ----------------------------------------------------------------------------- entry point
 
 SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
@@ -761,6 +780,7 @@ SUBCOMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [
     _add_mpc,
     _add_identify,
     _add_robustness,
+    _add_tune,
 ]
 
 
