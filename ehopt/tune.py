@@ -260,9 +260,11 @@ class NlpResult:
     final_error: bool
     kp_lower_bound: float
     setup: dict
+    warm: dict = field(default_factory=dict, repr=False, compare=False)
 
     def to_dict(self) -> dict:
-        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "smoothing"}
+        skip = ("smoothing", "warm")
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__ if k not in skip}
         d["smoothing"] = vars(self.smoothing)
         return d
 
@@ -324,6 +326,7 @@ def solve_gains(
     *,
     p_only: bool = False,
     final_error: bool = True,
+    warm_start: NlpResult | None = None,
     raise_on_failure: bool = True,
 ) -> NlpResult:
     """Minimum-rise-time gains with zero overshoot over all scenarios (the NLP).
@@ -336,6 +339,8 @@ def solve_gains(
     final_error : impose the final-error tolerance (smooth ``y(t_final)`` and the
         exact stall bound on Kp); False: the fastest no-overshoot design whatever
         its final error
+    warm_start : a previous result on the same scenarios: start from its primal-dual
+        point and grid (e.g. to re-solve with a tightened overshoot margin)
     raise_on_failure : raise `TuneError` (carrying the result with IPOPT's status
         and last iterate) when a stage fails; else return it with ``success=False``
 
@@ -358,10 +363,12 @@ def solve_gains(
     base = Smoothing()
     kp_min = kp_lower_bound(scenarios, options.final_error_pct) if final_error else KP_MIN
     kp, kd = max(options.kp_initial, kp_min), 0.0 if p_only else options.kd_initial
-    first = base.scaled(options.width_factors[0])
-    times = _initial_times(scenarios, kp, kd, first, options.mesh.h_rise)
-    crossovers = []
-    if options.phase_margin_deg is not None:
+    crossovers: list[float] = []
+    use_warm = warm_start is not None and bool(warm_start.warm)
+    if not use_warm:
+        first = base.scaled(options.width_factors[0])
+        times = _initial_times(scenarios, kp, kd, first, options.mesh.h_rise)
+    if not use_warm and options.phase_margin_deg is not None:
         for params in dict.fromkeys(sc.params for sc in scenarios):
             wc = loop_margins(params, kp, kd).gain_crossover_rad_s
             crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
@@ -369,14 +376,23 @@ def solve_gains(
     stages: list[dict] = []
     status, success, iters, solve_time = "not run", False, 0, 0.0
     meshes = problem = None
-    for factor in options.width_factors:
+    if use_warm:
+        w = warm_start.warm
+        x, lam_g, lam_x, meshes = w["x"], w["lam_g"], w["lam_x"], w["meshes"]
+        times = list(zip(warm_start.t10_s, warm_start.rise_time_s, strict=True))
+        # this result continues that one: its stages, iterations and times are included
+        stages = [{**st, "continued": True} for st in warm_start.stages]
+        iters, solve_time = warm_start.iterations, warm_start.solve_time_s
+        wall -= warm_start.wall_time_s
+    for stage, factor in enumerate(options.width_factors):
         t_stage = time.perf_counter()
         new = [
             options.mesh.segments(t10, t10 + r, sc.t_final)
             for sc, (t10, r) in zip(scenarios, times, strict=True)
         ]
         # keep the grid (and warm-start the multipliers) unless the segments moved a lot
-        warm = meshes is not None and _similar(meshes, new)
+        continued = use_warm and stage == 0
+        warm = meshes is not None and (continued or _similar(meshes, new))
         meshes = meshes if warm else new
         widths = widths_vector(base.scaled(factor))
         problem = TuningProblem(scenarios, options, sh, meshes, widths, p_only, final_error, kp_min)
@@ -450,11 +466,12 @@ def solve_gains(
         solve_time_s=solve_time,
         stages=tuple(stages),
         active=tuple(problem.active(x, lam_g, lam_x)) if success else (),
-        smoothing=base.scaled(options.width_factors[len(stages) - 1]),
+        smoothing=base.scaled(stages[-1]["width_factor"]),
         p_only=p_only,
         final_error=final_error,
         kp_lower_bound=kp_min,
         setup=setup,
+        warm={"x": x, "lam_g": lam_g, "lam_x": lam_x, "meshes": meshes},
     )
     if not success and raise_on_failure:
         raise TuneError(

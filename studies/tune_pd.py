@@ -1,0 +1,62 @@
+"""Tune Kp and Kd for the minimum 10-90 % rise time with zero overshoot (the main job).
+
+The NLP (CasADi + IPOPT, exact derivatives) runs single shooting on the smooth
+closed loop with free crossing times, shared gains over the scenarios
+(min-max), continuation on the smoothing widths, then certifies every scenario
+on the exact plant (stick/slip friction, hard saturation, deadband). Beside it:
+the P-only baseline, the time-optimal limit per scenario, loop margins and the
+exact (Kp, Kd) landscape. Exits 1 if the PD design fails certification.
+
+Usage::
+
+    python studies/tune_pd.py [STUDY.toml] [--quick] [--out DIR]
+
+Without a study file the built-in default runs (identical to
+``studies/tune_pd.toml``: steps up 1 rad and down 0.65 rad). Writes
+``DIR/summary.json``, ``DIR/report.md`` and PNG figures (default
+``results/tune_pd``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ehopt.io import write_results
+from ehopt.study import StudyError, default_study, load_study
+from ehopt.tune_study import run
+
+DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "tune_pd"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("study", nargs="?", type=Path, help="study TOML (default: built-in)")
+    parser.add_argument("--quick", action="store_true", help="coarse grids: a smoke test")
+    parser.add_argument(
+        "--out", type=Path, default=None, help=f"output folder (default {DEFAULT_OUT})"
+    )
+    args = parser.parse_args(argv)
+    try:
+        study = load_study(args.study) if args.study else default_study()
+    except StudyError as err:
+        print(f"tune_pd: {err}", file=sys.stderr)
+        return 2
+    out_dir = args.out or (DEFAULT_OUT if args.study is None else DEFAULT_OUT.parent / study.name)
+    out = run(study, quick=args.quick)
+    path = write_results(
+        out_dir,
+        out.summary,
+        out.figures,
+        out.files,
+        study="tune_pd",
+        study_file=study.source,
+    )
+    print(f"tune_pd: {out.message}")
+    print(f"tune_pd: wrote {path}")
+    return out.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
