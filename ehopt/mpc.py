@@ -59,6 +59,8 @@ class ControlMove:
     ----------
     u : valve command applied over the next sample [V]
     solve_time_s : wall time of the computation [s]
+    cpu_time_s : CPU time of the computing thread [s] (excludes time the OS gave to
+        other jobs: on a shared machine the wall time includes preemptions)
     status : solver status text
     failed : the solver failed (no usable solution)
     fallback : ``u`` came from a fallback (shifted plan or PD), not this sample's solve
@@ -68,6 +70,7 @@ class ControlMove:
 
     u: float
     solve_time_s: float = 0.0
+    cpu_time_s: float = 0.0
     status: str = "ok"
     failed: bool = False
     fallback: bool = False
@@ -87,6 +90,10 @@ class MPCConfig:
     qp_solver : CasADi conic plugin for the RTI's dense QP
     jit : compile the RTI's QP-building function to C (needs gcc)
     deadline_s : computation deadline per sample [s] (default: the sample time)
+    deadline_clock : ``"cpu"`` (default: the computing thread's CPU time, what the
+        computation costs on a dedicated core) or ``"wall"`` (wall clock, which on
+        this shared 2-core machine also counts other jobs' time slices); both are
+        recorded either way
     on_deadline : ``"fallback"`` (real time: a late result is not applied, the
         shifted plan is) or ``"count"`` (offline ideal: count, apply anyway)
     fallback_kp, fallback_kd : gains of the saturated PD fallback
@@ -99,6 +106,7 @@ class MPCConfig:
     qp_solver: str = "qpoases"
     jit: bool = True
     deadline_s: float | None = None
+    deadline_clock: str = "cpu"
     on_deadline: str = "fallback"
     fallback_kp: float = 3.0
     fallback_kd: float = 3.0
@@ -108,6 +116,8 @@ class MPCConfig:
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
             raise ValueError(f"solver = {self.solver!r} must be one of {SOLVERS}")
+        if self.deadline_clock not in ("cpu", "wall"):
+            raise ValueError(f"deadline_clock = {self.deadline_clock!r} must be 'cpu' or 'wall'")
         if self.on_deadline not in ("fallback", "count"):
             raise ValueError(f"on_deadline = {self.on_deadline!r} must be 'fallback' or 'count'")
         if self.deadline_s is not None and not (
@@ -179,9 +189,9 @@ class SampledPD:
         """Nothing to reset (static law)."""
 
     def step(self, t: float, x: np.ndarray) -> ControlMove:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         u = pd_voltage(self.params, self.kp, self.kd, float(self.reference(t)), x)
-        return ControlMove(u, time.perf_counter() - start)
+        return ControlMove(u, time.perf_counter() - start, time.thread_time() - cpu)
 
 
 class NMPC:
@@ -232,15 +242,15 @@ class NMPC:
     def step(self, t: float, x: np.ndarray) -> ControlMove:
         """Measure ``x`` (SI) at time ``t`` [s], return the command for the next sample."""
         cfg = self.config
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         zmeas = np.asarray(x, dtype=float) / SCALE
         zref, uref, side = self.horizon_data(t)
         try:
             ok, status, iters = self._solve(zmeas, zref, uref, side)
         except Exception as err:  # noqa: BLE001 - a controller bug must not crash the loop
             ok, status, iters = False, f"{type(err).__name__}: {err}", 0
-        elapsed = time.perf_counter() - start
-        late = elapsed > cfg.deadline
+        elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu
+        late = (cpu if cfg.deadline_clock == "cpu" else elapsed) > cfg.deadline
         use_fallback = (not ok) or (late and cfg.on_deadline == "fallback")
         if ok:
             plan = self.ubar.copy()
@@ -253,7 +263,7 @@ class NMPC:
             self.plan, self.plan_age = plan, 1
         self.u_prev = u
         self._shift(ok, zmeas)
-        move = ControlMove(u, elapsed, status, not ok, use_fallback, late, iters)
+        move = ControlMove(u, elapsed, cpu, status, not ok, use_fallback, late, iters)
         return move
 
     def _solve(self, zmeas, zref, uref, side) -> tuple[bool, str, int]:
@@ -332,6 +342,7 @@ class ClosedLoopResult:
     ref : (K+1,) reference [rad]
     u : (K,) command held over ``[t_k, t_k+1)`` [V]
     solve_times_s : (K,) controller wall time per sample [s]
+    cpu_times_s : (K,) controller thread CPU time per sample [s]
     deadline_misses, failures, fallbacks : counts over the K samples
     statuses : distinct solver statuses with their counts
     metrics : step (if a step reference) and tracking metrics, effort, solve-time percentiles
@@ -345,6 +356,7 @@ class ClosedLoopResult:
     ref: np.ndarray
     u: np.ndarray
     solve_times_s: np.ndarray
+    cpu_times_s: np.ndarray
     deadline_misses: int
     failures: int
     fallbacks: int
@@ -382,13 +394,13 @@ def run_closed_loop(
     xs = np.empty((K + 1, 4))
     ts = plant.t0 + dt * np.arange(K + 1)
     xs[0] = plant.x
-    us, times = np.empty(K), np.empty(K)
+    us, times, cpus = np.empty(K), np.empty(K), np.empty(K)
     misses = failures = fallbacks = 0
     statuses: dict[str, int] = {}
     controller.reset(plant.x.copy(), plant.t)
     for k in range(K):
         move = controller.step(float(ts[k]), xs[k].copy())
-        us[k], times[k] = move.u, move.solve_time_s
+        us[k], times[k], cpus[k] = move.u, move.solve_time_s, move.cpu_time_s
         misses += move.deadline_miss
         failures += move.failed
         fallbacks += move.fallback
@@ -396,7 +408,7 @@ def run_closed_loop(
         xs[k + 1] = plant.step(move.u).x
     theta_load = xs[:, 0] / plant.params.n
     ref = reference(ts)
-    metrics = _metrics(ts, theta_load, ref, us, times, reference, plant.params)
+    metrics = _metrics(ts, theta_load, ref, us, times, cpus, reference, plant.params)
     name = getattr(controller, "name", type(controller).__name__)
     return ClosedLoopResult(
         ts,
@@ -405,6 +417,7 @@ def run_closed_loop(
         ref,
         us,
         times,
+        cpus,
         int(misses),
         int(failures),
         int(fallbacks),
@@ -417,7 +430,17 @@ def run_closed_loop(
     )
 
 
-def _metrics(t, y, ref, u, solve_times, reference: Reference, params: Params) -> dict:
+def _percentiles_ms(seconds) -> dict:
+    ms = 1e3 * np.asarray(seconds)
+    return {
+        "p50": float(np.percentile(ms, 50)),
+        "p99": float(np.percentile(ms, 99)),
+        "max": float(np.max(ms)),
+        "mean": float(np.mean(ms)),
+    }
+
+
+def _metrics(t, y, ref, u, solve_times, cpu_times, reference: Reference, params: Params) -> dict:
     dt = t[1] - t[0]
     u_sat = np.clip(u, -params.u_max, params.u_max)
     out: dict = {"tracking": tracking_metrics(t, ref, y).to_dict()}
@@ -427,13 +450,8 @@ def _metrics(t, y, ref, u, solve_times, reference: Reference, params: Params) ->
         ).to_dict()
     out["effort_v2s"] = float(np.sum(u_sat**2) * dt)  # integral of u^2 (ZOH) [V^2 s]
     out["mean_abs_u_v"] = float(np.mean(np.abs(u_sat)))
-    ms = 1e3 * np.asarray(solve_times)
-    out["solve_time_ms"] = {
-        "p50": float(np.percentile(ms, 50)),
-        "p99": float(np.percentile(ms, 99)),
-        "max": float(np.max(ms)),
-        "mean": float(np.mean(ms)),
-    }
+    out["solve_time_ms"] = _percentiles_ms(solve_times)  # wall clock
+    out["cpu_time_ms"] = _percentiles_ms(cpu_times)  # computing thread's CPU time
     return out
 
 

@@ -56,6 +56,8 @@ def _closed_loop(params, cfg: MPCConfig, t_final: float, repeats: int):
     ]
     ms = 1e3 * np.concatenate([r.solve_times_s for r in runs])
     out = _times(ms, cfg.dt)
+    cpu = _times(1e3 * np.concatenate([r.cpu_times_s for r in runs]), cfg.dt)
+    out["cpu"] = {k: v for k, v in cpu.items() if k != "samples"}
     out["closed_loop_cost"] = closed_loop_cost(runs[-1], params, cfg.ocp)
     out["failures"] = sum(r.failures for r in runs)
     out["rise_time_s"] = runs[-1].metrics["step"]["rise_time_s"]
@@ -103,14 +105,17 @@ def _do_mpc_run(do_mpc, params: Params, ocp: OCPConfig, t_final: float) -> dict:
     mpc.x0 = plant.x / SCALE
     mpc.set_initial_guess()
     k_max = round(t_final / ocp.dt)
-    ms, thetas = [], [plant.theta_load]
+    ms, cpu_ms, thetas = [], [], [plant.theta_load]
     for _ in range(k_max):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         u_k = float(np.asarray(mpc.make_step(plant.x / SCALE)).ravel()[0])
         ms.append(1e3 * (time.perf_counter() - start))
+        cpu_ms.append(1e3 * (time.thread_time() - cpu))
         plant.step(u_k)
         thetas.append(plant.theta_load)
     out = _times(np.asarray(ms), ocp.dt)
+    cpu_t = _times(np.asarray(cpu_ms), ocp.dt)
+    out["cpu"] = {k: v for k, v in cpu_t.items() if k != "samples"}
     out["discretisation"] = (
         f"do-mpc orthogonal collocation ({mpc.settings.collocation_type}, degree "
         f"{mpc.settings.collocation_deg}, {mpc.settings.collocation_ni} element per interval), "
@@ -156,9 +161,10 @@ def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
     except ImportError as err:
         same["do_mpc"] = {"skipped": f"do-mpc not importable ({err}); pip install 'ehopt[bench]'"}
     verdict = (
-        f"NMPC RTI at N = {HORIZON}, Ts = {1e3 * DT:g} ms: p50 {rti['p50_ms']:.3g} ms "
+        f"NMPC RTI at N = {HORIZON}, Ts = {1e3 * DT:g} ms, wall clock: p50 {rti['p50_ms']:.3g} ms "
         f"(goal {GOAL['p50_ms']}), p99 {rti['p99_ms']:.3g} ms (goal {GOAL['p99_ms']}), "
-        f"max {rti['max_ms']:.3g} ms; closed-loop cost {ratio:.4f} x converged (goal <= "
+        f"max {rti['max_ms']:.3g} ms (CPU time p50 {rti['cpu']['p50_ms']:.3g}, p99 "
+        f"{rti['cpu']['p99_ms']:.3g} ms); closed-loop cost {ratio:.4f} x converged (goal <= "
         f"{GOAL['cost_ratio']})"
     )
     if "p50_ms" in same["do_mpc"]:
@@ -175,7 +181,10 @@ def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
             "model": "smooth servo model, scaled states; ROS2 multiple shooting",
             "qp_solver": "qpoases",
             "jit": jit,
-            "timing": "wall clock per sample around the controller call (perf_counter)",
+            "timing": (
+                "wall clock per sample around the controller call (perf_counter); 'cpu': the "
+                "computing thread's CPU time (thread_time), free of other jobs' time slices"
+            ),
         },
         "full_problem": full,
         "goal": goal,

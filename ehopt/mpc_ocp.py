@@ -23,7 +23,17 @@ Optimal control problem over N intervals of Ts (multiple shooting, scaled):
           sigma >= 0  (soft, exact L-infinity penalty)  or sigma = 0 (hard)
 
 ``s_k`` is +1 / -1 on a step up / down (theta_load stays on the reference's
-near side) and 0 for tracking references (no constraint). Terminal
+near side) and 0 for tracking references (no constraint).
+
+Soft by default, with an exact penalty: the closed loop runs on the exact
+plant, not on the model, and the RTI solves each problem only approximately,
+so the measured state can already sit a hair past the constraint; a hard
+constraint would then make the QP infeasible exactly when a controller is
+most needed. With one slack for all rows (L-infinity) and a linear weight
+``rho`` above the multipliers, the soft problem has the same solution as the
+hard one whenever the hard one is feasible (checked in the tests), and
+degrades gracefully when it is not. ``constraints="hard"`` is available; its
+infeasible samples are counted as failures and handled by the fallback. Terminal
 ingredients: P is the discrete-time LQR cost-to-go of the linearised model at
 rest at the reference (local stability), and the terminal set is the set of
 states from which full braking (valve fully reversed) stops the motor without
@@ -109,6 +119,9 @@ class OCPConfig:
     constraints : ``"soft"`` (exact L-infinity penalty) or ``"hard"``
     tail_time : length of the terminal brake tail [s] (0: no terminal set)
     tail_steps : number of tail points (geometric grid from Ts)
+    tail_model : ``((name, factor), ...)`` parameter changes of the model used for the
+        brake tail only: a robust terminal set that assumes weaker braking than the
+        nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``); empty = nominal
     lead_time : the no-overshoot rows constrain ``theta_load + lead_time*omega_load``
         [s] (default 2 Ts): a back-off proportional to the speed towards the
         reference, zero at rest (so no final error), that absorbs the one-sample
@@ -124,6 +137,7 @@ class OCPConfig:
     constraints: str = "soft"
     tail_time: float = 0.25
     tail_steps: int = 24
+    tail_model: tuple[tuple[str, float], ...] = ()
     lead_time: float | None = None
 
     def __post_init__(self) -> None:
@@ -143,6 +157,18 @@ class OCPConfig:
             raise ValueError(f"constraints = {self.constraints!r} must be 'soft' or 'hard'")
         if not (math.isfinite(self.tail_time) and 0 <= self.tail_time <= 5):
             raise ValueError(f"tail_time = {self.tail_time} s must lie in [0, 5] s")
+        for item in self.tail_model:
+            if not (
+                isinstance(item, tuple)
+                and len(item) == 2
+                and item[0] in Params.names()
+                and isinstance(item[1], (int, float))
+                and math.isfinite(item[1])
+                and item[1] > 0
+            ):
+                raise ValueError(
+                    f"tail_model entry {item!r} must be (parameter name, positive factor)"
+                )
         if self.lead_time is not None and not (
             math.isfinite(self.lead_time) and 0 <= self.lead_time <= 1
         ):
@@ -318,7 +344,9 @@ def _setup_model(obj, params: Params, config: OCPConfig) -> None:
     """Attach the pieces both transcriptions share: f, Phi, tail, stage and terminal weights."""
     obj.f = scaled_ode(params, config.smoothing)
     obj.phi = step_function(obj.f, config.integrator, config.dt, config.n_substeps)
-    obj.tail = tail_function(obj.f, params, config.tail_grid)
+    tail_params = params.with_(**{n: k * getattr(params, n) for n, k in config.tail_model})
+    f_tail = scaled_ode(tail_params, config.smoothing) if config.tail_model else obj.f
+    obj.tail = tail_function(f_tail, params, config.tail_grid)
     obj.n_tail = len(config.tail_grid)
     w = config.weights
     obj.Wz = state_weight(params, w)

@@ -56,6 +56,9 @@ ROW_KEYS = (
     "solve_time_ms_p50",
     "solve_time_ms_p99",
     "solve_time_ms_max",
+    "cpu_time_ms_p50",
+    "cpu_time_ms_p99",
+    "cpu_time_ms_max",
     "deadline_misses",
     "failures",
     "fallbacks",
@@ -161,6 +164,9 @@ def _row_from_closed_loop(res: ClosedLoopResult, params: Params, ocp: OCPConfig)
     st = m["solve_time_ms"]
     row["solve_time_ms_p50"], row["solve_time_ms_p99"] = st["p50"], st["p99"]
     row["solve_time_ms_max"] = st["max"]
+    ct = m["cpu_time_ms"]
+    row["cpu_time_ms_p50"], row["cpu_time_ms_p99"] = ct["p50"], ct["p99"]
+    row["cpu_time_ms_max"] = ct["max"]
     row["deadline_misses"], row["failures"] = res.deadline_misses, res.failures
     row["fallbacks"] = res.fallbacks
     row["closed_loop_cost"] = closed_loop_cost(res, params, ocp)
@@ -332,6 +338,9 @@ def _summary(params, kp, kd, source, mpc: MPCConfig, quick, nominal, mismatch) -
             "qp_solver": mpc.qp_solver,
             "jit": mpc.jit,
             "deadline_s": mpc.deadline,
+            "deadline_clock": mpc.deadline_clock,
+            "solve_time_ms_is": "wall clock per sample (includes other jobs' time slices)",
+            "cpu_time_ms_is": "CPU time of the computing thread per sample",
             "state_measurement": "full state measured (no estimator)",
         },
         "scenarios": {
@@ -348,6 +357,9 @@ def _summary(params, kp, kd, source, mpc: MPCConfig, quick, nominal, mismatch) -
             "p50_max_over_scenarios": max(r["solve_time_ms_p50"] for r in all_rti),
             "p99_max_over_scenarios": max(r["solve_time_ms_p99"] for r in all_rti),
             "max": max(r["solve_time_ms_max"] for r in all_rti),
+            "cpu_p50_max_over_scenarios": max(r["cpu_time_ms_p50"] for r in all_rti),
+            "cpu_p99_max_over_scenarios": max(r["cpu_time_ms_p99"] for r in all_rti),
+            "cpu_max": max(r["cpu_time_ms_max"] for r in all_rti),
             "deadline_misses": sum(r["deadline_misses"] for r in all_rti),
             "samples": sum(r["samples"] for r in all_rti),
         },
@@ -399,12 +411,16 @@ def _findings(nominal, mismatch, rti_vs, limit, mpc: MPCConfig) -> list[str]:
     )
     t = [r["nmpc_rti"] for r in nominal.values()]
     out.append(
-        f"RTI solve time per sample over all nominal scenarios: p50 up to "
+        f"RTI computation per sample over all nominal scenarios, CPU time of the thread: p50 "
+        f"up to {max(r['cpu_time_ms_p50'] for r in t):.3g} ms, p99 up to "
+        f"{max(r['cpu_time_ms_p99'] for r in t):.3g} ms, max "
+        f"{max(r['cpu_time_ms_max'] for r in t):.3g} ms; wall clock: p50 up to "
         f"{max(r['solve_time_ms_p50'] for r in t):.3g} ms, p99 up to "
         f"{max(r['solve_time_ms_p99'] for r in t):.3g} ms, max "
-        f"{max(r['solve_time_ms_max'] for r in t):.3g} ms "
-        f"against Ts = {1e3 * mpc.dt:g} ms; {sum(r['deadline_misses'] for r in t)} of "
-        f"{sum(r['samples'] for r in t)} samples missed the deadline (shared 2-core machine)."
+        f"{max(r['solve_time_ms_max'] for r in t):.3g} ms (the machine is shared: the wall "
+        f"clock includes other jobs' time slices); against Ts = {1e3 * mpc.dt:g} ms, "
+        f"{sum(r['deadline_misses'] for r in t)} of {sum(r['samples'] for r in t)} samples "
+        f"missed the deadline on the {mpc.deadline_clock} clock and used the fallback."
     )
     for case, scs in mismatch.items():
         parts = []

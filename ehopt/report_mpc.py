@@ -23,8 +23,10 @@ _COLS = (
     "settling [s]",
     "IAE [rad s]",
     "effort [V^2 s]",
-    "solve p50 [ms]",
-    "solve p99 [ms]",
+    "wall p50 [ms]",
+    "wall p99 [ms]",
+    "CPU p50 [ms]",
+    "CPU p99 [ms]",
     "deadline misses",
     "fallbacks",
 )
@@ -46,6 +48,8 @@ def _rows(results: Mapping, scenario_names) -> tuple:
                     r.get("effort_v2s"),
                     r.get("solve_time_ms_p50"),
                     r.get("solve_time_ms_p99"),
+                    r.get("cpu_time_ms_p50"),
+                    r.get("cpu_time_ms_p99"),
                     r.get("deadline_misses"),
                     r.get("fallbacks"),
                 )
@@ -84,7 +88,8 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
                     "(IPOPT when it stalls); its computation time is counted, not acted on.",
                     f"NMPC RTI: one SQP iteration per sample, condensed QP ({cfg['qp_solver']}), "
                     f"QP builder {'compiled to C' if cfg['jit'] else 'in the CasADi VM'}; a result "
-                    f"later than {1e3 * cfg['deadline_s']:g} ms is not applied (shifted plan).",
+                    f"later than {1e3 * cfg['deadline_s']:g} ms on the "
+                    f"{cfg.get('deadline_clock', 'wall')} clock is not applied (shifted plan).",
                     "Time-optimal: minimum 10-90 % rise-time OCP (ehopt.optimal), its input "
                     "replayed open loop on the exact plant; steps only.",
                 )
@@ -127,10 +132,13 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
                 "closed-loop NMPC stage cost summed over the run",
             ),
             Text(
-                f"RTI computation per sample over all nominal scenarios: p50 <= "
-                f"{timing['p50_max_over_scenarios']:.3g} ms, p99 <= "
-                f"{timing['p99_max_over_scenarios']:.3g} ms, max {timing['max']:.3g} ms; "
-                f"{timing['deadline_misses']} of {timing['samples']} samples over the deadline."
+                f"RTI computation per sample over all nominal scenarios, CPU time of the "
+                f"computing thread: p50 <= {timing['cpu_p50_max_over_scenarios']:.3g} ms, p99 <= "
+                f"{timing['cpu_p99_max_over_scenarios']:.3g} ms, max {timing['cpu_max']:.3g} ms; "
+                f"wall clock: p50 <= {timing['p50_max_over_scenarios']:.3g} ms, p99 <= "
+                f"{timing['p99_max_over_scenarios']:.3g} ms, max {timing['max']:.3g} ms (shared "
+                f"2-core machine); {timing['deadline_misses']} of {timing['samples']} samples "
+                "over the deadline."
             ),
             figure(folder, "solve_times", "Distribution of the solve time per sample"),
         ),

@@ -265,6 +265,7 @@ def rti_step():
 def test_rti_closed_loop_respects_the_input_bound_and_does_not_overshoot(rti_step):
     ctrl, res = rti_step
     assert np.max(np.abs(res.u)) <= PAPER.u_max + 1e-9
+    assert np.all(res.cpu_times_s > 0) and np.all(res.solve_times_s > 0)
     assert res.failures == 0 and res.fallbacks == 0
     step = res.metrics["step"]
     assert step["overshoot_pct"] <= 0.1
@@ -335,6 +336,8 @@ def test_trim_is_an_equilibrium_of_the_exact_flow_law():
         ({"constraints": "maybe"}, "constraints"),
         ({"tail_time": -1.0}, "tail_time"),
         ({"lead_time": math.inf}, "lead_time"),
+        ({"tail_model": (("Lx", 1.3),)}, "tail_model"),
+        ({"tail_model": (("Le", -1.0),)}, "tail_model"),
     ],
 )
 def test_bad_ocp_options_are_rejected(kwargs, match):
