@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -90,6 +91,42 @@ class SimResult:
                 writer.writerow([f"{v:.10g}" for v in row])
 
 
+class _Outputs:
+    """``outputs(x, t, w) -> (u_cmd, u_sat)`` on a whole trajectory, without DM conversions.
+
+    One mapped Function per trajectory length, evaluated in place on numpy
+    buffers (`Function.buffer`): building the map and converting DMs cost more
+    than a 2 s simulation itself.
+    """
+
+    def __init__(self, fn: ca.Function):
+        self.fn = fn
+        self._maps: dict[int, tuple] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, x: np.ndarray, t: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, ...]:
+        n = len(t)
+        with self._lock:
+            entry = self._maps.get(n)
+            if entry is None:
+                if len(self._maps) >= 16:
+                    self._maps.pop(next(iter(self._maps)))
+                fmap = self.fn.map(f"outputs_{n}", "serial", n, [2], [])  # w shared
+                bufs = (np.zeros((n, 4)), np.zeros(n), np.zeros(len(w)), np.zeros(n), np.zeros(n))
+                fb, evaluate = fmap.buffer()
+                for i in range(3):
+                    fb.set_arg(i, memoryview(bufs[i]))
+                fb.set_res(0, memoryview(bufs[3]))
+                fb.set_res(1, memoryview(bufs[4]))
+                entry = self._maps[n] = (fmap, fb, evaluate, bufs)
+            _, fb, evaluate, (xb, tb, wb, ucb, usb) = entry
+            xb[:], tb[:], wb[:] = x, t, w  # (n, 4) C-order = x.T column-major, as map wants
+            evaluate()
+            if fb.ret() != 0:
+                raise RuntimeError(f"output evaluation failed (code {fb.ret()})")
+            return ucb.copy(), usb.copy()
+
+
 @lru_cache(maxsize=32)
 def _closed_loop(form: str, smoothing: Smoothing | None, reference: Reference, rtol, atol):
     """Build (integrator, output function) for one model form and reference."""
@@ -104,7 +141,7 @@ def _closed_loop(form: str, smoothing: Smoothing | None, reference: Reference, r
         u_sat = nl.saturation(u_cmd, P["u_max"])
     else:
         u_sat = nl.saturation_smooth(u_cmd, P["u_max"], smoothing.voltage)
-    out = ca.Function("outputs", [model.x, t, w], [u_cmd, u_sat])
+    out = _Outputs(ca.Function("outputs", [model.x, t, w], [u_cmd, u_sat]))
     integ = HybridIntegrator(
         rhs,
         w.numel(),
@@ -181,8 +218,7 @@ def simulate(
     model, integ, out = _closed_loop(form, smoothing, reference, rtol, atol)
     w = np.concatenate([params.to_vector(), [kp, kd]])
     run = integ.run(x0, t, w, params)
-    n = len(t)
-    u_cmd, u_sat = (np.asarray(v).ravel() for v in out.map(n)(run.x.T, t[None, :], w))
+    u_cmd, u_sat = out(run.x, t, w)
     return SimResult(
         t=t,
         x=run.x,
