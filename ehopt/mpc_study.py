@@ -98,9 +98,9 @@ class StudyOutput:
 
 # --- PD gains ------------------------------------------------------------------------------
 def pd_gains(results_root: Path, params: Params, quick: bool) -> tuple[float, float, str]:
-    """Tuned (kp, kd) from ``results/tune_pd/summary.json``, else re-tuned by `ehopt.tune`.
+    """Tuned (kp, kd) from ``results/tune_pd/summary.json``, else re-tuned by the tuner.
 
-    Returns ``(kp, kd, source)``. Raises RuntimeError if neither is available.
+    Returns ``(kp, kd, source)``. Raises RuntimeError if neither works.
     """
     path = results_root / "tune_pd" / "summary.json"
     if path.is_file():
@@ -111,41 +111,26 @@ def pd_gains(results_root: Path, params: Params, quick: bool) -> tuple[float, fl
             raise RuntimeError(f"{path}: no numeric pd.kp / pd.kd ({err})") from None
         return kp, kd, f"tuned, read from {path.relative_to(results_root.parent)}"
     try:
-        from ehopt import tune
-    except ImportError:
+        return _retune(quick)
+    except Exception as err:  # noqa: BLE001 - report why, whatever the tuner raised
         raise RuntimeError(
-            f"{path} is missing and ehopt.tune is not available to re-tune the PD gains"
+            f"{path} is missing and re-tuning with ehopt.tune_study failed: "
+            f"{type(err).__name__}: {err}"
         ) from None
-    return _retune(tune, params, quick)
 
 
-def _retune(tune, params: Params, quick: bool) -> tuple[float, float, str]:
-    """Re-tune with the tuner's public API: steps up 1 rad and down 0.65 rad, shared gains."""
-    t_final = 1.0
-    cases = [
-        tune.Scenario("step_up", 1.0, t_final, params),
-        tune.Scenario("step_down", -0.65, t_final, params),
-    ]
-    options = tune.TuneOptions()
-    try:
-        result = tune.solve_gains(cases, options)
-    except tune.TuneError as err:
-        raise RuntimeError(f"re-tuning the PD gains failed: {err}") from None
-    cert = tune.certify(
-        cases,
-        result.kp,
-        result.kd,
-        final_error_pct=options.final_error_pct,
-        certify_overshoot_pct=options.certify_overshoot_pct,
-        smoothing=result.smoothing,
-    )
-    verdict = (
-        "certified on the exact model"
-        if cert.passed
-        else "NOT certified: " + "; ".join(cert.reasons())
-    )
-    source = f"re-tuned by ehopt.tune.solve_gains (no saved tune_pd result), {verdict}"
-    return float(result.kp), float(result.kd), source
+def _retune(quick: bool) -> tuple[float, float, str]:
+    """The tuner's default study (steps up 1 rad, down 0.65 rad), PD design only."""
+    import dataclasses
+
+    from ehopt.study import default_study
+    from ehopt.tune_study import run as tune_run
+
+    study = dataclasses.replace(default_study(), p_only=False, time_optimal=False, landscape=False)
+    out = tune_run(study, quick=quick)
+    kp, kd = float(out.summary["pd"]["kp"]), float(out.summary["pd"]["kd"])
+    verdict = "certified on the exact model" if out.passed else f"NOT certified: {out.message}"
+    return kp, kd, f"re-tuned by ehopt.tune_study (no saved tune_pd result), {verdict}"
 
 
 # --- one scenario ---------------------------------------------------------------------------
