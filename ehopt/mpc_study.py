@@ -364,17 +364,19 @@ def _findings(nominal, mismatch, rti_vs, limit, mpc: MPCConfig) -> list[str]:
         rows = nominal[sc]
         topt = rows.get("time_optimal", {}).get("rise_time_s")
         pd, rti = rows["pd"]["rise_time_s"], rows["nmpc_rti"]["rise_time_s"]
-        gap = None
-        if topt is not None and pd is not None and rti is not None and pd > topt:
-            gap = 100 * (pd - rti) / (pd - topt)
-        out.append(
-            f"{sc}: rise time PD {_fmt(pd)} s, NMPC-RTI {_fmt(rti)} s, converged NMPC "
-            f"{_fmt(rows['nmpc_converged']['rise_time_s'])} s, time-optimal limit {_fmt(topt)} s"
-            + (
-                f": the RTI closes {gap:.0f} % of the PD's gap to the limit"
-                if gap is not None
-                else ""
+        conv = rows["nmpc_converged"]["rise_time_s"]
+        gap = ""
+        if topt is not None and pd is not None and rti is not None:
+            ratios = ", ".join(
+                f"{n} {v / topt:.4f}"
+                for n, v in (("PD", pd), ("converged NMPC", conv), ("RTI", rti))
+                if v is not None
             )
+            gap = f" (rise time / limit: {ratios})"
+        out.append(
+            f"{sc}: rise time PD {_fmt(pd, '.4g')} s, NMPC-RTI {_fmt(rti, '.4g')} s, converged "
+            f"NMPC {_fmt(conv, '.4g')} s, time-optimal limit {_fmt(topt, '.4g')} s"
+            + gap
             + f"; overshoot PD {_fmt(rows['pd']['overshoot_pct'])} %, RTI "
             f"{_fmt(rows['nmpc_rti']['overshoot_pct'])} %; final error PD "
             f"{_fmt(rows['pd']['final_error_pct'])} %, RTI "
