@@ -13,8 +13,9 @@ against the interval, and which parameters the experiment cannot identify:
 - ``slow_sine``: 0.2 rad sine at 0.5 Hz, 2 s (speed reversals, stiction);
 - ``stalled_step``: 1 rad step, 1 s, 0.7 s of it stalled by friction: here
   the smooth model's creep biases the fit beyond the interval (shown, not hidden);
-- identifiability: (Le, Tc, B, Kh, tau) from the fast step and the slow sine,
-  and (Tc, B, Kh, tau) from the fast step (Tc and B then merge into one torque).
+- identifiability: (Le, Tc, B, Kh, tau) from the fast step, and (Tc, B, Kh,
+  tau) with the leakage known from the fast step (Tc and B then merge into one
+  torque Tc + B*omega of the slew) and from the slow sine (which separates them).
 
 The records are written as CSV (``<name>.csv``, columns t, ref, theta_load,
 u) so ``ehopt identify results/identify/fast_step.csv --kp 3 --kd 3`` can be
@@ -50,6 +51,7 @@ SIGMA_THETA, SIGMA_U = 5e-4, 2e-3
 KP, KD = 3.0, 3.0
 FIT = ("Le", "Tc", "B")
 WIDE = ("Le", "Tc", "B", "Kh", "tau")
+FRICTION_HYDRAULICS = ("Tc", "B", "Kh", "tau")  # leakage known
 START_FACTOR = 1.3
 
 
@@ -221,9 +223,13 @@ def run(quick: bool, out: Path):
             exp.data.to_csv(Path(tmp) / "data.csv")
             files[f"{name}.csv"] = (Path(tmp) / "data.csv").read_text()
     ident = {}
-    cases = [("fast_step", WIDE), ("slow_sine", WIDE), ("fast_step", ("Tc", "B", "Kh", "tau"))]
+    cases = [
+        ("fast_step", WIDE),
+        ("fast_step", FRICTION_HYDRAULICS),
+        ("slow_sine", FRICTION_HYDRAULICS),
+    ]
     if quick:
-        cases = [cases[2]]
+        cases = [cases[1]]
     for k, (name, names) in enumerate(cases):
         ref, t_final, _ = experiments(quick)[name]
         res, msgs = fit(record(params, ref, t_final, seed=10 + k), params, names)
@@ -236,12 +242,19 @@ def run(quick: bool, out: Path):
         }
     coverage = None if quick else coverage_check(params, seeds=range(100, 110))
     if coverage:
+        spread = coverage["z_std"].values()
+        verdict = (
+            "consistent with the stated intervals"
+            if all(0.7 <= v <= 1.4 for v in spread)
+            else "the stated intervals are off by this factor"
+        )
         findings.append(
-            f"coverage over {coverage['fits']} noise draws of the fast step: the spread of "
-            "(estimate - truth)/std is "
+            f"coverage over {coverage['fits']} noise draws of the fast step: the standard "
+            "deviation of (estimate - truth)/std is "
             + ", ".join(f"{n} {v:.2f}" for n, v in coverage["z_std"].items())
-            + " (1 if the stated intervals are exact; the GN linearisation of the friction "
-            "corners makes them optimistic by this factor)"
+            + f" (1 for exact intervals): {verdict}; truth inside the 95 % interval in "
+            + ", ".join(f"{n} {100 * v:.0f} %" for n, v in coverage["inside_ci95_fraction"].items())
+            + " of the draws"
         )
     summary = {
         "study": STUDY,

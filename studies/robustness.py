@@ -148,20 +148,29 @@ def _scatter(designs, samples):
     return fig
 
 
-def _worst_figure(designs, samples, spec):
+def _worst_figure(designs, samples, spec, nominal_params):
     fig, axes = new_figure(1, len(designs), size=(5.5 * len(designs), 3.8), sharex=False)
     with styled():
         for ax, (mc, name) in zip(axes[0], designs, strict=True):
-            for key, label in (("overshoot_pct", "max overshoot"), ("rise_time_s", "slowest rise")):
-                i = mc.summary["worst_case"][key]["sample"]
+            res = simulate(nominal_params, mc.kp, mc.kd, spec.reference, spec.t_final)
+            ax.plot(res.t, res.theta_load, "k--", lw=1.0, label="nominal parameters")
+            worst: dict[int, list[str]] = {}
+            for key, label in (
+                ("overshoot_pct", "max overshoot"),
+                ("rise_time_s", "slowest rise"),
+                ("abs_final_error_pct", "largest |final error|"),
+            ):
+                worst.setdefault(mc.summary["worst_case"][key]["sample"], []).append(label)
+            for i, labels in worst.items():
                 res = simulate(samples.params(i), mc.kp, mc.kd, spec.reference, spec.t_final)
-                ax.plot(res.t, res.theta_load, label=f"{label} (sample {i}, exact sim)")
+                T = samples.temperature[i]
+                ax.plot(res.t, res.theta_load, label=f"{', '.join(labels)}: draw {i}, {T:.0f} degC")
             ax.axhline(STEP_RAD, color="k", lw=0.6)
-            ax.set_title(f"{name}: Kp {mc.kp:.3g}, Kd {mc.kd:.3g}")
+            ax.set_title(f"{name}: Kp {mc.kp:.3g}, Kd {mc.kd:.3g} (exact simulator)")
             ax.set_xlabel("t [s]")
             ax.set_ylabel("theta_load [rad]")
             ax.set_xlim(0, 0.8)
-            ax.legend(fontsize=8)
+            ax.legend(fontsize=7)
     return fig
 
 
@@ -342,7 +351,7 @@ def run(args) -> Path:
     figures = {
         "histograms": _histograms(designs),
         "scatter": _scatter(designs, samples),
-        "worst_cases": _worst_figure(designs, samples, spec),
+        "worst_cases": _worst_figure(designs, samples, spec, params),
         "robust_grid": _grid_figure(rg),
     }
     return write_results(
