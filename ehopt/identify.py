@@ -2,29 +2,35 @@
 
 Chosen parameters (e.g. ``Le, Tc, B, beta, Kh, tau``) are estimated by a
 CasADi NLP: the closed loop (the paper's controller, known gains) on the
-SMOOTH model (`ehopt.model.Smoothing`), discretised by multiple shooting
-(one node every ``interval`` samples, L-stable linearly implicit ROS2
-substeps in scaled states for the stiff leakage pole and friction slope, the
-reference linearly interpolated between samples), weighted least squares on
-the measured load angle (and the amplifier voltage ``u`` when measured),
+SMOOTH model (`ehopt.model.servo_model` with `Smoothing` widths, the Coulomb
+sign taken as ``erf(omega/w)``: see `_sample_function`), discretised by
+multiple shooting (one node every ``interval`` samples, L-stable linearly
+implicit ROS2 substeps in scaled states for the stiff leakage pole and the
+steep friction slope, the reference linearly interpolated between samples),
+weighted least squares on the measured load angle (and the amplifier voltage
+``u`` when measured, each channel weighted by its model-free noise estimate),
 parameters scaled to O(1) and bounded by physics, solved by IPOPT with the
-constrained Gauss-Newton Hessian.
+constrained Gauss-Newton Hessian ``J^T J``.
 
-Uncertainty: at the solution the Gauss-Newton Hessian ``J^T J`` and the
-continuity-constraint Jacobian ``G`` give the covariance of all unknowns as
-``s^2 * A``, ``A`` the leading block of ``[[J^T J, G^T], [G, 0]]^-1`` (the
-Fisher information reduced to the parameters), with the noise variance of
-each measured channel estimated from its residuals. 95 % confidence
-intervals follow; a parameter is flagged *not identifiable from these data*
+Uncertainty: at the solution the residual Jacobian ``J`` (whitened by the
+noise levels re-estimated from the residuals) and the continuity-constraint
+Jacobian ``G`` give the covariance of the unknowns as ``Z (Z^T J^T J Z)^-1
+Z^T``, ``Z`` a basis of the null space of ``G`` (the Fisher information
+reduced to the directions the constraints leave free); 95 % confidence
+intervals follow. A parameter is flagged *not identifiable from these data*
 (Python `IdentifiabilityWarning` and ``identifiable = False``) when its
 interval is wider than half its value, when it is almost perfectly
-correlated with another, or when the reduced Fisher information is nearly
-singular along it.
+correlated with another (|r| > 0.98), or when the reduced Fisher information
+is nearly singular along it; strongly correlated residuals (lag-1
+autocorrelation > 0.5) are flagged as model mismatch.
 
 Model mismatch: the data come from a plant with true stiction and hard
-corners, the fit uses smooth ones; `DEFAULT_SMOOTHING` is narrow enough that
-the resulting bias stays below the confidence intervals for the experiments
-tested (``tests/test_identify.py``).
+corners, the fit uses smooth ones; `DEFAULT_SMOOTHING` keeps the resulting
+bias below the confidence intervals for records without long stalls (fast
+step, slow sine: ``tests/test_identify.py``, ``studies/identify.py``). While
+the exact motor sticks, the smooth one creeps; over a long stall this biases
+Tc and B beyond their (then very narrow) intervals: trim stalled tails or
+read the intervals as lower bounds there.
 """
 
 from __future__ import annotations
