@@ -57,9 +57,15 @@ Two paths compute the same trajectories (to the integrator tolerance):
 from __future__ import annotations
 
 import math
+import os
+import shutil
+import tempfile
+import threading
 import time
+import uuid
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -77,6 +83,7 @@ _SINC_WIDTH = 1.5  # phi(tau) = sinc(tau) * exp(-(tau/width)^2)
 _MAX_SHIFT = 0.6  # sinc map only for delta <= 0.6*dt (dt/dtau > 0 needs delta*min(phi') > -dt)
 _FREEZE = 100.0  # a slip phase freezes once s*omega < -FREEZE * (absolute omega tolerance)
 _CACHE = 32  # fast-path integrators kept (one per output-grid length)
+_JIT_FLAGS = ("-O1", "-ffp-contract=off")  # no FMA contraction: same bits as the interpreter
 _THETA_BAND = 1e-12  # [rad] relative theta motion that latches an armed phase as moving
 _PREDICT_DT = 1e-6  # [s] Euler look-ahead for the direction a stuck drive torque heads
 
@@ -131,6 +138,9 @@ class HybridIntegrator:
     max_steps : CVODES step limit per call
     fast : True for the long-call path, False for the classic 50-sample calls;
         None (default): fast, unless a subclass overrides `_call`
+    jit : compile the fast path's integrators to C once they are used a second
+        time (CasADi's jit, ~0.3 s each; ~15 % faster calls, same results to the
+        bit); None (default): whenever a C compiler is found
     """
 
     def __init__(
@@ -145,6 +155,7 @@ class HybridIntegrator:
         events: bool = True,
         max_steps: int = 100_000,
         fast: bool | None = None,
+        jit: bool | None = None,
     ):
         if not (0 < rtol < 1) or not (0 < atol < 1):
             raise ValueError(f"rtol = {rtol}, atol = {atol} must lie in (0, 1)")
@@ -155,6 +166,8 @@ class HybridIntegrator:
         if fast is None:
             fast = type(self)._call is HybridIntegrator._call
         self.fast = bool(fast)
+        self.jit = (_c_compiler() is not None) if jit is None else bool(jit)
+        self._lock = threading.Lock()
         z, tau = ca.SX.sym("z", 4), ca.SX.sym("tau")
         mode, w = ca.SX.sym("mode"), ca.SX.sym("w", n_w)
         t0, h = ca.SX.sym("t0"), ca.SX.sym("h")
@@ -250,6 +263,10 @@ class HybridIntegrator:
     # --- main loop -------------------------------------------------------------
     def run(self, x0: np.ndarray, t: np.ndarray, w: np.ndarray, params: Params) -> HybridRun:
         """Integrate from ``x0`` (SI, (4,)) over the uniform grid ``t`` (N+1,)."""
+        with self._lock:  # the integrators' work buffers and call counters are shared
+            return self._run(x0, t, w, params)
+
+    def _run(self, x0, t, w, params: Params) -> HybridRun:
         wall = time.perf_counter()
         self.calls = 0
         n = len(t) - 1
@@ -345,6 +362,51 @@ class HybridIntegrator:
         )
 
 
+def _c_compiler() -> str | None:
+    """Path of a C compiler for CasADi's jit (``$CC``, cc or gcc), or None."""
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and (path := shutil.which(name)):
+            return path
+    return None
+
+
+def _compiled_integrator(name: str, dae: dict, tout: list[float], opts: dict):
+    """``ca.integrator(..., cvodes)`` with its functions compiled to C, or None on failure.
+
+    CasADi's jit writes the C source and objects to ``directory``, a private
+    temporary folder removed as soon as the library is loaded (Linux keeps it
+    mapped); ``jit_name`` is unique, and a source file of that name in the working
+    directory (where some CasADi versions write it) is removed as well.
+    """
+    cc = _c_compiler()
+    if cc is None:
+        return None
+    tmp = tempfile.mkdtemp(prefix="ehopt_jit_")
+    jit_name = f"ehopt_jit_{os.getpid()}_{uuid.uuid4().hex[:12]}"
+    jit_opts = {
+        "jit": True,
+        "compiler": "shell",
+        "jit_name": jit_name,
+        "jit_temp_suffix": False,
+        # ehopt removes the files itself once the library is loaded (Linux keeps it
+        # mapped); CasADi's own cleanup at unload would then warn about missing files
+        "jit_cleanup": False,
+        "jit_options": {
+            "directory": tmp + os.sep,
+            "compiler": cc,
+            "flags": list(_JIT_FLAGS),
+            "cleanup": False,
+        },
+    }
+    try:
+        return ca.integrator(name, "cvodes", dae, 0.0, tout, {**opts, **jit_opts})
+    except RuntimeError:
+        return None
+    finally:
+        Path(jit_name + ".c").unlink(missing_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def _start_map(tau: ca.SX) -> tuple[ca.SX, ca.SX]:
     """``phi(tau)`` and ``phi'(tau)``: phi(0) = 1, phi(j) = 0 at integers j >= 1.
 
@@ -367,11 +429,13 @@ def _newton_form(nodes: list[float], vals: list[float]) -> list[float]:
     return c
 
 
-def _newton_eval(nodes: list[float], c: list[float], x: float) -> float:
-    v = c[-1]
+def _newton_eval(nodes: list[float], c: list[float], x: float) -> tuple[float, float]:
+    """Value and derivative at ``x`` of the polynomial in Newton form."""
+    v, d = c[-1], 0.0
     for i in range(len(c) - 2, -1, -1):
+        d = d * (x - nodes[i]) + v
         v = v * (x - nodes[i]) + c[i]
-    return v
+    return v, d
 
 
 def _lagrange_weights(nodes: np.ndarray, x: float) -> np.ndarray:
@@ -401,39 +465,38 @@ def _interpolated_root(T: np.ndarray, g: np.ndarray, i: int) -> float | None:
     disagree by more than 1e-4 of the node spacing (a kink nearby): the caller
     then resolves the interval the classic way.
     """
+    a0 = float(T[i - 1])
+    width = float(T[i]) - a0
+    if float(g[i - 1]) == 0.0:
+        return a0
     estimates = []
     for npts in (_STENCIL, 4):
         sl = _stencil(i, len(T), npts)
         # nodes relative to the bracket start: keeps the divided differences well scaled
-        a0 = float(T[i - 1])
         nodes = [float(v) - a0 for v in T[sl]]
         c = _newton_form(nodes, [float(v) for v in g[sl]])
-        a, b = 0.0, float(T[i]) - a0
+        # Newton on the interpolant, kept inside the shrinking bracket [a, b] (bisection
+        # when a step leaves it); sign change guaranteed at the bracket ends
+        a, b = 0.0, width
         ga, gb = float(g[i - 1]), float(g[i])
-        if ga == 0.0:
-            estimates.append(a0)
-            continue
-        # Illinois on the interpolant (sign change guaranteed at the bracket ends)
-        side = 0
-        for _ in range(100):
-            x = b - gb * (b - a) / (gb - ga)
-            if not (a < x < b):
-                x = 0.5 * (a + b)
-            gx = _newton_eval(nodes, c, x)
+        x = b - gb * (b - a) / (gb - ga)
+        tol = 1e-14 * width
+        for _ in range(60):
+            gx, dx = _newton_eval(nodes, c, x)
             if gx > 0:
-                b, gb = x, gx
-                if side == 1:
-                    ga *= 0.5
-                side = 1
+                b = x
             else:
-                a, ga = x, gx
-                if side == -1:
-                    gb *= 0.5
-                side = -1
-            if b - a <= 1e-15 * (float(T[i]) - a0):
+                a = x
+            if b - a <= tol:
                 break
-        estimates.append(a0 + b)
-    width = float(T[i] - T[i - 1])
+            x_new = x - gx / dx if dx != 0 else -1.0
+            if not (a < x_new < b):
+                x_new = 0.5 * (a + b)
+            if abs(x_new - x) <= tol:
+                x = x_new
+                break
+            x = x_new
+        estimates.append(a0 + x)
     if abs(estimates[0] - estimates[1]) > 1e-4 * width:
         return None
     return estimates[0]
@@ -450,6 +513,8 @@ class _Buffered:
 
     def __init__(self, fn: ca.Function, n_p: int, inputs: tuple | None = None, outputs=None):
         self.fn = fn
+        self.uses = 0
+        self.compiled = False
         self.buffer, self.evaluate = fn.buffer()
         if inputs is None:
             self.x0 = np.zeros(fn.nnz_in(0))
@@ -524,6 +589,7 @@ class _LongCalls:
         self._rhs_buf = _Buffered(rhs, 0, inputs=(4, 1, 1, n_w), outputs=4)
         self._tau_sub = np.arange(1, _SUB + 1) / _SUB
         # plain modes (classic DAE, p = [mode, w, t0, h]) on SUB sub-samples of one interval
+        self._sub_dae = dae
         sub = ca.integrator("sub", "cvodes", dae, 0.0, self._tau_sub.tolist(), owner._opts_fast)
         self._sub = _Buffered(sub, int(dae["p"].numel()))
         phi_fn = ca.Function("phi", [tau], [phi])
@@ -537,11 +603,14 @@ class _LongCalls:
 
     # --- integrators -------------------------------------------------------------
     def _fn(self, length: int, shifted: bool) -> _Buffered:
-        """Integrator with outputs at tau = 1/SUB, ..., 1 (sub-samples), 2, ..., length."""
+        """Integrator with outputs at tau = 1/SUB, ..., 1 (sub-samples), 2, ..., length.
+
+        Built interpreted; compiled to C on its second use (see `HybridIntegrator`).
+        """
         key = (length, shifted)
         entry = self._fns.get(key)
         if entry is None:
-            tout = [*self._tau_sub.tolist(), *[float(j) for j in range(2, length + 1)]]
+            tout = self._tout(length)
             fn = ca.integrator(
                 f"long{length}", "cvodes", self._dae[shifted], 0.0, tout, self.owner._opts_fast
             )
@@ -550,7 +619,18 @@ class _LongCalls:
                 self._fns.popitem(last=False)
         else:
             self._fns.move_to_end(key)
+        entry.uses += 1
+        if entry.uses == 2 and self.owner.jit:
+            fn = _compiled_integrator(
+                f"long{length}", self._dae[shifted], self._tout(length), self.owner._opts_fast
+            )
+            if fn is not None:
+                entry = self._fns[key] = _Buffered(fn, self._n_p)
+                entry.uses, entry.compiled = 2, True
         return entry
+
+    def _tout(self, length: int) -> list[float]:
+        return [*self._tau_sub.tolist(), *[float(j) for j in range(2, length + 1)]]
 
     def _call(self, length, z, mode, sigma, theta0, t_base, dt, delta, w) -> np.ndarray:
         """One CVODES call; (SUB + length - 1, 4) scaled states. _FallbackError on failure."""
@@ -606,6 +686,14 @@ class _LongCalls:
         """
         self.owner.calls += 1
         buf = self._sub
+        buf.uses += 1
+        if buf.uses == 2 and self.owner.jit:
+            fn = _compiled_integrator(
+                "sub", self._sub_dae, self._tau_sub.tolist(), self.owner._opts_fast
+            )
+            if fn is not None:
+                buf = self._sub = _Buffered(fn, buf.p.size)
+                buf.uses, buf.compiled = 2, True
         buf.x0[:] = z_a
         buf.p[0], buf.p[1:-2], buf.p[-2], buf.p[-1] = mode, w, t_a, t_b - t_a
         try:
@@ -620,20 +708,39 @@ class _LongCalls:
         return T, Z
 
     @staticmethod
-    def _crossing(T: np.ndarray, Z: np.ndarray, g: np.ndarray) -> tuple[float, np.ndarray] | None:
-        """First crossing of ``g`` (exited where > 0) between the nodes; time and state."""
+    def _crossing(T: np.ndarray, Z: np.ndarray, g: np.ndarray) -> tuple:
+        """First crossing of ``g`` (exited where > 0) between the nodes.
+
+        Returns ``(t_e, z_e)``, ``(None, i)`` when interpolation cannot be trusted
+        in the bracket ``(T[i-1], T[i]]``, or ``(None, None)`` without a crossing.
+        """
         hits = np.flatnonzero(g > 0)
         if hits.size == 0:
-            return None
+            return None, None
         i = int(hits[0])
         if i == 0:
             return float(T[0]), Z[0].copy()
         t_e = _interpolated_root(T, g, i)
         if t_e is None:
-            return None
+            return None, i
         sl = _stencil(i, len(T), _STENCIL)
         z_e = _lagrange_weights(T[sl] - T[i - 1], t_e - T[i - 1]) @ Z[sl]
         return float(t_e), z_e
+
+    def _locate_in(self, T, Z, margin, mode: int, w, depth: int = 0):
+        """Crossing of ``margin(Z)`` on the nodes; a doubtful bracket is re-solved finer.
+
+        ``mode`` is the plain friction mode valid on the nodes before the crossing.
+        Returns ``(t_e, z_e)`` or None (no crossing).
+        """
+        t_e, found = self._crossing(T, Z, margin(Z))
+        if t_e is not None:
+            return t_e, found
+        if found is None or depth >= 3:
+            return None
+        i = found
+        T2, Z2 = self._resolve(Z[i - 1], float(T[i - 1]), float(T[i]), mode, w)
+        return self._locate_in(T2, Z2, margin, mode, w, depth + 1)
 
     # --- main loop ---------------------------------------------------------------------
     def run(self, t, w, params: Params, zs, modes, events: list) -> None:
@@ -788,16 +895,23 @@ class _LongCalls:
         if mode == 0:
             z_a = z_a.copy()
             z_a[0], z_a[1] = z_s[0], 0.0
+            vm, tc, s2 = params.Vm, params.Tc, self.scale[2]
+
+            def margin(Z):
+                return np.abs(vm * s2 * Z[:, 2]) - tc
+        else:
+            s1 = self.scale[1]
+
+            def margin(Z):
+                return -mode * s1 * Z[:, 1]
+
         found = None
         if j == 1 and mode == 0:
             # the first interval's sub-samples of a stuck phase are plain stuck dynamics
-            X = Z0 * self.scale
-            found = self._crossing(T0, Z0, np.abs(params.Vm * X[:, 2]) - params.Tc)
+            found = self._locate_in(T0, Z0, margin, 0, w)
         if found is None:
             T, Z = self._resolve(z_a, t_a, float(t[k + j]), mode, w)
-            X = Z * self.scale
-            g = np.abs(params.Vm * X[:, 2]) - params.Tc if mode == 0 else -mode * X[:, 1]
-            found = self._crossing(T, Z, g)
+            found = self._locate_in(T, Z, margin, mode, w)
         if found is None:
             raise _FallbackError(f"exit of mode {mode} not confirmed by sub-samples")
         t_e, z_e = found
@@ -810,14 +924,20 @@ class _LongCalls:
 
     def _breakaway(self, j, sigma, k, t, t_s, z_s, T0, Z0, block, w, params) -> float:
         """Time the armed phase broke away in sigma inside the interval ending at k+j."""
+        vm, tc, s2 = params.Vm, params.Tc, self.scale[2]
+
+        def margin(Z):
+            return sigma * vm * s2 * Z[:, 2] - tc
+
         found = None
         if j == 1:
-            # sub-samples of the armed call: stuck, then slipping, across a C1 kink
-            found = self._crossing(T0, Z0, sigma * params.Vm * Z0[:, 2] * self.scale[2] - params.Tc)
+            # sub-samples of the armed call: stuck, then slipping, across a C1 kink;
+            # a doubtful bracket is re-solved in plain stuck mode from before the crossing
+            found = self._locate_in(T0, Z0, margin, 0, w)
         if found is None:
             t_a, z_a = self._left(j, k, t, t_s, z_s, block)
             T, Z = self._resolve(z_a, t_a, float(t[k + j]), 0, w)
-            found = self._crossing(T, Z, sigma * params.Vm * Z[:, 2] * self.scale[2] - params.Tc)
+            found = self._locate_in(T, Z, margin, 0, w)
         if found is None:
             raise _FallbackError("breakaway not confirmed by sub-samples")
         return found[0]

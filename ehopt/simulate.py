@@ -94,17 +94,37 @@ class SimResult:
 class _Outputs:
     """``outputs(x, t, w) -> (u_cmd, u_sat)`` on a whole trajectory, without DM conversions.
 
-    One mapped Function per trajectory length, evaluated in place on numpy
-    buffers (`Function.buffer`): building the map and converting DMs cost more
+    The controller voltage is affine in the state and the reference, so for the
+    exact model (hard saturation) it is evaluated in numpy from coefficients
+    taken off the same symbolic expression, ``u = u0(w) + x @ du_dx(w) +
+    du_dr(w) * ref(t)``: one small CasADi call per simulation. Otherwise (a
+    smooth saturation, or a controller that is not affine) one mapped Function
+    per trajectory length is evaluated in place on numpy buffers
+    (`Function.buffer`); building the map and converting DMs each call cost more
     than a 2 s simulation itself.
     """
 
-    def __init__(self, fn: ca.Function):
+    def __init__(self, fn: ca.Function, affine: ca.Function | None):
         self.fn = fn
+        self.affine = affine
         self._maps: dict[int, tuple] = {}
         self._lock = threading.Lock()
+        if affine is not None:
+            self._w = np.zeros(affine.nnz_in(0))
+            self._coef = [np.zeros(affine.nnz_out(i)) for i in range(affine.n_out())]
+            self._affine_buffer, self._affine_eval = affine.buffer()
+            self._affine_buffer.set_arg(0, memoryview(self._w))
+            for i, c in enumerate(self._coef):
+                self._affine_buffer.set_res(i, memoryview(c))
 
-    def __call__(self, x: np.ndarray, t: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, ...]:
+    def __call__(self, x: np.ndarray, t: np.ndarray, w: np.ndarray, ref_t: np.ndarray):
+        if self.affine is not None:
+            with self._lock:
+                self._w[:] = w
+                self._affine_eval()
+                u0, du_dx, du_dr, u_max = (c.copy() for c in self._coef)
+            u_cmd = u0[0] + x @ du_dx + du_dr[0] * ref_t
+            return u_cmd, np.minimum(np.maximum(u_cmd, -u_max[0]), u_max[0])
         n = len(t)
         with self._lock:
             entry = self._maps.get(n)
@@ -127,6 +147,18 @@ class _Outputs:
             return ucb.copy(), usb.copy()
 
 
+def _affine_voltage(model, kp, kd, P, w) -> ca.Function | None:
+    """``w -> (u0, du/dx, du/dref, u_max)`` if the controller is affine in (x, ref), else None."""
+    r = ca.SX.sym("ref")
+    u = controller_voltage(model.x, r, kp, kd, P)
+    du_dx, du_dr = ca.jacobian(u, model.x), ca.jacobian(u, r)
+    if ca.depends_on(ca.vertcat(du_dx.T, du_dr), ca.vertcat(model.x, r)):
+        return None
+    u0 = ca.substitute(u, ca.vertcat(model.x, r), ca.SX.zeros(5))
+    dense = [ca.densify(v) for v in (u0, du_dx.T, du_dr, P["u_max"])]
+    return ca.Function("u_affine", [w], dense)
+
+
 @lru_cache(maxsize=32)
 def _closed_loop(form: str, smoothing: Smoothing | None, reference: Reference, rtol, atol):
     """Build (integrator, output function) for one model form and reference."""
@@ -139,9 +171,11 @@ def _closed_loop(form: str, smoothing: Smoothing | None, reference: Reference, r
     rhs = ca.Function("closed_loop", [model.x, t, model.mode, w], [xdot])
     if smoothing is None:
         u_sat = nl.saturation(u_cmd, P["u_max"])
+        affine = _affine_voltage(model, kp, kd, P, w)
     else:
         u_sat = nl.saturation_smooth(u_cmd, P["u_max"], smoothing.voltage)
-    out = _Outputs(ca.Function("outputs", [model.x, t, w], [u_cmd, u_sat]))
+        affine = None
+    out = _Outputs(ca.Function("outputs", [model.x, t, w], [u_cmd, u_sat]), affine)
     integ = HybridIntegrator(
         rhs,
         w.numel(),
@@ -218,11 +252,12 @@ def simulate(
     model, integ, out = _closed_loop(form, smoothing, reference, rtol, atol)
     w = np.concatenate([params.to_vector(), [kp, kd]])
     run = integ.run(x0, t, w, params)
-    u_cmd, u_sat = out(run.x, t, w)
+    ref_t = reference(t)
+    u_cmd, u_sat = out(run.x, t, w, ref_t)
     return SimResult(
         t=t,
         x=run.x,
-        ref=reference(t),
+        ref=ref_t,
         theta_load=run.x[:, 0] / params.n,
         u=u_sat,
         u_command=u_cmd,
