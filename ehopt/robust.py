@@ -455,6 +455,7 @@ def robust_gains(
     refine: int = 2,
     overshoot_limit_pct: float = OVERSHOOT_THRESHOLD_PCT,
     final_error_limit_pct: float = 5.0,
+    admissible=None,
     executor: cf.Executor | None = None,
     chunk_size: int = 64,
 ) -> RobustGains:
@@ -478,6 +479,8 @@ def robust_gains(
     n_grid : points per gain axis in the coarse grid
     refine : number of local refinements
     overshoot_limit_pct, final_error_limit_pct : constraints on the worst case
+    admissible : optional ``f(kp, kd) -> bool``, a further constraint on the
+        gains alone (e.g. a phase margin), checked before any simulation
     executor, chunk_size : where and how the batches run (see `run_sweep`)
     """
     scenarios = np.atleast_2d(np.asarray(scenarios, dtype=float))
@@ -497,12 +500,22 @@ def robust_gains(
     best = None
     for level in range(refine + 1):
         gains = [(math.exp(a), math.exp(b)) for a, b in points]
+        allowed = [admissible is None or bool(admissible(*g)) for g in gains]
         rise, over, fin, w, n = _worst_over_scenarios(spec, scenarios, gains, executor, chunk_size)
         wall, sims = wall + w, sims + n
-        rows += [(g[0], g[1], r, o, f) for g, r, o, f in zip(gains, rise, over, fin, strict=True)]
-        ok = [r for r in rows if r[3] <= overshoot_limit_pct and r[4] <= final_error_limit_pct]
+        rows += [
+            (g[0], g[1], r, o, f, a)
+            for g, r, o, f, a in zip(gains, rise, over, fin, allowed, strict=True)
+        ]
+        ok = [
+            r
+            for r in rows
+            if r[5] and r[3] <= overshoot_limit_pct and r[4] <= final_error_limit_pct
+        ]
         # infeasible everywhere: fall back to the least overshoot, then rise time
-        best = min(ok, key=lambda r: r[2]) if ok else min(rows, key=lambda r: (r[3], r[2]))
+        best = (
+            min(ok, key=lambda r: r[2]) if ok else min(rows, key=lambda r: (not r[5], r[3], r[2]))
+        )
         if level == refine:
             break
         step_kp, step_kd = step_kp / 2, step_kd / 2
@@ -516,10 +529,17 @@ def robust_gains(
     grid = {
         key: np.array([r[i] for r in rows])
         for i, key in enumerate(
-            ("kp", "kd", "worst_rise_time_s", "worst_overshoot_pct", "worst_abs_final_error_pct")
+            (
+                "kp",
+                "kd",
+                "worst_rise_time_s",
+                "worst_overshoot_pct",
+                "worst_abs_final_error_pct",
+                "admissible",
+            )
         )
     }
-    feasible = bool(best[3] <= overshoot_limit_pct and best[4] <= final_error_limit_pct)
+    feasible = bool(best[5] and best[3] <= overshoot_limit_pct and best[4] <= final_error_limit_pct)
     return RobustGains(
         kp=float(best[0]),
         kd=float(best[1]),

@@ -9,12 +9,14 @@ by `ehopt.batch` (CasADi ``map`` over the cores) and spread over a
 a local Dask cluster or a Dask scheduler (``--scheduler tcp://host:8786``).
 
 1. Nominal design: the tuned PD gains from ``results/tune_pd/summary.json``
-   (``pd.kp``, ``pd.kd``) when that study has run, else Kp = Kd = 3 (the
-   paper-structure design used elsewhere in the project; recorded as such).
-2. Robust design: gains minimising the worst-case rise time over a set of
-   parameter scenarios drawn from the same distributions (a separate seed),
-   with no overshoot and |final error| <= 5 % in every scenario
-   (`ehopt.robust.robust_gains`).
+   (``pd.kp``, ``pd.kd``) when that study has run, else the tuner's default
+   study run here (recorded as such).
+2. Robust designs, from draws of other seeds than the Monte Carlo: the
+   project's tuner (`ehopt.tune_study`, min-max NLP) on the nominal steps plus
+   the pool draws where the nominal gains do worst; and a worst-case grid
+   search over a scenario set grown from the pool's violators
+   (`ehopt.robust.robust_gains_scenario_loop`), no overshoot and |final error|
+   <= 1 % in every scenario.
 3. Both designs under the same Monte-Carlo samples (common random numbers,
    not the design scenarios): distributions of rise time, overshoot and final
    error, the probability of overshoot, the worst cases, re-simulated on the
@@ -33,7 +35,9 @@ Writes ``DIR/summary.json``, ``DIR/report.md`` and figures (default
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -42,6 +46,7 @@ import numpy as np
 
 from ehopt.batch import convergence_table
 from ehopt.io import write_results
+from ehopt.linearize import loop_margins
 from ehopt.params import load_preset
 from ehopt.plots import new_figure, styled
 from ehopt.references import step
@@ -50,6 +55,7 @@ from ehopt.robust import (
     SweepSpec,
     monte_carlo,
     robust_gains_scenario_loop,
+    run_sweep,
     sweep_executor,
 )
 from ehopt.simulate import simulate
@@ -59,21 +65,109 @@ STUDY = "robustness"
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "results" / STUDY
 TUNE_SUMMARY = ROOT / "results" / "tune_pd" / "summary.json"
-FALLBACK_GAINS = (3.0, 3.0)
 STEP_RAD, T_FINAL = 1.0, 2.0
-FULL = {"samples": 4000, "scenarios": 48, "pool": 1000, "rounds": 4, "grid": 10, "refine": 2}
-QUICK = {"samples": 200, "scenarios": 8, "pool": 64, "rounds": 2, "grid": 4, "refine": 1}
+FINAL_ERROR_LIMIT_PCT = 1.0  # as the tuner's default tolerance
+PM_MIN_DEG = 45.0  # as the tuner's default phase-margin constraint (nominal point)
 
 
-def nominal_gains() -> tuple[float, float, str]:
-    """The tuned PD gains and where they come from."""
+def phase_margin(params, kp: float, kd: float) -> float:
+    """Nominal phase margin [deg] of the loop broken at the valve input (`loop_margins`)."""
+    m = loop_margins(params, kp, kd)
+    return m.phase_margin_deg if m.stable and math.isfinite(m.phase_margin_deg) else -math.inf
+
+
+FULL = {
+    "samples": 4000,
+    "scenarios": 48,
+    "pool": 1000,
+    "rounds": 4,
+    "grid": 10,
+    "refine": 2,
+    "critical": (4, 2, 2),  # pool draws for the tuner: worst overshoot, rise, final error
+}
+QUICK = {
+    "samples": 200,
+    "scenarios": 8,
+    "pool": 64,
+    "rounds": 2,
+    "grid": 4,
+    "refine": 1,
+    "critical": (1, 1, 0),
+}
+
+
+def _tune(specs, quick: bool, name: str):
+    """Run the project's tuner (`ehopt.tune_study`) on these scenarios, PD design only."""
+    from ehopt.study import default_study
+    from ehopt.tune_study import run as tune_run
+
+    study = dataclasses.replace(
+        default_study(),
+        name=name,
+        scenario_specs=tuple(specs),
+        p_only=False,
+        time_optimal=False,
+        landscape=False,
+    )
+    out = tune_run(study, quick=quick)
+    return float(out.summary["pd"]["kp"]), float(out.summary["pd"]["kd"]), out
+
+
+def nominal_gains(quick: bool) -> tuple[float, float, str]:
+    """The tuned PD gains: the saved tune_pd result, else the tuner's default study."""
     if TUNE_SUMMARY.is_file():
         try:
             pd = json.loads(TUNE_SUMMARY.read_text())["pd"]
             return float(pd["kp"]), float(pd["kd"]), str(TUNE_SUMMARY.relative_to(ROOT))
         except (KeyError, TypeError, ValueError, json.JSONDecodeError) as err:
             raise SystemExit(f"{TUNE_SUMMARY}: no usable pd.kp / pd.kd ({err})") from None
-    return (*FALLBACK_GAINS, "fallback Kp = Kd = 3 (results/tune_pd/summary.json not found)")
+    from ehopt.study import default_study
+
+    kp, kd, out = _tune(default_study().scenario_specs, quick, "tune_pd")
+    verdict = "certified on the exact model" if out.passed else f"NOT certified: {out.message}"
+    return (
+        kp,
+        kd,
+        (
+            "tuned by ehopt.tune_study's default study (steps up 1 rad, down 0.65 rad; "
+            f"no saved results/tune_pd), {verdict}"
+        ),
+    )
+
+
+def critical_draws(pool, kp, kd, spec, executor, counts=(4, 2, 2)) -> list[int]:
+    """Pool draws where the nominal gains do worst: overshoot, rise time, |final error|."""
+    out = run_sweep(spec, pool.values, kp, kd, executor=executor)
+    over = np.nan_to_num(out["overshoot_pct"], nan=-np.inf)
+    rise = np.where(out["rose"], out["rise_time_s"], np.inf)
+    fin = np.nan_to_num(np.abs(out["final_error_pct"]), nan=np.inf)
+    picked: list[int] = []
+    for values, k in zip((over, rise, fin), counts, strict=True):
+        fresh = [int(i) for i in np.argsort(-values) if int(i) not in picked]
+        picked += fresh[:k]
+    return picked
+
+
+def tuner_robust(params, pool, draws, quick: bool) -> dict:
+    """Robust gains from the tuner: min-max over the nominal steps and critical draws."""
+    from ehopt.study import ScenarioSpec, default_study
+
+    specs = list(default_study().scenario_specs)
+    for i in draws:
+        changes = {n: float(pool.column(n)[i]) for n in pool.varied}
+        specs.append(ScenarioSpec(f"draw_{i}", STEP_RAD, 1.0, changes))
+    kp, kd, out = _tune(specs, quick, "tune_pd_robust")
+    return {
+        "kp": kp,
+        "kd": kd,
+        "certified": out.passed,
+        "message": out.message,
+        "scenarios": [
+            {"name": sp.name, "amplitude": sp.amplitude, "changes": sp.changes} for sp in specs
+        ],
+        "pool_draws": draws,
+        "exit_code": out.exit_code,
+    }
 
 
 def _design_block(mc, label: str) -> dict:
@@ -149,7 +243,7 @@ def _scatter(designs, samples):
 
 
 def _worst_figure(designs, samples, spec, nominal_params):
-    fig, axes = new_figure(1, len(designs), size=(5.5 * len(designs), 3.8), sharex=False)
+    fig, axes = new_figure(1, len(designs), size=(4.6 * len(designs), 3.8), sharex=False)
     with styled():
         for ax, (mc, name) in zip(axes[0], designs, strict=True):
             res = simulate(nominal_params, mc.kp, mc.kd, spec.reference, spec.t_final)
@@ -179,11 +273,21 @@ def _grid_figure(rg):
     g = rg.grid
     with styled():
         ax = axes[0, 0]
-        ok = g["worst_overshoot_pct"] <= OVERSHOOT_THRESHOLD_PCT
+        adm = g["admissible"].astype(bool)
+        ok = (g["worst_overshoot_pct"] <= OVERSHOOT_THRESHOLD_PCT) & adm
         sc = ax.scatter(
             g["kp"][ok], g["kd"][ok], c=g["worst_rise_time_s"][ok], s=30, cmap="viridis"
         )
-        ax.scatter(g["kp"][~ok], g["kd"][~ok], marker="x", c="tab:red", s=20, label="overshoots")
+        over = (g["worst_overshoot_pct"] > OVERSHOOT_THRESHOLD_PCT) & adm
+        ax.scatter(g["kp"][over], g["kd"][over], marker="x", c="tab:red", s=20, label="overshoots")
+        ax.scatter(
+            g["kp"][~adm],
+            g["kd"][~adm],
+            marker=".",
+            c="0.6",
+            s=20,
+            label=f"phase margin < {PM_MIN_DEG:g} deg",
+        )
         ax.scatter([rg.kp], [rg.kd], marker="*", s=200, c="k", label="robust gains")
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -201,35 +305,42 @@ def _fmt(v, f=".3g"):
 def report_md(summary: dict) -> str:
     """The report section (Markdown) from the summary alone."""
     d = summary["designs"]
-    nom, rob = d["nominal"], d["robust"]
+    nlp, grid = summary["robust_nlp_tuning"], summary["robust_tuning"]
     lines = [
         "## Robustness under parameter uncertainty",
         "",
         f"Monte Carlo: {summary['samples']} closed-loop {STEP_RAD:g} rad steps of the exact model "
         f"(stiction, saturation, deadband) per design, parameters drawn from "
-        f"`{summary['uncertainty']['origin']}`:",
+        f"`{summary['uncertainty']['origin']}` (seed {summary['seed']}):",
         "",
         *[f"- {line}" for line in summary["uncertainty_lines"]],
         "",
-        f"Nominal gains: {summary['nominal_gains_source']}. Robust gains: minimum worst-case "
-        f"rise time over {summary['robust_tuning']['scenarios']} scenarios with no overshoot "
-        f"(< {OVERSHOOT_THRESHOLD_PCT} % of the step) and |final error| <= 5 % in every "
-        f"scenario; the scenarios started as random draws (seed {summary['scenario_seed']}) "
-        "and grew by the violators found in a separate pool of "
-        f"{summary['robust_tuning']['scenario_rounds'][-1]['pool']} draws (seed "
-        f"{summary['robust_tuning']['pool_seed']}), round by round ("
+        "Designs (all robust designs see only draws from other seeds than the Monte Carlo):",
+        "",
+        f"- nominal: {summary['nominal_gains_source']};",
+        f"- robust_nlp: the project's tuner (`ehopt.tune_study`, same options) on "
+        f"{len(nlp['scenarios'])} scenarios: its two nominal steps plus the "
+        f"{len(nlp['pool_draws'])} draws of a pool of {grid['scenario_rounds'][-1]['pool']} "
+        f"(seed {grid['pool_seed']}) where the nominal gains overshoot most, rise slowest and "
+        f"stall farthest; {'certified' if nlp['certified'] else 'NOT certified'} on the exact "
+        f"model ({nlp['message']});",
+        f"- robust_grid: minimum worst-case rise time on a (Kp, Kd) grid with a nominal phase "
+        f"margin >= {PM_MIN_DEG:g} deg (as the tuner), no overshoot "
+        f"(< {OVERSHOOT_THRESHOLD_PCT} % of the step) and |final error| <= "
+        f"{FINAL_ERROR_LIMIT_PCT:g} % in every scenario; the scenarios start as random draws "
+        f"(seed {summary['scenario_seed']}) and grow by the pool's violators, round by round ("
         + "; ".join(
-            f"round {h['round']}: {h['scenarios']} scenarios, Kp {h['kp']:.3g}, Kd {h['kd']:.3g}, "
+            f"{h['scenarios']} scenarios: Kp {h['kp']:.3g}, Kd {h['kd']:.3g}, "
             f"{h['pool_violations']} pool violations"
-            for h in summary["robust_tuning"]["scenario_rounds"]
+            for h in grid["scenario_rounds"]
         )
-        + f"). The Monte Carlo uses yet another seed ({summary['seed']}).",
+        + ").",
         "",
         "| design | Kp | Kd | P(overshoot) | overshoot p95 / max [%] | rise median / p95 / max [s] "
         "| final error p5 / median / p95 [%] |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, b in (("nominal", nom), ("robust", rob)):
+    for name, b in d.items():
         r, o, f = (
             b["distributions"][k] for k in ("rise_time_s", "overshoot_pct", "final_error_pct")
         )
@@ -241,16 +352,16 @@ def report_md(summary: dict) -> str:
             f"{_fmt(r.get('median'))} / {_fmt(r.get('p95'))} / {_fmt(r.get('max'))} | "
             f"{_fmt(f.get('p5'))} / {_fmt(f.get('median'))} / {_fmt(f.get('p95'))} |"
         )
-    wn = nom["worst_case"]["overshoot_pct"]
+    lines.append("")
+    for name, b in d.items():
+        w = b["worst_case"]["overshoot_pct"]
+        lines.append(
+            f"- {name}: worst overshoot {w['value']:.3g} % at "
+            f"{w['temperature_degC']:.1f} degC oil ("
+            + ", ".join(f"{k} = {v:.4g}" for k, v in w["params"].items())
+            + ")"
+        )
     lines += [
-        "",
-        f"Worst overshoot of the nominal design: {wn['value']:.3g} % at "
-        f"{wn['temperature_degC']:.1f} degC oil ("
-        + ", ".join(f"{k} = {v:.4g}" for k, v in wn["params"].items())
-        + "). "
-        f"The robust design trades a median rise time of "
-        f"{_fmt(rob['distributions']['rise_time_s'].get('median'))} s against "
-        f"{_fmt(nom['distributions']['rise_time_s'].get('median'))} s for the nominal one.",
         "",
         f"Batched simulator: fixed step {summary['batch']['h_s']:g} s, "
         f"{summary['throughput']['simulations_per_s']:.0f} closed-loop simulations per second "
@@ -283,25 +394,32 @@ def run(args) -> Path:
         pool = unc.sample(params, cfg["pool"], seed=args.seed + 2000)
     except UncertaintyError as err:
         raise SystemExit(f"--uncertainty {args.uncertainty}: {err}") from None
-    kp0, kd0, source = nominal_gains()
+    kp0, kd0, source = nominal_gains(args.quick)
     wall = time.perf_counter()
     with sweep_executor(args.scheduler, args.workers) as (executor, info):
         spec = SweepSpec(step(STEP_RAD), T_FINAL, threads=info["threads_per_task"])
         nominal = monte_carlo(params, kp0, kd0, unc, n, spec, samples=samples, executor=executor)
+        draws = critical_draws(pool, kp0, kd0, spec, executor, cfg["critical"])
+        tuned = tuner_robust(params, pool, draws, args.quick)
+        robust_nlp = monte_carlo(
+            params, tuned["kp"], tuned["kd"], unc, n, spec, samples=samples, executor=executor
+        )
         rg, rounds = robust_gains_scenario_loop(
             scenarios.values,
             pool.values,
             spec,
             rounds=cfg["rounds"],
-            kp_range=(0.5, 30.0),
-            kd_range=(0.2, 30.0),
+            kp_range=(0.5, 100.0),
+            kd_range=(0.2, 100.0),
             n_grid=cfg["grid"],
             refine=cfg["refine"],
+            final_error_limit_pct=FINAL_ERROR_LIMIT_PCT,
+            admissible=lambda kp, kd: phase_margin(params, kp, kd) >= PM_MIN_DEG,
             executor=executor,
         )
         robust = monte_carlo(params, rg.kp, rg.kd, unc, n, spec, samples=samples, executor=executor)
     wall = time.perf_counter() - wall
-    designs = [(nominal, "nominal"), (robust, "robust")]
+    designs = [(nominal, "nominal"), (robust_nlp, "robust_nlp"), (robust, "robust_grid")]
     checks = {name: _exact_check(mc, samples, spec) for mc, name in designs}
     max_diff = {
         k: max(
@@ -332,8 +450,14 @@ def run(args) -> Path:
         "nominal_gains_source": source,
         "designs": {
             "nominal": _design_block(nominal, "tuned PD (nominal parameters)"),
-            "robust": _design_block(robust, "worst case over scenarios"),
+            "robust_nlp": _design_block(
+                robust_nlp, "the tuner's min-max NLP over the nominal steps and critical draws"
+            ),
+            "robust_grid": _design_block(
+                robust, "worst-case grid search over scenarios grown from a pool"
+            ),
         },
+        "robust_nlp_tuning": tuned,
         "robust_tuning": {**rg.to_dict(), "scenario_rounds": rounds, "pool_seed": args.seed + 2000},
         "exact_check": checks,
         "exact_check_max_abs_difference": max_diff,
@@ -346,7 +470,7 @@ def run(args) -> Path:
             "simulations_per_s": sims / sweep_time,
             "study_wall_time_s": wall,
         },
-        "success": nominal.ok and robust.ok,
+        "success": nominal.ok and robust.ok and robust_nlp.ok,
     }
     figures = {
         "histograms": _histograms(designs),

@@ -374,7 +374,7 @@ def test_robustness_study_quick(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["success"] and s["samples"] == 200
-    assert set(s["designs"]) == {"nominal", "robust"}
+    assert set(s["designs"]) == {"nominal", "robust_nlp", "robust_grid"}
     for name in ("histograms", "scatter", "worst_cases", "robust_grid"):
         assert (out / f"{name}.png").stat().st_size > 1000
     assert "## Robustness under parameter uncertainty" in (out / "report.md").read_text()
