@@ -40,7 +40,7 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
     kd_max = 100.0
 
     [objective]
-    tie_break = 0.01               # weight of the mean rise time beside the max
+    tie_break = 0.0                # weight of the mean rise time beside the max (0: min-max)
 
     [baselines]
     p_only = true                  # also tune the best P-only design
@@ -115,7 +115,7 @@ kp_max = 100.0
 kd_max = 100.0
 
 [objective]
-tie_break = 0.01
+tie_break = 0.0
 
 [baselines]
 p_only = true
@@ -381,7 +381,7 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
     if kd0 > kd_max:
         raise StudyError(f"gains.kd_initial = {kd0:g} exceeds gains.kd_max = {kd_max:g}")
     tie = _number(
-        "objective.tie_break", sections["objective"].get("tie_break", 0.01), nonnegative=True
+        "objective.tie_break", sections["objective"].get("tie_break", 0.0), nonnegative=True
     )
 
     b = sections["baselines"]

@@ -182,7 +182,7 @@ class TuneOptions:
     certify_overshoot_pct: float = 0.01
     phase_margin_deg: float | None = 45.0
     width_factors: tuple[float, ...] = (10.0, 1.0, 0.1)
-    tie_break: float = 0.01
+    tie_break: float = 0.0
     kp_initial: float = 3.0
     kd_initial: float = 3.0
     kp_max: float = 100.0

@@ -412,6 +412,18 @@ def run_mpc(quick: bool) -> dict:
     return benchmark_mpc(quick=quick)
 
 
+# --- tune topic: PD tuning NLP vs the full study vs Nelder-Mead (issue 4) ----------------
+
+TUNE_TOPIC = "tune"
+
+
+def run_tune(quick: bool) -> dict:
+    """Tuning NLP alone, the full tune_pd study, JIT vs VM, Nelder-Mead (`ehopt.tune_bench`)."""
+    from ehopt.tune_bench import benchmark_tune
+
+    return benchmark_tune(quick=quick)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats and gain pairs (smoke)")
@@ -423,12 +435,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument(
         "--topic",
-        choices=(TOPIC, ROBUST_TOPIC, MPC_TOPIC, "all"),
+        choices=(TOPIC, ROBUST_TOPIC, MPC_TOPIC, TUNE_TOPIC, "all"),
         default="all",
         help="which topic(s) to measure and merge (default: all)",
     )
     args = ap.parse_args(argv)
     read_existing(args.out)  # a bad --out fails now, before minutes of timing
+    # in "all" only for full runs: the quick smoke test keeps a sentinel "tune" key
+    if args.topic == TUNE_TOPIC or (args.topic == "all" and not args.quick):
+        tb = run_tune(args.quick)
+        path = merge_write(args.out, TUNE_TOPIC, tb)
+        print(f"tune: {tb['verdict']}; wrote key '{TUNE_TOPIC}' of {path}")
+        if args.topic == TUNE_TOPIC:
+            return 0
     if args.topic in (MPC_TOPIC, "all"):
         mb = run_mpc(args.quick)
         path = merge_write(args.out, MPC_TOPIC, mb)
