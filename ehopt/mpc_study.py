@@ -479,10 +479,13 @@ def _figures(raw, nominal, mismatch, mpc: MPCConfig, quick: bool) -> dict:
     figs["solve_times"] = fig
     if mismatch:
         cases = list(mismatch)
-        fig, axes = new_figure(1, 2, size=(10.0, 4.2), sharex=False)
+        fig, axes = new_figure(1, 3, size=(13.0, 4.2), sharex=False)
         with styled():
             for ax, key, label in zip(
-                axes[0], ("rise_time_s", "iae"), ("rise time [s]", "IAE [rad s]"), strict=True
+                axes[0],
+                ("rise_time_s", "overshoot_pct", "iae"),
+                ("rise time [s]", "overshoot [%]", "IAE [rad s]"),
+                strict=True,
             ):
                 width = 0.27
                 x = np.arange(len(cases))
@@ -496,7 +499,7 @@ def _figures(raw, nominal, mismatch, mpc: MPCConfig, quick: bool) -> dict:
                     ax.bar(x + (i - 1) * width, vals, width, label=_LABELS[name])
                 ax.set_xticks(x, cases, rotation=30)
                 ax.set_ylabel(label)
-                ax.set_title(f"step up 1 rad, plant off nominal: {label}")
+                ax.set_title(f"step up 1 rad, plant off nominal: {label}", fontsize=9)
             axes[0, 0].legend(loc="lower right", fontsize=8)
         figs["mismatch_step_up"] = fig
     return figs
