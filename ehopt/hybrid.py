@@ -84,6 +84,10 @@ _MAX_SHIFT = 0.6  # sinc map only for delta <= 0.6*dt (dt/dtau > 0 needs delta*m
 _FREEZE = 100.0  # a slip phase freezes once s*omega < -FREEZE * (absolute omega tolerance)
 _CACHE = 32  # fast-path integrators kept (one per output-grid length)
 _JIT_FLAGS = ("-O1", "-ffp-contract=off")  # no FMA contraction: same bits as the interpreter
+# Compile an output grid on its third use, if it is long: a compile costs ~0.3 s and
+# saves ~15 % of a 2000-sample call, which repeated use (a tuning loop) pays back.
+_JIT_AFTER_USES = 3
+_JIT_MIN_LENGTH = 256
 _THETA_BAND = 1e-12  # [rad] relative theta motion that latches an armed phase as moving
 _PREDICT_DT = 1e-6  # [s] Euler look-ahead for the direction a stuck drive torque heads
 
@@ -138,9 +142,9 @@ class HybridIntegrator:
     max_steps : CVODES step limit per call
     fast : True for the long-call path, False for the classic 50-sample calls;
         None (default): fast, unless a subclass overrides `_call`
-    jit : compile the fast path's integrators to C once they are used a second
-        time (CasADi's jit, ~0.3 s each; ~15 % faster calls, same results to the
-        bit); None (default): whenever a C compiler is found
+    jit : compile a fast-path integrator to C (CasADi's jit, ~0.3 s once) when
+        its output grid (>= 256 samples) is used a third time: ~15 % faster calls,
+        the same results to the bit; None (default): whenever a C compiler is found
     """
 
     def __init__(
@@ -560,7 +564,13 @@ class _LongCalls:
             # useful run, so freeze it: x' = 0 once s*omega is clearly negative. The
             # margin (100x the absolute omega tolerance) keeps Newton iterates of a motor
             # creeping to rest (omega -> 0+) away from the switch.
-            live = m_eff * x[1] >= -_FREEZE * owner.atol * float(self.scale[1])
+            # A breakaway against sigma (an ordinary stuck exit) freezes as well, so that it
+            # still shows at the next sample if the drive torque falls back meanwhile.
+            reverse = ca.logic_and(mode == 0, -sigma * drive > w[self.i_tc])
+            live = ca.logic_and(
+                m_eff * x[1] >= -_FREEZE * owner.atol * float(self.scale[1]),
+                ca.logic_not(ca.logic_and(reverse, ca.logic_not(moving))),
+            )
         else:
             m_eff, live = mode, 1
         p_all = ca.vertcat(mode, sigma, theta0, band, w, t_base, dt, delta)
@@ -589,7 +599,6 @@ class _LongCalls:
         self._rhs_buf = _Buffered(rhs, 0, inputs=(4, 1, 1, n_w), outputs=4)
         self._tau_sub = np.arange(1, _SUB + 1) / _SUB
         # plain modes (classic DAE, p = [mode, w, t0, h]) on SUB sub-samples of one interval
-        self._sub_dae = dae
         sub = ca.integrator("sub", "cvodes", dae, 0.0, self._tau_sub.tolist(), owner._opts_fast)
         self._sub = _Buffered(sub, int(dae["p"].numel()))
         phi_fn = ca.Function("phi", [tau], [phi])
@@ -620,13 +629,13 @@ class _LongCalls:
         else:
             self._fns.move_to_end(key)
         entry.uses += 1
-        if entry.uses == 2 and self.owner.jit:
+        if entry.uses == _JIT_AFTER_USES and length >= _JIT_MIN_LENGTH and self.owner.jit:
             fn = _compiled_integrator(
                 f"long{length}", self._dae[shifted], self._tout(length), self.owner._opts_fast
             )
             if fn is not None:
                 entry = self._fns[key] = _Buffered(fn, self._n_p)
-                entry.uses, entry.compiled = 2, True
+                entry.uses, entry.compiled = _JIT_AFTER_USES, True
         return entry
 
     def _tout(self, length: int) -> list[float]:
@@ -686,14 +695,6 @@ class _LongCalls:
         """
         self.owner.calls += 1
         buf = self._sub
-        buf.uses += 1
-        if buf.uses == 2 and self.owner.jit:
-            fn = _compiled_integrator(
-                "sub", self._sub_dae, self._tau_sub.tolist(), self.owner._opts_fast
-            )
-            if fn is not None:
-                buf = self._sub = _Buffered(fn, buf.p.size)
-                buf.uses, buf.compiled = 2, True
         buf.x0[:] = z_a
         buf.p[0], buf.p[1:-2], buf.p[-2], buf.p[-1] = mode, w, t_a, t_b - t_a
         try:
@@ -840,14 +841,20 @@ class _LongCalls:
                     # breaks away against sigma: an ordinary stuck exit
                     event = self._exit(jr, 0, k, t, t_s, z_s, T0, Z0, held, w, params)
                 elif jb is not None:
-                    t_b = self._breakaway(jb, sigma, k, t, t_s, z_s, T0, Z0, held, w, params)
+                    t_b, z_b = self._breakaway(jb, sigma, k, t, t_s, z_s, T0, Z0, held, w, params)
                     events.append(FrictionEvent(t_b, 0, sigma))
                     slip = x[jb - 1 :, 1] * sigma
                     hits = np.flatnonzero(slip < -self.omega_noise)
                     if hits.size and hits[0] == 0:
-                        raise _FallbackError("breakaway and slip exit in one output interval")
+                        # it broke away and its slip ended within one output interval
+                        # (the freeze kept that exit visible at the sample)
+                        event = self._exit(
+                            jb, sigma, k, t, t_s, z_s, T0, Z0, held, w, params, left=(t_b, z_b)
+                        )
+                        hits = hits[:0]
+                        mode = sigma
                     je = jb + int(hits[0]) if hits.size else None
-                    top = m if je is None else je - 1
+                    top = (m if je is None else je - 1) if event is None else jb - 1
                     zs[k + jb : k + top + 1] = block[jb - 1 : top]
                     modes[k + jb : k + top + 1] = sigma
                     mode = sigma
@@ -889,9 +896,12 @@ class _LongCalls:
             return t_s, z_s
         return float(t[k + j - 1]), block[j - 2]
 
-    def _exit(self, j, mode, k, t, t_s, z_s, T0, Z0, block, w, params):
-        """Locate the exit of ``mode`` in the interval ending at sample k+j."""
-        t_a, z_a = self._left(j, k, t, t_s, z_s, block)
+    def _exit(self, j, mode, k, t, t_s, z_s, T0, Z0, block, w, params, left=None):
+        """Locate the exit of ``mode`` in the interval ending at sample k+j.
+
+        ``left``: (time, scaled state) to integrate from instead of the interval start.
+        """
+        t_a, z_a = self._left(j, k, t, t_s, z_s, block) if left is None else left
         if mode == 0:
             z_a = z_a.copy()
             z_a[0], z_a[1] = z_s[0], 0.0
@@ -906,7 +916,7 @@ class _LongCalls:
                 return -mode * s1 * Z[:, 1]
 
         found = None
-        if j == 1 and mode == 0:
+        if j == 1 and mode == 0 and left is None:
             # the first interval's sub-samples of a stuck phase are plain stuck dynamics
             found = self._locate_in(T0, Z0, margin, 0, w)
         if found is None:
@@ -922,8 +932,12 @@ class _LongCalls:
         after = self.owner._next_mode(mode, z_e * self.scale, params)
         return t_e, z_e, mode, after, j
 
-    def _breakaway(self, j, sigma, k, t, t_s, z_s, T0, Z0, block, w, params) -> float:
-        """Time the armed phase broke away in sigma inside the interval ending at k+j."""
+    def _breakaway(self, j, sigma, k, t, t_s, z_s, T0, Z0, block, w, params):
+        """Time and (scaled) state at which the armed phase broke away in sigma.
+
+        The breakaway lies inside the interval ending at sample k+j; at it the motor
+        is still at rest (theta held, omega = 0).
+        """
         vm, tc, s2 = params.Vm, params.Tc, self.scale[2]
 
         def margin(Z):
@@ -940,4 +954,7 @@ class _LongCalls:
             found = self._locate_in(T, Z, margin, 0, w)
         if found is None:
             raise _FallbackError("breakaway not confirmed by sub-samples")
-        return found[0]
+        t_b, z_b = found
+        z_b = z_b.copy()
+        z_b[0], z_b[1] = z_s[0], 0.0
+        return t_b, z_b
