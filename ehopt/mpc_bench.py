@@ -144,6 +144,9 @@ def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
         **GOAL,
         "p50_met": rti["p50_ms"] <= GOAL["p50_ms"],
         "p99_met": rti["p99_ms"] <= GOAL["p99_ms"],
+        "clock_of_met": "wall clock per sample; *_met_cpu: the thread's CPU time",
+        "p50_met_cpu": rti["cpu"]["p50_ms"] <= GOAL["p50_ms"],
+        "p99_met_cpu": rti["cpu"]["p99_ms"] <= GOAL["p99_ms"],
         "cost_ratio_rti_over_converged": ratio,
         "cost_met": ratio <= GOAL["cost_ratio"],
     }
