@@ -13,7 +13,7 @@ import json
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-from ehopt import report_linear, report_mpc, report_optimal, report_paper
+from ehopt import report_identify, report_linear, report_mpc, report_optimal, report_paper
 from ehopt.report import Report
 
 # study name -> builder(results_dir, summary) -> Report
@@ -22,6 +22,7 @@ BUILDERS: dict[str, Callable[[Path, Mapping], Report]] = {
     "linearize": report_linear.build,
     "time_optimal": report_optimal.build,
     "mpc_compare": report_mpc.build,  # written with the mpc_compare study
+    "identify": report_identify.build,
 }
 
 
