@@ -302,8 +302,13 @@ def _initial_times(scenarios, kp, kd, smoothing, h) -> list[tuple[float, float]]
     return times
 
 
-def _similar(old, new, rel: float = 0.1) -> bool:
-    """Whether two meshes have step counts within ``rel`` of each other, segment by segment."""
+def _similar(old, new, rel: float = 0.4) -> bool:
+    """Whether two meshes have step counts within ``rel`` of each other, segment by segment.
+
+    Keeping the old grid when the segments moved less than that only changes the
+    steps by the same ratio (accuracy barely moves) and lets the next stage start
+    from the previous primal-dual point.
+    """
     for (a1, a2, a3), (b1, b2, b3) in zip(old, new, strict=True):
         for m, n in ((a1, b1), (a2, b2), (len(a3), len(b3))):
             if abs(m - n) > rel * max(m, n):

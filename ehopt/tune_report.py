@@ -99,9 +99,14 @@ def report_markdown(summary: dict, figures: list[str]) -> str:
     for i, row in enumerate(pd["scenarios"]):
         r = row.get("ratio_to_time_optimal")
         if r is not None:
+            lim = limits[i]
             findings.append(
                 f"{row['name']}: the PD rise time is {r:.4f} × the time-optimal limit "
-                f"({_ms(row['rise_time_s'])} ms vs {_ms(limits[i]['rise_time_s'])} ms)."
+                f"({_ms(row['rise_time_s'])} ms vs {_ms(lim['rise_time_s'])} ms). The PD drive "
+                f"is at full saturation until {_ms(row.get('saturated_until_s'))} ms and "
+                f"reverses at {_ms(row.get('braking_starts_s'))} ms; the time-optimal drive "
+                f"reverses at {_ms(lim.get('braking_starts_s'))} ms (its t90: "
+                f"{_ms(lim['t90_s'])} ms)."
             )
     for row in pd["scenarios"]:
         findings.append(

@@ -75,7 +75,9 @@ def _certify(scenarios, nlp: NlpResult, opts) -> Certification:
 def _options(study: Study, quick: bool):
     o = study.options
     if quick:
-        o = replace(o, width_factors=o.width_factors[-1:], mesh=QUICK_MESH, max_iter=100, tol=1e-6)
+        # coarse grid; continuation from the widest to the target widths only
+        wf = tuple(dict.fromkeys((o.width_factors[0], o.width_factors[-1])))
+        o = replace(o, width_factors=wf, mesh=QUICK_MESH, max_iter=200, tol=1e-6)
     return o
 
 
@@ -86,6 +88,27 @@ def _margins(params, kp, kd) -> dict:
         return {"error": str(err)}
 
 
+def drive_reversal_time(t: np.ndarray, u: np.ndarray) -> float | None:
+    """First time [s] the drive u reverses sign against its initial direction (braking)."""
+    u = np.asarray(u, float)
+    start = np.flatnonzero(np.abs(u) > 1e-9)
+    if start.size == 0:
+        return None
+    s0 = np.sign(u[start[0]])
+    k = np.flatnonzero(np.sign(u[start[0] :]) == -s0)
+    return None if k.size == 0 else float(t[start[0] + k[0]])
+
+
+def _saturated_until(t: np.ndarray, u: np.ndarray, u_max: float) -> float | None:
+    """End [s] of the initial full-drive phase (|u| within 0.1 % of u_max), if any."""
+    full = np.abs(np.asarray(u, float)) >= (1 - 1e-3) * u_max
+    if not full.any():
+        return None
+    first = int(np.flatnonzero(full)[0])
+    gaps = np.flatnonzero(~full[first:])
+    return float(t[-1] if gaps.size == 0 else t[first + gaps[0]])
+
+
 def _design(label: str, nlp: NlpResult, cert: Certification, limits, study: Study) -> dict:
     """Summary block of one design: gains, solver, exact/smooth metrics, ratios, margins."""
     rows = []
@@ -94,6 +117,9 @@ def _design(label: str, nlp: NlpResult, cert: Certification, limits, study: Stud
         lim = limits[i] if limits else None
         ok = lim is not None and lim.success and row["rise_time_s"] is not None
         row["ratio_to_time_optimal"] = row["rise_time_s"] / lim.rise_time_s if ok else None
+        r = chk.exact_result
+        row["saturated_until_s"] = _saturated_until(r.t, r.u, chk.scenario.params.u_max)
+        row["braking_starts_s"] = drive_reversal_time(r.t, r.u)
         rows.append(row)
     return {
         "label": label,
@@ -153,6 +179,9 @@ def _limits(study: Study, quick: bool):
                 "exact_open_loop_replay": None
                 if r is None or r.exact is None
                 else r.exact.to_dict(),
+                "braking_starts_s": None
+                if r is None or not r.success
+                else drive_reversal_time(r.t[:-1], r.u),
             }
         )
         rise.append(r if r is not None and r.success else None)
