@@ -9,20 +9,23 @@ summary records (``provenance.study``, else ``study``).
 
 from __future__ import annotations
 
+import importlib
 import json
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 
-from ehopt import report_identify, report_linear, report_mpc, report_optimal, report_paper
 from ehopt.report import Report
 
-# study name -> builder(results_dir, summary) -> Report
-BUILDERS: dict[str, Callable[[Path, Mapping], Report]] = {
-    "reproduce_paper": report_paper.build,
-    "linearize": report_linear.build,
-    "time_optimal": report_optimal.build,
-    "mpc_compare": report_mpc.build,  # written with the mpc_compare study
-    "identify": report_identify.build,
+# study name -> module of ehopt whose ``build(results_dir, summary) -> Report`` reports it;
+# imported on use, so one study's report does not import every other's.
+BUILDERS: dict[str, str] = {
+    "reproduce_paper": "report_paper",
+    "linearize": "report_linear",
+    "time_optimal": "report_optimal",
+    "tune_pd": "report_tune",
+    "mpc_compare": "report_mpc",  # written with the mpc_compare study
+    "identify": "report_identify",
+    "robustness": "report_robust",
 }
 
 
@@ -79,12 +82,13 @@ def build_report(results_dir: str | Path) -> Report:
         raise ReportError(
             f"{folder / 'summary.json'} names no study (neither provenance.study nor study)"
         )
-    builder = BUILDERS.get(study)
-    if builder is None:
+    module = BUILDERS.get(study)
+    if module is None:
         raise ReportError(
             f"no report builder for study {study!r} ({str(folder)!r}); "
             f"known studies: {', '.join(sorted(BUILDERS))}"
         )
+    builder = importlib.import_module(f"ehopt.{module}").build
     try:
         return builder(folder, summary)
     except KeyError as err:
