@@ -64,6 +64,22 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None
 
 
+def _git_dirty() -> bool | None:
+    """Whether the package or study code differs from the commit (None outside git)."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--", "ehopt", "studies"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return bool(out.stdout.strip())
+
+
 def provenance(study: str | None = None, study_file: str | Path | None = None) -> dict:
     """Versions, git commit, command line and date of the run that made a result."""
     import casadi
@@ -77,6 +93,8 @@ def provenance(study: str | None = None, study_file: str | Path | None = None) -
         "study": study,
         "ehopt_version": ehopt.__version__,
         "git_commit": _git_commit(),
+        # code changed since that commit: the commit alone does not reproduce the result
+        "git_dirty": _git_dirty(),
         "python": platform.python_version(),
         "casadi": casadi.__version__,
         "numpy": np.__version__,

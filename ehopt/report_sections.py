@@ -134,6 +134,7 @@ def provenance_section(summary: Mapping) -> Section:
         "study",
         "ehopt_version",
         "git_commit",
+        "git_dirty",
         "command_line",
         "study_file",
         "date_utc",
@@ -147,7 +148,13 @@ def provenance_section(summary: Mapping) -> Section:
     return Section(
         "provenance",
         "Provenance",
-        (Table(("item", "value"), tuple((k, prov.get(k)) for k in keys)),),
+        # git_dirty only in runs that recorded it (older summaries lack it)
+        (
+            Table(
+                ("item", "value"),
+                tuple((k, prov.get(k)) for k in keys if k in prov or k != "git_dirty"),
+            ),
+        ),
     )
 
 
