@@ -48,8 +48,13 @@ class OpenLoopRun:
     stats: dict
 
 
-@lru_cache(maxsize=4)
-def _integrator(rtol: float, atol: float) -> HybridIntegrator:
+@lru_cache(maxsize=8)
+def open_loop_integrator(rtol: float, atol: float) -> HybridIntegrator:
+    """The exact servo (flow form, no load torque) driven by the amplifier voltage ``u``.
+
+    Its run-time vector is ``w = [params (16), u]``; stick/slip events on. One cached
+    integrator per tolerance pair, shared by the open-loop replay and `ehopt.plant`.
+    """
     model = servo_model("flow", None)
     t = ca.SX.sym("t")
     w = ca.vertcat(model.p, model.u)
@@ -97,7 +102,7 @@ def replay_open_loop(
         raise ValueError(f"samples_per_interval = {samples_per_interval} must be >= 1")
     x = np.zeros(4) if x0 is None else np.asarray(x0, dtype=float)
     wall = time.perf_counter()
-    integ = _integrator(rtol, atol)
+    integ = open_loop_integrator(rtol, atol)
     p_vec = params.to_vector()
     ts, xs, us, modes, events = [t_nodes[:1]], [x[None, :]], [], [], []
     calls = 0

@@ -23,13 +23,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
 
-import casadi as ca
 import numpy as np
 
 from ehopt.hybrid import FrictionEvent, HybridIntegrator, SimulationError
-from ehopt.model import servo_model
+from ehopt.openloop import open_loop_integrator
 from ehopt.params import Params
 
 __all__ = ["SampledPlant", "PlantStep", "SimulationError"]
@@ -51,16 +49,6 @@ class PlantStep:
     x: np.ndarray
     mode: int
     events: tuple[FrictionEvent, ...]
-
-
-@lru_cache(maxsize=8)
-def _integrator(rtol: float, atol: float) -> HybridIntegrator:
-    model = servo_model("flow", None)
-    t = ca.SX.sym("t")
-    w = ca.vertcat(model.p, model.u)
-    xdot = ca.substitute(model.xdot, model.t_load, ca.SX(0))
-    rhs = ca.Function("plant_rhs", [model.x, t, model.mode, w], [xdot])
-    return HybridIntegrator(rhs, w.numel(), model.state_scale, rtol=rtol, atol=atol)
 
 
 class SampledPlant:
@@ -92,7 +80,7 @@ class SampledPlant:
             raise ValueError(f"dt = {dt} s must be positive and finite")
         self.params = params
         self.dt = float(dt)
-        self._integ = _integrator(float(rtol), float(atol))
+        self._integ = open_loop_integrator(float(rtol), float(atol))
         self._w = np.concatenate([params.to_vector(), [0.0]])
         self.reset(x0)
 
