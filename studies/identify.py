@@ -43,6 +43,8 @@ from ehopt.identify import DEFAULT_SMOOTHING, Experiment, IdentifiabilityWarning
 from ehopt.io import write_results
 from ehopt.params import load_preset
 from ehopt.plots import new_figure, styled
+from ehopt.report import write_report
+from ehopt.report_builders import build_report
 from ehopt.simulate import simulate
 
 STUDY = "identify"
@@ -153,43 +155,6 @@ def _ci_figure(blocks):
     return fig
 
 
-def report_md(summary: dict) -> str:
-    lines = [
-        "## Parameter identification",
-        "",
-        "Synthetic closed-loop records from the exact simulator (Table 1 parameters, "
-        f"Kp = {KP:g}, Kd = {KD:g}) with white noise {1e3 * SIGMA_THETA:g} mrad on the load "
-        f"angle and {1e3 * SIGMA_U:g} mV on u; the smooth model (friction width "
-        f"{DEFAULT_SMOOTHING.speed:g} rad/s) is fitted from a start "
-        f"{100 * (START_FACTOR - 1):.0f} % off the truth. Bias = the same fit on noise-free "
-        "data (smooth-vs-exact model mismatch).",
-        "",
-        "| experiment | parameter | truth | estimate +- 95 % CI | z | bias "
-        "| bias / CI half-width |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for name, b in summary["experiments"].items():
-        for r, c in zip(b["noisy"]["parameters"], b["noise_free"]["parameters"], strict=True):
-            half = 1.96 * r["std"]
-            lines.append(
-                f"| {name} | {r['name']} [{r['unit']}] | {r['truth']:.4g} | {r['estimate']:.4g} "
-                f"+- {half:.2g} | {r['z']:+.2f} | {c['error']:+.2g} "
-                f"| {abs(c['error']) / half:.2f} |"
-            )
-    lines += ["", "Identifiability (flags raised by `identify`):", ""]
-    for key, blk in summary["identifiability"].items():
-        flags = ", ".join(
-            f"{r['name']} {'ok' if r['identifiable'] else 'NOT identifiable'} "
-            f"(+-{100 * r['relative_ci95']:.3g} %)"
-            for r in blk["parameters"]
-        )
-        lines.append(f"- {key}: {flags}")
-        lines += [f"  - {m}" for m in blk["issues"]]
-    lines += ["", *[f"- {f}" for f in summary["findings"]], "", "![fits](fits.png)", ""]
-    lines += ["![confidence intervals](confidence.png)", ""]
-    return "\n".join(lines)
-
-
 def run(quick: bool, out: Path):
     params = load_preset("paper")
     wall = time.perf_counter()
@@ -274,8 +239,9 @@ def run(quick: bool, out: Path):
         "wall_time_s": time.perf_counter() - wall,
     }
     figures = {"fits": _fit_figure(fits), "confidence": _ci_figure(blocks)}
-    files["report.md"] = report_md(summary)
-    return write_results(out, summary, figures, files, study=STUDY), summary
+    path = write_results(out, summary, figures, files, study=STUDY)
+    write_report(build_report(path), path)  # from the saved folder only, as `ehopt report`
+    return path, summary
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -301,4 +301,6 @@ def test_identify_study_quick(tmp_path):
     # the written record is a valid measurement for `ehopt identify`
     assert load_measurement(out / "fast_step.csv").n == 301
     assert (out / "fits.png").stat().st_size > 1000
-    assert "## Parameter identification" in (out / "report.md").read_text()
+    # the report is the builder's, from the saved folder (HTML + Markdown twin)
+    assert "# Parameter identification" in (out / "report.md").read_text()
+    assert 'id="estimates"' in (out / "report.html").read_text()
