@@ -28,7 +28,9 @@ Usage::
         [--scheduler threads|processes|dask-local|ADDRESS] [--workers N]
         [--uncertainty FILE.toml] [--seed N]
 
-Writes ``DIR/summary.json``, ``DIR/report.md`` and figures (default
+Writes ``DIR/summary.json``, figures and the report (``report.html`` and its
+Markdown twin ``report.md``, built from the saved folder by
+`ehopt.report_robust`, as ``ehopt report DIR`` does; default
 ``results/robustness``).
 """
 
@@ -50,6 +52,8 @@ from ehopt.linearize import loop_margins
 from ehopt.params import load_preset
 from ehopt.plots import new_figure, styled
 from ehopt.references import step
+from ehopt.report import write_report
+from ehopt.report_builders import build_report
 from ehopt.robust import (
     OVERSHOOT_THRESHOLD_PCT,
     SweepSpec,
@@ -68,6 +72,7 @@ TUNE_SUMMARY = ROOT / "results" / "tune_pd" / "summary.json"
 STEP_RAD, T_FINAL = 1.0, 2.0
 FINAL_ERROR_LIMIT_PCT = 1.0  # as the tuner's default tolerance
 PM_MIN_DEG = 45.0  # as the tuner's default phase-margin constraint (nominal point)
+KP_RANGE, KD_RANGE = (0.5, 100.0), (0.2, 100.0)  # grid search box (log-spaced)
 
 
 def phase_margin(params, kp: float, kd: float) -> float:
@@ -176,6 +181,7 @@ def _design_block(mc, label: str) -> dict:
         "label": label,
         "kp": mc.kp,
         "kd": mc.kd,
+        "overshoot_threshold_pct": s["overshoot_threshold_pct"],
         "probability_of_overshoot": s["probability_of_overshoot"],
         "probability_of_overshoot_std_error": s["probability_of_overshoot_std_error"],
         "probability_of_no_rise": s["probability_of_no_rise"],
@@ -302,87 +308,6 @@ def _fmt(v, f=".3g"):
     return "n/a" if v is None or (isinstance(v, float) and not np.isfinite(v)) else format(v, f)
 
 
-def report_md(summary: dict) -> str:
-    """The report section (Markdown) from the summary alone."""
-    d = summary["designs"]
-    nlp, grid = summary["robust_nlp_tuning"], summary["robust_tuning"]
-    lines = [
-        "## Robustness under parameter uncertainty",
-        "",
-        f"Monte Carlo: {summary['samples']} closed-loop {STEP_RAD:g} rad steps of the exact model "
-        f"(stiction, saturation, deadband) per design, parameters drawn from "
-        f"`{summary['uncertainty']['origin']}` (seed {summary['seed']}):",
-        "",
-        *[f"- {line}" for line in summary["uncertainty_lines"]],
-        "",
-        "Designs (all robust designs see only draws from other seeds than the Monte Carlo):",
-        "",
-        f"- nominal: {summary['nominal_gains_source']};",
-        f"- robust_nlp: the project's tuner (`ehopt.tune_study`, same options) on "
-        f"{len(nlp['scenarios'])} scenarios: its two nominal steps plus the "
-        f"{len(nlp['pool_draws'])} draws of a pool of {grid['scenario_rounds'][-1]['pool']} "
-        f"(seed {grid['pool_seed']}) where the nominal gains overshoot most, rise slowest and "
-        f"stall farthest; {'certified' if nlp['certified'] else 'NOT certified'} on the exact "
-        f"model ({nlp['message']});",
-        f"- robust_grid: minimum worst-case rise time on a (Kp, Kd) grid with a nominal phase "
-        f"margin >= {PM_MIN_DEG:g} deg (as the tuner), no overshoot "
-        f"(< {OVERSHOOT_THRESHOLD_PCT} % of the step) and |final error| <= "
-        f"{FINAL_ERROR_LIMIT_PCT:g} % in every scenario; the scenarios start as random draws "
-        f"(seed {summary['scenario_seed']}) and grow by the pool's violators, round by round ("
-        + "; ".join(
-            f"{h['scenarios']} scenarios: Kp {h['kp']:.3g}, Kd {h['kd']:.3g}, "
-            f"{h['pool_violations']} pool violations"
-            for h in grid["scenario_rounds"]
-        )
-        + ").",
-        "",
-        "| design | Kp | Kd | P(overshoot) | overshoot p95 / max [%] | rise median / p95 / max [s] "
-        "| final error p5 / median / p95 [%] |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for name, b in d.items():
-        r, o, f = (
-            b["distributions"][k] for k in ("rise_time_s", "overshoot_pct", "final_error_pct")
-        )
-        lines.append(
-            f"| {name} | {b['kp']:.3g} | {b['kd']:.3g} | "
-            f"{b['probability_of_overshoot']:.3f} "
-            f"+- {b['probability_of_overshoot_std_error']:.3f} | "
-            f"{_fmt(o.get('p95'))} / {_fmt(o.get('max'))} | "
-            f"{_fmt(r.get('median'))} / {_fmt(r.get('p95'))} / {_fmt(r.get('max'))} | "
-            f"{_fmt(f.get('p5'))} / {_fmt(f.get('median'))} / {_fmt(f.get('p95'))} |"
-        )
-    lines.append("")
-    for name, b in d.items():
-        w = b["worst_case"]["overshoot_pct"]
-        lines.append(
-            f"- {name}: worst overshoot {w['value']:.3g} % at "
-            f"{w['temperature_degC']:.1f} degC oil ("
-            + ", ".join(f"{k} = {v:.4g}" for k, v in w["params"].items())
-            + ")"
-        )
-    lines += [
-        "",
-        f"Batched simulator: fixed step {summary['batch']['h_s']:g} s, "
-        f"{summary['throughput']['simulations_per_s']:.0f} closed-loop simulations per second "
-        f"({summary['executor']['scheduler']}, {summary['executor']['workers']} workers). "
-        "Worst cases re-simulated on the event-driven exact simulator differ by at most "
-        f"{summary['exact_check_max_abs_difference']['rise_time_s']:.2g} s in rise time, "
-        f"{summary['exact_check_max_abs_difference']['overshoot_pct']:.2g} % in overshoot and "
-        f"{summary['exact_check_max_abs_difference']['final_error_pct']:.2g} % in final error.",
-        "",
-        "![histograms](histograms.png)",
-        "",
-        "![scatter](scatter.png)",
-        "",
-        "![worst cases](worst_cases.png)",
-        "",
-        "![robust gain search](robust_grid.png)",
-        "",
-    ]
-    return "\n".join(lines)
-
-
 def run(args) -> Path:
     cfg = QUICK if args.quick else FULL
     n = args.samples or cfg["samples"]
@@ -409,8 +334,8 @@ def run(args) -> Path:
             pool.values,
             spec,
             rounds=cfg["rounds"],
-            kp_range=(0.5, 100.0),
-            kd_range=(0.2, 100.0),
+            kp_range=KP_RANGE,
+            kd_range=KD_RANGE,
             n_grid=cfg["grid"],
             refine=cfg["refine"],
             final_error_limit_pct=FINAL_ERROR_LIMIT_PCT,
@@ -433,10 +358,9 @@ def run(args) -> Path:
     conv = convergence_table(
         params, kp0, kd0, spec.reference, spec.t_final, substeps=(2, 5, 10, 20)
     )
-    sims = nominal.n + robust.n + rg.stats["simulations"]
-    sweep_time = (
-        nominal.stats["wall_time_s"] + robust.stats["wall_time_s"] + rg.stats["sweep_wall_time_s"]
-    )
+    # the three Monte Carlos and the grid search (not the tuner's certification runs)
+    sims = sum(mc.n for mc, _ in designs) + rg.stats["simulations"]
+    sweep_time = sum(mc.stats["wall_time_s"] for mc, _ in designs) + rg.stats["sweep_wall_time_s"]
     summary = {
         "study": STUDY,
         "quick": args.quick,
@@ -445,6 +369,8 @@ def run(args) -> Path:
         "scenario_seed": args.seed + 1000,
         "reference": spec.reference.describe(),
         "t_final_s": T_FINAL,
+        "params": params.to_dict(),
+        "params_table": params.table(),
         "uncertainty": unc.to_dict(),
         "uncertainty_lines": unc.describe(),
         "nominal_gains_source": source,
@@ -457,6 +383,22 @@ def run(args) -> Path:
                 robust, "worst-case grid search over scenarios grown from a pool"
             ),
         },
+        "design_settings": {
+            "step_rad": STEP_RAD,
+            "phase_margin_min_deg": PM_MIN_DEG,
+            "overshoot_limit_pct": OVERSHOOT_THRESHOLD_PCT,
+            "final_error_limit_pct": FINAL_ERROR_LIMIT_PCT,
+            "kp_range": KP_RANGE,
+            "kd_range": KD_RANGE,
+            "grid": cfg["grid"],
+            "refine": cfg["refine"],
+            "rounds": cfg["rounds"],
+            "scenarios": cfg["scenarios"],
+            "pool": cfg["pool"],
+            "critical_draws": dict(
+                zip(("overshoot", "rise_time", "final_error"), cfg["critical"], strict=True)
+            ),
+        },
         "robust_nlp_tuning": tuned,
         "robust_tuning": {**rg.to_dict(), "scenario_rounds": rounds, "pool_seed": args.seed + 2000},
         "exact_check": checks,
@@ -465,6 +407,7 @@ def run(args) -> Path:
         "batch_convergence_vs_exact": conv,
         "executor": info,
         "throughput": {
+            "counted": "the Monte Carlo of each design and the robust grid search's sweeps",
             "simulations": sims,
             "sweep_wall_time_s": sweep_time,
             "simulations_per_s": sims / sweep_time,
@@ -478,9 +421,9 @@ def run(args) -> Path:
         "worst_cases": _worst_figure(designs, samples, spec, params),
         "robust_grid": _grid_figure(rg),
     }
-    return write_results(
-        args.out, summary, figures, {"report.md": report_md(summary)}, study=STUDY
-    ), summary
+    path = write_results(args.out, summary, figures, study=STUDY)
+    write_report(build_report(path), path)  # from the saved folder only, as `ehopt report`
+    return path, summary
 
 
 def main(argv: list[str] | None = None) -> int:

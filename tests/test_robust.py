@@ -377,4 +377,6 @@ def test_robustness_study_quick(tmp_path):
     assert set(s["designs"]) == {"nominal", "robust_nlp", "robust_grid"}
     for name in ("histograms", "scatter", "worst_cases", "robust_grid"):
         assert (out / f"{name}.png").stat().st_size > 1000
-    assert "## Robustness under parameter uncertainty" in (out / "report.md").read_text()
+    # the report is `ehopt.report_robust`'s, built from the saved folder (HTML + Markdown)
+    assert "# Robustness of the PD servo" in (out / "report.md").read_text()
+    assert 'id="distributions"' in (out / "report.html").read_text()
