@@ -13,7 +13,8 @@ DESCRIPTION = (
     "scenario on the exact plant (stick/slip friction, hard saturation, deadband), and "
     "compare with the P-only baseline and the time-optimal limit. Without STUDY.toml the "
     "built-in default runs (steps up 1 rad and down 0.65 rad; the same as "
-    "studies/tune_pd.toml). Writes summary.json, report.md and PNG figures."
+    "studies/tune_pd.toml). Writes summary.json, PNG figures and the report built from them "
+    "(report.html, report.md)."
 )
 EPILOG = (
     "Exit codes: 0 the PD design is certified, 1 the NLP failed or the design fails "
@@ -42,6 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     from ehopt.io import write_results
+    from ehopt.report import write_report
+    from ehopt.report_builders import build_report
     from ehopt.study import StudyError, default_study, load_study
     from ehopt.tune_study import run as run_study
 
@@ -54,8 +57,9 @@ def run(args: argparse.Namespace, usage_error: type[Exception]) -> int:
         raise usage_error(f"--out {out_dir}: exists and is not a folder")
     out = run_study(study, quick=args.quick)
     path = write_results(
-        out_dir, out.summary, out.figures, out.files, study="tune_pd", study_file=study.source
+        out_dir, out.summary, out.figures, study="tune_pd", study_file=study.source
     )
+    write_report(build_report(path), path)  # from the saved folder, as `ehopt report` does
     print(f"ehopt tune: {out.message}")
     print(f"wrote {path}")
     return out.exit_code

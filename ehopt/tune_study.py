@@ -1,15 +1,17 @@
-"""The tuning study: from a `Study` to summary, figures and report (nothing written here).
+"""The tuning study: from a `Study` to its summary and figures (nothing written here).
 
 Used by ``studies/tune_pd.py`` and ``ehopt tune``. Steps: the PD NLP
 (`ehopt.tune.solve_gains`), its certification on the exact plant, the
 P-only baseline (same NLP with Kd = 0), the physical limit per scenario
 (`ehopt.optimal`: minimum rise time and minimum time to arrive at rest),
 margins (`ehopt.linearize.loop_margins`), the exact rise-time / overshoot
-landscape over a (Kp, Kd) grid, figures and a Markdown report. The caller
-writes the folder with `ehopt.io.write_results` and exits with
-`StudyOutput.exit_code`: 0 when the PD design is certified on the exact
-plant, 1 when its NLP failed or the certification failed (the summary and
-report then say why). A failing P-only baseline is a finding, not a failure.
+landscape over a (Kp, Kd) grid, and figures. The caller writes the folder
+with `ehopt.io.write_results`, then the report from the saved folder
+(``write_report(build_report(path), path)``, as ``ehopt report`` does, by
+`ehopt.report_tune`), and exits with `StudyOutput.exit_code`: 0 when the PD
+design is certified on the exact plant, 1 when its NLP failed or the
+certification failed (the summary and report then say why). A failing
+P-only baseline is a finding, not a failure.
 """
 
 from __future__ import annotations
@@ -54,7 +56,6 @@ class StudyOutput:
 
     summary: dict
     figures: dict
-    files: dict
     passed: bool
     exit_code: int
     message: str
@@ -419,10 +420,7 @@ def run(study: Study, *, quick: bool = False) -> StudyOutput:
         else {**land, "best_feasible_grid_point": _best_grid_point(land, opts)},
         "timing": {**timing, "total_s": time.perf_counter() - wall},
     }
-    from ehopt.tune_report import report_markdown  # the report reads the summary only
-
-    files = {"report.md": report_markdown(summary, list(figures))}
-    return StudyOutput(summary, figures, files, passed, 0 if passed else 1, message)
+    return StudyOutput(summary, figures, passed, 0 if passed else 1, message)
 
 
 def _options_dict(o) -> dict:

@@ -13,8 +13,8 @@ Usage::
 
 Without a study file the built-in default runs (identical to
 ``studies/tune_pd.toml``: steps up 1 rad and down 0.65 rad). Writes
-``DIR/summary.json``, ``DIR/report.md`` and PNG figures (default
-``results/tune_pd``).
+``DIR/summary.json``, PNG figures and the report built from them
+(``DIR/report.html``, ``DIR/report.md``; default ``results/tune_pd``).
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ import sys
 from pathlib import Path
 
 from ehopt.io import write_results
+from ehopt.report import write_report
+from ehopt.report_builders import build_report
 from ehopt.study import StudyError, default_study, load_study
 from ehopt.tune_study import run
 
@@ -46,13 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = args.out or (DEFAULT_OUT if args.study is None else DEFAULT_OUT.parent / study.name)
     out = run(study, quick=args.quick)
     path = write_results(
-        out_dir,
-        out.summary,
-        out.figures,
-        out.files,
-        study="tune_pd",
-        study_file=study.source,
+        out_dir, out.summary, out.figures, study="tune_pd", study_file=study.source
     )
+    write_report(build_report(path), path)  # from the saved folder only, as `ehopt report`
     print(f"tune_pd: {out.message}")
     print(f"tune_pd: wrote {path}")
     return out.exit_code

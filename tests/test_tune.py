@@ -361,9 +361,13 @@ def test_quick_study_smoke(tmp_path):
     assert [r["amplitude"] for r in s["time_optimal"]] == [1.0, -0.65]
     assert all(r["rise_time_s"] > 0 and r["arrival_time_s"] > 0 for r in s["time_optimal"])
     assert s["p"]["kd"] == 0.0
-    for name in ("step_responses.png", "control_signals.png", "landscape.png", "report.md"):
+    for name in ("step_responses.png", "control_signals.png", "landscape.png"):
         assert (out / name).is_file(), name
-    assert "Kp = " in (out / "report.md").read_text()
+    # the report is built from the saved folder by ehopt.report_tune (HTML + Markdown twin)
+    md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
+    assert f"Kp = {pd['kp']:.6g}, Kd = {pd['kd']:.6g}" in md
+    assert "verdict PASSED" in md and "](landscape.png)" in md
+    assert page.count("data:image/png;base64,") >= 3  # the three figures embedded
 
 
 def test_widths_are_inputs_of_one_compiled_function():
