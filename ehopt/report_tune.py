@@ -557,7 +557,9 @@ def _method(s: Mapping) -> Section:
                 )
             ),
             Table(
-                ("option", "value"), tuple(opts), "Tuning options as used (after any tightening)"
+                ("option", "value"),
+                tuple(opts),
+                "Tuning options as given (any tightening rounds: see the constraints)",
             ),
         ),
     )

@@ -289,7 +289,7 @@ def _best_grid_point(land: dict, opts) -> dict | None:
 def run(study: Study, *, quick: bool = False) -> StudyOutput:
     """Run the whole tuning study; see the module docstring."""
     wall = time.perf_counter()
-    opts = _options(study, quick)
+    opts = given = _options(study, quick)
     scenarios = study.scenarios
     timing = {}
 
@@ -404,7 +404,9 @@ def run(study: Study, *, quick: bool = False) -> StudyOutput:
             for sc, spec in zip(scenarios, study.scenario_specs, strict=True)
         ],
         "overshoot_tightening": tightening,
-        "options": _options_dict(opts),
+        # the options as given (continuation widths, overshoot margin); the tightening
+        # rounds above re-solve at the last width with the margins listed there
+        "options": _options_dict(given),
         "verdict": {"passed": passed, "message": message},
         "pd": pd_block,
         "p": p_block,
