@@ -177,7 +177,14 @@ class HybridIntegrator:
         t0, h = ca.SX.sym("t0"), ca.SX.sym("h")
         xdot = rhs(z * self.scale, t0 + h * tau, mode, w)
         dae = {"x": z, "t": tau, "p": ca.vertcat(mode, w, t0, h), "ode": h * xdot / self.scale}
-        self._opts = {"abstol": atol, "reltol": rtol, "max_num_steps": max_steps}
+        # CVODES's own stderr messages are off: a failed call raises SimulationError
+        # with the time it failed at, which the caller reports (or records, in sweeps)
+        self._opts = {
+            "abstol": atol,
+            "reltol": rtol,
+            "max_num_steps": max_steps,
+            "disable_internal_warnings": True,
+        }
         self._opts_fast = {**self._opts, "record_time": False}
         grid = [float(k) for k in range(1, _CHUNK + 1)]
         self._grid = ca.integrator("grid", "cvodes", dae, 0.0, grid, self._opts)
