@@ -465,3 +465,35 @@ def test_committed_identify_records_are_the_exact_model_plus_the_stated_noise():
         # sample std of n white draws: relative spread ~ 1/sqrt(2n); allow 5 of those
         assert abs(np.std(noise) / sigma - 1) < 5 / np.sqrt(2 * n), col
         assert abs(np.mean(noise)) < 5 * sigma / np.sqrt(n), col
+
+
+def test_committed_tune_pd_design_matches_the_code():
+    """The certified PD (and the P baseline's last iterate) re-simulated on the exact plant,
+    the time-optimal ratios and the margins recomputed from the saved gains."""
+    s = read_summary(RESULTS / "tune_pd")
+    params = load_preset("paper")
+    assert params.to_dict() == s["params"]
+    assert s["verdict"]["passed"] and s["pd"]["certified"]
+    tol = s["options"]["certify_overshoot_pct"]
+    limits = {lim["name"]: lim["rise_time_s"] for lim in s["time_optimal"]}
+    for block in (s["pd"], s["p"]):
+        for row in block["scenarios"]:
+            res = simulate(
+                params, block["kp"], block["kd"], references.step(row["amplitude"]),
+                row["t_final"], dt=5e-4,
+            )  # fmt: skip  # the certification's output grid
+            new = res.step_metrics().to_dict()
+            what = f"{block['label']} {row['name']}"
+            for key in ("rise_time_s", "t10_s", "t90_s", "settling_time_s"):
+                _close(new[key], row[key], TIME_ABS_S, TIME_REL, f"{what} {key}")
+            for key in ("overshoot_pct", "final_error_pct"):
+                _close(new[key], row[key], PCT_ABS, 0.0, f"{what} {key}")
+            ratio = new["rise_time_s"] / limits[row["name"]]
+            _close(ratio, row["ratio_to_time_optimal"], 0.0, TIME_REL, f"{what} ratio")
+            if block is s["pd"]:  # the certified design holds on the exact plant
+                assert new["overshoot_pct"] <= tol + PCT_ABS, what
+                assert abs(new["final_error_pct"]) <= s["options"]["final_error_pct"], what
+    m = loop_margins(params, s["pd"]["kp"], s["pd"]["kd"]).to_dict()
+    for key in ("gain_margin_db", "phase_margin_deg", "gain_crossover_rad_s"):
+        _close(m[key], s["margins"]["pd"][key], 1e-12, LINEAR_REL, f"PD {key}")
+    assert m["phase_margin_deg"] >= s["options"]["phase_margin_deg"] - 1e-6
