@@ -1,10 +1,11 @@
-"""The robustness study's report (`ehopt.report_robust`) on a fresh ``--quick`` run.
+"""The robustness study's report (`ehopt.report_robust`) on the committed full run.
 
-The study runs once (about 30 s on two cores) into a temporary folder; the
-tests read what it wrote: every section, a self-contained HTML with every
-saved figure embedded, the saved probabilities of overshoot and gains shown,
-and ``ehopt report DIR`` rebuilding the same report with every solver and
-simulator disabled.
+Every section in order, a self-contained HTML with every saved figure embedded
+byte for byte, the saved probabilities of overshoot and gains shown, and
+``ehopt report DIR`` rebuilding the same report with every solver and
+simulator disabled. (The study itself runs in ``--quick`` mode in
+``tests/test_robust.py``; Chromium rendering is checked with the other reports
+in ``tests/test_report_builders.py``.)
 """
 
 from __future__ import annotations
@@ -12,11 +13,8 @@ from __future__ import annotations
 import base64
 import html
 import json
-import os
 import re
 import shutil
-import subprocess
-import sys
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -28,9 +26,7 @@ from ehopt import cli
 from ehopt.report import format_cell
 from ehopt.report_builders import ReportError, build_report
 
-pytestmark = pytest.mark.slow
-
-STUDY = Path(__file__).resolve().parents[1] / "studies" / "robustness.py"
+COMMITTED = Path(__file__).resolve().parents[1] / "results" / "robustness"
 SECTIONS = (
     "findings", "setup", "designs", "distributions", "worst_cases", "exact_check",
     "robust_tuning", "throughput", "figures", "parameters", "assumptions", "provenance",
@@ -40,17 +36,9 @@ DESIGNS = ("nominal", "robust_nlp", "robust_grid")
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory) -> tuple[Path, dict]:
-    """``studies/robustness.py --quick`` run once; its folder and summary."""
+    """A copy of the committed ``results/robustness`` (a full run); its folder and summary."""
     out = tmp_path_factory.mktemp("robustness") / "rob"
-    done = subprocess.run(
-        [sys.executable, str(STUDY), "--quick", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "MPLBACKEND": "Agg"},
-        timeout=900,
-        check=False,
-    )
-    assert done.returncode == 0, done.stderr[-2000:]
+    shutil.copytree(COMMITTED, out)
     return out, json.loads((out / "summary.json").read_text())
 
 
@@ -157,28 +145,3 @@ def test_missing_figure_or_key_is_a_clear_error(study, tmp_path):
     )
     with pytest.raises(ReportError, match="lacks 'design_settings'"):
         build_report(folder)
-
-
-def test_chromium_shows_every_figure(study, tmp_path):
-    browser = shutil.which("chromium") or shutil.which("chromium-browser")
-    if browser is None:
-        pytest.skip("Chromium not installed (apt-get install chromium): figure rendering unchecked")
-    out, _ = study
-    probe = tmp_path / "probe.html"
-    script = (
-        "<script>window.addEventListener('load',()=>{const i=[...document.images];"
-        "document.title='loaded:'+i.filter(x=>x.complete&&x.naturalWidth>0).length"
-        "+'/'+i.length;});</script>"
-    )
-    probe.write_text((out / "report.html").read_text().replace("</body>", script + "</body>"))
-    done = subprocess.run(
-        [browser, "--headless", "--no-sandbox", "--disable-gpu",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--no-first-run", f"--user-data-dir={tmp_path / 'profile'}",
-         "--virtual-time-budget=5000", "--dump-dom", probe.as_uri()],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    match = re.search(r"<title>loaded:(\d+)/(\d+)</title>", done.stdout)
-    assert match, f"Chromium produced no DOM: {done.stderr[-500:]}"
-    loaded, total = map(int, match.groups())
-    assert total >= len(list(out.glob("*.png"))) and loaded == total, f"{loaded}/{total} decoded"
