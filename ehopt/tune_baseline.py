@@ -23,7 +23,14 @@ from ehopt.model import Smoothing
 from ehopt.shooting import SCALE, shooter, widths_vector
 from ehopt.tune import Scenario, TuneOptions, kp_lower_bound
 
-__all__ = ["NelderMeadResult", "PENALTY", "nelder_mead_gains", "penalised_objective"]
+__all__ = [
+    "NelderMeadRace",
+    "NelderMeadResult",
+    "PENALTY",
+    "nelder_mead_gains",
+    "nelder_mead_to_target",
+    "penalised_objective",
+]
 
 PENALTY = 10.0  # s per unit (1 = 100 %) of constraint violation
 
@@ -157,4 +164,109 @@ def nelder_mead_gains(
         message=str(res.message),
         wall_time_s=wall,
         eval_time_s=wall / max(int(res.nfev), 1),
+    )
+
+
+@dataclass(frozen=True)
+class NelderMeadRace:
+    """Outcome of `nelder_mead_to_target`: how long Nelder-Mead needs to match an optimum.
+
+    Attributes
+    ----------
+    target_max_rise_s : worst smooth rise time to match [s]; rel_tol : allowed excess (1e-3: 0.1 %)
+    reached : whether a feasible point within the tolerance was found
+    nfev_to_target, time_to_target_s : evaluations and wall time [s] until then (None if not)
+    restarts : Nelder-Mead runs started (1 = no restart); nfev, wall_time_s : totals
+    kp, kd, max_rise_s : best feasible point found (violation 0), its worst rise [s]
+    """
+
+    target_max_rise_s: float
+    rel_tol: float
+    reached: bool
+    nfev_to_target: int | None
+    time_to_target_s: float | None
+    restarts: int
+    nfev: int
+    wall_time_s: float
+    kp: float
+    kd: float
+    max_rise_s: float
+
+
+def nelder_mead_to_target(
+    scenarios: list[Scenario] | tuple[Scenario, ...],
+    options: TuneOptions,
+    target_max_rise_s: float,
+    *,
+    smoothing: Smoothing | None = None,
+    rel_tol: float = 1e-3,
+    h: float = 5e-4,
+    max_restarts: int = 20,
+    maxfev: int = 4000,
+    kick: float = 0.5,
+    seed: int = 0,
+) -> NelderMeadRace:
+    """Nelder-Mead with restarts until it matches a given optimum (or the budget ends).
+
+    One Nelder-Mead run stops on its simplex tolerance, often far along the flat
+    valley of this problem (rise time falls slowly as both gains grow together);
+    a user would restart it. Each restart starts from the last result plus a
+    normal kick of ``kick`` on ``log(kp), log(kd)`` (seeded: reproducible). The
+    race ends at the first evaluation that is feasible (no penalty) with a worst
+    rise time within ``rel_tol`` of ``target_max_rise_s``, or after
+    ``max_restarts`` runs or ``maxfev`` evaluations in all.
+    """
+    if not (target_max_rise_s > 0 and math.isfinite(target_max_rise_s)):
+        raise ValueError(f"target_max_rise_s = {target_max_rise_s}: must be positive and finite")
+    smoothing = smoothing or Smoothing().scaled(options.width_factors[-1])
+    f = penalised_objective(tuple(scenarios), options, smoothing, h)
+    limit = target_max_rise_s * (1 + rel_tol)
+    rng = np.random.default_rng(seed)
+    nfev, best = 0, (math.inf, math.nan, math.nan)
+    hit: tuple[int, float] | None = None
+    wall = time.perf_counter()
+
+    class _RaceOverError(Exception):
+        pass
+
+    def obj(v: np.ndarray) -> float:
+        nonlocal nfev, best, hit
+        nfev += 1
+        kp, kd = math.exp(v[0]), math.exp(v[1])
+        value, worst, viol = f(kp, kd)
+        if viol == 0.0 and worst < best[0]:
+            best = (worst, kp, kd)
+        if viol == 0.0 and worst <= limit:
+            hit = (nfev, time.perf_counter() - wall)
+            raise _RaceOverError
+        if nfev >= maxfev:
+            raise _RaceOverError  # budget spent: stop this run and the race
+        return value
+
+    x = np.log([options.kp_initial, max(options.kd_initial, 1e-3)])
+    runs = 0
+    while runs < max_restarts:
+        runs += 1
+        try:
+            out = minimize(
+                obj,
+                x,
+                method="Nelder-Mead",
+                options={"xatol": 1e-4, "fatol": 1e-7, "maxfev": maxfev},
+            )
+        except _RaceOverError:
+            break
+        x = out.x + rng.normal(0.0, kick, 2)
+    return NelderMeadRace(
+        target_max_rise_s=float(target_max_rise_s),
+        rel_tol=rel_tol,
+        reached=hit is not None,
+        nfev_to_target=None if hit is None else hit[0],
+        time_to_target_s=None if hit is None else hit[1],
+        restarts=runs,
+        nfev=nfev,
+        wall_time_s=time.perf_counter() - wall,
+        kp=best[1],
+        kd=best[2],
+        max_rise_s=best[0],
     )

@@ -10,7 +10,10 @@ Measured in one run on this machine (`benchmark_tune`):
   subprocess);
 - a derivative-free baseline on the same problem: Nelder-Mead over
   simulations of the same smooth model and integrator with penalties
-  (`ehopt.tune_baseline`), and both optima certified on the exact plant.
+  (`ehopt.tune_baseline`), and both optima certified on the exact plant;
+- the same Nelder-Mead restarted until it matches the NLP's optimum (worst
+  rise within 0.1 %): one run stops early in the flat valley of this problem,
+  so the time to an equal optimum is the fair comparison.
 
 Goal (issue 4): NLP alone < 5 s and >= 10x faster than the baseline at an
 equal or better optimum. The verdict states what was measured.
@@ -18,6 +21,7 @@ equal or better optimum. The verdict states what was measured.
 
 from __future__ import annotations
 
+import math
 import os
 import statistics
 import subprocess
@@ -28,10 +32,16 @@ from dataclasses import replace
 
 from ehopt.study import default_study
 from ehopt.tune import certify, solve_gains
-from ehopt.tune_baseline import PENALTY, nelder_mead_gains
+from ehopt.tune_baseline import (
+    PENALTY,
+    nelder_mead_gains,
+    nelder_mead_to_target,
+    penalised_objective,
+)
 
 GOAL_NLP_S = 5.0
 GOAL_SPEEDUP = 10.0
+RACE_REL_TOL = 1e-3  # 'equal optimum': worst rise within 0.1 % of the NLP's
 
 
 def _load() -> list[float]:
@@ -135,20 +145,56 @@ def benchmark_tune(quick: bool = False) -> dict:
         "violation": nm.violation,
         "exact": _certified(study, nm.kp, nm.kd, res.smoothing),
     }
+    # Nelder-Mead restarted until it matches the NLP's optimum (the goal compares
+    # times at an equal optimum): the target is the NLP's worst rise on the
+    # baseline's own grid, matched within RACE_REL_TOL by a feasible point.
+    target = penalised_objective(study.scenarios, study.options, res.smoothing)(res.kp, res.kd)[1]
+    race = nelder_mead_to_target(
+        study.scenarios,
+        study.options,
+        target,
+        smoothing=res.smoothing,
+        rel_tol=RACE_REL_TOL,
+        max_restarts=3 if quick else 20,
+        maxfev=300 if quick else 4000,
+    )
+    race_block = {
+        "method": "Nelder-Mead as above, restarted from its last result plus a seeded "
+        "normal kick (0.5 on log gains) until a feasible point's worst rise is within "
+        f"{RACE_REL_TOL:.1%} of the NLP's (on the baseline's grid), or the budget ends",
+        **{k: v for k, v in race.__dict__.items()},
+        "exact": _certified(study, race.kp, race.kd, res.smoothing)
+        if math.isfinite(race.kp)
+        else None,
+    }
     t = time.perf_counter()
     full = run_study(study, quick=quick)
     full_wall = time.perf_counter() - t
     speedup = nm_wall / nlp["median_wall_s"]
     better = nlp["exact"]["max_exact_rise_s"] <= baseline["exact"]["max_exact_rise_s"] + 1e-9
+    if race.reached:
+        equal_speedup = race.time_to_target_s / nlp["median_wall_s"]
+        race_text = (
+            f"at an equal optimum (within {RACE_REL_TOL:.1%}): Nelder-Mead needs "
+            f"{race.time_to_target_s:.1f} s, {race.nfev_to_target} simulations, "
+            f"{race.restarts} runs = {equal_speedup:.1f}x the NLP (goal {GOAL_SPEEDUP:g}x: "
+            f"{'met' if equal_speedup >= GOAL_SPEEDUP else 'NOT met'})"
+        )
+    else:
+        equal_speedup = None
+        race_text = (
+            f"Nelder-Mead did not reach the NLP's optimum within {race.nfev} simulations "
+            f"({race.wall_time_s:.1f} s, {race.restarts} runs; best worst rise "
+            f"{race.max_rise_s * 1e3:.3f} ms): at least "
+            f"{race.wall_time_s / nlp['median_wall_s']:.1f}x"
+        )
     verdict = (
         f"NLP alone {nlp['median_wall_s']:.2f} s "
-        f"({'<' if nlp['median_wall_s'] < GOAL_NLP_S else '>='} {GOAL_NLP_S:g} s goal), "
-        f"{speedup:.2f}x the Nelder-Mead baseline ({nm_wall:.2f} s, "
-        f"{nm.nfev} simulations; goal {GOAL_SPEEDUP:g}x: "
-        f"{'met' if speedup >= GOAL_SPEEDUP else 'NOT met'}); optimum "
-        f"{'equal or better' if better else 'WORSE'}: worst exact rise "
-        f"{nlp['exact']['max_exact_rise_s'] * 1e3:.3f} ms (NLP) vs "
-        f"{baseline['exact']['max_exact_rise_s'] * 1e3:.3f} ms (Nelder-Mead)"
+        f"({'<' if nlp['median_wall_s'] < GOAL_NLP_S else '>='} {GOAL_NLP_S:g} s goal); "
+        f"one Nelder-Mead run stops after {nm_wall:.2f} s ({nm.nfev} simulations, "
+        f"{speedup:.2f}x the NLP) at a {'worse' if not better else 'equal or better'} optimum: "
+        f"worst exact rise {nlp['exact']['max_exact_rise_s'] * 1e3:.3f} ms (NLP) vs "
+        f"{baseline['exact']['max_exact_rise_s'] * 1e3:.3f} ms (Nelder-Mead); {race_text}"
     )
     return {
         "quick": quick,
@@ -163,6 +209,8 @@ def benchmark_tune(quick: bool = False) -> dict:
         "cold_compile": cold,
         "nelder_mead": baseline,
         "speedup_vs_nelder_mead": speedup,
+        "nelder_mead_to_equal_optimum": race_block,
+        "speedup_vs_nelder_mead_at_equal_optimum": equal_speedup,
         "nlp_optimum_equal_or_better": better,
         "goal": {"nlp_wall_s_below": GOAL_NLP_S, "speedup_at_least": GOAL_SPEEDUP},
         "verdict": verdict,
