@@ -172,6 +172,8 @@ def benchmark_tune(quick: bool = False) -> dict:
     full_wall = time.perf_counter() - t
     speedup = nm_wall / nlp["median_wall_s"]
     better = nlp["exact"]["max_exact_rise_s"] <= baseline["exact"]["max_exact_rise_s"] + 1e-9
+    nm_worse = baseline["exact"]["max_exact_rise_s"] > nlp["exact"]["max_exact_rise_s"] + 1e-9
+    nm_quality = "a worse" if nm_worse else "an equal or better"
     if race.reached:
         equal_speedup = race.time_to_target_s / nlp["median_wall_s"]
         race_text = (
@@ -192,7 +194,7 @@ def benchmark_tune(quick: bool = False) -> dict:
         f"NLP alone {nlp['median_wall_s']:.2f} s "
         f"({'<' if nlp['median_wall_s'] < GOAL_NLP_S else '>='} {GOAL_NLP_S:g} s goal); "
         f"one Nelder-Mead run stops after {nm_wall:.2f} s ({nm.nfev} simulations, "
-        f"{speedup:.2f}x the NLP) at a {'worse' if not better else 'equal or better'} optimum: "
+        f"{speedup:.2f}x the NLP) at {nm_quality} optimum: "
         f"worst exact rise {nlp['exact']['max_exact_rise_s'] * 1e3:.3f} ms (NLP) vs "
         f"{baseline['exact']['max_exact_rise_s'] * 1e3:.3f} ms (Nelder-Mead); {race_text}"
     )
