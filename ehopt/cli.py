@@ -822,6 +822,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SimulationError as err:
         print(f"{prog}: simulation failed at t = {err.t_fail:g} s: {err}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # output piped into e.g. `head`, which closed early
+        sys.stderr.close()  # nothing more can be said; keep Python from complaining at exit
+        return 0
 
 
 if __name__ == "__main__":
