@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import io
 import json
 import subprocess
 import sys
@@ -289,3 +290,14 @@ def test_python_m_ehopt_cli_subprocess(tmp_path):
     assert bad.returncode == 2
     assert bad.stderr.count("\n") == 1 and "--kp" in bad.stderr
     assert not (tmp_path / "b.csv").exists()
+
+
+def test_closed_output_pipe_ends_quietly(monkeypatch):
+    """`ehopt params | head -1`: the reader closes the pipe; no traceback, exit 0."""
+
+    def closed_pipe(*args, **kwargs):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr("builtins.print", closed_pipe)
+    monkeypatch.setattr(cli.sys, "stderr", io.StringIO())  # main closes it
+    assert cli.main(["params"]) == 0
