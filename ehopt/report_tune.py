@@ -2,7 +2,8 @@
 
 The certified PD gains and their exact step metrics against the time-optimal
 limit, the constraints active at the optimum, loop margins, the exact (Kp, Kd)
-landscape, the P-only baseline, IPOPT statistics of the continuation, all
+landscape, the P-only baseline, IPOPT statistics of the continuation (and,
+for studies with a ``[confidence_region]``, the region and the worst case over it), all
 read from ``summary.json`` (written by `ehopt.tune_study.run`) and the PNG
 figures beside it. Nothing is solved or simulated here: numbers are only
 formatted, and at most divided or compared with each other.
@@ -168,6 +169,94 @@ def _findings(s: Mapping) -> Section:
             f"worst exact rise is {_s(worst)}."
         )
     return Section("findings", "Findings", (Bullets(tuple(items)),))
+
+
+# ----------------------------------------------------------------------------- region
+
+
+def _region_value(value: float, centre: float) -> str:
+    """A corner value with its offset from the centre (intervals can be 1e-4 relative)."""
+    if value == centre:
+        return f"{value:.6g}"
+    rel = f" ({100 * (value / centre - 1):+.3g} %)" if centre else ""
+    return f"{value:.6g}{rel}"
+
+
+def _region(s: Mapping) -> tuple[Section, ...]:
+    """The confidence region the scenarios span, and the design's worst case over it."""
+    r = s.get("confidence_region")
+    if r is None:
+        return ()
+    names, units, c = r["parameters"], r["units"], r["centre"]
+    text = Text(
+        f"The scenarios span the {100 * r['level']:g} % confidence box of "
+        f"{', '.join(names)} identified in {r['experiment']!r} of {r['file']} ({r['format']}): "
+        f"the centre is the estimates, the corners estimate ± {r['z']:.4g} std (each side the "
+        f"two-sided per-parameter interval); the other parameters keep the study's values. "
+        f"Every step is a scenario at each of the {len(r['points'])} points: "
+        f"{len(r['scenarios'])} scenarios in the min-max and in the certification."
+    )
+    rows = tuple(
+        (
+            p["label"],
+            *(_region_value(p["values"][n], c[n]) for n in names),
+            ", ".join(f"{n} {p['unclipped'][n]:.4g} -> {p['values'][n]:.4g}" for n in p["clipped"])
+            or "no",
+        )
+        for p in r["points"]
+    )
+    table = Table(
+        ("point", *(f"{n} [{units[n]}]" for n in names), "clipped to the physical range"),
+        rows,
+        "; ".join(
+            f"{n}: std {r['std'][n]:.4g}, half-width {r['half_width'][n]:.4g}, physical range "
+            f"[{r['valid_range'][n][0]:.4g}, {r['valid_range'][n][1]:.4g}] {units[n]}"
+            for n in names
+        ),
+    )
+    pd = {row["name"]: row for row in s["pd"]["scenarios"]}
+    steps: dict[str, list[Mapping]] = {}
+    for sc in r["scenarios"]:
+        steps.setdefault(sc["scenario"], []).append(sc)
+    items = []
+    for step, members in steps.items():
+        centre = next(pd[m["name"]] for m in members if m["point"] == r["points"][0]["label"])
+        rises = [(pd[m["name"]]["rise_time_s"], m["point"]) for m in members]
+        if any(t is None for t, _ in rises):
+            worst = ", ".join(p for t, p in rises if t is None)
+            rise = f"no 10-90 % rise at {worst}"
+        else:
+            t, p = max(rises)
+            rise = (
+                f"worst {_s(t, 5)} at {p}, {100 * (t / centre['rise_time_s'] - 1):+.3g} % on the "
+                f"centre's {_s(centre['rise_time_s'], 5)}"
+            )
+        over, p_over = max((pd[m["name"]]["overshoot_pct"] or 0.0, m["point"]) for m in members)
+        over_text = f"largest overshoot {_pct(over)} at {p_over}" if over > 0 else "no overshoot"
+        failed = [m["point"] for m in members if not pd[m["name"]]["passed"]]
+        items.append(
+            f"{step}: PD exact rise {rise}; {over_text}; "
+            + (
+                f"outside the overshoot or final-error tolerance at {', '.join(failed)}."
+                if failed
+                else f"within the overshoot and final-error tolerances at all {len(members)} "
+                "points."
+            )
+        )
+    items += [
+        f"{n}: the fit flags it not identifiable from those data (its interval is wide or "
+        "unreliable)."
+        for n in names
+        if r["identifiable"].get(n) is False
+    ]
+    if r["clipped_points"]:
+        items.append(
+            f"Clipped corners: {', '.join(r['clipped_points'])} (the box leaves the physically "
+            "possible range there; the clipped value is what was tuned)."
+        )
+    return (
+        Section("confidence_region", "Confidence region", (text, table, Bullets(tuple(items)))),
+    )
 
 
 # ----------------------------------------------------------------------------- design
@@ -644,6 +733,7 @@ def build(results_dir: Path, summary: Mapping) -> Report:
         "summary.json.",
         (
             _findings(s),
+            *_region(s),
             _design(s),
             _constraints(s),
             _limit(s),

@@ -46,6 +46,20 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
     p_only = true                  # also tune the best P-only design
     time_optimal = true            # the physical limit per scenario (ehopt.optimal)
     landscape = true               # exact rise/overshoot over a (Kp, Kd) grid
+
+    [confidence_region]            # tune for the worst case over identified parameters
+    file = "results/identify/summary.json"  # `python studies/identify.py` summary or
+                                   # `ehopt identify --json` output; relative to this file
+    experiment = "fast_step"       # which fit, when the file holds several
+    parameters = ["Le", "Tc"]      # estimated parameters spanning the box (default: all), <= 4
+    level = 0.95                   # confidence level: box estimate +- z*std, z = 1.96
+
+With ``[confidence_region]`` every ``[[scenarios]]`` entry becomes 1 + 2^k
+scenarios: the centre (the estimates) and the corners of the box, named
+``<name>@centre`` and e.g. ``<name>@Le+Tc-`` (+: estimate + z*std), corners
+clipped to the physical range (`ehopt.confidence_region`); the region's
+parameters may not also be set in ``[parameters]`` or a scenario's
+``parameters``, and the other parameters keep the study's values.
 """
 
 from __future__ import annotations
@@ -56,6 +70,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ehopt.confidence_region import REGION_KEYS, ConfidenceRegion, RegionError, parse_region
 from ehopt.optimal import slew_rate_bound
 from ehopt.params import ParameterError, Params, load_preset
 from ehopt.tune import Scenario, TuneOptions
@@ -133,6 +148,7 @@ _SECTIONS = {
     "gains": {"kp_initial", "kd_initial", "kp_max", "kd_max"},
     "objective": {"tie_break"},
     "baselines": {"p_only", "time_optimal", "landscape"},
+    "confidence_region": set(REGION_KEYS),
 }
 
 
@@ -142,12 +158,19 @@ class StudyError(ValueError):
 
 @dataclass(frozen=True)
 class ScenarioSpec:
-    """A scenario as written in the study: step, horizon and parameter changes (SI)."""
+    """A scenario of the study: step, horizon and parameter changes (SI).
+
+    With a confidence region, one per written scenario and region point: ``changes``
+    then hold the point's values too, ``written_name`` and ``region_point`` say which.
+    """
 
     name: str
     amplitude: float
     t_final: float
     changes: dict[str, float] = field(default_factory=dict)
+    # with a [confidence_region]: the scenario as written and the region's point
+    written_name: str | None = None
+    region_point: str | None = None
 
 
 @dataclass(frozen=True)
@@ -158,9 +181,11 @@ class Study:
     ----------
     name, description : labels; preset : preset name or path
     base : plant parameters after the global ``[parameters]`` overrides
-    scenario_specs : the scenarios as written; options : NLP settings
+    scenario_specs : the scenarios (as written, or expanded over the region)
+    options : NLP settings
     p_only, time_optimal, landscape : which baselines to compute
     source : path of the file, or ``"<default>"``
+    region : the ``[confidence_region]``, or None
     """
 
     name: str
@@ -173,6 +198,7 @@ class Study:
     time_optimal: bool
     landscape: bool
     source: str
+    region: ConfidenceRegion | None = None
 
     @property
     def scenarios(self) -> tuple[Scenario, ...]:
@@ -325,18 +351,17 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
             params = base.with_(**sch) if sch else base
         except ParameterError as err:
             raise StudyError(f"{where}.parameters: {err}") from None
-        slew = slew_rate_bound(params, amp)
-        need = slew / SEGMENT_FRACTION
-        if t_final < need:
-            raise StudyError(
-                f"{where}.t_final = {t_final:g} s is too short for a {amp:g} rad step: even at "
-                f"full valve flow the 10-90 % rise takes >= {slew:.4g} s (slew-rate bound "
-                f"0.8*|A|*n*Vm/(|Kx|*u_max)), and the rise and t10 must each fit in "
-                f"{SEGMENT_FRACTION:g}*t_final: use t_final >= {need:.3g} s"
-            )
+        _check_horizon(f"{where}.t_final", params, amp, t_final)
         if any(s.name == sname for s in specs):
             raise StudyError(f"{where}.name = {sname!r} is used twice")
         specs.append(ScenarioSpec(sname, amp, t_final, sch))
+    region = None
+    if "confidence_region" in data:
+        try:
+            region = parse_region(sections["confidence_region"], base, base_dir)
+        except RegionError as err:
+            raise StudyError(str(err)) from None
+        specs = _expand(specs, region, base, changes)
 
     tol = sections["tolerances"]
     fe = _number("tolerances.final_error_pct", tol.get("final_error_pct", 1.0), nonnegative=True)
@@ -408,7 +433,57 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         time_optimal=_bool("baselines.time_optimal", b.get("time_optimal", True)),
         landscape=_bool("baselines.landscape", b.get("landscape", True)),
         source=source,
+        region=region,
     )
+
+
+def _check_horizon(where: str, params: Params, amp: float, t_final: float) -> None:
+    """The rise and t10 must each fit in SEGMENT_FRACTION*t_final even at full valve flow."""
+    slew = slew_rate_bound(params, amp)
+    need = slew / SEGMENT_FRACTION
+    if t_final < need:
+        raise StudyError(
+            f"{where} = {t_final:g} s is too short for a {amp:g} rad step: even at "
+            f"full valve flow the 10-90 % rise takes >= {slew:.4g} s (slew-rate bound "
+            f"0.8*|A|*n*Vm/(|Kx|*u_max)), and the rise and t10 must each fit in "
+            f"{SEGMENT_FRACTION:g}*t_final: use t_final >= {need:.3g} s"
+        )
+
+
+def _expand(
+    specs: list[ScenarioSpec], region: ConfidenceRegion, base: Params, changes: dict[str, float]
+) -> list[ScenarioSpec]:
+    """Every written scenario at the region's centre and corners (``name@point``)."""
+    spanned = f"confidence_region.parameters = {list(region.names)}"
+    for n in region.names:
+        if n in changes:
+            raise StudyError(
+                f"parameters.{n} = {changes[n]!r} is also spanned by {spanned}: the region "
+                "sets it, remove one of the two"
+            )
+    out: list[ScenarioSpec] = []
+    for i, spec in enumerate(specs):
+        for n in region.names:
+            if n in spec.changes:
+                raise StudyError(
+                    f"scenarios[{i}].parameters.{n} = {spec.changes[n]!r} is also spanned by "
+                    f"{spanned}: the region sets it, remove one of the two"
+                )
+        for point in region.points:
+            where = f"scenarios[{i}] at confidence_region point {point.label}"
+            sch = {**spec.changes, **point.values}
+            try:
+                params = base.with_(**sch)
+            except ParameterError as err:
+                raise StudyError(f"{where}: {err}") from None
+            _check_horizon(f"{where}: scenarios[{i}].t_final", params, spec.amplitude, spec.t_final)
+            name = f"{spec.name}@{point.label}"
+            if any(s.name == name for s in out):
+                raise StudyError(f"{where}: scenario name {name!r} is used twice")
+            out.append(
+                ScenarioSpec(name, spec.amplitude, spec.t_final, sch, spec.name, point.label)
+            )
+    return out
 
 
 def load_study(path: str | Path) -> Study:

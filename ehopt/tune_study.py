@@ -11,7 +11,10 @@ with `ehopt.io.write_results`, then the report from the saved folder
 `ehopt.report_tune`), and exits with `StudyOutput.exit_code`: 0 when the PD
 design is certified on the exact plant, 1 when its NLP failed or the
 certification failed (the summary and report then say why). A failing
-P-only baseline is a finding, not a failure.
+P-only baseline is a finding, not a failure. With a ``[confidence_region]``
+the scenarios are each step at the region's centre and corners (min-max over
+all of them, `ehopt.study`), and the summary records the region under
+``confidence_region`` (absent otherwise).
 """
 
 from __future__ import annotations
@@ -422,6 +425,14 @@ def run(study: Study, *, quick: bool = False) -> StudyOutput:
         else {**land, "best_feasible_grid_point": _best_grid_point(land, opts)},
         "timing": {**timing, "total_s": time.perf_counter() - wall},
     }
+    if study.region is not None:
+        summary["confidence_region"] = {
+            **study.region.to_dict(),
+            "scenarios": [
+                {"name": sp.name, "scenario": sp.written_name, "point": sp.region_point}
+                for sp in study.scenario_specs
+            ],
+        }
     return StudyOutput(summary, figures, passed, 0 if passed else 1, message)
 
 
