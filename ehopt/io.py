@@ -49,35 +49,26 @@ def jsonable(obj):
     raise TypeError(f"cannot store {type(obj).__name__} in JSON: {obj!r}")
 
 
-def _git_commit() -> str | None:
-    here = Path(__file__).resolve().parent
+def _git(*args: str) -> str | None:
+    """Output of ``git args`` run at the repository holding this package (None outside git)."""
+    root = Path(__file__).resolve().parents[1]
     try:
         out = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
+            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5, check=True
         )
     except (OSError, subprocess.SubprocessError):
         return None
-    return out.stdout.strip() or None
+    return out.stdout.strip()
+
+
+def _git_commit() -> str | None:
+    return _git("rev-parse", "HEAD") or None
 
 
 def _git_dirty() -> bool | None:
     """Whether the package or study code differs from the commit (None outside git)."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--", "ehopt", "studies"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return bool(out.stdout.strip())
+    status = _git("status", "--porcelain", "--", "ehopt", "studies")
+    return None if status is None else bool(status)
 
 
 def provenance(study: str | None = None, study_file: str | Path | None = None) -> dict:

@@ -15,7 +15,6 @@ import html
 import json
 import re
 import shutil
-from html.parser import HTMLParser
 from pathlib import Path
 
 import casadi
@@ -42,39 +41,14 @@ def study(tmp_path_factory) -> tuple[Path, dict]:
     return out, json.loads((out / "summary.json").read_text())
 
 
-class _Page(HTMLParser):
-    """Section ids in order, image sources and link targets; asserts balanced tags."""
-
-    void = {"meta", "img", "br", "hr", "link", "input"}
-
-    def __init__(self):
-        super().__init__()
-        self.stack, self.sections, self.imgs, self.urls = [], [], [], []
-
-    def handle_starttag(self, tag, attrs):
-        attrs = dict(attrs)
-        if tag not in self.void:
-            self.stack.append(tag)
-        if tag == "section":
-            self.sections.append(attrs.get("id"))
-        if tag == "img":
-            self.imgs.append(attrs.get("src", ""))
-        self.urls += [attrs[k] for k in ("src", "href") if k in attrs]
-
-    def handle_endtag(self, tag):
-        assert self.stack and self.stack[-1] == tag, f"unbalanced </{tag}>"
-        self.stack.pop()
-
-
 def test_study_writes_every_section_self_contained(study):
     out, _ = study
     text = (out / "report.html").read_text()
-    page = _Page()
-    page.feed(text)
-    assert page.stack == []
+    # balanced tags and no external resources: the generic checks in test_report_builders.py
+    sections = re.findall(r'<section id="([^"]+)"', text)
+    imgs = re.findall(r'<img [^>]*src="([^"]+)"', text)
     # every section, in the documented order (model equations may sit in between)
-    assert [k for k in page.sections if k in SECTIONS] == list(SECTIONS)
-    assert all(u.startswith(("data:image/png;base64,", "#")) for u in page.urls)
+    assert [k for k in sections if k in SECTIONS] == list(SECTIONS)
     assert not re.search(r"(https?:)?//[a-z0-9.-]+\.[a-z]{2,}", text, re.I)  # no external URL
     # every figure the study saved is embedded byte for byte and linked from the Markdown twin
     pngs = sorted(out.glob("*.png"))
@@ -82,7 +56,7 @@ def test_study_writes_every_section_self_contained(study):
     md = (out / "report.md").read_text()
     for png in pngs:
         uri = "data:image/png;base64," + base64.b64encode(png.read_bytes()).decode("ascii")
-        assert uri in page.imgs, png.name
+        assert uri in imgs, png.name
         assert f"]({png.name})" in md, png.name
 
 
