@@ -217,6 +217,7 @@ class NMPC:
         self.name = {"rti": "nmpc_rti", "ipopt": "nmpc_ipopt", "sqp": "nmpc_sqp"}[cfg.solver]
         self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
+        self._trim_at_rest = trim(params, np.zeros(self.N + 1))
         self.reset(np.zeros(4))
 
     # --- horizon data ---------------------------------------------------------------
@@ -224,7 +225,11 @@ class NMPC:
         """Scaled state reference (4, N+1), input reference (N,), sides (N+1,) at time ``t``."""
         ts = t + self.dt * np.arange(self.N + 1)
         r = self.reference(ts)
-        zref, uref = trim(self.params, reference_rate(self.reference, ts, self.dt))
+        rate = reference_rate(self.reference, ts, self.dt)
+        if rate.any():
+            zref, uref = trim(self.params, rate)
+        else:  # at rest (steps, holds): the same trim every sample
+            zref, uref = self._trim_at_rest[0].copy(), self._trim_at_rest[1]
         zref[0] = self.params.n * r / SCALE[0]
         return zref, uref[: self.N], reference_side(self.reference, ts)
 
