@@ -44,11 +44,6 @@ def _pct(value, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}g} %"
 
 
-def _params(s: Mapping) -> Mapping:
-    """The keys `report_sections` reads (the tuner saves its table as ``parameter_table``)."""
-    return {"params": s["params"], "params_table": s["parameter_table"]}
-
-
 def _limits(s: Mapping) -> dict[str, Mapping]:
     """Time-optimal rows by scenario name (empty when the study skipped the limit)."""
     return {row["name"]: row for row in s.get("time_optimal") or []}
@@ -686,11 +681,11 @@ def _assumptions(s: Mapping) -> Section:
         f"multiplies the bound by (beta + {friction:.4g} V)/{friction:.4g} V"
         + (" (no deadband in this run)." if p["beta"] == 0 else ".")
     )
-    return assumptions_section(_params(s), effects, extra)
+    return assumptions_section(s, effects, extra)
 
 
 def _parameters(s: Mapping) -> Section:
-    sec = parameters_section(_params(s))
+    sec = parameters_section(s)
     changed = [
         f"Scenario {sc['name']} varies {sc['parameter_changes']}."
         for sc in s["scenarios"]

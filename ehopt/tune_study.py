@@ -395,7 +395,7 @@ def run(study: Study, *, quick: bool = False) -> StudyOutput:
             "quick": quick,
         },
         "params": study.base.to_dict(),
-        "parameter_table": study.base.table(),
+        "params_table": study.base.table(),
         "scenarios": [
             {
                 "name": sc.name,
