@@ -17,10 +17,10 @@ from ehopt.params import Params
 from ehopt.report import Bullets, Report, Section, Table, Text
 from ehopt.report_sections import (
     assumptions_section,
-    figure,
     model_section,
     parameters_section,
     provenance_section,
+    saved_figures,
 )
 
 _METRICS = (
@@ -451,9 +451,7 @@ def build(results_dir: Path, summary: Mapping) -> Report:
     """The ``robustness`` report; figures read from ``results_dir``."""
     s = summary
     # the study's four figures must be there (a clear error otherwise), and any other PNG too
-    saved = sorted(p.stem for p in Path(results_dir).glob("*.png"))
-    stems = [*_FIGURE_CAPTIONS, *(st for st in saved if st not in _FIGURE_CAPTIONS)]
-    figs = tuple(figure(results_dir, st, _FIGURE_CAPTIONS.get(st, st)) for st in stems)
+    figs = tuple(saved_figures(results_dir, _FIGURE_CAPTIONS, required=_FIGURE_CAPTIONS).values())
     diff = s["exact_check_max_abs_difference"]
     extra = [f"{name}: {p['note']}" for name, p in s["uncertainty"]["parameters"].items()]
     effects = [

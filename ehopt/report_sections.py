@@ -6,7 +6,7 @@ folder) and returns a `report.Section`; none of them computes anything new.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from ehopt.params import Params, load_preset
@@ -164,3 +164,14 @@ def figure(results_dir: str | Path, stem: str, caption: str) -> Figure:
     if not path.is_file():
         raise FileNotFoundError(f"figure {path.name} missing from {str(results_dir)!r}")
     return Figure(path.read_bytes(), path.name, caption)
+
+
+def saved_figures(
+    results_dir: str | Path, captions: Mapping[str, str], required: Iterable[str] = ()
+) -> dict[str, Figure]:
+    """Every PNG of ``results_dir`` by stem: those with a caption first, in its order, then
+    the others sorted (captioned by their stem). A ``required`` stem that is missing is a
+    `FileNotFoundError` naming it (the summary describes that figure)."""
+    saved = {p.stem for p in Path(results_dir).glob("*.png")} | set(required)
+    stems = [st for st in captions if st in saved] + sorted(saved - set(captions))
+    return {st: figure(results_dir, st, captions.get(st, st)) for st in stems}

@@ -17,10 +17,10 @@ from pathlib import Path
 from ehopt.report import Bullets, Figure, Report, Section, Table, Text
 from ehopt.report_sections import (
     assumptions_section,
-    figure,
     model_section,
     parameters_section,
     provenance_section,
+    saved_figures,
 )
 
 _FIGURE_CAPTIONS = {
@@ -710,13 +710,10 @@ def _provenance(s: Mapping) -> Section:
 def build(results_dir: Path, summary: Mapping) -> Report:
     """The ``tune_pd`` report; figures read from ``results_dir`` (every PNG there)."""
     s = summary
-    saved = {p.stem for p in Path(results_dir).glob("*.png")}
-    stems = [st for st in _FIGURE_CAPTIONS if st in saved] + sorted(saved - set(_FIGURE_CAPTIONS))
-    if s.get("landscape") is not None and "landscape" not in stems:
-        stems.append("landscape")  # summarised, so its figure must be there: `figure` says so
-    figs = {st: figure(results_dir, st, _FIGURE_CAPTIONS.get(st, st)) for st in stems}
-    # the landscape figure sits with its numbers; every other PNG goes to "figures"
+    # the landscape is summarised, so its figure must be there; it sits with its numbers,
+    # every other PNG goes to "figures"
     own = {"landscape"} if s.get("landscape") is not None else set()
+    figs = saved_figures(results_dir, _FIGURE_CAPTIONS, required=own)
     rest = tuple(f for st, f in figs.items() if st not in own)
     mode = (
         "--quick run (coarse grids, not a result to quote)" if s["study"]["quick"] else "full run"
