@@ -107,6 +107,11 @@ def penalised_objective(
     return f
 
 
+def _log_start(options: TuneOptions) -> np.ndarray:
+    """``log(kp), log(kd)`` of the NLP's starting gains (kd = 0 moved to 1e-3: a log)."""
+    return np.log([options.kp_initial, max(options.kd_initial, 1e-3)])
+
+
 def _param_sets(scenarios):
     sets = []
     for sc in scenarios:
@@ -138,14 +143,13 @@ def nelder_mead_gains(
     smoothing = smoothing or Smoothing().scaled(options.width_factors[-1])
     f = penalised_objective(tuple(scenarios), options, smoothing, h)
     wall = time.perf_counter()
-    kd0 = max(options.kd_initial, 1e-3)
 
     def obj(v: np.ndarray) -> float:
         return f(math.exp(v[0]), math.exp(v[1]))[0]
 
     res = minimize(
         obj,
-        np.log([options.kp_initial, kd0]),
+        _log_start(options),
         method="Nelder-Mead",
         options={"xatol": xatol, "fatol": fatol, "maxfev": maxfev, "adaptive": False},
     )
@@ -243,7 +247,7 @@ def nelder_mead_to_target(
             raise _RaceOverError  # budget spent: stop this run and the race
         return value
 
-    x = np.log([options.kp_initial, max(options.kd_initial, 1e-3)])
+    x = _log_start(options)
     runs = 0
     while runs < max_restarts:
         runs += 1

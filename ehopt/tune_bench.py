@@ -28,7 +28,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 
 from ehopt.study import default_study
 from ehopt.tune import certify, solve_gains
@@ -162,7 +162,7 @@ def benchmark_tune(quick: bool = False) -> dict:
         "method": "Nelder-Mead as above, restarted from its last result plus a seeded "
         "normal kick (0.5 on log gains) until a feasible point's worst rise is within "
         f"{RACE_REL_TOL:.1%} of the NLP's (on the baseline's grid), or the budget ends",
-        **{k: v for k, v in race.__dict__.items()},
+        **asdict(race),
         "exact": _certified(study, race.kp, race.kd, res.smoothing)
         if math.isfinite(race.kp)
         else None,
