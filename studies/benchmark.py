@@ -4,10 +4,10 @@ Measures, in one run on this machine:
 
 - the wall time of a 2 s closed-loop step simulation of the exact model
   (kp = 3, kd = 3, 1 rad step, dt = 1 ms, rtol = 1e-8, atol = 1e-9 on scaled
-  states) with `ehopt.simulate.simulate`: the first call (which builds the
+  states) with `ehopt.sim.closed_loop.simulate`: the first call (which builds the
   CasADi integrators) and the median of repeated calls;
 - the same simulation with scipy ``solve_ivp`` LSODA, BDF and Radau on the same
-  equations, tolerances and stick/slip events (`ehopt.scipy_reference`), the
+  equations, tolerances and stick/slip events (`ehopt.sim.scipy_reference`), the
   max difference in theta_load against ehopt, and the ratio of the fastest
   scipy method to ehopt (target in issue 2: at least 20x);
 - where ehopt's time goes (cProfile of repeated calls: CVODES calls on the
@@ -42,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ehopt import references
 from ehopt.io import dumps, provenance
-from ehopt.params import load_preset
-from ehopt.scipy_reference import METHODS, simulate_scipy
-from ehopt.simulate import simulate
+from ehopt.model import references
+from ehopt.model.params import load_preset
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.scipy_reference import METHODS, simulate_scipy
 
 TOPIC = "simulate"
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "benchmark.json"
@@ -330,17 +330,17 @@ ROBUST_TOPIC = "robustness"
 
 
 def run_robustness(quick: bool) -> dict:
-    """Closed-loop simulations per second of the batched Monte Carlo (`ehopt.robust`).
+    """Closed-loop simulations per second of the batched Monte Carlo (`ehopt.sim.sweep`).
 
     The sweep of `studies/robustness.py`: 1 rad steps, 2 s, kp = kd = 3, parameters
     drawn from the shipped uncertainty preset, exact friction/saturation/deadband on
-    the fixed-step batched simulator (`ehopt.batch`), chunks of 64 as one CasADi map
+    the fixed-step batched simulator (`ehopt.sim.batch`), chunks of 64 as one CasADi map
     each; in this process (map threads over all cores) and on a process pool. The
     event-driven simulator on the same draws gives the per-simulation reference rate.
     """
-    from ehopt.batch import BatchSimulator
-    from ehopt.robust import SweepSpec, run_sweep, sweep_executor
-    from ehopt.uncertainty import load_uncertainty
+    from ehopt.model.uncertainty import load_uncertainty
+    from ehopt.sim.batch import BatchSimulator
+    from ehopt.sim.sweep import SweepSpec, run_sweep, sweep_executor
 
     params = load_preset("paper")
     n = 128 if quick else 2000
@@ -406,8 +406,8 @@ MPC_TOPIC = "mpc"
 
 
 def run_mpc(quick: bool) -> dict:
-    """NMPC per-sample solve times at N = 20, Ts = 2 ms (`ehopt.mpc_bench`; do-mpc optional)."""
-    from ehopt.mpc_bench import benchmark_mpc
+    """NMPC per-sample solve times at N = 20, Ts = 2 ms (`ehopt.mpc.bench`; do-mpc optional)."""
+    from ehopt.mpc.bench import benchmark_mpc
 
     return benchmark_mpc(quick=quick)
 
@@ -418,8 +418,8 @@ TUNE_TOPIC = "tune"
 
 
 def run_tune(quick: bool) -> dict:
-    """Tuning NLP alone, the full tune_pd study, JIT vs VM, Nelder-Mead (`ehopt.tune_bench`)."""
-    from ehopt.tune_bench import benchmark_tune
+    """Tuning NLP alone, the full tune_pd study, JIT vs VM, Nelder-Mead (`ehopt.tuning.bench`)."""
+    from ehopt.tuning.bench import benchmark_tune
 
     return benchmark_tune(quick=quick)
 

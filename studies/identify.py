@@ -3,7 +3,7 @@
 Measured records are made by the EXACT simulator (stick/slip friction, hard
 saturation) with the Table 1 parameters, plus white noise on the load angle
 (0.5 mrad, ~ a 12-bit position channel) and on the amplifier voltage
-(2 mV). `ehopt.identify.identify` fits the SMOOTH model to them by
+(2 mV). `ehopt.uq.identify.identify` fits the SMOOTH model to them by
 multiple-shooting least squares, from a start 30 % off the truth. For each
 experiment the study reports the estimates with 95 % confidence intervals
 against the truth, the model-mismatch bias (the same fit on noise-free data)
@@ -37,15 +37,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ehopt import references
-from ehopt.data import measurement
-from ehopt.identify import DEFAULT_SMOOTHING, Experiment, IdentifiabilityWarning, identify
 from ehopt.io import write_results
-from ehopt.params import load_preset
-from ehopt.plots import new_figure, styled
-from ehopt.report import write_report
-from ehopt.report_builders import build_report
-from ehopt.simulate import simulate
+from ehopt.model import references
+from ehopt.model.params import load_preset
+from ehopt.report.builders import build_report
+from ehopt.report.document import write_report
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.data import measurement
+from ehopt.sim.plots import new_figure, styled
+from ehopt.uq.identify import DEFAULT_SMOOTHING, Experiment, IdentifiabilityWarning, identify
 
 STUDY = "identify"
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / STUDY

@@ -24,11 +24,11 @@ import sys
 from pathlib import Path
 
 from ehopt.io import write_results
-from ehopt.linear_study import run
-from ehopt.params import load_preset
-from ehopt.report import write_report
-from ehopt.report_builders import build_report
-from ehopt.trim import load_operating_points, parse_op
+from ehopt.linear.study import run
+from ehopt.linear.trim import load_operating_points, parse_op
+from ehopt.model.params import load_preset
+from ehopt.report.builders import build_report
+from ehopt.report.document import write_report
 
 STUDY = "linearize"
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "linearize"

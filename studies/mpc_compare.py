@@ -4,7 +4,7 @@ All closed loops run on the exact plant (stiction, hard saturation,
 deadband). References: step up 1 rad, step down 0.65 rad, sine 1 rad at 0.5 Hz,
 ramp 1 rad/s; then the plant off nominal (Le, Tc, Kh +/- 30 %) with the NMPC's
 model kept nominal. PD gains: ``results/tune_pd/summary.json`` (``pd.kp``,
-``pd.kd``), re-tuned with `ehopt.tune` if that file is absent.
+``pd.kd``), re-tuned with `ehopt.tuning.gains` if that file is absent.
 
 Usage::
 
@@ -23,10 +23,10 @@ import sys
 from pathlib import Path
 
 from ehopt.io import write_results
-from ehopt.mpc_study import pd_gains, run
-from ehopt.params import load_preset
-from ehopt.report import write_report
-from ehopt.report_mpc import build
+from ehopt.model.params import load_preset
+from ehopt.mpc.study import pd_gains, run
+from ehopt.report.document import write_report
+from ehopt.report.mpc import build
 
 STUDY = "mpc_compare"
 ROOT = Path(__file__).resolve().parents[1]

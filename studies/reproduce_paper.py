@@ -27,14 +27,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ehopt import references
 from ehopt.io import write_results
-from ehopt.metrics import tracking_metrics
-from ehopt.params import Params, load_preset
-from ehopt.plots import new_figure, response_figure, styled
-from ehopt.report import write_report
-from ehopt.report_builders import build_report
-from ehopt.simulate import SimResult, simulate
+from ehopt.model import references
+from ehopt.model.params import Params, load_preset
+from ehopt.report.builders import build_report
+from ehopt.report.document import write_report
+from ehopt.sim.closed_loop import SimResult, simulate
+from ehopt.sim.metrics import tracking_metrics
+from ehopt.sim.plots import new_figure, response_figure, styled
 
 STUDY = "reproduce_paper"
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "paper"

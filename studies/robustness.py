@@ -4,7 +4,7 @@ Thousands of closed-loop 1 rad step responses of the EXACT model (stiction,
 hard saturation, deadband) with parameters drawn from the uncertainty TOML
 (oil temperature 20-60 degC moving the bulk modulus, leakage and viscous
 friction; Coulomb friction, supply pressure, deadband), simulated in batches
-by `ehopt.batch` (CasADi ``map`` over the cores) and spread over a
+by `ehopt.sim.batch` (CasADi ``map`` over the cores) and spread over a
 `concurrent.futures` executor: processes (default), this process's threads,
 a local Dask cluster or a Dask scheduler (``--scheduler tcp://host:8786``).
 
@@ -12,10 +12,10 @@ a local Dask cluster or a Dask scheduler (``--scheduler tcp://host:8786``).
    (``pd.kp``, ``pd.kd``) when that study has run, else the tuner's default
    study run here (recorded as such).
 2. Robust designs, from draws of other seeds than the Monte Carlo: the
-   project's tuner (`ehopt.tune_study`, min-max NLP) on the nominal steps plus
+   project's tuner (`ehopt.tuning.study`, min-max NLP) on the nominal steps plus
    the pool draws where the nominal gains do worst; and a worst-case grid
    search over a scenario set grown from the pool's violators
-   (`ehopt.robust.robust_gains_scenario_loop`), no overshoot and |final error|
+   (`ehopt.sim.sweep.robust_gains_scenario_loop`), no overshoot and |final error|
    <= 1 % in every scenario.
 3. Both designs under the same Monte-Carlo samples (common random numbers,
    not the design scenarios): distributions of rise time, overshoot and final
@@ -30,7 +30,7 @@ Usage::
 
 Writes ``DIR/summary.json``, figures and the report (``report.html`` and its
 Markdown twin ``report.md``, built from the saved folder by
-`ehopt.report_robust`, as ``ehopt report DIR`` does; default
+`ehopt.report.robustness`, as ``ehopt report DIR`` does; default
 ``results/robustness``).
 """
 
@@ -46,15 +46,17 @@ from pathlib import Path
 
 import numpy as np
 
-from ehopt.batch import convergence_table
 from ehopt.io import write_results
-from ehopt.linearize import loop_margins
-from ehopt.params import load_preset
-from ehopt.plots import new_figure, styled
-from ehopt.references import step
-from ehopt.report import write_report
-from ehopt.report_builders import build_report
-from ehopt.robust import (
+from ehopt.linear.linearization import loop_margins
+from ehopt.model.params import load_preset
+from ehopt.model.references import step
+from ehopt.model.uncertainty import UncertaintyError, load_uncertainty
+from ehopt.report.builders import build_report
+from ehopt.report.document import write_report
+from ehopt.sim.batch import convergence_table
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.plots import new_figure, styled
+from ehopt.sim.sweep import (
     OVERSHOOT_THRESHOLD_PCT,
     SweepSpec,
     monte_carlo,
@@ -62,8 +64,6 @@ from ehopt.robust import (
     run_sweep,
     sweep_executor,
 )
-from ehopt.simulate import simulate
-from ehopt.uncertainty import UncertaintyError, load_uncertainty
 
 STUDY = "robustness"
 ROOT = Path(__file__).resolve().parents[1]
@@ -102,9 +102,9 @@ QUICK = {
 
 
 def _tune(specs, quick: bool, name: str):
-    """Run the project's tuner (`ehopt.tune_study`) on these scenarios, PD design only."""
-    from ehopt.study import default_study
-    from ehopt.tune_study import run as tune_run
+    """Run the project's tuner (`ehopt.tuning.study`) on these scenarios, PD design only."""
+    from ehopt.tuning.study import run as tune_run
+    from ehopt.tuning.study_file import default_study
 
     study = dataclasses.replace(
         default_study(),
@@ -126,7 +126,7 @@ def nominal_gains(quick: bool) -> tuple[float, float, str]:
             return float(pd["kp"]), float(pd["kd"]), str(TUNE_SUMMARY.relative_to(ROOT))
         except (KeyError, TypeError, ValueError, json.JSONDecodeError) as err:
             raise SystemExit(f"{TUNE_SUMMARY}: no usable pd.kp / pd.kd ({err})") from None
-    from ehopt.study import default_study
+    from ehopt.tuning.study_file import default_study
 
     kp, kd, out = _tune(default_study().scenario_specs, quick, "tune_pd")
     verdict = "certified on the exact model" if out.passed else f"NOT certified: {out.message}"
@@ -134,7 +134,7 @@ def nominal_gains(quick: bool) -> tuple[float, float, str]:
         kp,
         kd,
         (
-            "tuned by ehopt.tune_study's default study (steps up 1 rad, down 0.65 rad; "
+            "tuned by ehopt.tuning.study's default study (steps up 1 rad, down 0.65 rad; "
             f"no saved results/tune_pd), {verdict}"
         ),
     )
@@ -155,7 +155,7 @@ def critical_draws(pool, kp, kd, spec, executor, counts=(4, 2, 2)) -> list[int]:
 
 def tuner_robust(params, pool, draws, quick: bool) -> dict:
     """Robust gains from the tuner: min-max over the nominal steps and critical draws."""
-    from ehopt.study import ScenarioSpec, default_study
+    from ehopt.tuning.study_file import ScenarioSpec, default_study
 
     specs = list(default_study().scenario_specs)
     for i in draws:

@@ -1,7 +1,7 @@
 """The physical limit: minimum rise time and minimum arrival time of any drive signal.
 
 For the paper's two steps (up 1 rad, down 0.65 rad) the study solves the
-time-optimal control problems of `ehopt.optimal` (valve drive free within
+time-optimal control problems of `ehopt.limit.time_optimal` (valve drive free within
 +/-u_max, no overshoot, start and end at rest): minimum 10-90 % rise time and
 minimum time to arrive at rest at the reference. It replays each optimal
 drive open loop on the exact plant, compares with the PD design Kp = Kd = 3
@@ -27,16 +27,16 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.io import write_results
-from ehopt.optimal import (
+from ehopt.limit.time_optimal import (
     REG_END_TIME,
     REG_GRID,
     full_drive_speed,
     time_optimal_step,
 )
-from ehopt.params import load_preset
-from ehopt.plots import new_figure, styled
-from ehopt.references import step
-from ehopt.simulate import simulate
+from ehopt.model.params import load_preset
+from ehopt.model.references import step
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.plots import new_figure, styled
 
 STUDY = "time_optimal"
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "time_optimal"

@@ -24,10 +24,10 @@ import sys
 from pathlib import Path
 
 from ehopt.io import write_results
-from ehopt.report import write_report
-from ehopt.report_builders import build_report
-from ehopt.study import StudyError, default_study, load_study
-from ehopt.tune_study import run
+from ehopt.report.builders import build_report
+from ehopt.report.document import write_report
+from ehopt.tuning.study import run
+from ehopt.tuning.study_file import StudyError, default_study, load_study
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "tune_pd"
 

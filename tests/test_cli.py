@@ -11,10 +11,11 @@ import sys
 import numpy as np
 import pytest
 
-from ehopt import cli, references
-from ehopt.model import flow_to_eq8
-from ehopt.params import Params, load_preset
-from ehopt.simulate import CSV_COLUMNS, SimulationError, simulate
+from ehopt.cli import app as cli
+from ehopt.model import references
+from ehopt.model.params import Params, load_preset
+from ehopt.model.servo import flow_to_eq8
+from ehopt.sim.closed_loop import CSV_COLUMNS, SimulationError, simulate
 
 BASE = ["simulate", "--kp", "3", "--kd", "3", "--t-final", "1.5"]
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from ehopt import cli
+from ehopt.cli import app as cli
 
 
 @pytest.mark.parametrize(

@@ -12,11 +12,11 @@ import control as ct
 import numpy as np
 import pytest
 
-from ehopt.frequency import closed_loop_sweep, first_harmonic
-from ehopt.linear_analysis import gain_locus, step_comparison
-from ehopt.linearize import closed_loop, linearize, reference_path
-from ehopt.params import load_preset
-from ehopt.trim import trim
+from ehopt.linear.analysis import gain_locus, step_comparison
+from ehopt.linear.frequency import closed_loop_sweep, first_harmonic
+from ehopt.linear.linearization import closed_loop, linearize, reference_path
+from ehopt.linear.trim import trim
+from ehopt.model.params import load_preset
 
 ROOT = Path(__file__).resolve().parents[1]
 

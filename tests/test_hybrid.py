@@ -1,4 +1,4 @@
-"""Tests of the event-driven stick/slip simulation (`ehopt.hybrid` through `simulate`).
+"""Tests of the event-driven stick/slip simulation (`ehopt.sim.hybrid` through `simulate`).
 
 - the friction stall band: the exact model stops with the error the breakaway
   voltage predicts, where a smoothed friction creeps on (it must not hide stiction);
@@ -15,13 +15,13 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-import ehopt.simulate as sim
-from ehopt import references as refs
-from ehopt.hybrid import HybridIntegrator, SimulationError
-from ehopt.model import Smoothing, controller_voltage, param_symbols, servo_model
-from ehopt.params import load_preset
-from ehopt.scipy_reference import simulate_scipy
-from ehopt.simulate import simulate
+import ehopt.sim.closed_loop as sim
+from ehopt.model import references as refs
+from ehopt.model.params import load_preset
+from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, servo_model
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.hybrid import HybridIntegrator, SimulationError
+from ehopt.sim.scipy_reference import simulate_scipy
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,4 @@
-"""The fast path of `ehopt.hybrid` (one CVODES call per friction phase) against the classic one.
+"""The fast path of `ehopt.sim.hybrid` (one CVODES call per friction phase) against the classic one.
 
 Both paths integrate the same exact model; they must agree to the integrator
 tolerance on states, stick/slip sequence, switching times and modes. The fast
@@ -14,12 +14,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-import ehopt.simulate as sim
-from ehopt import hybrid
-from ehopt import references as refs
-from ehopt.hybrid import HybridIntegrator
-from ehopt.model import Smoothing
-from ehopt.params import load_preset
+import ehopt.sim.closed_loop as sim
+from ehopt.model import references as refs
+from ehopt.model.params import load_preset
+from ehopt.model.servo import Smoothing
+from ehopt.sim import hybrid
+from ehopt.sim.hybrid import HybridIntegrator
 
 
 @pytest.fixture(scope="module")

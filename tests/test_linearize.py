@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from ehopt.linear_analysis import hold_reference, hydraulics, linearization_record
-from ehopt.linearize import (
+from ehopt.linear.analysis import hold_reference, hydraulics, linearization_record
+from ehopt.linear.linearization import (
     SCALINGS,
     Margins,
     closed_loop,
@@ -18,9 +18,9 @@ from ehopt.linearize import (
     linearize,
     loop_margins,
 )
-from ehopt.model import controller_voltage, param_symbols, servo_model
-from ehopt.params import load_preset
-from ehopt.trim import OperatingSpec, trim
+from ehopt.linear.trim import OperatingSpec, trim
+from ehopt.model.params import load_preset
+from ehopt.model.servo import controller_voltage, param_symbols, servo_model
 
 
 @pytest.fixture(scope="module")

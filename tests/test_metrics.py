@@ -1,4 +1,4 @@
-"""Tests for ehopt.metrics against analytic responses and python-control."""
+"""Tests for ehopt.sim.metrics against analytic responses and python-control."""
 
 import json
 import math
@@ -7,7 +7,7 @@ import control
 import numpy as np
 import pytest
 
-from ehopt.metrics import StepMetrics, step_metrics, tracking_metrics
+from ehopt.sim.metrics import StepMetrics, step_metrics, tracking_metrics
 
 
 def first_order(t, tau=1.0):

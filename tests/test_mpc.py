@@ -9,17 +9,17 @@ import control
 import numpy as np
 import pytest
 
-from ehopt import references as refs
-from ehopt.hybrid import HybridIntegrator
-from ehopt.model import servo_model
-from ehopt.mpc import (
+from ehopt.model import references as refs
+from ehopt.model.params import load_preset
+from ehopt.model.servo import servo_model
+from ehopt.mpc.controller import (
     NMPC,
     MPCConfig,
     SampledPD,
     closed_loop_cost,
     run_closed_loop,
 )
-from ehopt.mpc_ocp import (
+from ehopt.mpc.ocp import (
     SCALE,
     NLPProblem,
     OCPConfig,
@@ -30,9 +30,9 @@ from ehopt.mpc_ocp import (
     tail_function,
     trim,
 )
-from ehopt.params import load_preset
-from ehopt.plant import SampledPlant
-from ehopt.simulate import simulate
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.hybrid import HybridIntegrator
+from ehopt.sim.plant import SampledPlant
 
 PAPER = load_preset("paper")
 
@@ -356,7 +356,7 @@ def test_bad_mpc_options_are_rejected():
 
 # --- command line and study ---------------------------------------------------------------------
 def test_cli_mpc_writes_csv_and_json(tmp_path, capsys):
-    from ehopt.cli import main
+    from ehopt.cli.app import main
 
     out = tmp_path / "run.csv"
     args = ["mpc", "--t-final", "0.1", "--no-jit", "--amplitude", "0.3", "--out", str(out)]
@@ -380,7 +380,7 @@ def test_cli_mpc_writes_csv_and_json(tmp_path, capsys):
     ],
 )
 def test_cli_mpc_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, match):
-    from ehopt.cli import main
+    from ehopt.cli.app import main
 
     out = tmp_path / "run.csv"
     args = ["mpc", "--t-final", "0.1", "--no-jit", "--out", str(out), *extra]

@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ehopt import nonlinear as nl
+from ehopt.model import nonlinear as nl
 
 X = np.linspace(-3.0, 3.0, 601)
 

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ehopt import collocation as col
-from ehopt.openloop import replay_open_loop
-from ehopt.params import load_preset
+from ehopt.limit import collocation as col
+from ehopt.model.params import load_preset
+from ehopt.sim.openloop import replay_open_loop
 
 P = load_preset("paper")
 

@@ -7,19 +7,19 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from ehopt.bangbang import bang_bang_step
-from ehopt.model import Smoothing
-from ehopt.openloop import replay_open_loop
-from ehopt.optimal import (
+from ehopt.limit.bangbang import bang_bang_step
+from ehopt.limit.time_optimal import (
     OptimalControlError,
     full_drive_speed,
     slew_rate_bound,
     time_optimal_arrival,
     time_optimal_step,
 )
-from ehopt.params import load_preset
-from ehopt.references import step
-from ehopt.simulate import simulate
+from ehopt.model.params import load_preset
+from ehopt.model.references import step
+from ehopt.model.servo import Smoothing
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.openloop import replay_open_loop
 
 P = load_preset("paper")
 SOLVED = ("Solve_Succeeded", "Solved_To_Acceptable_Level")

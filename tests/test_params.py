@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from ehopt.params import (
+from ehopt.model.params import (
     ParameterError,
     Params,
     list_presets,

@@ -9,8 +9,8 @@ from html.parser import HTMLParser
 import matplotlib.pyplot as plt
 import pytest
 
-from ehopt.params import load_preset
-from ehopt.report import (
+from ehopt.model.params import load_preset
+from ehopt.report.document import (
     Bullets,
     Equations,
     Figure,
@@ -23,7 +23,7 @@ from ehopt.report import (
     render_markdown,
     write_report,
 )
-from ehopt.report_sections import (
+from ehopt.report.sections import (
     assumptions_section,
     model_section,
     parameters_section,

@@ -15,18 +15,19 @@ import casadi
 import numpy as np
 import pytest
 
-import ehopt.linearize as linearize_module
-import ehopt.simulate as simulate_module
-import ehopt.trim as trim_module
-from ehopt import cli, references
+import ehopt.linear.linearization as linearize_module
+import ehopt.linear.trim as trim_module
+import ehopt.sim.closed_loop as simulate_module
+from ehopt.cli import app as cli
 from ehopt.io import read_summary
-from ehopt.linear_analysis import hydraulics
-from ehopt.linearize import linearize, loop_margins
-from ehopt.params import load_preset
-from ehopt.report import format_cell, render_markdown
-from ehopt.report_builders import BUILDERS, ReportError, build_report
-from ehopt.simulate import simulate
-from ehopt.trim import load_operating_points, parse_op, trim
+from ehopt.linear.analysis import hydraulics
+from ehopt.linear.linearization import linearize, loop_margins
+from ehopt.linear.trim import load_operating_points, parse_op, trim
+from ehopt.model import references
+from ehopt.model.params import load_preset
+from ehopt.report.builders import BUILDERS, ReportError, build_report
+from ehopt.report.document import format_cell, render_markdown
+from ehopt.sim.closed_loop import simulate
 
 RESULTS = Path(__file__).resolve().parents[1] / "results"
 

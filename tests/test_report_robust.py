@@ -1,4 +1,4 @@
-"""The robustness study's report (`ehopt.report_robust`) on the committed full run.
+"""The robustness study's report (`ehopt.report.robustness`) on the committed full run.
 
 Every section in order, a self-contained HTML with every saved figure embedded
 byte for byte, the saved probabilities of overshoot and gains shown, and
@@ -20,10 +20,10 @@ from pathlib import Path
 import casadi
 import pytest
 
-import ehopt.simulate as simulate_module
-from ehopt import cli
-from ehopt.report import format_cell
-from ehopt.report_builders import ReportError, build_report
+import ehopt.sim.closed_loop as simulate_module
+from ehopt.cli import app as cli
+from ehopt.report.builders import ReportError, build_report
+from ehopt.report.document import format_cell
 
 COMMITTED = Path(__file__).resolve().parents[1] / "results" / "robustness"
 SECTIONS = (

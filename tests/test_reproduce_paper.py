@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from ehopt.io import read_summary
-from ehopt.params import Params, load_preset
+from ehopt.model.params import Params, load_preset
 
 STUDY = Path(__file__).resolve().parents[1] / "studies" / "reproduce_paper.py"
 

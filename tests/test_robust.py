@@ -10,18 +10,18 @@ import textwrap
 import numpy as np
 import pytest
 
-from ehopt import references
-from ehopt.batch import BatchSimulator, convergence_table, step_function
-from ehopt.params import load_preset
-from ehopt.robust import (
+from ehopt.model import references
+from ehopt.model.params import load_preset
+from ehopt.model.uncertainty import UncertaintyError, load_uncertainty, uncertainty_from_mapping
+from ehopt.sim.batch import BatchSimulator, convergence_table, step_function
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.sweep import (
     SweepSpec,
     monte_carlo,
     robust_gains,
     run_sweep,
     sweep_executor,
 )
-from ehopt.simulate import simulate
-from ehopt.uncertainty import UncertaintyError, load_uncertainty, uncertainty_from_mapping
 
 P = load_preset("paper")
 
@@ -329,7 +329,7 @@ def test_robust_gains_meet_the_worst_case_constraint():
 def test_cli_robustness(capsys):
     import json
 
-    from ehopt.cli import main
+    from ehopt.cli.app import main
 
     rc = main(
         ["robustness", "--kp", "3", "--kd", "3", "--samples", "16", "--t-final", "1", "--json"]
@@ -377,6 +377,6 @@ def test_robustness_study_quick(tmp_path):
     assert set(s["designs"]) == {"nominal", "robust_nlp", "robust_grid"}
     for name in ("histograms", "scatter", "worst_cases", "robust_grid"):
         assert (out / f"{name}.png").stat().st_size > 1000
-    # the report is `ehopt.report_robust`'s, built from the saved folder (HTML + Markdown)
+    # the report is `ehopt.report.robustness`'s, built from the saved folder (HTML + Markdown)
     assert "# Robustness of the PD servo" in (out / "report.md").read_text()
     assert 'id="distributions"' in (out / "report.html").read_text()

@@ -14,25 +14,31 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from ehopt.linearize import closed_loop, linearize, loop_margins, reference_path
-from ehopt.metrics import step_metrics
-from ehopt.model import Smoothing
-from ehopt.params import load_preset
-from ehopt.references import step
-from ehopt.shooting import N_THETA, PAIRS, shooter, simulate_fixed_step, widths_vector
-from ehopt.simulate import simulate
-from ehopt.study import DEFAULT_STUDY_TOML, StudyError, default_study, load_study, parse_study
-from ehopt.trim import OperatingSpec
-from ehopt.tune import (
+from ehopt.linear.linearization import closed_loop, linearize, loop_margins, reference_path
+from ehopt.linear.trim import OperatingSpec
+from ehopt.model.params import load_preset
+from ehopt.model.references import step
+from ehopt.model.servo import Smoothing
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.metrics import step_metrics
+from ehopt.sim.shooting import N_THETA, PAIRS, shooter, simulate_fixed_step, widths_vector
+from ehopt.tuning.certify import certify
+from ehopt.tuning.gains import (
     Scenario,
     TuneError,
     TuneOptions,
-    certify,
     solve_gains,
     stall_error_bound,
     stall_voltage,
 )
-from ehopt.tune_study import QUICK_MESH
+from ehopt.tuning.study import QUICK_MESH
+from ehopt.tuning.study_file import (
+    DEFAULT_STUDY_TOML,
+    StudyError,
+    default_study,
+    load_study,
+    parse_study,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = load_preset("paper")
@@ -363,7 +369,7 @@ def test_quick_study_smoke(tmp_path):
     assert s["p"]["kd"] == 0.0
     for name in ("step_responses.png", "control_signals.png", "landscape.png"):
         assert (out / name).is_file(), name
-    # the report is built from the saved folder by ehopt.report_tune (HTML + Markdown twin)
+    # the report is built from the saved folder by ehopt.report.tune (HTML + Markdown twin)
     md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
     assert f"Kp = {pd['kp']:.6g}, Kd = {pd['kd']:.6g}" in md
     assert "verdict PASSED" in md and "](landscape.png)" in md

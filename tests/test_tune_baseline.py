@@ -1,4 +1,4 @@
-"""The derivative-free baseline of the tuning benchmark (`ehopt.tune_baseline`)."""
+"""The derivative-free baseline of the tuning benchmark (`ehopt.tuning.baseline`)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from ehopt.model import Smoothing
-from ehopt.study import default_study
-from ehopt.tune_baseline import nelder_mead_to_target, penalised_objective
+from ehopt.model.servo import Smoothing
+from ehopt.tuning.baseline import nelder_mead_to_target, penalised_objective
+from ehopt.tuning.study_file import default_study
 
 STUDY = default_study()
 SMOOTH = Smoothing().scaled(STUDY.options.width_factors[-1])

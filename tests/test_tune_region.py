@@ -11,11 +11,11 @@ from statistics import NormalDist
 
 import pytest
 
-from ehopt import report_tune
-from ehopt.confidence_region import valid_range
-from ehopt.params import load_preset
-from ehopt.report import render_markdown
-from ehopt.study import DEFAULT_STUDY_TOML, StudyError, default_study, parse_study
+from ehopt.model.params import load_preset
+from ehopt.report import tune as report_tune
+from ehopt.report.document import render_markdown
+from ehopt.tuning.confidence_region import valid_range
+from ehopt.tuning.study_file import DEFAULT_STUDY_TOML, StudyError, default_study, parse_study
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER = load_preset("paper")

@@ -1,0 +1,7 @@
+"""``python -m ehopt.cli``: the same entry point as the ``ehopt`` command."""
+
+import sys
+
+from ehopt.cli import main
+
+sys.exit(main())

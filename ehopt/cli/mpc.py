@@ -1,0 +1,252 @@
+"""``ehopt mpc``: one NMPC closed loop on the exact plant -> CSV + metrics + solve times.
+
+The parser and handler live here so that `ehopt.cli` only registers them
+(``_add_mpc`` / ``_run_mpc``); option checks reuse the shared helpers of
+`ehopt.cli` (imported at call time: `ehopt.cli` imports this module lazily).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ehopt.io import dumps
+
+HELP = "nonlinear MPC (real-time iteration or converged) on the exact servo: CSV, metrics, timing"
+DESCRIPTION = (
+    "Run the NMPC of ehopt.mpc.controller in closed loop on the exact plant (stick/slip friction, hard "
+    "saturation, deadband), sampled with a zero-order hold every --dt seconds. Prediction "
+    "model: the smoothed servo model with the preset's parameters (with --model-nominal: "
+    "without the --set changes, which then act on the plant only). Full state measured. "
+    "Prints step metrics (step reference) or tracking metrics, and the solve time per sample "
+    "with the deadline misses, failures and fallbacks."
+)
+EPILOG = (
+    "CSV columns: t [s], ref [rad], theta_load [rad], omega [rad/s], p_load [Pa], q [m^3/s], "
+    "u [V] (command held over the next sample; empty in the last row), solve_ms [ms]. "
+    "Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing is written)."
+)
+COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u", "solve_ms")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Declare the options of ``ehopt mpc`` (units in every help text)."""
+    p.add_argument(
+        "--solver",
+        choices=("rti", "sqp", "ipopt"),
+        default="rti",
+        help=(
+            "rti = one SQP iteration per sample (real time), sqp = Gauss-Newton SQP to "
+            "convergence, ipopt = IPOPT to convergence (default: %(default)s)"
+        ),
+    )
+    p.add_argument(
+        "--reference",
+        choices=("step", "sine", "ramp", "csv"),
+        default="step",
+        help="load-angle reference shape (default: %(default)s)",
+    )
+    p.add_argument(
+        "--amplitude",
+        type=float,
+        default=None,
+        metavar="VALUE",
+        help="step: signed size [rad]; sine: amplitude [rad]; ramp: slope [rad/s] (default 1.0)",
+    )
+    p.add_argument(
+        "--frequency",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="sine frequency [Hz] (default 1.0)",
+    )
+    p.add_argument(
+        "--t-step",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="time of the step / ramp start [s] (default 0)",
+    )
+    p.add_argument(
+        "--initial",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help="value before the step or ramp, sine offset, initial load angle [rad]",
+    )
+    p.add_argument(
+        "--reference-csv",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="CSV with columns t [s] and ref [rad] (with --reference csv)",
+    )
+    p.add_argument(
+        "--t-final",
+        type=float,
+        required=True,
+        metavar="SECONDS",
+        help="end time [s], a multiple of --dt",
+    )
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=2e-3,
+        metavar="SECONDS",
+        help="NMPC sample time Ts [s] (default %(default)g)",
+    )
+    p.add_argument(
+        "--horizon",
+        type=int,
+        default=20,
+        metavar="N",
+        help="prediction horizon [intervals of --dt] (default %(default)s)",
+    )
+    p.add_argument(
+        "--constraints",
+        choices=("soft", "hard"),
+        default="soft",
+        help="no-overshoot constraints: soft = exact L-infinity penalty (default), hard",
+    )
+    p.add_argument(
+        "--no-jit",
+        action="store_true",
+        help="do not compile the RTI's QP builder to C (slower, no compiler needed)",
+    )
+    p.add_argument(
+        "--deadline",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="computation deadline per sample [s] (default: --dt)",
+    )
+    p.add_argument(
+        "--kp",
+        type=float,
+        default=3.0,
+        help="Kp [1] of the saturated PD fallback (default %(default)g)",
+    )
+    p.add_argument(
+        "--kd",
+        type=float,
+        default=3.0,
+        help="Kd [1] of the saturated PD fallback (default %(default)g)",
+    )
+    p.add_argument(
+        "--model-nominal",
+        action="store_true",
+        help="the NMPC model ignores --set (plant/model mismatch experiments)",
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, metavar="FILE.csv", help="CSV file to write (optional)"
+    )
+    p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Handler of ``ehopt mpc`` (validates every option before any solver runs)."""
+    from ehopt.cli import app as cli
+    from ehopt.model.params import load_preset
+    from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
+    from ehopt.mpc.ocp import OCPConfig
+    from ehopt.sim.plant import SampledPlant
+
+    for option, value in (("--t-final", args.t_final), ("--dt", args.dt)):
+        if not (math.isfinite(value) and value > 0):
+            raise cli.UsageError(f"{option} {value}: must be a finite number > 0 s")
+    for option, value in (("--kp", args.kp), ("--kd", args.kd)):
+        if not (math.isfinite(value) and value >= 0):
+            raise cli.UsageError(f"{option} {value}: must be a finite number >= 0")
+    if args.deadline is not None and not (math.isfinite(args.deadline) and args.deadline > 0):
+        raise cli.UsageError(f"--deadline {args.deadline}: must be > 0 s")
+    k = round(args.t_final / args.dt)
+    if k < 1 or abs(k * args.dt - args.t_final) > 1e-9 * args.t_final:
+        raise cli.UsageError(f"--t-final {args.t_final}: must be a multiple of --dt {args.dt} s")
+    plant_params = cli._params_from_args(args)
+    model_params = load_preset(args.preset) if args.model_nominal else plant_params
+    ref, theta0 = cli._reference_from_args(args)
+    out = None if args.out is None else cli._check_out(args.out)
+    try:
+        ocp = OCPConfig(dt=args.dt, horizon=args.horizon, constraints=args.constraints)
+        cfg = MPCConfig(
+            ocp=ocp,
+            solver=args.solver,
+            jit=not args.no_jit,
+            deadline_s=args.deadline,
+            fallback_kp=args.kp,
+            fallback_kd=args.kd,
+        )
+    except ValueError as err:
+        raise cli.UsageError(str(err)) from None
+    ctrl = NMPC(model_params, ref, cfg)
+    plant = SampledPlant(plant_params, args.dt, np.array([theta0 * plant_params.n, 0, 0, 0]))
+    res = run_closed_loop(ctrl, plant, ref, args.t_final)
+    if out is not None:
+        cli._write_atomic(out, lambda tmp: _write_csv(res, tmp))
+    kind = "step" if "step" in res.metrics else "tracking"
+    metrics = res.metrics[kind]
+    if args.json:
+        print(
+            dumps(
+                {
+                    "command": "mpc",
+                    "solver": args.solver,
+                    "reference": ref.describe(),
+                    "dt_s": args.dt,
+                    "horizon": args.horizon,
+                    "constraints": args.constraints,
+                    "jit": not args.no_jit,
+                    "model_nominal": args.model_nominal,
+                    "metrics_kind": kind,
+                    "metrics": metrics,
+                    "tracking": res.metrics["tracking"],
+                    "effort_v2s": res.metrics["effort_v2s"],
+                    "solve_time_ms": res.metrics["solve_time_ms"],
+                    "deadline_s": cfg.deadline,
+                    "deadline_misses": res.deadline_misses,
+                    "failures": res.failures,
+                    "fallbacks": res.fallbacks,
+                    "statuses": res.statuses,
+                    "samples": len(res.u),
+                    "out": None if out is None else str(out),
+                    "plant_params": plant_params.to_dict(),
+                    "model_params": model_params.to_dict(),
+                }
+            ),
+            end="",
+        )
+        return 0
+    st = res.metrics["solve_time_ms"]
+    print(
+        f"{ref.describe()}; NMPC {args.solver}, Ts = {1e3 * args.dt:g} ms, N = {args.horizon}, "
+        f"{args.constraints} no-overshoot constraints; exact plant, t = 0..{args.t_final:g} s"
+    )
+    if out is not None:
+        print(f"wrote {out} ({len(res.t)} rows; columns {', '.join(COLUMNS)})")
+    print(f"{kind} metrics:")
+    for key, value in metrics.items():
+        print(f"  {key:<18} {'n/a' if value is None else format(value, '.4g')}")
+    print(
+        f"solve time per sample: p50 {st['p50']:.3g} ms, p99 {st['p99']:.3g} ms, "
+        f"max {st['max']:.3g} ms (deadline {1e3 * cfg.deadline:g} ms)"
+    )
+    print(
+        f"samples {len(res.u)}: deadline misses {res.deadline_misses}, failures "
+        f"{res.failures}, fallbacks {res.fallbacks}"
+    )
+    return 0
+
+
+def _write_csv(res, path: Path) -> None:
+    with Path(path).open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(COLUMNS)
+        for k in range(len(res.t)):
+            last = k == len(res.u)
+            row = [res.t[k], res.ref[k], res.theta_load[k], *res.x[k, 1:]]
+            row += ["", ""] if last else [res.u[k], 1e3 * res.solve_times_s[k]]
+            writer.writerow([v if v == "" else f"{v:.10g}" for v in row])

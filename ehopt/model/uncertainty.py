@@ -1,0 +1,393 @@
+"""Parameter uncertainty: distributions from TOML, strict validation, sampling.
+
+A `Uncertainty` describes how the servo's parameters spread around their
+nominal values: an oil temperature ``T`` (which moves the bulk modulus, the
+leakage and the viscous friction through per-parameter temperature laws)
+and independent per-parameter distributions (uniform, normal with optional
+truncation, lognormal), either as factors on the nominal value or as
+absolute values with a unit. The shipped ``uncertainty.toml`` documents the
+schema; every key is checked and unknown ones rejected, naming the table and
+key, before anything is sampled.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from ehopt.model.params import ParameterError, Params, _field
+
+__all__ = [
+    "Distribution",
+    "ParameterSpread",
+    "Samples",
+    "Uncertainty",
+    "UncertaintyError",
+    "load_uncertainty",
+    "uncertainty_from_mapping",
+]
+
+DISTRIBUTIONS = {
+    "uniform": ("low", "high"),
+    "normal": ("mean", "std"),
+    "lognormal": ("median", "sigma"),
+}
+_OPTIONAL = {"normal": ("low", "high")}
+LAWS = ("none", "linear", "exponential")
+SCALES = ("relative", "absolute")
+
+
+class UncertaintyError(ParameterError):
+    """An uncertainty file or table is invalid; the message names table and key."""
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """A scalar distribution; ``kind`` one of ``DISTRIBUTIONS``, arguments in ``args``."""
+
+    kind: str
+    args: Mapping[str, float]
+
+    def support(self) -> tuple[float, float]:
+        """Smallest and largest value the distribution can produce."""
+        a = self.args
+        if self.kind == "uniform":
+            return a["low"], a["high"]
+        if self.kind == "normal":
+            return a.get("low", -math.inf), a.get("high", math.inf)
+        return 0.0, math.inf
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` independent draws (n,)."""
+        a = self.args
+        if self.kind == "uniform":
+            return rng.uniform(a["low"], a["high"], n)
+        if self.kind == "lognormal":
+            return a["median"] * np.exp(a["sigma"] * rng.standard_normal(n))
+        lo = (a.get("low", -math.inf) - a["mean"]) / a["std"]
+        hi = (a.get("high", math.inf) - a["mean"]) / a["std"]
+        return stats.truncnorm.rvs(lo, hi, loc=a["mean"], scale=a["std"], size=n, random_state=rng)
+
+    def describe(self) -> str:
+        args = ", ".join(f"{k} = {v:g}" for k, v in self.args.items())
+        return f"{self.kind}({args})"
+
+
+@dataclass(frozen=True)
+class ParameterSpread:
+    """How one parameter varies: distribution, scale, unit factor, temperature law."""
+
+    name: str
+    distribution: Distribution
+    scale: str
+    unit: str
+    to_si: float
+    law: str
+    coefficient: float
+    note: str
+
+    def temperature_factor(self, dT: np.ndarray) -> np.ndarray:
+        """Multiplicative temperature factor for ``dT = T - T_ref`` [K]."""
+        if self.law == "linear":
+            return 1 + self.coefficient * dT
+        if self.law == "exponential":
+            return np.exp(self.coefficient * dT)
+        return np.ones_like(dT)
+
+    def describe(self) -> str:
+        what = "x nominal" if self.scale == "relative" else self.unit
+        law = "" if self.law == "none" else f", {self.law} in T with {self.coefficient:g} /K"
+        return f"{self.name}: {self.distribution.describe()} {what}{law}"
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Parameter samples: ``values`` (n, 16) SI in `Params.names()` order, ``temperature`` (n,)."""
+
+    values: np.ndarray
+    temperature: np.ndarray
+    varied: tuple[str, ...]
+    seed: int | None
+
+    def params(self, i: int) -> Params:
+        """Sample ``i`` as a validated `Params`."""
+        return Params(**dict(zip(Params.names(), self.values[i].tolist(), strict=True)))
+
+    def column(self, name: str) -> np.ndarray:
+        """All samples of one parameter (n,) [SI]."""
+        return self.values[:, Params.names().index(name)]
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Oil temperature plus per-parameter spreads (see module docstring)."""
+
+    temperature: Distribution
+    reference_temperature: float
+    spreads: tuple[ParameterSpread, ...]
+    description: str = ""
+    origin: str = "uncertainty"
+
+    @property
+    def varied(self) -> tuple[str, ...]:
+        return tuple(s.name for s in self.spreads)
+
+    def sample(self, nominal: Params, n: int, seed: int | None = 0) -> Samples:
+        """Draw ``n`` parameter sets around ``nominal`` (reproducible with ``seed``).
+
+        Raises
+        ------
+        UncertaintyError if a draw breaks a parameter rule (e.g. a relative
+        spread of a parameter whose nominal value is 0 cannot move it).
+        """
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise UncertaintyError(f"number of samples n = {n!r} must be an integer >= 1")
+        rng = np.random.default_rng(seed)
+        temp = self.temperature.sample(rng, n)
+        dT = temp - self.reference_temperature
+        values = np.tile(nominal.to_vector(), (n, 1))
+        names = Params.names()
+        for spread in self.spreads:
+            if spread.scale == "relative" and getattr(nominal, spread.name) == 0:
+                raise UncertaintyError(
+                    f"{self.origin}: [parameters.{spread.name}] is a relative spread, but the "
+                    f"nominal {spread.name} is 0, so it cannot vary; use scale = 'absolute'"
+                )
+            draw = spread.distribution.sample(rng, n)
+            base = draw * getattr(nominal, spread.name) if spread.scale == "relative" else draw
+            if spread.scale == "absolute":
+                base = base * spread.to_si
+            values[:, names.index(spread.name)] = base * spread.temperature_factor(dT)
+        _check_samples(values, self.origin)
+        return Samples(values, temp, self.varied, seed)
+
+    def describe(self) -> list[str]:
+        """One line per random input, for reports."""
+        lines = [
+            f"oil temperature: {self.temperature.describe()} degC "
+            f"(nominal values at {self.reference_temperature:g} degC)"
+        ]
+        return lines + [s.describe() for s in self.spreads]
+
+    def to_dict(self) -> dict:
+        return {
+            "origin": self.origin,
+            "description": self.description,
+            "temperature": {
+                "distribution": self.temperature.kind,
+                **self.temperature.args,
+                "reference_degC": self.reference_temperature,
+            },
+            "parameters": {
+                s.name: {
+                    "distribution": s.distribution.kind,
+                    **s.distribution.args,
+                    "scale": s.scale,
+                    "unit": s.unit,
+                    "temperature_law": s.law,
+                    "temperature_coefficient_per_K": s.coefficient,
+                    "note": s.note,
+                }
+                for s in self.spreads
+            },
+        }
+
+
+def _check_samples(values: np.ndarray, origin: str) -> None:
+    names = Params.names()
+    for j, name in enumerate(names):
+        col = values[:, j]
+        rule = _field(name).metadata["rule"]
+        bad = {
+            "positive": ~(col > 0),
+            "nonnegative": ~(col >= 0),
+            "nonzero": ~(col != 0),
+        }[rule] | ~np.isfinite(col)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise UncertaintyError(
+                f"{origin}: sample {i} has {name} = {col[i]:g} {Params.unit(name)}, "
+                f"which must be {rule}; narrow the distribution of {name}"
+            )
+    beta, u_max = values[:, names.index("beta")], values[:, names.index("u_max")]
+    if np.any(beta >= u_max):
+        i = int(np.flatnonzero(beta >= u_max)[0])
+        raise UncertaintyError(
+            f"{origin}: sample {i} has beta = {beta[i]:g} V >= u_max = {u_max[i]:g} V"
+        )
+
+
+def _number(where: str, key: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise UncertaintyError(f"{where}: {key} = {value!r} is not a number")
+    if not math.isfinite(value):
+        raise UncertaintyError(f"{where}: {key} = {value} is not finite")
+    return float(value)
+
+
+def _distribution(where: str, table: Mapping, extra_keys: set[str]) -> Distribution:
+    kind = table.get("distribution")
+    if kind not in DISTRIBUTIONS:
+        raise UncertaintyError(
+            f"{where}: distribution = {kind!r} must be one of {sorted(DISTRIBUTIONS)}"
+        )
+    needed, optional = DISTRIBUTIONS[kind], _OPTIONAL.get(kind, ())
+    allowed = {"distribution", *needed, *optional, *extra_keys}
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise UncertaintyError(
+            f"{where}: unknown key(s) {unknown} for a {kind} distribution; "
+            f"allowed: {sorted(allowed)}"
+        )
+    missing = [k for k in needed if k not in table]
+    if missing:
+        raise UncertaintyError(f"{where}: a {kind} distribution needs {missing}")
+    args = {k: _number(where, k, table[k]) for k in (*needed, *optional) if k in table}
+    if kind == "uniform" and not args["low"] < args["high"]:
+        raise UncertaintyError(
+            f"{where}: low = {args['low']:g} must be below high = {args['high']:g}"
+        )
+    if kind == "normal":
+        if args["std"] <= 0:
+            raise UncertaintyError(f"{where}: std = {args['std']:g} must be > 0")
+        lo, hi = args.get("low", -math.inf), args.get("high", math.inf)
+        if not lo < hi:
+            raise UncertaintyError(f"{where}: low = {lo:g} must be below high = {hi:g}")
+        if not lo <= args["mean"] <= hi:
+            raise UncertaintyError(f"{where}: mean = {args['mean']:g} outside [low, high]")
+    if kind == "lognormal":
+        if args["median"] <= 0:
+            raise UncertaintyError(f"{where}: median = {args['median']:g} must be > 0")
+        if args["sigma"] <= 0:
+            raise UncertaintyError(f"{where}: sigma = {args['sigma']:g} must be > 0")
+    return Distribution(kind, args)
+
+
+_SPREAD_KEYS = {"scale", "unit", "temperature_law", "temperature_coefficient", "note"}
+
+
+def _spread(name: str, table: object, origin: str, t_range: tuple[float, float], t_ref: float):
+    where = f"{origin}: [parameters.{name}]"
+    try:
+        f = _field(name)
+    except ParameterError:
+        raise UncertaintyError(
+            f"{where}: unknown parameter {name!r}; known: {', '.join(Params.names())}"
+        ) from None
+    if not isinstance(table, Mapping):
+        raise UncertaintyError(f"{where} must be a table")
+    dist = _distribution(where, table, _SPREAD_KEYS)
+    scale = table.get("scale")
+    if scale not in SCALES:
+        raise UncertaintyError(f"{where}: scale = {scale!r} must be one of {list(SCALES)}")
+    units = f.metadata["units"]
+    if scale == "absolute":
+        unit = table.get("unit")
+        if unit not in units:
+            raise UncertaintyError(
+                f"{where}: unit = {unit!r} not accepted for {name}; use one of {sorted(units)}"
+            )
+        to_si = units[unit]
+    else:
+        if "unit" in table:
+            raise UncertaintyError(f"{where}: unit is only used with scale = 'absolute'")
+        unit, to_si = "1", 1.0
+    law = table.get("temperature_law", "none")
+    if law not in LAWS:
+        raise UncertaintyError(f"{where}: temperature_law = {law!r} must be one of {list(LAWS)}")
+    if law == "none":
+        if "temperature_coefficient" in table:
+            raise UncertaintyError(
+                f"{where}: temperature_coefficient needs temperature_law 'linear' or 'exponential'"
+            )
+        coef = 0.0
+    else:
+        if "temperature_coefficient" not in table:
+            raise UncertaintyError(
+                f"{where}: temperature_law = {law!r} needs temperature_coefficient"
+            )
+        coef = _number(where, "temperature_coefficient", table["temperature_coefficient"])
+    note = table.get("note", "")
+    if not isinstance(note, str):
+        raise UncertaintyError(f"{where}: note must be text")
+    # The support must respect the parameter's sign rule (temperature factors are > 0).
+    rule = f.metadata["rule"]
+    lo, hi = dist.support()
+    if law == "linear":
+        worst = min(1 + coef * (t_range[0] - t_ref), 1 + coef * (t_range[1] - t_ref))
+        if not worst > 0:
+            raise UncertaintyError(
+                f"{where}: temperature factor 1 + {coef:g}*(T - {t_ref:g}) reaches {worst:g} "
+                f"over T in [{t_range[0]:g}, {t_range[1]:g}] degC; it must stay > 0"
+            )
+    if rule in ("positive", "nonnegative"):
+        limit_ok = lo > 0 if rule == "positive" else lo >= 0
+        if dist.kind == "lognormal":
+            limit_ok = True
+        if not limit_ok:
+            raise UncertaintyError(
+                f"{where}: the distribution reaches {lo:g}, but {name} must be {rule}; "
+                "give a low bound (truncation) inside the allowed range"
+            )
+    return ParameterSpread(name, dist, scale, unit, to_si, law, coef, note)
+
+
+def uncertainty_from_mapping(data: Mapping, origin: str = "uncertainty") -> Uncertainty:
+    """Build and validate an `Uncertainty` from a parsed TOML mapping."""
+    unknown = sorted(set(data) - {"settings", "temperature", "parameters"})
+    if unknown:
+        raise UncertaintyError(
+            f"{origin}: unknown table(s) {unknown}; allowed: settings, temperature, parameters"
+        )
+    settings = data.get("settings", {})
+    if not isinstance(settings, Mapping) or set(settings) - {"description"}:
+        raise UncertaintyError(f"{origin}: [settings] may only hold 'description'")
+    if "temperature" not in data or not isinstance(data["temperature"], Mapping):
+        raise UncertaintyError(f"{origin}: missing [temperature] table")
+    ttable = data["temperature"]
+    where = f"{origin}: [temperature]"
+    temp = _distribution(where, ttable, {"reference", "unit", "note"})
+    if ttable.get("unit", "degC") != "degC":
+        raise UncertaintyError(f"{where}: unit = {ttable['unit']!r} must be 'degC'")
+    if "reference" not in ttable:
+        raise UncertaintyError(f"{where}: needs reference (temperature of the nominal values)")
+    t_ref = _number(where, "reference", ttable["reference"])
+    t_range = temp.support()
+    if not (math.isfinite(t_range[0]) and math.isfinite(t_range[1])):
+        raise UncertaintyError(f"{where}: the temperature needs a bounded distribution (low, high)")
+    if t_range[0] < -273.15:
+        raise UncertaintyError(f"{where}: low = {t_range[0]:g} degC is below absolute zero")
+    params = data.get("parameters", {})
+    if not isinstance(params, Mapping) or not params:
+        raise UncertaintyError(f"{origin}: [parameters] needs at least one [parameters.NAME] table")
+    spreads = tuple(_spread(n, t, origin, t_range, t_ref) for n, t in params.items())
+    description = settings.get("description", "")
+    if not isinstance(description, str):
+        raise UncertaintyError(f"{origin}: [settings] description must be text")
+    return Uncertainty(temp, t_ref, spreads, description, origin)
+
+
+def load_uncertainty(name_or_path: str | Path = "uncertainty") -> Uncertainty:
+    """Load a shipped uncertainty preset by name or a TOML file by path."""
+    path = Path(name_or_path)
+    if path.suffix == ".toml":
+        if not path.is_file():
+            raise UncertaintyError(f"uncertainty file {str(path)!r} does not exist")
+        text, origin = path.read_text(), str(path)
+    else:
+        shipped = resources.files("ehopt") / "presets" / f"{name_or_path}.toml"
+        if not shipped.is_file():
+            raise UncertaintyError(f"unknown uncertainty preset {str(name_or_path)!r}")
+        text, origin = shipped.read_text(), f"preset {name_or_path}"
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise UncertaintyError(f"{origin}: invalid TOML: {err}") from None
+    return uncertainty_from_mapping(data, origin)

@@ -1,0 +1,480 @@
+"""Nonlinear MPC of the servo, run in closed loop on the exact sampled plant.
+
+Controllers share one protocol: ``reset(x0, t0)`` then, every sample,
+``step(t, x) -> ControlMove`` with the full measured state ``x`` (SI; state
+estimation is out of scope: the tachogenerator and position transducer
+measure theta and omega, pressure transducers would give p_load, and q is
+the valve's lagged flow, which an observer would reconstruct from u).
+
+- `NMPC` with ``solver="rti"``: one Gauss-Newton SQP iteration per sample
+  (real-time iteration), warm-started by shifting; QP built by a compiled
+  CasADi function and solved by a dense active-set solver (`ehopt.mpc.ocp`).
+- `NMPC` with ``solver="ipopt"``: the same problem solved to convergence by
+  IPOPT every sample (the reference the RTI is measured against).
+- `SampledPD`: the paper's PD law sampled with a zero-order hold, saturated;
+  also the last-resort fallback of the NMPC.
+
+A sample whose solve fails, or (``on_deadline="fallback"``) takes longer than
+the deadline (default Ts), is counted and the controller falls back: first
+to its previous plan shifted by one sample, then, once that plan is used up,
+to the saturated PD. Nothing a solver does escapes as an exception.
+`run_closed_loop` drives any controller against a `SampledPlant` (the exact
+model: stiction, hard saturation, deadband), never against the prediction
+model.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ehopt.model.params import Params
+from ehopt.model.references import Reference
+from ehopt.mpc.ocp import SCALE, NLPProblem, OCPConfig, RTIProblem, trim
+from ehopt.sim.metrics import step_metrics, tracking_metrics
+from ehopt.sim.plant import SampledPlant
+
+__all__ = [
+    "ClosedLoopResult",
+    "ControlMove",
+    "MPCConfig",
+    "NMPC",
+    "SampledPD",
+    "run_closed_loop",
+    "reference_rate",
+    "closed_loop_cost",
+]
+
+SOLVERS = ("rti", "ipopt", "sqp")
+
+
+@dataclass(frozen=True)
+class ControlMove:
+    """What a controller did in one sample.
+
+    Attributes
+    ----------
+    u : valve command applied over the next sample [V]
+    solve_time_s : wall time of the computation [s]
+    cpu_time_s : CPU time of the computing thread [s] (excludes time the OS gave to
+        other jobs: on a shared machine the wall time includes preemptions)
+    status : solver status text
+    failed : the solver failed (no usable solution)
+    fallback : ``u`` came from a fallback (shifted plan or PD), not this sample's solve
+    deadline_miss : the computation took longer than the deadline
+    iterations : solver iterations (QPs or IPOPT iterations)
+    """
+
+    u: float
+    solve_time_s: float = 0.0
+    cpu_time_s: float = 0.0
+    status: str = "ok"
+    failed: bool = False
+    fallback: bool = False
+    deadline_miss: bool = False
+    iterations: int = 0
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """NMPC options on top of the OCP (`ehopt.mpc.ocp.OCPConfig`).
+
+    Attributes
+    ----------
+    ocp : discretisation, horizon, weights, constraints
+    solver : ``"rti"`` (one SQP iteration per sample), ``"sqp"`` (Gauss-Newton
+        SQP iterated to ``tol``) or ``"ipopt"`` (converged NLP)
+    qp_solver : CasADi conic plugin for the RTI's dense QP
+    jit : compile the RTI's QP-building function to C (needs gcc)
+    deadline_s : computation deadline per sample [s] (default: the sample time)
+    deadline_clock : ``"cpu"`` (default: the computing thread's CPU time, what the
+        computation costs on a dedicated core) or ``"wall"`` (wall clock, which on
+        this shared 2-core machine also counts other jobs' time slices); both are
+        recorded either way
+    on_deadline : ``"fallback"`` (real time: a late result is not applied, the
+        shifted plan is) or ``"count"`` (offline ideal: count, apply anyway)
+    fallback_kp, fallback_kd : gains of the saturated PD fallback
+    sqp_max_iter, sqp_tol : limits of the ``"sqp"`` solver (max |du| [V]); a sample
+        where it does not converge is finished by IPOPT on the same NLP
+    """
+
+    ocp: OCPConfig = field(default_factory=OCPConfig)
+    solver: str = "rti"
+    qp_solver: str = "qpoases"
+    jit: bool = True
+    deadline_s: float | None = None
+    deadline_clock: str = "cpu"
+    on_deadline: str = "fallback"
+    fallback_kp: float = 3.0
+    fallback_kd: float = 3.0
+    sqp_max_iter: int = 30
+    sqp_tol: float = 1e-6
+
+    def __post_init__(self) -> None:
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver = {self.solver!r} must be one of {SOLVERS}")
+        if self.deadline_clock not in ("cpu", "wall"):
+            raise ValueError(f"deadline_clock = {self.deadline_clock!r} must be 'cpu' or 'wall'")
+        if self.on_deadline not in ("fallback", "count"):
+            raise ValueError(f"on_deadline = {self.on_deadline!r} must be 'fallback' or 'count'")
+        if self.deadline_s is not None and not (
+            math.isfinite(self.deadline_s) and self.deadline_s > 0
+        ):
+            raise ValueError(f"deadline_s = {self.deadline_s} s must be positive")
+        for name in ("fallback_kp", "fallback_kd"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} = {value} must be finite and >= 0")
+
+    @property
+    def dt(self) -> float:
+        return self.ocp.dt
+
+    @property
+    def deadline(self) -> float:
+        return self.ocp.dt if self.deadline_s is None else self.deadline_s
+
+
+def reference_rate(reference: Reference, t: np.ndarray, dt: float) -> np.ndarray:
+    """d/dt of the load-angle reference [rad/s] at times ``t`` (0 across a step's jump)."""
+    t = np.asarray(t, dtype=float)
+    kind = reference.kind
+    if kind == "step":
+        return np.zeros_like(t)
+    if kind == "sine":
+        w = 2 * np.pi * reference.frequency_hz
+        return reference.amplitude * w * np.cos(w * t)
+    if kind == "ramp":
+        return np.where(t >= reference.t_start, reference.amplitude, 0.0)
+    h = 0.5 * dt
+    return (reference(t + h) - reference(t - h)) / (2 * h)
+
+
+def reference_side(reference: Reference, t: np.ndarray) -> np.ndarray:
+    """No-overshoot side per time: sign of a step after its instant, else 0 (no constraint)."""
+    t = np.asarray(t, dtype=float)
+    if reference.kind != "step":
+        return np.zeros_like(t)
+    return np.where(t >= reference.t_start, math.copysign(1.0, reference.amplitude), 0.0)
+
+
+def pd_voltage(params: Params, kp: float, kd: float, ref: float, x: np.ndarray) -> float:
+    """Paper's PD law ``u = Ka (Kp e1 + Kd e2)`` [V], saturated at ±u_max."""
+    e1 = params.Ks * ref - params.Ks * x[0] / params.n
+    e2 = -params.Kt * x[1]
+    u = params.Ka * (kp * e1 + kd * e2)
+    return float(np.clip(u, -params.u_max, params.u_max))
+
+
+class SampledPD:
+    """The paper's PD law, sampled with a zero-order hold and saturated.
+
+    Parameters
+    ----------
+    params : controller's parameter values (Ka, Ks, Kt, n, u_max)
+    reference : load-angle reference
+    kp, kd : gains
+    dt : sample time [s]
+    """
+
+    name = "pd_sampled"
+
+    def __init__(self, params: Params, reference: Reference, kp: float, kd: float, dt: float):
+        self.params, self.reference, self.kp, self.kd, self.dt = params, reference, kp, kd, dt
+
+    def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
+        """Nothing to reset (static law)."""
+
+    def step(self, t: float, x: np.ndarray) -> ControlMove:
+        start, cpu = time.perf_counter(), time.thread_time()
+        u = pd_voltage(self.params, self.kp, self.kd, float(self.reference(t)), x)
+        return ControlMove(u, time.perf_counter() - start, time.thread_time() - cpu)
+
+
+class NMPC:
+    """Nonlinear MPC of the servo (see the module docstring).
+
+    Parameters
+    ----------
+    params : parameters of the prediction model (nominal; the plant may differ)
+    reference : load-angle reference; the controller previews it over the horizon
+    config : options
+    """
+
+    def __init__(self, params: Params, reference: Reference, config: MPCConfig | None = None):
+        self.params, self.reference = params, reference
+        self.config = config or MPCConfig()
+        cfg = self.config
+        self.N = cfg.ocp.horizon
+        self.dt = cfg.ocp.dt
+        if cfg.solver == "ipopt":
+            self.problem = NLPProblem(params, cfg.ocp)
+        else:
+            self.problem = RTIProblem(params, cfg.ocp, jit=cfg.jit, qp_solver=cfg.qp_solver)
+        self.name = {"rti": "nmpc_rti", "ipopt": "nmpc_ipopt", "sqp": "nmpc_sqp"}[cfg.solver]
+        self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
+        self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
+        self._trim_at_rest = trim(params, np.zeros(self.N + 1))
+        self.reset(np.zeros(4))
+
+    # --- horizon data ---------------------------------------------------------------
+    def horizon_data(self, t: float):
+        """Scaled state reference (4, N+1), input reference (N,), sides (N+1,) at time ``t``."""
+        ts = t + self.dt * np.arange(self.N + 1)
+        r = self.reference(ts)
+        rate = reference_rate(self.reference, ts, self.dt)
+        if rate.any():
+            zref, uref = trim(self.params, rate)
+        else:  # at rest (steps, holds): the same trim every sample
+            zref, uref = self._trim_at_rest[0].copy(), self._trim_at_rest[1]
+        zref[0] = self.params.n * r / SCALE[0]
+        return zref, uref[: self.N], reference_side(self.reference, ts)
+
+    def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
+        """Cold start at state ``x0`` (SI): guess = x0 held, inputs 0."""
+        z0 = np.asarray(x0, dtype=float) / SCALE
+        self.zbar = np.tile(z0[:, None], (1, self.N + 1))
+        self.ubar = np.zeros(self.N)
+        self.plan: np.ndarray | None = None  # last successful input plan
+        self.plan_age = 0
+        self.u_prev = 0.0
+        self.prediction: np.ndarray | None = None  # last predicted scaled states
+
+    # --- one sample ---------------------------------------------------------------------
+    def step(self, t: float, x: np.ndarray) -> ControlMove:
+        """Measure ``x`` (SI) at time ``t`` [s], return the command for the next sample."""
+        cfg = self.config
+        start, cpu = time.perf_counter(), time.thread_time()
+        zmeas = np.asarray(x, dtype=float) / SCALE
+        zref, uref, side = self.horizon_data(t)
+        try:
+            ok, status, iters = self._solve(zmeas, zref, uref, side)
+        except Exception as err:  # noqa: BLE001 - a controller bug must not crash the loop
+            ok, status, iters = False, f"{type(err).__name__}: {err}", 0
+        elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu
+        late = (cpu if cfg.deadline_clock == "cpu" else elapsed) > cfg.deadline
+        use_fallback = (not ok) or (late and cfg.on_deadline == "fallback")
+        if ok:
+            plan = self.ubar.copy()
+        if use_fallback:
+            u = self._fallback(t, x)
+        else:
+            u = float(plan[0])
+            self.plan, self.plan_age = plan, 0
+        if ok and use_fallback:  # late: keep the (finished) plan for the next samples
+            self.plan, self.plan_age = plan, 1
+        self.u_prev = u
+        self._shift(ok, zmeas)
+        move = ControlMove(u, elapsed, cpu, status, not ok, use_fallback, late, iters)
+        return move
+
+    def _solve(self, zmeas, zref, uref, side) -> tuple[bool, str, int]:
+        cfg = self.config
+        if cfg.solver == "ipopt":
+            Z, U, _, ok, status, iters = self.problem.solve(
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev
+            )
+            if ok:
+                self.zbar, self.ubar = Z, U
+            return ok, status, iters
+        max_iter = 1 if cfg.solver == "rti" else cfg.sqp_max_iter
+        for it in range(1, max_iter + 1):
+            du, _, dz, ok, status = self.problem.iterate(
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev
+            )
+            if not ok:
+                return False, status, it
+            self.zbar = self.zbar + dz
+            self.ubar = np.clip(self.ubar + du, -self.params.u_max, self.params.u_max)
+            if cfg.solver == "sqp" and np.max(np.abs(du)) < cfg.sqp_tol:
+                return True, f"converged in {it} iterations", it
+        if cfg.solver == "sqp":
+            # full-step Gauss-Newton SQP has no globalisation and can cycle between
+            # active sets: finish this sample with IPOPT on the same NLP
+            if self._ipopt is None:
+                self._ipopt = NLPProblem(self.params, cfg.ocp)
+            Z, U, _, ok, status, iters = self._ipopt.solve(
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev
+            )
+            if ok:
+                self.zbar, self.ubar = Z, U
+            return (
+                ok,
+                f"SQP not converged in {max_iter} iterations; IPOPT: {status}",
+                max_iter + iters,
+            )
+        return True, status, 1
+
+    def _fallback(self, t: float, x: np.ndarray) -> float:
+        """Shifted previous plan while it lasts, then the saturated PD."""
+        if self.plan is not None and self.plan_age < len(self.plan):
+            u = float(self.plan[self.plan_age])
+            self.plan_age += 1
+            return u
+        return self._pd.step(t, x).u
+
+    def _shift(self, ok: bool, zmeas: np.ndarray) -> None:
+        """Warm start for the next sample: the trajectory shifted by one interval."""
+        self.prediction = self.zbar.copy() if ok else None
+        if not ok:  # restart the guess from the measurement: the old one led nowhere
+            self.zbar = np.tile(zmeas[:, None], (1, self.N + 1))
+            self.ubar = np.zeros(self.N) if self.plan is None else self._shifted_plan()
+            return
+        # last node: one more interval of the model under the last input held
+        z_end = np.asarray(self.problem.phi(self.zbar[:, -1], self.ubar[-1])).ravel()
+        self.zbar = np.concatenate([self.zbar[:, 1:], z_end[:, None]], axis=1)
+        self.ubar = np.concatenate([self.ubar[1:], self.ubar[-1:]])
+
+    def _shifted_plan(self) -> np.ndarray:
+        k = min(self.plan_age, len(self.plan) - 1)
+        rest = self.plan[k:]
+        return np.concatenate([rest, np.full(self.N - len(rest), rest[-1])])
+
+
+# --- closed loop -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """A sampled-data closed loop on the exact plant.
+
+    Attributes
+    ----------
+    t : (K+1,) sample times [s]
+    x : (K+1, 4) plant states, SI units
+    theta_load : (K+1,) load angle [rad]
+    ref : (K+1,) reference [rad]
+    u : (K,) command held over ``[t_k, t_k+1)`` [V]
+    solve_times_s : (K,) controller wall time per sample [s]
+    cpu_times_s : (K,) controller thread CPU time per sample [s]
+    deadline_misses, failures, fallbacks : counts over the K samples
+    statuses : distinct solver statuses with their counts
+    metrics : step (if a step reference) and tracking metrics, effort, solve-time percentiles
+    controller : controller name; reference: the reference tracked
+    success : the loop ran to t_final
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    theta_load: np.ndarray
+    ref: np.ndarray
+    u: np.ndarray
+    solve_times_s: np.ndarray
+    cpu_times_s: np.ndarray
+    deadline_misses: int
+    failures: int
+    fallbacks: int
+    statuses: dict
+    metrics: dict
+    controller: str
+    reference: Reference
+    success: bool
+    message: str
+
+
+def run_closed_loop(
+    controller, plant: SampledPlant, reference: Reference, t_final: float
+) -> ClosedLoopResult:
+    """Run ``controller`` against the exact ``plant`` from its current state to ``t_final``.
+
+    Parameters
+    ----------
+    controller : `NMPC`, `SampledPD` or anything with ``reset(x0, t0)`` and ``step(t, x)``
+    plant : exact sampled plant; its ``dt`` must equal the controller's
+    reference : the reference the controller tracks (used for the metrics here)
+    t_final : end time [s], a multiple of the sample time
+
+    Raises
+    ------
+    ValueError for mismatched sample times; `SimulationError` if the plant fails.
+    """
+    dt = plant.dt
+    ctrl_dt = getattr(controller, "dt", dt)
+    if abs(ctrl_dt - dt) > 1e-12 * dt:
+        raise ValueError(f"controller dt = {ctrl_dt} s differs from plant dt = {dt} s")
+    K = round(t_final / dt)
+    if K < 1 or abs(K * dt - t_final) > 1e-9 * max(t_final, 1.0):
+        raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
+    xs = np.empty((K + 1, 4))
+    ts = plant.t0 + dt * np.arange(K + 1)
+    xs[0] = plant.x
+    us, times, cpus = np.empty(K), np.empty(K), np.empty(K)
+    misses = failures = fallbacks = 0
+    statuses: dict[str, int] = {}
+    controller.reset(plant.x.copy(), plant.t)
+    for k in range(K):
+        move = controller.step(float(ts[k]), xs[k].copy())
+        us[k], times[k], cpus[k] = move.u, move.solve_time_s, move.cpu_time_s
+        misses += move.deadline_miss
+        failures += move.failed
+        fallbacks += move.fallback
+        statuses[move.status] = statuses.get(move.status, 0) + 1
+        xs[k + 1] = plant.step(move.u).x
+    theta_load = xs[:, 0] / plant.params.n
+    ref = reference(ts)
+    metrics = _metrics(ts, theta_load, ref, us, times, cpus, reference, plant.params)
+    name = getattr(controller, "name", type(controller).__name__)
+    return ClosedLoopResult(
+        ts,
+        xs,
+        theta_load,
+        ref,
+        us,
+        times,
+        cpus,
+        int(misses),
+        int(failures),
+        int(fallbacks),
+        statuses,
+        metrics,
+        name,
+        reference,
+        True,
+        "ran to t_final",
+    )
+
+
+def _percentiles_ms(seconds) -> dict:
+    ms = 1e3 * np.asarray(seconds)
+    return {
+        "p50": float(np.percentile(ms, 50)),
+        "p99": float(np.percentile(ms, 99)),
+        "max": float(np.max(ms)),
+        "mean": float(np.mean(ms)),
+    }
+
+
+def _metrics(t, y, ref, u, solve_times, cpu_times, reference: Reference, params: Params) -> dict:
+    dt = t[1] - t[0]
+    u_sat = np.clip(u, -params.u_max, params.u_max)
+    out: dict = {"tracking": tracking_metrics(t, ref, y).to_dict()}
+    if reference.kind == "step":
+        out["step"] = step_metrics(
+            t, y, reference.target, y_start=reference.initial, t_step=reference.t_start
+        ).to_dict()
+    out["effort_v2s"] = float(np.sum(u_sat**2) * dt)  # integral of u^2 (ZOH) [V^2 s]
+    out["mean_abs_u_v"] = float(np.mean(np.abs(u_sat)))
+    out["solve_time_ms"] = _percentiles_ms(solve_times)  # wall clock
+    out["cpu_time_ms"] = _percentiles_ms(cpu_times)  # computing thread's CPU time
+    return out
+
+
+def closed_loop_cost(result: ClosedLoopResult, params: Params, config: OCPConfig) -> float:
+    """The NMPC stage cost summed along a closed-loop run (one scale to compare controllers).
+
+    ``sum_k w_theta e_theta^2 + w_omega e_omega^2 + w_u (u - u_ss)^2 + w_du du^2`` over
+    the K samples, with the same weights, references and steady inputs as the NMPC.
+    """
+    w = config.weights
+    t = result.t[:-1]
+    dt = float(result.t[1] - result.t[0])
+    r_dot = reference_rate(result.reference, t, dt)
+    zref, uref = trim(params, r_dot)
+    e_th = result.theta_load[:-1] - result.ref[:-1]
+    e_w = result.x[:-1, 1] / SCALE[1] - zref[1]
+    u = result.u
+    du = np.diff(np.concatenate([[0.0], u]))
+    return float(
+        np.sum(w.theta * e_th**2 + w.omega * e_w**2 + w.u * (u - uref) ** 2 + w.du * du**2)
+    )

@@ -1,0 +1,612 @@
+"""Monte-Carlo robustness of a P/PD design under parameter uncertainty.
+
+Thousands of closed loops of the exact servo model (stiction, hard
+saturation, deadband) are simulated with the batched fixed-step simulator
+of `ehopt.sim.batch`, in chunks. Each chunk is one CasADi ``map`` over the
+machine's cores; the chunks go to any `concurrent.futures.Executor`: the
+calling process (``"threads"``), a process pool (``"processes"``), a local
+Dask cluster (``"dask-local"``) or a Dask scheduler at an address
+(``"tcp://host:8786"``), with no change to the calling code
+(`sweep_executor`). Workers rebuild the simulator from a plain, picklable
+`SweepSpec`, so nothing CasADi crosses a process boundary.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import math
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from ehopt.model.params import Params
+from ehopt.model.references import Reference
+from ehopt.model.uncertainty import Samples, Uncertainty
+from ehopt.sim.batch import BatchSimulator
+
+__all__ = [
+    "MonteCarloResult",
+    "RobustGains",
+    "SweepSpec",
+    "evaluate_chunk",
+    "metric_summary",
+    "monte_carlo",
+    "robust_gains",
+    "robust_gains_scenario_loop",
+    "run_sweep",
+    "summarize",
+    "sweep_executor",
+    "SCHEDULERS",
+]
+
+SCHEDULERS = ("threads", "processes", "dask-local")
+METRICS = ("rise_time_s", "overshoot_pct", "final_error_pct", "settling_time_s", "iae")
+# An overshoot below this (% of the step) counts as none: the batch scheme's
+# discretisation error on overshoot is ~0.05 % of the step (see ehopt.sim.batch).
+OVERSHOOT_THRESHOLD_PCT = 0.1
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """Everything a worker needs to rebuild the batch simulator (plain, hashable data).
+
+    Attributes
+    ----------
+    reference : load-angle reference (a step for step metrics)
+    t_final : record length [s]
+    dt : sample time [s]
+    substeps : integration steps per sample
+    threads : CasADi map threads per chunk (None: all cores of the worker)
+    jit : compile to C (None: when a compiler is found)
+    """
+
+    reference: Reference
+    t_final: float = 2.0
+    dt: float = 1e-3
+    substeps: int = 10
+    threads: int | None = None
+    jit: bool | None = None
+
+
+@lru_cache(maxsize=8)
+def _simulator(spec: SweepSpec) -> BatchSimulator:
+    # One per worker process and spec: building and compiling costs ~0.3 s.
+    return BatchSimulator(
+        spec.reference,
+        spec.t_final,
+        dt=spec.dt,
+        substeps=spec.substeps,
+        threads=spec.threads,
+        jit=spec.jit,
+    )
+
+
+def evaluate_chunk(
+    spec: SweepSpec, values: np.ndarray, kp: np.ndarray, kd: np.ndarray, keep: bool = False
+) -> dict[str, np.ndarray]:
+    """Simulate one chunk and return its step metrics (runs in a worker).
+
+    Parameters
+    ----------
+    spec : the sweep definition
+    values : (n, 16) parameter sets, SI, `Params.names()` order
+    kp, kd : (n,) gains
+    keep : also return the load-angle trajectories ``theta_load`` (n, N+1)
+
+    Returns
+    -------
+    ``{metric: (n,)}`` for ``METRICS`` plus ``rose``, ``settled``,
+    ``stuck_at_end``, ``success`` and the wall time of the chunk.
+    """
+    sim = _simulator(spec)
+    res = sim.run(values, kp, kd)
+    out = res.step_metrics()
+    out["stuck_at_end"] = res.stuck_at_end
+    out["success"] = res.success
+    out["wall_time_s"] = np.array([res.stats["wall_time_s"]])
+    if keep:
+        out["theta_load"] = res.theta_load
+    return out
+
+
+class _InlineExecutor(cf.Executor):
+    """Runs each task at submit time in this process (CasADi threads use the cores)."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        fut: cf.Future = cf.Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except BaseException as err:  # noqa: BLE001 - handed to the caller via the future
+            fut.set_exception(err)
+        return fut
+
+
+@contextlib.contextmanager
+def sweep_executor(scheduler: str | None = None, workers: int | None = None) -> Iterator[tuple]:
+    """An executor for `run_sweep`, as a context manager yielding ``(executor, info)``.
+
+    Parameters
+    ----------
+    scheduler : ``"threads"`` (default: this process, CasADi map threads on
+        every core), ``"processes"`` (a `ProcessPoolExecutor`), ``"dask-local"``
+        (a `distributed.LocalCluster` started and closed here) or the address
+        of a running Dask scheduler (``"tcp://host:port"``)
+    workers : processes / Dask workers (default: the number of cores)
+
+    ``info`` describes the backend (name, workers) for provenance, and
+    ``threads_per_task``: the CasADi map threads a chunk should use there
+    (`SweepSpec.threads`; 1 where the workers already fill the cores).
+    """
+    scheduler = scheduler or "threads"
+    n = workers or os.cpu_count() or 1
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"workers = {workers!r} must be an integer >= 1")
+    if scheduler == "threads":
+        yield _InlineExecutor(), {"scheduler": "threads", "workers": 1, "threads_per_task": None}
+        return
+    if scheduler == "processes":
+        with cf.ProcessPoolExecutor(max_workers=n) as pool:
+            yield pool, {"scheduler": "processes", "workers": n, "threads_per_task": 1}
+        return
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError:
+        raise ValueError(
+            f"scheduler {scheduler!r} needs Dask: pip install 'dask[distributed]' "
+            "(or the ehopt 'dask' extra)"
+        ) from None
+    if scheduler == "dask-local":
+        with (
+            LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None
+            ) as cluster,
+            Client(cluster) as client,
+        ):
+            yield (
+                client.get_executor(),
+                {
+                    "scheduler": "dask-local",
+                    "workers": n,
+                    "threads_per_task": 1,
+                },
+            )
+        return
+    if "://" not in scheduler:
+        raise ValueError(
+            f"scheduler {scheduler!r}: expected one of {list(SCHEDULERS)} "
+            "or a Dask scheduler address such as tcp://127.0.0.1:8786"
+        )
+    with Client(scheduler) as client:
+        count = len(client.scheduler_info().get("workers", {}))
+        yield (
+            client.get_executor(),
+            {
+                "scheduler": scheduler,
+                "workers": count,
+                "threads_per_task": 1,
+            },
+        )
+
+
+def run_sweep(
+    spec: SweepSpec,
+    values: np.ndarray,
+    kp: np.ndarray | float,
+    kd: np.ndarray | float,
+    executor: cf.Executor | None = None,
+    chunk_size: int = 64,
+    keep: bool = False,
+) -> dict[str, np.ndarray]:
+    """Simulate every row of ``values`` with gains ``kp``, ``kd`` in chunks on ``executor``.
+
+    Returns the concatenated outputs of `evaluate_chunk` (in input order) plus
+    ``wall_time_s`` (whole sweep) and ``simulations_per_s``.
+    """
+    values = np.atleast_2d(np.asarray(values, dtype=float))
+    n = values.shape[0]
+    kp = np.broadcast_to(np.asarray(kp, dtype=float), (n,))
+    kd = np.broadcast_to(np.asarray(kd, dtype=float), (n,))
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+        raise ValueError(f"chunk_size = {chunk_size!r} must be an integer >= 1")
+    executor = executor or _InlineExecutor()
+    wall = time.perf_counter()
+    bounds = [(i, min(i + chunk_size, n)) for i in range(0, n, chunk_size)]
+    futures = [
+        executor.submit(
+            evaluate_chunk, spec, values[a:b].copy(), kp[a:b].copy(), kd[a:b].copy(), keep
+        )
+        for a, b in bounds
+    ]
+    parts = [f.result() for f in futures]
+    wall = time.perf_counter() - wall
+    keys = [k for k in parts[0] if k != "wall_time_s"]
+    out = {k: np.concatenate([p[k] for p in parts]) for k in keys}
+    out["chunk_wall_time_s"] = np.concatenate([p["wall_time_s"] for p in parts])
+    out["wall_time_s"] = wall
+    out["simulations_per_s"] = n / wall if wall > 0 else math.inf
+    return out
+
+
+def metric_summary(x: np.ndarray) -> dict[str, float | int | None]:
+    """Mean, std, min, percentiles (5, 50, 95), max and count of the finite entries of ``x``."""
+    ok = np.isfinite(x)
+    if not ok.any():
+        return {"count": 0, "undefined": int(x.size)}
+    v = x[ok]
+    p5, p50, p95 = np.percentile(v, [5, 50, 95])
+    return {
+        "count": int(v.size),
+        "undefined": int(x.size - v.size),
+        "mean": float(v.mean()),
+        "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+        "min": float(v.min()),
+        "p5": float(p5),
+        "median": float(p50),
+        "p95": float(p95),
+        "max": float(v.max()),
+    }
+
+
+@dataclass(frozen=True)
+class MonteCarloResult:
+    """Monte-Carlo closed-loop step responses of one gain pair.
+
+    Attributes
+    ----------
+    kp, kd : the gains
+    samples : the parameter samples (values (n, 16), temperature (n,))
+    metrics : ``{name: (n,)}`` rise time [s], overshoot and final error [% of
+        the step], settling time [s], IAE [rad s]; NaN where undefined
+    rose, settled, stuck_at_end, success : (n,) booleans
+    summary : distributions (see `metric_summary`), probabilities and worst cases
+    stats : sweep wall time, simulations per second, backend
+    """
+
+    kp: float
+    kd: float
+    samples: Samples
+    metrics: dict[str, np.ndarray]
+    rose: np.ndarray
+    settled: np.ndarray
+    stuck_at_end: np.ndarray
+    success: np.ndarray
+    summary: dict
+    stats: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.rose)
+
+    @property
+    def ok(self) -> bool:
+        """Every simulation finished with finite states."""
+        return bool(np.all(self.success))
+
+
+def _worst(samples: Samples, values: np.ndarray, i: int) -> dict:
+    return {
+        "sample": int(i),
+        "value": float(values[i]),
+        "temperature_degC": float(samples.temperature[i]),
+        "params": {name: float(samples.column(name)[i]) for name in samples.varied},
+    }
+
+
+def summarize(
+    samples: Samples, metrics: dict[str, np.ndarray], rose: np.ndarray, success: np.ndarray
+) -> dict:
+    """Distribution summaries, probability of overshoot, worst cases (JSON-able)."""
+    over = metrics["overshoot_pct"]
+    out: dict = {
+        "n": int(len(rose)),
+        "failed_simulations": int(np.sum(~success)),
+        "overshoot_threshold_pct": OVERSHOOT_THRESHOLD_PCT,
+        "probability_of_overshoot": float(np.mean(over > OVERSHOOT_THRESHOLD_PCT)),
+        "probability_of_no_rise": float(np.mean(~rose)),
+        "distributions": {k: metric_summary(v) for k, v in metrics.items()},
+        "worst_case": {},
+    }
+    n = len(rose)
+    # probability estimates carry a binomial standard error
+    p = out["probability_of_overshoot"]
+    out["probability_of_overshoot_std_error"] = math.sqrt(max(p * (1 - p), 0.0) / n)
+    # a response that never reaches 90 % has an infinitely bad rise time
+    rise = np.where(rose, metrics["rise_time_s"], np.inf)
+    for key, values in (
+        ("rise_time_s", rise),
+        ("overshoot_pct", over),
+        ("abs_final_error_pct", np.abs(metrics["final_error_pct"])),
+    ):
+        finite_or_inf = np.where(np.isnan(values), -np.inf, values)
+        i = int(np.argmax(finite_or_inf))
+        out["worst_case"][key] = _worst(samples, values, i)
+    return out
+
+
+def monte_carlo(
+    nominal: Params,
+    kp: float,
+    kd: float,
+    uncertainty: Uncertainty,
+    n_samples: int,
+    spec: SweepSpec,
+    *,
+    seed: int | None = 0,
+    samples: Samples | None = None,
+    executor: cf.Executor | None = None,
+    chunk_size: int = 64,
+) -> MonteCarloResult:
+    """Monte-Carlo step responses of the gains ``kp``, ``kd`` under ``uncertainty``.
+
+    Parameters
+    ----------
+    nominal : nominal parameters the uncertainty spreads around
+    kp, kd : controller gains (>= 0)
+    uncertainty : parameter distributions (see `ehopt.model.uncertainty`)
+    n_samples : number of parameter sets drawn (ignored if ``samples`` given)
+    spec : reference (a step), record length and integration settings
+    seed : random seed of the draw (the same seed gives the same samples, so
+        two designs can be compared on identical plants)
+    samples : use these samples instead of drawing
+    executor : where the chunks run (see `sweep_executor`; default: here)
+    chunk_size : simulations per chunk (one CasADi map call)
+
+    Returns
+    -------
+    MonteCarloResult
+    """
+    if spec.reference.kind != "step":
+        raise ValueError(
+            f"the Monte Carlo reports step metrics; reference is {spec.reference.kind}"
+        )
+    for name, g in (("kp", kp), ("kd", kd)):
+        if not (isinstance(g, (int, float, np.floating)) and math.isfinite(g) and g >= 0):
+            raise ValueError(f"{name} = {g!r} must be a finite number >= 0")
+    if samples is None:
+        samples = uncertainty.sample(nominal, n_samples, seed=seed)
+    out = run_sweep(spec, samples.values, kp, kd, executor=executor, chunk_size=chunk_size)
+    metrics = {k: out[k] for k in METRICS}
+    summary = summarize(samples, metrics, out["rose"], out["success"])
+    stats = {
+        "wall_time_s": out["wall_time_s"],
+        "simulations_per_s": out["simulations_per_s"],
+        "chunk_size": chunk_size,
+        "substeps": spec.substeps,
+        "dt_s": spec.dt,
+    }
+    return MonteCarloResult(
+        float(kp),
+        float(kd),
+        samples,
+        metrics,
+        out["rose"],
+        out["settled"],
+        out["stuck_at_end"],
+        out["success"],
+        summary,
+        stats,
+    )
+
+
+@dataclass(frozen=True)
+class RobustGains:
+    """Result of `robust_gains`: the worst-case-optimal gain pair over a scenario set.
+
+    Attributes
+    ----------
+    kp, kd : the robust gains
+    worst_rise_time_s : largest rise time over the scenarios at these gains [s]
+    worst_overshoot_pct, worst_abs_final_error_pct : largest over the scenarios [% of step]
+    feasible : some grid point met every constraint in every scenario
+    grid : every evaluated point: kp, kd, worst rise, worst overshoot, worst |final error|
+    scenarios : number of parameter scenarios
+    stats : simulations, wall time
+    """
+
+    kp: float
+    kd: float
+    worst_rise_time_s: float
+    worst_overshoot_pct: float
+    worst_abs_final_error_pct: float
+    feasible: bool
+    grid: dict[str, np.ndarray]
+    scenarios: int
+    stats: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "kp": self.kp,
+            "kd": self.kd,
+            "worst_rise_time_s": self.worst_rise_time_s,
+            "worst_overshoot_pct": self.worst_overshoot_pct,
+            "worst_abs_final_error_pct": self.worst_abs_final_error_pct,
+            "feasible": self.feasible,
+            "scenarios": self.scenarios,
+            "grid_points": int(len(self.grid["kp"])),
+            "stats": self.stats,
+        }
+
+
+def _worst_over_scenarios(spec, values, gains, executor, chunk_size):
+    """Worst rise time, overshoot and |final error| of each gain pair over all scenarios."""
+    n_s = values.shape[0]
+    V = np.tile(values, (len(gains), 1))
+    kp = np.repeat([g[0] for g in gains], n_s)
+    kd = np.repeat([g[1] for g in gains], n_s)
+    out = run_sweep(spec, V, kp, kd, executor=executor, chunk_size=chunk_size)
+    rise = np.where(out["rose"], out["rise_time_s"], np.inf).reshape(len(gains), n_s)
+    over = np.nan_to_num(out["overshoot_pct"], nan=np.inf).reshape(len(gains), n_s)
+    fin = np.nan_to_num(np.abs(out["final_error_pct"]), nan=np.inf).reshape(len(gains), n_s)
+    return rise.max(1), over.max(1), fin.max(1), out["wall_time_s"], len(V)
+
+
+def robust_gains(
+    scenarios: np.ndarray,
+    spec: SweepSpec,
+    *,
+    kp_range: tuple[float, float] = (0.5, 12.0),
+    kd_range: tuple[float, float] = (0.2, 12.0),
+    n_grid: int = 10,
+    refine: int = 2,
+    overshoot_limit_pct: float = OVERSHOOT_THRESHOLD_PCT,
+    final_error_limit_pct: float = 5.0,
+    admissible=None,
+    executor: cf.Executor | None = None,
+    chunk_size: int = 64,
+) -> RobustGains:
+    """Gains minimising the worst-case rise time over parameter scenarios.
+
+    min over (kp, kd) of max over scenarios of the 10-90 % rise time, subject
+    to: in EVERY scenario the overshoot stays below ``overshoot_limit_pct`` and
+    the final error below ``final_error_limit_pct`` (% of the step). The
+    worst case over scenarios is a non-smooth function of the gains (the
+    active scenario switches), so it is searched on a log-spaced grid, then
+    refined ``refine`` times on a 5 x 5 grid of half the spacing around the
+    best point; every point is a batch of closed-loop simulations of the
+    exact model (`run_sweep`).
+
+    Parameters
+    ----------
+    scenarios : (n, 16) parameter sets [SI] (e.g. `Samples.values`, or the
+        corners of an identified confidence region)
+    spec : reference (a step) and simulation settings
+    kp_range, kd_range : search box of the gains (log-spaced grid)
+    n_grid : points per gain axis in the coarse grid
+    refine : number of local refinements
+    overshoot_limit_pct, final_error_limit_pct : constraints on the worst case
+    admissible : optional ``f(kp, kd) -> bool``, a further constraint on the
+        gains alone (e.g. a phase margin), checked before any simulation
+    executor, chunk_size : where and how the batches run (see `run_sweep`)
+    """
+    scenarios = np.atleast_2d(np.asarray(scenarios, dtype=float))
+    if spec.reference.kind != "step":
+        raise ValueError("robust_gains needs a step reference")
+    if n_grid < 2 or refine < 0:
+        raise ValueError(f"n_grid = {n_grid} must be >= 2 and refine = {refine} >= 0")
+    for name, (lo, hi) in (("kp_range", kp_range), ("kd_range", kd_range)):
+        if not (0 < lo < hi and math.isfinite(hi)):
+            raise ValueError(f"{name} = {(lo, hi)} must satisfy 0 < low < high")
+    log_kp = np.linspace(math.log(kp_range[0]), math.log(kp_range[1]), n_grid)
+    log_kd = np.linspace(math.log(kd_range[0]), math.log(kd_range[1]), n_grid)
+    step_kp, step_kd = log_kp[1] - log_kp[0], log_kd[1] - log_kd[0]
+    points = [(a, b) for a in log_kp for b in log_kd]
+    rows: list[tuple] = []
+    wall, sims = 0.0, 0
+    best = None
+    for level in range(refine + 1):
+        gains = [(math.exp(a), math.exp(b)) for a, b in points]
+        allowed = [admissible is None or bool(admissible(*g)) for g in gains]
+        rise, over, fin, w, n = _worst_over_scenarios(spec, scenarios, gains, executor, chunk_size)
+        wall, sims = wall + w, sims + n
+        rows += [
+            (g[0], g[1], r, o, f, a)
+            for g, r, o, f, a in zip(gains, rise, over, fin, allowed, strict=True)
+        ]
+        ok = [
+            r
+            for r in rows
+            if r[5] and r[3] <= overshoot_limit_pct and r[4] <= final_error_limit_pct
+        ]
+        # infeasible everywhere: fall back to the least overshoot, then rise time
+        best = (
+            min(ok, key=lambda r: r[2]) if ok else min(rows, key=lambda r: (not r[5], r[3], r[2]))
+        )
+        if level == refine:
+            break
+        step_kp, step_kd = step_kp / 2, step_kd / 2
+        c_kp, c_kd = math.log(best[0]), math.log(best[1])
+        points = [
+            (c_kp + i * step_kp, c_kd + j * step_kd)
+            for i in (-2, -1, 0, 1, 2)
+            for j in (-2, -1, 0, 1, 2)
+            if (i, j) != (0, 0)
+        ]
+    grid = {
+        key: np.array([r[i] for r in rows])
+        for i, key in enumerate(
+            (
+                "kp",
+                "kd",
+                "worst_rise_time_s",
+                "worst_overshoot_pct",
+                "worst_abs_final_error_pct",
+                "admissible",
+            )
+        )
+    }
+    feasible = bool(best[5] and best[3] <= overshoot_limit_pct and best[4] <= final_error_limit_pct)
+    return RobustGains(
+        kp=float(best[0]),
+        kd=float(best[1]),
+        worst_rise_time_s=float(best[2]),
+        worst_overshoot_pct=float(best[3]),
+        worst_abs_final_error_pct=float(best[4]),
+        feasible=feasible,
+        grid=grid,
+        scenarios=int(scenarios.shape[0]),
+        stats={
+            "simulations": sims,
+            "sweep_wall_time_s": wall,
+            "overshoot_limit_pct": overshoot_limit_pct,
+            "final_error_limit_pct": final_error_limit_pct,
+            "refinements": refine,
+        },
+    )
+
+
+def robust_gains_scenario_loop(
+    scenarios: np.ndarray,
+    pool: np.ndarray,
+    spec: SweepSpec,
+    *,
+    rounds: int = 3,
+    add: int = 16,
+    executor: cf.Executor | None = None,
+    chunk_size: int = 64,
+    **kwargs,
+) -> tuple[RobustGains, list[dict]]:
+    """`robust_gains` with scenario generation: add the pool's violators and re-tune.
+
+    A finite scenario set under-represents the tails of the distribution. After
+    each tuning, the gains are checked on a larger ``pool`` of parameter sets;
+    up to ``add`` of the worst violators (largest overshoot, then slowest
+    rise) join the scenarios and the gains are tuned again, for at most
+    ``rounds`` rounds or until no pool member violates the constraints.
+
+    Returns the final `RobustGains` and one record per round (scenario count,
+    gains, violations in the pool).
+    """
+    limit = kwargs.get("overshoot_limit_pct", OVERSHOOT_THRESHOLD_PCT)
+    fin_limit = kwargs.get("final_error_limit_pct", 5.0)
+    scen = np.atleast_2d(np.asarray(scenarios, dtype=float))
+    pool = np.atleast_2d(np.asarray(pool, dtype=float))
+    history: list[dict] = []
+    rg = None
+    for r in range(max(rounds, 1)):
+        rg = robust_gains(scen, spec, executor=executor, chunk_size=chunk_size, **kwargs)
+        out = run_sweep(spec, pool, rg.kp, rg.kd, executor=executor, chunk_size=chunk_size)
+        over = np.nan_to_num(out["overshoot_pct"], nan=np.inf)
+        fin = np.nan_to_num(np.abs(out["final_error_pct"]), nan=np.inf)
+        bad = np.flatnonzero((over > limit) | (fin > fin_limit))
+        history.append(
+            {
+                "round": r,
+                "scenarios": int(scen.shape[0]),
+                "kp": rg.kp,
+                "kd": rg.kd,
+                "worst_rise_time_s": rg.worst_rise_time_s,
+                "pool": int(pool.shape[0]),
+                "pool_violations": int(bad.size),
+                "pool_max_overshoot_pct": float(over.max()),
+            }
+        )
+        if bad.size == 0 or r == rounds - 1:
+            break
+        worst = bad[np.argsort(-over[bad])][:add]
+        scen = np.vstack([scen, pool[worst]])
+    return rg, history

@@ -1,0 +1,8 @@
+"""Uncertainty: identification from measured data, Monte-Carlo robustness studies.
+
+May import: ehopt.model, ehopt.sim, ehopt.linear, ehopt.limit, ehopt.tuning.
+"""
+
+from ehopt.uq.identify import Experiment, IdentificationError, IdentificationResult, identify
+
+__all__ = ["Experiment", "IdentificationError", "IdentificationResult", "identify"]
