@@ -60,10 +60,10 @@ from ehopt.sim.sweep import (
     OVERSHOOT_THRESHOLD_PCT,
     SweepSpec,
     monte_carlo,
-    robust_gains_scenario_loop,
     run_sweep,
     sweep_executor,
 )
+from ehopt.tuning.robust_grid import robust_gains_scenario_loop
 
 STUDY = "robustness"
 ROOT = Path(__file__).resolve().parents[1]

@@ -11,7 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from ehopt.cli import app as cli
+from ehopt import cli
+from ehopt.cli import simulate as cli_simulate
 from ehopt.model import references
 from ehopt.model.params import Params, load_preset
 from ehopt.model.servo import flow_to_eq8
@@ -254,7 +255,7 @@ def test_simulation_failure_exits_1_and_writes_nothing(tmp_path, capsys, monkeyp
     def failing(*args, **kwargs):
         raise SimulationError("CVODES flag -4 (convergence failure)", 0.25)
 
-    monkeypatch.setattr(cli, "simulate", failing)
+    monkeypatch.setattr(cli_simulate, "simulate", failing)
     out = tmp_path / "run.csv"
     code, _, stderr = run_cli(capsys, [*BASE, "--out", out])
     assert code == 1
@@ -300,5 +301,5 @@ def test_closed_output_pipe_ends_quietly(monkeypatch):
         raise BrokenPipeError(32, "Broken pipe")
 
     monkeypatch.setattr("builtins.print", closed_pipe)
-    monkeypatch.setattr(cli.sys, "stderr", io.StringIO())  # main closes it
+    monkeypatch.setattr(sys, "stderr", io.StringIO())  # main closes it
     assert cli.main(["params"]) == 0

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from ehopt.cli import app as cli
+from ehopt import cli
 
 
 @pytest.mark.parametrize(

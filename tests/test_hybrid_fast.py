@@ -18,7 +18,7 @@ import ehopt.sim.closed_loop as sim
 from ehopt.model import references as refs
 from ehopt.model.params import load_preset
 from ehopt.model.servo import Smoothing
-from ehopt.sim import hybrid
+from ehopt.sim import events, fast_path
 from ehopt.sim.hybrid import HybridIntegrator
 
 
@@ -124,15 +124,15 @@ def test_coarse_samples_do_not_hide_events(paper):
 def test_fallback_to_classic_on_failure(paper, monkeypatch):
     """A failing fast call hands over to the classic path from the last accepted sample."""
     calls = {"n": 0}
-    orig = hybrid._LongCalls._call
+    orig = fast_path.LongCalls._call
 
     def failing_second(self, *args):
         calls["n"] += 1
         if calls["n"] == 2:
-            raise hybrid._FallbackError("injected")
+            raise events.FallbackError("injected")
         return orig(self, *args)
 
-    monkeypatch.setattr(hybrid._LongCalls, "_call", failing_second)
+    monkeypatch.setattr(fast_path.LongCalls, "_call", failing_second)
     res = simulate_with({"jit": False}, paper, 1.0, 0.0, refs.step(1.0), 1.0)
     monkeypatch.undo()
     classic = simulate_with({"fast": False}, paper, 1.0, 0.0, refs.step(1.0), 1.0)
@@ -157,14 +157,14 @@ def test_call_override_selects_classic(paper):
 def test_start_map():
     """phi(0) = 1, phi(j) = 0 at integers j >= 1, and dt + delta*phi' > 0 for delta <= 0.6 dt."""
     tau = ca.SX.sym("tau")
-    phi, dphi = hybrid._start_map(tau)
+    phi, dphi = fast_path._start_map(tau)
     f = ca.Function("f", [tau], [phi, dphi])
     assert float(f(0.0)[0]) == 1.0
     for j in range(1, 12):
         assert abs(float(f(float(j))[0])) < 1e-16
     grid = np.linspace(0.0, 10.0, 4001)
     slopes = np.array([float(f(v)[1]) for v in grid])
-    assert 1.0 + hybrid._MAX_SHIFT * slopes.min() > 0.1  # measured min phi' = -1.40
+    assert 1.0 + fast_path._MAX_SHIFT * slopes.min() > 0.1  # measured min phi' = -1.40
 
 
 def test_interpolated_root():
@@ -172,14 +172,14 @@ def test_interpolated_root():
     T = np.linspace(0.0, 1e-3, 65)
     g = np.exp(4000 * T) - 2.0  # root at ln 2 / 4000
     i = int(np.flatnonzero(g > 0)[0])
-    assert hybrid._interpolated_root(T, g, i) == pytest.approx(np.log(2) / 4000, abs=1e-13)
+    assert events.interpolated_root(T, g, i) == pytest.approx(np.log(2) / 4000, abs=1e-13)
     # slope x20 at 5.05e-4, just after the root at 5.04e-4, inside the same bracket
     kinked = np.where(T < 5.05e-4, T - 5.04e-4, 20 * (T - 5.05e-4) + 1e-6)
     i = int(np.flatnonzero(kinked > 0)[0])
-    assert hybrid._interpolated_root(T, kinked, i) is None
+    assert events.interpolated_root(T, kinked, i) is None
 
 
-@pytest.mark.skipif(hybrid._c_compiler() is None, reason="no C compiler")
+@pytest.mark.skipif(fast_path.c_compiler() is None, reason="no C compiler")
 def test_compiled_integrator_same_bits(paper, tmp_path, monkeypatch, fresh_cache):
     """The third use of a long grid compiles it; results do not change; no files remain."""
     monkeypatch.chdir(tmp_path)

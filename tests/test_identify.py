@@ -219,7 +219,7 @@ def test_no_warning_escapes_when_disabled():
 
 
 def test_cli_identify_on_a_csv(tmp_path, capsys):
-    from ehopt.cli.app import main
+    from ehopt.cli import main
 
     path = tmp_path / "rise.csv"
     synthetic(*RISE).data.to_csv(path)
@@ -258,7 +258,7 @@ def test_cli_identify_on_a_csv(tmp_path, capsys):
     ],
 )
 def test_cli_identify_bad_input_exit_2(tmp_path, capsys, extra, message):
-    from ehopt.cli.app import main
+    from ehopt.cli import main
 
     path = tmp_path / "rise.csv"
     synthetic(references.step(1.0), 0.05).data.to_csv(path)
@@ -268,7 +268,7 @@ def test_cli_identify_bad_input_exit_2(tmp_path, capsys, extra, message):
 
 
 def test_cli_identify_bad_csv_names_the_line(tmp_path, capsys):
-    from ehopt.cli.app import main
+    from ehopt.cli import main
 
     path = write(tmp_path, "t,ref,theta_load\n" + rows().replace("0.005,1.0,0.05", "0.005,1.0,nan"))
     assert main(["identify", str(path), "--kp", "3"]) == 2

@@ -356,7 +356,7 @@ def test_bad_mpc_options_are_rejected():
 
 # --- command line and study ---------------------------------------------------------------------
 def test_cli_mpc_writes_csv_and_json(tmp_path, capsys):
-    from ehopt.cli.app import main
+    from ehopt.cli import main
 
     out = tmp_path / "run.csv"
     args = ["mpc", "--t-final", "0.1", "--no-jit", "--amplitude", "0.3", "--out", str(out)]
@@ -380,7 +380,7 @@ def test_cli_mpc_writes_csv_and_json(tmp_path, capsys):
     ],
 )
 def test_cli_mpc_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, match):
-    from ehopt.cli.app import main
+    from ehopt.cli import main
 
     out = tmp_path / "run.csv"
     args = ["mpc", "--t-final", "0.1", "--no-jit", "--out", str(out), *extra]

@@ -18,7 +18,7 @@ import pytest
 import ehopt.linear.linearization as linearize_module
 import ehopt.linear.trim as trim_module
 import ehopt.sim.closed_loop as simulate_module
-from ehopt.cli import app as cli
+from ehopt import cli
 from ehopt.io import read_summary
 from ehopt.linear.analysis import hydraulics
 from ehopt.linear.linearization import linearize, loop_margins

@@ -21,7 +21,7 @@ import casadi
 import pytest
 
 import ehopt.sim.closed_loop as simulate_module
-from ehopt.cli import app as cli
+from ehopt import cli
 from ehopt.report.builders import ReportError, build_report
 from ehopt.report.document import format_cell
 

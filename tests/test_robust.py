@@ -15,13 +15,8 @@ from ehopt.model.params import load_preset
 from ehopt.model.uncertainty import UncertaintyError, load_uncertainty, uncertainty_from_mapping
 from ehopt.sim.batch import BatchSimulator, convergence_table, step_function
 from ehopt.sim.closed_loop import simulate
-from ehopt.sim.sweep import (
-    SweepSpec,
-    monte_carlo,
-    robust_gains,
-    run_sweep,
-    sweep_executor,
-)
+from ehopt.sim.sweep import SweepSpec, monte_carlo, run_sweep, sweep_executor
+from ehopt.tuning.robust_grid import robust_gains
 
 P = load_preset("paper")
 
@@ -329,7 +324,7 @@ def test_robust_gains_meet_the_worst_case_constraint():
 def test_cli_robustness(capsys):
     import json
 
-    from ehopt.cli.app import main
+    from ehopt.cli import main
 
     rc = main(
         ["robustness", "--kp", "3", "--kd", "3", "--samples", "16", "--t-final", "1", "--json"]

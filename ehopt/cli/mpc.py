@@ -1,8 +1,7 @@
 """``ehopt mpc``: one NMPC closed loop on the exact plant -> CSV + metrics + solve times.
 
-The parser and handler live here so that `ehopt.cli` only registers them
-(``_add_mpc`` / ``_run_mpc``); option checks reuse the shared helpers of
-`ehopt.cli` (imported at call time: `ehopt.cli` imports this module lazily).
+Options are checked with the shared helpers of `ehopt.cli.common` before any
+solver is built; the NMPC modules are imported only when the command runs.
 """
 
 from __future__ import annotations
@@ -14,12 +13,24 @@ from pathlib import Path
 
 import numpy as np
 
+from ehopt.cli.common import (
+    UsageError,
+    add_param_options,
+    add_reference_options,
+    check_out,
+    params_from_args,
+    reference_from_args,
+    write_atomic,
+)
 from ehopt.io import dumps
+
+NAME = "mpc"
 
 HELP = "nonlinear MPC (real-time iteration or converged) on the exact servo: CSV, metrics, timing"
 DESCRIPTION = (
-    "Run the NMPC of ehopt.mpc.controller in closed loop on the exact plant (stick/slip friction, hard "
-    "saturation, deadband), sampled with a zero-order hold every --dt seconds. Prediction "
+    "Run the NMPC of ehopt.mpc.controller in closed loop on the exact plant (stick/slip "
+    "friction, hard saturation, deadband), sampled with a zero-order hold every --dt "
+    "seconds. Prediction "
     "model: the smoothed servo model with the preset's parameters (with --model-nominal: "
     "without the --set changes, which then act on the plant only). Full state measured. "
     "Prints step metrics (step reference) or tracking metrics, and the solve time per sample "
@@ -33,8 +44,9 @@ EPILOG = (
 COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u", "solve_ms")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Declare the options of ``ehopt mpc`` (units in every help text)."""
+def register(subparsers) -> None:
+    """Declare ``ehopt mpc`` and its options (units in every help text)."""
+    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG)
     p.add_argument(
         "--solver",
         choices=("rti", "sqp", "ipopt"),
@@ -44,47 +56,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
             "convergence, ipopt = IPOPT to convergence (default: %(default)s)"
         ),
     )
-    p.add_argument(
-        "--reference",
-        choices=("step", "sine", "ramp", "csv"),
-        default="step",
-        help="load-angle reference shape (default: %(default)s)",
-    )
-    p.add_argument(
-        "--amplitude",
-        type=float,
-        default=None,
-        metavar="VALUE",
-        help="step: signed size [rad]; sine: amplitude [rad]; ramp: slope [rad/s] (default 1.0)",
-    )
-    p.add_argument(
-        "--frequency",
-        type=float,
-        default=None,
-        metavar="HZ",
-        help="sine frequency [Hz] (default 1.0)",
-    )
-    p.add_argument(
-        "--t-step",
-        type=float,
-        default=None,
-        metavar="SECONDS",
-        help="time of the step / ramp start [s] (default 0)",
-    )
-    p.add_argument(
-        "--initial",
-        type=float,
-        default=None,
-        metavar="RAD",
-        help="value before the step or ramp, sine offset, initial load angle [rad]",
-    )
-    p.add_argument(
-        "--reference-csv",
-        type=Path,
-        default=None,
-        metavar="FILE",
-        help="CSV with columns t [s] and ref [rad] (with --reference csv)",
-    )
+    add_reference_options(p)
     p.add_argument(
         "--t-final",
         type=float,
@@ -145,11 +117,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--out", type=Path, default=None, metavar="FILE.csv", help="CSV file to write (optional)"
     )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
+    add_param_options(p)
+    p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ehopt mpc`` (validates every option before any solver runs)."""
-    from ehopt.cli import app as cli
     from ehopt.model.params import load_preset
     from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
     from ehopt.mpc.ocp import OCPConfig
@@ -157,19 +130,19 @@ def run(args: argparse.Namespace) -> int:
 
     for option, value in (("--t-final", args.t_final), ("--dt", args.dt)):
         if not (math.isfinite(value) and value > 0):
-            raise cli.UsageError(f"{option} {value}: must be a finite number > 0 s")
+            raise UsageError(f"{option} {value}: must be a finite number > 0 s")
     for option, value in (("--kp", args.kp), ("--kd", args.kd)):
         if not (math.isfinite(value) and value >= 0):
-            raise cli.UsageError(f"{option} {value}: must be a finite number >= 0")
+            raise UsageError(f"{option} {value}: must be a finite number >= 0")
     if args.deadline is not None and not (math.isfinite(args.deadline) and args.deadline > 0):
-        raise cli.UsageError(f"--deadline {args.deadline}: must be > 0 s")
+        raise UsageError(f"--deadline {args.deadline}: must be > 0 s")
     k = round(args.t_final / args.dt)
     if k < 1 or abs(k * args.dt - args.t_final) > 1e-9 * args.t_final:
-        raise cli.UsageError(f"--t-final {args.t_final}: must be a multiple of --dt {args.dt} s")
-    plant_params = cli._params_from_args(args)
+        raise UsageError(f"--t-final {args.t_final}: must be a multiple of --dt {args.dt} s")
+    plant_params = params_from_args(args)
     model_params = load_preset(args.preset) if args.model_nominal else plant_params
-    ref, theta0 = cli._reference_from_args(args)
-    out = None if args.out is None else cli._check_out(args.out)
+    ref, theta0 = reference_from_args(args)
+    out = None if args.out is None else check_out(args.out)
     try:
         ocp = OCPConfig(dt=args.dt, horizon=args.horizon, constraints=args.constraints)
         cfg = MPCConfig(
@@ -181,12 +154,12 @@ def run(args: argparse.Namespace) -> int:
             fallback_kd=args.kd,
         )
     except ValueError as err:
-        raise cli.UsageError(str(err)) from None
+        raise UsageError(str(err)) from None
     ctrl = NMPC(model_params, ref, cfg)
     plant = SampledPlant(plant_params, args.dt, np.array([theta0 * plant_params.n, 0, 0, 0]))
     res = run_closed_loop(ctrl, plant, ref, args.t_final)
     if out is not None:
-        cli._write_atomic(out, lambda tmp: _write_csv(res, tmp))
+        write_atomic(out, lambda tmp: _write_csv(res, tmp))
     kind = "step" if "step" in res.metrics else "tracking"
     metrics = res.metrics[kind]
     if args.json:

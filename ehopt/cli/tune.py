@@ -1,9 +1,13 @@
-"""``ehopt tune [STUDY.toml] [--quick] [--out DIR]``: options and handler (see `ehopt.cli`)."""
+"""``ehopt tune [STUDY.toml] [--quick] [--out DIR]``: the tuning study -> results + report."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from ehopt.cli.common import UsageError
+
+NAME = "tune"
 
 HELP = "tune Kp, Kd for the minimum rise time with zero overshoot; certify on the exact plant"
 DESCRIPTION = (
@@ -23,7 +27,8 @@ EPILOG = (
 )
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def register(subparsers) -> None:
+    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG)
     p.add_argument(
         "study",
         nargs="?",
@@ -39,9 +44,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="DIR",
         help="output folder (default: results/<study name> in the current directory)",
     )
+    p.set_defaults(handler=run)
 
 
-def run(args: argparse.Namespace, usage_error: type[Exception]) -> int:
+def run(args: argparse.Namespace) -> int:
     from ehopt.io import write_results
     from ehopt.report.builders import build_report
     from ehopt.report.document import write_report
@@ -51,10 +57,10 @@ def run(args: argparse.Namespace, usage_error: type[Exception]) -> int:
     try:
         study = load_study(args.study) if args.study is not None else default_study()
     except StudyError as err:
-        raise usage_error(f"STUDY.toml: {err}") from None
+        raise UsageError(f"STUDY.toml: {err}") from None
     out_dir = args.out if args.out is not None else Path("results") / study.name
     if out_dir.exists() and not out_dir.is_dir():
-        raise usage_error(f"--out {out_dir}: exists and is not a folder")
+        raise UsageError(f"--out {out_dir}: exists and is not a folder")
     out = run_study(study, quick=args.quick)
     path = write_results(
         out_dir, out.summary, out.figures, study="tune_pd", study_file=study.source

@@ -1,4 +1,4 @@
-"""Three-phase free-time Radau collocation of the servo step (the NLP of `ehopt.limit.time_optimal`).
+"""Three-phase free-time Radau collocation of the servo step (NLP of `ehopt.limit.time_optimal`).
 
 Decision vector ``[T(3), H(N), U(N), X(4, N+1), Z(4, d, N), u_hold]``:
 

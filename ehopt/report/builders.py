@@ -16,16 +16,16 @@ from pathlib import Path
 
 from ehopt.report.document import Report
 
-# study name -> module of ehopt whose ``build(results_dir, summary) -> Report`` reports it;
-# imported on use, so one study's report does not import every other's.
+# study name -> module of ehopt.report whose ``build(results_dir, summary) -> Report``
+# reports it; imported on use, so one study's report does not import every other's.
 BUILDERS: dict[str, str] = {
-    "reproduce_paper": "report_paper",
-    "linearize": "report_linear",
-    "time_optimal": "report_optimal",
-    "tune_pd": "report_tune",
-    "mpc_compare": "report_mpc",  # written with the mpc_compare study
-    "identify": "report_identify",
-    "robustness": "report_robust",
+    "reproduce_paper": "paper",
+    "linearize": "linear",
+    "time_optimal": "time_optimal",
+    "tune_pd": "tune",
+    "mpc_compare": "mpc",  # written with the mpc_compare study
+    "identify": "identify",
+    "robustness": "robustness",
 }
 
 
@@ -88,7 +88,7 @@ def build_report(results_dir: str | Path) -> Report:
             f"no report builder for study {study!r} ({str(folder)!r}); "
             f"known studies: {', '.join(sorted(BUILDERS))}"
         )
-    builder = importlib.import_module(f"ehopt.{module}").build
+    builder = importlib.import_module(f"ehopt.report.{module}").build
     try:
         return builder(folder, summary)
     except KeyError as err:

@@ -90,8 +90,8 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
                     f"QP builder {'compiled to C' if cfg['jit'] else 'in the CasADi VM'}; a result "
                     f"later than {1e3 * cfg['deadline_s']:g} ms on the "
                     f"{cfg.get('deadline_clock', 'wall')} clock is not applied (shifted plan).",
-                    "Time-optimal: minimum 10-90 % rise-time OCP (ehopt.limit.time_optimal), its input "
-                    "replayed open loop on the exact plant; steps only.",
+                    "Time-optimal: minimum 10-90 % rise-time OCP (ehopt.limit.time_optimal), "
+                    "its input replayed open loop on the exact plant; steps only.",
                 )
             ),
         ),

@@ -452,7 +452,8 @@ def _margins(s: Mapping) -> Section:
                 "bandwidth [rad/s]; stable; closed-loop poles [rad/s]"
             ),
             tuple(rows),
-            "python-control on the loop linearised at rest (ehopt.linear.linearization.loop_margins)",
+            "python-control on the loop linearised at rest "
+            "(ehopt.linear.linearization.loop_margins)",
         )
     ]
     pm = s["margins"]["pd"]
@@ -632,7 +633,8 @@ def _method(s: Mapping) -> Section:
                     "the final-error tolerance, Kp above the analytic stall bound, PM >= the "
                     "bound (|L(jwc)| = 1, Re L(jwc) >= -cos PM).",
                     f"Single shooting on the smooth model with the {o['scheme']} integrator "
-                    f"(ehopt.sim.shooting, {'compiled C' if pd['solver']['compiled'] else 'CasADi VM'})"
+                    "(ehopt.sim.shooting, "
+                    f"{'compiled C' if pd['solver']['compiled'] else 'CasADi VM'})"
                     f"; continuation on the smoothing widths, stage factors {factors}, each "
                     "stage warm-started from the last.",
                     "Certification on the exact plant with ehopt.sim.closed_loop.simulate "

@@ -1,0 +1,251 @@
+"""Helpers every command shares: the error type, the parser class, parameter and reference options.
+
+A command module (``ehopt.cli.<name>``) declares ``NAME``, ``register(subparsers)``
+and ``run(args) -> int``; it validates every option before any solver runs and
+raises `UsageError` naming the option and its value (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+from ehopt.model import references
+from ehopt.model.params import ParameterError, Params, list_presets, load_preset
+from ehopt.model.references import Reference, ReferenceError
+
+PROG = "ehopt"
+REFERENCE_KINDS = ("step", "sine", "ramp", "csv")
+
+
+class UsageError(Exception):
+    """Bad command-line input; the message names the option and its value (exit 2)."""
+
+
+class Parser(argparse.ArgumentParser):
+    """ArgumentParser that reports errors as one line (no usage dump) via `UsageError`."""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise UsageError(f"{self.prog}: error: {message} (see '{self.prog} --help')")
+
+
+# ----------------------------------------------------------------------------- shared options
+
+
+def add_param_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--preset",
+        default="paper",
+        metavar="NAME|FILE.toml",
+        help=(
+            "parameter preset: a shipped name (%(default)s = Table 1 of the paper, Ps = 70 bar, "
+            "beta = 0 V and u_max = 1 V assumed) or a TOML file with the same layout "
+            f"(shipped: {', '.join(list_presets())}; default: %(default)s)"
+        ),
+    )
+    parser.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help=(
+            "override one parameter in SI units (repeatable), e.g. --set u_max=1.0 --set Tc=0; "
+            f"names: {', '.join(f'{n} [{Params.unit(n)}]' for n in Params.names())}"
+        ),
+    )
+
+
+def params_from_args(args: argparse.Namespace) -> Params:
+    """Preset plus ``--set`` overrides; every error names the option and value."""
+    try:
+        params = load_preset(args.preset)
+    except ParameterError as err:
+        raise UsageError(f"--preset {args.preset}: {err}") from None
+    changes: dict[str, float] = {}
+    for text in args.sets:
+        name, sep, raw = text.partition("=")
+        name = name.strip()
+        if not sep:
+            raise UsageError(f"--set {text!r}: expected NAME=VALUE, e.g. u_max=1.0")
+        if name not in Params.names():
+            raise UsageError(
+                f"--set {text!r}: unknown parameter name {name!r}; "
+                f"known names: {', '.join(Params.names())}"
+            )
+        try:
+            value = float(raw)
+        except ValueError:
+            raise UsageError(f"--set {text!r}: value {raw!r} of {name} is not a number") from None
+        changes[name] = value
+    if changes:
+        try:
+            params = params.with_(**changes)
+        except ParameterError as err:
+            shown = " ".join(f"--set {n}={v:g}" for n, v in changes.items())
+            raise UsageError(f"{shown}: {err}") from None
+    return params
+
+
+def param_rows(params: Params) -> dict[str, dict]:
+    return {row["name"]: {k: v for k, v in row.items() if k != "name"} for row in params.table()}
+
+
+def format_param(params: Params, name: str) -> str:
+    src = params.provenance[name]
+    note = f": {src.note}" if src.note else ""
+    return f"{name} = {getattr(params, name):g} {params.unit(name)} ({src.kind}{note})"
+
+
+def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    """Write a file through ``write(tmp_path)`` in the target folder, then rename into place."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        write(Path(tmp))
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def check_finite(option: str, value: float | None) -> None:
+    if value is not None and not math.isfinite(value):
+        raise UsageError(f"{option} {value}: must be a finite number")
+
+
+def add_reference_options(p: argparse.ArgumentParser) -> None:
+    """Declare the load-angle reference options read by `reference_from_args`."""
+    p.add_argument(
+        "--reference",
+        choices=REFERENCE_KINDS,
+        default="step",
+        help="load-angle reference shape (default: %(default)s)",
+    )
+    p.add_argument(
+        "--amplitude",
+        type=float,
+        default=None,
+        metavar="VALUE",
+        help=(
+            "step: signed step size [rad]; sine: amplitude [rad]; ramp: slope [rad/s] "
+            "(default 1.0; not used with csv)"
+        ),
+    )
+    p.add_argument(
+        "--frequency",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="sine frequency [Hz] (sine only; default 1.0)",
+    )
+    p.add_argument(
+        "--t-step",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="time of the step / start of the ramp [s], >= 0 (step, ramp; default 0)",
+    )
+    p.add_argument(
+        "--initial",
+        type=float,
+        default=None,
+        metavar="RAD",
+        help=(
+            "value before the step or ramp, offset of the sine [rad]; also the plant's "
+            "initial load angle (step, sine, ramp; default 0)"
+        ),
+    )
+    p.add_argument(
+        "--reference-csv",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="CSV with header columns t [s] and ref [rad] (required with --reference csv)",
+    )
+
+
+def reference_from_args(args: argparse.Namespace) -> tuple[Reference, float]:
+    """Build the reference; returns it and the plant's initial load angle [rad]."""
+    kind = args.reference
+    unused = {
+        "step": ("--frequency", "--reference-csv"),
+        "sine": ("--t-step", "--reference-csv"),
+        "ramp": ("--frequency", "--reference-csv"),
+        "csv": ("--amplitude", "--frequency", "--t-step", "--initial"),
+    }[kind]
+    for option in unused:
+        value = getattr(args, option[2:].replace("-", "_"))
+        if value is not None:
+            raise UsageError(f"{option} {value}: not used with --reference {kind}")
+    if kind == "csv":
+        if args.reference_csv is None:
+            raise UsageError("--reference csv needs --reference-csv FILE")
+        try:
+            ref = references.from_csv(args.reference_csv)
+        except ReferenceError as err:
+            raise UsageError(f"--reference-csv {args.reference_csv}: {err}") from None
+        return ref, ref.values[0]
+    amplitude = 1.0 if args.amplitude is None else args.amplitude
+    initial = 0.0 if args.initial is None else args.initial
+    t_step = 0.0 if args.t_step is None else args.t_step
+    frequency = 1.0 if args.frequency is None else args.frequency
+    for option, value in (
+        ("--amplitude", amplitude),
+        ("--initial", initial),
+        ("--t-step", t_step),
+        ("--frequency", frequency),
+    ):
+        check_finite(option, value)
+    if t_step < 0:
+        raise UsageError(f"--t-step {t_step}: must be >= 0 s")
+    if t_step >= args.t_final:
+        raise UsageError(f"--t-step {t_step}: must be before --t-final {args.t_final} s")
+    if kind == "step" and amplitude == 0:
+        raise UsageError("--amplitude 0: a step needs a non-zero size [rad]")
+    if kind == "sine" and frequency <= 0:
+        raise UsageError(f"--frequency {frequency}: must be > 0 Hz")
+    try:
+        if kind == "step":
+            ref = references.step(amplitude, t_step=t_step, initial=initial)
+        elif kind == "sine":
+            ref = references.sine(amplitude, frequency, offset=initial)
+        else:
+            ref = references.ramp(amplitude, t_start=t_step, initial=initial)
+    except ReferenceError as err:  # checked above; kept so no traceback can escape
+        raise UsageError(f"--reference {kind}: {err}") from None
+    return ref, initial
+
+
+def check_out(path: Path) -> Path:
+    if path.is_dir():
+        raise UsageError(f"--out {path}: is a directory, expected a CSV file name")
+    if not path.parent.is_dir():
+        raise UsageError(f"--out {path}: folder {str(path.parent)!r} does not exist")
+    if not os.access(path.parent, os.W_OK):
+        raise UsageError(f"--out {path}: folder {str(path.parent)!r} is not writable")
+    return path
+
+
+def float_list(option: str, text: str | None) -> tuple[float, ...] | None:
+    """Parse ``--amplitudes 0.01,1`` style lists of positive numbers."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise UsageError(f"{option} {text!r}: expected comma-separated numbers") from None
+    if not values or not all(math.isfinite(v) and v > 0 for v in values):
+        raise UsageError(f"{option} {text!r}: every value must be a positive finite number")
+    return values
+
+
+def check_gain(option: str, value: float) -> float:
+    """A controller gain option: finite and >= 0."""
+    if not math.isfinite(value) or value < 0:
+        raise UsageError(f"{option} {value}: must be a finite number >= 0")
+    return float(value)

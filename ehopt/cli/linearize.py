@@ -1,0 +1,121 @@
+"""``ehopt linearize``: trim + exact linearisation at an operating point -> results folder."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from ehopt.cli.common import UsageError, add_param_options, float_list, params_from_args
+
+NAME = "linearize"
+
+
+def register(subparsers) -> None:
+    from ehopt.linear.linearization import SCALINGS
+    from ehopt.linear.trim import CONDITIONS, SIDES, load_operating_points
+
+    sides = ", ".join(f"{k}={'|'.join(v)}" for k, v in SIDES.items())
+    p = subparsers.add_parser(
+        NAME,
+        help="linearise at an operating point: Bode, root loci, margins -> DIR",
+        description=(
+            "Trim the servo at an operating point, linearise it exactly (CasADi Jacobians, "
+            "scaled states), and write Bode diagrams (the closed loop overlaid with the first "
+            "harmonic of exact-model sine sweeps), root loci over Kp and Kd, poles/zeros, a "
+            "small-step linear-vs-exact check, summary.json and linearization.json (A, B, C, D, "
+            "names, units, operating point, regime, poles, omega_h, delta_h, margins) and the "
+            "report (report.html, report.md) to DIR. "
+            "An untrimmable point is an error (exit 2) and nothing is written."
+        ),
+    )
+    add_param_options(p)
+    p.add_argument(
+        "--op",
+        action="append",
+        default=[],
+        metavar="NAME|KEY=VALUE",
+        help=(
+            "operating point (repeatable): a named point "
+            f"({', '.join(load_operating_points())}) and/or conditions in SI units, at most two "
+            f"of {', '.join(CONDITIONS)} (u [V], omega [rad/s], p_load [Pa], t_load [N m]) plus "
+            f"theta [rad], and kink sides {sides}; default: rest"
+        ),
+    )
+    p.add_argument("--ops-file", type=Path, default=None, metavar="FILE.toml",
+                   help="TOML file of named operating points (default: shipped)")  # fmt: skip
+    p.add_argument("--kp", type=float, default=3.0, help="position gain Kp [1] (default 3)")
+    p.add_argument("--kd", type=float, default=3.0, help="velocity gain Kd [1] (default 3)")
+    p.add_argument(
+        "--scaling",
+        choices=sorted(SCALINGS),
+        default="MPa_Lmin",
+        help="units of the linear states (default %(default)s: rad, rad/s, MPa, L/min)",
+    )
+    p.add_argument("--quick", action="store_true", help="small sine sweep, short simulations")
+    p.add_argument("--no-sweep", dest="sweep", action="store_false",
+                   help="skip the nonlinear sine sweep")  # fmt: skip
+    p.add_argument("--amplitudes", default=None, metavar="A1,A2,...",
+                   help="sweep amplitudes [rad, load angle], e.g. 0.01,0.1,1")  # fmt: skip
+    p.add_argument("--frequencies", default=None, metavar="F1,F2,...",
+                   help="sweep frequencies [Hz], e.g. 0.5,3,20")  # fmt: skip
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="results folder (replaced as a whole)")  # fmt: skip
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from ehopt.io import write_results
+    from ehopt.linear.linearization import SCALINGS
+    from ehopt.linear.study import run
+    from ehopt.linear.trim import TrimError, parse_op
+
+    params = params_from_args(args)
+    for option, value in (("--kp", args.kp), ("--kd", args.kd)):
+        if not math.isfinite(value):
+            raise UsageError(f"{option} {value}: must be a finite number")
+    if args.kp <= 0:
+        raise UsageError(f"--kp {args.kp:g}: must be > 0 (the loop needs position feedback)")
+    if args.kd < 0:
+        raise UsageError(f"--kd {args.kd:g}: must be >= 0")
+    amplitudes = float_list("--amplitudes", args.amplitudes)
+    frequencies = float_list("--frequencies", args.frequencies)
+    out = args.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a folder")
+    if not out.resolve().parent.is_dir():
+        raise UsageError(f"--out {out}: parent folder {str(out.resolve().parent)!r} does not exist")
+    try:
+        spec = parse_op(args.op or ["rest"], args.ops_file)
+        result = run(
+            params,
+            spec,
+            args.kp,
+            args.kd,
+            quick=args.quick,
+            sweep=args.sweep,
+            amplitudes=amplitudes,
+            frequencies=frequencies,
+            scaling=SCALINGS[args.scaling],
+        )
+    except TrimError as err:
+        raise UsageError(f"--op {' '.join(args.op) or 'rest'}: {err}") from None
+    path = write_results(out, result.summary, result.figures, result.files, study="linearize")
+    from ehopt.report.builders import build_report
+    from ehopt.report.document import write_report
+
+    write_report(build_report(path), path)  # from the saved folder, as `ehopt report` does
+    s, m = result.summary, result.summary["margins"]
+    print(f"operating point: {spec.describe()}")
+    print(f"regime: {s['regime']}")
+    for note in s["linearization_notes"]:
+        print(f"kink: {note}")
+    print(f"omega_h = {s['omega_h_rad_s']:.4g} rad/s, delta_h = {s['delta_h']:.4g}")
+    print(
+        f"Kp = {args.kp:g}, Kd = {args.kd:g}: gain margin {m.gain_margin_db:.3g} dB "
+        f"(at {m.phase_crossover_rad_s:.4g} rad/s), phase margin {m.phase_margin_deg:.3g} deg "
+        f"(at {m.gain_crossover_rad_s:.4g} rad/s), closed-loop bandwidth "
+        f"{m.bandwidth_rad_s:.4g} rad/s, {'stable' if m.stable else 'UNSTABLE'}"
+    )
+    print(f"wrote {path}")
+    return 0

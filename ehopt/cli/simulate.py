@@ -1,0 +1,265 @@
+"""``ehopt simulate``: one closed loop of the exact servo model -> CSV + metrics."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ehopt.cli.common import (
+    UsageError,
+    add_param_options,
+    add_reference_options,
+    check_finite,
+    check_out,
+    format_param,
+    param_rows,
+    params_from_args,
+    reference_from_args,
+    write_atomic,
+)
+from ehopt.io import dumps
+from ehopt.model.params import Params
+from ehopt.model.references import Reference
+from ehopt.sim.closed_loop import (
+    CSV_COLUMNS,
+    CSV_UNITS,
+    SimResult,
+    SimulationError,
+    simulate,
+    time_grid,
+)
+
+NAME = "simulate"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        NAME,
+        help="closed-loop simulation of the exact servo model, CSV output and metrics",
+        description=(
+            "Simulate the paper's controller u = Ka*(Kp*e1 + Kd*e2) [V] (e1 = Ks*ref - "
+            "Ks*theta/n, e2 = -Kt*omega; kd = 0 is P-control, kd > 0 velocity feedback) on the "
+            "exact model (stick/slip Coulomb friction, hard saturation at u_max, deadband beta). "
+            "The plant starts at rest at theta_load = the reference's initial value (--initial, "
+            "or the first CSV sample). Writes the CSV and prints step metrics (step reference) "
+            "or tracking metrics (sine, ramp, csv)."
+        ),
+        epilog=(
+            "CSV columns: "
+            + ", ".join(f"{c} [{u}]" for c, u in zip(CSV_COLUMNS, CSV_UNITS, strict=True))
+            + "; ref is the load-angle reference, u the amplifier voltage after saturation. "
+            "Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing is written)."
+        ),
+    )
+    p.add_argument("--kp", type=float, required=True, help="position gain Kp [1], >= 0")
+    p.add_argument(
+        "--kd", type=float, default=0.0, help="velocity-feedback gain Kd [1], >= 0 (default 0)"
+    )
+    add_reference_options(p)
+    p.add_argument(
+        "--t-final",
+        type=float,
+        required=True,
+        metavar="SECONDS",
+        help="simulation end time [s], a multiple of --dt",
+    )
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=1e-3,
+        metavar="SECONDS",
+        help="output sample time [s] (default %(default)g)",
+    )
+    p.add_argument(
+        "--form",
+        choices=("flow", "eq8"),
+        default="flow",
+        help=(
+            "model state form: flow = [theta, omega, p_load, q] (eqs. 1-5), eq8 = the paper's "
+            "eq. (8) [theta, omega, p_load, dp_load/dt]; the CSV q column is then recovered "
+            "from eq. (4) (default: %(default)s)"
+        ),
+    )
+    add_param_options(p)
+    p.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="CSV file to write")
+    p.add_argument(
+        "--json",
+        action="store_true",
+        help="print a JSON object (metrics, gains, reference, parameters) instead of a table",
+    )
+    p.set_defaults(handler=run)
+
+
+def _eq8_flow_column(res: SimResult) -> np.ndarray:
+    """No-load valve flow q [m^3/s] of an eq8-form result, from eq. (4) and eq. (1).
+
+    eq. (4) gives the loaded flow Q = Vc/(4 Kh) p_load' + Vm omega + Le p_load;
+    eq. (1) gives Q = q * ssqrt(1 - sign(q) p_load/Ps) with sign(q) = sign(Q).
+    """
+    p = res.params
+    _, omega, p_load, dp = res.x.T
+    flow = p.Vc / (4 * p.Kh) * dp + p.Vm * omega + p.Le * p_load
+    arg = 1 - np.sign(flow) * p_load / p.Ps
+    factor = np.sign(arg) * np.sqrt(np.abs(arg))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(flow == 0, 0.0, flow / factor)
+    if not np.all(np.isfinite(q)):
+        k = int(np.flatnonzero(~np.isfinite(q))[0])
+        raise SimulationError(
+            f"cannot recover the valve flow q from the eq8 states at t = {res.t[k]:g} s "
+            f"(p_load = {p_load[k]:g} Pa reaches Ps)",
+            float(res.t[k]),
+        )
+    return q
+
+
+def _write_csv(res: SimResult, path: Path) -> int:
+    """Write the result's CSV atomically; returns the number of data rows."""
+    if res.form == "flow":
+        write_atomic(path, res.to_csv)
+        return len(res.t)
+    table = np.column_stack(
+        [res.t, res.ref, res.theta_load, res.x[:, 1], res.x[:, 2], _eq8_flow_column(res), res.u]
+    )
+
+    def write(tmp: Path) -> None:
+        lines = [",".join(CSV_COLUMNS)]
+        lines += [",".join(f"{v:.10g}" for v in row) for row in table]
+        tmp.write_text("\n".join(lines) + "\n")
+
+    write_atomic(path, write)
+    return len(res.t)
+
+
+def _reference_info(ref: Reference) -> dict:
+    info: dict = {"kind": ref.kind, "description": ref.describe()}
+    if ref.kind == "step":
+        info |= {
+            "amplitude_rad": ref.amplitude,
+            "initial_rad": ref.initial,
+            "t_step_s": ref.t_start,
+        }
+    elif ref.kind == "sine":
+        info |= {
+            "amplitude_rad": ref.amplitude,
+            "frequency_hz": ref.frequency_hz,
+            "offset_rad": ref.initial,
+        }
+    elif ref.kind == "ramp":
+        info |= {
+            "slope_rad_per_s": ref.amplitude,
+            "initial_rad": ref.initial,
+            "t_start_s": ref.t_start,
+        }
+    else:
+        info |= {"samples": len(ref.times)}
+    return info
+
+
+_STEP_ROWS = (
+    ("rise_time_s", "rise time (10-90 %)", "s"),
+    ("t10_s", "t10", "s"),
+    ("t90_s", "t90", "s"),
+    ("overshoot_pct", "overshoot", "%"),
+    ("peak_time_s", "peak time", "s"),
+    ("settling_time_s", "settling time (2 %)", "s"),
+    ("final_error_pct", "final error (of step)", "%"),
+    ("iae", "IAE", "rad s"),
+    ("itae", "ITAE", "rad s^2"),
+)
+_TRACK_ROWS = (
+    ("iae", "IAE", "rad s"),
+    ("ise", "ISE", "rad^2 s"),
+    ("rms_error", "RMS error", "rad"),
+    ("max_abs_error", "max |error|", "rad"),
+    ("final_abs_error", "final |error|", "rad"),
+)
+
+
+def _metric_lines(kind: str, metrics: dict) -> list[str]:
+    rows = _STEP_ROWS if kind == "step" else _TRACK_ROWS
+    lines = [f"{kind} metrics:"]
+    for key, label, unit in rows:
+        value = metrics[key]
+        shown = "n/a" if value is None else f"{value:.4g} {unit}"
+        lines.append(f"  {label:<24} {shown}")
+    if kind == "step":
+        if not metrics["rose"]:
+            lines.append("  (did not reach 90 % of the step: rise time undefined)")
+        if not metrics["settled"]:
+            lines.append("  (did not settle in the 2 % band: settling time undefined)")
+    return lines
+
+
+def run(args: argparse.Namespace) -> int:
+    # Validate everything before the solver runs, so bad input writes nothing.
+    for option in ("kp", "kd"):
+        value = getattr(args, option)
+        if not math.isfinite(value) or value < 0:
+            raise UsageError(f"--{option} {value}: must be a finite number >= 0")
+    for option, value in (("--t-final", args.t_final), ("--dt", args.dt)):
+        check_finite(option, value)
+        if value <= 0:
+            raise UsageError(f"{option} {value}: must be > 0 s")
+    try:
+        t = time_grid(args.t_final, args.dt)
+    except ValueError:
+        raise UsageError(
+            f"--t-final {args.t_final}: must be a multiple of --dt {args.dt} s"
+        ) from None
+    params = params_from_args(args)
+    ref, theta0 = reference_from_args(args)
+    out = check_out(args.out)
+    x0 = np.array([theta0 * params.n, 0.0, 0.0, 0.0])
+
+    res = simulate(params, args.kp, args.kd, ref, args.t_final, dt=args.dt, x0=x0, form=args.form)
+    rows = _write_csv(res, out)
+    kind = "step" if ref.kind == "step" else "tracking"
+    metrics = (res.step_metrics() if kind == "step" else res.tracking_metrics()).to_dict()
+    shown_params = [
+        n for n in Params.names() if params.provenance[n].kind in ("assumption", "user")
+    ]
+    if args.json:
+        print(
+            dumps(
+                {
+                    "command": "simulate",
+                    "success": res.success,
+                    "message": res.message,
+                    "gains": {"kp": res.kp, "kd": res.kd},
+                    "reference": _reference_info(ref),
+                    "form": res.form,
+                    "model": "exact (stick/slip friction, hard saturation, deadband)",
+                    "t_final_s": args.t_final,
+                    "dt_s": args.dt,
+                    "samples": len(t),
+                    "out": str(out),
+                    "csv_columns": dict(zip(CSV_COLUMNS, CSV_UNITS, strict=True)),
+                    "metrics_kind": kind,
+                    "metrics": metrics,
+                    "final_theta_load_rad": res.theta_load[-1],
+                    "friction_events": len(res.events),
+                    "stats": res.stats,
+                    "preset": str(args.preset),
+                    "params": param_rows(params),
+                    "breakaway_voltage_V": params.breakaway_voltage,
+                }
+            ),
+            end="",
+        )
+        return 0
+    print(
+        f"{ref.describe()}; kp = {res.kp:g}, kd = {res.kd:g}; exact model, {res.form} form; "
+        f"t = 0..{args.t_final:g} s, dt = {args.dt:g} s"
+    )
+    print(f"wrote {out} ({rows} rows; columns {', '.join(CSV_COLUMNS)})")
+    print("parameters (assumed or set here):")
+    for name in shown_params:
+        print(f"  {format_param(params, name)}")
+    print(f"breakaway valve voltage Tc*Le/(Vm*|Kx|) = {params.breakaway_voltage:.4g} V")
+    print(f"friction stick/slip events: {len(res.events)}")
+    print("\n".join(_metric_lines(kind, metrics)))
+    return 0
