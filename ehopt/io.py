@@ -1,4 +1,4 @@
-"""Results on disk: JSON-safe conversion, provenance, atomic writes.
+"""Results on disk: JSON-safe conversion, provenance, atomic writes, topic files.
 
 Every study writes ``results/<study>/`` through `write_results`, which builds
 the whole folder in a temporary sibling and swaps it into place, so a failed
@@ -166,3 +166,41 @@ def read_summary(out_dir: str | Path) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no summary.json in {str(out_dir)!r}")
     return json.loads(path.read_text())
+
+
+def read_topics(path: str | Path) -> dict:
+    """Topics already in the JSON file at ``path`` ({} if absent).
+
+    Raises ValueError (naming the file) for a folder, invalid JSON or a
+    non-object, so a caller refuses to overwrite it.
+    """
+    path = Path(path)
+    if not path.exists():
+        return {}
+    if not path.is_file():
+        raise ValueError(f"{path} exists and is not a file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err}); not overwriting it") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} does not hold a JSON object; not overwriting it")
+    return data
+
+
+def merge_topic(path: str | Path, topic: str, block: Mapping) -> Path:
+    """Replace ``topic`` in the JSON file at ``path`` (keeping other keys), atomically."""
+    path = Path(path).resolve()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = read_topics(path)  # re-read right before writing: other topics may have landed
+    data[topic] = block
+    text = dumps(data)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -13,7 +13,7 @@ from ehopt.model import references
 from ehopt.model.params import load_preset
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.data import DataError, load_measurement, measurement
-from ehopt.uq.identify import (
+from ehopt.uq.identification import (
     Experiment,
     IdentifiabilityWarning,
     IdentificationError,

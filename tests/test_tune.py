@@ -15,14 +15,14 @@ import pytest
 from scipy.optimize import brentq
 
 from ehopt.linear.linearization import closed_loop, linearize, loop_margins, reference_path
-from ehopt.linear.trim import OperatingSpec
+from ehopt.linear.operating_points import OperatingSpec
 from ehopt.model.params import load_preset
 from ehopt.model.references import step
 from ehopt.model.servo import Smoothing
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.shooting import N_THETA, PAIRS, shooter, simulate_fixed_step, widths_vector
-from ehopt.tuning.certify import certify
+from ehopt.tuning.certification import certify
 from ehopt.tuning.gains import (
     Scenario,
     TuneError,

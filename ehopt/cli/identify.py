@@ -1,6 +1,6 @@
 """``ehopt identify``: estimate parameters from a measured closed-loop record.
 
-A thin layer over `ehopt.uq.identify.identify`; every option is checked before
+A thin layer over `ehopt.uq.identification.identify`; every option is checked before
 the solver runs, and bad input raises `UsageError` naming the option and value.
 """
 
@@ -14,7 +14,7 @@ from ehopt.cli.common import UsageError, add_param_options, check_gain, params_f
 from ehopt.io import dumps
 from ehopt.model.params import Params
 from ehopt.sim.data import REQUIRED, DataError, load_measurement
-from ehopt.uq.identify import Experiment, IdentificationError, identify
+from ehopt.uq.identification import Experiment, IdentificationError, identify
 
 NAME = "identify"
 HELP = "estimate model parameters from a measured closed-loop record (CSV)"

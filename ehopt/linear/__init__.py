@@ -4,7 +4,13 @@ May import: ehopt.model, ehopt.sim.
 """
 
 from ehopt.linear.linearization import LinearPlant, Margins, linearize, loop_margins
-from ehopt.linear.trim import OperatingPoint, OperatingSpec, TrimError, load_operating_points, trim
+from ehopt.linear.operating_points import (
+    OperatingPoint,
+    OperatingSpec,
+    TrimError,
+    load_operating_points,
+    trim,
+)
 
 __all__ = [
     "LinearPlant",

@@ -21,6 +21,18 @@ import numpy as np
 
 SOURCES = ("table1", "text", "assumption", "user")
 
+# Physically possible ranges [SI] of the parameters an identification may estimate:
+# the identification NLP never leaves them, and confidence regions are clipped to them.
+PHYSICAL_BOUNDS: dict[str, tuple[float, float]] = {
+    "tau": (1e-4, 0.1),  # servovalve lag: 0.1 ms .. 100 ms
+    "Kh": (1e7, 3e9),  # air-laden oil .. stiffer than pure mineral oil
+    "Le": (0.0, 1e-9),  # no leakage .. a hundred times Table 1
+    "B": (0.0, 1.0),
+    "Tc": (0.0, 10.0),  # capped again below by the largest motor torque Vm*Ps
+    "beta": (0.0, 1.0),  # capped below by u_max
+    "J": (1e-5, 1.0),
+}
+
 
 class ParameterError(ValueError):
     """A parameter value, name, unit or preset is invalid."""

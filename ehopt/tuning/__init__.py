@@ -3,7 +3,7 @@
 May import: ehopt.model, ehopt.sim, ehopt.linear, ehopt.limit.
 """
 
-from ehopt.tuning.certify import Certification, certify
+from ehopt.tuning.certification import Certification, certify
 from ehopt.tuning.gains import NlpResult, Scenario, TuneError, TuneOptions, solve_gains
 from ehopt.tuning.study import StudyOutput, run
 from ehopt.tuning.study_file import Study, StudyError, default_study, load_study

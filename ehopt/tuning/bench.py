@@ -36,7 +36,7 @@ from ehopt.tuning.baseline import (
     nelder_mead_to_target,
     penalised_objective,
 )
-from ehopt.tuning.certify import certify
+from ehopt.tuning.certification import certify
 from ehopt.tuning.gains import solve_gains
 from ehopt.tuning.study_file import default_study
 

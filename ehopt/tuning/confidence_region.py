@@ -10,7 +10,7 @@ not ``level`` (it is ``level**k`` for independent estimates, more for correlated
 ones). The scenarios are its centre (the estimates) and its ``2**k`` corners.
 
 Corners outside the physically possible range are clipped to it: the ranges
-are those the identification NLP itself keeps to (`ehopt.uq.identify.PHYSICAL_BOUNDS`,
+are those the identification NLP itself keeps to (`ehopt.model.params.PHYSICAL_BOUNDS`,
 within a factor 10 of the nominal value for the other parameters, Tc below the
 largest motor torque Vm*Ps, beta below 0.9*u_max), and every point is then
 validated by `ehopt.model.params.Params`. Errors name ``confidence_region.<key>`` and
@@ -27,8 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
 
-from ehopt.model.params import ParameterError, Params
-from ehopt.uq.identify import PHYSICAL_BOUNDS
+from ehopt.model.params import PHYSICAL_BOUNDS, ParameterError, Params
 
 __all__ = [
     "CENTRE",

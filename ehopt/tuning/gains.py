@@ -42,7 +42,7 @@ through the long map.
 Continuation: the NLP is solved for each smoothing width factor in turn
 (``Smoothing().scaled(f)``), each stage warm-started from the previous.
 
-Certification on the exact plant is `ehopt.tuning.certify`.
+Certification on the exact plant is `ehopt.tuning.certification`.
 """
 
 from __future__ import annotations

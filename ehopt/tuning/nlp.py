@@ -24,7 +24,7 @@ import casadi as ca
 import numpy as np
 
 from ehopt.linear.linearization import feedback_gain, linearize
-from ehopt.linear.trim import OperatingSpec
+from ehopt.linear.operating_points import OperatingSpec
 from ehopt.model.params import Params
 from ehopt.sim.shooting import N_THETA, PAIRS, SCALE
 

@@ -30,7 +30,7 @@ from ehopt.linear.linearization import loop_margins
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.shooting import simulate_fixed_step
-from ehopt.tuning.certify import Certification, certify
+from ehopt.tuning.certification import Certification, certify
 from ehopt.tuning.gains import (
     Mesh,
     NlpResult,

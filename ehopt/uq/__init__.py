@@ -3,6 +3,6 @@
 May import: ehopt.model, ehopt.sim, ehopt.linear, ehopt.limit, ehopt.tuning.
 """
 
-from ehopt.uq.identify import Experiment, IdentificationError, IdentificationResult, identify
+from ehopt.uq.identification import Experiment, IdentificationError, IdentificationResult, identify
 
 __all__ = ["Experiment", "IdentificationError", "IdentificationResult", "identify"]

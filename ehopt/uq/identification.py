@@ -44,12 +44,18 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-from scipy import linalg
 
 from ehopt.model import nonlinear as nl
-from ehopt.model.params import Params
+from ehopt.model.params import PHYSICAL_BOUNDS, Params
 from ehopt.model.servo import STATE_SCALE, Smoothing, controller_voltage, param_symbols, servo_model
 from ehopt.sim.data import Measurement
+from ehopt.uq.identifiability import (
+    MISMATCH_LAG1,
+    dense,
+    identifiability,
+    lag1_autocorrelation,
+    reduced_covariance,
+)
 
 __all__ = [
     "DEFAULT_SMOOTHING",
@@ -69,22 +75,8 @@ __all__ = [
 # is why the integrator is implicit.
 DEFAULT_SMOOTHING = Smoothing(voltage=1e-3, flow=1e-7, pressure_ratio=1e-3, speed=2e-3)
 
-# Physically possible ranges [SI]; the NLP never leaves them.
-PHYSICAL_BOUNDS: dict[str, tuple[float, float]] = {
-    "tau": (1e-4, 0.1),  # servovalve lag: 0.1 ms .. 100 ms
-    "Kh": (1e7, 3e9),  # air-laden oil .. stiffer than pure mineral oil
-    "Le": (0.0, 1e-9),  # no leakage .. a hundred times Table 1
-    "B": (0.0, 1.0),
-    "Tc": (0.0, 10.0),  # capped again below by the largest motor torque Vm*Ps
-    "beta": (0.0, 1.0),  # capped below by u_max
-    "J": (1e-5, 1.0),
-}
 # Scale for parameters whose nominal value is 0 (decision variable = value / scale).
 _TYPICAL = {"beta": 0.01, "Tc": 0.2, "B": 3e-3, "Le": 3e-11}
-REL_CI_LIMIT = 0.5  # 95 % half-width above half the value: not identified
-CORR_LIMIT = 0.98
-COND_LIMIT = 1e8
-MISMATCH_LAG1 = 0.5
 
 
 class IdentificationError(ValueError):
@@ -508,13 +500,13 @@ def identify(
     }
     # lag-1 autocorrelation of the residuals: white noise gives ~0 (+-2/sqrt(N));
     # a model that cannot follow the data leaves slow, correlated residuals.
-    lag1 = {c: float(np.mean([_lag1(x) for x in v])) for c, v in by_channel.items()}
+    lag1 = {c: float(np.mean([lag1_autocorrelation(x) for x in v])) for c, v in by_channel.items()}
     wts = weights(sigma)
     r, Jn, Gn, fitvals = (np.asarray(v) for v in aux(x_opt, wts))
-    Jn, Gn = _dense(Jn), _dense(Gn)
+    Jn, Gn = dense(Jn), dense(Gn)
     n_v = len(x_opt)
     k = len(names)
-    A, singular = _reduced_covariance(Jn, Gn, k)
+    A, singular = reduced_covariance(Jn, Gn, k)
     A = 0.5 * (A + A.T)
     est = x_opt[:k] * scales
     cov = A * np.outer(scales, scales)  # SI
@@ -528,7 +520,7 @@ def identify(
     at_bound = (np.abs(est - bounds[:, 0]) <= 1e-6 * scales) | (
         np.abs(est - bounds[:, 1]) <= 1e-6 * scales
     )
-    ident, issues = _identifiability(names, est, rel, corr, A, singular, at_bound)
+    ident, issues = identifiability(names, est, rel, corr, A, singular, at_bound)
     n_min = min(e.data.n for e in experiments)
     mismatch = {c: v for c, v in lag1.items() if v > MISMATCH_LAG1}
     for c, v in mismatch.items():
@@ -587,72 +579,3 @@ def identify(
         status=status,
         stats=stats,
     )
-
-
-def _reduced_covariance(J: np.ndarray, G: np.ndarray, k: int) -> tuple[np.ndarray, bool]:
-    """Covariance of the first ``k`` unknowns of ``min |r + J dv|^2 s.t. G dv = 0``.
-
-    With ``Z`` an orthonormal basis of the null space of ``G`` (the directions
-    the continuity constraints leave free), the Fisher information reduced to
-    those directions is ``F = Z^T J^T J Z`` and ``cov(v) = Z F^-1 Z^T``; the
-    leading ``k x k`` block belongs to the parameters. Returns (cov, singular).
-    """
-    Z = linalg.null_space(G) if G.shape[0] else np.eye(J.shape[1])
-    JZ = J @ Z
-    w, U = np.linalg.eigh(JZ.T @ JZ)
-    if w[-1] <= 0 or w[0] <= 1e-14 * w[-1]:
-        return np.full((k, k), np.inf), True
-    Zk = Z[:k] @ U
-    return (Zk / w) @ Zk.T, False
-
-
-def _lag1(x: np.ndarray) -> float:
-    x = x - x.mean()
-    den = float(np.dot(x, x))
-    return float(np.dot(x[1:], x[:-1]) / den) if den > 0 else 0.0
-
-
-def _dense(m) -> np.ndarray:
-    return np.asarray(ca.DM(m).full()) if not isinstance(m, np.ndarray) else m
-
-
-def _identifiability(names, est, rel, corr, A, singular, at_bound):
-    k = len(names)
-    ok = np.ones(k, dtype=bool)
-    issues: list[str] = []
-    if singular:
-        return np.zeros(k, dtype=bool), [
-            "the reduced Fisher information is singular: no parameter is identifiable "
-            f"from these data ({', '.join(names)})"
-        ]
-    for i, n in enumerate(names):
-        if not np.isfinite(rel[i]) or rel[i] > REL_CI_LIMIT:
-            ok[i] = False
-            issues.append(
-                f"{n} is not identifiable from these data: 95 % confidence half-width is "
-                f"{100 * rel[i]:.3g} % of the estimate {est[i]:.4g} {Params.unit(n)}"
-            )
-        if at_bound[i]:
-            ok[i] = False
-            issues.append(f"{n} = {est[i]:.4g} {Params.unit(n)} ends on its physical bound")
-    for i in range(k):
-        for j in range(i + 1, k):
-            if abs(corr[i, j]) > CORR_LIMIT:
-                ok[i] = ok[j] = False
-                issues.append(
-                    f"{names[i]} and {names[j]} are not separately identifiable from these "
-                    f"data: correlation {corr[i, j]:+.4f}"
-                )
-    fim = np.linalg.inv(A)
-    w, vecs = np.linalg.eigh(0.5 * (fim + fim.T))
-    cond = w[-1] / w[0] if w[0] > 0 else math.inf
-    if not cond < COND_LIMIT:
-        v = vecs[:, 0]
-        parts = [f"{v[i]:+.2f}*{names[i]}" for i in np.argsort(-np.abs(v)) if abs(v[i]) > 0.1]
-        for i in np.flatnonzero(np.abs(v) > 0.3):
-            ok[i] = False
-        issues.append(
-            f"the Fisher information is nearly singular (condition {cond:.3g}): the "
-            f"combination {' '.join(parts)} (scaled) is not determined by these data"
-        )
-    return ok, issues
