@@ -80,14 +80,15 @@ class Progress:
         elapsed = "" if started is None else f", {now - started:.1f} s"
         self.say(f"{what}: {done}/{total} ({pct:.0f} %){elapsed}")
 
-    def ipopt_callback(self, name: str, nx: int, ng: int, every: int = 10):
+    def ipopt_callback(self, name: str, nx: int, ng: int, n_p: int = 0, every: int = 10):
         """A CasADi ``iteration_callback`` for IPOPT that reports every ``every`` iterations.
 
-        Returns None when disabled, so the solver runs without a callback (no cost).
+        ``nx``, ``ng``, ``n_p``: sizes of the NLP's x, g and p. Returns None when
+        disabled, so the solver runs without a callback (no cost).
         """
         if not self.enabled:
             return None
-        return _ipopt_progress_class()(name, nx, ng, self, every)
+        return _ipopt_progress_class()(name, (nx, ng, n_p), self, every)
 
 
 @functools.cache
@@ -98,9 +99,9 @@ def _ipopt_progress_class():
     class IpoptProgress(ca.Callback):
         """Receives IPOPT's iterates (nlpsol's outputs); reports the objective."""
 
-        def __init__(self, name: str, nx: int, ng: int, progress: Progress, every: int):
+        def __init__(self, name: str, sizes: tuple, progress: Progress, every: int):
             ca.Callback.__init__(self)
-            self.nx, self.ng = nx, ng
+            self.nx, self.ng, self.n_p = sizes
             self.progress, self.every, self.name = progress, every, name
             self.iteration = 0
             self.started = time.perf_counter()
@@ -126,7 +127,7 @@ def _ipopt_progress_class():
                 return ca.Sparsity.dense(self.nx)
             if n in ("g", "lam_g"):
                 return ca.Sparsity.dense(self.ng)
-            return ca.Sparsity(0, 0)
+            return ca.Sparsity.dense(self.n_p)  # p, lam_p
 
         def eval(self, arg):
             self.iteration += 1

@@ -25,6 +25,7 @@ from pathlib import Path
 from ehopt.io import write_results
 from ehopt.model.params import load_preset
 from ehopt.mpc.study import pd_gains, run
+from ehopt.progress import Progress
 from ehopt.report.document import write_report
 from ehopt.report.mpc import build
 
@@ -48,6 +49,8 @@ def main(argv: list[str] | None = None) -> int:
         "--kp", type=float, help="PD gain Kp [1] (default: the tuned one, tune_pd results)"
     )
     parser.add_argument("--kd", type=float, help="PD gain Kd [1] (give with --kp)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    parser.add_argument("--progress", action="store_true", help="progress even if not a tty")
     args = parser.parse_args(argv)
     if (args.kp is None) != (args.kd is None):
         parser.error("--kp and --kd go together")
@@ -73,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         jit=not args.no_jit,
         dt=args.dt,
         horizon=args.horizon,
+        progress=Progress.from_flags(STUDY, args.quiet, args.progress),
     )
     path = write_results(
         args.out, out.summary, out.figures, out.files, study=STUDY, study_file=Path(__file__).name

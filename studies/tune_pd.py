@@ -9,7 +9,7 @@ exact (Kp, Kd) landscape. Exits 1 if the PD design fails certification.
 
 Usage::
 
-    python studies/tune_pd.py [STUDY.toml] [--quick] [--out DIR]
+    python studies/tune_pd.py [STUDY.toml] [--quick] [--out DIR] [--quiet | --progress]
 
 Without a study file the built-in default runs (identical to
 ``studies/tune_pd.toml``: steps up 1 rad and down 0.65 rad). Writes
@@ -24,6 +24,7 @@ import sys
 from pathlib import Path
 
 from ehopt.io import write_results
+from ehopt.progress import Progress
 from ehopt.report.builders import build_report
 from ehopt.report.document import write_report
 from ehopt.tuning.study import run
@@ -39,6 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=None, help=f"output folder (default {DEFAULT_OUT})"
     )
+    parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    parser.add_argument("--progress", action="store_true", help="progress even if not a tty")
     args = parser.parse_args(argv)
     try:
         study = load_study(args.study) if args.study else default_study()
@@ -46,7 +49,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tune_pd: {err}", file=sys.stderr)
         return 2
     out_dir = args.out or (DEFAULT_OUT if args.study is None else DEFAULT_OUT.parent / study.name)
-    out = run(study, quick=args.quick)
+    out = run(
+        study, quick=args.quick, progress=Progress.from_flags("tune_pd", args.quiet, args.progress)
+    )
     path = write_results(
         out_dir, out.summary, out.figures, study="tune_pd", study_file=study.source
     )

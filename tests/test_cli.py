@@ -208,6 +208,7 @@ BAD = [
     (["--set", "u_max"], "--set", "u_max"),
     (["--t-final", "1.5005"], "--t-final", "1.5005"),
     (["--t-final", "-1"], "--t-final", "-1"),
+    (["--t-final", "1e6"], "--t-final", "1e+06"),  # 1e9 samples: refused before allocating
     (["--dt", "0"], "--dt", "0"),
     (["--preset", "nope"], "--preset", "nope"),
     (["--preset", "missing.toml"], "--preset", "missing.toml"),

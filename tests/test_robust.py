@@ -367,6 +367,7 @@ def test_robustness_study_quick(tmp_path):
         check=False,
     )
     assert done.returncode == 0, done.stderr[-2000:]
+    assert "robustness/nominal" not in done.stderr  # no progress: stderr is not a terminal
     s = json.loads((out / "summary.json").read_text())
     assert s["success"] and s["samples"] == 200
     assert set(s["designs"]) == {"nominal", "robust_nlp", "robust_grid"}

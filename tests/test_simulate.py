@@ -325,3 +325,14 @@ def test_scipy_reference_bad_arguments(paper, kwargs, needle):
     args = {"kp": 3.0, "kd": 3.0, "reference": refs.step(1.0), "t_final": 1.0, **kwargs}
     with pytest.raises(ValueError, match=needle):
         simulate_scipy(paper, **args)
+
+
+def test_too_many_output_samples_are_refused_before_allocation():
+    """1e9 samples would need tens of GB: a ValueError naming the sizes, no MemoryError."""
+    from ehopt.sim.closed_loop import MAX_OUTPUT_SAMPLES, output_samples
+
+    assert output_samples(2.0, 1e-3) == 2001
+    with pytest.raises(ValueError, match="t_final = 1e\\+06 s with dt = 0.001 s"):
+        simulate(load_preset("paper"), 1.0, 1.0, refs.step(1.0), 1e6)
+    n = MAX_OUTPUT_SAMPLES - 1
+    assert output_samples(n * 1e-3, 1e-3) == MAX_OUTPUT_SAMPLES

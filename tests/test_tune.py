@@ -340,16 +340,21 @@ def test_cli_rejects_a_bad_study_before_solving(tmp_path):
 
 @pytest.mark.slow
 def test_quick_study_smoke(tmp_path):
-    """``studies/tune_pd.py --quick`` end to end into a temp folder."""
+    """``studies/tune_pd.py --quick --progress`` end to end into a temp folder."""
     out = tmp_path / "tune"
+    script = str(ROOT / "studies" / "tune_pd.py")
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "studies" / "tune_pd.py"), "--quick", "--out", str(out)],
+        [sys.executable, script, "--quick", "--out", str(out), "--progress"],
         capture_output=True,
         text=True,
         timeout=600,
         env={**__import__("os").environ, "MPLBACKEND": "Agg"},
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    # progress on stderr, asked for with --progress (stderr is a pipe here)
+    for line in ("tune_pd: PD tuning NLP", "tune_pd: stage 1/", "IPOPT iteration", "landscape"):
+        assert line in proc.stderr, line
+    assert "tune_pd: certification on the exact plant" in proc.stderr
     s = json.loads((out / "summary.json").read_text())
     assert set(s["params"]) == set(PAPER.names())
     for key in ("pd", "p", "time_optimal", "solver", "margins", "provenance"):

@@ -17,6 +17,7 @@ from pathlib import Path
 from ehopt.model import references
 from ehopt.model.params import ParameterError, Params, list_presets, load_preset
 from ehopt.model.references import Reference, ReferenceError
+from ehopt.progress import Progress
 
 PROG = "ehopt"
 REFERENCE_KINDS = ("step", "sine", "ramp", "csv")
@@ -249,3 +250,35 @@ def check_gain(option: str, value: float) -> float:
     if not math.isfinite(value) or value < 0:
         raise UsageError(f"{option} {value}: must be a finite number >= 0")
     return float(value)
+
+
+def check_samples(t_final: float, dt: float, dt_option: str = "--dt") -> int:
+    """Output samples of ``--t-final`` over ``--dt``: a multiple, and not too many to hold."""
+    from ehopt.sim.closed_loop import MAX_OUTPUT_SAMPLES, output_samples
+
+    try:
+        return output_samples(t_final, dt)
+    except ValueError:
+        ratio = t_final / dt
+        if ratio + 1 > MAX_OUTPUT_SAMPLES:
+            raise UsageError(
+                f"--t-final {t_final:g} with {dt_option} {dt:g}: {ratio + 1:.4g} output samples, "
+                f"at most {MAX_OUTPUT_SAMPLES:,} (shorten --t-final or coarsen {dt_option})"
+            ) from None
+        raise UsageError(f"--t-final {t_final}: must be a multiple of {dt_option} {dt} s") from None
+
+
+def add_progress_options(p: argparse.ArgumentParser) -> None:
+    """``--quiet`` / ``--progress``: progress lines on stderr (default: only on a terminal)."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    group.add_argument(
+        "--progress",
+        action="store_true",
+        help="progress lines on stderr even when it is not a terminal (default: only on one)",
+    )
+
+
+def progress_from_args(args: argparse.Namespace, label: str) -> Progress:
+    """The `Progress` the ``--quiet`` / ``--progress`` options ask for."""
+    return Progress.from_flags(label, args.quiet, args.progress)

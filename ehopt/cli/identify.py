@@ -10,7 +10,14 @@ import argparse
 import sys
 from pathlib import Path
 
-from ehopt.cli.common import UsageError, add_param_options, check_gain, params_from_args
+from ehopt.cli.common import (
+    UsageError,
+    add_param_options,
+    add_progress_options,
+    check_gain,
+    params_from_args,
+    progress_from_args,
+)
 from ehopt.io import dumps
 from ehopt.model.params import Params
 from ehopt.sim.data import REQUIRED, DataError, load_measurement
@@ -57,6 +64,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of a table")
     add_param_options(p)
+    add_progress_options(p)
     p.set_defaults(handler=run)
 
 
@@ -97,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
             use_u=not args.no_u,
             interval=args.interval,
             warn=False,
+            progress=progress_from_args(args, "ehopt identify"),
         )
     except IdentificationError as err:
         raise UsageError(str(err)) from None

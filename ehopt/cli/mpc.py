@@ -18,6 +18,7 @@ from ehopt.cli.common import (
     add_param_options,
     add_reference_options,
     check_out,
+    check_samples,
     params_from_args,
     reference_from_args,
     write_atomic,
@@ -136,9 +137,7 @@ def run(args: argparse.Namespace) -> int:
             raise UsageError(f"{option} {value}: must be a finite number >= 0")
     if args.deadline is not None and not (math.isfinite(args.deadline) and args.deadline > 0):
         raise UsageError(f"--deadline {args.deadline}: must be > 0 s")
-    k = round(args.t_final / args.dt)
-    if k < 1 or abs(k * args.dt - args.t_final) > 1e-9 * args.t_final:
-        raise UsageError(f"--t-final {args.t_final}: must be a multiple of --dt {args.dt} s")
+    check_samples(args.t_final, args.dt)
     plant_params = params_from_args(args)
     model_params = load_preset(args.preset) if args.model_nominal else plant_params
     ref, theta0 = reference_from_args(args)

@@ -10,7 +10,14 @@ import argparse
 import math
 import os
 
-from ehopt.cli.common import UsageError, add_param_options, check_gain, params_from_args
+from ehopt.cli.common import (
+    UsageError,
+    add_param_options,
+    add_progress_options,
+    check_gain,
+    params_from_args,
+    progress_from_args,
+)
 from ehopt.io import dumps
 
 NAME = "robustness"
@@ -46,6 +53,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of a table")
     add_param_options(p)
+    add_progress_options(p)
     p.set_defaults(handler=run)
 
 
@@ -78,7 +86,15 @@ def run(args: argparse.Namespace) -> int:
     with sweep_executor(sched, os.cpu_count()) as (executor, info):
         spec = SweepSpec(step(args.amplitude), args.t_final, threads=info["threads_per_task"])
         mc = monte_carlo(
-            params, kp, kd, unc, args.samples, spec, samples=samples, executor=executor
+            params,
+            kp,
+            kd,
+            unc,
+            args.samples,
+            spec,
+            samples=samples,
+            executor=executor,
+            progress=progress_from_args(args, "ehopt robustness"),
         )
     s = mc.summary
     if args.json:

@@ -14,6 +14,7 @@ from ehopt.cli.common import (
     add_reference_options,
     check_finite,
     check_out,
+    check_samples,
     format_param,
     param_rows,
     params_from_args,
@@ -29,7 +30,6 @@ from ehopt.sim.closed_loop import (
     SimResult,
     SimulationError,
     simulate,
-    time_grid,
 )
 
 NAME = "simulate"
@@ -204,12 +204,7 @@ def run(args: argparse.Namespace) -> int:
         check_finite(option, value)
         if value <= 0:
             raise UsageError(f"{option} {value}: must be > 0 s")
-    try:
-        t = time_grid(args.t_final, args.dt)
-    except ValueError:
-        raise UsageError(
-            f"--t-final {args.t_final}: must be a multiple of --dt {args.dt} s"
-        ) from None
+    samples = check_samples(args.t_final, args.dt)
     params = params_from_args(args)
     ref, theta0 = reference_from_args(args)
     out = check_out(args.out)
@@ -235,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
                     "model": "exact (stick/slip friction, hard saturation, deadband)",
                     "t_final_s": args.t_final,
                     "dt_s": args.dt,
-                    "samples": len(t),
+                    "samples": samples,
                     "out": str(out),
                     "csv_columns": dict(zip(CSV_COLUMNS, CSV_UNITS, strict=True)),
                     "metrics_kind": kind,

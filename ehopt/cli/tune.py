@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ehopt.cli.common import UsageError
+from ehopt.cli.common import UsageError, add_progress_options, progress_from_args
 
 NAME = "tune"
 
@@ -44,6 +44,7 @@ def register(subparsers) -> None:
         metavar="DIR",
         help="output folder (default: results/<study name> in the current directory)",
     )
+    add_progress_options(p)
     p.set_defaults(handler=run)
 
 
@@ -61,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     out_dir = args.out if args.out is not None else Path("results") / study.name
     if out_dir.exists() and not out_dir.is_dir():
         raise UsageError(f"--out {out_dir}: exists and is not a folder")
-    out = run_study(study, quick=args.quick)
+    out = run_study(study, quick=args.quick, progress=progress_from_args(args, "ehopt tune"))
     path = write_results(
         out_dir, out.summary, out.figures, study="tune_pd", study_file=study.source
     )

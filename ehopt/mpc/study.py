@@ -38,6 +38,7 @@ from ehopt.mpc.controller import (
     run_closed_loop,
 )
 from ehopt.mpc.ocp import OCPConfig
+from ehopt.progress import Progress
 from ehopt.sim.closed_loop import SimResult, simulate
 from ehopt.sim.plant import SampledPlant
 from ehopt.sim.plots import new_figure, styled
@@ -216,8 +217,10 @@ def run_scenario(
     *,
     quick: bool,
     with_optimal: bool,
+    progress: Progress | None = None,
 ) -> tuple[dict, dict]:
     """All controllers on one scenario: ``(rows by controller, raw runs for figures)``."""
+    progress = progress or Progress.off()
     rows, runs = {}, {}
     sim = simulate(plant_params, kp, kd, sc.reference, sc.t_final, dt=1e-3)
     rows["pd"], runs["pd"] = _row_from_pd(sim), sim
@@ -226,6 +229,7 @@ def run_scenario(
         "nmpc_rti": MPCConfig(**{**vars(mpc), "solver": "rti", "on_deadline": "fallback"}),
     }
     for name, cfg in variants.items():
+        progress.say(f"{sc.name}: {name}")
         ctrl = NMPC(model_params, sc.reference, cfg)
         plant = SampledPlant(plant_params, cfg.dt)
         res = run_closed_loop(ctrl, plant, sc.reference, sc.t_final)
@@ -248,15 +252,28 @@ def run(
     jit: bool = True,
     dt: float = 2e-3,
     horizon: int = 20,
+    progress: Progress | None = None,
 ) -> StudyOutput:
-    """Run the comparison (nominal and mismatched plants) and build summary and figures."""
+    """Run the comparison (nominal and mismatched plants) and build summary and figures.
+
+    ``progress`` gets a line per scenario and controller (default: none).
+    """
+    progress = progress or Progress.off()
     mpc = MPCConfig(ocp=OCPConfig(dt=dt, horizon=horizon), jit=jit, fallback_kp=kp, fallback_kd=kd)
     out = StudyOutput(summary={})
     nominal, raw = {}, {}
     wall = time.perf_counter()
     for sc in scenarios(quick):
         nominal[sc.name], raw[sc.name] = run_scenario(
-            sc, params, params, kp, kd, mpc, quick=quick, with_optimal=True
+            sc,
+            params,
+            params,
+            kp,
+            kd,
+            mpc,
+            quick=quick,
+            with_optimal=True,
+            progress=progress.child("nominal"),
         )
     cases = QUICK_MISMATCH if quick else tuple(MISMATCH)
     mismatch = {}
@@ -268,7 +285,15 @@ def run(
             if quick and sc.reference.kind != "step":
                 continue
             mismatch[case][sc.name], _ = run_scenario(
-                sc, params, plant, kp, kd, mpc, quick=quick, with_optimal=False
+                sc,
+                params,
+                plant,
+                kp,
+                kd,
+                mpc,
+                quick=quick,
+                with_optimal=False,
+                progress=progress.child(case),
             )
     out.summary = _summary(params, kp, kd, gains_source, mpc, quick, nominal, mismatch)
     out.summary["wall_time_s"] = time.perf_counter() - wall

@@ -24,10 +24,13 @@ from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, serv
 from ehopt.sim.hybrid import FrictionEvent, HybridIntegrator, SimulationError
 from ehopt.sim.metrics import StepMetrics, TrackingMetrics, step_metrics, tracking_metrics
 
-__all__ = ["SimResult", "SimulationError", "simulate", "CSV_COLUMNS"]
+__all__ = ["CSV_COLUMNS", "MAX_OUTPUT_SAMPLES", "SimResult", "SimulationError", "simulate"]
 
 CSV_COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u")
 CSV_UNITS = ("s", "rad", "rad", "rad/s", "Pa", "m^3/s", "V")
+# Output samples one simulation may return: 2 million (e.g. 2000 s at 1 ms) is ~0.2 GB of
+# arrays and CSV; longer records need a coarser output step.
+MAX_OUTPUT_SAMPLES = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -196,16 +199,33 @@ def _check_gain(name: str, value: float) -> float:
     return float(value)
 
 
-def time_grid(t_final: float, dt: float) -> np.ndarray:
-    """Uniform grid ``0, dt, ..., t_final``; ``t_final`` must be a multiple of ``dt``."""
+def output_samples(t_final: float, dt: float) -> int:
+    """Number of output samples ``t_final/dt + 1``, checked before anything is allocated.
+
+    Raises ValueError for a non-positive or non-finite ``dt`` or ``t_final``, a
+    ``t_final`` that is not a multiple of ``dt``, or more than
+    `MAX_OUTPUT_SAMPLES` samples (each sample holds the states, the reference
+    and the controller output: 10 million would need gigabytes).
+    """
     if not (math.isfinite(dt) and dt > 0):
         raise ValueError(f"dt = {dt} s must be positive and finite")
     if not (math.isfinite(t_final) and t_final > 0):
         raise ValueError(f"t_final = {t_final} s must be positive and finite")
-    n = round(t_final / dt)
+    ratio = t_final / dt
+    if ratio + 1 > MAX_OUTPUT_SAMPLES:
+        raise ValueError(
+            f"t_final = {t_final:g} s with dt = {dt:g} s gives {ratio + 1:.4g} output samples; "
+            f"at most {MAX_OUTPUT_SAMPLES:,} are allowed (shorten t_final or coarsen dt)"
+        )
+    n = round(ratio)
     if n < 1 or abs(n * dt - t_final) > 1e-9 * t_final:
         raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
-    return np.arange(n + 1) * dt
+    return n + 1
+
+
+def time_grid(t_final: float, dt: float) -> np.ndarray:
+    """Uniform grid ``0, dt, ..., t_final`` (checked by `output_samples`)."""
+    return np.arange(output_samples(t_final, dt)) * dt
 
 
 def simulate(

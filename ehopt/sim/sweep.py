@@ -27,6 +27,7 @@ import numpy as np
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.model.uncertainty import Samples, Uncertainty
+from ehopt.progress import Progress
 from ehopt.sim.batch import BatchSimulator
 
 __all__ = [
@@ -198,12 +199,15 @@ def run_sweep(
     executor: cf.Executor | None = None,
     chunk_size: int = 64,
     keep: bool = False,
+    progress: Progress | None = None,
 ) -> dict[str, np.ndarray]:
     """Simulate every row of ``values`` with gains ``kp``, ``kd`` in chunks on ``executor``.
 
     Returns the concatenated outputs of `evaluate_chunk` (in input order) plus
-    ``wall_time_s`` (whole sweep) and ``simulations_per_s``.
+    ``wall_time_s`` (whole sweep) and ``simulations_per_s``. ``progress`` gets
+    the simulations done as the chunks come back (default: none).
     """
+    progress = progress or Progress.off()
     values = np.atleast_2d(np.asarray(values, dtype=float))
     n = values.shape[0]
     kp = np.broadcast_to(np.asarray(kp, dtype=float), (n,))
@@ -219,7 +223,10 @@ def run_sweep(
         )
         for a, b in bounds
     ]
-    parts = [f.result() for f in futures]
+    parts = []
+    for (_, b), future in zip(bounds, futures, strict=True):
+        parts.append(future.result())
+        progress.count(b, n, "simulations", wall)
     wall = time.perf_counter() - wall
     keys = [k for k in parts[0] if k != "wall_time_s"]
     out = {k: np.concatenate([p[k] for p in parts]) for k in keys}
@@ -337,6 +344,7 @@ def monte_carlo(
     samples: Samples | None = None,
     executor: cf.Executor | None = None,
     chunk_size: int = 64,
+    progress: Progress | None = None,
 ) -> MonteCarloResult:
     """Monte-Carlo step responses of the gains ``kp``, ``kd`` under ``uncertainty``.
 
@@ -352,6 +360,7 @@ def monte_carlo(
     samples : use these samples instead of drawing
     executor : where the chunks run (see `sweep_executor`; default: here)
     chunk_size : simulations per chunk (one CasADi map call)
+    progress : draws done out of the total, as the chunks come back (default: none)
 
     Returns
     -------
@@ -366,7 +375,9 @@ def monte_carlo(
             raise ValueError(f"{name} = {g!r} must be a finite number >= 0")
     if samples is None:
         samples = uncertainty.sample(nominal, n_samples, seed=seed)
-    out = run_sweep(spec, samples.values, kp, kd, executor=executor, chunk_size=chunk_size)
+    out = run_sweep(
+        spec, samples.values, kp, kd, executor=executor, chunk_size=chunk_size, progress=progress
+    )
     metrics = {k: out[k] for k in METRICS}
     summary = summarize(samples, metrics, out["rose"], out["success"])
     stats = {

@@ -57,6 +57,7 @@ import numpy as np
 from ehopt.linear.linearization import loop_margins
 from ehopt.model.params import Params
 from ehopt.model.servo import Smoothing
+from ehopt.progress import Progress
 from ehopt.sim.shooting import shooter, simulate_fixed_step, widths_vector
 from ehopt.tuning.nlp import SEGMENT_FRACTION, TuningProblem
 
@@ -323,6 +324,7 @@ def solve_gains(
     final_error: bool = True,
     warm_start: NlpResult | None = None,
     raise_on_failure: bool = True,
+    progress: Progress | None = None,
 ) -> NlpResult:
     """Minimum-rise-time gains with zero overshoot over all scenarios (the NLP).
 
@@ -338,12 +340,14 @@ def solve_gains(
         point and grid (e.g. to re-solve with a tightened overshoot margin)
     raise_on_failure : raise `TuneError` (carrying the result with IPOPT's status
         and last iterate) when a stage fails; else return it with ``success=False``
+    progress : a line per continuation stage and every 10 IPOPT iterations (default: none)
 
     Returns
     -------
     NlpResult
     """
     options = options or TuneOptions()
+    progress = progress or Progress.off()
     scenarios = tuple(scenarios)
     if not scenarios:
         raise ValueError("no scenarios: the NLP needs at least one step")
@@ -416,6 +420,11 @@ def solve_gains(
             "no_nlp_grad": True,  # the shooting maps have no CasADi derivatives
             "ipopt": ipopt,
         }
+        n_stages = len(options.width_factors)
+        what = f"stage {stage + 1}/{n_stages} (width factor {factor:g})"
+        callback = progress.ipopt_callback(what, len(lbx), len(lbg))
+        if callback is not None:
+            opts["iteration_callback"] = callback
         solver = ca.nlpsol(f"tune_{'p' if p_only else 'pd'}", "ipopt", nlp, opts)
         t_built = time.perf_counter()
         sol = solver(x0=x, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **args)
@@ -429,6 +438,10 @@ def solve_gains(
         lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
         vals = problem.unpack(x)
         kp, kd, times = vals["kp"], vals["kd"], vals["times"]
+        progress.say(
+            f"{what}: {status}, {n_it} iterations, {t_solved - t_built:.1f} s; "
+            f"Kp {kp:.4g}, Kd {kd:.4g}, rise {1e3 * vals['zeta']:.2f} ms"
+        )
         stages.append(
             {
                 "width_factor": factor,

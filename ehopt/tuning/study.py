@@ -28,6 +28,7 @@ import numpy as np
 from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
 from ehopt.linear.linearization import loop_margins
 from ehopt.model.references import step
+from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.shooting import simulate_fixed_step
 from ehopt.tuning.certification import Certification, certify
@@ -204,8 +205,9 @@ def _ocp_solver(r) -> dict | None:
     }
 
 
-def landscape(study: Study, quick: bool, opts) -> dict:
+def landscape(study: Study, quick: bool, opts, progress: Progress | None = None) -> dict:
     """Worst-case exact rise time and overshoot over a log grid of (Kp, Kd)."""
+    progress = progress or Progress.off()
     n = LANDSCAPE_N[quick]
     kp = np.geomspace(*LANDSCAPE_KP, n)
     kd = np.geomspace(*LANDSCAPE_KD, n)
@@ -231,6 +233,7 @@ def landscape(study: Study, quick: bool, opts) -> dict:
                 pm[i, j] = loop_margins(study.base, p, d).phase_margin_deg
             except (ValueError, RuntimeError):
                 pm[i, j] = math.nan
+        progress.count(i + 1, n, f"landscape ({n} x {n} gains, exact plant): Kd rows", wall)
     rise[~np.isfinite(rise)] = np.nan
     p_line = _p_line(study, quick)
     return {
@@ -288,17 +291,24 @@ def _best_grid_point(land: dict, opts) -> dict | None:
     return {"kp": float(land["kp"][j]), "kd": float(land["kd"][i]), "rise_s": float(rise[i, j])}
 
 
-def run(study: Study, *, quick: bool = False) -> StudyOutput:
-    """Run the whole tuning study; see the module docstring."""
+def run(study: Study, *, quick: bool = False, progress: Progress | None = None) -> StudyOutput:
+    """Run the whole tuning study; see the module docstring.
+
+    ``progress`` gets a line per step (NLP stages and IPOPT iterations,
+    certification, baseline, limit, landscape rows); default: none.
+    """
+    progress = progress or Progress.off()
     wall = time.perf_counter()
     opts = given = _options(study, quick)
     scenarios = study.scenarios
     timing = {}
 
     t0 = time.perf_counter()
-    pd = solve_gains(scenarios, opts, raise_on_failure=False)
+    progress.say(f"PD tuning NLP over {len(scenarios)} scenarios")
+    pd = solve_gains(scenarios, opts, raise_on_failure=False, progress=progress)
     timing["nlp_pd_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    progress.say("certification on the exact plant")
     cert = _certify(scenarios, pd, opts)
     timing["certification_s"] = time.perf_counter() - t0
     # The NLP holds the smooth response at or below the target on its grid; the
@@ -314,7 +324,10 @@ def run(study: Study, *, quick: bool = False) -> StudyOutput:
         tightening.append({"exact_overshoot_excess_pct": excess, "new_margin_pct": margin})
         opts = replace(opts, overshoot_margin_pct=margin, width_factors=opts.width_factors[-1:])
         t0 = time.perf_counter()
-        pd = solve_gains(scenarios, opts, warm_start=pd, raise_on_failure=False)
+        progress.say(
+            f"exact overshoot {excess:.3g} % over the tolerance: re-solve, margin {margin:.3g} %"
+        )
+        pd = solve_gains(scenarios, opts, warm_start=pd, raise_on_failure=False, progress=progress)
         timing["nlp_pd_s"] += time.perf_counter() - t0
         cert = _certify(scenarios, pd, opts)
 
@@ -322,19 +335,23 @@ def run(study: Study, *, quick: bool = False) -> StudyOutput:
     if study.p_only:
         t0 = time.perf_counter()
         p_opts = replace(opts, max_iter=P_MAX_ITER[quick])
-        p_nlp = solve_gains(scenarios, p_opts, p_only=True, raise_on_failure=False)
+        progress.say("P-only baseline NLP")
+        p_nlp = solve_gains(
+            scenarios, p_opts, p_only=True, raise_on_failure=False, progress=progress
+        )
         p_cert = _certify(scenarios, p_nlp, opts)
         timing["nlp_p_s"] = time.perf_counter() - t0
 
     limits, limit_rows = [None] * len(scenarios), []
     if study.time_optimal:
         t0 = time.perf_counter()
+        progress.say("time-optimal limit per scenario")
         limits, limit_rows = _limits(study, quick)
         timing["time_optimal_s"] = time.perf_counter() - t0
 
     land = None
     if study.landscape:
-        land = landscape(study, quick, opts)
+        land = landscape(study, quick, opts, progress)
         timing["landscape_s"] = land["wall_time_s"]
 
     pd_block = _design("PD", pd, cert, limits, study)

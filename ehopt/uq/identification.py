@@ -48,6 +48,7 @@ import numpy as np
 from ehopt.model import nonlinear as nl
 from ehopt.model.params import PHYSICAL_BOUNDS, Params
 from ehopt.model.servo import STATE_SCALE, Smoothing, controller_voltage, param_symbols, servo_model
+from ehopt.progress import Progress
 from ehopt.sim.data import Measurement
 from ehopt.uq.identifiability import (
     MISMATCH_LAG1,
@@ -331,6 +332,7 @@ def identify(
     tol: float = 1e-8,
     warn: bool = True,
     verbose: bool = False,
+    progress: Progress | None = None,
 ) -> IdentificationResult:
     """Estimate parameters from closed-loop records by multiple-shooting least squares.
 
@@ -348,6 +350,7 @@ def identify(
     max_iter, tol : IPOPT limits
     warn : issue `IdentifiabilityWarning` for each identifiability issue
     verbose : print the IPOPT iterations
+    progress : a line every 10 IPOPT iterations (default: none)
 
     Returns
     -------
@@ -473,6 +476,11 @@ def identify(
         "ipopt.tol": tol,
         "ipopt.sb": "yes",
     }
+    callback = (progress or Progress.off()).ipopt_callback(
+        f"fit of {', '.join(names)}", V.numel(), G.numel(), R.numel()
+    )
+    if callback is not None:
+        opts["iteration_callback"] = callback
     solver = ca.nlpsol("identify", "ipopt", nlp, opts)
     aux = ca.Function("aux", [V, wvec], [R, J, ca.jacobian(G, V), ca.horzcat(*fit_builders)])
 

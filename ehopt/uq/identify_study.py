@@ -81,11 +81,11 @@ def record(params, ref, t_final, seed, noise=True) -> Experiment:
     return Experiment(measurement(sim.t, sim.ref, y, u, origin="synthetic"), KP, KD)
 
 
-def fit(exp, params, names, warn=True):
+def fit(exp, params, names, warn=True, progress: Progress | None = None):
     start = {n: getattr(params, n) * START_FACTOR for n in names}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", IdentifiabilityWarning)
-        res = identify(exp, params, names, initial=start, warn=warn)
+        res = identify(exp, params, names, initial=start, warn=warn, progress=progress)
     return res, [str(w.message) for w in caught]
 
 
@@ -132,8 +132,10 @@ def run(quick: bool = False, progress: Progress | None = None) -> StudyOutput:
     for k, (name, (ref, t_final, desc)) in enumerate(cases.items()):
         progress.say(f"experiment {k + 1}/{len(cases)}: {name} ({desc}): noisy and noise-free fits")
         exp = record(params, ref, t_final, seed=k)
-        noisy, msgs = fit(exp, params, FIT)
-        clean, _ = fit(record(params, ref, t_final, seed=k, noise=False), params, FIT, warn=False)
+        noisy, msgs = fit(exp, params, FIT, progress=progress)
+        clean, _ = fit(
+            record(params, ref, t_final, seed=k, noise=False), params, FIT, False, progress
+        )
         nr, cr = rows(noisy, params), rows(clean, params)
         ratio = max(abs(c["error"]) / (1.96 * r["std"]) for r, c in zip(nr, cr, strict=True))
         blocks[name] = {
@@ -169,7 +171,7 @@ def run(quick: bool = False, progress: Progress | None = None) -> StudyOutput:
     for k, (name, names) in enumerate(cases):
         progress.say(f"identifiability {k + 1}/{len(cases)}: {', '.join(names)} from {name}")
         ref, t_final, _ = experiments(quick)[name]
-        res, msgs = fit(record(params, ref, t_final, seed=10 + k), params, names)
+        res, msgs = fit(record(params, ref, t_final, seed=10 + k), params, names, True, progress)
         ident[f"{name}: {', '.join(names)}"] = {
             "parameters": rows(res, params),
             "issues": list(res.issues),
