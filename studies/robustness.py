@@ -15,7 +15,7 @@ a local Dask cluster or a Dask scheduler (``--scheduler tcp://host:8786``).
    project's tuner (`ehopt.tuning.study`, min-max NLP) on the nominal steps plus
    the pool draws where the nominal gains do worst; and a worst-case grid
    search over a scenario set grown from the pool's violators
-   (`ehopt.sim.sweep.robust_gains_scenario_loop`), no overshoot and |final error|
+   (`ehopt.tuning.robust_grid.robust_gains_scenario_loop`), no overshoot and |final error|
    <= 1 % in every scenario.
 3. Both designs under the same Monte-Carlo samples (common random numbers,
    not the design scenarios): distributions of rise time, overshoot and final

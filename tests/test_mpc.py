@@ -12,6 +12,7 @@ import pytest
 from ehopt.model import references as refs
 from ehopt.model.params import load_preset
 from ehopt.model.servo import servo_model
+from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import (
     NMPC,
     MPCConfig,
@@ -19,17 +20,8 @@ from ehopt.mpc.controller import (
     closed_loop_cost,
     run_closed_loop,
 )
-from ehopt.mpc.ocp import (
-    SCALE,
-    NLPProblem,
-    OCPConfig,
-    RTIProblem,
-    Weights,
-    scaled_ode,
-    step_function,
-    tail_function,
-    trim,
-)
+from ehopt.mpc.ocp import NLPProblem, RTIProblem
+from ehopt.mpc.prediction import SCALE, scaled_ode, step_function, tail_function, trim
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.hybrid import HybridIntegrator
 from ehopt.sim.plant import SampledPlant

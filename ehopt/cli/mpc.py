@@ -125,8 +125,8 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ehopt mpc`` (validates every option before any solver runs)."""
     from ehopt.model.params import load_preset
+    from ehopt.mpc.config import OCPConfig
     from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
-    from ehopt.mpc.ocp import OCPConfig
     from ehopt.sim.plant import SampledPlant
 
     for option, value in (("--t-final", args.t_final), ("--dt", args.dt)):

@@ -3,7 +3,7 @@
 May import: ehopt.model, ehopt.sim, ehopt.linear, ehopt.limit, ehopt.tuning.
 """
 
+from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import NMPC, ClosedLoopResult, MPCConfig, run_closed_loop
-from ehopt.mpc.ocp import OCPConfig, Weights
 
 __all__ = ["NMPC", "ClosedLoopResult", "MPCConfig", "OCPConfig", "Weights", "run_closed_loop"]

@@ -29,8 +29,10 @@ import numpy as np
 from ehopt.io import provenance
 from ehopt.model import references
 from ehopt.model.params import Params, load_preset
+from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import NMPC, MPCConfig, closed_loop_cost, run_closed_loop
-from ehopt.mpc.ocp import SCALE, OCPConfig, RTIProblem
+from ehopt.mpc.ocp import RTIProblem
+from ehopt.mpc.prediction import SCALE
 from ehopt.sim.plant import SampledPlant
 
 DT, HORIZON, STEP_RAD = 2e-3, 20, 1.0

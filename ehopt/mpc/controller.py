@@ -33,7 +33,9 @@ import numpy as np
 
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
-from ehopt.mpc.ocp import SCALE, NLPProblem, OCPConfig, RTIProblem, trim
+from ehopt.mpc.config import OCPConfig
+from ehopt.mpc.ocp import NLPProblem, RTIProblem
+from ehopt.mpc.prediction import SCALE, trim
 from ehopt.sim.metrics import step_metrics, tracking_metrics
 from ehopt.sim.plant import SampledPlant
 
@@ -80,7 +82,7 @@ class ControlMove:
 
 @dataclass(frozen=True)
 class MPCConfig:
-    """NMPC options on top of the OCP (`ehopt.mpc.ocp.OCPConfig`).
+    """NMPC options on top of the OCP (`ehopt.mpc.config.OCPConfig`).
 
     Attributes
     ----------

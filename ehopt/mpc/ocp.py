@@ -1,15 +1,7 @@
-"""Transcription of the servo NMPC problem: prediction model, discretisation, QP and NLP.
+"""Transcription of the servo NMPC problem: the real-time-iteration QP and the full NLP.
 
-Prediction model: the smooth servo model (`ehopt.model.servo.servo_model` with
-`Smoothing`, flow form) on the scaled states ``z = x / STATE_SCALE``, with the
-parameters folded in as constants. It is stiff (pressure mode near -7650
-rad/s at rest and -11000 rad/s at full flow, valve lag -435 rad/s, and the
-smoothed Coulomb friction adds ``-Tc/(w J)`` near omega = 0), so explicit RK4
-needs about 16 substeps per 2 ms to be accurate (8 are at its stability
-limit). The default discretisation is therefore the L-stable, linearly
-implicit Rosenbrock method ROS2 (Verwer et al. 1999, gamma = 1 + 1/sqrt(2)):
-explicit CasADi expressions (one 4x4 solve per stage), no Newton iterations.
-RK4 is kept as the cross-check.
+The prediction model and its discretisation are `ehopt.mpc.prediction`; the
+choices (weights, horizon, constraints) are `ehopt.mpc.config.OCPConfig`.
 
 Optimal control problem over N intervals of Ts (multiple shooting, scaled):
 
@@ -60,298 +52,15 @@ import os
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
-import scipy.linalg
 
 from ehopt.model.params import Params
-from ehopt.model.servo import STATE_SCALE, Smoothing, servo_model
-
-GAMMA_ROS2 = 1.0 + 1.0 / math.sqrt(2.0)
-INTEGRATORS = ("ros2", "rk4")
-SCALE = STATE_SCALE["flow"]
-
-
-@dataclass(frozen=True)
-class Weights:
-    """Stage and terminal weights of the least-squares NMPC cost.
-
-    Attributes
-    ----------
-    theta : on the load-angle error theta_load - r [1/rad^2]
-    omega : on the scaled motor-speed error (omega - n dr/dt)/100 rad/s [1]
-    u : on the input deviation from its steady-state value [1/V^2]
-    du : on the input increment u_k - u_{k-1} [1/V^2]
-    rho : exact-penalty weight on the overshoot slack (soft constraints) [1/rad]
-    """
-
-    theta: float = 2e4
-    omega: float = 1.0
-    u: float = 1.0
-    du: float = 1.0
-    rho: float = 1e6
-
-    def __post_init__(self) -> None:
-        for name, value in vars(self).items():
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"Weights.{name} = {value} must be finite and >= 0")
-        if self.theta <= 0 or self.u + self.du <= 0:
-            raise ValueError(
-                f"Weights.theta = {self.theta} must be > 0 and u + du = {self.u + self.du} > 0"
-            )
-
-
-@dataclass(frozen=True)
-class OCPConfig:
-    """Discretisation and constraint choices of the NMPC problem.
-
-    Attributes
-    ----------
-    dt : sample time Ts [s] (the plant's zero-order hold)
-    horizon : number N of shooting intervals
-    integrator : ``"ros2"`` (L-stable Rosenbrock, default) or ``"rk4"``
-    substeps : integrator steps per interval (default: ros2 1 per ms, rk4 8 per ms)
-    smoothing : widths of the smooth prediction model
-    weights : cost weights
-    constraints : ``"soft"`` (exact L-infinity penalty) or ``"hard"``
-    tail_time : length of the terminal brake tail [s] (0: no terminal set)
-    tail_steps : number of tail points (geometric grid from Ts)
-    tail_model : ``((name, factor), ...)`` parameter changes of the model used for the
-        brake tail only: a robust terminal set that assumes weaker braking than the
-        nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``); empty = nominal
-    lead_time : the no-overshoot rows constrain ``theta_load + lead_time*omega_load``
-        [s] (default 2 Ts): a back-off proportional to the speed towards the
-        reference, zero at rest (so no final error), that absorbs the one-sample
-        lag of the real-time iteration when it rides the constraint while braking
-    """
-
-    dt: float = 2e-3
-    horizon: int = 20
-    integrator: str = "ros2"
-    substeps: int | None = None
-    smoothing: Smoothing = field(default_factory=Smoothing)
-    weights: Weights = field(default_factory=Weights)
-    constraints: str = "soft"
-    tail_time: float = 0.25
-    tail_steps: int = 24
-    tail_model: tuple[tuple[str, float], ...] = ()
-    lead_time: float | None = None
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.dt) and 1e-4 <= self.dt <= 0.05):
-            raise ValueError(f"dt = {self.dt} s must lie in [1e-4, 0.05] s")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int):
-            raise ValueError(f"horizon = {self.horizon!r} must be an integer")
-        if not 2 <= self.horizon <= 400:
-            raise ValueError(f"horizon = {self.horizon} must lie in 2..400")
-        if self.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator = {self.integrator!r} must be one of {INTEGRATORS}")
-        if self.substeps is not None and not (
-            isinstance(self.substeps, int) and 1 <= self.substeps <= 200
-        ):
-            raise ValueError(f"substeps = {self.substeps!r} must be an integer in 1..200")
-        if self.constraints not in ("soft", "hard"):
-            raise ValueError(f"constraints = {self.constraints!r} must be 'soft' or 'hard'")
-        if not (math.isfinite(self.tail_time) and 0 <= self.tail_time <= 5):
-            raise ValueError(f"tail_time = {self.tail_time} s must lie in [0, 5] s")
-        for item in self.tail_model:
-            if not (
-                isinstance(item, tuple)
-                and len(item) == 2
-                and item[0] in Params.names()
-                and isinstance(item[1], (int, float))
-                and math.isfinite(item[1])
-                and item[1] > 0
-            ):
-                raise ValueError(
-                    f"tail_model entry {item!r} must be (parameter name, positive factor)"
-                )
-        if self.lead_time is not None and not (
-            math.isfinite(self.lead_time) and 0 <= self.lead_time <= 1
-        ):
-            raise ValueError(f"lead_time = {self.lead_time} s must lie in [0, 1] s")
-        if not (isinstance(self.tail_steps, int) and 1 <= self.tail_steps <= 100):
-            raise ValueError(f"tail_steps = {self.tail_steps!r} must be an integer in 1..100")
-
-    @property
-    def n_substeps(self) -> int:
-        """Integrator steps per interval actually used."""
-        if self.substeps is not None:
-            return self.substeps
-        per_ms = 1 if self.integrator == "ros2" else 8
-        return max(1, math.ceil(self.dt * 1e3 * per_ms - 1e-9))
-
-    @property
-    def lead(self) -> float:
-        """Lead time of the no-overshoot rows actually used [s]."""
-        return 2 * self.dt if self.lead_time is None else self.lead_time
-
-    @property
-    def tail_grid(self) -> np.ndarray:
-        """Step lengths [s] of the brake tail: geometric from Ts, summing to tail_time."""
-        if self.tail_time <= 0:
-            return np.zeros(0)
-        m = self.tail_steps
-        ratio = _geometric_ratio(self.dt, self.tail_time, m)
-        return self.dt * ratio ** np.arange(m) * (self.tail_time / (self.dt * _gsum(ratio, m)))
-
-
-def _gsum(ratio: float, m: int) -> float:
-    return float(m) if abs(ratio - 1) < 1e-12 else (ratio**m - 1) / (ratio - 1)
-
-
-def _geometric_ratio(h0: float, total: float, m: int) -> float:
-    """Ratio q >= 1 with h0 * (1 + q + ... + q^(m-1)) = total (q = 1 if h0*m >= total)."""
-    if h0 * m >= total:
-        return 1.0
-    lo, hi = 1.0, 10.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if h0 * _gsum(mid, m) > total:
-            hi = mid
-        else:
-            lo = mid
-    return 0.5 * (lo + hi)
-
-
-# --- prediction model and integrators -----------------------------------------------
-def scaled_ode(params: Params, smoothing: Smoothing) -> ca.Function:
-    """``f(z, u) -> dz/dt`` of the smooth model on scaled states, parameters folded in.
-
-    The amplifier saturation is the NMPC's hard input bound ``|u| <= u_max``, so
-    the model's smooth saturation corner is moved out to ``10*u_max``: left at
-    ``u_max`` it would put a kink of width ``smoothing.voltage`` exactly on the
-    bound, where the optimal inputs sit, and Gauss-Newton SQP cycles across it.
-    """
-    model = servo_model("flow", smoothing)
-    xdot = ca.substitute(model.xdot, model.t_load, ca.SX(0))
-    values = params.with_(u_max=10 * params.u_max).to_vector()
-    xdot = ca.substitute(xdot, model.p, ca.DM(values))
-    z = ca.SX.sym("z", 4)
-    zdot = ca.substitute(xdot, model.x, z * SCALE) / SCALE
-    return ca.Function("f_scaled", [z, model.u], [zdot], ["z", "u"], ["zdot"])
-
-
-def _ros2(f: ca.Function, jac: ca.Function, z, u, h: float, steps: int):
-    for _ in range(steps):
-        W = ca.SX.eye(4) - GAMMA_ROS2 * h * jac(z, u)
-        Wi = ca.inv(W)
-        k1 = Wi @ f(z, u)
-        k2 = Wi @ (f(z + h * k1, u) - 2 * k1)
-        z = z + 1.5 * h * k1 + 0.5 * h * k2
-    return z
-
-
-def _rk4(f: ca.Function, z, u, h: float, steps: int):
-    for _ in range(steps):
-        k1 = f(z, u)
-        k2 = f(z + h / 2 * k1, u)
-        k3 = f(z + h / 2 * k2, u)
-        k4 = f(z + h * k3, u)
-        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return z
-
-
-def step_function(f: ca.Function, method: str, h_total: float, steps: int) -> ca.Function:
-    """``Phi(z, u) -> z_next``: ``steps`` steps of ``method`` over ``h_total`` [s], u held."""
-    z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
-    h = h_total / steps
-    if method == "ros2":
-        jac = ca.Function("jac_f", [z, u], [ca.jacobian(f(z, u), z)])
-        z_next = _ros2(f, jac, z, u, h, steps)
-    elif method == "rk4":
-        z_next = _rk4(f, z, u, h, steps)
-    else:
-        raise ValueError(f"integrator = {method!r} must be one of {INTEGRATORS}")
-    return ca.Function("Phi", [z, u], [z_next], ["z", "u"], ["z_next"])
-
-
-def brake_voltage(params: Params, side) -> object:
-    """Input [V] that drives the valve flow against direction ``side`` at full opening."""
-    return -side * math.copysign(1.0, params.Kx) * params.u_max
-
-
-def tail_function(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Function:
-    """``tail(z, side) -> theta_load`` [rad] bounds along a full-braking prediction.
-
-    Point j gives ``(theta_j + side*omega_j*h_{j+1}) / n``: an upper bound (in the
-    direction ``side``) of theta_load on ``[t_j, t_{j+1}]`` while the motor brakes.
-    """
-    z, side = ca.SX.sym("z", 4), ca.SX.sym("side")
-    jac = _jac(f)
-    u_b = brake_voltage(params, side)
-    zt, out = z, []
-    for j, h in enumerate(grid):
-        zt = _ros2(f, jac, zt, u_b, float(h), 1)
-        # while braking, omega falls, so theta + omega*h bounds theta up to the next
-        # point: the stopping position between two points is not missed
-        h_next = float(grid[j + 1]) if j + 1 < len(grid) else float(h)
-        out.append((zt[0] * SCALE[0] + side * zt[1] * SCALE[1] * h_next) / params.n)
-    theta = ca.vertcat(*out) if out else ca.SX(0, 1)
-    return ca.Function("tail", [z, side], [theta], ["z", "side"], ["theta_load"])
-
-
-def _jac(f: ca.Function) -> ca.Function:
-    z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
-    return ca.Function("jac_f", [z, u], [ca.jacobian(f(z, u), z)])
-
-
-# --- steady states and the terminal cost ---------------------------------------------------
-def trim(params: Params, omega_load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Quasi-steady scaled states (4, M) and inputs (M,) for load speeds ``omega_load`` [rad/s].
-
-    At constant motor speed w: ``Vm p = B w + Tc sign(w)``, ``Q = Vm w + Le p``,
-    ``q = Q / sqrt(1 - sign(Q) p / Ps)``, ``u = q / Kx`` (+ deadband). Exact
-    signs: used only as the cost's reference, so it need not be the smooth
-    model's exact equilibrium (for w = 0 it is: all zero).
-    """
-    P = params
-    w = P.n * np.asarray(omega_load, dtype=float)
-    p = (P.B * w + P.Tc * np.sign(w)) / P.Vm
-    Q = P.Vm * w + P.Le * p
-    q = Q / np.sqrt(np.clip(1 - np.sign(Q) * p / P.Ps, 1e-6, None))
-    vx = q / P.Kx
-    u = vx + P.beta * np.sign(vx)
-    z = np.vstack([np.zeros_like(w), w, p, q]) / SCALE[:, None]
-    return z, u
-
-
-def state_weight(params: Params, weights: Weights) -> np.ndarray:
-    """Diagonal stage weight (4, 4) on the scaled states: theta_load and omega terms."""
-    return np.diag([weights.theta * (SCALE[0] / params.n) ** 2, weights.omega, 0.0, 0.0])
-
-
-def linearised_step(phi: ca.Function, z=None, u: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians (A (4,4), B (4,1)) of the discrete map at ``(z, u)`` (default rest)."""
-    z = np.zeros(4) if z is None else np.asarray(z, float)
-    zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
-    zn = phi(zs, us)
-    jac = ca.Function("AB", [zs, us], [ca.jacobian(zn, zs), ca.jacobian(zn, us)])
-    A, B = jac(z, u)
-    return np.array(A), np.array(B)
-
-
-def terminal_weight(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarray:
-    """LQR cost-to-go P (4, 4) of ``sum z'Qz + R u^2`` on ``z+ = A z + B u`` (DARE)."""
-    P = scipy.linalg.solve_discrete_are(A, B, Q, np.array([[R]]))
-    return 0.5 * (P + P.T)
-
-
-def _setup_model(obj, params: Params, config: OCPConfig) -> None:
-    """Attach the pieces both transcriptions share: f, Phi, tail, stage and terminal weights."""
-    obj.f = scaled_ode(params, config.smoothing)
-    obj.phi = step_function(obj.f, config.integrator, config.dt, config.n_substeps)
-    tail_params = params.with_(**{n: k * getattr(params, n) for n, k in config.tail_model})
-    f_tail = scaled_ode(tail_params, config.smoothing) if config.tail_model else obj.f
-    obj.tail = tail_function(f_tail, params, config.tail_grid)
-    obj.n_tail = len(config.tail_grid)
-    w = config.weights
-    obj.Wz = state_weight(params, w)
-    A, B = linearised_step(obj.phi)
-    obj.P = terminal_weight(A, B, obj.Wz, w.u if w.u > 0 else w.du)
+from ehopt.mpc.config import OCPConfig
+from ehopt.mpc.prediction import SCALE, setup_model
 
 
 # --- the real-time-iteration QP ---------------------------------------------------------------
@@ -399,7 +108,7 @@ class RTIProblem:
         if not ca.has_conic(qp_solver):
             raise ValueError(f"qp_solver = {qp_solver!r} is not available in this CasADi build")
         self.params, self.config = params, config
-        _setup_model(self, params, config)
+        setup_model(self, params, config)
         N = config.horizon
         self.nv, self.nc = N + 1, N + self.n_tail
         self.prepare_fn = self._build_prepare()
@@ -627,7 +336,7 @@ class NLPProblem:
         self, params: Params, config: OCPConfig, *, tol: float = 1e-8, max_iter: int = 200
     ):
         self.params, self.config = params, config
-        _setup_model(self, params, config)
+        setup_model(self, params, config)
         w = config.weights
         N = config.horizon
         Z = ca.MX.sym("Z", 4, N + 1)

@@ -30,6 +30,7 @@ import numpy as np
 
 from ehopt.model import references
 from ehopt.model.params import Params
+from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import (
     NMPC,
     ClosedLoopResult,
@@ -37,7 +38,6 @@ from ehopt.mpc.controller import (
     closed_loop_cost,
     run_closed_loop,
 )
-from ehopt.mpc.ocp import OCPConfig
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import SimResult, simulate
 from ehopt.sim.plant import SampledPlant

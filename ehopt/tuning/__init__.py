@@ -5,7 +5,7 @@ May import: ehopt.model, ehopt.sim, ehopt.linear, ehopt.limit.
 
 from ehopt.tuning.certification import Certification, certify
 from ehopt.tuning.gains import NlpResult, Scenario, TuneError, TuneOptions, solve_gains
-from ehopt.tuning.study import StudyOutput, run
+from ehopt.tuning.study import StudyOutput, run, tune
 from ehopt.tuning.study_file import Study, StudyError, default_study, load_study
 
 __all__ = [
@@ -22,4 +22,5 @@ __all__ = [
     "load_study",
     "run",
     "solve_gains",
+    "tune",
 ]

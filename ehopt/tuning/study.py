@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 
@@ -40,9 +41,9 @@ from ehopt.tuning.gains import (
     stall_voltage,
 )
 from ehopt.tuning.plots import control_figure, landscape_figure, response_figure
-from ehopt.tuning.study_file import Study
+from ehopt.tuning.study_file import Study, default_study, load_study
 
-__all__ = ["StudyOutput", "run", "QUICK_MESH"]
+__all__ = ["QUICK_MESH", "StudyOutput", "run", "tune"]
 
 QUICK_MESH = Mesh(h_rise=1e-3, h_fine=1e-3, fine_span=0.1, growth=1.25, h_max=2e-2)
 P_MAX_ITER = {False: 100, True: 25}
@@ -457,6 +458,32 @@ def _options_dict(o) -> dict:
     d["mesh"] = vars(o.mesh)
     d["width_factors"] = list(o.width_factors)
     return d
+
+
+def tune(
+    study: Study | str | Path | None = None,
+    *,
+    quick: bool = False,
+    progress: Progress | None = None,
+) -> StudyOutput:
+    """Tune Kp, Kd for a study (default: the main job's built-in study) and certify them.
+
+    Parameters
+    ----------
+    study : a `Study`, the path of a study TOML file, or None for `default_study()`
+    quick : coarse grids (a smoke test, not a result to quote)
+    progress : progress lines (default: none)
+
+    Returns
+    -------
+    StudyOutput: ``summary`` (the ``pd`` design, ``p`` baseline, limits, margins),
+    ``figures``, ``passed`` and ``exit_code``; write it with `ehopt.io.write_results`.
+    """
+    if study is None:
+        study = default_study()
+    elif not isinstance(study, Study):
+        study = load_study(study)
+    return run(study, quick=quick, progress=progress)
 
 
 def smooth_run(study: Study, kp: float, kd: float, smoothing, h: float = 5e-4) -> list:
