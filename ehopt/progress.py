@@ -105,7 +105,7 @@ def _ipopt_progress_class():
             self.progress, self.every, self.name = progress, every, name
             self.iteration = 0
             self.started = time.perf_counter()
-            self.construct(f"{name}_progress", {})
+            self.construct("ipopt_progress", {})  # the label may hold any text
 
         def get_n_in(self):
             return ca.nlpsol_n_out()

@@ -350,7 +350,7 @@ def identify(
     max_iter, tol : IPOPT limits
     warn : issue `IdentifiabilityWarning` for each identifiability issue
     verbose : print the IPOPT iterations
-    progress : a line every 10 IPOPT iterations (default: none)
+    progress : a line per IPOPT iteration (default: none)
 
     Returns
     -------
@@ -477,7 +477,7 @@ def identify(
         "ipopt.sb": "yes",
     }
     callback = (progress or Progress.off()).ipopt_callback(
-        f"fit of {', '.join(names)}", V.numel(), G.numel(), R.numel()
+        f"fit of {', '.join(names)}", V.numel(), G.numel(), R.numel(), every=1
     )
     if callback is not None:
         opts["iteration_callback"] = callback
