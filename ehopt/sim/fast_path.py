@@ -61,7 +61,7 @@ from ehopt.sim.events import (
 if TYPE_CHECKING:  # the owner builds this path; no import at run time (no cycle)
     from ehopt.sim.hybrid import HybridIntegrator
 
-__all__ = ["LongCalls", "c_compiler"]
+__all__ = ["Buffered", "LongCalls", "c_compiler"]
 
 _SUB = 64  # sub-samples of the first output interval of every fast call
 _SINC_WIDTH = 1.5  # phi(tau) = sinc(tau) * exp(-(tau/width)^2)
@@ -135,7 +135,7 @@ def _start_map(tau: ca.SX) -> tuple[ca.SX, ca.SX]:
     return phi, ca.jacobian(phi, tau)
 
 
-class _Buffered:
+class Buffered:
     """A CasADi Function evaluated in place on numpy buffers (no DM conversions).
 
     Converting a (4, 2000) DM result to numpy costs about a fifth of a whole
@@ -223,13 +223,13 @@ class LongCalls:
             },
         }
         self._n_p = int(p_all.numel())
-        self._fns: OrderedDict[tuple[int, bool], _Buffered] = OrderedDict()
+        self._fns: OrderedDict[tuple[int, bool], Buffered] = OrderedDict()
         # the model's right-hand side on numpy buffers, for the direction predictor
-        self._rhs_buf = _Buffered(rhs, 0, inputs=(4, 1, 1, n_w), outputs=4)
+        self._rhs_buf = Buffered(rhs, 0, inputs=(4, 1, 1, n_w), outputs=4)
         self._tau_sub = np.arange(1, _SUB + 1) / _SUB
         # plain modes (classic DAE, p = [mode, w, t0, h]) on SUB sub-samples of one interval
         sub = ca.integrator("sub", "cvodes", dae, 0.0, self._tau_sub.tolist(), owner._opts_fast)
-        self._sub = _Buffered(sub, int(dae["p"].numel()))
+        self._sub = Buffered(sub, int(dae["p"].numel()))
         phi_fn = ca.Function("phi", [tau], [phi])
         self._phi_sub = np.array([float(phi_fn(v)) for v in self._tau_sub])
         self._ladder = sorted({math.ceil(64 * 2 ** (j / 4)) for j in range(60)})
@@ -240,7 +240,7 @@ class LongCalls:
         self.events_at_accept = 0
 
     # --- integrators -------------------------------------------------------------
-    def _fn(self, length: int, shifted: bool) -> _Buffered:
+    def _fn(self, length: int, shifted: bool) -> Buffered:
         """Integrator with outputs at tau = 1/SUB, ..., 1 (sub-samples), 2, ..., length.
 
         Built interpreted; compiled to C on its second use (see `HybridIntegrator`).
@@ -252,7 +252,7 @@ class LongCalls:
             fn = ca.integrator(
                 f"long{length}", "cvodes", self._dae[shifted], 0.0, tout, self.owner._opts_fast
             )
-            entry = self._fns[key] = _Buffered(fn, self._n_p)
+            entry = self._fns[key] = Buffered(fn, self._n_p)
             if len(self._fns) > _CACHE:
                 self._fns.popitem(last=False)
         else:
@@ -263,7 +263,7 @@ class LongCalls:
                 f"long{length}", self._dae[shifted], self._tout(length), self.owner._opts_fast
             )
             if fn is not None:
-                entry = self._fns[key] = _Buffered(fn, self._n_p)
+                entry = self._fns[key] = Buffered(fn, self._n_p)
                 entry.uses, entry.compiled = _JIT_AFTER_USES, True
         return entry
 

@@ -40,7 +40,7 @@ from scipy.optimize import brentq
 
 from ehopt.model.params import Params
 from ehopt.sim.events import MAX_EVENTS_PER_SAMPLE, FallbackError, FrictionEvent, SimulationError
-from ehopt.sim.fast_path import LongCalls, c_compiler
+from ehopt.sim.fast_path import Buffered, LongCalls, c_compiler
 
 __all__ = ["FrictionEvent", "HybridIntegrator", "HybridRun", "SimulationError"]
 
@@ -119,21 +119,42 @@ class HybridIntegrator:
         grid = [float(k) for k in range(1, _CHUNK + 1)]
         self._grid = ca.integrator("grid", "cvodes", dae, 0.0, grid, self._opts)
         self._one = ca.integrator("one", "cvodes", dae, 0.0, 1.0, self._opts)
+        # evaluated in place on numpy buffers: a DM call costs ~3x the CVODES work of one
+        # sample; the same computation, so the same bits. The lock guards the buffers
+        # (one integrator is shared by every sampled plant of a tolerance pair).
+        n_p = int(dae["p"].numel())
+        self._buffered = {id(f): Buffered(f, n_p) for f in (self._grid, self._one)}
+        self._call_lock = threading.Lock()
         self._long = LongCalls(self, rhs, n_w, dae) if self.fast else None
         self.calls = 0
 
     # --- integrator calls (classic path) -----------------------------------------
     def _call(self, fn: ca.Function, z, t0: float, h: float, mode: int, w) -> np.ndarray:
         self.calls += 1
-        try:
-            out = fn(x0=z, p=np.concatenate([[mode], w, [t0, h]]))["xf"]
-        except RuntimeError as err:
+        buf = self._buffered.get(id(fn))
+        failed: str | None = None
+        if buf is None:  # another callable (a subclass injecting faults): the plain call
+            try:
+                out = np.asarray(fn(x0=z, p=np.concatenate([[mode], w, [t0, h]]))["xf"], float)
+            except RuntimeError as err:
+                failed = str(err).splitlines()[-1]
+        else:
+            with self._call_lock:
+                buf.x0[:] = z
+                buf.p[0], buf.p[1:-2], buf.p[-2], buf.p[-1] = mode, w, t0, h
+                try:
+                    buf.evaluate()
+                    if buf.buffer.ret() != 0:
+                        failed = f"return code {buf.buffer.ret()}"
+                except RuntimeError as err:
+                    failed = str(err).splitlines()[-1]
+                out = buf.xf.T.copy()  # (4, output times)
+        if failed is not None:
             raise SimulationError(
                 f"CVODES failed integrating from t = {t0:.6g} s over {h:.3g} s "
-                f"(friction mode {mode}): {str(err).splitlines()[-1]}",
+                f"(friction mode {mode}): {failed}",
                 t0,
-            ) from None
-        out = np.asarray(out, dtype=float)
+            )
         if not np.all(np.isfinite(out)):
             raise SimulationError(f"non-finite state after t = {t0:.6g} s (mode {mode})", t0)
         if mode == 0 and self.events:
