@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ehopt.model import references
+from ehopt.model.implementation import Implementation, ImplementationError
 from ehopt.model.params import ParameterError, Params, list_presets, load_preset
 from ehopt.model.references import Reference, ReferenceError
 from ehopt.progress import Progress
@@ -282,3 +283,73 @@ def add_progress_options(p: argparse.ArgumentParser) -> None:
 def progress_from_args(args: argparse.Namespace, label: str) -> Progress:
     """The `Progress` the ``--quiet`` / ``--progress`` options ask for."""
     return Progress.from_flags(label, args.quiet, args.progress)
+
+
+# option -> (Implementation field, type, metavar, help)
+_IMPLEMENTATION_OPTIONS = (
+    ("--delay-samples", "delay_samples", int, "N", "computation delay [samples] (default 0)"),
+    ("--position-bits", "position_bits", int, "BITS", "position converter bits (default 0: ideal)"),
+    ("--speed-bits", "speed_bits", int, "BITS", "speed converter bits (default 0: ideal)"),
+    ("--output-bits", "output_bits", int, "BITS", "output converter bits over +-u_max (default 0)"),
+    (
+        "--position-range",
+        "position_range_rad",
+        float,
+        "RAD",
+        "position converter +-range [rad] (pi)",
+    ),
+    ("--speed-range", "speed_range_rad_s", float, "RAD/S", "speed converter +-range [rad/s] (200)"),
+    ("--position-noise", "position_noise_rms_rad", float, "RAD", "load-angle noise rms [rad] (0)"),
+    ("--speed-noise", "speed_noise_rms_rad_s", float, "RAD/S", "motor-speed noise rms [rad/s] (0)"),
+    ("--speed-filter", "speed_filter_s", float, "SECONDS", "speed filter time constant [s] (0)"),
+    ("--seed", "noise_seed", int, "N", "seed of the sensor noise (default 0)"),
+)
+
+
+def _dest(option: str) -> str:
+    return option.removeprefix("--").replace("-", "_")
+
+
+def add_implementation_options(p: argparse.ArgumentParser) -> None:
+    """Options of a sampled controller (`ehopt.model.implementation.Implementation`).
+
+    Without ``--sample-time`` the loop is the paper's analog one and the other
+    options are refused; with it, every option not given is ideal (no delay,
+    ideal converters, no noise, no filter).
+    """
+    group = p.add_argument_group(
+        "sampled controller (default: the analog loop; every option needs --sample-time)"
+    )
+    group.add_argument(
+        "--sample-time",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="run the PD law as a sampled controller with this sample time Ts [s]",
+    )
+    for option, _, kind, metavar, text in _IMPLEMENTATION_OPTIONS:
+        group.add_argument(option, type=kind, default=None, metavar=metavar, help=text)
+
+
+def implementation_from_args(args: argparse.Namespace) -> Implementation | None:
+    """The `Implementation` the options describe, or None for the analog loop."""
+    given = {
+        (option, field): getattr(args, _dest(option))
+        for option, field, *_ in _IMPLEMENTATION_OPTIONS
+        if getattr(args, _dest(option)) is not None
+    }
+    if args.sample_time is None:
+        if given:
+            (option, _), value = next(iter(given.items()))
+            raise UsageError(f"{option} {value}: needs --sample-time (a sampled controller)")
+        return None
+    values = {field: value for (_, field), value in given.items()}
+    try:
+        return Implementation(controller="sampled", sample_time_s=args.sample_time, **values)
+    except ImplementationError as err:
+        # "field = value: reason" -> "--option value: reason"
+        field, _, rest = str(err).partition(" = ")
+        value, _, reason = rest.partition(": ")
+        options = {f: o for o, f, *_ in _IMPLEMENTATION_OPTIONS}
+        option = options.get(field, "--sample-time" if field == "sample_time_s" else field)
+        raise UsageError(f"{option} {value}: {reason}") from None

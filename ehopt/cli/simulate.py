@@ -10,12 +10,14 @@ import numpy as np
 
 from ehopt.cli.common import (
     UsageError,
+    add_implementation_options,
     add_param_options,
     add_reference_options,
     check_finite,
     check_out,
     check_samples,
     format_param,
+    implementation_from_args,
     param_rows,
     params_from_args,
     reference_from_args,
@@ -84,6 +86,7 @@ def register(subparsers) -> None:
         ),
     )
     add_param_options(p)
+    add_implementation_options(p)
     p.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="CSV file to write")
     p.add_argument(
         "--json",
@@ -208,9 +211,32 @@ def run(args: argparse.Namespace) -> int:
     params = params_from_args(args)
     ref, theta0 = reference_from_args(args)
     out = check_out(args.out)
+    implementation = implementation_from_args(args)
+    if implementation is not None and args.form != "flow":
+        raise UsageError(f"--form {args.form}: a sampled controller runs on the flow form")
     x0 = np.array([theta0 * params.n, 0.0, 0.0, 0.0])
+    if implementation is not None:
+        ts, dt = implementation.sample_time_s, args.dt
+        if not (_whole(ts / dt) or _whole(dt / ts)):
+            raise UsageError(
+                f"--sample-time {ts:g}: it or --dt {dt:g} s must be a whole multiple of the other"
+            )
+        if not _whole(args.t_final / min(ts, dt)):
+            raise UsageError(
+                f"--t-final {args.t_final}: must be a multiple of --sample-time {ts:g} s"
+            )
 
-    res = simulate(params, args.kp, args.kd, ref, args.t_final, dt=args.dt, x0=x0, form=args.form)
+    res = simulate(
+        params,
+        args.kp,
+        args.kd,
+        ref,
+        args.t_final,
+        dt=args.dt,
+        x0=x0,
+        form=args.form,
+        implementation=implementation,
+    )
     rows = _write_csv(res, out)
     kind = "step" if ref.kind == "step" else "tracking"
     metrics = (res.step_metrics() if kind == "step" else res.tracking_metrics()).to_dict()
@@ -228,6 +254,10 @@ def run(args: argparse.Namespace) -> int:
                     "reference": _reference_info(ref),
                     "form": res.form,
                     "model": "exact (stick/slip friction, hard saturation, deadband)",
+                    "controller": (
+                        "analog" if implementation is None else implementation.describe()
+                    ),
+                    "implementation": None if implementation is None else implementation.to_dict(),
                     "t_final_s": args.t_final,
                     "dt_s": args.dt,
                     "samples": samples,
@@ -250,6 +280,8 @@ def run(args: argparse.Namespace) -> int:
         f"{ref.describe()}; kp = {res.kp:g}, kd = {res.kd:g}; exact model, {res.form} form; "
         f"t = 0..{args.t_final:g} s, dt = {args.dt:g} s"
     )
+    if implementation is not None:
+        print(f"controller: {implementation.describe()}")
     print(f"wrote {out} ({rows} rows; columns {', '.join(CSV_COLUMNS)})")
     print("parameters (assumed or set here):")
     for name in shown_params:
@@ -258,3 +290,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"friction stick/slip events: {len(res.events)}")
     print("\n".join(_metric_lines(kind, metrics)))
     return 0
+
+
+def _whole(ratio: float) -> bool:
+    return round(ratio) >= 1 and abs(round(ratio) - ratio) <= 1e-9 * ratio

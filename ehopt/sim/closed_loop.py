@@ -7,91 +7,39 @@ event-driven CVODES integrator of `ehopt.sim.hybrid`; a smooth model (given
 
 from __future__ import annotations
 
-import csv
 import math
 import threading
-from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
+from ehopt.model.implementation import Implementation
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, servo_model
-from ehopt.sim.hybrid import FrictionEvent, HybridIntegrator, SimulationError
-from ehopt.sim.metrics import StepMetrics, TrackingMetrics, step_metrics, tracking_metrics
+from ehopt.sim.hybrid import HybridIntegrator, SimulationError
+from ehopt.sim.result import (
+    CSV_COLUMNS,
+    CSV_UNITS,
+    MAX_OUTPUT_SAMPLES,
+    SimResult,
+    output_samples,
+    time_grid,
+)
+from ehopt.sim.sampled import simulate_sampled
 
-__all__ = ["CSV_COLUMNS", "MAX_OUTPUT_SAMPLES", "SimResult", "SimulationError", "simulate"]
-
-CSV_COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u")
-CSV_UNITS = ("s", "rad", "rad", "rad/s", "Pa", "m^3/s", "V")
-# Output samples one simulation may return: 2 million (e.g. 2000 s at 1 ms) is ~0.2 GB of
-# arrays and CSV; longer records need a coarser output step.
-MAX_OUTPUT_SAMPLES = 2_000_000
-
-
-@dataclass(frozen=True)
-class SimResult:
-    """One closed-loop simulation on a uniform time grid.
-
-    Attributes
-    ----------
-    t : (N+1,) time [s]
-    x : (N+1, 4) states in SI units, named by `state_names`
-    ref : (N+1,) load-angle reference [rad]
-    theta_load : (N+1,) load angle theta/n [rad]
-    u : (N+1,) amplifier voltage after saturation [V]
-    u_command : (N+1,) controller output before saturation [V]
-    modes : (N+1,) friction mode at each sample (-1, 0 stuck, +1)
-    events : stick/slip transitions, in time order
-    success : True; a failed integration raises `SimulationError` instead
-    stats : integrator statistics (calls, events, wall time, tolerances)
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    ref: np.ndarray
-    theta_load: np.ndarray
-    u: np.ndarray
-    u_command: np.ndarray
-    modes: np.ndarray
-    events: tuple[FrictionEvent, ...]
-    state_names: tuple[str, ...]
-    state_units: tuple[str, ...]
-    kp: float
-    kd: float
-    params: Params
-    reference: Reference
-    form: str
-    smoothing: Smoothing | None
-    success: bool
-    message: str
-    stats: dict
-
-    def step_metrics(self, **kwargs) -> StepMetrics:
-        """Step metrics of theta_load against the step reference (see `metrics.step_metrics`)."""
-        ref = self.reference
-        return step_metrics(
-            self.t, self.theta_load, ref.target, y_start=ref.initial, t_step=ref.t_start, **kwargs
-        )
-
-    def tracking_metrics(self) -> TrackingMetrics:
-        """Tracking error metrics of theta_load against the reference."""
-        return tracking_metrics(self.t, self.ref, self.theta_load)
-
-    def to_csv(self, path: str | Path) -> None:
-        """Write columns `CSV_COLUMNS` (units `CSV_UNITS`); flow form only."""
-        if self.form != "flow":
-            raise ValueError(f"CSV export needs the flow form, this result is {self.form!r}")
-        table = np.column_stack([self.t, self.ref, self.theta_load, self.x[:, 1:], self.u])
-        with Path(path).open("w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(CSV_COLUMNS)
-            for row in table:
-                writer.writerow([f"{v:.10g}" for v in row])
+__all__ = [
+    "CSV_COLUMNS",
+    "CSV_UNITS",
+    "MAX_OUTPUT_SAMPLES",
+    "SimResult",
+    "SimulationError",
+    "output_samples",
+    "simulate",
+    "time_grid",
+]
 
 
 class _Outputs:
@@ -199,35 +147,6 @@ def _check_gain(name: str, value: float) -> float:
     return float(value)
 
 
-def output_samples(t_final: float, dt: float) -> int:
-    """Number of output samples ``t_final/dt + 1``, checked before anything is allocated.
-
-    Raises ValueError for a non-positive or non-finite ``dt`` or ``t_final``, a
-    ``t_final`` that is not a multiple of ``dt``, or more than
-    `MAX_OUTPUT_SAMPLES` samples (each sample holds the states, the reference
-    and the controller output: 10 million would need gigabytes).
-    """
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt = {dt} s must be positive and finite")
-    if not (math.isfinite(t_final) and t_final > 0):
-        raise ValueError(f"t_final = {t_final} s must be positive and finite")
-    ratio = t_final / dt
-    if ratio + 1 > MAX_OUTPUT_SAMPLES:
-        raise ValueError(
-            f"t_final = {t_final:g} s with dt = {dt:g} s gives {ratio + 1:.4g} output samples; "
-            f"at most {MAX_OUTPUT_SAMPLES:,} are allowed (shorten t_final or coarsen dt)"
-        )
-    n = round(ratio)
-    if n < 1 or abs(n * dt - t_final) > 1e-9 * t_final:
-        raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
-    return n + 1
-
-
-def time_grid(t_final: float, dt: float) -> np.ndarray:
-    """Uniform grid ``0, dt, ..., t_final`` (checked by `output_samples`)."""
-    return np.arange(output_samples(t_final, dt)) * dt
-
-
 def simulate(
     params: Params,
     kp: float,
@@ -241,6 +160,7 @@ def simulate(
     smoothing: Smoothing | None = None,
     rtol: float = 1e-8,
     atol: float = 1e-9,
+    implementation: Implementation | None = None,
 ) -> SimResult:
     """Simulate the closed loop ``u = Ka*(Kp*e1 + Kd*e2)`` on the servo model.
 
@@ -255,6 +175,9 @@ def simulate(
     form : ``"flow"`` or ``"eq8"``
     smoothing : None for the exact model, or widths for the smooth model
     rtol, atol : CVODES relative tolerance and absolute tolerance on scaled states
+    implementation : the controller as built; None or analog: the paper's continuous
+        loop; sampled: `ehopt.sim.sampled.simulate_sampled` (sampled, delayed, converted,
+        noisy; exact model, flow form only)
 
     Returns
     -------
@@ -265,6 +188,12 @@ def simulate(
     ValueError for bad arguments; SimulationError if the integration fails.
     """
     kp, kd = _check_gain("kp", kp), _check_gain("kd", kd)
+    if implementation is not None and implementation.sampled:
+        if form != "flow" or smoothing is not None:
+            raise ValueError("a sampled controller runs on the exact model in the flow form")
+        return simulate_sampled(
+            params, kp, kd, reference, t_final, implementation, dt=dt, x0=x0, rtol=rtol, atol=atol
+        )
     t = time_grid(t_final, dt)
     x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=float)
     if x0.shape != (4,) or not np.all(np.isfinite(x0)):
@@ -294,4 +223,5 @@ def simulate(
         success=True,
         message="integration successful",
         stats=run.stats,
+        implementation=implementation,
     )

@@ -1,0 +1,271 @@
+"""How the controller is built: analog, or sampled with delay, converters, noise and a filter.
+
+The paper's loop is analog: the amplifier sees ``u = Ka*(Kp*e1 + Kd*e2)`` at
+every instant from noise-free sensors. A loop a user builds is usually
+digital. `Implementation` states it, in the order a sample goes through it
+(design.md, "Sampled loop"):
+
+1. at ``t_k = k*Ts`` the converters read the position transducer and the
+   tachogenerator: load angle and motor speed plus white noise (rms
+   ``position_noise_rms_rad``, ``speed_noise_rms_rad_s``), clipped to the
+   converter's range and rounded to its resolution (``*_bits`` over
+   ``+-*_range``; 0 bits: ideal);
+2. the controller filters the speed (first order, time constant
+   ``speed_filter_s``; 0: none), computes the paper's law, saturates at
+   ``+-u_max`` and the output converter rounds it (``output_bits`` over
+   ``+-u_max``);
+3. that value reaches the valve amplifier ``delay_samples`` samples later, at
+   ``t_(k+d)``, and is held until the next one arrives (zero-order hold); before
+   the first computed value arrives the output is 0 V.
+
+The analog loop is the limit ``Ts -> 0``, ``d = 0``, ideal converters, no noise:
+``controller = "analog"`` (and nothing else may be set then). Every hardware
+figure of `DEPLOYABLE` is an assumption; `ASSUMPTIONS` says where it comes from.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+
+__all__ = [
+    "ASSUMPTIONS",
+    "CONTROLLERS",
+    "DEPLOYABLE",
+    "Implementation",
+    "ImplementationError",
+    "quantize",
+]
+
+CONTROLLERS = ("analog", "sampled")
+MAX_BITS = 24
+MAX_DELAY_SAMPLES = 7  # the exported C controller keeps no delay line; 7 is already 7 Ts late
+
+
+class ImplementationError(ValueError):
+    """An implementation value is invalid; the message names the key as in ``[implementation]``."""
+
+
+@dataclass(frozen=True)
+class Implementation:
+    """The controller as built (see the module docstring for the order of operations).
+
+    Attributes
+    ----------
+    controller : ``"analog"`` (the paper's continuous loop) or ``"sampled"``
+    sample_time_s : Ts [s], sampled only
+    delay_samples : computation delay d [samples], an integer >= 0
+    position_bits, speed_bits, output_bits : converter resolutions [bits], 0 = ideal
+    position_range_rad : the position converter reads load angles in +-range [rad]
+    speed_range_rad_s : the speed converter reads motor speeds in +-range [rad/s]
+    position_noise_rms_rad, speed_noise_rms_rad_s : white sensor noise, rms per sample
+    noise_seed : seed of the noise realisation (the same seed, the same noise)
+    speed_filter_s : time constant of the first-order speed filter [s], 0 = none
+    """
+
+    controller: str = "analog"
+    sample_time_s: float = 0.0
+    delay_samples: int = 0
+    position_bits: int = 0
+    speed_bits: int = 0
+    output_bits: int = 0
+    position_range_rad: float = math.pi
+    speed_range_rad_s: float = 200.0
+    position_noise_rms_rad: float = 0.0
+    speed_noise_rms_rad_s: float = 0.0
+    noise_seed: int = 0
+    speed_filter_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ImplementationError(
+                f"controller = {self.controller!r}: must be one of {', '.join(CONTROLLERS)}"
+            )
+        for name in ("delay_samples", "position_bits", "speed_bits", "output_bits", "noise_seed"):
+            _integer(name, getattr(self, name))
+        for name in ("sample_time_s", "position_range_rad", "speed_range_rad_s"):
+            _finite(name, getattr(self, name))
+        for name in ("position_noise_rms_rad", "speed_noise_rms_rad_s", "speed_filter_s"):
+            if _finite(name, getattr(self, name)) < 0:
+                raise ImplementationError(f"{name} = {getattr(self, name)}: must be >= 0")
+        for name in ("position_range_rad", "speed_range_rad_s"):
+            if getattr(self, name) <= 0:
+                raise ImplementationError(f"{name} = {getattr(self, name)}: must be > 0")
+        for name in ("position_bits", "speed_bits", "output_bits"):
+            if not 0 <= getattr(self, name) <= MAX_BITS:
+                raise ImplementationError(
+                    f"{name} = {getattr(self, name)}: must lie in 0..{MAX_BITS} (0: ideal)"
+                )
+        if not 0 <= self.delay_samples <= MAX_DELAY_SAMPLES:
+            raise ImplementationError(
+                f"delay_samples = {self.delay_samples}: must lie in 0..{MAX_DELAY_SAMPLES}"
+            )
+        if self.noise_seed < 0:
+            raise ImplementationError(f"noise_seed = {self.noise_seed}: must be >= 0")
+        if self.controller == "analog":
+            digital = [
+                f.name
+                for f in fields(self)
+                if f.name not in ("controller", "position_range_rad", "speed_range_rad_s")
+                and f.name != "noise_seed"
+                and getattr(self, f.name) != 0
+            ]
+            if digital:
+                raise ImplementationError(
+                    f"{digital[0]} = {getattr(self, digital[0])}: only with controller = "
+                    "'sampled' (the analog loop is continuous, ideal and noise-free)"
+                )
+        elif not 1e-5 <= self.sample_time_s <= 0.1:
+            raise ImplementationError(
+                f"sample_time_s = {self.sample_time_s}: must lie in [1e-05, 0.1] s for a "
+                "sampled controller"
+            )
+
+    @property
+    def sampled(self) -> bool:
+        return self.controller == "sampled"
+
+    @property
+    def noisy(self) -> bool:
+        return self.position_noise_rms_rad > 0 or self.speed_noise_rms_rad_s > 0
+
+    @property
+    def position_step_rad(self) -> float:
+        """Resolution of the position converter [rad] (0: ideal)."""
+        return _step(self.position_range_rad, self.position_bits)
+
+    @property
+    def speed_step_rad_s(self) -> float:
+        """Resolution of the speed converter [rad/s] (0: ideal)."""
+        return _step(self.speed_range_rad_s, self.speed_bits)
+
+    def output_step_V(self, u_max: float) -> float:  # noqa: N802 (a unit)
+        """Resolution of the output converter over +-u_max [V] (0: ideal)."""
+        return _step(u_max, self.output_bits)
+
+    def with_(self, **changes) -> Implementation:
+        """A copy with some fields changed (validated again)."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        unknown = set(changes) - set(values)
+        if unknown:
+            raise ImplementationError(f"unknown implementation key(s): {sorted(unknown)}")
+        return Implementation(**{**values, **changes})
+
+    def to_dict(self) -> dict:
+        """The fields as plain values (what a study file's ``[implementation]`` table holds)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def describe(self) -> str:
+        """One line, e.g. ``sampled at 1 kHz (Ts = 1 ms), 1 sample delay, 12-bit ...``."""
+        if not self.sampled:
+            return "analog controller (continuous, ideal sensors, no noise)"
+        parts = [
+            f"sampled at {1 / self.sample_time_s:g} Hz (Ts = {1e3 * self.sample_time_s:g} ms)",
+            f"{self.delay_samples} sample{'s' if self.delay_samples != 1 else ''} of delay",
+        ]
+        bits = {
+            "position": self.position_bits,
+            "speed": self.speed_bits,
+            "output": self.output_bits,
+        }
+        conv = ", ".join(f"{k} {b}-bit" if b else f"{k} ideal" for k, b in bits.items())
+        parts.append(f"converters: {conv}")
+        if self.noisy:
+            parts.append(
+                f"noise {1e3 * self.position_noise_rms_rad:g} mrad and "
+                f"{self.speed_noise_rms_rad_s:g} rad/s rms"
+            )
+        if self.speed_filter_s > 0:
+            parts.append(f"speed filter {1e3 * self.speed_filter_s:g} ms")
+        return "; ".join(parts)
+
+
+def implementation_from_mapping(data: Mapping[str, object], origin: str) -> Implementation:
+    """An `Implementation` from a parsed ``[implementation]`` table; errors name the key."""
+    known = {f.name for f in fields(Implementation)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ImplementationError(
+            f"{origin}: unknown key(s) {unknown}; known: {', '.join(sorted(known))}"
+        )
+    values = dict(data)
+    if values.get("controller", "analog") == "sampled":
+        values = {**DEPLOYABLE.to_dict(), **values}  # unset hardware figures: the stated defaults
+    try:
+        return Implementation(**values)
+    except ImplementationError as err:
+        raise ImplementationError(f"{origin}.{err}") from None
+    except TypeError as err:  # a wrong type that the dataclass cannot take
+        raise ImplementationError(f"{origin}: {err}") from None
+
+
+def quantize(value: float, step: float, full_scale: float) -> float:
+    """Clip ``value`` to ``+-full_scale`` and round it to a multiple of ``step`` (0: no rounding).
+
+    Rounding is ``step*floor(value/step + 0.5)`` (half up), the same in the exported C.
+    """
+    v = min(max(value, -full_scale), full_scale)
+    if step <= 0:
+        return v
+    return step * math.floor(v / step + 0.5)
+
+
+def _step(full_scale: float, bits: int) -> float:
+    return 0.0 if bits == 0 else 2.0 * full_scale / 2.0**bits
+
+
+def _integer(name: str, value: object) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ImplementationError(f"{name} = {value!r}: must be a whole number")
+    return value
+
+
+def _finite(name: str, value: object) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ImplementationError(f"{name} = {value!r}: must be a number")
+    if not math.isfinite(value):
+        raise ImplementationError(f"{name} = {value}: must be finite")
+    return float(value)
+
+
+# The main job's deployable loop. Every hardware figure is an assumption (ASSUMPTIONS).
+DEPLOYABLE = Implementation(
+    controller="sampled",
+    sample_time_s=1e-3,
+    delay_samples=1,
+    position_bits=12,
+    speed_bits=12,
+    output_bits=12,
+    position_range_rad=math.pi,
+    speed_range_rad_s=200.0,
+    position_noise_rms_rad=5e-4,
+    speed_noise_rms_rad_s=0.5,
+    noise_seed=0,
+    speed_filter_s=0.0,
+)
+
+ASSUMPTIONS: dict[str, str] = {
+    "sample_time_s": "1 kHz: a common servo-loop rate of microcontroller and PLC motion tasks",
+    "delay_samples": (
+        "one sample: a controller that samples, computes and writes its output at the next "
+        "tick (the usual single-rate task timing)"
+    ),
+    "position_bits": (
+        "12-bit converter over +-pi rad load angle: 1.53 mrad steps (a common on-chip ADC)"
+    ),
+    "speed_bits": (
+        "12-bit converter over +-200 rad/s motor speed: 0.098 rad/s steps; +-200 rad/s "
+        "covers the valve's no-load speed |Kx|*u_max/Vm = 190 rad/s"
+    ),
+    "output_bits": "12-bit output converter over +-u_max (a common on-chip DAC)",
+    "position_noise_rms_rad": (
+        "0.5 mrad rms: about a third of the 12-bit step, the noise of a potentiometric "
+        "transducer with its wiring (the level the identification study assumes)"
+    ),
+    "speed_noise_rms_rad_s": (
+        "0.5 rad/s rms: tachogenerator ripple and brush noise of about 0.25 % of full scale "
+        "(typical DC tachogenerators state 0.5-3 % peak-to-peak ripple)"
+    ),
+    "speed_filter_s": "none: the paper's loop feeds the tachogenerator back unfiltered",
+}

@@ -1,0 +1,132 @@
+"""The result of one closed-loop simulation, and the output grid every simulator shares.
+
+`SimResult` holds the trajectories on a uniform output grid with the inputs
+that made them; `output_samples` / `time_grid` check the grid before anything
+is allocated (a record of a million samples or more is refused past
+`MAX_OUTPUT_SAMPLES`).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ehopt.model.implementation import Implementation
+from ehopt.model.params import Params
+from ehopt.model.references import Reference
+from ehopt.model.servo import Smoothing
+from ehopt.sim.events import FrictionEvent
+from ehopt.sim.metrics import StepMetrics, TrackingMetrics, step_metrics, tracking_metrics
+
+__all__ = [
+    "CSV_COLUMNS",
+    "CSV_UNITS",
+    "MAX_OUTPUT_SAMPLES",
+    "SimResult",
+    "output_samples",
+    "time_grid",
+]
+
+CSV_COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u")
+CSV_UNITS = ("s", "rad", "rad", "rad/s", "Pa", "m^3/s", "V")
+# Output samples one simulation may return: 2 million (e.g. 2000 s at 1 ms) is ~0.2 GB of
+# arrays and CSV; longer records need a coarser output step.
+MAX_OUTPUT_SAMPLES = 2_000_000
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """One closed-loop simulation on a uniform time grid.
+
+    Attributes
+    ----------
+    t : (N+1,) time [s]
+    x : (N+1, 4) states in SI units, named by `state_names`
+    ref : (N+1,) load-angle reference [rad]
+    theta_load : (N+1,) load angle theta/n [rad]
+    u : (N+1,) amplifier voltage after saturation [V]
+    u_command : (N+1,) controller output before saturation [V]
+    modes : (N+1,) friction mode at each sample (-1, 0 stuck, +1)
+    events : stick/slip transitions, in time order
+    success : True; a failed integration raises `SimulationError` instead
+    stats : integrator statistics (calls, events, wall time, tolerances)
+    implementation : the controller as built (None: the analog loop); for a sampled
+        controller ``u`` is the value held at the valve (delayed, converted) and
+        ``u_command`` the law's value before saturation of the sample it came from
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    ref: np.ndarray
+    theta_load: np.ndarray
+    u: np.ndarray
+    u_command: np.ndarray
+    modes: np.ndarray
+    events: tuple[FrictionEvent, ...]
+    state_names: tuple[str, ...]
+    state_units: tuple[str, ...]
+    kp: float
+    kd: float
+    params: Params
+    reference: Reference
+    form: str
+    smoothing: Smoothing | None
+    success: bool
+    message: str
+    stats: dict
+    implementation: Implementation | None = None
+
+    def step_metrics(self, **kwargs) -> StepMetrics:
+        """Step metrics of theta_load against the step reference (see `metrics.step_metrics`)."""
+        ref = self.reference
+        return step_metrics(
+            self.t, self.theta_load, ref.target, y_start=ref.initial, t_step=ref.t_start, **kwargs
+        )
+
+    def tracking_metrics(self) -> TrackingMetrics:
+        """Tracking error metrics of theta_load against the reference."""
+        return tracking_metrics(self.t, self.ref, self.theta_load)
+
+    def to_csv(self, path: str | Path) -> None:
+        """Write columns `CSV_COLUMNS` (units `CSV_UNITS`); flow form only."""
+        if self.form != "flow":
+            raise ValueError(f"CSV export needs the flow form, this result is {self.form!r}")
+        table = np.column_stack([self.t, self.ref, self.theta_load, self.x[:, 1:], self.u])
+        with Path(path).open("w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(CSV_COLUMNS)
+            for row in table:
+                writer.writerow([f"{v:.10g}" for v in row])
+
+
+def output_samples(t_final: float, dt: float) -> int:
+    """Number of output samples ``t_final/dt + 1``, checked before anything is allocated.
+
+    Raises ValueError for a non-positive or non-finite ``dt`` or ``t_final``, a
+    ``t_final`` that is not a multiple of ``dt``, or more than
+    `MAX_OUTPUT_SAMPLES` samples (each sample holds the states, the reference
+    and the controller output: 10 million would need gigabytes).
+    """
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt = {dt} s must be positive and finite")
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final = {t_final} s must be positive and finite")
+    ratio = t_final / dt
+    if ratio + 1 > MAX_OUTPUT_SAMPLES:
+        raise ValueError(
+            f"t_final = {t_final:g} s with dt = {dt:g} s gives {ratio + 1:.4g} output samples; "
+            f"at most {MAX_OUTPUT_SAMPLES:,} are allowed (shorten t_final or coarsen dt)"
+        )
+    n = round(ratio)
+    if n < 1 or abs(n * dt - t_final) > 1e-9 * t_final:
+        raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
+    return n + 1
+
+
+def time_grid(t_final: float, dt: float) -> np.ndarray:
+    """Uniform grid ``0, dt, ..., t_final`` (checked by `output_samples`)."""
+    return np.arange(output_samples(t_final, dt)) * dt
