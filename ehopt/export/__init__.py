@@ -1,0 +1,24 @@
+"""The design leaves the tool: C for the target (the sampled PD law) and FMUs for system simulators.
+
+``pd``       ``ehopt_pd.h`` / ``ehopt_pd.c``: the sampled PD law, bit-identical to the Python law
+``fmu``      FMI 2.0 FMUs of the plant and of the closed loop (CasADi-generated model equations)
+``design``   the design an artefact is built from (a saved tuning study, or given gains)
+``cbuild``, ``cwrite``  compiling C with the system compiler; exact constants and atomic files
+
+May import: ehopt.model, ehopt.sim, ehopt.linear, ehopt.limit, ehopt.tuning, ehopt.io,
+ehopt.progress.
+"""
+
+from ehopt.export.design import DESIGNS, Design, DesignError, design_from_gains, load_design
+from ehopt.export.pd import PDExport, pd_sources, write_pd
+
+__all__ = [
+    "DESIGNS",
+    "Design",
+    "DesignError",
+    "PDExport",
+    "design_from_gains",
+    "load_design",
+    "pd_sources",
+    "write_pd",
+]
