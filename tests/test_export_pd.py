@@ -208,3 +208,15 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys):
 
 def test_c_flags_are_c99_without_contraction():
     assert "-std=c99" in C99_FLAGS and "-ffp-contract=off" in C99_FLAGS
+
+
+def test_every_export_option_has_help():
+    from ehopt.cli.app import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    kinds = next(a for a in sub.choices["export"]._actions if a.dest == "kind")
+    assert "pd" in kinds.choices
+    for name, subparser in kinds.choices.items():
+        for action in subparser._actions:
+            assert action.help, f"export {name} {action.option_strings} has no help"

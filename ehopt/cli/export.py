@@ -24,6 +24,11 @@ def register(subparsers) -> None:
         ),
         epilog="Exit codes: 0 ok, 1 build failure (no C compiler, compiler error), 2 bad input.",
     )
-    sub = p.add_subparsers(dest="kind", metavar="<kind>", required=True)
+    sub = p.add_subparsers(
+        dest="kind",
+        metavar="<kind>",
+        required=True,
+        help="artefact kind: " + ", ".join(k.KIND for k in KINDS),
+    )
     for kind in KINDS:
         kind.register(sub)
