@@ -7,10 +7,10 @@ with ``KIND``, ``register(subparsers)`` (adds its parser, ends with
 
 from __future__ import annotations
 
-from ehopt.cli import export_pd
+from ehopt.cli import export_fmu, export_pd
 
 NAME = "export"
-KINDS = (export_pd,)
+KINDS = (export_pd, export_fmu)
 
 
 def register(subparsers) -> None:
