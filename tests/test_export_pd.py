@@ -29,25 +29,9 @@ from ehopt.sim.plant import SampledPlant
 from ehopt.sim.sampled import PDLaw, measure, noise_realisation
 
 ROOT = Path(__file__).resolve().parents[1]
-SUMMARY = ROOT / "results" / "tune_pd" / "summary.json"
 needs_cc = pytest.mark.skipif(
     c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the generated C cannot be built"
 )
-
-
-def write_study(folder: Path, implementation: dict | None = None) -> Path:
-    """The saved tune_pd summary plus a ``deployable`` design (until the study writes one)."""
-    summary = json.loads(SUMMARY.read_text())
-    pd = summary["pd"]
-    summary["deployable"] = {
-        "kp": 0.8 * pd["kp"],
-        "kd": pd["kd"],
-        "implementation": implementation or DEPLOYABLE.to_dict(),
-        "certified": True,
-    }
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "summary.json").write_text(json.dumps(summary))
-    return folder
 
 
 def build(out: Path):
@@ -95,9 +79,9 @@ def closed_loop(lib, design, reference, n_samples: int):
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
+def exported(tmp_path_factory, make_study):
     tmp = tmp_path_factory.mktemp("export_pd")
-    study = write_study(tmp / "study")
+    study = make_study(tmp / "study")
     out = tmp / "c"
     out.mkdir()
     result = write_pd(load_design(study, "deployable"), out)
@@ -155,9 +139,9 @@ def test_c_law_in_closed_loop_matches_python_law_and_simulator(exported):
 
 
 @needs_cc
-def test_speed_filter_path(tmp_path):
+def test_speed_filter_path(tmp_path, make_study):
     imp = DEPLOYABLE.with_(speed_filter_s=2e-3, delay_samples=2).to_dict()
-    study = write_study(tmp_path / "study", imp)
+    study = make_study(tmp_path / "study", imp)
     out = tmp_path / "c"
     assert main(["export", "pd", "--study", str(study), "--out", str(out)]) == 0
     source = (out / "ehopt_pd.c").read_text()
@@ -168,8 +152,8 @@ def test_speed_filter_path(tmp_path):
 
 
 @needs_cc
-def test_analog_design_needs_a_sample_time(tmp_path, capsys):
-    study = write_study(tmp_path / "study")
+def test_analog_design_needs_a_sample_time(tmp_path, capsys, make_study):
+    study = make_study(tmp_path / "study")
     out = tmp_path / "c"
     assert main(["export", "pd", "--study", str(study), "--design", "pd", "--out", str(out)]) == 2
     assert "--sample-time" in capsys.readouterr().err
@@ -185,8 +169,8 @@ def test_analog_design_needs_a_sample_time(tmp_path, capsys):
     assert np.max(np.abs(u_c - u_py)) <= 1e-12
 
 
-def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys):
-    study = write_study(tmp_path / "study")
+def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
+    study = make_study(tmp_path / "study")
     cases = [
         (["--study", str(tmp_path / "none")], "no summary.json"),
         (["--study", str(ROOT / "results" / "tune_pd")], "'deployable' is not in"),

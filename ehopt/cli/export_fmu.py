@@ -100,10 +100,10 @@ def register(subparsers) -> None:
 
 
 def _check_out(path: Path) -> Path:
-    if path.suffix != ".fmu":
-        raise UsageError(f"--out {path}: the file name must end in .fmu")
     if path.is_dir():
         raise UsageError(f"--out {path}: is a directory, expected FILE.fmu")
+    if path.suffix != ".fmu":
+        raise UsageError(f"--out {path}: the file name must end in .fmu")
     if not path.parent.is_dir():
         raise UsageError(f"--out {path}: folder {str(path.parent)!r} does not exist")
     if not os.access(path.parent, os.W_OK):
