@@ -190,8 +190,9 @@ def test_no_invalid_memory_access_under_sanitizers(tmp_path):
     (src / "harness.c").write_text(HARNESS)
     headers = ROOT / "ehopt" / "export" / "fmi2"
     exe = tmp_path / "harness"
-    cmd = [cc, "-std=c99", "-g", *flags, f"-I{src}", f"-I{headers}", str(src / "harness.c"),
-           str(src / "ehopt_fmu.c"), str(src / "ehopt_model.c"), "-o", str(exe), "-lm"]  # fmt: skip
+    sources = [str(p) for p in sorted(src.glob("*.c"))]  # the harness and the FMU's own
+    cmd = [cc, "-std=c99", "-g", *flags, f"-I{src}", f"-I{headers}", *sources, "-o", str(exe)]
+    cmd.append("-lm")
     subprocess.run(cmd, check=True, capture_output=True)
     done = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]

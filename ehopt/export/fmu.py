@@ -6,12 +6,13 @@ What goes into the FMU:
   (flow form, exact nonlinearities: hard saturation, deadband, the square-root
   flow law, Coulomb friction with stiction by the friction mode) and, for the
   closed loop, `ehopt.model.servo.controller_voltage`;
-- the C core ``ehopt/export/c/ehopt_fmu.c`` (shipped with ehopt): the FMI
-  functions, the friction-mode logic of `ehopt.sim.hybrid` (a slipping mode
-  ends when the speed reverses, then sticks if ``|Vm*p_load| <= Tc`` or
-  reverses; stuck ends when ``|Vm*p_load| > Tc``), and for a sampled design
-  the controller of `ehopt.sim.sampled` (converters, `PDLaw`, output
-  converter, delay line, zero-order hold at ``t0 + k*Ts``);
+- the C core shipped with ehopt: ``ehopt/export/c/ehopt_fmu.c`` (the FMI
+  functions) and ``ehopt_servo.c`` (integration; the friction-mode logic of
+  `ehopt.sim.hybrid`: a slipping mode ends when the speed reverses, then
+  sticks if ``|Vm*p_load| <= Tc`` or reverses; stuck ends when
+  ``|Vm*p_load| > Tc``; for a sampled design the controller of
+  `ehopt.sim.sampled`: converters, `PDLaw`, output converter, delay line,
+  zero-order hold at ``t0 + k*Ts``);
 - ``modelDescription.xml`` with units, descriptions and start values from the
   same variable table as the C (`ehopt.export.fmu_variables`).
 
@@ -58,8 +59,9 @@ __all__ = ["DEFAULT_H_INTERNAL", "FMU_KINDS", "FMUExport", "build_fmu", "model_f
 FMU_KINDS = ("plant", "closed-loop")
 DEFAULT_H_INTERNAL = 1e-5  # s; see tests/test_export_fmu.py for the accuracy it buys
 MODEL_FILES = ("ehopt_model.c", "ehopt_model.h")
-CORE_FILE = "ehopt_fmu.c"
+CORE_FILES = ("ehopt_fmu.c", "ehopt_servo.c", "ehopt_servo.h")
 CONFIG_FILE = "ehopt_fmu_config.h"
+C_SOURCES = ("ehopt_fmu.c", "ehopt_servo.c", "ehopt_model.c")
 PLATFORM = "linux64"
 
 
@@ -136,8 +138,9 @@ def _generated_model(folder: Path) -> tuple[dict[str, str], dict[str, int]]:
     return texts, work
 
 
-def _core_text() -> str:
-    return (resources.files("ehopt.export") / "c" / CORE_FILE).read_text()
+def _core_texts() -> dict[str, str]:
+    folder = resources.files("ehopt.export") / "c"
+    return {name: (folder / name).read_text() for name in CORE_FILES}
 
 
 def _fmi_headers() -> Path:
@@ -210,7 +213,7 @@ def build_fmu(
     with tempfile.TemporaryDirectory(prefix="ehopt_fmu_") as tmp:
         folder = Path(tmp)
         sources, work = _generated_model(folder)
-        sources[CORE_FILE] = _core_text()
+        sources.update(_core_texts())
         layout = "|".join(f"{v.name}:{v.start}" for v in reals + integers)
         digest = hashlib.sha256(("".join(sources.values()) + kind + layout).encode()).hexdigest()
         guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"ehopt:{digest}")) + "}"
@@ -229,7 +232,7 @@ def build_fmu(
             (folder / name).write_text(text)
         library = folder / f"{identifier}.so"
         _, diagnostics = compile_shared(
-            [folder / CORE_FILE, folder / MODEL_FILES[0]],
+            [folder / name for name in C_SOURCES],
             library,
             include_dirs=[folder, _fmi_headers()],
             extra_flags=["-fvisibility=hidden", "-Wno-unused-parameter"],
@@ -241,7 +244,7 @@ def build_fmu(
             description=_description(kind, design),
             reals=reals,
             integers=integers,
-            sources=[CORE_FILE, MODEL_FILES[0]],
+            sources=list(C_SOURCES),
             generated=generator_line(command).split(" on ")[-1].rstrip("."),
             model_exchange=model_exchange,
         )
