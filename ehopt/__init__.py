@@ -13,6 +13,7 @@ The pipeline, one subpackage per stage (imports run down this list only)::
     tuning  the PD tuning NLP, certification, baselines, study files, robust designs
     mpc     nonlinear MPC: OCP, real-time controller, comparison study
     uq      identification from measured data, Monte-Carlo robustness studies
+    export  the design as artefacts: the sampled PD law as C, FMUs (plant, closed loop)
     report  design reports from saved results folders (never solves)
     cli     the ``ehopt`` command, one module per command
 
