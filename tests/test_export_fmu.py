@@ -249,3 +249,23 @@ def test_parameter_change_through_fmpy_changes_the_response_as_predicted(fmus):
     m = assert_metrics_match(res["time"], res["theta_load"], -0.65, sim.step_metrics())
     nominal_fe = simulate(params, pd["kp"], pd["kd"], step(-0.65), T_FINAL).step_metrics()
     assert m.final_error_pct < 0.01 < nominal_fe.final_error_pct  # no friction, no stall
+
+
+def test_start_angle_and_communication_steps_that_are_not_the_sample_time(fmus):
+    """From rest at 1 rad down to 0.35 rad; the sampled FMU at 0.7 ms and 0.25 ms steps."""
+    paths, summary, _ = fmus
+    pd, params = summary["pd"], load_preset("paper")
+    ref = step(-0.65, initial=1.0)
+    x0 = np.array([params.n * 1.0, 0.0, 0.0, 0.0])
+    sim = simulate(params, pd["kp"], pd["kd"], ref, T_FINAL, x0=x0)
+    res = run(paths["pd"], "CoSimulation", ref=0.35, start_values={"theta_load_start": 1.0})
+    assert res["theta_load"][0] == 1.0
+    assert np.max(np.abs(res["theta_load"] - sim.theta_load)) < 1e-5
+    # the controller samples at k*Ts whatever the importer's steps: same response
+    signal = reference_input("theta_load_ref", 1.0)
+    kw = {"stop_time": 0.7, "input": signal, "start_values": NO_NOISE}
+    finals = [
+        simulate_fmu(str(paths["deployable"]), output_interval=h, **kw)["theta_load"][-1]
+        for h in (1e-3, 7e-4, 2.5e-4)
+    ]
+    assert np.ptp(finals) < 1e-9 and abs(finals[0] - 1.0) < 0.02

@@ -21,6 +21,7 @@ import pytest
 from fmpy import extract, read_model_description, simulate_fmu
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
+from fmpy.validation import validate_fmu
 
 from ehopt.cli import main
 from ehopt.export.cbuild import c_compiler
@@ -249,6 +250,16 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
         assert message in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["only_pd", "study"]  # nothing left
     assert set(FMU_KINDS) == {"plant", "closed-loop"}
+
+
+def test_co_simulation_only(tmp_path):
+    out = tmp_path / "cs.fmu"
+    args = ["export", "fmu", "--kind", "plant", "--co-simulation-only"]
+    assert main([*args, "--out", str(out)]) == 0
+
+    md = read_model_description(str(out))
+    assert md.coSimulation is not None and md.modelExchange is None
+    assert validate_fmu(str(out)) == []
 
 
 def test_a_failed_build_leaves_nothing_behind(tmp_path, monkeypatch, capsys):

@@ -190,6 +190,18 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
     shutil.rmtree(study)
 
 
+def test_an_uncertified_design_is_exported_with_a_warning(tmp_path, capsys, make_study):
+    study = make_study(tmp_path / "study")
+    summary = json.loads((study / "summary.json").read_text())
+    summary["deployable"]["certified"] = False
+    (study / "summary.json").write_text(json.dumps(summary))
+    assert main(["export", "pd", "--study", str(study), "--out", str(tmp_path / "c")]) == 0
+    assert "NOT certified" in capsys.readouterr().err
+    assert "on the exact plant: NOT certified" in " ".join(
+        (tmp_path / "c" / "ehopt_pd.h").read_text().replace(" * ", " ").split()
+    )
+
+
 def test_c_flags_are_c99_without_contraction():
     assert "-std=c99" in C99_FLAGS and "-ffp-contract=off" in C99_FLAGS
 

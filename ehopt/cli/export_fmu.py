@@ -15,6 +15,7 @@ from ehopt.cli.common import (
     implementation_from_args,
     params_from_args,
 )
+from ehopt.cli.export_pd import warn_uncertified
 from ehopt.model.params import ParameterError, Params, list_presets, parse_assignment
 
 KIND = "fmu"
@@ -181,6 +182,7 @@ def run(args: argparse.Namespace) -> int:
         if design.study_dir is not None:  # the study's plant, unless --preset; then --set
             design = dataclasses.replace(design, params=_params(args, design.params))
         params = design.params
+        warn_uncertified(design)
     try:
         result = build_fmu(
             args.kind,

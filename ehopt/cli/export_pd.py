@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import sys
 from pathlib import Path
 
 from ehopt.cli.common import UsageError
@@ -108,11 +109,22 @@ def design_from_args(args: argparse.Namespace):
     return dataclasses.replace(design, implementation=imp)
 
 
+def warn_uncertified(design) -> None:
+    """A design the study did not certify on the exact plant is exported, with a warning."""
+    if design.certified is False:
+        print(
+            f"warning: design '{design.name}' is NOT certified on the exact plant "
+            f"(see {design.study_dir}/summary.json); exporting it as saved",
+            file=sys.stderr,
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     from ehopt.export.pd import write_pd
 
     out = check_out_dir(args.out)
     design = design_from_args(args)
+    warn_uncertified(design)
     out.mkdir(exist_ok=True)
     result = write_pd(design, out, command="ehopt export pd")
     for path in result.files:

@@ -10,13 +10,17 @@ ehopt.progress.
 """
 
 from ehopt.export.design import DESIGNS, Design, DesignError, design_from_gains, load_design
+from ehopt.export.fmu import FMU_KINDS, FMUExport, build_fmu
 from ehopt.export.pd import PDExport, pd_sources, write_pd
 
 __all__ = [
     "DESIGNS",
+    "FMU_KINDS",
     "Design",
     "DesignError",
+    "FMUExport",
     "PDExport",
+    "build_fmu",
     "design_from_gains",
     "load_design",
     "pd_sources",

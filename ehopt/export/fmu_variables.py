@@ -11,6 +11,7 @@ defined by its SI base-unit exponents.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import xml.etree.ElementTree as ET
@@ -225,8 +226,6 @@ def fmu_variables(
 
 
 def _field_rule(name: str) -> str:
-    import dataclasses
-
     field = next(f for f in dataclasses.fields(Params) if f.name == name)
     return field.metadata["rule"]
 
