@@ -47,7 +47,7 @@ from pathlib import Path
 import casadi as ca
 
 from ehopt.export.cbuild import C99_FLAGS, compile_shared
-from ehopt.export.cwrite import generator_line, write_files_atomic
+from ehopt.export.cwrite import comment_block, generator_line, write_files_atomic
 from ehopt.export.design import Design
 from ehopt.export.fmu_variables import config_header, fmu_variables, model_description
 from ehopt.model import nonlinear as nl
@@ -158,8 +158,8 @@ def _description(kind: str, design: Design | None) -> str:
         design.implementation.describe() if design.sampled else "analog controller (continuous)"
     )
     return (
-        f"{plant}, in closed loop with the paper's PD law u = Ka*(Kp*e1 + Kd*e2) ({controller}); "
-        f"{design.describe()}"
+        f"{plant}, in closed loop with the paper's PD law u = Ka*(Kp*e1 + Kd*e2) ({controller}). "
+        + "; ".join(line.rstrip(".") for line in design.provenance_lines())
     )
 
 
@@ -217,7 +217,8 @@ def build_fmu(
         layout = "|".join(f"{v.name}:{v.start}" for v in reals + integers)
         digest = hashlib.sha256(("".join(sources.values()) + kind + layout).encode()).hexdigest()
         guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"ehopt:{digest}")) + "}"
-        sources[CONFIG_FILE] = config_header(
+        about = [generator_line(command), *(design.provenance_lines() if design else [])]
+        sources[CONFIG_FILE] = comment_block(about) + config_header(
             model_identifier=identifier,
             guid=guid,
             kind=kind,
