@@ -106,7 +106,11 @@ def design_from_args(args: argparse.Namespace):
         raise UsageError(f"--sample-time {ts:g}: {str(err).partition(': ')[2]}") from None
     import dataclasses
 
-    return dataclasses.replace(design, implementation=imp)
+    note = (
+        f"the analog design '{design.name}' run at the sample time given at export "
+        f"(--sample-time {ts:g}); it was tuned and certified as a continuous loop, not at this Ts"
+    )
+    return dataclasses.replace(design, implementation=imp, note=note)
 
 
 def warn_uncertified(design) -> None:

@@ -46,6 +46,7 @@ class Design:
     study_dir : the results folder it was read from (None for given gains)
     provenance : the study's provenance block (commit, date, versions); {} for given gains
     certified : the study's verdict on the exact plant (None: not stated)
+    note : what the export changed, e.g. a sample time given for an analog design ("": none)
     """
 
     name: str
@@ -56,6 +57,7 @@ class Design:
     study_dir: Path | None = None
     provenance: Mapping = field(default_factory=dict)
     certified: bool | None = None
+    note: str = ""
 
     @property
     def sampled(self) -> bool:
@@ -78,6 +80,7 @@ class Design:
         return [
             f"Design: '{self.name}' (Kp = {self.kp:.17g}, Kd = {self.kd:.17g}), "
             f"on the exact plant: {verdict[self.certified]}.",
+            *([f"Note: {self.note}."] if self.note else []),
             f"Study: {prov.get('study') or '?'}, results folder {self.study_dir}",
             f"Study run: {prov.get('date_utc') or '?'}",
             f"Study commit: {prov.get('git_commit') or '?'}{dirty[prov.get('git_dirty')]}",

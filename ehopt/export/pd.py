@@ -72,13 +72,14 @@ def _constants(design: Design) -> tuple[dict[str, float], bool]:
     return constants, law.alpha != 1.0
 
 
-def _timing_lines(imp: Implementation) -> list[str]:
+def _timing_lines(imp: Implementation, note: str) -> list[str]:
     ts = imp.sample_time_s
     lines = [
-        f"Designed for the sample time Ts = {c_double(ts)} s ({1 / ts:g} Hz): call",
-        "ehopt_pd_step once per sample, at t_k = k*Ts.",
-        f"The design assumed: {imp.describe()}.",
+        f"{'Exported' if note else 'Designed'} for the sample time Ts = {c_double(ts)} s "
+        f"({1 / ts:g} Hz): call ehopt_pd_step once per sample, at t_k = k*Ts.",
     ]
+    if not note:
+        lines.append(f"The design assumed: {imp.describe()}.")
     if imp.delay_samples:
         lines.append(
             f"Delay: the loop was designed with the value computed at t_k reaching the valve "
@@ -110,7 +111,7 @@ def pd_sources(design: Design, command: str = "ehopt export pd") -> dict[str, st
         generator_line(command),
         *design.provenance_lines(),
         "",
-        *_timing_lines(imp),
+        *_timing_lines(imp, design.note),
         "",
         "Units: theta_load_ref, theta_load [rad] (load side, theta_load = theta_motor/n);",
         "omega [rad/s] (motor speed, as the tachogenerator measures it); return value u [V]",
