@@ -14,6 +14,18 @@ the valve's lagged flow, which an observer would reconstruct from u).
 - `SampledPD`: the paper's PD law sampled with a zero-order hold, saturated;
   also the last-resort fallback of the NMPC.
 
+The reference reaches the controller as N+1 samples over its horizon, as
+it reaches a deployed one; `ehopt.mpc.preview` turns them into the OCP's
+state and input references and no-overshoot sides (the same CasADi function
+as the generated C step of `ehopt.export.mpc`).
+
+Computation delay (``MPCConfig.delay_samples = d``): the command computed from
+the measurement at t_k reaches the valve at t_(k+d). The controller then
+predicts the state d samples ahead with the model and the d commands already
+on their way, and solves the OCP from there (nodes at t_(k+d+j); the
+reference samples from index d on, the last one held for the d nodes past the
+caller's preview). `run_closed_loop` drives a plant with that delay.
+
 A sample whose solve fails, or (``on_deadline="fallback"``) takes longer than
 the deadline (default Ts), is counted and the controller falls back: first
 to its previous plan shifted by one sample, then, once that plan is used up,
@@ -36,6 +48,7 @@ from ehopt.model.references import Reference
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.ocp import NLPProblem, RTIProblem
 from ehopt.mpc.prediction import SCALE, trim
+from ehopt.mpc.preview import preview_function
 from ehopt.sim.metrics import step_metrics, tracking_metrics
 from ehopt.sim.plant import SampledPlant
 
@@ -101,6 +114,8 @@ class MPCConfig:
     fallback_kp, fallback_kd : gains of the saturated PD fallback
     sqp_max_iter, sqp_tol : limits of the ``"sqp"`` solver (max |du| [V]); a sample
         where it does not converge is finished by IPOPT on the same NLP
+    delay_samples : computation delay d [samples] the controller compensates (0: none):
+        it predicts the state d samples ahead with the commands already sent
     """
 
     ocp: OCPConfig = field(default_factory=OCPConfig)
@@ -114,8 +129,15 @@ class MPCConfig:
     fallback_kd: float = 3.0
     sqp_max_iter: int = 30
     sqp_tol: float = 1e-6
+    delay_samples: int = 0
 
     def __post_init__(self) -> None:
+        d = self.delay_samples
+        if isinstance(d, bool) or not isinstance(d, int) or not 0 <= d < self.ocp.horizon:
+            raise ValueError(
+                f"delay_samples = {d!r} must be an integer in 0..{self.ocp.horizon - 1} "
+                "(less than the horizon)"
+            )
         if self.solver not in SOLVERS:
             raise ValueError(f"solver = {self.solver!r} must be one of {SOLVERS}")
         if self.deadline_clock not in ("cpu", "wall"):
@@ -153,14 +175,6 @@ def reference_rate(reference: Reference, t: np.ndarray, dt: float) -> np.ndarray
         return np.where(t >= reference.t_start, reference.amplitude, 0.0)
     h = 0.5 * dt
     return (reference(t + h) - reference(t - h)) / (2 * h)
-
-
-def reference_side(reference: Reference, t: np.ndarray) -> np.ndarray:
-    """No-overshoot side per time: sign of a step after its instant, else 0 (no constraint)."""
-    t = np.asarray(t, dtype=float)
-    if reference.kind != "step":
-        return np.zeros_like(t)
-    return np.where(t >= reference.t_start, math.copysign(1.0, reference.amplitude), 0.0)
 
 
 def pd_voltage(params: Params, kp: float, kd: float, ref: float, x: np.ndarray) -> float:
@@ -219,24 +233,40 @@ class NMPC:
         self.name = {"rti": "nmpc_rti", "ipopt": "nmpc_ipopt", "sqp": "nmpc_sqp"}[cfg.solver]
         self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
-        self._trim_at_rest = trim(params, np.zeros(self.N + 1))
+        self.delay = cfg.delay_samples
+        self._preview = preview_function(params, self.dt, self.N)
         self.reset(np.zeros(4))
 
     # --- horizon data ---------------------------------------------------------------
-    def horizon_data(self, t: float):
-        """Scaled state reference (4, N+1), input reference (N,), sides (N+1,) at time ``t``."""
-        ts = t + self.dt * np.arange(self.N + 1)
-        r = self.reference(ts)
-        rate = reference_rate(self.reference, ts, self.dt)
-        if rate.any():
-            zref, uref = trim(self.params, rate)
-        else:  # at rest (steps, holds): the same trim every sample
-            zref, uref = self._trim_at_rest[0].copy(), self._trim_at_rest[1]
-        zref[0] = self.params.n * r / SCALE[0]
-        return zref, uref[: self.N], reference_side(self.reference, ts)
+    def reference_samples(self, t: float) -> np.ndarray:
+        """The caller's preview at ``t``: ``r(t + k Ts)`` [rad], k = 0..N (what the C step gets)."""
+        return self.reference(t + self.dt * np.arange(self.N + 1))
+
+    def horizon_data(self, t: float, theta_load0: float | None = None):
+        """Scaled state reference (4, N+1), input reference (N,), sides (N+1,) at time ``t``.
+
+        From the reference samples by `ehopt.mpc.preview`, with the memory of the
+        previous sample (not updated here); ``theta_load0`` [rad] is the load angle
+        at node 0, which a first call after `reset` measures a jump from (default:
+        no jump).
+        """
+        return self._horizon(t, theta_load0)[:3]
+
+    def _horizon(self, t: float, theta_load0: float | None):
+        samples = self.reference_samples(t)
+        d = self.delay
+        r = np.concatenate([samples[d:], np.full(d, samples[-1])])  # nodes at t + (d + j) Ts
+        if self._memory is None:
+            r_prev = r[0] if theta_load0 is None else theta_load0
+            side_prev, first = 0.0, 1.0
+        else:
+            (r_prev, side_prev), first = self._memory, 0.0
+        zref, uref, side = self._preview(r, r_prev, side_prev, first)
+        side = np.asarray(side).ravel()
+        return np.asarray(zref), np.asarray(uref).ravel(), side, (float(r[0]), float(side[0]))
 
     def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
-        """Cold start at state ``x0`` (SI): guess = x0 held, inputs 0."""
+        """Cold start at state ``x0`` (SI): the first sample's guess is its state held, inputs 0."""
         z0 = np.asarray(x0, dtype=float) / SCALE
         self.zbar = np.tile(z0[:, None], (1, self.N + 1))
         self.ubar = np.zeros(self.N)
@@ -244,6 +274,9 @@ class NMPC:
         self.plan_age = 0
         self.u_prev = 0.0
         self.prediction: np.ndarray | None = None  # last predicted scaled states
+        self._memory: tuple[float, float] | None = None  # (r_0, side_0) of the last sample
+        self._pending = [0.0] * self.delay  # commands sent, not yet at the valve
+        self._cold = True
 
     # --- one sample ---------------------------------------------------------------------
     def step(self, t: float, x: np.ndarray) -> ControlMove:
@@ -251,7 +284,13 @@ class NMPC:
         cfg = self.config
         start, cpu = time.perf_counter(), time.thread_time()
         zmeas = np.asarray(x, dtype=float) / SCALE
-        zref, uref, side = self.horizon_data(t)
+        for u_sent in self._pending:  # delay compensation: where the state will be
+            zmeas = np.asarray(self.problem.phi(zmeas, u_sent)).ravel()
+        if self._cold:  # cold start from the (predicted) state, as the C step does
+            self.zbar = np.tile(zmeas[:, None], (1, self.N + 1))
+            self.ubar = np.zeros(self.N)
+            self._cold = False
+        zref, uref, side, self._memory = self._horizon(t, zmeas[0] * SCALE[0] / self.params.n)
         try:
             ok, status, iters = self._solve(zmeas, zref, uref, side)
         except Exception as err:  # noqa: BLE001 - a controller bug must not crash the loop
@@ -269,6 +308,8 @@ class NMPC:
         if ok and use_fallback:  # late: keep the (finished) plan for the next samples
             self.plan, self.plan_age = plan, 1
         self.u_prev = u
+        if self.delay:
+            self._pending = [*self._pending[1:], u]
         self._shift(ok, zmeas)
         move = ControlMove(u, elapsed, cpu, status, not ok, use_fallback, late, iters)
         return move
@@ -376,7 +417,12 @@ class ClosedLoopResult:
 
 
 def run_closed_loop(
-    controller, plant: SampledPlant, reference: Reference, t_final: float
+    controller,
+    plant: SampledPlant,
+    reference: Reference,
+    t_final: float,
+    *,
+    delay_samples: int = 0,
 ) -> ClosedLoopResult:
     """Run ``controller`` against the exact ``plant`` from its current state to ``t_final``.
 
@@ -386,6 +432,8 @@ def run_closed_loop(
     plant : exact sampled plant; its ``dt`` must equal the controller's
     reference : the reference the controller tracks (used for the metrics here)
     t_final : end time [s], a multiple of the sample time
+    delay_samples : computation delay d [samples]: the command computed at t_k is held
+        over [t_(k+d), t_(k+d+1)); the valve gets 0 V until the first one arrives
 
     Raises
     ------
@@ -398,6 +446,9 @@ def run_closed_loop(
     K = round(t_final / dt)
     if K < 1 or abs(K * dt - t_final) > 1e-9 * max(t_final, 1.0):
         raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
+    if isinstance(delay_samples, bool) or not isinstance(delay_samples, int) or delay_samples < 0:
+        raise ValueError(f"delay_samples = {delay_samples!r} must be an integer >= 0")
+    in_flight = [0.0] * delay_samples
     xs = np.empty((K + 1, 4))
     ts = plant.t0 + dt * np.arange(K + 1)
     xs[0] = plant.x
@@ -407,12 +458,13 @@ def run_closed_loop(
     controller.reset(plant.x.copy(), plant.t)
     for k in range(K):
         move = controller.step(float(ts[k]), xs[k].copy())
-        us[k], times[k], cpus[k] = move.u, move.solve_time_s, move.cpu_time_s
+        in_flight.append(move.u)
+        us[k], times[k], cpus[k] = in_flight.pop(0), move.solve_time_s, move.cpu_time_s
         misses += move.deadline_miss
         failures += move.failed
         fallbacks += move.fallback
         statuses[move.status] = statuses.get(move.status, 0) + 1
-        xs[k + 1] = plant.step(move.u).x
+        xs[k + 1] = plant.step(us[k]).x
     theta_load = xs[:, 0] / plant.params.n
     ref = reference(ts)
     metrics = _metrics(ts, theta_load, ref, us, times, cpus, reference, plant.params)

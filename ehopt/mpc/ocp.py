@@ -38,7 +38,8 @@ reference only when it is too late to brake.
 The real-time iteration linearises this problem at a guess (Gauss-Newton
 Hessian: every residual is linear in z and u, so only the dynamics and the
 tail are linearised), condenses it onto the inputs and the slack (N + 1
-variables) in one code-generated SX function, and solves the dense QP.
+variables) in code-generated CasADi functions (the linearisation `lin_fn` and the
+condensing `condense_fn`, chained as `prepare_fn`), and solves the dense QP.
 """
 
 from __future__ import annotations
@@ -87,12 +88,13 @@ class QPData:
 class RTIProblem:
     """Condensed Gauss-Newton QP of the NMPC problem at a guess.
 
-    One MX function builds the QP: the integrator steps and their Jacobians
-    at the N nodes (a mapped SX function), the brake tail and its Jacobian,
-    and the condensing recursion onto ``v = [du (N), sigma]``; with ``jit``
-    it is generated to C and compiled. A second MX function chains it with
-    the dense QP solver (a CasADi conic plugin), so one real-time iteration
-    is one call from Python.
+    Two functions build the QP: ``lin_fn`` (SX) the integrator steps and
+    their Jacobians at the N nodes and the brake tail with its Jacobian, and
+    ``condense_fn`` (MX) the condensing recursion onto ``v = [du (N), sigma]``
+    and the dense QP data; ``prepare_fn`` chains them and with ``jit`` is
+    generated to C and compiled (the C export generates both pieces apart).
+    A second MX function chains it with the dense QP solver (a CasADi conic
+    plugin), so one real-time iteration is one call from Python.
 
     Parameters
     ----------
@@ -111,6 +113,9 @@ class RTIProblem:
         setup_model(self, params, config)
         N = config.horizon
         self.nv, self.nc = N + 1, N + self.n_tail
+        # separate pieces (the C export generates each), chained for Python
+        self.lin_fn = self._build_lin()
+        self.condense_fn = self._build_condense()
         self.prepare_fn = self._build_prepare()
         if jit:
             self.prepare_fn = compile_function(self.prepare_fn)
@@ -132,15 +137,38 @@ class RTIProblem:
         shapes = [(4, N + 1), (N, 1), (4, 1), (4, N + 1), (N, 1), (N + 1, 1), (1, 1)]
         return [ca.MX.sym(n, *sh) for n, sh in zip(self.ARGS, shapes, strict=True)]
 
-    def _build_prepare(self) -> ca.Function:
-        cfg, w, p = self.config, self.config.weights, self.params
-        N = cfg.horizon
-        zbar, ubar, zmeas, zref, uref, side, uprev = args = self._symbols()
-        zs, us, sd = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("side")
+    # outputs of the linearisation, inputs of the condensing (before the ARGS)
+    LIN = ("gaps", "Acat", "Bcat", "th_tail", "J_tail")
+
+    def _build_lin(self) -> ca.Function:
+        """``lin(zbar, ubar, side_N) -> LIN``: the model linearised at the guess.
+
+        ``gaps (4, N)`` = Phi(zbar_k, ubar_k) - zbar_{k+1}; ``Acat (4, 4N)``, ``Bcat (4, N)``
+        the Jacobians of Phi per node; ``th_tail (n_tail,)`` the brake tail's bounds from
+        ``zbar_N`` towards ``side_N`` and ``J_tail (n_tail, 4)`` their Jacobian.
+        """
+        N = self.config.horizon
+        zbar, ubar = ca.SX.sym("zbar", 4, N + 1), ca.SX.sym("ubar", N)
+        side_n = ca.SX.sym("side_N")
+        zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
         zn = self.phi(zs, us)
-        lin = ca.Function("rti_lin", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)])
-        znext, Acat, Bcat = lin.map(N)(zbar[:, :N], ubar.T)
-        gaps = znext - zbar[:, 1:]
+        node = ca.Function("rti_node", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)])
+        znext, Acat, Bcat = node.map(N)(zbar[:, :N], ubar.T)
+        th = self.tail(zbar[:, N], side_n)
+        Jt = ca.jacobian(th, zbar[:, N]) if self.n_tail else ca.SX(0, 4)
+        outs = [znext - zbar[:, 1:], Acat, Bcat, th, Jt]
+        return ca.Function(
+            "ehopt_mpc_lin", [zbar, ubar, side_n], outs, ["zbar", "ubar", "side_N"], list(self.LIN)
+        )
+
+    def _build_condense(self) -> ca.Function:
+        """``condense(LIN..., ARGS...) -> (H, g, A, uba, lbx, ubx, G, c)``: the dense QP."""
+        cfg, w, p = self.config, self.config.weights, self.params
+        N, nt = cfg.horizon, self.n_tail
+        gaps, Acat = ca.MX.sym("gaps", 4, N), ca.MX.sym("Acat", 4, 4 * N)
+        Bcat = ca.MX.sym("Bcat", 4, N)
+        th_t, Jt = ca.MX.sym("th_tail", nt), ca.MX.sym("J_tail", nt, 4)
+        zbar, ubar, zmeas, zref, uref, side, uprev = args = self._symbols()
         # condensing: dz_k = G_k du + c_k
         Gk, ck = ca.MX.zeros(4, N), zmeas - zbar[:, 0]
         Gs, cs = [Gk], [ck]
@@ -176,11 +204,7 @@ class RTIProblem:
         A_rows = [ca.diag(side[1:]) @ G_theta]
         omega_lin = e[1, 1:] + zref[1, 1:]
         uba = [-side[1:] * (ls * e[0, 1:] + ll * omega_lin).T]
-        if self.n_tail:
-            zs2 = ca.SX.sym("z", 4)
-            th = self.tail(zs2, sd)
-            tail_lin = ca.Function("rti_tail", [zs2, sd], [th, ca.jacobian(th, zs2)])
-            th_t, Jt = tail_lin(zbar[:, N], side[N])
+        if nt:
             A_rows.append(side[N] * (Jt @ Gs[N]))
             uba.append(-side[N] * (th_t + Jt @ cs[N] - zref[0, N] * ls))
         A = ca.horzcat(ca.vertcat(*A_rows), -ca.MX.ones(self.nc, 1))
@@ -191,6 +215,16 @@ class RTIProblem:
         G = ca.vertcat(*Gs)  # (4(N+1), N), node-major
         c = ca.vertcat(*cs)
         outs = [H, g, A, ca.vertcat(*uba), lbx, ubx, G, c]
+        names = ["H", "g", "A", "uba", "lbx", "ubx", "G", "c"]
+        ins = [gaps, Acat, Bcat, th_t, Jt, *args]
+        return ca.Function("ehopt_mpc_condense", ins, outs, [*self.LIN, *self.ARGS], names)
+
+    def _build_prepare(self) -> ca.Function:
+        """Linearisation and condensing chained: ``prepare(ARGS...) -> QP``."""
+        args = self._symbols()
+        zbar, ubar, side = args[0], args[1], args[5]
+        lin = self.lin_fn(zbar, ubar, side[self.config.horizon])
+        outs = self.condense_fn(*lin, *args)
         names = ["H", "g", "A", "uba", "lbx", "ubx", "G", "c"]
         return ca.Function("rti_prepare", args, outs, list(self.ARGS), names)
 
