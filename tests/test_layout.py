@@ -19,6 +19,7 @@ ALLOWED = {
     "tuning": {"model", "sim", "linear", "limit"} | BASE,
     "mpc": {"model", "sim", "linear", "limit", "tuning"} | BASE,
     "uq": {"model", "sim", "linear", "limit", "tuning"} | BASE,
+    "export": {"model", "sim", "linear", "limit", "tuning", "mpc"} | BASE,
     "report": {"model", "io"},  # reads saved results: no solver
     "cli": None,  # anything
 }

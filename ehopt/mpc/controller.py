@@ -304,7 +304,7 @@ class NMPC:
             u = self._fallback(t, x)
         else:
             u = float(plan[0])
-            self.plan, self.plan_age = plan, 0
+            self.plan, self.plan_age = plan, 1  # plan[0] is applied now: the next is plan[1]
         if ok and use_fallback:  # late: keep the (finished) plan for the next samples
             self.plan, self.plan_age = plan, 1
         self.u_prev = u

@@ -141,22 +141,24 @@ class RTIProblem:
     LIN = ("gaps", "Acat", "Bcat", "th_tail", "J_tail")
 
     def _build_lin(self) -> ca.Function:
-        """``lin(zbar, ubar, side_N) -> LIN``: the model linearised at the guess.
+        """``lin(zbar, ubar, side_N) -> LIN``: the model linearised at the guess (MX).
 
         ``gaps (4, N)`` = Phi(zbar_k, ubar_k) - zbar_{k+1}; ``Acat (4, 4N)``, ``Bcat (4, N)``
         the Jacobians of Phi per node; ``th_tail (n_tail,)`` the brake tail's bounds from
         ``zbar_N`` towards ``side_N`` and ``J_tail (n_tail, 4)`` their Jacobian.
         """
         N = self.config.horizon
-        zbar, ubar = ca.SX.sym("zbar", 4, N + 1), ca.SX.sym("ubar", N)
-        side_n = ca.SX.sym("side_N")
+        # MX around SX pieces: the node function is generated once and looped (map),
+        # not inlined N times
+        zbar, ubar = ca.MX.sym("zbar", 4, N + 1), ca.MX.sym("ubar", N)
+        side_n = ca.MX.sym("side_N")
         zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
         zn = self.phi(zs, us)
         node = ca.Function("rti_node", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)])
         znext, Acat, Bcat = node.map(N)(zbar[:, :N], ubar.T)
-        th = self.tail(zbar[:, N], side_n)
-        Jt = ca.jacobian(th, zbar[:, N]) if self.n_tail else ca.SX(0, 4)
-        outs = [znext - zbar[:, 1:], Acat, Bcat, th, Jt]
+        th_t, Jt_t = self.tail_lin(zbar[:, N], side_n)
+        # dense outputs: generated C reads and writes plain column-major arrays
+        outs = [ca.densify(o) for o in (znext - zbar[:, 1:], Acat, Bcat, th_t, Jt_t)]
         return ca.Function(
             "ehopt_mpc_lin", [zbar, ubar, side_n], outs, ["zbar", "ubar", "side_N"], list(self.LIN)
         )
@@ -214,7 +216,7 @@ class RTIProblem:
         ubx = ca.vertcat(u_max - ubar, s_hi)
         G = ca.vertcat(*Gs)  # (4(N+1), N), node-major
         c = ca.vertcat(*cs)
-        outs = [H, g, A, ca.vertcat(*uba), lbx, ubx, G, c]
+        outs = [ca.densify(o) for o in (H, g, A, ca.vertcat(*uba), lbx, ubx, G, c)]
         names = ["H", "g", "A", "uba", "lbx", "ubx", "G", "c"]
         ins = [gaps, Acat, Bcat, th_t, Jt, *args]
         return ca.Function("ehopt_mpc_condense", ins, outs, [*self.LIN, *self.ARGS], names)

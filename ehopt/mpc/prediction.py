@@ -33,6 +33,7 @@ __all__ = [
     "state_weight",
     "step_function",
     "tail_function",
+    "tail_linearisation",
     "terminal_weight",
     "trim",
 ]
@@ -118,6 +119,30 @@ def tail_function(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Functi
     return ca.Function("tail", [z, side], [theta], ["z", "side"], ["theta_load"])
 
 
+def tail_linearisation(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Function:
+    """``tail_lin(z, side) -> (theta_load (M,), d theta_load/dz (M, 4))`` of `tail_function`.
+
+    The same points, built as an MX chain of one SX brake step ``(z, side, h) ->
+    (z+, dz+/dz)`` and its Jacobians multiplied along the grid, so that generated
+    code holds the step once instead of M unrolled steps and their derivatives.
+    """
+    z, side, h = ca.SX.sym("z", 4), ca.SX.sym("side"), ca.SX.sym("h")
+    z_next = _ros2(f, _jac(f), z, brake_voltage(params, side), h, 1)
+    brake = ca.Function("rti_brake", [z, side, h], [z_next, ca.jacobian(z_next, z)])
+    zm, sm = ca.MX.sym("z", 4), ca.MX.sym("side")
+    zt, Jz, out, jac = zm, ca.MX.eye(4), [], []
+    for j, hj in enumerate(grid):
+        zt, A = brake(zt, sm, float(hj))
+        Jz = A @ Jz
+        h_next = float(grid[j + 1]) if j + 1 < len(grid) else float(hj)
+        row = ca.horzcat(SCALE[0], sm * SCALE[1] * h_next, 0, 0) / params.n
+        out.append(row @ zt)
+        jac.append(row @ Jz)
+    theta = ca.vertcat(*out) if out else ca.MX(0, 1)
+    J = ca.vertcat(*jac) if jac else ca.MX(0, 4)
+    return ca.Function("tail_lin", [zm, sm], [theta, J], ["z", "side"], ["theta_load", "J"])
+
+
 def _jac(f: ca.Function) -> ca.Function:
     z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
     return ca.Function("jac_f", [z, u], [ca.jacobian(f(z, u), z)])
@@ -171,6 +196,7 @@ def setup_model(obj, params: Params, config: OCPConfig) -> None:
     tail_params = params.with_(**{n: k * getattr(params, n) for n, k in config.tail_model})
     f_tail = scaled_ode(tail_params, config.smoothing) if config.tail_model else obj.f
     obj.tail = tail_function(f_tail, params, config.tail_grid)
+    obj.tail_lin = tail_linearisation(f_tail, params, config.tail_grid)
     obj.n_tail = len(config.tail_grid)
     w = config.weights
     obj.Wz = state_weight(params, w)

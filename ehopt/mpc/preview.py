@@ -97,7 +97,7 @@ def preview_function(params: Params, dt: float, horizon: int) -> ca.Function:
     return ca.Function(
         "ehopt_mpc_preview",
         [r, r_prev, side_prev, first],
-        [zref, u[:N], ca.vertcat(*sides)],
+        [ca.densify(zref), ca.densify(u[:N]), ca.densify(ca.vertcat(*sides))],
         ["r", "r_prev", "side_prev", "first"],
         ["zref", "uref", "side"],
     )

@@ -1,0 +1,313 @@
+/* ehopt_mpc: the NMPC of ehopt as one real-time iteration per call (hand-written driver).
+ *
+ * Each call of ehopt_mpc_step does what ehopt.mpc.controller.NMPC.step does with
+ * solver "rti" (the Python reference; see ehopt_mpc.h for the interface):
+ *   1. delay compensation: the measured state predicted EHOPT_MPC_DELAY samples
+ *      ahead with the commands already sent (ehopt_mpc_phi, the model's step);
+ *   2. the reference preview (ehopt_mpc_preview): state and input references and
+ *      the no-overshoot sides from the N+1 reference samples;
+ *   3. linearisation at the shifted guess (ehopt_mpc_lin: model steps, their
+ *      Jacobians, the brake tail), condensing onto the input corrections and
+ *      the overshoot slack (ehopt_mpc_condense): CasADi-generated;
+ *   4. the dense QP (ehopt_qp.c, primal active set) from the feasible start
+ *      du = 0, sigma = the largest row violation; its bounds warm-start it;
+ *   5. on success the guess and the plan are updated and u = plan[0]; on failure
+ *      the previous plan shifted by one sample is applied while it lasts, then
+ *      the saturated PD law; then the guess is shifted for the next call.
+ * All memory is static: nothing is allocated, ever.
+ */
+#ifdef EHOPT_MPC_TIMING
+#define _POSIX_C_SOURCE 199309L
+#include <time.h>
+#endif
+
+#include "ehopt_mpc.h"
+
+#include <math.h>
+#include <string.h>
+
+#include "ehopt_mpc_config.h"
+#include "ehopt_mpc_gen.h"
+#include "ehopt_qp.h"
+
+#define N EHOPT_MPC_N
+#define NT EHOPT_MPC_NT
+#define NC (N + NT)
+#define NV (N + 1)
+#define NT1 (NT > 0 ? NT : 1)
+#define D1 (EHOPT_MPC_DELAY > 0 ? EHOPT_MPC_DELAY : 1)
+
+#if NV > EHOPT_QP_NMAX || NC > EHOPT_QP_MMAX
+#error "QP sizes exceed EHOPT_QP_NMAX / EHOPT_QP_MMAX (set them in ehopt_mpc_config.h)"
+#endif
+
+static const double scale[4] = EHOPT_MPC_SCALE;
+
+/* CasADi work arrays, shared by the generated functions (called one at a time) */
+static const casadi_real *cg_arg[EHOPT_MPC_SZ_ARG];
+static casadi_real *cg_res[EHOPT_MPC_SZ_RES];
+static casadi_int cg_iw[EHOPT_MPC_SZ_IW > 0 ? EHOPT_MPC_SZ_IW : 1];
+static casadi_real cg_w[EHOPT_MPC_SZ_W > 0 ? EHOPT_MPC_SZ_W : 1];
+
+/* controller state */
+static int initialised = 0, cold = 1, have_memory = 0, have_plan = 0, plan_age = 0;
+static double zbar[4 * (N + 1)], ubar[N], plan[N], pending[D1];
+static double u_prev = 0.0, memory_r = 0.0, memory_side = 0.0;
+static int last_qp_status = 0, last_qp_iter = 0;
+static double last_times[3];
+
+/* per-call data */
+static double zmeas[4], rnode[N + 1], zref[4 * (N + 1)], uref[N], side[N + 1];
+static double gaps[4 * N], Acat[16 * N], Bcat[4 * N], th_tail[NT1], J_tail[4 * NT1];
+static double H[NV * NV], g[NV], A[NC * NV], uba[NC], lbx[NV], ubx[NV];
+static double G[4 * (N + 1) * N], c[4 * (N + 1)], v[NV];
+static ehopt_qp_work qp_work;
+static ehopt_qp_options qp_options;
+
+static double now(void)
+{
+#ifdef EHOPT_MPC_TIMING
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#else
+    return 0.0;
+#endif
+}
+
+static double clip(double u, double lo, double hi) { return u < lo ? lo : (u > hi ? hi : u); }
+
+static int phi(const double *z, double u, double *z_next)
+{
+    double zin[4];
+    memcpy(zin, z, sizeof zin); /* z_next may alias z */
+    cg_arg[0] = zin;
+    cg_arg[1] = &u;
+    cg_res[0] = z_next;
+    return ehopt_mpc_phi(cg_arg, cg_res, cg_iw, cg_w, 0);
+}
+
+static int preview(double r_prev, double side_prev, double first)
+{
+    cg_arg[0] = rnode;
+    cg_arg[1] = &r_prev;
+    cg_arg[2] = &side_prev;
+    cg_arg[3] = &first;
+    cg_res[0] = zref;
+    cg_res[1] = uref;
+    cg_res[2] = side;
+    return ehopt_mpc_preview(cg_arg, cg_res, cg_iw, cg_w, 0);
+}
+
+static int linearise(void)
+{
+    cg_arg[0] = zbar;
+    cg_arg[1] = ubar;
+    cg_arg[2] = &side[N];
+    cg_res[0] = gaps;
+    cg_res[1] = Acat;
+    cg_res[2] = Bcat;
+    cg_res[3] = th_tail;
+    cg_res[4] = J_tail;
+    return ehopt_mpc_lin(cg_arg, cg_res, cg_iw, cg_w, 0);
+}
+
+static int condense(void)
+{
+    const double *in[12] = {gaps, Acat, Bcat, th_tail, J_tail, zbar, ubar, zmeas, zref, uref, side, &u_prev};
+    for (int i = 0; i < 12; ++i)
+        cg_arg[i] = in[i];
+    double *out[8] = {H, g, A, uba, lbx, ubx, G, c};
+    for (int i = 0; i < 8; ++i)
+        cg_res[i] = out[i];
+    return ehopt_mpc_condense(cg_arg, cg_res, cg_iw, cg_w, 0);
+}
+
+/* the QP from the feasible start du = 0, sigma = max(0, largest row violation) */
+static int solve_qp(void)
+{
+    double sigma = 0.0;
+    for (int j = 0; j < N; ++j)
+        v[j] = clip(0.0, lbx[j], ubx[j]);
+    for (int i = 0; i < NC; ++i) {
+        double row = 0.0;
+        for (int j = 0; j < N; ++j)
+            row += A[i + j * NC] * v[j];
+        sigma = fmax(sigma, row - uba[i]); /* the slack column of A is -1 */
+    }
+    v[N] = clip(sigma, lbx[N], ubx[N]);
+    int status = ehopt_qp_solve(&qp_work, &qp_options, NV, NC, H, g, A, uba, lbx, ubx, v);
+    last_qp_iter = qp_work.iter;
+    if (status != EHOPT_QP_OK)
+        return status;
+    /* the Python RTI's acceptance test: primal violation of the returned point */
+    double viol = 0.0, vmax = 0.0;
+    for (int j = 0; j < NV; ++j) {
+        if (!isfinite(v[j]))
+            return EHOPT_QP_NONFINITE;
+        viol = fmax(viol, fmax(lbx[j] - v[j], v[j] - ubx[j]));
+        vmax = fmax(vmax, fabs(v[j]));
+    }
+    for (int i = 0; i < NC; ++i) {
+        double row = 0.0;
+        for (int j = 0; j < NV; ++j)
+            row += A[i + j * NC] * v[j];
+        viol = fmax(viol, row - uba[i]);
+    }
+    return viol > EHOPT_MPC_VIOL_TOL * (1.0 + vmax) ? EHOPT_MPC_VIOLATION : EHOPT_QP_OK;
+}
+
+static double pd_fallback(const double x[4], double ref0)
+{
+    const double e1 = EHOPT_MPC_KS * ref0 - EHOPT_MPC_KS * x[0] / EHOPT_MPC_GEAR;
+    const double e2 = -EHOPT_MPC_KT * x[1];
+    const double u = EHOPT_MPC_KA * (EHOPT_MPC_KP * e1 + EHOPT_MPC_KD * e2);
+    return clip(u, -EHOPT_MPC_U_MAX, EHOPT_MPC_U_MAX);
+}
+
+static double fallback(const double x[4], double ref0)
+{
+    if (have_plan && plan_age < N)
+        return plan[plan_age++];
+    return pd_fallback(x, ref0);
+}
+
+static void shift(int ok)
+{
+    if (!ok) { /* restart the guess from the measurement: the old one led nowhere */
+        for (int k = 0; k <= N; ++k)
+            memcpy(&zbar[4 * k], zmeas, 4 * sizeof(double));
+        if (have_plan) {
+            const int k0 = plan_age < N - 1 ? plan_age : N - 1;
+            for (int k = 0; k < N; ++k)
+                ubar[k] = plan[k0 + k < N ? k0 + k : N - 1];
+        } else {
+            for (int k = 0; k < N; ++k)
+                ubar[k] = 0.0;
+        }
+        return;
+    }
+    double z_end[4];
+    phi(&zbar[4 * N], ubar[N - 1], z_end);
+    memmove(zbar, &zbar[4], 4 * N * sizeof(double));
+    memcpy(&zbar[4 * N], z_end, sizeof z_end);
+    memmove(ubar, &ubar[1], (N - 1) * sizeof(double));
+}
+
+int ehopt_mpc_init(void)
+{
+    ehopt_mpc_lin_incref();
+    ehopt_mpc_condense_incref();
+    ehopt_mpc_phi_incref();
+    ehopt_mpc_preview_incref();
+    qp_options = ehopt_qp_default_options();
+    qp_options.max_iter = EHOPT_MPC_QP_MAX_ITER;
+    memset(zbar, 0, sizeof zbar);
+    memset(ubar, 0, sizeof ubar);
+    memset(plan, 0, sizeof plan);
+    memset(pending, 0, sizeof pending);
+    u_prev = memory_r = memory_side = 0.0;
+    cold = 1;
+    have_memory = have_plan = plan_age = 0;
+    last_qp_status = last_qp_iter = 0;
+    last_times[0] = last_times[1] = last_times[2] = 0.0;
+    initialised = 1;
+    return 0;
+}
+
+void ehopt_mpc_free(void)
+{
+    if (!initialised)
+        return;
+    ehopt_mpc_lin_decref();
+    ehopt_mpc_condense_decref();
+    ehopt_mpc_phi_decref();
+    ehopt_mpc_preview_decref();
+    initialised = 0;
+}
+
+int ehopt_mpc_horizon(void) { return N; }
+double ehopt_mpc_sample_time(void) { return EHOPT_MPC_TS; }
+int ehopt_mpc_delay_samples(void) { return EHOPT_MPC_DELAY; }
+int ehopt_mpc_qp_status(void) { return last_qp_status; }
+int ehopt_mpc_qp_iterations(void) { return last_qp_iter; }
+
+void ehopt_mpc_timing(double seconds[3])
+{
+    for (int i = 0; i < 3; ++i)
+        seconds[i] = last_times[i];
+}
+
+int ehopt_mpc_step(const double x[4], const double *ref, double *u)
+{
+    if (!initialised)
+        return EHOPT_MPC_ERR_NOT_INITIALISED;
+    if (x == NULL || ref == NULL || u == NULL)
+        return EHOPT_MPC_ERR_NULL;
+    for (int i = 0; i < 4; ++i)
+        if (!isfinite(x[i]))
+            return EHOPT_MPC_ERR_NONFINITE;
+    for (int k = 0; k <= N; ++k)
+        if (!isfinite(ref[k]))
+            return EHOPT_MPC_ERR_NONFINITE;
+    for (int i = 0; i < 4; ++i)
+        zmeas[i] = x[i] / scale[i];
+    for (int j = 0; j < EHOPT_MPC_DELAY; ++j) /* where the state will be when u arrives */
+        phi(zmeas, pending[j], zmeas);
+    if (cold) {
+        for (int k = 0; k <= N; ++k)
+            memcpy(&zbar[4 * k], zmeas, sizeof zmeas);
+        memset(ubar, 0, sizeof ubar);
+        cold = 0;
+    }
+    for (int k = 0; k <= N; ++k) /* nodes at t + (d + k) Ts: the last d held */
+        rnode[k] = ref[k + EHOPT_MPC_DELAY < N ? k + EHOPT_MPC_DELAY : N];
+    if (have_memory)
+        preview(memory_r, memory_side, 0.0);
+    else
+        preview(zmeas[0] * scale[0] / EHOPT_MPC_GEAR, 0.0, 1.0);
+    memory_r = rnode[0];
+    memory_side = side[0];
+    have_memory = 1;
+
+    const double t0 = now();
+    linearise();
+    const double t1 = now();
+    condense();
+    const double t2 = now();
+    const int status = solve_qp();
+    const double t3 = now();
+    last_times[0] = t1 - t0;
+    last_times[1] = t2 - t1;
+    last_times[2] = t3 - t2;
+    last_qp_status = status;
+
+    const int ok = status == EHOPT_QP_OK;
+    double u_now;
+    if (ok) {
+        const int nz = 4 * (N + 1);
+        for (int r = 0; r < nz; ++r) {
+            double dz = c[r];
+            for (int j = 0; j < N; ++j)
+                dz += G[r + j * nz] * v[j];
+            zbar[r] += dz;
+        }
+        for (int k = 0; k < N; ++k) {
+            ubar[k] = clip(ubar[k] + v[k], -EHOPT_MPC_U_MAX, EHOPT_MPC_U_MAX);
+            plan[k] = ubar[k];
+        }
+        have_plan = 1;
+        plan_age = 1; /* plan[0] is applied now */
+        u_now = plan[0];
+    } else {
+        u_now = fallback(x, ref[0]);
+    }
+    u_prev = u_now;
+    if (EHOPT_MPC_DELAY > 0) {
+        memmove(pending, &pending[1], (D1 - 1) * sizeof(double));
+        pending[D1 - 1] = u_now;
+    }
+    shift(ok);
+    *u = u_now;
+    return ok ? 0 : 1;
+}

@@ -1,0 +1,73 @@
+/* ehopt_qp: a dense primal active-set solver for small strictly convex QPs.
+ *
+ *     min  1/2 x'Hx + g'x   s.t.  lb <= x <= ub,  A x <= b
+ *
+ * H (n x n, symmetric positive definite) and A (m x n) are dense, column-major
+ * (as CasADi writes dense matrices). Bounds may be +-HUGE_VAL (none).
+ *
+ * Method (Nocedal & Wright, Numerical Optimization, Alg. 16.3): from a feasible
+ * start, each iteration solves the equality-constrained QP on the working set
+ * (bounds in it fix their variable, so only the free variables and the active
+ * rows enter the KKT system, factorised afresh by LU with partial pivoting),
+ * steps to the first blocking constraint, and drops the constraint with the
+ * most negative multiplier at a working-set minimiser. The start's bounds that
+ * x sits on exactly form the initial working set: an RTI step whose previous
+ * plan saturated the input starts from those bounds (the warm start).
+ *
+ * C99, no allocation: the caller owns the workspace, sized by EHOPT_QP_NMAX and
+ * EHOPT_QP_MMAX (from ehopt_qp_config.h).
+ */
+#ifndef EHOPT_QP_H
+#define EHOPT_QP_H
+
+#include "ehopt_qp_config.h" /* EHOPT_QP_NMAX, EHOPT_QP_MMAX of this build */
+
+#ifndef EHOPT_QP_NMAX
+#define EHOPT_QP_NMAX 64
+#endif
+#ifndef EHOPT_QP_MMAX
+#define EHOPT_QP_MMAX 128
+#endif
+
+#define EHOPT_QP_OK 0             /* converged: KKT conditions hold to the tolerances */
+#define EHOPT_QP_MAX_ITER 1       /* iteration limit reached; x feasible, not optimal */
+#define EHOPT_QP_INFEASIBLE_START (-1) /* the start violates a bound or a row */
+#define EHOPT_QP_SINGULAR (-2)    /* a KKT system was singular (H not positive definite?) */
+#define EHOPT_QP_BAD_SIZE (-3)    /* n or m out of range */
+#define EHOPT_QP_NONFINITE (-4)   /* a non-finite number appeared */
+
+typedef struct {
+    int max_iter;       /* iteration limit (each: one KKT factorisation) */
+    double tol_feas;    /* feasibility of the start, relative to 1 + |b_i| */
+    double tol_dual;    /* multipliers >= -tol_dual * (1 + max|g|) count as >= 0 */
+} ehopt_qp_options;
+
+typedef struct {
+    /* result */
+    int iter;                        /* iterations of the last solve */
+    int n_active;                    /* working-set size at the solution */
+    int bound[EHOPT_QP_NMAX];        /* -1 at lower, +1 at upper, 0 free */
+    int row[EHOPT_QP_MMAX];          /* 1 if the row is in the working set */
+    double lam_row[EHOPT_QP_MMAX];   /* row multipliers at the solution (>= 0) */
+    /* scratch */
+    double kkt[(EHOPT_QP_NMAX + EHOPT_QP_MMAX) * (EHOPT_QP_NMAX + EHOPT_QP_MMAX)];
+    double sol[EHOPT_QP_NMAX + EHOPT_QP_MMAX];
+    int piv[EHOPT_QP_NMAX + EHOPT_QP_MMAX];
+    int free_var[EHOPT_QP_NMAX];
+    int act_row[EHOPT_QP_MMAX];
+    double q[EHOPT_QP_NMAX];
+    double p[EHOPT_QP_NMAX];
+    double ax[EHOPT_QP_MMAX];
+} ehopt_qp_work;
+
+/* Default options: 200 iterations, tol_feas 1e-9, tol_dual 1e-12. */
+ehopt_qp_options ehopt_qp_default_options(void);
+
+/* Solve from the feasible start x (in: start, out: solution).
+ * Returns one of the EHOPT_QP_* codes above; w holds the working set and
+ * the iteration count. */
+int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
+                   const double *H, const double *g, const double *A, const double *b,
+                   const double *lb, const double *ub, double *x);
+
+#endif

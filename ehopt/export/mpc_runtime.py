@@ -1,0 +1,156 @@
+"""The exported C NMPC built and loaded through ctypes: a controller for `run_closed_loop`.
+
+`load_library` opens a built ``libehopt_mpc.so`` (`ehopt.export.mpc`);
+`CompiledNMPC` drives it with the controller protocol of
+`ehopt.mpc.controller` (``reset(x0, t0)``, ``step(t, x) -> ControlMove``): each
+sample it hands the C step the measured state and the reference sampled over
+the horizon, ``r(t + k Ts)``, k = 0..N, exactly what a target would. The
+C library keeps one controller in static memory: `reset` re-initialises it.
+`build_cached` generates the folder for a configuration and builds it once
+per source digest in a per-user cache (``$TMPDIR/ehopt-cmpc-<uid>``), with the
+phase timers compiled in (``-DEHOPT_MPC_TIMING``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ehopt.export.mpc import ExportError, build, source_digest, write_sources
+from ehopt.model.params import Params
+from ehopt.model.references import Reference
+from ehopt.mpc.controller import ControlMove, MPCConfig
+
+__all__ = ["CompiledNMPC", "QP_STATUS", "build_cached", "compiled_nmpc", "load_library"]
+
+QP_STATUS = {
+    0: "ok",
+    1: "QP iteration limit",
+    -1: "QP start infeasible",
+    -2: "QP KKT system singular",
+    -3: "QP size out of range",
+    -4: "QP non-finite values",
+    10: "QP point violates its constraints",
+}
+_DP = ctypes.POINTER(ctypes.c_double)
+
+
+def load_library(path: Path) -> ctypes.CDLL:
+    """Open a built ``libehopt_mpc.so`` and declare its functions' signatures."""
+    lib = ctypes.CDLL(str(Path(path).resolve()))
+    for name, res, args in (
+        ("ehopt_mpc_init", ctypes.c_int, []),
+        ("ehopt_mpc_step", ctypes.c_int, [_DP, _DP, _DP]),
+        ("ehopt_mpc_free", None, []),
+        ("ehopt_mpc_horizon", ctypes.c_int, []),
+        ("ehopt_mpc_sample_time", ctypes.c_double, []),
+        ("ehopt_mpc_delay_samples", ctypes.c_int, []),
+        ("ehopt_mpc_qp_status", ctypes.c_int, []),
+        ("ehopt_mpc_qp_iterations", ctypes.c_int, []),
+        ("ehopt_mpc_timing", None, [_DP]),
+    ):
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = res, args
+    return lib
+
+
+def build_cached(params: Params, config: MPCConfig, cache_dir: Path | None = None) -> Path:
+    """``libehopt_mpc.so`` of ``(params, config)``, built once per source digest.
+
+    Raises ExportError if no compiler works, ValueError for a configuration the
+    C step cannot implement.
+    """
+    root = Path(cache_dir or Path(tempfile.gettempdir()) / f"ehopt-cmpc-{os.getuid()}")
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".build.", dir=root))
+    try:
+        write_sources(tmp, params, config)
+        final = root / source_digest(tmp)
+        library = final / "libehopt_mpc.so"
+        if library.is_file():
+            return library
+        build(tmp, timing=True)
+        try:
+            os.replace(tmp, final)  # atomic: a concurrent build of the same digest wins
+        except OSError:
+            if not library.is_file():
+                raise
+        return library
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+class CompiledNMPC:
+    """The C step of `ehopt.export.mpc` as a controller (see the module docstring).
+
+    Parameters
+    ----------
+    library : path of a built ``libehopt_mpc.so``
+    reference : load-angle reference; sampled over the horizon every step
+    deadline_s : computation deadline [s] for counting misses on the thread's CPU
+        time (default: Ts); the C step has no deadline logic, so a late result is
+        counted, not replaced
+    """
+
+    name = "nmpc_rti_c"
+
+    def __init__(self, library: Path, reference: Reference, *, deadline_s: float | None = None):
+        self.library = Path(library)
+        self.lib = load_library(self.library)
+        self.reference = reference
+        self.N = int(self.lib.ehopt_mpc_horizon())
+        self.dt = float(self.lib.ehopt_mpc_sample_time())
+        self.delay = int(self.lib.ehopt_mpc_delay_samples())
+        self.deadline = self.dt if deadline_s is None else float(deadline_s)
+        self._offsets = self.dt * np.arange(self.N + 1)
+        self._u = ctypes.c_double()
+        self._times = (ctypes.c_double * 3)()
+        self.phase_times: list[tuple[float, float, float]] = []
+        self.reset(np.zeros(4))
+
+    def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
+        """Re-initialise the C controller (cold start at the next step)."""
+        if self.lib.ehopt_mpc_init() != 0:
+            raise RuntimeError(f"ehopt_mpc_init of {self.library} failed")
+        self.phase_times = []
+
+    def step(self, t: float, x: np.ndarray) -> ControlMove:
+        """One C real-time iteration at time ``t`` [s] with the measured state ``x`` (SI)."""
+        x = np.ascontiguousarray(x, dtype=float)
+        ref = np.ascontiguousarray(self.reference(t + self._offsets), dtype=float)
+        xp, rp = x.ctypes.data_as(_DP), ref.ctypes.data_as(_DP)
+        start, cpu = time.perf_counter(), time.thread_time()
+        rc = self.lib.ehopt_mpc_step(xp, rp, ctypes.byref(self._u))
+        elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu
+        if rc < 0:
+            raise RuntimeError(f"ehopt_mpc_step returned {rc} at t = {t:g} s (x = {x})")
+        self.lib.ehopt_mpc_timing(self._times)
+        self.phase_times.append(tuple(self._times))
+        qp = int(self.lib.ehopt_mpc_qp_status())
+        status = "ok" if rc == 0 else f"fallback: {QP_STATUS.get(qp, f'QP status {qp}')}"
+        iters = int(self.lib.ehopt_mpc_qp_iterations())
+        late = cpu > self.deadline
+        return ControlMove(self._u.value, elapsed, cpu, status, rc == 1, rc == 1, late, iters)
+
+
+def compiled_nmpc(
+    params: Params,
+    reference: Reference,
+    config: MPCConfig,
+    *,
+    cache_dir: Path | None = None,
+) -> CompiledNMPC:
+    """`CompiledNMPC` of ``(params, config)`` through `build_cached`.
+
+    Raises ExportError if the C folder cannot be built (e.g. no compiler).
+    """
+    library = build_cached(params, config, cache_dir)
+    if not library.is_file():
+        raise ExportError(f"{library} was not built")
+    return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
