@@ -8,7 +8,8 @@ split into CasADi-generated pieces and a hand-written C driver:
   reference preview ``ehopt_mpc_preview`` (`ehopt.mpc.preview`), the
   linearisation ``ehopt_mpc_lin`` and the condensing ``ehopt_mpc_condense``
   (`ehopt.mpc.ocp.RTIProblem.lin_fn` / ``condense_fn``: the very functions the
-  Python RTI chains), so both solve the same QP;
+  Python RTI chains, the condensing expanded to scalar code up to
+  `EXPAND_MAX_HORIZON`), so both solve the same QP;
 - ``ehopt_qp.c``: a dense primal active-set QP solver (qpOASES, the Python
   reference's solver, is C++ and not generated), started from ``du = 0`` and
   the smallest feasible slack, warm-started by the bounds the shifted plan sits on;
@@ -54,6 +55,7 @@ __all__ = [
 ]
 
 MAX_HORIZON = 100
+EXPAND_MAX_HORIZON = 30
 STATIC_FILES = ("ehopt_mpc.c", "ehopt_qp.c", "ehopt_qp.h", "example.c", "Makefile")
 QP_MAX_ITER = 200
 VIOLATION_TOL = 1e-6  # as `RTIProblem.iterate`'s acceptance test
@@ -115,7 +117,12 @@ def _functions(params: Params, config: MPCConfig) -> tuple[RTIProblem, list[ca.F
     z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
     phi = ca.Function("ehopt_mpc_phi", [z, u], [ca.densify(prob.phi(z, u))], ["z", "u"], ["z_next"])
     preview = preview_function(params, config.ocp.dt, config.ocp.horizon)
-    return prob, [phi, preview, prob.lin_fn, prob.condense_fn]
+    # scalar (SX) condensing skips the structural zeros of the condensed matrices: 12 us
+    # instead of 56 us per step at N = 20; its code grows as N^3, so long horizons keep
+    # the matrix (MX) form
+    expand = config.ocp.horizon <= EXPAND_MAX_HORIZON
+    condense = prob.condense_fn.expand() if expand else prob.condense_fn
+    return prob, [phi, preview, prob.lin_fn, condense]
 
 
 def _num(x: float) -> str:

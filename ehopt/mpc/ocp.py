@@ -154,7 +154,9 @@ class RTIProblem:
         side_n = ca.MX.sym("side_N")
         zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
         zn = self.phi(zs, us)
-        node = ca.Function("rti_node", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)])
+        node = ca.Function(
+            "rti_node", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)], {"cse": True}
+        )
         znext, Acat, Bcat = node.map(N)(zbar[:, :N], ubar.T)
         th_t, Jt_t = self.tail_lin(zbar[:, N], side_n)
         # dense outputs: generated C reads and writes plain column-major arrays
