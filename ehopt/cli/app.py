@@ -10,6 +10,7 @@ Commands, one module each in ``ehopt.cli``
 ``ehopt identify``   parameter estimates from a measured closed-loop record
 ``ehopt robustness`` Monte-Carlo step responses under parameter uncertainty
 ``ehopt tune``       the PD tuning study -> results folder + report
+``ehopt export``     artefacts for outside the tool: ``ehopt export mpc`` (the NMPC as C)
 
 Adding a command
 ----------------
@@ -31,13 +32,23 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from ehopt.cli import identify, linearize, mpc, params, report, robustness, simulate, tune
+from ehopt.cli import (
+    export,
+    identify,
+    linearize,
+    mpc,
+    params,
+    report,
+    robustness,
+    simulate,
+    tune,
+)
 from ehopt.cli.common import PROG, Parser, UsageError
 from ehopt.model.params import ParameterError
 from ehopt.model.references import ReferenceError
 from ehopt.sim.hybrid import SimulationError
 
-COMMANDS = (simulate, params, linearize, report, mpc, identify, robustness, tune)
+COMMANDS = (simulate, params, linearize, report, mpc, identify, robustness, tune, export)
 
 
 def build_parser() -> argparse.ArgumentParser:

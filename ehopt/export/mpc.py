@@ -37,7 +37,9 @@ from pathlib import Path
 
 import casadi as ca
 
-from ehopt.model.params import Params
+from ehopt.model.params import Params, load_preset
+from ehopt.model.servo import Smoothing
+from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import MPCConfig
 from ehopt.mpc.ocp import RTIProblem
 from ehopt.mpc.prediction import SCALE
@@ -50,7 +52,10 @@ __all__ = [
     "build",
     "c_compiler",
     "check_config",
+    "check_out_dir",
+    "config_from_study",
     "export_mpc",
+    "source_digest",
     "write_sources",
 ]
 
@@ -329,3 +334,50 @@ def source_digest(folder: Path) -> str:
             h.update(path.name.encode())
             h.update(path.read_bytes())
     return h.hexdigest()[:16]
+
+
+def config_from_study(
+    summary: dict, *, dt: float | None = None, horizon: int | None = None
+) -> tuple[Params, OCPConfig, float, float]:
+    """Model parameters, OCP and fallback PD gains of a saved ``mpc_compare`` summary.
+
+    ``dt`` [s] and ``horizon`` override the study's; the integrator substeps and
+    the lead time then follow their defaults for the new sample time. Raises
+    ValueError naming the summary key and its value.
+    """
+    if summary.get("study") != "mpc_compare":
+        raise ValueError(f"study = {summary.get('study')!r}: expected 'mpc_compare'")
+    try:
+        cfg, values, gains = summary["mpc_config"], summary["params"], summary["pd_gains"]
+    except KeyError as err:
+        raise ValueError(f"summary.json has no {err.args[0]!r}") from None
+    if not isinstance(values, dict) or set(values) != set(Params.names()):
+        raise ValueError(f"params: expected every parameter of {', '.join(Params.names())}")
+    try:
+        params = load_preset("paper").with_(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"params: {err}") from None
+    same_dt = dt is None or dt == cfg.get("dt_s")
+    try:
+        ocp = OCPConfig(
+            dt=float(cfg["dt_s"]) if dt is None else dt,
+            horizon=int(cfg["horizon"]) if horizon is None else horizon,
+            integrator=cfg["integrator"],
+            substeps=int(cfg["substeps"]) if same_dt else None,
+            smoothing=Smoothing(**cfg["smoothing"]),
+            weights=Weights(**cfg["weights"]),
+            constraints=cfg["constraints"],
+            tail_time=float(cfg["tail_time_s"]),
+            tail_steps=int(cfg["tail_steps"]),
+            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
+            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
+        )
+    except KeyError as err:
+        raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"mpc_config: {err}") from None
+    kp, kd = gains.get("kp"), gains.get("kd")
+    for name, value in (("kp", kp), ("kd", kd)):
+        if not isinstance(value, (int, float)) or not (value >= 0 and value < float("inf")):
+            raise ValueError(f"pd_gains.{name} = {value!r} must be a finite number >= 0")
+    return params, ocp, float(kp), float(kd)

@@ -128,9 +128,7 @@ def tail_linearisation(f: ca.Function, params: Params, grid: np.ndarray) -> ca.F
     """
     z, side, h = ca.SX.sym("z", 4), ca.SX.sym("side"), ca.SX.sym("h")
     z_next = _ros2(f, _jac(f), z, brake_voltage(params, side), h, 1)
-    brake = ca.Function(
-        "rti_brake", [z, side, h], [z_next, ca.jacobian(z_next, z)], {"cse": True}
-    )
+    brake = ca.Function("rti_brake", [z, side, h], [z_next, ca.jacobian(z_next, z)], {"cse": True})
     zm, sm = ca.MX.sym("z", 4), ca.MX.sym("side")
     zt, Jz, out, jac = zm, ca.MX.eye(4), [], []
     for j, hj in enumerate(grid):
