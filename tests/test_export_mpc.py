@@ -1,0 +1,179 @@
+"""The NMPC as C: the exported folder builds with make, and its step is the Python RTI's.
+
+Every closed loop runs on the exact sampled plant (stick/slip friction, hard
+saturation). The C step and the Python reference (`NMPC`, solver "rti",
+qpOASES) build the same QP with the same CasADi functions (`RTIProblem.lin_fn`,
+``condense_fn``, `ehopt.mpc.preview`); the QP is strictly convex, so its solution
+is unique, and the two active-set solvers stop at it to ~1e-10 relative: the
+commands agree to 1e-7 V at every sample (measured: at most ~1e-9 V; the margin
+covers the growth of 1e-10 differences through the plant's stick/slip events).
+"""
+
+import json
+import re
+import subprocess
+
+import numpy as np
+import pytest
+
+from ehopt.cli import main
+from ehopt.export.mpc import c_compiler, config_from_study
+from ehopt.export.mpc_runtime import CompiledNMPC, build_cached
+from ehopt.model import references as refs
+from ehopt.model.params import load_preset
+from ehopt.mpc.config import OCPConfig
+from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
+from ehopt.sim.plant import SampledPlant
+
+PAPER = load_preset("paper")
+U_TOL_V = 1e-7
+needs_cc = pytest.mark.skipif(c_compiler() is None, reason="no gcc/make: cannot build the C folder")
+
+
+def _python_rti(ref, **kwargs) -> NMPC:
+    return NMPC(PAPER, ref, MPCConfig(jit=False, on_deadline="count", **kwargs))
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """The folder as a user gets it: ``ehopt export mpc`` (defaults), built by make."""
+    if c_compiler() is None:
+        pytest.skip("no gcc/make: cannot build the C folder")
+    out = tmp_path_factory.mktemp("export") / "nmpc"
+    assert main(["export", "mpc", "--out", str(out)]) == 0
+    return out
+
+
+@needs_cc
+def test_folder_is_self_contained_c99_without_allocation(exported):
+    names = {p.name for p in exported.iterdir()}
+    assert {"ehopt_mpc.h", "Makefile", "README.md", "libehopt_mpc.so", "example"} <= names
+    own = {p.name for p in exported.glob("*.h")}
+    for src in exported.glob("*.[ch]"):
+        text = src.read_text()
+        for header in re.findall(r'#include\s+[<"]([^>"]+)[>"]', text):
+            assert header in own | {"math.h", "string.h", "stdio.h", "time.h"}, (src, header)
+        assert not re.search(r"\b(malloc|calloc|realloc|free)\s*\(", text), src
+    header = (exported / "ehopt_mpc.h").read_text()
+    for decl in (
+        "int  ehopt_mpc_init(void);",
+        "int  ehopt_mpc_step(const double x[4], const double *ref, double *u);",
+        "void ehopt_mpc_free(void);",
+        "int  ehopt_mpc_horizon(void);",
+        "double ehopt_mpc_sample_time(void);",
+    ):
+        assert decl in header
+    assert "[rad/s]" in header and "[Pa]" in header and "[m^3/s]" in header
+    # the export built it with plain make; the example settles on its model
+    run = subprocess.run([str(exported / "example")], capture_output=True, text=True, check=True)
+    final = float(run.stdout.strip().splitlines()[-1].split()[-2])
+    assert final == pytest.approx(1.0, abs=1e-3)
+
+
+@needs_cc
+@pytest.mark.parametrize(
+    "ref, t_final",
+    [(refs.step(1.0), 0.3), (refs.step(-0.65), 0.3), (refs.sine(1.0, 0.5), 0.6)],
+    ids=["step_up", "step_down", "sine"],
+)
+def test_c_step_matches_the_python_rti_sample_by_sample(exported, ref, t_final):
+    c = CompiledNMPC(exported / "libehopt_mpc.so", ref)
+    assert (c.N, c.dt, c.delay) == (20, 2e-3, 0)
+    res_c = run_closed_loop(c, SampledPlant(PAPER, c.dt), ref, t_final)
+    res_py = run_closed_loop(_python_rti(ref), SampledPlant(PAPER, c.dt), ref, t_final)
+    assert res_c.failures == res_py.failures == 0
+    np.testing.assert_allclose(res_c.u, res_py.u, rtol=0, atol=U_TOL_V)
+    assert np.max(np.abs(res_c.u)) <= PAPER.u_max
+    if ref.kind == "step":
+        assert res_c.metrics["step"]["overshoot_pct"] <= 0.1
+
+
+def test_delay_compensation_keeps_the_bound_on_a_delayed_plant():
+    """One sample of computation delay: uncompensated overshoots, compensated does not."""
+    ref = refs.step(1.0)
+    runs = {
+        d: run_closed_loop(
+            _python_rti(ref, delay_samples=d), SampledPlant(PAPER, 2e-3), ref, 0.3, delay_samples=1
+        )
+        for d in (0, 1)
+    }
+    over = {d: r.metrics["step"]["overshoot_pct"] for d, r in runs.items()}
+    assert over[0] > 1.0  # measured 2.3 %
+    assert over[1] <= 0.1
+    # the plant got each command one sample late: u[0] is the 0 V the line started with
+    assert runs[1].u[0] == 0.0
+
+
+@needs_cc
+def test_c_step_with_delay_compensation_matches_python(tmp_path):
+    """A short horizon (N = 10) keeps this second build quick; the driver is the same."""
+    ref = refs.step(-0.65)
+    ocp = OCPConfig(horizon=10)
+    cfg = MPCConfig(ocp=ocp, on_deadline="count", delay_samples=1)
+    c = CompiledNMPC(build_cached(PAPER, cfg, tmp_path), ref)
+    assert (c.N, c.delay) == (10, 1)
+    res_c = run_closed_loop(c, SampledPlant(PAPER, c.dt), ref, 0.2, delay_samples=1)
+    py = _python_rti(ref, ocp=ocp, delay_samples=1)
+    res_py = run_closed_loop(py, SampledPlant(PAPER, c.dt), ref, 0.2, delay_samples=1)
+    np.testing.assert_allclose(res_c.u, res_py.u, rtol=0, atol=U_TOL_V)
+    phases = np.array(c.phase_times)  # linearisation, condensing, QP [s]
+    assert phases.shape == (len(res_c.u), 3) and np.all(phases > 0)  # timers compiled in
+
+
+def test_config_from_the_committed_study_is_its_nmpc():
+    from pathlib import Path
+
+    summary = json.loads(
+        (Path(__file__).resolve().parents[1] / "results/mpc_compare/summary.json").read_text()
+    )
+    params, ocp, kp, kd = config_from_study(summary)
+    assert params.to_dict() == summary["params"]
+    cfg = summary["mpc_config"]
+    assert (ocp.dt, ocp.horizon) == (cfg["dt_s"], cfg["horizon"])
+    assert (kp, kd) == (summary["pd_gains"]["kp"], summary["pd_gains"]["kd"])
+    _, ocp40, _, _ = config_from_study(summary, horizon=40, dt=1e-3)
+    assert (ocp40.horizon, ocp40.dt, ocp40.lead) == (40, 1e-3, 2e-3)
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--horizon", "1"], "--horizon 1"),
+        (["--horizon", "101"], "--horizon 101"),
+        (["--sample-time", "0"], "--sample-time 0"),
+        (["--sample-time", "0.5"], "--sample-time 0.5"),
+        (["--delay-samples", "20"], "--delay-samples 20"),
+        (["--kp", "nan"], "--kp nan"),
+        (["--set", "Le=-1"], "Le"),
+        (["--study", "no/such/folder"], "no summary.json"),
+    ],
+)
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, match):
+    out = tmp_path / "c"
+    assert main(["export", "mpc", "--out", str(out), "--no-build", *extra]) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_non_empty_out_and_missing_compiler_are_refused(tmp_path, capsys, monkeypatch):
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("mine")
+    assert main(["export", "mpc", "--out", str(busy), "--no-build"]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert [p.name for p in busy.iterdir()] == ["keep.txt"]
+    monkeypatch.setenv("PATH", str(tmp_path / "empty-bin"))
+    out = tmp_path / "c"
+    assert main(["export", "mpc", "--out", str(out)]) == 2
+    assert "no C compiler" in capsys.readouterr().err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["busy"]
+
+
+def test_sources_only_without_a_compiler(tmp_path, monkeypatch):
+    monkeypatch.setenv("PATH", str(tmp_path / "empty-bin"))
+    out = tmp_path / "src"
+    assert main(["export", "mpc", "--out", str(out), "--no-build", "--horizon", "8"]) == 0
+    assert "#define EHOPT_MPC_HORIZON 8" in (out / "ehopt_mpc.h").read_text()
+    assert not (out / "libehopt_mpc.so").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["src"]  # no temporary folder left
