@@ -9,7 +9,11 @@ model kept nominal. PD gains: ``results/tune_pd/summary.json`` (``pd.kp``,
 Usage::
 
     python studies/mpc_compare.py [--quick] [--out DIR] [--no-jit] [--dt 0.002] [--horizon 20]
-                                  [--kp KP --kd KD]
+                                  [--kp KP --kd KD] [--python-rti]
+
+The real-time NMPC runs as the compiled C step of ``ehopt export mpc`` when gcc
+and make are present (the Python RTI beside it as the reference), else (or with
+``--python-rti``) as the Python RTI; the summary says which.
 
 Writes ``DIR/summary.json``, PNG figures and ``DIR/report.md`` + ``report.html``
 (default ``results/mpc_compare``).
@@ -22,6 +26,7 @@ import math
 import sys
 from pathlib import Path
 
+from ehopt.export.mpc_runtime import compiled_rti_builder
 from ehopt.io import write_results
 from ehopt.model.params import load_preset
 from ehopt.mpc.study import pd_gains, run
@@ -49,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
         "--kp", type=float, help="PD gain Kp [1] (default: the tuned one, tune_pd results)"
     )
     parser.add_argument("--kd", type=float, help="PD gain Kd [1] (give with --kp)")
+    parser.add_argument(
+        "--python-rti", action="store_true", help="run the Python RTI, not the compiled C step"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--progress", action="store_true", help="progress even if not a tty")
     args = parser.parse_args(argv)
@@ -77,12 +85,14 @@ def main(argv: list[str] | None = None) -> int:
         dt=args.dt,
         horizon=args.horizon,
         progress=Progress.from_flags(STUDY, args.quiet, args.progress),
+        rti_builder=None if args.python_rti else compiled_rti_builder,
     )
     path = write_results(
         args.out, out.summary, out.figures, out.files, study=STUDY, study_file=Path(__file__).name
     )
     write_report(build(path), path)
     print(f"PD gains kp = {kp:.4g}, kd = {kd:.4g} ({source})")
+    print(f"NMPC RTI: {out.summary['mpc_config']['rti_implementation']}")
     for line in out.summary["findings"]:
         print(f"- {line}")
     print(f"wrote {path}")

@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import shutil
 
 import casadi as ca
 import control
@@ -413,3 +414,11 @@ def test_mpc_compare_study_quick(tmp_path):
     assert rows["nmpc_rti"]["solve_time_ms_p50"] > 0
     assert rows["nmpc_rti"]["rise_time_s"] < rows["pd"]["rise_time_s"]
     assert (out / "report.md").is_file() and (out / "response_step_up.png").is_file()
+    impl = summary["mpc_config"]["rti_implementation"]
+    if shutil.which("gcc") and shutil.which("make"):  # the compiled C step, checked
+        assert impl.startswith("compiled C step")
+        for check in summary["rti_c_vs_python"].values():
+            assert check["max_abs_du_v"] < 1e-7
+    else:
+        assert impl.startswith("Python RTI")
+    assert impl in (out / "report.md").read_text()

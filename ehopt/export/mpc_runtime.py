@@ -27,7 +27,14 @@ from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.mpc.controller import ControlMove, MPCConfig
 
-__all__ = ["CompiledNMPC", "QP_STATUS", "build_cached", "compiled_nmpc", "load_library"]
+__all__ = [
+    "CompiledNMPC",
+    "QP_STATUS",
+    "build_cached",
+    "compiled_nmpc",
+    "compiled_rti_builder",
+    "load_library",
+]
 
 QP_STATUS = {
     0: "ok",
@@ -154,3 +161,27 @@ def compiled_nmpc(
     if not library.is_file():
         raise ExportError(f"{library} was not built")
     return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
+
+
+def compiled_rti_builder(params: Params, config: MPCConfig):
+    """``(controller(reference) -> CompiledNMPC, description)``, or ``(None, why not)``.
+
+    For studies that run the RTI as C when they can (`ehopt.mpc.study.run`,
+    `ehopt.mpc.bench.benchmark_mpc`): builds once, returns a factory per reference.
+    """
+    from ehopt.export.mpc import c_compiler
+
+    if c_compiler() is None:
+        return None, "Python RTI (no C compiler: gcc and make not on PATH)"
+    try:
+        library = build_cached(params, config)
+    except (ExportError, ValueError) as err:
+        return None, f"Python RTI (the C step could not be built: {err})"
+
+    def make(reference: Reference) -> CompiledNMPC:
+        return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
+
+    return make, (
+        "compiled C step (ehopt export mpc: generated linearisation and condensing, "
+        "dense active-set QP), called through ctypes"
+    )

@@ -9,8 +9,15 @@ controller runs on the exact plant:
   (continuous time, no computation);
 - ``nmpc_converged``: Gauss-Newton SQP to convergence every sample (IPOPT
   when it stalls), computation time counted but not acted on (the ideal);
-- ``nmpc_rti``: one SQP iteration per sample, real time: a result later than
-  the sample time is not applied (shifted previous plan instead);
+- ``nmpc_rti``: one SQP iteration per sample: the compiled C step of
+  `ehopt.export.mpc` when the study script passes a builder for it (and a C
+  compiler works), else the Python RTI; the summary says which
+  (``mpc_config.rti_implementation``). The Python RTI is real time (a result
+  later than the sample time is not applied: shifted previous plan instead);
+  the C step has no deadline logic (late samples are counted). With the C
+  step, the Python RTI also runs on the nominal scenarios as the reference
+  (deadlines counted, not acted on, as for the C step) and the largest
+  command difference is recorded (``rti_c_vs_python``);
 - ``time_optimal``: the minimum-rise-time trajectory (`ehopt.limit.time_optimal`),
   replayed open loop on the exact plant; steps only.
 
@@ -23,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +52,7 @@ from ehopt.sim.plant import SampledPlant
 from ehopt.sim.plots import new_figure, styled
 
 CONTROLLERS = ("pd", "nmpc_converged", "nmpc_rti", "time_optimal")
+PYTHON_RTI = "Python RTI (ehopt.mpc.controller.NMPC: compiled QP builder + qpOASES)"
 MISMATCH = {
     "Le-30%": ("Le", 0.7),
     "Le+30%": ("Le", 1.3),
@@ -218,8 +227,13 @@ def run_scenario(
     quick: bool,
     with_optimal: bool,
     progress: Progress | None = None,
+    rti_controller: Callable | None = None,
 ) -> tuple[dict, dict]:
-    """All controllers on one scenario: ``(rows by controller, raw runs for figures)``."""
+    """All controllers on one scenario: ``(rows by controller, raw runs for figures)``.
+
+    ``rti_controller(reference)`` builds the ``nmpc_rti`` controller (default: the
+    Python `NMPC`); with it, the Python RTI also runs as ``runs["nmpc_rti_python"]``.
+    """
     progress = progress or Progress.off()
     rows, runs = {}, {}
     sim = simulate(plant_params, kp, kd, sc.reference, sc.t_final, dt=1e-3)
@@ -230,10 +244,21 @@ def run_scenario(
     }
     for name, cfg in variants.items():
         progress.say(f"{sc.name}: {name}")
-        ctrl = NMPC(model_params, sc.reference, cfg)
+        compiled = name == "nmpc_rti" and rti_controller is not None
+        ctrl = rti_controller(sc.reference) if compiled else NMPC(model_params, sc.reference, cfg)
         plant = SampledPlant(plant_params, cfg.dt)
         res = run_closed_loop(ctrl, plant, sc.reference, sc.t_final)
         rows[name], runs[name] = _row_from_closed_loop(res, model_params, cfg.ocp), res
+        if compiled and with_optimal:  # nominal: the Python reference beside the C step
+            # deadlines counted, as for the C step: the same solves applied
+            ideal = MPCConfig(**{**vars(cfg), "on_deadline": "count"})
+            ref_run = run_closed_loop(
+                NMPC(model_params, sc.reference, ideal),
+                SampledPlant(plant_params, cfg.dt),
+                sc.reference,
+                sc.t_final,
+            )
+            runs["nmpc_rti_python"] = ref_run
     if with_optimal and sc.reference.kind == "step":
         rows["time_optimal"], runs["time_optimal"] = _time_optimal(
             plant_params, sc.reference.amplitude, quick
@@ -253,13 +278,21 @@ def run(
     dt: float = 2e-3,
     horizon: int = 20,
     progress: Progress | None = None,
+    rti_builder: Callable | None = None,
 ) -> StudyOutput:
     """Run the comparison (nominal and mismatched plants) and build summary and figures.
 
     ``progress`` gets a line per scenario and controller (default: none).
+    ``rti_builder(params, mpc_config) -> (controller(reference) | None, description)``
+    supplies the compiled RTI (`ehopt.export.mpc_runtime.compiled_rti_builder`);
+    without it, or when it returns None, the Python RTI runs.
     """
     progress = progress or Progress.off()
     mpc = MPCConfig(ocp=OCPConfig(dt=dt, horizon=horizon), jit=jit, fallback_kp=kp, fallback_kd=kd)
+    rti_controller, rti_impl = None, PYTHON_RTI
+    if rti_builder is not None:
+        progress.say("building the compiled RTI step")
+        rti_controller, rti_impl = rti_builder(params, mpc)
     out = StudyOutput(summary={})
     nominal, raw = {}, {}
     wall = time.perf_counter()
@@ -274,6 +307,7 @@ def run(
             quick=quick,
             with_optimal=True,
             progress=progress.child("nominal"),
+            rti_controller=rti_controller,
         )
     cases = QUICK_MISMATCH if quick else tuple(MISMATCH)
     mismatch = {}
@@ -294,8 +328,32 @@ def run(
                 quick=quick,
                 with_optimal=False,
                 progress=progress.child(case),
+                rti_controller=rti_controller,
             )
     out.summary = _summary(params, kp, kd, gains_source, mpc, quick, nominal, mismatch)
+    out.summary["mpc_config"]["rti_implementation"] = rti_impl
+    if rti_controller is not None:
+        out.summary["mpc_config"]["rti_deadline"] = (
+            "compiled C step: late samples are counted, the result is applied"
+        )
+        out.summary["rti_c_vs_python"] = {
+            sc: {
+                "max_abs_du_v": float(np.max(np.abs(r["nmpc_rti"].u - r["nmpc_rti_python"].u))),
+                "samples": len(r["nmpc_rti"].u),
+                "python_fallbacks": r["nmpc_rti_python"].fallbacks,
+            }
+            for sc, r in raw.items()
+        }
+        worst = max(v["max_abs_du_v"] for v in out.summary["rti_c_vs_python"].values())
+        out.summary["findings"] = [  # the C step applies late results: say so
+            f.replace(" and used the fallback.", " (counted: the C step applies its result).")
+            for f in out.summary["findings"]
+        ]
+        out.summary["findings"].append(
+            f"The RTI ran as the compiled C step (ehopt export mpc, through ctypes); the Python "
+            f"RTI on the same nominal scenarios commands at most {worst:.3g} V differently "
+            "at any sample."
+        )
     out.summary["wall_time_s"] = time.perf_counter() - wall
     out.runs = raw
     out.figures = _figures(raw, nominal, mismatch, mpc, quick)
@@ -351,6 +409,7 @@ def _summary(params, kp, kd, source, mpc: MPCConfig, quick, nominal, mismatch) -
             "lead_time_s": ocp.lead,
             "tail_time_s": ocp.tail_time,
             "tail_steps": ocp.tail_steps,
+            "tail_model": [list(item) for item in ocp.tail_model],
             "qp_solver": mpc.qp_solver,
             "jit": mpc.jit,
             "deadline_s": mpc.deadline,
@@ -460,6 +519,7 @@ _LABELS = {
     "pd": "PD (analog, tuned)",
     "nmpc_converged": "NMPC converged",
     "nmpc_rti": "NMPC RTI",
+    "nmpc_rti_python": "NMPC RTI, Python reference",
     "time_optimal": "time-optimal (open loop)",
 }
 
@@ -498,9 +558,13 @@ def _figures(raw, nominal, mismatch, mpc: MPCConfig, quick: bool) -> dict:
     fig, axes = new_figure(1, 1, size=(7.0, 4.0), sharex=False)
     with styled():
         ax = axes[0, 0]
-        for name in ("nmpc_rti", "nmpc_converged"):
+        compiled = all("nmpc_rti_python" in runs for runs in raw.values())
+        for name in ("nmpc_rti", "nmpc_rti_python", "nmpc_converged"):
+            if name == "nmpc_rti_python" and not compiled:
+                continue
             ms = np.concatenate([1e3 * runs[name].solve_times_s for runs in raw.values()])
-            ax.plot(np.sort(ms), np.linspace(0, 1, len(ms)), label=f"{_LABELS[name]} (n={len(ms)})")
+            label = "NMPC RTI, compiled C" if compiled and name == "nmpc_rti" else _LABELS[name]
+            ax.plot(np.sort(ms), np.linspace(0, 1, len(ms)), label=f"{label} (n={len(ms)})")
         ax.axvline(1e3 * mpc.dt, color="k", ls=":", label=f"Ts = {1e3 * mpc.dt:g} ms")
         ax.set_xscale("log")
         ax.set_xlabel("solve time per sample [ms]")

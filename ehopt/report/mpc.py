@@ -57,6 +57,24 @@ def _rows(results: Mapping, scenario_names) -> tuple:
     return tuple(rows)
 
 
+def _rti_bullet(cfg: Mapping) -> str:
+    impl = cfg.get("rti_implementation")
+    python = (
+        f"condensed QP ({cfg['qp_solver']}), QP builder "
+        f"{'compiled to C' if cfg['jit'] else 'in the CasADi VM'}; a result later than "
+        f"{1e3 * cfg['deadline_s']:g} ms on the {cfg.get('deadline_clock', 'wall')} clock is "
+        "not applied (shifted plan)"
+    )
+    if impl is None or impl.startswith("Python RTI"):
+        note = f" [{impl}]" if impl else ""
+        return f"NMPC RTI: one SQP iteration per sample, {python}{note}."
+    return (
+        f"NMPC RTI: one SQP iteration per sample as the {impl}; "
+        f"{cfg.get('rti_deadline', '')}. The Python RTI ({python}) runs beside it on the "
+        "nominal scenarios as the reference."
+    )
+
+
 def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
     """The report of a saved ``mpc_compare`` folder (nothing is solved or simulated)."""
     folder = Path(results_dir)
@@ -86,10 +104,7 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
                     f"{cfg['tail_time_s']:g} s); {cfg['state_measurement']}.",
                     "NMPC converged: Gauss-Newton SQP iterated to |du| < 1e-6 V every sample "
                     "(IPOPT when it stalls); its computation time is counted, not acted on.",
-                    f"NMPC RTI: one SQP iteration per sample, condensed QP ({cfg['qp_solver']}), "
-                    f"QP builder {'compiled to C' if cfg['jit'] else 'in the CasADi VM'}; a result "
-                    f"later than {1e3 * cfg['deadline_s']:g} ms on the "
-                    f"{cfg.get('deadline_clock', 'wall')} clock is not applied (shifted plan).",
+                    _rti_bullet(cfg),
                     "Time-optimal: minimum 10-90 % rise-time OCP (ehopt.limit.time_optimal), "
                     "its input replayed open loop on the exact plant; steps only.",
                 )
