@@ -7,7 +7,8 @@ Topics (each merged into the JSON file under its own key, others kept):
   processes (`ehopt.sim.bench.benchmark_simulate`);
 - ``robustness``: closed-loop simulations per second of the batched Monte
   Carlo (`ehopt.sim.bench.benchmark_sweep`);
-- ``mpc``: NMPC solve time per sample against do-mpc (`ehopt.mpc.bench`);
+- ``mpc``: NMPC solve time per sample, Python RTI and the compiled C step, against
+  do-mpc (`ehopt.mpc.bench`);
 - ``tune``: the tuning NLP against Nelder-Mead (`ehopt.tuning.bench`).
 
 Usage::
@@ -56,9 +57,11 @@ def _robustness(quick: bool) -> tuple[dict, str]:
 
 
 def _mpc(quick: bool) -> tuple[dict, str]:
+    from ehopt.export.mpc_runtime import compiled_rti_builder
     from ehopt.mpc.bench import benchmark_mpc
 
-    block = benchmark_mpc(quick=quick)
+    # the compiled C step beside the Python RTI (skipped, and said so, without gcc/make)
+    block = benchmark_mpc(quick=quick, compiled_builder=compiled_rti_builder)
     return block, f"mpc: {block['verdict']}"
 
 

@@ -7,6 +7,13 @@ N = 20, wall clock (``time.perf_counter`` around the controller call):
   LQR terminal cost, soft no-overshoot rows): real-time iteration (compiled QP
   builder + qpOASES) against Gauss-Newton SQP to convergence, and their
   closed-loop costs. Goal: RTI p50 <= 0.6 ms, p99 <= 1 ms, cost within 10 %.
+- ``compiled_c``: the same NMPC as the C step of ``ehopt export mpc`` (built by
+  the builder the benchmark script passes, ``ehopt.export.mpc_runtime``),
+  called through ctypes in the same closed loop, at N = 20 and N = 40 beside
+  the Python RTI at the same N, with the C step's own split (linearisation,
+  condensing, QP; ``clock_gettime`` inside the step) and the largest command
+  difference to the Python RTI. Goal: p50 <= 0.3 ms, p99 <= 0.5 ms at N = 20
+  over >= 1000 samples.
 - ``same_problem_as_do_mpc``: a problem do-mpc can state (no terminal set:
   do-mpc has no terminal nonlinear constraints), i.e. the same model (smooth
   servo, scaled states), horizon, sample time, input bounds, cost (stage,
@@ -37,6 +44,7 @@ from ehopt.sim.plant import SampledPlant
 
 DT, HORIZON, STEP_RAD = 2e-3, 20, 1.0
 GOAL = {"p50_ms": 0.6, "p99_ms": 1.0, "cost_ratio": 1.10}
+GOAL_C = {"p50_ms": 0.3, "p99_ms": 0.5, "min_samples": 1000}
 
 
 def _times(ms: np.ndarray, dt: float) -> dict:
@@ -50,12 +58,14 @@ def _times(ms: np.ndarray, dt: float) -> dict:
     }
 
 
-def _closed_loop(params, cfg: MPCConfig, t_final: float, repeats: int):
+def _closed_loop(params, cfg: MPCConfig, t_final: float, repeats: int, make=None, keep=None):
     ref = references.step(STEP_RAD)
-    ctrl = NMPC(params, ref, cfg)
+    ctrl = NMPC(params, ref, cfg) if make is None else make(ref)
     runs = [
         run_closed_loop(ctrl, SampledPlant(params, cfg.dt), ref, t_final) for _ in range(repeats)
     ]
+    if keep is not None:
+        keep.extend([ctrl, runs[-1]])
     ms = 1e3 * np.concatenate([r.solve_times_s for r in runs])
     out = _times(ms, cfg.dt)
     cpu = _times(1e3 * np.concatenate([r.cpu_times_s for r in runs]), cfg.dt)
@@ -128,8 +138,52 @@ def _do_mpc_run(do_mpc, params: Params, ocp: OCPConfig, t_final: float) -> dict:
     return out
 
 
-def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
-    """Measure the NMPC solve times (see the module docstring); returns the ``"mpc"`` block."""
+def _compiled(params, base: dict, builder, horizons, t_final: float, repeats: int) -> dict:
+    """The C step beside the Python RTI at each horizon (see the module docstring)."""
+    out = {}
+    for N in horizons:
+        cfg = MPCConfig(**{**base, "ocp": OCPConfig(dt=DT, horizon=N)}, solver="rti")
+        start = time.perf_counter()
+        make, impl = builder(params, cfg)
+        if make is None:
+            out[f"N{N}"] = {"skipped": impl}
+            continue
+        build_s = time.perf_counter() - start
+        c_keep, py_keep = [], []
+        entry = {"implementation": impl, "build_or_cache_s": build_s}
+        entry["c"] = _closed_loop(params, cfg, t_final, repeats, make, c_keep)
+        entry["python_rti"] = _closed_loop(params, cfg, t_final, repeats, keep=py_keep)
+        ctrl, run_c = c_keep
+        phases = 1e3 * np.asarray(ctrl.phase_times)  # last run: lin, condense, QP [ms]
+        entry["c_split_ms"] = {
+            name: {"p50": float(np.percentile(col, 50)), "mean": float(np.mean(col))}
+            for name, col in zip(("linearisation", "condensing", "qp"), phases.T, strict=True)
+        }
+        entry["c_split_ms"]["clock"] = "CLOCK_MONOTONIC inside the C step, last run"
+        entry["max_abs_du_c_vs_python_v"] = float(np.max(np.abs(run_c.u - py_keep[1].u)))
+        entry["speedup_p50"] = entry["python_rti"]["p50_ms"] / entry["c"]["p50_ms"]
+        out[f"N{N}"] = entry
+    c20 = out.get("N20", {}).get("c")
+    if c20 is not None:
+        out["goal"] = {
+            **GOAL_C,
+            "samples": c20["samples"],
+            "samples_met": c20["samples"] >= GOAL_C["min_samples"],
+            "p50_met": c20["p50_ms"] <= GOAL_C["p50_ms"],
+            "p99_met": c20["p99_ms"] <= GOAL_C["p99_ms"],
+            "p50_met_cpu": c20["cpu"]["p50_ms"] <= GOAL_C["p50_ms"],
+            "p99_met_cpu": c20["cpu"]["p99_ms"] <= GOAL_C["p99_ms"],
+            "clock_of_met": "wall clock around the ctypes call; *_met_cpu: the thread's CPU time",
+        }
+    return out
+
+
+def benchmark_mpc(quick: bool = False, jit: bool = True, compiled_builder=None) -> dict:
+    """Measure the NMPC solve times (see the module docstring); returns the ``"mpc"`` block.
+
+    ``compiled_builder``: `ehopt.export.mpc_runtime.compiled_rti_builder` (or None: no
+    ``compiled_c`` entry measured).
+    """
     params = load_preset("paper")
     load_before = os.getloadavg()
     t_final = 0.2 if quick else 0.4
@@ -165,6 +219,21 @@ def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
         same["do_mpc"] = _do_mpc_closed_loop(params, same_ocp, t_ipopt if quick else t_final)
     except ImportError as err:
         same["do_mpc"] = {"skipped": f"do-mpc not importable ({err}); pip install 'ehopt[bench]'"}
+    compiled: dict = {"skipped": "no compiled-step builder given (Python only)"}
+    if compiled_builder is not None:
+        horizons = (HORIZON,) if quick else (HORIZON, 2 * HORIZON)
+        t_c = 0.2 if quick else 0.8  # full: 3 runs of 400 samples
+        compiled = _compiled(params, base, compiled_builder, horizons, t_c, repeats)
+        if not quick:
+            make, impl = compiled_builder(params, MPCConfig(solver="rti", **base_same))
+            same["ehopt_rti_c"] = (
+                {"skipped": impl}
+                if make is None
+                else {
+                    "implementation": impl,
+                    **_closed_loop(params, MPCConfig(solver="rti", **base_same), t_final, 1, make),
+                }
+            )
     verdict = (
         f"NMPC RTI at N = {HORIZON}, Ts = {1e3 * DT:g} ms, wall clock: p50 {rti['p50_ms']:.3g} ms "
         f"(goal {GOAL['p50_ms']}), p99 {rti['p99_ms']:.3g} ms (goal {GOAL['p99_ms']}), "
@@ -174,6 +243,24 @@ def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
     )
     if "p50_ms" in same["do_mpc"]:
         verdict += f"; do-mpc on the same problem: p50 {same['do_mpc']['p50_ms']:.3g} ms"
+    for key, entry in compiled.items():
+        if isinstance(entry, dict) and "c" in entry:
+            c, split = entry["c"], entry["c_split_ms"]
+            verdict += (
+                f"; C step at {key}: p50 {c['p50_ms']:.3g} ms, p99 {c['p99_ms']:.3g} ms (CPU "
+                f"{c['cpu']['p50_ms']:.3g} / {c['cpu']['p99_ms']:.3g} ms) over {c['samples']} "
+                f"samples, split lin/cond/QP p50 {split['linearisation']['p50']:.3g}/"
+                f"{split['condensing']['p50']:.3g}/{split['qp']['p50']:.3g} ms"
+            )
+    if "goal" in compiled:
+        g = compiled["goal"]
+        verdict += (
+            f" (C goal p50 <= {g['p50_ms']} ms: {'met' if g['p50_met'] else 'NOT met'}, "
+            f"p99 <= {g['p99_ms']} ms: {'met' if g['p99_met'] else 'NOT met'} on the wall clock; "
+            f"CPU: {'met' if g['p50_met_cpu'] else 'NOT met'} / "
+            f"{'met' if g['p99_met_cpu'] else 'NOT met'}; {g['samples']} samples"
+            f"{'' if g['samples_met'] else ' < ' + str(g['min_samples'])})"
+        )
     return {
         "quick": quick,
         "case": {
@@ -193,6 +280,7 @@ def benchmark_mpc(quick: bool = False, jit: bool = True) -> dict:
         },
         "full_problem": full,
         "goal": goal,
+        "compiled_c": compiled,
         "same_problem_as_do_mpc": same,
         "verdict": verdict,
         "machine": {
