@@ -9,6 +9,7 @@ commands agree to 1e-7 V at every sample (measured: at most ~1e-9 V; the margin
 covers the growth of 1e-10 differences through the plant's stick/slip events).
 """
 
+import ctypes
 import json
 import re
 import subprocess
@@ -86,6 +87,23 @@ def test_c_step_matches_the_python_rti_sample_by_sample(exported, ref, t_final):
     assert np.max(np.abs(res_c.u)) <= PAPER.u_max
     if ref.kind == "step":
         assert res_c.metrics["step"]["overshoot_pct"] <= 0.1
+
+
+@needs_cc
+def test_prepare_feedback_split_gives_the_step_s_commands(exported):
+    """Preparation at the predicted state + exact affine shift to the measurement = the step."""
+    ref = refs.step(1.0)
+    lib = exported / "libehopt_mpc.so"
+    runs = [
+        run_closed_loop(CompiledNMPC(lib, ref, split=s), SampledPlant(PAPER, 2e-3), ref, 0.2)
+        for s in (False, True)
+    ]
+    assert runs[1].failures == 0
+    np.testing.assert_allclose(runs[1].u, runs[0].u, rtol=0, atol=1e-9)
+    c = CompiledNMPC(lib, ref)
+    x, u = np.zeros(4), ctypes.c_double()
+    dp = ctypes.POINTER(ctypes.c_double)
+    assert c.lib.ehopt_mpc_feedback(x.ctypes.data_as(dp), ctypes.byref(u)) == -4  # unprepared
 
 
 def test_delay_compensation_keeps_the_bound_on_a_delayed_plant():

@@ -13,6 +13,11 @@ split into CasADi-generated pieces and a hand-written C driver:
 - ``ehopt_qp.c``: a dense primal active-set QP solver (qpOASES, the Python
   reference's solver, is C++ and not generated), started from ``du = 0`` and
   the smallest feasible slack, warm-started by the bounds the shifted plan sits on;
+- ``ehopt_mpc_sens`` (generated): the Jacobians of the QP's gradient, row
+  bounds and state corrections with respect to the measured state, in which
+  they are affine: the preparation/feedback split (``ehopt_mpc_prepare`` builds
+  the QP at the predicted state before the measurement, ``ehopt_mpc_feedback``
+  shifts it to the measurement and solves);
 - ``ehopt_mpc.c``: the driver (shift, fallback to the shifted plan, then the
   saturated PD law), static memory only; ``ehopt_mpc.h`` its documented
   interface; ``example.c`` a closed loop on the model; ``Makefile``, ``README``.
@@ -127,7 +132,16 @@ def _functions(params: Params, config: MPCConfig) -> tuple[RTIProblem, list[ca.F
     # the matrix (MX) form
     expand = config.ocp.horizon <= EXPAND_MAX_HORIZON
     condense = prob.condense_fn.expand() if expand else prob.condense_fn
-    return prob, [phi, preview, prob.lin_fn, condense]
+    # the preparation/feedback split: g, uba and c are affine in the measured state
+    ins = condense.sx_in() if expand else condense.mx_in()
+    outs = condense(*ins)
+    zmeas = ins[condense.index_in("zmeas")]
+    names = ("g", "uba", "c")
+    jac = [ca.densify(ca.jacobian(outs[condense.index_out(n)], zmeas)) for n in names]
+    sens = ca.Function(
+        "ehopt_mpc_sens", ins, jac, condense.name_in(), [f"d{n}_dzmeas" for n in names]
+    )
+    return prob, [phi, preview, prob.lin_fn, condense, sens]
 
 
 def _num(x: float) -> str:

@@ -61,6 +61,8 @@ def load_library(path: Path) -> ctypes.CDLL:
         ("ehopt_mpc_qp_status", ctypes.c_int, []),
         ("ehopt_mpc_qp_iterations", ctypes.c_int, []),
         ("ehopt_mpc_timing", None, [_DP]),
+        ("ehopt_mpc_prepare", ctypes.c_int, [_DP]),
+        ("ehopt_mpc_feedback", ctypes.c_int, [_DP, _DP]),
     ):
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = res, args
@@ -103,12 +105,22 @@ class CompiledNMPC:
     deadline_s : computation deadline [s] for counting misses on the thread's CPU
         time (default: Ts); the C step has no deadline logic, so a late result is
         counted, not replaced
+    split : call ``ehopt_mpc_prepare`` (not timed as the solve) then ``ehopt_mpc_feedback``
+        (timed: the latency from measurement to u) instead of ``ehopt_mpc_step``
     """
 
     name = "nmpc_rti_c"
 
-    def __init__(self, library: Path, reference: Reference, *, deadline_s: float | None = None):
+    def __init__(
+        self,
+        library: Path,
+        reference: Reference,
+        *,
+        deadline_s: float | None = None,
+        split: bool = False,
+    ):
         self.library = Path(library)
+        self.split = split  # ehopt_mpc_prepare before the measurement, then _feedback
         self.lib = load_library(self.library)
         self.reference = reference
         self.N = int(self.lib.ehopt_mpc_horizon())
@@ -126,14 +138,24 @@ class CompiledNMPC:
         if self.lib.ehopt_mpc_init() != 0:
             raise RuntimeError(f"ehopt_mpc_init of {self.library} failed")
         self.phase_times = []
+        self.prepare_times: list[float] = []  # wall time of ehopt_mpc_prepare [s] (split)
 
     def step(self, t: float, x: np.ndarray) -> ControlMove:
         """One C real-time iteration at time ``t`` [s] with the measured state ``x`` (SI)."""
         x = np.ascontiguousarray(x, dtype=float)
         ref = np.ascontiguousarray(self.reference(t + self._offsets), dtype=float)
         xp, rp = x.ctypes.data_as(_DP), ref.ctypes.data_as(_DP)
+        if self.split:  # preparation first (off the latency path), then the timed feedback
+            prep_start = time.perf_counter()
+            rc = self.lib.ehopt_mpc_prepare(rp)
+            if rc < 0:
+                raise RuntimeError(f"ehopt_mpc_prepare returned {rc} at t = {t:g} s")
+            self.prepare_times.append(time.perf_counter() - prep_start)
         start, cpu = time.perf_counter(), time.thread_time()
-        rc = self.lib.ehopt_mpc_step(xp, rp, ctypes.byref(self._u))
+        if self.split:
+            rc = self.lib.ehopt_mpc_feedback(xp, ctypes.byref(self._u))
+        else:
+            rc = self.lib.ehopt_mpc_step(xp, rp, ctypes.byref(self._u))
         elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu
         if rc < 0:
             raise RuntimeError(f"ehopt_mpc_step returned {rc} at t = {t:g} s (x = {x})")
@@ -178,8 +200,8 @@ def compiled_rti_builder(params: Params, config: MPCConfig):
     except (ExportError, ValueError) as err:
         return None, f"Python RTI (the C step could not be built: {err})"
 
-    def make(reference: Reference) -> CompiledNMPC:
-        return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
+    def make(reference: Reference, split: bool = False) -> CompiledNMPC:
+        return CompiledNMPC(library, reference, deadline_s=config.deadline_s, split=split)
 
     return make, (
         "compiled C step (ehopt export mpc: generated linearisation and condensing, "

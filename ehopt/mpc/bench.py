@@ -26,6 +26,7 @@ N = 20, wall clock (``time.perf_counter`` around the controller call):
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import time
@@ -153,6 +154,17 @@ def _compiled(params, base: dict, builder, horizons, t_final: float, repeats: in
         entry = {"implementation": impl, "build_or_cache_s": build_s}
         entry["c"] = _closed_loop(params, cfg, t_final, repeats, make, c_keep)
         entry["python_rti"] = _closed_loop(params, cfg, t_final, repeats, keep=py_keep)
+        split_keep = []
+        entry["c_feedback_only"] = _closed_loop(
+            params, cfg, t_final, repeats, functools.partial(make, split=True), split_keep
+        )
+        entry["c_feedback_only"]["timed"] = (
+            "ehopt_mpc_feedback alone (latency from measurement to u); ehopt_mpc_prepare "
+            "runs before the measurement, untimed here"
+        )
+        entry["c_feedback_only"]["max_abs_du_vs_step_v"] = float(
+            np.max(np.abs(split_keep[1].u - c_keep[1].u))
+        )
         ctrl, run_c = c_keep
         phases = 1e3 * np.asarray(ctrl.phase_times)  # last run: lin, condense, QP [ms]
         entry["c_split_ms"] = {

@@ -14,6 +14,11 @@
  *   5. on success the guess and the plan are updated and u = plan[0]; on failure
  *      the previous plan shifted by one sample is applied while it lasts, then
  *      the saturated PD law; then the guess is shifted for the next call.
+ * ehopt_mpc_prepare / ehopt_mpc_feedback split the same iteration at the
+ * measurement: prepare builds the QP at the guess's own initial state (steps 2-3,
+ * before the sample), feedback shifts its gradient, row bounds and state
+ * corrections to the measured state by their exact Jacobians (ehopt_mpc_sens:
+ * they are affine in it) and does steps 1, 4 and 5.
  * All memory is static: nothing is allocated, ever.
  */
 #ifdef EHOPT_MPC_TIMING
@@ -61,6 +66,10 @@ static double zmeas[4], rnode[N + 1], zref[4 * (N + 1)], uref[N], side[N + 1];
 static double gaps[4 * N], Acat[16 * N], Bcat[4 * N], th_tail[NT1], J_tail[4 * NT1];
 static double H[NV * NV], g[NV], A[NC * NV], uba[NC], lbx[NV], ubx[NV];
 static double G[4 * (N + 1) * N], c[4 * (N + 1)], v[NV];
+/* preparation/feedback: sensitivities to the measured state, the prepared sample's data */
+static double dg_dz[NV * 4], duba_dz[NC * 4], dc_dz[4 * (N + 1) * 4];
+static double ref_prepared[N + 1];
+static int prepared = 0, have_ref = 0; /* have_ref: a prepare awaits its feedback */
 static ehopt_qp_work qp_work;
 static ehopt_qp_options qp_options;
 
@@ -112,15 +121,29 @@ static int linearise(void)
     return ehopt_mpc_lin(cg_arg, cg_res, cg_iw, cg_w, 0);
 }
 
-static int condense(void)
+static void set_condense_args(void)
 {
     const double *in[12] = {gaps, Acat, Bcat, th_tail, J_tail, zbar, ubar, zmeas, zref, uref, side, &u_prev};
     for (int i = 0; i < 12; ++i)
         cg_arg[i] = in[i];
+}
+
+static int condense(void)
+{
+    set_condense_args();
     double *out[8] = {H, g, A, uba, lbx, ubx, G, c};
     for (int i = 0; i < 8; ++i)
         cg_res[i] = out[i];
     return ehopt_mpc_condense(cg_arg, cg_res, cg_iw, cg_w, 0);
+}
+
+static int sensitivities(void)
+{
+    set_condense_args();
+    cg_res[0] = dg_dz;
+    cg_res[1] = duba_dz;
+    cg_res[2] = dc_dz;
+    return ehopt_mpc_sens(cg_arg, cg_res, cg_iw, cg_w, 0);
 }
 
 /* the QP from the feasible start du = 0, sigma = max(0, largest row violation) */
@@ -200,6 +223,7 @@ int ehopt_mpc_init(void)
     ehopt_mpc_condense_incref();
     ehopt_mpc_phi_incref();
     ehopt_mpc_preview_incref();
+    ehopt_mpc_sens_incref();
     qp_options = ehopt_qp_default_options();
     qp_options.max_iter = EHOPT_MPC_QP_MAX_ITER;
     memset(zbar, 0, sizeof zbar);
@@ -211,6 +235,8 @@ int ehopt_mpc_init(void)
     have_memory = have_plan = plan_age = 0;
     last_qp_status = last_qp_iter = 0;
     last_times[0] = last_times[1] = last_times[2] = 0.0;
+    prepared = have_ref = 0;
+    memset(ref_prepared, 0, sizeof ref_prepared);
     initialised = 1;
     return 0;
 }
@@ -223,6 +249,7 @@ void ehopt_mpc_free(void)
     ehopt_mpc_condense_decref();
     ehopt_mpc_phi_decref();
     ehopt_mpc_preview_decref();
+    ehopt_mpc_sens_decref();
     initialised = 0;
 }
 
@@ -238,18 +265,26 @@ void ehopt_mpc_timing(double seconds[3])
         seconds[i] = last_times[i];
 }
 
-int ehopt_mpc_step(const double x[4], const double *ref, double *u)
+static int check_inputs(const double *x, const double *ref)
 {
     if (!initialised)
         return EHOPT_MPC_ERR_NOT_INITIALISED;
-    if (x == NULL || ref == NULL || u == NULL)
-        return EHOPT_MPC_ERR_NULL;
-    for (int i = 0; i < 4; ++i)
-        if (!isfinite(x[i]))
-            return EHOPT_MPC_ERR_NONFINITE;
-    for (int k = 0; k <= N; ++k)
-        if (!isfinite(ref[k]))
-            return EHOPT_MPC_ERR_NONFINITE;
+    if (x != NULL) {
+        for (int i = 0; i < 4; ++i)
+            if (!isfinite(x[i]))
+                return EHOPT_MPC_ERR_NONFINITE;
+    }
+    if (ref != NULL) {
+        for (int k = 0; k <= N; ++k)
+            if (!isfinite(ref[k]))
+                return EHOPT_MPC_ERR_NONFINITE;
+    }
+    return 0;
+}
+
+/* step 1: the measured state, predicted over the delay, and the cold start's guess */
+static void measure(const double x[4])
+{
     for (int i = 0; i < 4; ++i)
         zmeas[i] = x[i] / scale[i];
     for (int j = 0; j < EHOPT_MPC_DELAY; ++j) /* where the state will be when u arrives */
@@ -260,28 +295,28 @@ int ehopt_mpc_step(const double x[4], const double *ref, double *u)
         memset(ubar, 0, sizeof ubar);
         cold = 0;
     }
-    for (int k = 0; k <= N; ++k) /* nodes at t + (d + k) Ts: the last d held */
+}
+
+/* step 2: references and sides at the nodes t + (d + k) Ts (the last d held) */
+static void preview_ref(const double *ref, double theta_load0)
+{
+    for (int k = 0; k <= N; ++k)
         rnode[k] = ref[k + EHOPT_MPC_DELAY < N ? k + EHOPT_MPC_DELAY : N];
     if (have_memory)
         preview(memory_r, memory_side, 0.0);
     else
-        preview(zmeas[0] * scale[0] / EHOPT_MPC_GEAR, 0.0, 1.0);
+        preview(theta_load0, 0.0, 1.0);
     memory_r = rnode[0];
     memory_side = side[0];
     have_memory = 1;
+}
 
-    const double t0 = now();
-    linearise();
-    const double t1 = now();
-    condense();
-    const double t2 = now();
+/* steps 4-5: the QP, the plan or the fallback, the shift; returns 0 or 1 */
+static int finish(const double x[4], double ref0, double *u, double t_qp0)
+{
     const int status = solve_qp();
-    const double t3 = now();
-    last_times[0] = t1 - t0;
-    last_times[1] = t2 - t1;
-    last_times[2] = t3 - t2;
+    last_times[2] = now() - t_qp0;
     last_qp_status = status;
-
     const int ok = status == EHOPT_QP_OK;
     double u_now;
     if (ok) {
@@ -300,7 +335,7 @@ int ehopt_mpc_step(const double x[4], const double *ref, double *u)
         plan_age = 1; /* plan[0] is applied now */
         u_now = plan[0];
     } else {
-        u_now = fallback(x, ref[0]);
+        u_now = fallback(x, ref0);
     }
     u_prev = u_now;
     if (EHOPT_MPC_DELAY > 0) {
@@ -309,5 +344,83 @@ int ehopt_mpc_step(const double x[4], const double *ref, double *u)
     }
     shift(ok);
     *u = u_now;
-    return ok ? 0 : 1;
+    return ok ? EHOPT_MPC_OK : EHOPT_MPC_FALLBACK;
+}
+
+int ehopt_mpc_step(const double x[4], const double *ref, double *u)
+{
+    if (x == NULL || ref == NULL || u == NULL)
+        return initialised ? EHOPT_MPC_ERR_NULL : EHOPT_MPC_ERR_NOT_INITIALISED;
+    const int bad = check_inputs(x, ref);
+    if (bad)
+        return bad;
+    prepared = 0;
+    have_ref = 0;
+    measure(x);
+    preview_ref(ref, zmeas[0] * scale[0] / EHOPT_MPC_GEAR);
+    const double t0 = now();
+    linearise();
+    const double t1 = now();
+    condense();
+    const double t2 = now();
+    last_times[0] = t1 - t0;
+    last_times[1] = t2 - t1;
+    return finish(x, ref[0], u, t2);
+}
+
+int ehopt_mpc_prepare(const double *ref)
+{
+    if (ref == NULL)
+        return initialised ? EHOPT_MPC_ERR_NULL : EHOPT_MPC_ERR_NOT_INITIALISED;
+    const int bad = check_inputs(NULL, ref);
+    if (bad)
+        return bad;
+    memcpy(ref_prepared, ref, sizeof ref_prepared);
+    have_ref = 1;
+    if (cold) { /* no guess yet: the first feedback runs the whole iteration */
+        prepared = 0;
+        return 1;
+    }
+    /* the QP at the guess's initial state: c_0 = 0 until the measurement shifts it */
+    memcpy(zmeas, zbar, sizeof zmeas);
+    preview_ref(ref, zmeas[0] * scale[0] / EHOPT_MPC_GEAR);
+    const double t0 = now();
+    linearise();
+    const double t1 = now();
+    condense();
+    sensitivities();
+    last_times[0] = t1 - t0;
+    last_times[1] = now() - t1;
+    prepared = 1;
+    return 0;
+}
+
+int ehopt_mpc_feedback(const double x[4], double *u)
+{
+    if (x == NULL || u == NULL)
+        return initialised ? EHOPT_MPC_ERR_NULL : EHOPT_MPC_ERR_NOT_INITIALISED;
+    const int bad = check_inputs(x, NULL);
+    if (bad)
+        return bad;
+    if (!have_ref)
+        return EHOPT_MPC_ERR_NOT_PREPARED;
+    have_ref = 0;
+    if (!prepared) /* deferred (first sample): the whole iteration */
+        return ehopt_mpc_step(x, ref_prepared, u);
+    const double t0 = now();
+    double dz0[4];
+    measure(x);
+    for (int i = 0; i < 4; ++i)
+        dz0[i] = zmeas[i] - zbar[i];
+    for (int i = 0; i < 4; ++i) {
+        const double d = dz0[i];
+        for (int r = 0; r < NV; ++r)
+            g[r] += dg_dz[r + i * NV] * d;
+        for (int r = 0; r < NC; ++r)
+            uba[r] += duba_dz[r + i * NC] * d;
+        for (int r = 0; r < 4 * (N + 1); ++r)
+            c[r] += dc_dz[r + i * 4 * (N + 1)] * d;
+    }
+    prepared = 0;
+    return finish(x, ref_prepared[0], u, t0);
 }
