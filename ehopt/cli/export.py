@@ -21,7 +21,12 @@ def register(subparsers) -> None:
         help="write an artefact for use outside ehopt (C controllers, ...)",
         description="Write an artefact for use outside ehopt; 'ehopt export <kind> --help'.",
     )
-    sub = p.add_subparsers(dest="kind", metavar="<kind>", required=True)
+    sub = p.add_subparsers(
+        dest="kind",
+        metavar="<kind>",
+        required=True,
+        help="artefact kind: " + ", ".join(k.NAME for k in KINDS),
+    )
     for kind in KINDS:
         kind.register(sub)
 
