@@ -191,7 +191,7 @@ def compiled_rti_builder(params: Params, config: MPCConfig):
     For studies that run the RTI as C when they can (`ehopt.mpc.study.run`,
     `ehopt.mpc.bench.benchmark_mpc`): builds once, returns a factory per reference.
     """
-    from ehopt.export.mpc import c_compiler
+    from ehopt.export.mpc import EXPAND_MAX_HORIZON, c_compiler
 
     if c_compiler() is None:
         return None, "Python RTI (no C compiler: gcc and make not on PATH)"
@@ -203,7 +203,12 @@ def compiled_rti_builder(params: Params, config: MPCConfig):
     def make(reference: Reference, split: bool = False) -> CompiledNMPC:
         return CompiledNMPC(library, reference, deadline_s=config.deadline_s, split=split)
 
+    form = (
+        "scalar condensing code"
+        if config.ocp.horizon <= EXPAND_MAX_HORIZON
+        else f"matrix-form condensing (scalar code only up to N = {EXPAND_MAX_HORIZON})"
+    )
     return make, (
         "compiled C step (ehopt export mpc: generated linearisation and condensing, "
-        "dense active-set QP), called through ctypes"
+        f"dense active-set QP; {form}), called through ctypes"
     )
