@@ -225,6 +225,10 @@ def _readme(params: Params, config: MPCConfig, provenance: str) -> str:
         "- `ehopt_mpc_gen.c` is CasADi-generated (model step, reference preview, "
         "linearisation, condensing), `ehopt_qp.c` the dense active-set QP solver, "
         "`ehopt_mpc.c` the driver; all memory is static.\n"
+        "- Lower latency: `ehopt_mpc_prepare(ref)` before the sample, "
+        "`ehopt_mpc_feedback(x, &u)` at it (same u as `ehopt_mpc_step`).\n"
+        "- Timers: `make EXTRA_CFLAGS=-DEHOPT_MPC_TIMING`, then `ehopt_mpc_timing` "
+        "(linearisation, condensing, QP of the last step).\n"
     )
 
 
