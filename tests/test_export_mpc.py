@@ -134,6 +134,7 @@ def test_c_step_with_delay_compensation_matches_python(tmp_path):
     py = _python_rti(ref, ocp=ocp, delay_samples=1)
     res_py = run_closed_loop(py, SampledPlant(PAPER, c.dt), ref, 0.2, delay_samples=1)
     np.testing.assert_allclose(res_c.u, res_py.u, rtol=0, atol=U_TOL_V)
+    assert res_c.failures == 0 and res_c.metrics["step"]["overshoot_pct"] <= 0.1
     phases = np.array(c.phase_times)  # linearisation, condensing, QP [s]
     assert phases.shape == (len(res_c.u), 3) and np.all(phases > 0)  # timers compiled in
 

@@ -19,10 +19,12 @@ from ehopt.mpc.controller import (
     MPCConfig,
     SampledPD,
     closed_loop_cost,
+    reference_rate,
     run_closed_loop,
 )
 from ehopt.mpc.ocp import NLPProblem, RTIProblem
 from ehopt.mpc.prediction import SCALE, scaled_ode, step_function, tail_function, trim
+from ehopt.mpc.preview import preview_function
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.hybrid import HybridIntegrator
 from ehopt.sim.plant import SampledPlant
@@ -338,7 +340,44 @@ def test_bad_ocp_options_are_rejected(kwargs, match):
         OCPConfig(**kwargs)
 
 
+def test_reference_preview_reads_samples_as_the_reference_kinds():
+    """Sides as the reference's kind says; rates = its derivative to O(Ts^2) (ramps exactly)."""
+    dt, N = 2e-3, 20
+    f = preview_function(PAPER, dt, N)
+    t = 0.3 + dt * np.arange(N + 1)
+
+    def preview(ref, r_prev, side_prev=0.0, first=0.0):
+        zref, uref, side = f(ref(t), r_prev, side_prev, first)
+        return np.asarray(zref), np.asarray(uref).ravel(), np.asarray(side).ravel()
+
+    for ref, tol in ((refs.sine(1.0, 0.5), 1e-5), (refs.ramp(1.0), 1e-12)):
+        zref, uref, side = preview(ref, float(ref(t[0] - dt)))
+        z_ss, u_ss = trim(PAPER, reference_rate(ref, t, dt))
+        scale = np.max(np.abs(z_ss[1:]))
+        assert np.max(np.abs(zref[1:] - z_ss[1:])) <= tol * scale
+        assert np.allclose(zref[0], PAPER.n * ref(t) / SCALE[0], rtol=1e-15)
+        assert np.all(side == 0)  # tracking: no overshoot rows
+    step_later = refs.step(-0.5, t_step=t[6] - 1e-9)
+    _, uref, side = preview(step_later, 0.0)
+    assert np.all(side[:6] == 0) and np.all(side[6:] == -1) and np.all(uref == 0)
+    _, _, side = preview(refs.step(1.0), 0.0, first=1.0)  # new set point from the load angle
+    assert np.all(side == 1)
+    _, _, side = preview(refs.step(1.0), 1.0, side_prev=1.0)  # held: the side carries on
+    assert np.all(side == 1)
+
+
 def test_bad_mpc_options_are_rejected():
+    for bad in (-1, 20, 1.5, True):
+        with pytest.raises(ValueError, match="delay_samples"):
+            MPCConfig(delay_samples=bad)
+    with pytest.raises(ValueError, match="delay_samples"):
+        run_closed_loop(
+            SampledPD(PAPER, refs.step(1.0), 3, 3, 2e-3),
+            SampledPlant(PAPER, 2e-3),
+            refs.step(1.0),
+            0.01,
+            delay_samples=-1,
+        )
     with pytest.raises(ValueError, match="solver"):
         MPCConfig(solver="magic")
     with pytest.raises(ValueError, match="rho"):
