@@ -10,7 +10,7 @@ Commands, one module each in ``ehopt.cli``
 ``ehopt identify``   parameter estimates from a measured closed-loop record
 ``ehopt robustness`` Monte-Carlo step responses under parameter uncertainty
 ``ehopt tune``       the PD tuning study -> results folder + report
-``ehopt export``     a design as C (``pd``) or as an FMU (``fmu``) -> files
+``ehopt export``     a design as C (``pd``, ``mpc``) or as an FMU (``fmu``) -> files
 
 Adding a command
 ----------------

@@ -7,16 +7,16 @@ with ``KIND``, ``register(subparsers)`` (adds its parser, ends with
 
 from __future__ import annotations
 
-from ehopt.cli import export_fmu, export_pd
+from ehopt.cli import export_fmu, export_mpc, export_pd
 
 NAME = "export"
-KINDS = (export_pd, export_fmu)
+KINDS = (export_pd, export_mpc, export_fmu)
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         NAME,
-        help="export a design: C for the target (pd), FMUs for system simulators",
+        help="export a design: C for the target (pd, mpc), FMUs for system simulators",
         description=(
             "Export a design out of ehopt: "
             + "; ".join(f"'{k.KIND}': {k.SUMMARY}" for k in KINDS)
