@@ -20,6 +20,7 @@ ALLOWED = {
     "mpc": {"model", "sim", "linear", "limit", "tuning"} | BASE,
     "uq": {"model", "sim", "linear", "limit", "tuning"} | BASE,
     "report": {"model", "io"},  # reads saved results: no solver
+    "design": {"model", "sim", "linear", "limit", "tuning", "report"} | BASE,
     "cli": None,  # anything
 }
 MAX_MODULE_LINES = 620

@@ -10,6 +10,7 @@ Commands, one module each in ``ehopt.cli``
 ``ehopt identify``   parameter estimates from a measured closed-loop record
 ``ehopt robustness`` Monte-Carlo step responses under parameter uncertainty
 ``ehopt tune``       the PD tuning study -> results folder + report
+``ehopt design``     the interactive design page (local web server, optional extra ``design``)
 
 Adding a command
 ----------------
@@ -31,13 +32,23 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from ehopt.cli import identify, linearize, mpc, params, report, robustness, simulate, tune
+from ehopt.cli import (
+    design,
+    identify,
+    linearize,
+    mpc,
+    params,
+    report,
+    robustness,
+    simulate,
+    tune,
+)
 from ehopt.cli.common import PROG, Parser, UsageError
 from ehopt.model.params import ParameterError
 from ehopt.model.references import ReferenceError
 from ehopt.sim.hybrid import SimulationError
 
-COMMANDS = (simulate, params, linearize, report, mpc, identify, robustness, tune)
+COMMANDS = (simulate, params, linearize, report, mpc, identify, robustness, tune, design)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -26,6 +26,7 @@ BUILDERS: dict[str, str] = {
     "mpc_compare": "mpc",  # written with the mpc_compare study
     "identify": "identify",
     "robustness": "robustness",
+    "design": "design",  # a design saved from the interactive page (ehopt design)
 }
 
 

@@ -43,7 +43,7 @@ from ehopt.tuning.gains import (
 from ehopt.tuning.plots import control_figure, landscape_figure, response_figure
 from ehopt.tuning.study_file import Study, default_study, load_study
 
-__all__ = ["QUICK_MESH", "StudyOutput", "run", "tune"]
+__all__ = ["QUICK_MESH", "StudyOutput", "run", "tune", "tune_and_certify", "tune_options"]
 
 QUICK_MESH = Mesh(h_rise=1e-3, h_fine=1e-3, fine_span=0.1, growth=1.25, h_max=2e-2)
 P_MAX_ITER = {False: 100, True: 25}
@@ -77,13 +77,63 @@ def _certify(scenarios, nlp: NlpResult, opts) -> Certification:
     )
 
 
-def _options(study: Study, quick: bool):
+def tune_options(study: Study, quick: bool):
+    """The NLP settings of a study; ``quick``: the coarse grid and two continuation widths."""
     o = study.options
     if quick:
         # coarse grid; continuation from the widest to the target widths only
         wf = tuple(dict.fromkeys((o.width_factors[0], o.width_factors[-1])))
         o = replace(o, width_factors=wf, mesh=QUICK_MESH, max_iter=200, tol=1e-6)
     return o
+
+
+def tune_and_certify(
+    scenarios, opts, progress: Progress | None = None, timing: dict | None = None
+) -> tuple[NlpResult, Certification, object, list[dict]]:
+    """The PD NLP, its certification on the exact plant, and the overshoot tightening.
+
+    The NLP holds the smooth response at or below the target on its grid; the
+    discretisation (and the smooth-exact gap) can leave a tiny exact overshoot. If it
+    exceeds the tolerance, the NLP's bound is tightened by the excess and the NLP
+    re-solved from the design (at most `TIGHTEN_ROUNDS` times); every round is reported.
+
+    Parameters
+    ----------
+    scenarios : `Scenario` tuple; opts : `TuneOptions` (``kp_initial``, ``kd_initial``
+        are the starting gains)
+    progress : progress lines (default: none)
+    timing : dict that receives ``nlp_pd_s`` and ``certification_s`` [s], if given
+
+    Returns
+    -------
+    (NlpResult, Certification, the options of the last solve, tightening rounds)
+    """
+    progress = progress or Progress.off()
+    timing = {} if timing is None else timing
+    t0 = time.perf_counter()
+    progress.say(f"PD tuning NLP over {len(scenarios)} scenarios")
+    pd = solve_gains(scenarios, opts, raise_on_failure=False, progress=progress)
+    timing["nlp_pd_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    progress.say("certification on the exact plant")
+    cert = _certify(scenarios, pd, opts)
+    timing["certification_s"] = time.perf_counter() - t0
+    tightening = []
+    for _ in range(TIGHTEN_ROUNDS):
+        excess = max(c.exact.overshoot_pct for c in cert.checks) - opts.certify_overshoot_pct
+        if not pd.success or cert.passed or excess <= 0 or excess > TIGHTEN_MAX_PCT:
+            break
+        margin = opts.overshoot_margin_pct + 1.5 * excess + 0.002
+        tightening.append({"exact_overshoot_excess_pct": excess, "new_margin_pct": margin})
+        opts = replace(opts, overshoot_margin_pct=margin, width_factors=opts.width_factors[-1:])
+        t0 = time.perf_counter()
+        progress.say(
+            f"exact overshoot {excess:.3g} % over the tolerance: re-solve, margin {margin:.3g} %"
+        )
+        pd = solve_gains(scenarios, opts, warm_start=pd, raise_on_failure=False, progress=progress)
+        timing["nlp_pd_s"] += time.perf_counter() - t0
+        cert = _certify(scenarios, pd, opts)
+    return pd, cert, opts, tightening
 
 
 def _margins(params, kp, kd) -> dict:
@@ -300,37 +350,11 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
     """
     progress = progress or Progress.off()
     wall = time.perf_counter()
-    opts = given = _options(study, quick)
+    opts = given = tune_options(study, quick)
     scenarios = study.scenarios
     timing = {}
 
-    t0 = time.perf_counter()
-    progress.say(f"PD tuning NLP over {len(scenarios)} scenarios")
-    pd = solve_gains(scenarios, opts, raise_on_failure=False, progress=progress)
-    timing["nlp_pd_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    progress.say("certification on the exact plant")
-    cert = _certify(scenarios, pd, opts)
-    timing["certification_s"] = time.perf_counter() - t0
-    # The NLP holds the smooth response at or below the target on its grid; the
-    # discretisation (and the smooth-exact gap) can leave a tiny exact overshoot.
-    # If it exceeds the tolerance, tighten the NLP's bound by the excess and re-solve
-    # from the design (at most TIGHTEN_ROUNDS times); every round is reported.
-    tightening = []
-    for _ in range(TIGHTEN_ROUNDS):
-        excess = max(c.exact.overshoot_pct for c in cert.checks) - opts.certify_overshoot_pct
-        if not pd.success or cert.passed or excess <= 0 or excess > TIGHTEN_MAX_PCT:
-            break
-        margin = opts.overshoot_margin_pct + 1.5 * excess + 0.002
-        tightening.append({"exact_overshoot_excess_pct": excess, "new_margin_pct": margin})
-        opts = replace(opts, overshoot_margin_pct=margin, width_factors=opts.width_factors[-1:])
-        t0 = time.perf_counter()
-        progress.say(
-            f"exact overshoot {excess:.3g} % over the tolerance: re-solve, margin {margin:.3g} %"
-        )
-        pd = solve_gains(scenarios, opts, warm_start=pd, raise_on_failure=False, progress=progress)
-        timing["nlp_pd_s"] += time.perf_counter() - t0
-        cert = _certify(scenarios, pd, opts)
+    pd, cert, opts, tightening = tune_and_certify(scenarios, opts, progress, timing)
 
     p_nlp = p_cert = None
     if study.p_only:

@@ -1,0 +1,94 @@
+"""``ehopt design [--study FILE] [--port N] [--no-browser]``: the interactive design page."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ehopt.cli.common import UsageError
+
+NAME = "design"
+DEFAULT_PORT = 8765
+DEFAULT_TUNE_RESULTS = Path("results") / "tune_pd"
+
+DESCRIPTION = (
+    "Serve the interactive design page on http://127.0.0.1:PORT/ (this machine only) and open "
+    "it in the browser: sliders and fields for Kp and Kd (log scale), the study's step "
+    "amplitudes [rad] and overrides of Tc [N m], Le [m^3/s/Pa], Kh [Pa], B [N m s/rad] and "
+    "u_max [V]; the exact step responses and u(t) with rise time, overshoot, final error and "
+    "settling time, the zero-overshoot bound and the time-optimal trajectory; the (Kp, Kd) "
+    "landscape (click it to move the gains); the root locus and the open-loop Bode with the "
+    "margins at a named operating point; 'tune from here' (the tuning NLP warm-started at the "
+    "current gains, certified on the exact plant) and 'save' (a study file and the report of "
+    "the current design into a folder). Everything is served from the package (no network). "
+    "Needs the optional extra: pip install -e '.[design]'."
+)
+EPILOG = (
+    "Ctrl-C (SIGINT) or SIGTERM stops the server cleanly (exit 0). Exit code 2: bad options, "
+    "an invalid study file, the port cannot be bound, or the design extra is not installed."
+)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(NAME, help="the interactive design page (local web server)",
+                              description=DESCRIPTION, epilog=EPILOG)  # fmt: skip
+    p.add_argument("--study", type=Path, default=None, metavar="FILE.toml",
+                   help="tuning study file (default: the built-in study, steps up 1 rad and "
+                        "down 0.65 rad; schema in ehopt.tuning.study_file)")  # fmt: skip
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="N",
+                   help="TCP port on 127.0.0.1, 0: any free one (default %(default)s)")  # fmt: skip
+    p.add_argument("--no-browser", action="store_true",
+                   help="do not open a browser; only print the address")  # fmt: skip
+    p.add_argument("--quick", action="store_true",
+                   help="tune from here with the quick NLP settings (coarse grid, seconds) and a "
+                        "coarse landscape when one must be computed: a smoke test")  # fmt: skip
+    p.add_argument("--tune-results", type=Path, default=DEFAULT_TUNE_RESULTS, metavar="DIR",
+                   help="saved tune_pd results of the same study, for its landscape and NLP "
+                        "optimum (used only if its scenarios equal the study's; default "
+                        "%(default)s in the current directory)")  # fmt: skip
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if not 0 <= args.port <= 65535:
+        raise UsageError(f"--port {args.port}: must be in 0..65535 (0: any free port)")
+    if args.tune_results.exists() and not args.tune_results.is_dir():
+        raise UsageError(f"--tune-results {args.tune_results}: is not a folder")
+    try:
+        import starlette  # noqa: F401
+        import uvicorn  # noqa: F401
+    except ImportError as err:
+        raise UsageError(
+            f"the design page needs the optional extra 'design' ({err.name} is missing): "
+            "pip install -e '.[design]'"
+        ) from None
+    import matplotlib
+
+    # this process only serves the page: saves draw figures on worker threads, where an
+    # interactive backend would try to open windows
+    matplotlib.use("Agg")
+    from ehopt.design.server import bind, serve
+    from ehopt.design.session import DesignSession
+    from ehopt.tuning.study_file import StudyError, default_study, load_study
+
+    try:
+        study = load_study(args.study) if args.study is not None else default_study()
+    except StudyError as err:
+        raise UsageError(f"--study {args.study}: {err}") from None
+    try:
+        sock = bind(args.port)
+    except OSError as err:
+        raise UsageError(f"--port {args.port}: cannot listen on 127.0.0.1:{args.port} "
+                         f"({err.strerror or err})") from None  # fmt: skip
+    tune_results = args.tune_results if args.tune_results.is_dir() else None
+    session = DesignSession(study, quick=args.quick, tune_results=tune_results)
+    print(f"ehopt design: study {study.name} ({study.source}); "
+          + (f"saved results {session.saved_source}" if session.saved_source
+             else "no matching saved tune results: the landscape is computed here"),
+          flush=True)  # fmt: skip
+    print("ehopt design: building the integrators ...", flush=True)
+    print(f"ehopt design: ready after {session.warm_up():.1f} s", flush=True)
+    stopped = serve(session, sock, open_browser=not args.no_browser,
+                    say=lambda text: print(text, flush=True))  # fmt: skip
+    print(f"ehopt design: stopped ({stopped})", flush=True)
+    return 0

@@ -1,0 +1,256 @@
+"""The page's inputs: field specifications and strict validation of a request's state.
+
+Every request of the page carries the whole design state (gains, step amplitudes,
+parameter overrides, operating point); the server keeps none of it, so two tabs
+never interfere. `parse_state` checks each field before anything is simulated and
+raises `FieldError` naming the field, the value as sent and the reason; the page
+shows that message beside the field and keeps its last good state.
+
+Fields (keys as the page sends them): ``kp``, ``kd`` (log sliders), ``amp.<i>``
+(signed step of scenario i [rad]), ``param.<name>`` for the parameters users doubt
+most (`OVERRIDES`: Tc, Le, Kh, B, u_max, SI units) and ``op`` (a named operating point).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from ehopt.model.params import PHYSICAL_BOUNDS, ParameterError, Params
+
+__all__ = [
+    "AMPLITUDE_RANGE",
+    "OVERRIDES",
+    "DesignState",
+    "FieldError",
+    "FieldSpec",
+    "gain_fields",
+    "parse_number",
+    "parse_state",
+]
+
+OVERRIDES = ("Tc", "Le", "Kh", "B", "u_max")
+KP_MIN = 0.05  # below it no loop of Table 1 breaks away from friction within seconds
+KD_SLIDER_MIN = 0.05  # log slider's left end; the number field also takes Kd = 0 (P-control)
+AMPLITUDE_RANGE = (0.01, 3.0)  # |step| [rad, load angle]; 3 rad is ~170 deg at the load
+# u_max has no physical bound in ehopt.model.params: 0.05 V barely opens the valve past the
+# breakaway drive, 10 V is the operational amplifier's output range.
+U_MAX_RANGE = (0.05, 10.0)
+_SLIDER = {  # parameter -> (slider min, slider max, scale); the number field takes the full range
+    "Tc": (0.0, 1.0, "lin"),
+    "Le": (1e-12, 1e-9, "log"),
+    "Kh": (1e8, 3e9, "log"),
+    "B": (0.0, 0.05, "lin"),
+    "u_max": (0.1, 5.0, "lin"),
+}
+
+
+class FieldError(ValueError):
+    """A field of the page's state is invalid.
+
+    Attributes
+    ----------
+    field : key of the field (``kp``, ``amp.0``, ``param.Tc``, ``op``, ...)
+    value : the value as sent (echoed back to the page)
+    """
+
+    def __init__(self, field: str, value: object, message: str):
+        super().__init__(message)
+        self.field = field
+        self.value = value
+
+    def to_dict(self) -> dict:
+        shown = self.value if isinstance(self.value, (str, int, float, bool)) else repr(self.value)
+        return {"error": str(self), "field": self.field, "value": shown}
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One input of the page: a number field with a slider.
+
+    Attributes
+    ----------
+    key, label, unit : request key, shown name, SI unit
+    lo, hi : accepted range of the number field (inclusive)
+    slider_lo, slider_hi, scale : slider range and ``"log"`` or ``"lin"`` mapping
+    value : initial value
+    help : one line shown on hover
+    """
+
+    key: str
+    label: str
+    unit: str
+    lo: float
+    hi: float
+    slider_lo: float
+    slider_hi: float
+    scale: str
+    value: float
+    help: str = ""
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True)
+class DesignState:
+    """A validated state of the page.
+
+    Attributes
+    ----------
+    kp, kd : gains [1]
+    amplitudes : signed step per scenario [rad], in the study's order
+    overrides : ``{name: value}`` of `OVERRIDES` that differ from the study [SI]
+    op : name of the operating point of the linear analysis
+    """
+
+    kp: float
+    kd: float
+    amplitudes: tuple[float, ...]
+    overrides: tuple[tuple[str, float], ...]
+    op: str
+
+    def to_dict(self) -> dict:
+        return {
+            "kp": self.kp,
+            "kd": self.kd,
+            "amplitudes": list(self.amplitudes),
+            "overrides": dict(self.overrides),
+            "op": self.op,
+        }
+
+
+def parse_number(field: str, label: str, raw: object, lo: float, hi: float) -> float:
+    """``raw`` (a JSON number or numeric text) as a float within ``[lo, hi]``; else FieldError."""
+    if isinstance(raw, bool) or raw is None:
+        raise FieldError(field, raw, f"{label} = {raw!r} is not a number")
+    if isinstance(raw, str):
+        text = raw.strip()
+        try:
+            value = float(text)
+        except ValueError:
+            raise FieldError(field, raw, f"{label} = {raw!r} is not a number") from None
+    elif isinstance(raw, (int, float)):
+        value = float(raw)
+    else:
+        raise FieldError(field, raw, f"{label} = {raw!r} is not a number")
+    if not math.isfinite(value):
+        raise FieldError(field, raw, f"{label} = {raw!r} is not a finite number")
+    if not lo <= value <= hi:
+        raise FieldError(field, raw, f"{label} = {value:g} is out of range [{lo:g}, {hi:g}]")
+    return value
+
+
+def gain_fields(kp: float, kd: float, kp_max: float, kd_max: float) -> tuple[FieldSpec, ...]:
+    """The Kp and Kd fields (log sliders) starting at ``kp``, ``kd``."""
+    return (
+        FieldSpec("kp", "Kp", "1", KP_MIN, kp_max, KP_MIN, kp_max, "log", kp,
+                  "position gain: u = Ka*(Kp*e1 + Kd*e2), e1 = Ks*(ref - theta/n)"),
+        FieldSpec("kd", "Kd", "1", 0.0, kd_max, KD_SLIDER_MIN, kd_max, "log", kd,
+                  "velocity-feedback gain (e2 = -Kt*omega); 0 is P-control"),
+    )  # fmt: skip
+
+
+def amplitude_field(i: int, name: str, amplitude: float) -> FieldSpec:
+    lo, hi = AMPLITUDE_RANGE
+    return FieldSpec(
+        f"amp.{i}", f"step {name}", "rad", -hi, hi, -hi, hi, "lin", amplitude,
+        f"signed load-angle step of scenario {name!r} from rest, {lo:g} <= |A| <= {hi:g} rad",
+    )  # fmt: skip
+
+
+def override_field(name: str, value: float, params: Params) -> FieldSpec:
+    lo, hi = U_MAX_RANGE if name == "u_max" else PHYSICAL_BOUNDS[name]
+    if name == "Tc":
+        hi = min(hi, params.Vm * params.Ps)  # the motor cannot exceed its largest torque
+    s_lo, s_hi, scale = _SLIDER[name]
+    s_lo, s_hi = max(s_lo, lo), min(max(s_hi, value), hi)
+    return FieldSpec(
+        f"param.{name}", name, Params.unit(name), lo, hi, s_lo, s_hi, scale, value,
+        Params.description(name),
+    )  # fmt: skip
+
+
+def _pick(raw: Mapping, key: str) -> object:
+    if key not in raw:
+        raise FieldError(key, None, f"missing field {key!r}")
+    return raw[key]
+
+
+def parse_state(
+    raw: object,
+    fields: Mapping[str, FieldSpec],
+    n_scenarios: int,
+    base: Params,
+    op_names: tuple[str, ...],
+) -> DesignState:
+    """Validate the page's state.
+
+    Parameters
+    ----------
+    raw : the request body: ``{"kp", "kd", "amplitudes": [...], "params": {...}, "op"}``
+    fields : the page's `FieldSpec` by key (ranges)
+    n_scenarios : number of step scenarios of the study
+    base : the study's parameters (the overrides apply on top, checked by `Params`)
+    op_names : the named operating points
+
+    Returns
+    -------
+    DesignState
+
+    Raises
+    ------
+    FieldError naming the first bad field.
+    """
+    if not isinstance(raw, Mapping):
+        raise FieldError("state", raw, f"the state must be a JSON object, got {raw!r}")
+    unknown = sorted(set(raw) - {"kp", "kd", "amplitudes", "params", "op"})
+    if unknown:
+        raise FieldError(unknown[0], raw[unknown[0]], f"unknown field {unknown[0]!r}")
+    gains = {}
+    for key in ("kp", "kd"):
+        f = fields[key]
+        gains[key] = parse_number(key, f.label, _pick(raw, key), f.lo, f.hi)
+    amps_raw = _pick(raw, "amplitudes")
+    if not isinstance(amps_raw, list) or len(amps_raw) != n_scenarios:
+        raise FieldError(
+            "amplitudes", amps_raw, f"amplitudes must be a list of {n_scenarios} numbers"
+        )
+    amps = []
+    for i, a in enumerate(amps_raw):
+        f = fields[f"amp.{i}"]
+        value = parse_number(f.key, f.label, a, f.lo, f.hi)
+        if abs(value) < AMPLITUDE_RANGE[0]:
+            raise FieldError(
+                f.key, a, f"{f.label} = {value:g} rad: |A| must be >= {AMPLITUDE_RANGE[0]:g} rad"
+            )
+        amps.append(value)
+    params_raw = _pick(raw, "params")
+    if not isinstance(params_raw, Mapping):
+        raise FieldError("params", params_raw, "params must be an object {name: value}")
+    extra = sorted(set(params_raw) - set(OVERRIDES))
+    if extra:
+        raise FieldError(
+            f"param.{extra[0]}", params_raw[extra[0]],
+            f"parameter {extra[0]!r} cannot be set here; the page overrides {', '.join(OVERRIDES)}",
+        )  # fmt: skip
+    overrides = {}
+    for name in OVERRIDES:
+        f = fields[f"param.{name}"]
+        value = parse_number(f.key, name, _pick(params_raw, name) if name in params_raw else
+                             getattr(base, name), f.lo, f.hi)  # fmt: skip
+        if value != getattr(base, name):
+            overrides[name] = value
+    if overrides:
+        try:
+            base.with_(**overrides)
+        except ParameterError as err:
+            name = next(iter(overrides))
+            if "u_max" in overrides and "beta" in str(err):
+                name = "u_max"
+            raise FieldError(f"param.{name}", overrides[name], str(err)) from None
+    op = _pick(raw, "op")
+    if op not in op_names:
+        raise FieldError("op", op, f"operating point {op!r} is not one of {', '.join(op_names)}")
+    return DesignState(gains["kp"], gains["kd"], tuple(amps), tuple(overrides.items()), op)

@@ -1,0 +1,251 @@
+"""What the page draws, computed: exact step responses, the limit, linear views, landscape.
+
+Each function takes plain inputs (scenarios, gains, a linearised plant) and returns a
+JSON-able dict of arrays and numbers; nothing here holds state or caches (see
+`ehopt.design.session`). Methods:
+
+- step responses: `ehopt.sim.closed_loop.simulate` on the exact plant (stick/slip
+  friction, hard saturation, deadband), one per scenario, metrics by
+  `SimResult.step_metrics` (10-90 % rise, overshoot and final error in % of the step,
+  2 % settling), exactly what ``ehopt simulate`` prints;
+- the zero-overshoot bound is the target ``A`` itself (no overshoot: the load angle stays
+  on the start side of it); the time-optimal trajectory is the minimum-rise-time OCP of
+  `ehopt.limit.time_optimal` resampled on the response grid (held after its arrival);
+- root locus over Kp at the current Kd (`ehopt.linear.analysis.gain_locus`) with the
+  current closed-loop poles, and the open-loop Bode of the loop broken at the valve input
+  (`ehopt.linear.linearization.loop_transfer`) with its gain and phase margins;
+- the landscape: the worst exact rise time over the scenarios on a log (Kp, Kd) grid,
+  blank where any scenario overshoots beyond the tolerance or never rises.
+"""
+
+from __future__ import annotations
+
+import base64
+import math
+from collections.abc import Sequence
+
+import control as ct
+import numpy as np
+
+from ehopt.linear.analysis import Locus, gain_locus
+from ehopt.linear.linearization import LinearPlant, closed_loop, loop_transfer
+from ehopt.model.references import step
+from ehopt.sim.closed_loop import SimResult, simulate
+from ehopt.tuning.gains import Scenario
+
+__all__ = [
+    "DT",
+    "kp_locus",
+    "landscape_grid",
+    "limit_on_grid",
+    "packed",
+    "unpacked",
+    "linear_view",
+    "step_runs",
+    "step_view",
+]
+
+DT = 1e-3  # output step of the page's responses [s] (as `ehopt simulate --dt`)
+BODE_W = np.geomspace(1.0, 3e4, 320)  # rad/s
+LOCUS_FAR = 3000.0  # rad/s: poles faster than this are listed, not zoomed to
+_DIGITS = 7
+
+
+def _arr(a) -> list:
+    """Rounded list with NaN/inf as None (strict JSON)."""
+    a = np.round(np.asarray(a, dtype=float), _DIGITS)
+    out = a.tolist()
+    if not np.all(np.isfinite(a)):
+        out = [v if math.isfinite(v) else None for v in out]
+    return out
+
+
+def packed(a) -> str:
+    """A float array as base64 of little-endian float32 (the page decodes it to a
+    Float32Array): a 1000-sample series costs 0.1 ms instead of 1.5 ms as JSON numbers."""
+    return base64.b64encode(np.asarray(a, dtype="<f4").tobytes()).decode("ascii")
+
+
+def unpacked(text: str) -> np.ndarray:
+    """The inverse of `packed` (float32 values as float64)."""
+    return np.frombuffer(base64.b64decode(text), dtype="<f4").astype(float)
+
+
+def _num(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def step_runs(scenarios: Sequence[Scenario], kp: float, kd: float) -> list[SimResult]:
+    """Exact closed-loop step response of every scenario at (kp, kd), output step `DT`."""
+    return [simulate(sc.params, kp, kd, step(sc.amplitude), sc.t_final, dt=DT) for sc in scenarios]
+
+
+def limit_on_grid(limit, t: np.ndarray) -> dict:
+    """A `TimeOptimalResult` on the grid ``t``: load angle interpolated, drive held.
+
+    After its arrival time the trajectory holds the final angle at the hold drive.
+    """
+    theta = np.interp(t, limit.t, limit.theta_load)  # held at the last node after t_end
+    k = np.searchsorted(limit.t, t, side="right") - 1
+    u = np.where(k < len(limit.u), limit.u[np.clip(k, 0, len(limit.u) - 1)], limit.u_hold)
+    return {
+        "theta_load": packed(theta),
+        "u": packed(u),
+        "rise_time_s": _num(limit.rise_time_s),
+        "arrival_time_s": _num(limit.arrival_time_s),
+    }
+
+
+def step_view(
+    scenarios: Sequence[Scenario], runs: Sequence[SimResult], limits: Sequence[dict | None]
+) -> list[dict]:
+    """Per scenario: time grid, exact load angle and drive, metrics, bound and the limit.
+
+    The series (``t``, ``theta_load``, ``u`` and the limit's) are `packed` float32.
+
+    ``limits`` holds per scenario ``{"status": "ready", "result": TimeOptimalResult}``,
+    ``{"status": "failed", "message": ...}``, ``{"status": "pending"}`` or None (off).
+    """
+    out = []
+    for sc, r, lim in zip(scenarios, runs, limits, strict=True):
+        m = r.step_metrics().to_dict()
+        block = {
+            "name": sc.name,
+            "amplitude": sc.amplitude,
+            "t_final": sc.t_final,
+            "n": len(r.t),
+            "t": packed(r.t),
+            "theta_load": packed(r.theta_load),
+            "u": packed(r.u),
+            "u_max": sc.params.u_max,
+            "bound": sc.amplitude,
+            "metrics": m,
+            "friction_events": len(r.events),
+            "limit": {"status": "off"},
+        }
+        if lim is not None:
+            block["limit"] = {"status": lim["status"], "message": lim.get("message")}
+            if lim["status"] == "ready":
+                res = lim["result"]
+                block["limit"] |= limit_on_grid(res, r.t)
+                rise = m["rise_time_s"]
+                block["ratio_to_limit"] = None if rise is None else rise / res.rise_time_s
+        out.append(block)
+    return out
+
+
+def _view(points: np.ndarray) -> dict:
+    """Axis box around the poles slower than `LOCUS_FAR` (the fast ones are listed)."""
+    pts = points[np.isfinite(points)]
+    near = pts[np.abs(pts) < LOCUS_FAR]
+    near = near if near.size else pts
+    re_lo = min(float(np.min(near.real)), -1.0)
+    im = max(float(np.max(np.abs(near.imag))), 0.3 * abs(re_lo))
+    far = sorted({round(float(p.real)) for p in pts if abs(p) >= LOCUS_FAR})
+    return {"x": [1.15 * re_lo, 0.15 * abs(re_lo)], "y": [-1.15 * im, 1.15 * im], "far": far}
+
+
+def _complex(values) -> list[list[float | None]]:
+    values = np.asarray(values, dtype=complex).ravel()
+    return [_arr(values.real), _arr(values.imag)]
+
+
+def kp_locus(plant: LinearPlant, kd: float, kp_range: tuple[float, float]) -> Locus:
+    """Closed-loop poles over Kp on ``kp_range`` (240 log-spaced gains) at a fixed Kd."""
+    return gain_locus(plant, "kp", kd, np.geomspace(*kp_range, 240))
+
+
+def linear_view(
+    plant: LinearPlant,
+    kp: float,
+    kd: float,
+    kp_range: tuple[float, float],
+    locus: Locus | None = None,
+) -> dict:
+    """Root locus over Kp (Kd fixed), current poles, open-loop Bode and margins.
+
+    Parameters
+    ----------
+    plant : the plant linearised at the chosen operating point
+    kp, kd : current gains
+    kp_range : (lo, hi) of the locus gains
+    locus : `kp_locus` of this plant and Kd, if cached (it does not depend on Kp)
+    """
+    if locus is None:
+        locus = kp_locus(plant, kd, kp_range)
+    branches = [_complex(locus.loci[:, j]) for j in range(locus.loci.shape[1])]
+    L = loop_transfer(plant, kp, kd)
+    # the margins as `ehopt.linear.linearization.margins_of` has them (same python-control
+    # call), without its closed-loop bandwidth, which costs more than all the rest here
+    gm, pm, _, wpc, wgc, _ = ct.stability_margins(L)
+    poles = np.linalg.eigvals(closed_loop(plant, kp, kd).A)
+    loop_open = plant.valve_slope == 0 or plant.friction == "stuck"
+    bode = None
+    if not loop_open:
+        h = np.asarray(ct.frequency_response(L, BODE_W).complex).ravel()
+        bode = {
+            "w": _arr(BODE_W),
+            "mag_db": _arr(20 * np.log10(np.abs(h))),
+            "phase_deg": _arr(np.degrees(np.unwrap(np.angle(h)))),
+        }
+    pts = np.concatenate([locus.loci.ravel(), locus.open_loop_poles, poles])
+    return {
+        "operating_point": plant.op.spec.describe(),
+        "regime": plant.op.regime.describe(),
+        "notes": list(plant.kinks),
+        "loop_open": loop_open,
+        "margins": {
+            "gain_margin_db": _num(20 * math.log10(gm)) if gm > 0 else None,
+            "phase_margin_deg": _num(pm),
+            "gain_crossover_rad_s": _num(wgc),
+            "phase_crossover_rad_s": _num(wpc),
+            "stable": bool(np.all(poles.real < 0)),
+        },
+        "poles": _complex(poles),
+        "locus": {
+            "kd": kd,
+            "kp": [float(locus.gains[0]), float(locus.gains[-1])],
+            "branches": branches,
+            "open_loop_poles": _complex(locus.open_loop_poles),
+            "zeros": _complex(locus.zeros),
+        },
+        "view": _view(pts),
+        "bode": bode,
+    }
+
+
+def landscape_grid(
+    scenarios: Sequence[Scenario], kp: np.ndarray, kd: np.ndarray, overshoot_tol_pct: float
+) -> dict:
+    """Worst exact rise time and overshoot over the scenarios on the grid (rows Kd, cols Kp).
+
+    ``rise_ok_s`` is the rise time where no scenario overshoots beyond
+    ``overshoot_tol_pct`` and all rise; NaN elsewhere.
+    """
+    rise = np.full((len(kd), len(kp)), np.nan)
+    over = np.full_like(rise, np.nan)
+    for i, d in enumerate(kd):
+        for j, p in enumerate(kp):
+            worst_r, worst_o = 0.0, 0.0
+            for sc in scenarios:
+                m = simulate(sc.params, p, d, step(sc.amplitude), sc.t_final).step_metrics()
+                worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
+                worst_o = max(worst_o, m.overshoot_pct)
+            rise[i, j], over[i, j] = worst_r, worst_o
+    return landscape_payload(kp, kd, rise, over, overshoot_tol_pct)
+
+
+def landscape_payload(kp, kd, rise, over, overshoot_tol_pct: float) -> dict:
+    """The page's landscape from worst-case rise [s] and overshoot [%] grids."""
+    rise = np.asarray(rise, dtype=float)
+    over = np.asarray(over, dtype=float)
+    ok = np.isfinite(rise) & np.isfinite(over) & (over <= overshoot_tol_pct)
+    rise_ok = np.where(ok, rise, np.nan)
+    return {
+        "kp": _arr(kp),
+        "kd": _arr(kd),
+        "rise_ok_s": [_arr(row) for row in rise_ok],
+        "overshoot_pct": [_arr(row) for row in over],
+        "overshoot_tol_pct": overshoot_tol_pct,
+    }
