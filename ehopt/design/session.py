@@ -82,8 +82,9 @@ class Worker:
         with self._cv:
             if key in self.results or key == self._running:
                 return
+            queued = [f for k, f in self._queue if k == key]  # asked again: move it up
             self._queue = [(k, f) for k, f in self._queue if k != key]
-            self._queue.append((key, fn))
+            self._queue.append((key, queued[0] if queued else fn))
             del self._queue[: -self._depth]
             self._cv.notify()
 
@@ -199,17 +200,31 @@ class DesignSession:
     study : the tuning study (its scenarios, parameters, tolerances and NLP settings)
     quick : tune from here with the quick NLP settings; coarse landscape when computed
     tune_results : folder of a saved ``tune_pd`` run of this study (summary.json), or None
+    study_text : the study's TOML when it was not read from a file (default: its file's
+        text, or the built-in study's)
     """
 
-    def __init__(self, study: Study, *, quick: bool = False, tune_results: Path | None = None):
+    def __init__(
+        self,
+        study: Study,
+        *,
+        quick: bool = False,
+        tune_results: Path | None = None,
+        study_text: str | None = None,
+    ):
         self.study = study
         self.quick = quick
         # the study's own text, for the study file a save writes (see `ehopt.design.save`)
-        if study.source == "<default>":
-            self.study_text, self.study_dir = DEFAULT_STUDY_TOML, None
-        else:
+        self.study_dir = None
+        if study_text is not None:
+            self.study_text = study_text
+        elif study.source == "<default>":
+            self.study_text = DEFAULT_STUDY_TOML
+        elif Path(study.source).is_file():
             self.study_text = Path(study.source).read_text()
             self.study_dir = Path(study.source).resolve().parent
+        else:
+            raise ValueError(f"study {study.source!r} is no file: pass its TOML as study_text")
         self.specs = _page_specs(study)
         base = study.base
         self.scenario_params = tuple(
