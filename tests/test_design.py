@@ -171,8 +171,8 @@ def test_linear_view_matches_loop_margins(session, op):
         want = getattr(ref, key)
         assert (m[key] is None) if not math.isfinite(want) else m[key] == pytest.approx(want)
     poles = np.array(out["poles"][0]) + 1j * np.array(out["poles"][1])
-    np.testing.assert_allclose(np.sort_complex(poles), np.sort_complex(np.array(ref.closed_loop_poles)),
-                               rtol=1e-6)  # fmt: skip
+    want = np.sort_complex(np.array(ref.closed_loop_poles))
+    np.testing.assert_allclose(np.sort_complex(poles), want, rtol=1e-6)
     assert m["stable"] == ref.stable
     assert out["loop_open"] == (op == "saturated") and (out["bode"] is None) == out["loop_open"]
     if not out["loop_open"]:  # one branch per closed-loop pole

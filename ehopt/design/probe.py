@@ -84,10 +84,12 @@ def start_server(*args: str, cwd: Path | None = None, timeout: float = 180.0):
         if match:
             # keep reading its output, so a chatty server never blocks on a full pipe
             proc.output = seen
-            threading.Thread(target=lambda: seen.extend(proc.stdout), daemon=True).start()
+            proc.reader = threading.Thread(target=lambda: seen.extend(proc.stdout), daemon=True)
+            proc.reader.start()
             return proc, match.group(1)
     proc.kill()
     proc.wait()
+    proc.stdout.close()
     raise RuntimeError("ehopt design did not start:\n" + "".join(seen))
 
 
@@ -101,7 +103,8 @@ def stop_server(proc, signal_name: str = "SIGINT", timeout: float = 30.0) -> tup
     except subprocess.TimeoutExpired:
         proc.kill()
         code = proc.wait()
-    time.sleep(0.2)  # the reader thread takes the last lines
+    proc.reader.join(timeout=10)  # it reads to the end of the output
+    proc.stdout.close()
     return code, "".join(proc.output)
 
 

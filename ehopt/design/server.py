@@ -143,7 +143,15 @@ def create_app(session: DesignSession) -> Starlette:
         Route("/api/save", guarded(save), methods=["POST"]),
         Mount("/static", StaticFiles(packages=[("ehopt.design", "static")])),
     ]
-    return Starlette(routes=routes)
+
+    async def not_found(request: Request, exc) -> Response:
+        return _error(f"no such page: {request.url.path}", 404, "path", request.url.path)
+
+    async def wrong_method(request: Request, exc) -> Response:
+        return _error(f"{request.method} is not allowed on {request.url.path}", 405, "method",
+                      request.method)  # fmt: skip
+
+    return Starlette(routes=routes, exception_handlers={404: not_found, 405: wrong_method})
 
 
 def bind(port: int) -> socket.socket:
