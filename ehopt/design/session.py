@@ -240,7 +240,8 @@ class DesignSession:
         kp0 = min(max(o.kp_initial, 0.05), o.kp_max)
         self.saved, self.saved_source = self._read_saved(tune_results)
         if self.saved is not None and self.saved.get("pd"):
-            kp0, kd0 = self.saved["pd"]["kp"], self.saved["pd"]["kd"]
+            # the page starts at the saved optimum, to the 6 digits its fields show
+            kp0, kd0 = (float(f"{self.saved['pd'][k]:.6g}") for k in ("kp", "kd"))
         else:
             kd0 = o.kd_initial
         fields: list[FieldSpec] = list(gain_fields(kp0, kd0, o.kp_max, o.kd_max))

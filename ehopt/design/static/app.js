@@ -14,6 +14,7 @@ const S = {
   cfg: null,
   fields: {},          // key -> field spec
   good: null,          // last state the server accepted
+  want: null,          // last state asked for (the base of the next change)
   inflight: {},        // kind -> true
   pending: {},         // kind -> {state, meta}
   latencies: [],       // ms, input event -> step response drawn
@@ -72,6 +73,7 @@ function request(kind, state, meta = {}) {
       HANDLERS[kind](res.data, meta);
       if (meta.then) meta.then();
     } else {
+      if (kind === "step") S.want = null;  // the rejected value goes; the last good stays
       showError(res.data, meta);
     }
   }).catch((e) => setStatus(`request failed: ${e}`, true)).finally(() => {
@@ -120,8 +122,10 @@ function setStatus(text, bad = false) {
 /* A change of one or more fields: the step responses first; once they are drawn (and
  * so the state accepted), the slower views, so they never delay the step responses. */
 function change(updates, meta = {}) {
-  const state = withValues(S.good, updates);
+  const state = withValues(S.want || S.good, updates);
+  S.want = state;
   const keys = Object.keys(updates);
+  for (const key of keys) clearError(key);  // judged anew by this request
   const landscape = meta.all || keys.some((k) => k.startsWith("amp.") || k.startsWith("param."));
   const then = () => {
     request("linear", state, {keys});
@@ -183,7 +187,7 @@ function syncInputs(accepted = []) {
     const v = Number(stateValue(S.good, f.key));
     const text = $(`in-${f.key}`);
     const typing = document.activeElement === text && !accepted.includes(f.key);
-    if (!text.classList.contains("invalid") && !typing) text.value = fmt(v, 6);
+    if (!text.classList.contains("invalid") && !typing) text.value = fmt(v, 10);
     $(`slider-${f.key}`).value = toSlider(f, v);
   }
   $("op").value = S.good.op;

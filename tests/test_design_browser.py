@@ -1,0 +1,225 @@
+"""The design page in a real browser: Playwright (PyPI) driving Debian's Chromium.
+
+Moving a slider shows the metrics ``ehopt simulate`` prints for those gains; clicking
+the landscape moves the gains there; bad input shows an inline message and keeps the
+last good state; two tabs work at once; tune from here (``--quick``) moves the
+sliders to the NLP's result; save writes a study file; the latency of 20 slider moves
+is measured (a generous bound only: the machine is shared) and written with a
+screenshot into the test's folder (``studies/design_page.py`` writes the committed
+``results/design``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from ehopt import cli
+from ehopt.design.probe import (
+    chromium_path,
+    launch,
+    measure_latency,
+    move_slider,
+    start_server,
+    stop_server,
+    wait_ready,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+sync_api = pytest.importorskip(
+    "playwright.sync_api", reason="playwright not installed (pip install playwright)"
+)
+pytest.importorskip("uvicorn", reason="the design extra (starlette, uvicorn) is not installed")
+if chromium_path() is None:
+    pytest.skip("Chromium not installed (apt-get install chromium): the design page is untested "
+                "in a browser", allow_module_level=True)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def server():
+    proc, url = start_server("--quick", cwd=ROOT)
+    yield url
+    code, out = stop_server(proc, "SIGINT")
+    assert code == 0 and "Traceback" not in out, out
+
+
+@pytest.fixture(scope="module")
+def browser(server):
+    with sync_api.sync_playwright() as pw:
+        b = launch(pw)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def page(browser, server):
+    p = browser.new_page(viewport={"width": 1500, "height": 1250})
+    errors = []
+    p.on("pageerror", lambda e: errors.append(str(e)))
+    p.goto(server)
+    wait_ready(p)
+    yield p
+    assert not errors, errors
+    p.close()
+
+
+def simulate_json(kp: str, kd: str, amplitude: float, capsys) -> dict:
+    code = cli.main(["simulate", "--kp", kp, "--kd", kd, "--amplitude", str(amplitude),
+                     "--t-final", "1", "--json", "--out", "/dev/null"])  # fmt: skip
+    assert code == 0
+    return json.loads(capsys.readouterr().out)["metrics"]
+
+
+def shown(page, i: int, key: str) -> tuple[str, float | None]:
+    cell = page.locator(f"#m-{i}-{key}")
+    value = cell.get_attribute("data-value")
+    return cell.inner_text(), None if value is None else float(value)
+
+
+def check_metrics_equal_simulate(page, capsys) -> None:
+    kp, kd = page.locator("#in-kp").input_value(), page.locator("#in-kd").input_value()
+    assert page.locator("#metrics").get_attribute("data-kp") == kp
+    for i, amp in enumerate((1.0, -0.65)):
+        want = simulate_json(kp, kd, amp, capsys)
+        for key, name, unit in (("rise", "rise_time_s", 1e3), ("overshoot", "overshoot_pct", 1),
+                                ("final_error", "final_error_pct", 1),
+                                ("settling", "settling_time_s", 1e3)):  # fmt: skip
+            text, value = shown(page, i, key)
+            assert value == pytest.approx(want[name], rel=1e-12, abs=1e-15), (key, text)
+            shown_number = float(re.match(r"-?[\d.e+-]+", text).group())
+            assert shown_number == pytest.approx(unit * want[name], rel=6e-4, abs=1e-12), text
+
+
+def test_slider_move_shows_what_ehopt_simulate_prints(page, capsys):
+    before = page.locator("#in-kp").input_value()
+    move_slider(page, "kp", 3, "ArrowLeft")
+    assert page.locator("#in-kp").input_value() != before
+    check_metrics_equal_simulate(page, capsys)
+    move_slider(page, "kd", 40, "ArrowLeft")  # less damping: overshoot
+    check_metrics_equal_simulate(page, capsys)
+    text, value = shown(page, 0, "overshoot")
+    assert value > 0.01 and page.locator("#m-0-overshoot").get_attribute("class") == "bad"
+
+
+def test_clicking_the_landscape_moves_the_gains_there(page, capsys):
+    drawn = page.evaluate("window.ehoptDesign.drawn()")
+    at = page.evaluate("window.ehoptDesign.landscapePoint(10, 7)")
+    page.mouse.click(at["x"], at["y"])
+    page.wait_for_function(f"window.ehoptDesign.drawn() > {drawn}")
+    kp, kd = (float(page.locator(f"#in-{k}").input_value()) for k in ("kp", "kd"))
+    assert kp == pytest.approx(10, rel=0.02) and kd == pytest.approx(7, rel=0.02)
+    check_metrics_equal_simulate(page, capsys)
+    assert "saved" in page.locator("#land-status").inner_text()
+
+
+def test_bad_input_shows_a_message_and_keeps_the_last_good_state(page):
+    kp_good = page.locator("#metrics").get_attribute("data-kp")
+    rise_good = shown(page, 0, "rise")[1]
+    for text, words in (("abc", "Kp = 'abc' is not a number"),
+                        ("1e6", "Kp = 1e+06 is out of range [0.05, 100]")):  # fmt: skip
+        field = page.locator("#in-kp")
+        field.fill(text)
+        field.press("Enter")
+        page.wait_for_function(
+            "w => document.getElementById('msg-kp').textContent.includes(w)",
+            arg=words,
+            timeout=30_000,
+        )
+        assert words in page.locator("#msg-kp").inner_text()
+        assert "invalid" in field.get_attribute("class")
+        assert page.locator("#metrics").get_attribute("data-kp") == kp_good
+        assert shown(page, 0, "rise")[1] == rise_good
+    tc = page.locator("#in-param\\.Tc")
+    tc.fill("-3")
+    tc.press("Enter")
+    page.wait_for_function("document.getElementById('msg-param.Tc').textContent.length > 0")
+    assert "Tc = -3 is out of range" in page.locator("#msg-param\\.Tc").inner_text()
+    # fixing the fields clears the messages and moves on
+    tc.fill("0.225")
+    tc.press("Enter")
+    drawn = page.evaluate("window.ehoptDesign.drawn()")
+    page.locator("#in-kp").fill("20")
+    page.locator("#in-kp").press("Enter")
+    page.wait_for_function(f"window.ehoptDesign.drawn() > {drawn}")
+    page.wait_for_function("document.getElementById('msg-kp').textContent === ''")
+    assert page.locator("#metrics").get_attribute("data-kp") == "20"
+
+
+def test_two_tabs_at_once(browser, server, page, capsys):
+    other = browser.new_page(viewport={"width": 1300, "height": 1000})
+    try:
+        other.goto(server)
+        wait_ready(other)
+        move_slider(other, "kd", 30, "ArrowRight")
+        move_slider(page, "kp", 5, "ArrowRight")
+        assert other.locator("#in-kd").input_value() != page.locator("#in-kd").input_value()
+        check_metrics_equal_simulate(other, capsys)
+        check_metrics_equal_simulate(page, capsys)
+    finally:
+        other.close()
+
+
+def test_tune_from_here_moves_the_sliders_to_the_result(page, capsys):
+    page.locator("#in-kp").fill("3")  # the study's own starting gains
+    page.locator("#in-kp").press("Enter")
+    page.locator("#in-kd").fill("3.5")
+    page.locator("#in-kd").press("Enter")  # sent while the Kp change may still be computing
+    page.wait_for_function("document.getElementById('metrics').dataset.kd === '3.5'")
+    assert page.locator("#metrics").get_attribute("data-kp") == "3"
+    page.locator("#tune").click()
+    page.wait_for_function("['done', 'failed'].includes(document.getElementById('tune').dataset.status)",
+                           timeout=400_000)  # fmt: skip
+    log = page.locator("#tune-log").inner_text()
+    message = page.locator("#msg-tune").inner_text()
+    assert "warm start at Kp = 3, Kd = 3.5 (quick settings)" in log
+    assert "stage 1/2" in log
+    assert page.locator("#tune").get_attribute("data-status") == "done", message
+    m = re.search(r"Kp = ([\d.e+-]+), Kd = ([\d.e+-]+)", message)
+    page.wait_for_function(f"document.getElementById('metrics').dataset.kp === '{m.group(1)}'")
+    assert page.locator("#in-kp").input_value() == m.group(1)
+    assert page.locator("#in-kd").input_value() == m.group(2)
+    check_metrics_equal_simulate(page, capsys)
+
+
+def test_save_writes_a_study_file_for_the_gains(page, tmp_path):
+    from ehopt.tuning.study_file import load_study
+
+    page.locator("#folder").fill(str(tmp_path / "saved"))
+    page.locator("#save").click()
+    page.wait_for_function("document.getElementById('save-note').textContent.startsWith('wrote')",
+                           timeout=300_000)  # fmt: skip
+    study = load_study(tmp_path / "saved" / "study.toml")
+    assert study.options.kp_initial == float(page.locator("#in-kp").input_value())
+    assert (tmp_path / "saved" / "report.html").is_file()
+    page.locator("#folder").fill("")
+    page.locator("#save").click()
+    page.wait_for_function("document.getElementById('msg-folder').textContent.length > 0")
+    assert "name a folder" in page.locator("#msg-folder").inner_text()
+
+
+def test_latency_of_slider_moves_and_a_screenshot(page, tmp_path):
+    page.locator("#in-kp").fill("26.18")
+    page.locator("#in-kp").press("Enter")
+    page.locator("#in-kd").fill("16.96")
+    page.locator("#in-kd").press("Enter")
+    page.wait_for_function("document.getElementById('metrics').dataset.kd === '16.96'")
+    lat = measure_latency(page, moves=20)
+    assert len(lat["latency_ms"]) == 20
+    # not the 150 ms target (a shared machine): a bound that only a broken page misses
+    assert lat["p95_ms"] < 3000, lat
+    (tmp_path / "latency.json").write_text(json.dumps(lat, indent=2))
+    page.screenshot(path=str(tmp_path / "screenshot.png"), full_page=True)
+    assert (tmp_path / "screenshot.png").stat().st_size > 50_000
+
+
+def test_committed_latency_record_is_from_the_page():
+    path = ROOT / "results" / "design" / "latency.json"
+    rec = json.loads(path.read_text())
+    assert rec["moves"] == len(rec["latency_ms"]) >= 20
+    assert rec["p95_ms"] == pytest.approx(
+        sorted(rec["latency_ms"])[0] * 0 + __import__("numpy").percentile(rec["latency_ms"], 95)
+    )
+    assert (ROOT / "results" / "design" / "screenshot.png").stat().st_size > 50_000
