@@ -70,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     write_atomic(args.out / "screenshot.png", lambda p: p.write_bytes(shot))
     write_atomic(args.out / "latency.json",
                  lambda p: p.write_text(json.dumps(jsonable(record), indent=2) + "\n"))  # fmt: skip
+    for name in ("screenshot.png", "latency.json"):
+        (args.out / name).chmod(0o644)  # mkstemp made them private
     print(f"design_page: {args.moves} Kp slider moves: latency p50 {lat['p50_ms']:.0f} ms, "
           f"p95 {lat['p95_ms']:.0f} ms, max {lat['max_ms']:.0f} ms (target p95 <= "
           f"{TARGET_P95_MS:g} ms); load average {load[0]:.2f}")  # fmt: skip

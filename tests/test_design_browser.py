@@ -15,6 +15,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ehopt import cli
@@ -170,8 +171,10 @@ def test_tune_from_here_moves_the_sliders_to_the_result(page, capsys):
     page.wait_for_function("document.getElementById('metrics').dataset.kd === '3.5'")
     assert page.locator("#metrics").get_attribute("data-kp") == "3"
     page.locator("#tune").click()
-    page.wait_for_function("['done', 'failed'].includes(document.getElementById('tune').dataset.status)",
-                           timeout=400_000)  # fmt: skip
+    page.wait_for_function(
+        "['done', 'failed'].includes(document.getElementById('tune').dataset.status)",
+        timeout=400_000,
+    )
     log = page.locator("#tune-log").inner_text()
     message = page.locator("#msg-tune").inner_text()
     assert "warm start at Kp = 3, Kd = 3.5 (quick settings)" in log
@@ -219,7 +222,6 @@ def test_committed_latency_record_is_from_the_page():
     path = ROOT / "results" / "design" / "latency.json"
     rec = json.loads(path.read_text())
     assert rec["moves"] == len(rec["latency_ms"]) >= 20
-    assert rec["p95_ms"] == pytest.approx(
-        sorted(rec["latency_ms"])[0] * 0 + __import__("numpy").percentile(rec["latency_ms"], 95)
-    )
+    assert rec["p95_ms"] == pytest.approx(np.percentile(rec["latency_ms"], 95), abs=0.01)
+    assert rec["meets_target"] == (rec["p95_ms"] <= rec["target_p95_ms"] == 150)
     assert (ROOT / "results" / "design" / "screenshot.png").stat().st_size > 50_000

@@ -487,8 +487,11 @@ function setLims(u, lims, x, y) {
 }
 
 function landscapeLegend(lo, hi) {
-  const marks = [["circle", "#fff", "current gains"], ["star", "#e53935", "NLP optimum"],
-                 ["diamond", "#d81b60", "deployable design"], ["triangle", "#ff9800", "tuned here"]];
+  const mk = S.cfg.markers;  // only the markers there are
+  const marks = [["circle", "#fff", "current gains"],
+                 ...(mk.nlp ? [["star", "#e53935", "NLP optimum"]] : []),
+                 ...(mk.deployable ? [["diamond", "#d81b60", "deployable design"]] : []),
+                 ["triangle", "#ff9800", "tuned here"]];
   $("land-legend").innerHTML =
     `<span><i style="background:linear-gradient(90deg,${viridis(0)},${viridis(0.5)},${viridis(1)})"></i>`
     + `${fmt(1e3 * lo)} … ${fmt(1e3 * hi)} ms</span><span><i style="background:#d9d9d9"></i>overshoot `
