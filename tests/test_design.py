@@ -74,6 +74,11 @@ def raw(session, **changes):
         ({"param_J": "1"}, "param.J", "cannot be set here"),
         ({"op": "moon"}, "op", "operating point 'moon' is not one of"),
         ({"colour": "red"}, "colour", "unknown field 'colour'"),
+        ({"impl": {"ts": 3e-4, "delay": 0}}, "impl.ts", "Ts = 0.0003 s: choose one of"),
+        ({"impl": {"ts": 1e-3, "delay": 1.5}}, "impl.delay", "a whole number of samples"),
+        ({"impl": {"ts": 1e-3, "delay": 9}}, "impl.delay", "delay = 9 is out of range [0, 7]"),
+        ({"impl": {"ts": 0, "delay": 2}}, "impl.delay", "needs a sampled controller"),
+        ({"impl": {"ts": 1e-3, "bits": 2}}, "impl", "impl must be an object"),
     ],
 )
 def test_bad_fields_are_named_with_their_value(session, changes, field, words):
@@ -139,6 +144,22 @@ def test_step_view_is_the_exact_simulation(session, capsys):
                      "--t-final", "1", "--json", "--out", "/dev/null"])  # fmt: skip
     printed = json.loads(capsys.readouterr().out)
     assert code == 0 and printed["metrics"] == out["scenarios"][1]["metrics"]
+
+
+def test_sampled_delayed_controller_is_the_sampled_simulation(session, capsys):
+    st = session.parse(raw(session, kp="20", kd="12", impl={"ts": "0.002", "delay": "1"}))
+    assert st.implementation.sample_time_s == 0.002 and st.implementation.delay_samples == 1
+    out = session.step(st)
+    assert "sampled at 500 Hz" in out["implementation"]
+    ref = simulate(session.nominal, 20.0, 12.0, step(1.0), 1.0, dt=views.DT,
+                   implementation=st.implementation).step_metrics().to_dict()  # fmt: skip
+    assert out["scenarios"][0]["metrics"] == ref
+    code = cli.main(["simulate", "--kp", "20", "--kd", "12", "--amplitude", "1", "--t-final",
+                     "1", "--sample-time", "0.002", "--delay-samples", "1", "--json",
+                     "--out", "/dev/null"])  # fmt: skip
+    assert code == 0 and json.loads(capsys.readouterr().out)["metrics"] == ref
+    analog = session.step(session.parse(raw(session, kp="20", kd="12")))
+    assert analog["scenarios"][0]["metrics"] != ref  # the delay shows
 
 
 def test_the_limit_arrives_and_is_drawn_on_the_response_grid(session):

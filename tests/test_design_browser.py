@@ -67,9 +67,9 @@ def page(browser, server):
     p.close()
 
 
-def simulate_json(kp: str, kd: str, amplitude: float, capsys) -> dict:
+def simulate_json(kp: str, kd: str, amplitude: float, capsys, extra=()) -> dict:
     code = cli.main(["simulate", "--kp", kp, "--kd", kd, "--amplitude", str(amplitude),
-                     "--t-final", "1", "--json", "--out", "/dev/null"])  # fmt: skip
+                     "--t-final", "1", "--json", "--out", "/dev/null", *extra])  # fmt: skip
     assert code == 0
     return json.loads(capsys.readouterr().out)["metrics"]
 
@@ -83,8 +83,10 @@ def shown(page, i: int, key: str) -> tuple[str, float | None]:
 def check_metrics_equal_simulate(page, capsys) -> None:
     kp, kd = page.locator("#in-kp").input_value(), page.locator("#in-kd").input_value()
     assert page.locator("#metrics").get_attribute("data-kp") == kp
+    ts, delay = (page.locator(f"#in-impl\\.{k}").input_value() for k in ("ts", "delay"))
+    extra = () if float(ts) == 0 else ("--sample-time", ts, "--delay-samples", delay)
     for i, amp in enumerate((1.0, -0.65)):
-        want = simulate_json(kp, kd, amp, capsys)
+        want = simulate_json(kp, kd, amp, capsys, extra)
         for key, name, unit in (("rise", "rise_time_s", 1e3), ("overshoot", "overshoot_pct", 1),
                                 ("final_error", "final_error_pct", 1),
                                 ("settling", "settling_time_s", 1e3)):  # fmt: skip
@@ -103,6 +105,26 @@ def test_slider_move_shows_what_ehopt_simulate_prints(page, capsys):
     check_metrics_equal_simulate(page, capsys)
     text, value = shown(page, 0, "overshoot")
     assert value > 0.01 and page.locator("#m-0-overshoot").get_attribute("class") == "bad"
+
+
+def test_sample_time_and_delay_show_the_sampled_loop(page, capsys):
+    drawn = page.evaluate("window.ehoptDesign.drawn()")
+    move_slider(page, "impl.ts", 5)  # 0 -> 1 ms (TS_CHOICES)
+    move_slider(page, "impl.delay", 1)
+    assert page.locator("#in-impl\\.ts").input_value() == "0.001"
+    assert page.locator("#in-impl\\.delay").input_value() == "1"
+    assert page.evaluate("window.ehoptDesign.drawn()") >= drawn + 2
+    assert "sampled at 1000 Hz" in page.locator("#status").inner_text()
+    check_metrics_equal_simulate(page, capsys)
+    field = page.locator("#in-impl\\.ts")
+    field.fill("0.0003")
+    field.press("Enter")
+    page.wait_for_function("document.getElementById('msg-impl.ts').textContent.length > 0")
+    assert "choose one of" in page.locator("#msg-impl\\.ts").inner_text()
+    move_slider(page, "impl.delay", 1, "ArrowLeft")
+    move_slider(page, "impl.ts", 5, "ArrowLeft")  # back to the analog loop
+    assert page.locator("#in-impl\\.ts").input_value() == "0"
+    check_metrics_equal_simulate(page, capsys)
 
 
 def test_clicking_the_landscape_moves_the_gains_there(page, capsys):

@@ -8,7 +8,10 @@ shows that message beside the field and keeps its last good state.
 
 Fields (keys as the page sends them): ``kp``, ``kd`` (log sliders), ``amp.<i>``
 (signed step of scenario i [rad]), ``param.<name>`` for the parameters users doubt
-most (`OVERRIDES`: Tc, Le, Kh, B, u_max, SI units) and ``op`` (a named operating point).
+most (`OVERRIDES`: Tc, Le, Kh, B, u_max, SI units), ``op`` (a named operating point)
+and the implementation of the controller (`ehopt.model.implementation`): ``impl.ts``
+(sample time [s], 0 for the analog loop, else one of `TS_CHOICES`, which divide or are
+multiples of the page's 1 ms output step) and ``impl.delay`` (delay [samples]).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from ehopt.model.implementation import MAX_DELAY_SAMPLES, Implementation
 from ehopt.model.params import PHYSICAL_BOUNDS, ParameterError, Params
 
 __all__ = [
@@ -25,7 +29,9 @@ __all__ = [
     "DesignState",
     "FieldError",
     "FieldSpec",
+    "TS_CHOICES",
     "gain_fields",
+    "implementation_fields",
     "parse_number",
     "parse_state",
 ]
@@ -37,6 +43,8 @@ AMPLITUDE_RANGE = (0.01, 3.0)  # |step| [rad, load angle]; 3 rad is ~170 deg at 
 # u_max has no physical bound in ehopt.model.params: 0.05 V barely opens the valve past the
 # breakaway drive, 10 V is the operational amplifier's output range.
 U_MAX_RANGE = (0.05, 10.0)
+# sample times [s]: each divides the 1 ms output step or is a whole multiple of it
+TS_CHOICES = (0.0, 1e-4, 2e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
 _SLIDER = {  # parameter -> (slider min, slider max, scale); the number field takes the full range
     "Tc": (0.0, 1.0, "lin"),
     "Le": (1e-12, 1e-9, "log"),
@@ -76,6 +84,7 @@ class FieldSpec:
     slider_lo, slider_hi, scale : slider range and ``"log"`` or ``"lin"`` mapping
     value : initial value
     help : one line shown on hover
+    choices : the only values allowed (the slider steps through them), or empty
     """
 
     key: str
@@ -88,9 +97,12 @@ class FieldSpec:
     scale: str
     value: float
     help: str = ""
+    choices: tuple[float, ...] = ()
 
     def to_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["choices"] = list(self.choices)
+        return d
 
 
 @dataclass(frozen=True)
@@ -103,6 +115,8 @@ class DesignState:
     amplitudes : signed step per scenario [rad], in the study's order
     overrides : ``{name: value}`` of `OVERRIDES` that differ from the study [SI]
     op : name of the operating point of the linear analysis
+    ts : sample time of the controller [s], 0 for the analog loop
+    delay : computation delay [samples] (sampled only)
     """
 
     kp: float
@@ -110,6 +124,16 @@ class DesignState:
     amplitudes: tuple[float, ...]
     overrides: tuple[tuple[str, float], ...]
     op: str
+    ts: float = 0.0
+    delay: int = 0
+
+    @property
+    def implementation(self) -> Implementation | None:
+        """The sampled controller (ideal converters, no noise), or None for the analog loop."""
+        if self.ts == 0:
+            return None
+        return Implementation(controller="sampled", sample_time_s=self.ts,
+                              delay_samples=self.delay)  # fmt: skip
 
     def to_dict(self) -> dict:
         return {
@@ -118,6 +142,7 @@ class DesignState:
             "amplitudes": list(self.amplitudes),
             "overrides": dict(self.overrides),
             "op": self.op,
+            "impl": {"ts": self.ts, "delay": self.delay},
         }
 
 
@@ -172,6 +197,38 @@ def override_field(name: str, value: float, params: Params) -> FieldSpec:
     )  # fmt: skip
 
 
+def implementation_fields() -> tuple[FieldSpec, ...]:
+    """Sample time (0: analog) and delay of the controller, as choices."""
+    return (
+        FieldSpec("impl.ts", "Ts", "s", 0.0, max(TS_CHOICES), 0.0, max(TS_CHOICES), "choice",
+                  0.0, "controller sample time; 0 is the paper's analog loop", TS_CHOICES),
+        FieldSpec("impl.delay", "delay", "samples", 0, MAX_DELAY_SAMPLES, 0, MAX_DELAY_SAMPLES,
+                  "choice", 0, "samples from reading the sensors to the valve (sampled only)",
+                  tuple(range(MAX_DELAY_SAMPLES + 1))),
+    )  # fmt: skip
+
+
+def _implementation(raw: object, fields: Mapping[str, FieldSpec]) -> tuple[float, int]:
+    if raw is None:
+        return 0.0, 0
+    if not isinstance(raw, Mapping) or set(raw) - {"ts", "delay"}:
+        raise FieldError("impl", raw, 'impl must be an object {"ts": seconds, "delay": samples}')
+    ts = parse_number("impl.ts", "Ts", raw.get("ts", 0.0), 0.0, fields["impl.ts"].hi)
+    if not any(abs(ts - c) <= 1e-12 for c in TS_CHOICES):
+        raise FieldError("impl.ts", raw.get("ts"), f"Ts = {ts:g} s: choose one of "
+                         f"{', '.join(f'{c:g}' for c in TS_CHOICES)} s (0: analog; each divides "
+                         "or is a multiple of the 1 ms output step)")  # fmt: skip
+    ts = min(TS_CHOICES, key=lambda c: abs(c - ts))
+    delay = parse_number("impl.delay", "delay", raw.get("delay", 0), 0, MAX_DELAY_SAMPLES)
+    if delay != int(delay):
+        raise FieldError("impl.delay", raw.get("delay"), f"delay = {delay:g}: a whole number "
+                         "of samples")  # fmt: skip
+    if delay and ts == 0:
+        raise FieldError("impl.delay", raw.get("delay"), f"delay = {int(delay)} samples needs "
+                         "a sampled controller: set Ts > 0")  # fmt: skip
+    return ts, int(delay)
+
+
 def _pick(raw: Mapping, key: str) -> object:
     if key not in raw:
         raise FieldError(key, None, f"missing field {key!r}")
@@ -189,7 +246,8 @@ def parse_state(
 
     Parameters
     ----------
-    raw : the request body: ``{"kp", "kd", "amplitudes": [...], "params": {...}, "op"}``
+    raw : the request body: ``{"kp", "kd", "amplitudes": [...], "params": {...}, "op",
+        "impl": {"ts", "delay"}}`` (``impl`` optional: the analog loop)
     fields : the page's `FieldSpec` by key (ranges)
     n_scenarios : number of step scenarios of the study
     base : the study's parameters (the overrides apply on top, checked by `Params`)
@@ -205,7 +263,7 @@ def parse_state(
     """
     if not isinstance(raw, Mapping):
         raise FieldError("state", raw, f"the state must be a JSON object, got {raw!r}")
-    unknown = sorted(set(raw) - {"kp", "kd", "amplitudes", "params", "op"})
+    unknown = sorted(set(raw) - {"kp", "kd", "amplitudes", "params", "op", "impl"})
     if unknown:
         raise FieldError(unknown[0], raw[unknown[0]], f"unknown field {unknown[0]!r}")
     gains = {}
@@ -253,4 +311,7 @@ def parse_state(
     op = _pick(raw, "op")
     if op not in op_names:
         raise FieldError("op", op, f"operating point {op!r} is not one of {', '.join(op_names)}")
-    return DesignState(gains["kp"], gains["kd"], tuple(amps), tuple(overrides.items()), op)
+    ts, delay = _implementation(raw.get("impl"), fields)
+    return DesignState(
+        gains["kp"], gains["kd"], tuple(amps), tuple(overrides.items()), op, ts, delay
+    )

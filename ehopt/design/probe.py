@@ -125,7 +125,7 @@ def wait_ready(page, timeout_ms: float = 120_000) -> None:
 
 def move_slider(page, key: str, presses: int = 1, direction: str = "ArrowRight") -> None:
     """Press an arrow key on a field's slider and wait for the step responses to redraw."""
-    slider = page.locator(f"#slider-{key}")
+    slider = page.locator("#slider-" + key.replace(".", "\\."))  # keys like impl.ts
     slider.focus()
     for _ in range(presses):
         drawn = page.evaluate("window.ehoptDesign.drawn()")

@@ -176,7 +176,7 @@ def save_design(session, state: DesignState, folder: object) -> dict:
     if (saved.options.kp_initial, saved.options.kd_initial) != (state.kp, state.kd):
         raise RuntimeError("the saved study file does not hold the page's gains")
     scenarios = session.scenarios(state)
-    runs = views.step_runs(scenarios, state.kp, state.kd)
+    runs = views.step_runs(scenarios, state.kp, state.kd, state.implementation)
     limits = [session.limit(sc, wait=LIMIT_WAIT_S) if study.time_optimal else None
               for sc in scenarios]  # fmt: skip
     params = session.params(state)
@@ -227,6 +227,10 @@ def save_design(session, state: DesignState, folder: object) -> dict:
             "description": study.description,
         },
         "gains": {"kp": state.kp, "kd": state.kd},
+        "implementation": None if state.implementation is None else state.implementation.to_dict(),
+        "implementation_text": "analog loop (the paper's)"
+        if state.implementation is None
+        else state.implementation.describe(),
         "overrides": dict(state.overrides),
         "operating_point": {
             "name": state.op,

@@ -32,6 +32,7 @@ from ehopt.design.inputs import (
     FieldSpec,
     amplitude_field,
     gain_fields,
+    implementation_fields,
     override_field,
     parse_state,
 )
@@ -247,6 +248,7 @@ class DesignSession:
         fields: list[FieldSpec] = list(gain_fields(kp0, kd0, o.kp_max, o.kd_max))
         fields += [amplitude_field(i, s.name, s.amplitude) for i, s in enumerate(self.specs)]
         fields += [override_field(n, getattr(self.nominal, n), self.nominal) for n in OVERRIDES]
+        fields += implementation_fields()
         self.fields = {f.key: f for f in fields}
         self.worker = Worker()
         self._plants: OrderedDict[tuple, LinearPlant | str] = OrderedDict()
@@ -374,12 +376,18 @@ class DesignSession:
         """Exact responses of every scenario at the state, with the limit when cached."""
         t0 = time.perf_counter()
         scenarios = self.scenarios(state)
-        runs = views.step_runs(scenarios, state.kp, state.kd)
+        try:
+            runs = views.step_runs(scenarios, state.kp, state.kd, state.implementation)
+        except ValueError as err:  # a study horizon that is no multiple of Ts
+            raise FieldError("impl.ts", state.ts, f"Ts = {state.ts:g} s: {err}") from None
         t_sim = time.perf_counter() - t0
         limits = [self.limit(sc) if self.study.time_optimal else None for sc in scenarios]
         return {
             "state": state.to_dict(),
             "scenarios": views.step_view(scenarios, runs, limits),
+            "implementation": "analog loop"
+            if state.implementation is None
+            else state.implementation.describe(),
             "simulate_ms": 1e3 * t_sim,
             "compute_ms": 1e3 * (time.perf_counter() - t0),
         }
@@ -478,6 +486,10 @@ class DesignSession:
         try:
             progress.say(f"warm start at Kp = {opts.kp_initial:.6g}, Kd = {opts.kd_initial:.6g}"
                          + (" (quick settings)" if self.quick else ""))  # fmt: skip
+            if state.implementation is not None:
+                progress.say("the NLP and its certification use the analog loop (the tuning "
+                             "NLP has no sampled model); the page then shows the result "
+                             f"sampled ({state.implementation.describe()})")  # fmt: skip
             nlp, cert, _, tightening = tune_and_certify(scenarios, opts, progress)
         except Exception as err:  # reported on the page; the server keeps serving
             job.status, job.message = "failed", f"{type(err).__name__}: {err}"

@@ -76,9 +76,20 @@ def _num(v) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def step_runs(scenarios: Sequence[Scenario], kp: float, kd: float) -> list[SimResult]:
-    """Exact closed-loop step response of every scenario at (kp, kd), output step `DT`."""
-    return [simulate(sc.params, kp, kd, step(sc.amplitude), sc.t_final, dt=DT) for sc in scenarios]
+def step_runs(
+    scenarios: Sequence[Scenario], kp: float, kd: float, implementation=None
+) -> list[SimResult]:
+    """Exact closed-loop step response of every scenario at (kp, kd), output step `DT`.
+
+    ``implementation``: an `ehopt.model.implementation.Implementation` (sampled, delayed
+    controller on the exact plant) or None for the analog loop.
+    """
+    return [
+        simulate(
+            sc.params, kp, kd, step(sc.amplitude), sc.t_final, dt=DT, implementation=implementation
+        )  # fmt: skip
+        for sc in scenarios
+    ]
 
 
 def limit_on_grid(limit, t: np.ndarray) -> dict:

@@ -79,6 +79,7 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
                 (
                     ("Kp", s["gains"]["kp"]),
                     ("Kd", s["gains"]["kd"]),
+                    ("controller", s.get("implementation_text", "analog loop")),
                     ("study", f"{s['study']['from_study']} ({s['study']['source']})"),
                     (
                         "parameter overrides",

@@ -41,6 +41,7 @@ const pct = (p) => (p === null || p === undefined) ? "–" : fmt(p) + " %";
 /* ---------------------------------------------------------------- state */
 function stateValue(state, key) {
   if (key === "kp" || key === "kd" || key === "op") return state[key];
+  if (key.startsWith("impl.")) return state.impl[key.slice(5)];
   if (key.startsWith("amp.")) return state.amplitudes[+key.slice(4)];
   if (key.startsWith("param.")) return state.params[key.slice(6)];
   return undefined;
@@ -49,6 +50,7 @@ function withValues(state, updates) {
   const s = JSON.parse(JSON.stringify(state));
   for (const [key, v] of Object.entries(updates)) {
     if (key === "kp" || key === "kd" || key === "op") s[key] = v;
+    else if (key.startsWith("impl.")) s.impl[key.slice(5)] = v;
     else if (key.startsWith("amp.")) s.amplitudes[+key.slice(4)] = v;
     else if (key.startsWith("param.")) s.params[key.slice(6)] = v;
   }
@@ -137,12 +139,18 @@ function change(updates, meta = {}) {
 /* ---------------------------------------------------------------- fields */
 const SLIDER_STEPS = 1000;
 function toSlider(f, v) {
+  if (f.choices.length) {  // the index of the nearest choice
+    let best = 0;
+    f.choices.forEach((c, k) => { if (Math.abs(c - v) < Math.abs(f.choices[best] - v)) best = k; });
+    return best;
+  }
   v = Math.min(Math.max(v, f.slider_lo), f.slider_hi);
   const x = f.scale === "log" ? Math.log(v / f.slider_lo) / Math.log(f.slider_hi / f.slider_lo)
     : (v - f.slider_lo) / (f.slider_hi - f.slider_lo);
   return Math.round(SLIDER_STEPS * x);
 }
 function fromSlider(f, pos) {
+  if (f.choices.length) return f.choices[pos];
   const x = pos / SLIDER_STEPS;
   return f.scale === "log" ? f.slider_lo * Math.pow(f.slider_hi / f.slider_lo, x)
     : f.slider_lo + x * (f.slider_hi - f.slider_lo);
@@ -153,7 +161,8 @@ function buildField(f, parent) {
   row.className = "field";
   row.title = f.help;
   row.innerHTML = `<label for="in-${f.key}">${f.label}</label>
-    <input type="range" id="slider-${f.key}" min="0" max="${SLIDER_STEPS}" step="1"
+    <input type="range" id="slider-${f.key}" min="0"
+           max="${f.choices.length ? f.choices.length - 1 : SLIDER_STEPS}" step="1"
            aria-label="${f.label} slider">
     <input type="text" id="in-${f.key}" data-field="${f.key}" inputmode="decimal"
            aria-label="${f.label}">
@@ -364,7 +373,8 @@ function drawStep(data, meta) {
   const table = $("metrics");
   table.dataset.kp = String(st.kp);
   table.dataset.kd = String(st.kd);
-  setStatus(`Kp ${fmt(st.kp)}, Kd ${fmt(st.kd)}: exact simulation ${data.simulate_ms.toFixed(1)} ms`
+  setStatus(`Kp ${fmt(st.kp)}, Kd ${fmt(st.kd)}, ${data.implementation}: exact simulation `
+            + `${data.simulate_ms.toFixed(1)} ms`
             + (S.latencies.length ? `, last redraw ${S.latencies[S.latencies.length - 1].toFixed(0)} ms` : ""));
   requestAnimationFrame(() => {
     S.drawn += 1;
@@ -583,7 +593,7 @@ async function start() {
   for (const f of cfg.fields) {
     S.fields[f.key] = f;
     const parent = f.key.startsWith("amp.") ? "fields-steps" : f.key.startsWith("param.")
-      ? "fields-params" : "fields-gains";
+      ? "fields-params" : f.key.startsWith("impl.") ? "fields-impl" : "fields-gains";
     buildField(f, $(parent));
   }
   const sel = $("op");
@@ -595,7 +605,8 @@ async function start() {
   const init = cfg.state;
   S.good = {kp: String(init.kp), kd: String(init.kd), amplitudes: init.amplitudes.map(String),
             params: Object.fromEntries(cfg.fields.filter((f) => f.key.startsWith("param."))
-              .map((f) => [f.key.slice(6), String(f.value)])), op: init.op};
+              .map((f) => [f.key.slice(6), String(f.value)])), op: init.op,
+            impl: {ts: String(init.impl.ts), delay: String(init.impl.delay)}};
   syncInputs();
   buildCharts(cfg);
   marginHooks();
