@@ -127,6 +127,27 @@ def test_sample_time_and_delay_show_the_sampled_loop(page, capsys):
     check_metrics_equal_simulate(page, capsys)
 
 
+def test_root_locus_and_bode_follow_the_gains_and_the_operating_point(page):
+    from ehopt.linear.linearization import loop_margins
+    from ehopt.linear.operating_points import load_operating_points
+    from ehopt.model.params import load_preset
+
+    for op in ("slew_30", "rest"):
+        page.locator("#op").select_option(op)
+        move_slider(page, "kd", 2, "ArrowRight")
+        kp, kd = (float(page.locator(f"#in-{k}").input_value()) for k in ("kp", "kd"))
+        want = loop_margins(load_preset("paper"), kp, kd, load_operating_points()[op])
+        page.wait_for_function(
+            "([op, kd]) => { const s = window.ehoptDesign.S; return s.linear && "
+            "s.linear.operating_point.startsWith(op + ':') && s.linear.locus.kd === kd; }",
+            arg=[op, kd],
+            timeout=30_000,
+        )
+        pm = float(page.locator("#margins").get_attribute("data-pm"))
+        assert pm == pytest.approx(want.phase_margin_deg, rel=1e-9)
+        assert f"PM {want.phase_margin_deg:.3g}" in page.locator("#margins").inner_text()
+
+
 def test_clicking_the_landscape_moves_the_gains_there(page, capsys):
     drawn = page.evaluate("window.ehoptDesign.drawn()")
     at = page.evaluate("window.ehoptDesign.landscapePoint(10, 7)")

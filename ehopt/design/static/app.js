@@ -122,15 +122,20 @@ function setStatus(text, bad = false) {
 }
 
 /* A change of one or more fields: the step responses first; once they are drawn (and
- * so the state accepted), the slower views, so they never delay the step responses. */
+ * so the state accepted), the slower views, so they never delay the step responses.
+ * The linear views wait until the changes pause for LINEAR_AFTER_MS: while a slider is
+ * dragged they would compete with the next step responses for the server's CPU. */
+const LINEAR_AFTER_MS = 100;
 function change(updates, meta = {}) {
   const state = withValues(S.want || S.good, updates);
   S.want = state;
   const keys = Object.keys(updates);
   for (const key of keys) clearError(key);  // judged anew by this request
   const landscape = meta.all || keys.some((k) => k.startsWith("amp.") || k.startsWith("param."));
+  clearTimeout(S.linearTimer);
   const then = () => {
-    request("linear", state, {keys});
+    clearTimeout(S.linearTimer);
+    S.linearTimer = setTimeout(() => request("linear", S.good, {keys}), LINEAR_AFTER_MS);
     if (landscape) request("landscape", state, {keys});
   };
   request("step", state, {...meta, keys, then});
