@@ -331,6 +331,8 @@ def test_save_refuses_bad_folders_before_writing(tmp_path, folder, words):
 def test_cli_rejects_bad_options_before_serving(tmp_path, capsys):
     assert cli.main(["design", "--port", "70000", "--no-browser"]) == 2
     assert "--port 70000" in capsys.readouterr().err
+    assert cli.main(["design", "--warm-up", "-1", "--no-browser"]) == 2
+    assert "--warm-up -1: must be in 0..20" in capsys.readouterr().err
     bad = tmp_path / "bad.toml"
     bad.write_text("[study]\nname = 'x'\n")
     assert cli.main(["design", "--study", str(bad), "--no-browser", "--port", "0"]) == 2

@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def server():
-    proc, url = start_server("--quick", cwd=ROOT)
+    proc, url = start_server("--quick", "--warm-up", "0", cwd=ROOT)  # no latency measured here
     yield proc, url
     if proc.poll() is None:
         stop_server(proc, "SIGINT")
@@ -157,7 +157,7 @@ def test_listens_on_loopback_only(server):
 
 
 def test_sigterm_stops_it_cleanly():
-    proc, url = start_server("--quick", cwd=ROOT)
+    proc, url = start_server("--quick", "--warm-up", "0", cwd=ROOT)
     assert call(url, "/api/config")[0] == 200
     code, out = stop_server(proc, "SIGTERM")
     assert code == 0, out

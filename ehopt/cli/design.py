@@ -42,6 +42,10 @@ def register(subparsers) -> None:
     p.add_argument("--quick", action="store_true",
                    help="tune from here with the quick NLP settings (coarse grid, seconds) and a "
                         "coarse landscape when one must be computed: a smoke test")  # fmt: skip
+    p.add_argument("--warm-up", type=int, default=5, metavar="N",
+                   help="at start, simulate an N x N log grid of gains twice to build the "
+                        "integrators before the first slider move (0: none: a faster start, "
+                        "slower first moves; default %(default)s)")  # fmt: skip
     p.add_argument("--tune-results", type=Path, default=DEFAULT_TUNE_RESULTS, metavar="DIR",
                    help="saved tune_pd results of the same study, for its landscape and NLP "
                         "optimum (used only if its scenarios equal the study's; default "
@@ -50,6 +54,8 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if not 0 <= args.warm_up <= 20:
+        raise UsageError(f"--warm-up {args.warm_up}: must be in 0..20")
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: must be in 0..65535 (0: any free port)")
     if args.tune_results.exists() and not args.tune_results.is_dir():
@@ -87,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
              else "no matching saved tune results: the landscape is computed here"),
           flush=True)  # fmt: skip
     print("ehopt design: building the integrators ...", flush=True)
-    print(f"ehopt design: ready after {session.warm_up():.1f} s", flush=True)
+    print(f"ehopt design: ready after {session.warm_up(args.warm_up):.1f} s", flush=True)
     stopped = serve(session, sock, open_browser=not args.no_browser,
                     say=lambda text: print(text, flush=True))  # fmt: skip
     print(f"ehopt design: stopped ({stopped})", flush=True)

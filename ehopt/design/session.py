@@ -537,6 +537,8 @@ class DesignSession:
         self.step(state)
         self.landscape(state)
         kp_f, kd_f = self.fields["kp"], self.fields["kd"]
+        if sweep < 1:
+            return time.perf_counter() - t0
         for kp in np.geomspace(max(kp_f.slider_lo, 1.0), kp_f.slider_hi, sweep):
             for kd in np.geomspace(max(kd_f.slider_lo, 0.5), kd_f.slider_hi, sweep):
                 for _ in range(2):
