@@ -241,6 +241,24 @@ def test_markers_come_from_the_saved_results(session):
         s2.close()
 
 
+def test_deployable_design_is_marked_when_the_summary_has_one(tmp_path):
+    summary = read_summary(TUNE)
+    summary["deployable"] = {
+        "kp": 12.5,
+        "kd": 9.5,
+        "certified": True,
+        "implementation": {"controller": "sampled", "sample_time_s": 1e-3},
+    }
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    s = DesignSession(default_study(), tune_results=tmp_path)
+    try:
+        dep = s.markers()["deployable"]
+        assert (dep["kp"], dep["kd"], dep["certified"]) == (12.5, 9.5, True)
+        assert s.config()["markers"]["deployable"]["implementation"]["sample_time_s"] == 1e-3
+    finally:
+        s.close()
+
+
 def test_worker_runs_newest_first_and_reports_failures():
     w = Worker(depth=2)
     try:
