@@ -50,6 +50,12 @@ def main(argv: list[str] | None = None) -> int:
             load = os.getloadavg()
             lat = measure_latency(page, moves=args.moves)
             page.mouse.move(0, 0)
+            # the root locus and Bode follow once the moves pause: wait for them
+            page.wait_for_function(
+                "() => { const s = window.ehoptDesign.S; return s.linear && "
+                "String(s.linear.state.kp) === String(s.good.kp); }",
+                timeout=30_000,
+            )
             shot = page.screenshot(full_page=True)
             version = browser.version
             browser.close()
