@@ -11,6 +11,7 @@ Commands, one module each in ``ehopt.cli``
 ``ehopt robustness`` Monte-Carlo step responses under parameter uncertainty
 ``ehopt tune``       the PD tuning study -> results folder + report
 ``ehopt export``     a design as C (``pd``, ``mpc``) or as an FMU (``fmu``) -> files
+``ehopt design``     the interactive design page (local web server, optional extra ``design``)
 
 Adding a command
 ----------------
@@ -33,6 +34,7 @@ import sys
 from collections.abc import Sequence
 
 from ehopt.cli import (
+    design,
     export,
     identify,
     linearize,
@@ -48,7 +50,7 @@ from ehopt.model.params import ParameterError
 from ehopt.model.references import ReferenceError
 from ehopt.sim.hybrid import SimulationError
 
-COMMANDS = (simulate, params, linearize, report, mpc, identify, robustness, tune, export)
+COMMANDS = (simulate, params, linearize, report, mpc, identify, robustness, tune, export, design)
 
 
 def build_parser() -> argparse.ArgumentParser:
