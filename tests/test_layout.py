@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import re
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -128,3 +130,19 @@ def test_every_subpackage_says_what_it_is_for_and_may_import():
         doc = ast.get_docstring(ast.parse(init.read_text()))
         assert doc and "May import:" in doc, init
     assert len(list(PACKAGE.glob("*.py"))) <= 4  # __init__, io, progress (+ at most one more)
+
+
+def test_no_merge_conflict_markers_are_committed():
+    """No tracked text file holds a leftover merge-conflict marker line."""
+    tracked = subprocess.run(
+        ["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    pattern = re.compile(r"^(<{7} |>{7} |={7}$)", flags=re.M)
+    bad = []
+    for name in tracked:
+        path = ROOT / name
+        if path.suffix not in {".py", ".md", ".toml", ".c", ".h", ".txt", ".js", ".css", ".html"}:
+            continue
+        if path.is_file() and pattern.search(path.read_text(errors="replace")):
+            bad.append(name)
+    assert not bad, f"merge-conflict markers in {bad}"
