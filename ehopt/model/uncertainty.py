@@ -168,6 +168,33 @@ class Uncertainty:
         _check_samples(values, self.origin)
         return Samples(values, temp, self.varied, seed)
 
+    def at_temperature(self, nominal: Params, temperature: float) -> Params:
+        """``nominal`` moved by the temperature laws alone to oil at ``temperature`` [degC].
+
+        Every other spread stays at the nominal value (no rig-to-rig spread): the
+        hot- and cold-oil ends of the preset are ``at_temperature`` of the ends of
+        the temperature distribution's support (`temperature_ends`).
+        """
+        if not math.isfinite(temperature):
+            raise UncertaintyError(f"temperature = {temperature} degC must be finite")
+        dT = np.array([temperature - self.reference_temperature])
+        changes = {
+            s.name: float(getattr(nominal, s.name) * s.temperature_factor(dT)[0])
+            for s in self.spreads
+            if s.law != "none"
+        }
+        return nominal.with_(**changes)
+
+    def temperature_ends(self) -> dict[str, float]:
+        """``{"cold_oil": low, "hot_oil": high}`` [degC]: the support of the temperature draw."""
+        low, high = self.temperature.support()
+        if not (math.isfinite(low) and math.isfinite(high)):
+            raise UncertaintyError(
+                f"{self.origin}: [temperature] {self.temperature.describe()} has no finite "
+                "ends; give it low and high bounds"
+            )
+        return {"cold_oil": low, "hot_oil": high}
+
     def describe(self) -> list[str]:
         """One line per random input, for reports."""
         lines = [

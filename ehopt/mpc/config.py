@@ -70,6 +70,14 @@ class OCPConfig:
         [s] (default 2 Ts): a back-off proportional to the speed towards the
         reference, zero at rest (so no final error), that absorbs the one-sample
         lag of the real-time iteration when it rides the constraint while braking
+    backoff_rad : constant back-off b [rad] of the no-overshoot rows: they keep
+        theta_load at least b on the near side of a step's reference (0: none); an NMPC
+        fed by an estimator sizes it from the estimate's position uncertainty at rest
+    tail_lead_time : the brake tail's stopping points must stay ``tail_lead_time *
+        omega_load(z_N)`` [s] on the near side of the reference: a back-off of the
+        predicted stopping point proportional to the speed at the end of the horizon,
+        zero at rest (so no final error), sized for the estimation error and model
+        mismatch of the measured-output NMPC (0: none)
     """
 
     dt: float = 2e-3
@@ -83,6 +91,8 @@ class OCPConfig:
     tail_steps: int = 24
     tail_model: tuple[tuple[str, float], ...] = ()
     lead_time: float | None = None
+    backoff_rad: float = 0.0
+    tail_lead_time: float = 0.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and 1e-4 <= self.dt <= 0.05):
@@ -117,6 +127,10 @@ class OCPConfig:
             math.isfinite(self.lead_time) and 0 <= self.lead_time <= 1
         ):
             raise ValueError(f"lead_time = {self.lead_time} s must lie in [0, 1] s")
+        if not (math.isfinite(self.backoff_rad) and 0 <= self.backoff_rad <= 0.05):
+            raise ValueError(f"backoff_rad = {self.backoff_rad} rad must lie in [0, 0.05] rad")
+        if not (math.isfinite(self.tail_lead_time) and 0 <= self.tail_lead_time <= 1):
+            raise ValueError(f"tail_lead_time = {self.tail_lead_time} s must lie in [0, 1] s")
         if not (isinstance(self.tail_steps, int) and 1 <= self.tail_steps <= 100):
             raise ValueError(f"tail_steps = {self.tail_steps!r} must be an integer in 1..100")
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -276,16 +277,23 @@ class NMPC:
         self.prediction: np.ndarray | None = None  # last predicted scaled states
         self._memory: tuple[float, float] | None = None  # (r_0, side_0) of the last sample
         self._pending = [0.0] * self.delay  # commands sent, not yet at the valve
+        self._dist = 0.0  # leakage deviation of the current sample [1]
         self._cold = True
 
     # --- one sample ---------------------------------------------------------------------
-    def step(self, t: float, x: np.ndarray) -> ControlMove:
-        """Measure ``x`` (SI) at time ``t`` [s], return the command for the next sample."""
+    def step(self, t: float, x: np.ndarray, dist: float = 0.0) -> ControlMove:
+        """Measure ``x`` (SI) at time ``t`` [s], return the command for the next sample.
+
+        ``dist`` [1]: the leakage deviation an estimator supplies (`ehopt.mpc.estimator`):
+        the model's leakage is ``Le (1 + dist)`` in the delay compensation, the OCP and
+        the shift (RTI only; 0: the nominal model).
+        """
         cfg = self.config
         start, cpu = time.perf_counter(), time.thread_time()
+        self._dist = float(dist)
         zmeas = np.asarray(x, dtype=float) / SCALE
         for u_sent in self._pending:  # delay compensation: where the state will be
-            zmeas = np.asarray(self.problem.phi(zmeas, u_sent)).ravel()
+            zmeas = self._phi(zmeas, u_sent)
         if self._cold:  # cold start from the (predicted) state, as the C step does
             self.zbar = np.tile(zmeas[:, None], (1, self.N + 1))
             self.ubar = np.zeros(self.N)
@@ -326,7 +334,7 @@ class NMPC:
         max_iter = 1 if cfg.solver == "rti" else cfg.sqp_max_iter
         for it in range(1, max_iter + 1):
             du, _, dz, ok, status = self.problem.iterate(
-                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist
             )
             if not ok:
                 return False, status, it
@@ -367,9 +375,14 @@ class NMPC:
             self.ubar = np.zeros(self.N) if self.plan is None else self._shifted_plan()
             return
         # last node: one more interval of the model under the last input held
-        z_end = np.asarray(self.problem.phi(self.zbar[:, -1], self.ubar[-1])).ravel()
+        z_end = self._phi(self.zbar[:, -1], self.ubar[-1])
         self.zbar = np.concatenate([self.zbar[:, 1:], z_end[:, None]], axis=1)
         self.ubar = np.concatenate([self.ubar[1:], self.ubar[-1:]])
+
+    def _phi(self, z: np.ndarray, u: float) -> np.ndarray:
+        if self._dist == 0.0:
+            return np.asarray(self.problem.phi(z, u)).ravel()
+        return np.asarray(self.problem.phi_d(z, u, self._dist)).ravel()
 
     def _shifted_plan(self) -> np.ndarray:
         k = min(self.plan_age, len(self.plan) - 1)
@@ -423,6 +436,8 @@ def run_closed_loop(
     t_final: float,
     *,
     delay_samples: int = 0,
+    sensor: Callable[[int, np.ndarray], np.ndarray] | None = None,
+    output: Callable[[float], float] | None = None,
 ) -> ClosedLoopResult:
     """Run ``controller`` against the exact ``plant`` from its current state to ``t_final``.
 
@@ -434,6 +449,11 @@ def run_closed_loop(
     t_final : end time [s], a multiple of the sample time
     delay_samples : computation delay d [samples]: the command computed at t_k is held
         over [t_(k+d), t_(k+d+1)); the valve gets 0 V until the first one arrives
+    sensor : ``sensor(k, x) -> y``, what the controller reads at sample k from the true
+        state x (default: x itself, the full state; `ehopt.mpc.measured.rig_sensor`:
+        the rig's converters and noise)
+    output : ``output(u) -> u``, the output converter between the controller and the
+        delay line (default: none)
 
     Raises
     ------
@@ -457,8 +477,9 @@ def run_closed_loop(
     statuses: dict[str, int] = {}
     controller.reset(plant.x.copy(), plant.t)
     for k in range(K):
-        move = controller.step(float(ts[k]), xs[k].copy())
-        in_flight.append(move.u)
+        y = xs[k].copy() if sensor is None else sensor(k, xs[k].copy())
+        move = controller.step(float(ts[k]), y)
+        in_flight.append(move.u if output is None else output(move.u))
         us[k], times[k], cpus[k] = in_flight.pop(0), move.solve_time_s, move.cpu_time_s
         misses += move.deadline_miss
         failures += move.failed

@@ -9,13 +9,16 @@ Optimal control problem over N intervals of Ts (multiple shooting, scaled):
           + (z_N - zr_N)' P (z_N - zr_N) + rho * sigma
     s.t.  z_{k+1} = Phi(z_k, u_k),  z_0 = measured state
           -u_max <= u_k <= u_max                       (hard input bounds)
-          s_k (theta_load(z_k) + T_lead omega_load(z_k) - r_k) <= sigma, k = 1..N
+          s_k (theta_load(z_k) + T_lead omega_load(z_k) - r_k) + b |s_k| <= sigma, k = 1..N
                                                        (no overshoot)
-          s_N (theta_load(tail_j(z_N)) - r_N) <= sigma    (terminal brake set)
+          s_N (theta_load(tail_j(z_N)) - r_N) + b |s_N| <= sigma    (terminal brake set)
           sigma >= 0  (soft, exact L-infinity penalty)  or sigma = 0 (hard)
 
 ``s_k`` is +1 / -1 on a step up / down (theta_load stays on the reference's
-near side) and 0 for tracking references (no constraint).
+near side) and 0 for tracking references (no constraint); ``b`` is the constant
+back-off ``OCPConfig.backoff_rad`` (0 by default), the margin an NMPC fed by an
+estimator keeps from the bound. With an estimator, Phi also takes the estimated
+leakage deviation ``dist`` [1] (the model's leakage is ``Le (1 + dist)``).
 
 Soft by default, with an exact penalty: the closed loop runs on the exact
 plant, not on the model, and the RTI solves each problem only approximately,
@@ -127,9 +130,9 @@ class RTIProblem:
         N = config.horizon
         with _quiet_stdout():  # the first evaluation creates the QP solver's memory (banner)
             zeros = [np.zeros((4, N + 1)), np.zeros(N), np.zeros(4), np.zeros((4, N + 1))]
-            self.step_fn(*zeros, np.zeros(N), np.zeros(N + 1), 0.0)
+            self.step_fn(*zeros, np.zeros(N), np.zeros(N + 1), 0.0, 0.0)
 
-    # inputs of both functions, in order
+    # inputs of the condensing, in order; ``prepare_fn`` and ``step_fn`` take ``dist`` after them
     ARGS = ("zbar", "ubar", "zmeas", "zref", "uref", "side", "uprev")
 
     def _symbols(self):
@@ -141,29 +144,33 @@ class RTIProblem:
     LIN = ("gaps", "Acat", "Bcat", "th_tail", "J_tail")
 
     def _build_lin(self) -> ca.Function:
-        """``lin(zbar, ubar, side_N) -> LIN``: the model linearised at the guess (MX).
+        """``lin(zbar, ubar, side_N, dist) -> LIN``: the model linearised at the guess (MX).
 
-        ``gaps (4, N)`` = Phi(zbar_k, ubar_k) - zbar_{k+1}; ``Acat (4, 4N)``, ``Bcat (4, N)``
-        the Jacobians of Phi per node; ``th_tail (n_tail,)`` the brake tail's bounds from
-        ``zbar_N`` towards ``side_N`` and ``J_tail (n_tail, 4)`` their Jacobian.
+        ``gaps (4, N)`` = Phi(zbar_k, ubar_k, dist) - zbar_{k+1}; ``Acat (4, 4N)``,
+        ``Bcat (4, N)`` the Jacobians of Phi per node; ``th_tail (n_tail,)`` the brake
+        tail's bounds from ``zbar_N`` towards ``side_N`` and ``J_tail (n_tail, 4)`` their
+        Jacobian. ``dist`` [1] is the leakage deviation an estimator supplies (the
+        model's leakage is ``Le (1 + dist)``; 0 for the full-state NMPC).
         """
         N = self.config.horizon
         # MX around SX pieces: the node function is generated once and looped (map),
         # not inlined N times
         zbar, ubar = ca.MX.sym("zbar", 4, N + 1), ca.MX.sym("ubar", N)
-        side_n = ca.MX.sym("side_N")
-        zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
-        zn = self.phi(zs, us)
+        side_n, dist = ca.MX.sym("side_N"), ca.MX.sym("dist")
+        zs, us, ds = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("dist")
+        zn = self.phi_d(zs, us, ds)
         node = ca.Function(
-            "rti_node", [zs, us], [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)], {"cse": True}
+            "rti_node",
+            [zs, us, ds],
+            [zn, ca.jacobian(zn, zs), ca.jacobian(zn, us)],
+            {"cse": True},
         )
-        znext, Acat, Bcat = node.map(N)(zbar[:, :N], ubar.T)
-        th_t, Jt_t = self.tail_lin(zbar[:, N], side_n)
+        znext, Acat, Bcat = node.map(N)(zbar[:, :N], ubar.T, ca.repmat(dist, 1, N))
+        th_t, Jt_t = self.tail_lin(zbar[:, N], side_n, dist)
         # dense outputs: generated C reads and writes plain column-major arrays
         outs = [ca.densify(o) for o in (znext - zbar[:, 1:], Acat, Bcat, th_t, Jt_t)]
-        return ca.Function(
-            "ehopt_mpc_lin", [zbar, ubar, side_n], outs, ["zbar", "ubar", "side_N"], list(self.LIN)
-        )
+        names = ["zbar", "ubar", "side_N", "dist"]
+        return ca.Function("ehopt_mpc_lin", [zbar, ubar, side_n, dist], outs, names, list(self.LIN))
 
     def _build_condense(self) -> ca.Function:
         """``condense(LIN..., ARGS...) -> (H, g, A, uba, lbx, ubx, G, c)``: the dense QP."""
@@ -207,10 +214,14 @@ class RTIProblem:
         G_theta = ca.vertcat(*[ls * Gs[k][0, :] + ll * Gs[k][1, :] for k in range(1, N + 1)])
         A_rows = [ca.diag(side[1:]) @ G_theta]
         omega_lin = e[1, 1:] + zref[1, 1:]
-        uba = [-side[1:] * (ls * e[0, 1:] + ll * omega_lin).T]
+        b = cfg.backoff_rad  # constant back-off on the bound: rows where a side is set
+        uba = [-side[1:] * (ls * e[0, 1:] + ll * omega_lin).T - b * side[1:] ** 2]
         if nt:
-            A_rows.append(side[N] * (Jt @ Gs[N]))
-            uba.append(-side[N] * (th_t + Jt @ cs[N] - zref[0, N] * ls))
+            # the tail's stopping points keep tail_lead * omega_load(z_N) from the bound
+            lt = cfg.tail_lead_time * SCALE[1] / p.n
+            A_rows.append(side[N] * (Jt @ Gs[N] + lt * ca.repmat(Gs[N][1, :], nt, 1)))
+            th_lead = th_t + Jt @ cs[N] + lt * (zbar[1, N] + cs[N][1])
+            uba.append(-side[N] * (th_lead - zref[0, N] * ls) - b * side[N] ** 2)
         A = ca.horzcat(ca.vertcat(*A_rows), -ca.MX.ones(self.nc, 1))
         u_max = p.u_max
         s_hi = 0.0 if cfg.constraints == "hard" else np.inf
@@ -224,17 +235,19 @@ class RTIProblem:
         return ca.Function("ehopt_mpc_condense", ins, outs, [*self.LIN, *self.ARGS], names)
 
     def _build_prepare(self) -> ca.Function:
-        """Linearisation and condensing chained: ``prepare(ARGS...) -> QP``."""
+        """Linearisation and condensing chained: ``prepare(ARGS..., dist) -> QP``."""
         args = self._symbols()
+        dist = ca.MX.sym("dist")
         zbar, ubar, side = args[0], args[1], args[5]
-        lin = self.lin_fn(zbar, ubar, side[self.config.horizon])
+        lin = self.lin_fn(zbar, ubar, side[self.config.horizon], dist)
         outs = self.condense_fn(*lin, *args)
         names = ["H", "g", "A", "uba", "lbx", "ubx", "G", "c"]
-        return ca.Function("rti_prepare", args, outs, list(self.ARGS), names)
+        return ca.Function("rti_prepare", [*args, dist], outs, [*self.ARGS, "dist"], names)
 
     def _build_step(self) -> ca.Function:
         args = self._symbols()
-        H, g, A, uba, lbx, ubx, G, c = self.prepare_fn(*args)
+        dist = ca.MX.sym("dist")
+        H, g, A, uba, lbx, ubx, G, c = self.prepare_fn(*args, dist)
         lba = -np.inf * ca.DM.ones(self.nc, 1)
         sol = self.qp(h=H, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         v = sol["x"]
@@ -243,9 +256,10 @@ class RTIProblem:
         # primal infeasibility of the returned point: the QP's own success flag is not
         # reachable through an MX call, and this check does not trust the solver anyway
         viol = ca.mmax(ca.vertcat(A @ v - uba, lbx - v, v - ubx, 0))
-        return ca.Function("rti_step", args, [v, dz, viol], list(self.ARGS), ["v", "dz", "viol"])
+        names = [*self.ARGS, "dist"]
+        return ca.Function("rti_step", [*args, dist], [v, dz, viol], names, ["v", "dz", "viol"])
 
-    def prepare(self, zbar, ubar, zmeas, zref, uref, side, uprev) -> QPData:
+    def prepare(self, zbar, ubar, zmeas, zref, uref, side, uprev, dist=0.0) -> QPData:
         """Condensed QP at the guess ``zbar (4, N+1)``, ``ubar (N,)`` (for inspection/tests).
 
         Parameters
@@ -254,10 +268,12 @@ class RTIProblem:
         zref : (4, N+1) scaled state reference; uref : (N,) input reference [V]
         side : (N+1,) overshoot side per node (+1, -1 or 0 for none)
         uprev : input applied in the previous sample [V]
+        dist : estimated leakage deviation [1] (the model's leakage is Le (1 + dist))
         """
         N = self.config.horizon
         H, g, A, uba, lbx, ubx, G, c = (
-            np.asarray(o) for o in self.prepare_fn(zbar, ubar, zmeas, zref, uref, side, uprev)
+            np.asarray(o)
+            for o in self.prepare_fn(zbar, ubar, zmeas, zref, uref, side, uprev, dist)
         )
         G = G.reshape(N + 1, 4, N)
         return QPData(
@@ -285,10 +301,13 @@ class RTIProblem:
             return np.zeros(self.nv), False, "QP returned non-finite values"
         return v, ok, str(stats.get("return_status", "success" if ok else "failed"))
 
-    def iterate(self, zbar, ubar, zmeas, zref, uref, side, uprev, tol: float = 1e-6):
-        """One real-time iteration: ``(du (N,), sigma, dz (4, N+1), ok, status)``; never raises."""
+    def iterate(self, zbar, ubar, zmeas, zref, uref, side, uprev, dist=0.0, tol: float = 1e-6):
+        """One real-time iteration: ``(du (N,), sigma, dz (4, N+1), ok, status)``; never raises.
+
+        ``dist`` [1]: estimated leakage deviation (the model's leakage is Le (1 + dist)).
+        """
         try:
-            v, dz, viol = self.step_fn(zbar, ubar, zmeas, zref, uref, side, uprev)
+            v, dz, viol = self.step_fn(zbar, ubar, zmeas, zref, uref, side, uprev, dist)
         except RuntimeError as err:
             return None, 0.0, None, False, f"QP error: {str(err).strip().splitlines()[-1]}"
         v, dz, viol = np.asarray(v).ravel(), np.asarray(dz), float(viol)
@@ -390,11 +409,14 @@ class NLPProblem:
         cost += w.rho * sigma + 0.5e-8 * sigma**2
         ls, ll = SCALE[0] / params.n, config.lead * SCALE[1] / params.n
         dyn = self.phi.map(N)(Z[:, :N], U.T) - Z[:, 1:]
-        over = side[1:] * (E[0, 1:].T * ls + Z[1, 1:].T * ll) - sigma
+        b = config.backoff_rad
+        over = side[1:] * (E[0, 1:].T * ls + Z[1, 1:].T * ll) + b * side[1:] ** 2 - sigma
         g = [Z[:, 0] - zmeas, ca.vec(dyn), over]
         if self.n_tail:
             th_tail = self.tail(Z[:, N], side[N])
-            g.append(side[N] * (th_tail - zref[0, N] * ls) - sigma)
+            lt = config.tail_lead_time * SCALE[1] / params.n
+            th_tail = th_tail + lt * Z[1, N]
+            g.append(side[N] * (th_tail - zref[0, N] * ls) + b * side[N] ** 2 - sigma)
         g = ca.vertcat(*g)
         n_eq = 4 * (N + 1)
         self.lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])

@@ -43,13 +43,16 @@ SCALE = STATE_SCALE["flow"]
 
 
 # --- prediction model and integrators -----------------------------------------------
-def scaled_ode(params: Params, smoothing: Smoothing) -> ca.Function:
+def scaled_ode(params: Params, smoothing: Smoothing, *, leak_input: bool = False) -> ca.Function:
     """``f(z, u) -> dz/dt`` of the smooth model on scaled states, parameters folded in.
 
     The amplifier saturation is the NMPC's hard input bound ``|u| <= u_max``, so
     the model's smooth saturation corner is moved out to ``10*u_max``: left at
     ``u_max`` it would put a kink of width ``smoothing.voltage`` exactly on the
     bound, where the optimal inputs sit, and Gauss-Newton SQP cycles across it.
+
+    With ``leak_input``: ``f(z, u, delta)``, the leakage ``Le (1 + delta)`` (the
+    leakage deviation an estimator tracks, `ehopt.mpc.estimator`).
     """
     model = servo_model("flow", smoothing)
     xdot = ca.substitute(model.xdot, model.t_load, ca.SX(0))
@@ -57,41 +60,53 @@ def scaled_ode(params: Params, smoothing: Smoothing) -> ca.Function:
     xdot = ca.substitute(xdot, model.p, ca.DM(values))
     z = ca.SX.sym("z", 4)
     zdot = ca.substitute(xdot, model.x, z * SCALE) / SCALE
-    return ca.Function("f_scaled", [z, model.u], [zdot], ["z", "u"], ["zdot"])
+    if not leak_input:
+        return ca.Function("f_scaled", [z, model.u], [zdot], ["z", "u"], ["zdot"])
+    delta = ca.SX.sym("delta")
+    c_h = 4 * params.Kh / params.Vc
+    extra = ca.vertcat(0, 0, -c_h * params.Le * delta * z[2], 0)  # scaled: p = z2 * 1 MPa
+    return ca.Function(
+        "f_scaled_leak", [z, model.u, delta], [zdot + extra], ["z", "u", "delta"], ["zdot"]
+    )
 
 
-def _ros2(f: ca.Function, jac: ca.Function, z, u, h: float, steps: int):
+def _ros2(f: ca.Function, jac: ca.Function, z, u, h: float, steps: int, *extra):
     for _ in range(steps):
-        W = ca.SX.eye(4) - GAMMA_ROS2 * h * jac(z, u)
+        W = ca.SX.eye(4) - GAMMA_ROS2 * h * jac(z, u, *extra)
         Wi = ca.inv(W)
-        k1 = Wi @ f(z, u)
-        k2 = Wi @ (f(z + h * k1, u) - 2 * k1)
+        k1 = Wi @ f(z, u, *extra)
+        k2 = Wi @ (f(z + h * k1, u, *extra) - 2 * k1)
         z = z + 1.5 * h * k1 + 0.5 * h * k2
     return z
 
 
-def _rk4(f: ca.Function, z, u, h: float, steps: int):
+def _rk4(f: ca.Function, z, u, h: float, steps: int, *extra):
     for _ in range(steps):
-        k1 = f(z, u)
-        k2 = f(z + h / 2 * k1, u)
-        k3 = f(z + h / 2 * k2, u)
-        k4 = f(z + h * k3, u)
+        k1 = f(z, u, *extra)
+        k2 = f(z + h / 2 * k1, u, *extra)
+        k3 = f(z + h / 2 * k2, u, *extra)
+        k4 = f(z + h * k3, u, *extra)
         z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return z
 
 
 def step_function(f: ca.Function, method: str, h_total: float, steps: int) -> ca.Function:
-    """``Phi(z, u) -> z_next``: ``steps`` steps of ``method`` over ``h_total`` [s], u held."""
+    """``Phi(z, u) -> z_next``: ``steps`` steps of ``method`` over ``h_total`` [s], u held.
+
+    For ``f(z, u, delta)`` (`scaled_ode` with ``leak_input``): ``Phi(z, u, delta)``.
+    """
     z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
+    extra = [ca.SX.sym("delta")] if f.n_in() == 3 else []
     h = h_total / steps
     if method == "ros2":
-        jac = ca.Function("jac_f", [z, u], [ca.jacobian(f(z, u), z)])
-        z_next = _ros2(f, jac, z, u, h, steps)
+        jac = ca.Function("jac_f", [z, u, *extra], [ca.jacobian(f(z, u, *extra), z)])
+        z_next = _ros2(f, jac, z, u, h, steps, *extra)
     elif method == "rk4":
-        z_next = _rk4(f, z, u, h, steps)
+        z_next = _rk4(f, z, u, h, steps, *extra)
     else:
         raise ValueError(f"integrator = {method!r} must be one of {INTEGRATORS}")
-    return ca.Function("Phi", [z, u], [z_next], ["z", "u"], ["z_next"])
+    names = ["z", "u", "delta"][: 2 + len(extra)]
+    return ca.Function("Phi", [z, u, *extra], [z_next], names, ["z_next"])
 
 
 def brake_voltage(params: Params, side) -> object:
@@ -120,19 +135,25 @@ def tail_function(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Functi
 
 
 def tail_linearisation(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Function:
-    """``tail_lin(z, side) -> (theta_load (M,), d theta_load/dz (M, 4))`` of `tail_function`.
+    """``tail_lin(z, side, dist) -> (theta_load (M,), d theta_load/dz (M, 4))`` of `tail_function`.
 
     The same points, built as an MX chain of one SX brake step ``(z, side, h) ->
     (z+, dz+/dz)`` and its Jacobians multiplied along the grid, so that generated
     code holds the step once instead of M unrolled steps and their derivatives.
+    ``f`` is ``f(z, u, delta)`` (`scaled_ode` with ``leak_input``); ``dist`` is the
+    leakage deviation delta an estimator supplies (0 for the full-state NMPC).
     """
-    z, side, h = ca.SX.sym("z", 4), ca.SX.sym("side"), ca.SX.sym("h")
-    z_next = _ros2(f, _jac(f), z, brake_voltage(params, side), h, 1)
-    brake = ca.Function("rti_brake", [z, side, h], [z_next, ca.jacobian(z_next, z)], {"cse": True})
-    zm, sm = ca.MX.sym("z", 4), ca.MX.sym("side")
+    z, side, h, d = ca.SX.sym("z", 4), ca.SX.sym("side"), ca.SX.sym("h"), ca.SX.sym("dist")
+    zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
+    jac = ca.Function("jac_f", [zs, us, d], [ca.jacobian(f(zs, us, d), zs)])
+    z_next = _ros2(f, jac, z, brake_voltage(params, side), h, 1, d)
+    brake = ca.Function(
+        "rti_brake", [z, side, h, d], [z_next, ca.jacobian(z_next, z)], {"cse": True}
+    )
+    zm, sm, dm = ca.MX.sym("z", 4), ca.MX.sym("side"), ca.MX.sym("dist")
     zt, Jz, out, jac = zm, ca.MX.eye(4), [], []
     for j, hj in enumerate(grid):
-        zt, A = brake(zt, sm, float(hj))
+        zt, A = brake(zt, sm, float(hj), dm)
         Jz = A @ Jz
         h_next = float(grid[j + 1]) if j + 1 < len(grid) else float(hj)
         row = ca.horzcat(SCALE[0], sm * SCALE[1] * h_next, 0, 0) / params.n
@@ -140,7 +161,9 @@ def tail_linearisation(f: ca.Function, params: Params, grid: np.ndarray) -> ca.F
         jac.append(row @ Jz)
     theta = ca.vertcat(*out) if out else ca.MX(0, 1)
     J = ca.vertcat(*jac) if jac else ca.MX(0, 4)
-    return ca.Function("tail_lin", [zm, sm], [theta, J], ["z", "side"], ["theta_load", "J"])
+    return ca.Function(
+        "tail_lin", [zm, sm, dm], [theta, J], ["z", "side", "dist"], ["theta_load", "J"]
+    )
 
 
 def _jac(f: ca.Function) -> ca.Function:
@@ -190,13 +213,20 @@ def terminal_weight(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np
 
 
 def setup_model(obj, params: Params, config: OCPConfig) -> None:
-    """Attach the pieces both transcriptions share: f, Phi, tail, stage and terminal weights."""
+    """Attach the pieces both transcriptions share: f, Phi, tail, stage and terminal weights.
+
+    ``phi_d(z, u, delta)`` is Phi with the leakage ``Le (1 + delta)`` (the RTI's and the
+    estimator's model); ``phi(z, u)`` the same at delta = 0.
+    """
     obj.f = scaled_ode(params, config.smoothing)
     obj.phi = step_function(obj.f, config.integrator, config.dt, config.n_substeps)
+    f_d = scaled_ode(params, config.smoothing, leak_input=True)
+    obj.phi_d = step_function(f_d, config.integrator, config.dt, config.n_substeps)
     tail_params = params.with_(**{n: k * getattr(params, n) for n, k in config.tail_model})
     f_tail = scaled_ode(tail_params, config.smoothing) if config.tail_model else obj.f
     obj.tail = tail_function(f_tail, params, config.tail_grid)
-    obj.tail_lin = tail_linearisation(f_tail, params, config.tail_grid)
+    f_tail_d = scaled_ode(tail_params, config.smoothing, leak_input=True)
+    obj.tail_lin = tail_linearisation(f_tail_d, params, config.tail_grid)
     obj.n_tail = len(config.tail_grid)
     w = config.weights
     obj.Wz = state_weight(params, w)
