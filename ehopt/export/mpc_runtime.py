@@ -26,6 +26,7 @@ from ehopt.export.mpc import ExportError, build, source_digest, write_sources
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.mpc.controller import ControlMove, MPCConfig
+from ehopt.mpc.estimator import EstimatorConfig
 
 __all__ = [
     "CompiledNMPC",
@@ -63,14 +64,21 @@ def load_library(path: Path) -> ctypes.CDLL:
         ("ehopt_mpc_timing", None, [_DP]),
         ("ehopt_mpc_prepare", ctypes.c_int, [_DP]),
         ("ehopt_mpc_feedback", ctypes.c_int, [_DP, _DP]),
+        ("ehopt_mpc_step_measured", ctypes.c_int, [_DP, _DP, _DP]),
+        ("ehopt_mpc_estimate", None, [_DP]),
     ):
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = res, args
     return lib
 
 
-def build_cached(params: Params, config: MPCConfig, cache_dir: Path | None = None) -> Path:
-    """``libehopt_mpc.so`` of ``(params, config)``, built once per source digest.
+def build_cached(
+    params: Params,
+    config: MPCConfig,
+    cache_dir: Path | None = None,
+    estimator: EstimatorConfig | None = None,
+) -> Path:
+    """``libehopt_mpc.so`` of ``(params, config, estimator)``, built once per source digest.
 
     Raises ExportError if no compiler works, ValueError for a configuration the
     C step cannot implement.
@@ -79,7 +87,7 @@ def build_cached(params: Params, config: MPCConfig, cache_dir: Path | None = Non
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".build.", dir=root))
     try:
-        write_sources(tmp, params, config)
+        write_sources(tmp, params, config, estimator=estimator)
         final = root / source_digest(tmp)
         library = final / "libehopt_mpc.so"
         if library.is_file():
@@ -107,6 +115,8 @@ class CompiledNMPC:
         counted, not replaced
     split : call ``ehopt_mpc_prepare`` (not timed as the solve) then ``ehopt_mpc_feedback``
         (timed: the latency from measurement to u) instead of ``ehopt_mpc_step``
+    measured : call ``ehopt_mpc_step_measured`` with the measured load angle and motor
+        speed (``step(t, y)``, y (2,)): the estimator + RTI (name ``nmpc_measured_c``)
     """
 
     name = "nmpc_rti_c"
@@ -118,9 +128,17 @@ class CompiledNMPC:
         *,
         deadline_s: float | None = None,
         split: bool = False,
+        measured: bool = False,
     ):
+        if split and measured:
+            raise ValueError("split and measured: the measured step has no prepare/feedback split")
         self.library = Path(library)
         self.split = split  # ehopt_mpc_prepare before the measurement, then _feedback
+        self.measured = measured
+        if measured:
+            self.name = "nmpc_measured_c"
+        self._xhat = (ctypes.c_double * 5)()
+        self.estimates: list[np.ndarray] = []
         self.lib = load_library(self.library)
         self.reference = reference
         self.N = int(self.lib.ehopt_mpc_horizon())
@@ -139,9 +157,11 @@ class CompiledNMPC:
             raise RuntimeError(f"ehopt_mpc_init of {self.library} failed")
         self.phase_times = []
         self.prepare_times: list[float] = []  # wall time of ehopt_mpc_prepare [s] (split)
+        self.estimates = []  # measured: corrected estimates (5,), SI and d
 
     def step(self, t: float, x: np.ndarray) -> ControlMove:
-        """One C real-time iteration at time ``t`` [s] with the measured state ``x`` (SI)."""
+        """One C real-time iteration at ``t`` [s] with the measured state ``x`` (SI), or with the
+        measured outputs ``x`` = y (2,) [rad, rad/s] for ``measured``."""
         x = np.ascontiguousarray(x, dtype=float)
         ref = np.ascontiguousarray(self.reference(t + self._offsets), dtype=float)
         xp, rp = x.ctypes.data_as(_DP), ref.ctypes.data_as(_DP)
@@ -154,11 +174,16 @@ class CompiledNMPC:
         start, cpu = time.perf_counter(), time.thread_time()
         if self.split:
             rc = self.lib.ehopt_mpc_feedback(xp, ctypes.byref(self._u))
+        elif self.measured:
+            rc = self.lib.ehopt_mpc_step_measured(xp, rp, ctypes.byref(self._u))
         else:
             rc = self.lib.ehopt_mpc_step(xp, rp, ctypes.byref(self._u))
         elapsed, cpu = time.perf_counter() - start, time.thread_time() - cpu
         if rc < 0:
             raise RuntimeError(f"ehopt_mpc_step returned {rc} at t = {t:g} s (x = {x})")
+        if self.measured:
+            self.lib.ehopt_mpc_estimate(self._xhat)
+            self.estimates.append(np.array(self._xhat))
         self.lib.ehopt_mpc_timing(self._times)
         self.phase_times.append(tuple(self._times))
         qp = int(self.lib.ehopt_mpc_qp_status())
@@ -185,23 +210,29 @@ def compiled_nmpc(
     return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
 
 
-def compiled_rti_builder(params: Params, config: MPCConfig):
-    """``(controller(reference) -> CompiledNMPC, description)``, or ``(None, why not)``.
+def compiled_rti_builder(
+    params: Params, config: MPCConfig, estimator: EstimatorConfig | None = None
+):
+    """``(controller(reference, split=False, measured=False) -> CompiledNMPC, description)``,
+    or ``(None, why not)``.
 
     For studies that run the RTI as C when they can (`ehopt.mpc.study.run`,
-    `ehopt.mpc.bench.benchmark_mpc`): builds once, returns a factory per reference.
+    `ehopt.mpc.bench.benchmark_mpc`): builds once, returns a factory per reference;
+    ``measured=True`` gives the estimator + RTI step (``ehopt_mpc_step_measured``).
     """
     from ehopt.export.mpc import EXPAND_MAX_HORIZON, c_compiler
 
     if c_compiler() is None:
         return None, "Python RTI (no C compiler: gcc and make not on PATH)"
     try:
-        library = build_cached(params, config)
+        library = build_cached(params, config, estimator=estimator)
     except (ExportError, ValueError) as err:
         return None, f"Python RTI (the C step could not be built: {err})"
 
-    def make(reference: Reference, split: bool = False) -> CompiledNMPC:
-        return CompiledNMPC(library, reference, deadline_s=config.deadline_s, split=split)
+    def make(reference: Reference, split: bool = False, measured: bool = False) -> CompiledNMPC:
+        return CompiledNMPC(
+            library, reference, deadline_s=config.deadline_s, split=split, measured=measured
+        )
 
     form = (
         "scalar condensing code"

@@ -55,6 +55,7 @@ import numpy as np
 from ehopt.model.implementation import Implementation
 from ehopt.model.params import Params
 from ehopt.mpc.config import OCPConfig
+from ehopt.mpc.ocp import compile_function
 from ehopt.mpc.prediction import SCALE, scaled_ode, step_function
 
 __all__ = ["EKF", "EstimatorConfig", "ekf_functions", "initial_estimate", "measurement_sigma"]
@@ -202,20 +203,45 @@ class EKF:
     params : prediction-model parameters (nominal)
     ocp : the NMPC's OCP configuration (sample time, integrator, smoothing)
     config : noise levels and options
+    jit : compile both functions to C (gcc -O2, cached; falls back to the CasADi VM
+        when no compiler works)
     """
 
-    def __init__(self, params: Params, ocp: OCPConfig, config: EstimatorConfig | None = None):
+    def __init__(
+        self,
+        params: Params,
+        ocp: OCPConfig,
+        config: EstimatorConfig | None = None,
+        *,
+        jit: bool = False,
+    ):
         self.params, self.ocp = params, ocp
         self.config = config or EstimatorConfig()
         self.correct_fn, self.predict_fn = ekf_functions(params, ocp, self.config)
+        # the prediction of the last sample and this sample's correction in one call (one
+        # Python -> CasADi crossing less per sample; the same arithmetic as the two)
+        xi, P = ca.MX.sym("xi", NX), ca.MX.sym("P", NX, NX)
+        u, y = ca.MX.sym("u"), ca.MX.sym("y", self.config.n_outputs)
+        self.step_fn = ca.Function(
+            "ehopt_mpc_ekf_step", [xi, P, u, y], self.correct_fn(*self.predict_fn(xi, P, u), y)
+        ).expand()
+        if jit:
+            try:
+                self.correct_fn = compile_function(self.correct_fn)
+                self.predict_fn = compile_function(self.predict_fn)
+                self.step_fn = compile_function(self.step_fn)
+            except RuntimeError:
+                pass  # no compiler: the same functions, interpreted
         self.P0 = np.diag(np.square(self.config.initial_sigma))
         self.xi: np.ndarray | None = None
         self.P = self.P0.copy()
+        self._u_held: float | None = None  # command held since the last correction
 
     def reset(self, xi0: np.ndarray | None = None) -> None:
         """Forget the estimate; ``xi0`` (5,) starts the filter (default: the first measurement)."""
         self.xi = None if xi0 is None else np.array(xi0, dtype=float)
         self.P = self.P0.copy()
+        self._u_held = None
 
     def correct(self, y: np.ndarray) -> np.ndarray:
         """Measurement update with ``y`` [rad, rad/s(, Pa)]; returns ``xi_(k|k)`` (5,)."""
@@ -224,14 +250,34 @@ class EKF:
             raise ValueError(f"y = {y!r} must be {self.config.n_outputs} finite numbers")
         if self.xi is None:
             self.xi = initial_estimate(self.params, y)
-        xi, P = self.correct_fn(self.xi, self.P, y)
+        if self._u_held is None:
+            xi, P = self.correct_fn(self.xi, self.P, y)
+        else:  # the pending time update first, then the correction
+            xi, P = self.step_fn(self.xi, self.P, self._u_held, y)
+            self._u_held = None
         self.xi, self.P = np.asarray(xi).ravel(), np.asarray(P)
         return self.xi.copy()
 
     def predict(self, u: float) -> None:
-        """Time update over one sample under the valve command ``u`` [V] held over it."""
-        xi, P = self.predict_fn(self.xi, self.P, float(u))
+        """Time update over one sample under the valve command ``u`` [V] held over it.
+
+        Deferred to the next `correct` (which runs both in one call); `predicted`
+        gives the predicted estimate now.
+        """
+        if self._u_held is not None:
+            self._apply_pending()
+        self._u_held = float(u)
+
+    def _apply_pending(self) -> None:
+        xi, P = self.predict_fn(self.xi, self.P, self._u_held)
         self.xi, self.P = np.asarray(xi).ravel(), np.asarray(P)
+        self._u_held = None
+
+    def predicted(self) -> np.ndarray:
+        """The estimate after the pending time update (5,), without consuming it."""
+        if self._u_held is None:
+            return self.xi.copy()
+        return np.asarray(self.predict_fn(self.xi, self.P, self._u_held)[0]).ravel()
 
     @property
     def state(self) -> np.ndarray:

@@ -114,7 +114,7 @@ class MeasuredNMPC:
                 "iteration ('rti'), the one with an input-disturbance model"
             )
         self.nmpc = NMPC(params, reference, config)
-        self.ekf = EKF(params, config.ocp, estimator)
+        self.ekf = EKF(params, config.ocp, estimator, jit=config.jit)
         self.params, self.reference, self.config = params, reference, config
         self.dt, self.N, self.delay = self.nmpc.dt, self.nmpc.N, config.delay_samples
         self.name = "nmpc_measured"

@@ -122,6 +122,7 @@ class RTIProblem:
         self.prepare_fn = self._build_prepare()
         if jit:
             self.prepare_fn = compile_function(self.prepare_fn)
+            self.phi_d = compile_function(_named(self.phi_d, "rti_phi_d"))
         sp_h, sp_a = ca.Sparsity.dense(self.nv, self.nv), ca.Sparsity.dense(self.nc, self.nv)
         with _quiet_stdout():  # qpOASES prints its licence banner on construction
             self.qp = ca.conic("rti_qp", qp_solver, {"h": sp_h, "a": sp_a}, _qp_options(qp_solver))
@@ -240,7 +241,10 @@ class RTIProblem:
         dist = ca.MX.sym("dist")
         zbar, ubar, side = args[0], args[1], args[5]
         lin = self.lin_fn(zbar, ubar, side[self.config.horizon], dist)
-        outs = self.condense_fn(*lin, *args)
+        # scalar (SX) condensing skips the condensed matrices' structural zeros (as the C
+        # export does); its code grows as N^3, so long horizons keep the matrix form
+        condense = self.condense_fn.expand() if self.config.horizon <= 30 else self.condense_fn
+        outs = condense(*lin, *args)
         names = ["H", "g", "A", "uba", "lbx", "ubx", "G", "c"]
         return ca.Function("rti_prepare", [*args, dist], outs, [*self.ARGS, "dist"], names)
 
@@ -317,6 +321,11 @@ class RTIProblem:
             return None, 0.0, None, False, f"QP infeasible (violation {viol:.3g})"
         N = self.config.horizon
         return v[:N], float(v[N]), dz, True, "ok"
+
+
+def _named(fn: ca.Function, name: str) -> ca.Function:
+    """``fn`` under another name (generated C files and caches are named after it)."""
+    return ca.Function(name, fn.sx_in(), fn.call(fn.sx_in()), fn.name_in(), fn.name_out())
 
 
 @contextlib.contextmanager

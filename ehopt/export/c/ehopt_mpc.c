@@ -19,6 +19,12 @@
  * before the sample), feedback shifts its gradient, row bounds and state
  * corrections to the measured state by their exact Jacobians (ehopt_mpc_sens:
  * they are affine in it) and does steps 1, 4 and 5.
+ * ehopt_mpc_step_measured is the same iteration on the rig's sensors: the extended
+ * Kalman filter (ehopt_mpc_ekf_correct, CasADi-generated from ehopt.mpc.estimator)
+ * corrects its estimate of the state and of the leakage deviation d with the measured
+ * load angle and motor speed, the iteration runs from the estimate with the model's
+ * leakage Le (1 + d), and the filter predicts one sample ahead (ehopt_mpc_ekf_predict)
+ * with the command the valve holds over the coming sample.
  * All memory is static: nothing is allocated, ever.
  */
 #ifdef EHOPT_MPC_TIMING
@@ -60,6 +66,13 @@ static double zbar[4 * (N + 1)], ubar[N], plan[N], pending[D1];
 static double u_prev = 0.0, memory_r = 0.0, memory_side = 0.0;
 static int last_qp_status = 0, last_qp_iter = 0;
 static double last_times[3];
+/* leakage deviation the model runs with: 0 for the full-state step, the estimate's otherwise */
+static double dist = 0.0;
+/* estimator: xi = [z (scaled state), d], its covariance (column-major), commands in flight */
+#define NXI 5
+static double xi[NXI], Pxi[NXI * NXI], held_line[D1];
+static int est_started = 0;
+static const double ekf_p0[NXI] = EHOPT_MPC_EKF_P0;
 
 /* per-call data */
 static double zmeas[4], rnode[N + 1], zref[4 * (N + 1)], uref[N], side[N + 1];
@@ -92,6 +105,7 @@ static int phi(const double *z, double u, double *z_next)
     memcpy(zin, z, sizeof zin); /* z_next may alias z */
     cg_arg[0] = zin;
     cg_arg[1] = &u;
+    cg_arg[2] = &dist;
     cg_res[0] = z_next;
     return ehopt_mpc_phi(cg_arg, cg_res, cg_iw, cg_w, 0);
 }
@@ -113,6 +127,7 @@ static int linearise(void)
     cg_arg[0] = zbar;
     cg_arg[1] = ubar;
     cg_arg[2] = &side[N];
+    cg_arg[3] = &dist;
     cg_res[0] = gaps;
     cg_res[1] = Acat;
     cg_res[2] = Bcat;
@@ -224,6 +239,8 @@ int ehopt_mpc_init(void)
     ehopt_mpc_phi_incref();
     ehopt_mpc_preview_incref();
     ehopt_mpc_sens_incref();
+    ehopt_mpc_ekf_correct_incref();
+    ehopt_mpc_ekf_predict_incref();
     qp_options = ehopt_qp_default_options();
     qp_options.max_iter = EHOPT_MPC_QP_MAX_ITER;
     memset(zbar, 0, sizeof zbar);
@@ -237,6 +254,11 @@ int ehopt_mpc_init(void)
     last_times[0] = last_times[1] = last_times[2] = 0.0;
     prepared = have_ref = 0;
     memset(ref_prepared, 0, sizeof ref_prepared);
+    dist = 0.0;
+    est_started = 0;
+    memset(xi, 0, sizeof xi);
+    memset(Pxi, 0, sizeof Pxi);
+    memset(held_line, 0, sizeof held_line);
     initialised = 1;
     return 0;
 }
@@ -250,6 +272,8 @@ void ehopt_mpc_free(void)
     ehopt_mpc_phi_decref();
     ehopt_mpc_preview_decref();
     ehopt_mpc_sens_decref();
+    ehopt_mpc_ekf_correct_decref();
+    ehopt_mpc_ekf_predict_decref();
     initialised = 0;
 }
 
@@ -347,13 +371,9 @@ static int finish(const double x[4], double ref0, double *u, double t_qp0)
     return ok ? EHOPT_MPC_OK : EHOPT_MPC_FALLBACK;
 }
 
-int ehopt_mpc_step(const double x[4], const double *ref, double *u)
+/* one iteration from the state x with the model's leakage deviation dist (set by the caller) */
+static int step_from(const double x[4], const double *ref, double *u)
 {
-    if (x == NULL || ref == NULL || u == NULL)
-        return initialised ? EHOPT_MPC_ERR_NULL : EHOPT_MPC_ERR_NOT_INITIALISED;
-    const int bad = check_inputs(x, ref);
-    if (bad)
-        return bad;
     prepared = 0;
     have_ref = 0;
     measure(x);
@@ -368,6 +388,74 @@ int ehopt_mpc_step(const double x[4], const double *ref, double *u)
     return finish(x, ref[0], u, t2);
 }
 
+int ehopt_mpc_step(const double x[4], const double *ref, double *u)
+{
+    if (x == NULL || ref == NULL || u == NULL)
+        return initialised ? EHOPT_MPC_ERR_NULL : EHOPT_MPC_ERR_NOT_INITIALISED;
+    const int bad = check_inputs(x, ref);
+    if (bad)
+        return bad;
+    dist = 0.0; /* the full state is measured: the nominal model */
+    return step_from(x, ref, u);
+}
+
+/* the estimator's thin driver: correct, iterate from the estimate, predict */
+int ehopt_mpc_step_measured(const double y[2], const double *ref, double *u)
+{
+    if (y == NULL || ref == NULL || u == NULL)
+        return initialised ? EHOPT_MPC_ERR_NULL : EHOPT_MPC_ERR_NOT_INITIALISED;
+    const int bad = check_inputs(NULL, ref);
+    if (bad)
+        return bad;
+    if (!isfinite(y[0]) || !isfinite(y[1]))
+        return EHOPT_MPC_ERR_NONFINITE;
+    if (!est_started) { /* first sample: angle and speed as read, p = q = d = 0 */
+        memset(xi, 0, sizeof xi);
+        memset(Pxi, 0, sizeof Pxi);
+        xi[0] = y[0] * EHOPT_MPC_GEAR / scale[0];
+        xi[1] = y[1] / scale[1];
+        for (int i = 0; i < NXI; ++i)
+            Pxi[i * (NXI + 1)] = ekf_p0[i];
+        est_started = 1;
+    }
+    double xi_in[NXI], P_in[NXI * NXI], x[4];
+    memcpy(xi_in, xi, sizeof xi);
+    memcpy(P_in, Pxi, sizeof Pxi);
+    cg_arg[0] = xi_in;
+    cg_arg[1] = P_in;
+    cg_arg[2] = y;
+    cg_res[0] = xi;
+    cg_res[1] = Pxi;
+    ehopt_mpc_ekf_correct(cg_arg, cg_res, cg_iw, cg_w, 0);
+    for (int i = 0; i < 4; ++i)
+        x[i] = xi[i] * scale[i];
+    dist = clip(1.0 + xi[NXI - 1], EHOPT_MPC_LEAK_LO, EHOPT_MPC_LEAK_HI) - 1.0;
+    const int rc = step_from(x, ref, u);
+    /* the valve holds, over the coming sample, the command computed DELAY samples ago */
+    double held = *u;
+    if (EHOPT_MPC_DELAY > 0) {
+        held = held_line[0];
+        memmove(held_line, &held_line[1], (D1 - 1) * sizeof(double));
+        held_line[D1 - 1] = *u;
+    }
+    memcpy(xi_in, xi, sizeof xi);
+    memcpy(P_in, Pxi, sizeof Pxi);
+    cg_arg[0] = xi_in;
+    cg_arg[1] = P_in;
+    cg_arg[2] = &held;
+    cg_res[0] = xi;
+    cg_res[1] = Pxi;
+    ehopt_mpc_ekf_predict(cg_arg, cg_res, cg_iw, cg_w, 0);
+    return rc;
+}
+
+void ehopt_mpc_estimate(double out[5])
+{
+    for (int i = 0; i < 4; ++i)
+        out[i] = xi[i] * scale[i];
+    out[4] = xi[NXI - 1];
+}
+
 int ehopt_mpc_prepare(const double *ref)
 {
     if (ref == NULL)
@@ -377,6 +465,7 @@ int ehopt_mpc_prepare(const double *ref)
         return bad;
     memcpy(ref_prepared, ref, sizeof ref_prepared);
     have_ref = 1;
+    dist = 0.0; /* the split serves the full-state step */
     if (cold) { /* no guess yet: the first feedback runs the whole iteration */
         prepared = 0;
         return 1;
