@@ -2,14 +2,18 @@
 
 All closed loops run on the exact plant (stiction, hard saturation,
 deadband). References: step up 1 rad, step down 0.65 rad, sine 1 rad at 0.5 Hz,
-ramp 1 rad/s; then the plant off nominal (Le, Tc, Kh +/- 30 %) with the NMPC's
-model kept nominal. PD gains: ``results/tune_pd/summary.json`` (``pd.kp``,
-``pd.kd``), re-tuned with `ehopt.tuning.gains` if that file is absent.
+ramp 1 rad/s; then the plant off nominal (Le, Tc, Kh +/- 30 %, hot and cold oil)
+with the NMPC's model kept nominal, and a Monte Carlo over the uncertainty preset.
+The main NMPC reads the rig's sensors (load angle, motor speed) and estimates the
+rest. PD gains: ``results/tune_pd/summary.json`` (``pd.kp``, ``pd.kd``), re-tuned
+with `ehopt.tuning.gains` if that file is absent; the deployable PD (sampled loop,
+Monte Carlo) is that summary's ``deployable`` design (the tuned gains in the
+DEPLOYABLE loop, said so in the summary, while it has none).
 
 Usage::
 
     python studies/mpc_compare.py [--quick] [--out DIR] [--no-jit] [--dt 0.002] [--horizon 20]
-                                  [--kp KP --kd KD] [--python-rti]
+                                  [--kp KP --kd KD] [--python-rti] [--draws N] [--workers W]
 
 The real-time NMPC runs as the compiled C step of ``ehopt export mpc`` when gcc
 and make are present (the Python RTI beside it as the reference), else (or with
@@ -26,9 +30,12 @@ import math
 import sys
 from pathlib import Path
 
+from ehopt.export.design import DesignError, load_design
 from ehopt.export.mpc_runtime import compiled_rti_builder
 from ehopt.io import write_results
+from ehopt.model.implementation import DEPLOYABLE
 from ehopt.model.params import load_preset
+from ehopt.mpc.measured_study import SampledPDDesign
 from ehopt.mpc.study import pd_gains, run
 from ehopt.progress import Progress
 from ehopt.report.document import write_report
@@ -37,6 +44,22 @@ from ehopt.report.mpc import build
 STUDY = "mpc_compare"
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "results" / STUDY
+
+
+def deployable_pd(kp: float, kd: float, source: str) -> SampledPDDesign:
+    """The tuning study's deployable design, or the tuned gains in the DEPLOYABLE loop."""
+    try:
+        design = load_design(ROOT / "results" / "tune_pd", "deployable")
+    except DesignError as err:
+        return SampledPDDesign(
+            kp, kd, DEPLOYABLE, f"NOT the deployable design ({err}): the PD gains ({source}) "
+            "in the DEPLOYABLE loop"
+        )  # fmt: skip
+    where = design.describe()
+    certified = {True: "certified", False: "NOT certified", None: "certification not stated"}
+    return SampledPDDesign(
+        design.kp, design.kd, design.implementation, f"{where} ({certified[design.certified]})"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--python-rti", action="store_true", help="run the Python RTI, not the compiled C step"
     )
+    parser.add_argument("--draws", type=int, help="Monte-Carlo draws (default 500, 6 with --quick)")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="processes for the Monte Carlo (default 1)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--progress", action="store_true", help="progress even if not a tty")
     args = parser.parse_args(argv)
@@ -70,16 +97,24 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--dt {args.dt}: must lie in [1e-4, 0.05] s")
     if not 2 <= args.horizon <= 400:
         parser.error(f"--horizon {args.horizon}: must lie in 2..400")
+    if args.draws is not None and not 1 <= args.draws <= 100000:
+        parser.error(f"--draws {args.draws}: must lie in 1..100000")
+    if not 1 <= args.workers <= 64:
+        parser.error(f"--workers {args.workers}: must lie in 1..64")
     params = load_preset("paper")
     if args.kp is not None:
         kp, kd, source = args.kp, args.kd, "given on the command line"
     else:
         kp, kd, source = pd_gains(ROOT / "results", params, args.quick)
+    pd_design = deployable_pd(kp, kd, source)
     out = run(
         params,
         kp,
         kd,
         source,
+        pd_design=pd_design,
+        mc_draws=args.draws,
+        workers=args.workers,
         quick=args.quick,
         jit=not args.no_jit,
         dt=args.dt,
@@ -93,6 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     write_report(build(path), path)
     print(f"PD gains kp = {kp:.4g}, kd = {kd:.4g} ({source})")
     print(f"NMPC RTI: {out.summary['mpc_config']['rti_implementation']}")
+    print(f"measured-output NMPC: {out.summary['measured']['implementation']}")
+    print(f"deployable PD: {pd_design.source}")
     for line in out.summary["findings"]:
         print(f"- {line}")
     print(f"wrote {path}")

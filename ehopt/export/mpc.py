@@ -142,7 +142,11 @@ def _functions(
     prob = RTIProblem(params, config.ocp, jit=False)
     z, u, d = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("dist")
     phi = ca.Function(
-        "ehopt_mpc_phi", [z, u, d], [ca.densify(prob.phi_d(z, u, d))], ["z", "u", "dist"], ["z_next"]
+        "ehopt_mpc_phi",
+        [z, u, d],
+        [ca.densify(prob.phi_d(z, u, d))],
+        ["z", "u", "dist"],
+        ["z_next"],
     )
     if estimator.n_outputs != 2:
         raise ValueError(

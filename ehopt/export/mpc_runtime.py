@@ -18,6 +18,7 @@ import os
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from ehopt.mpc.controller import ControlMove, MPCConfig
 from ehopt.mpc.estimator import EstimatorConfig
 
 __all__ = [
+    "CompiledFactory",
     "CompiledNMPC",
     "QP_STATUS",
     "build_cached",
@@ -210,6 +212,24 @@ def compiled_nmpc(
     return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
 
 
+@dataclass(frozen=True)
+class CompiledFactory:
+    """``factory(reference, split=False, measured=False) -> CompiledNMPC`` of one built library.
+
+    Picklable (worker processes load the library themselves).
+    """
+
+    library: Path
+    deadline_s: float | None = None
+
+    def __call__(
+        self, reference: Reference, split: bool = False, measured: bool = False
+    ) -> CompiledNMPC:
+        return CompiledNMPC(
+            self.library, reference, deadline_s=self.deadline_s, split=split, measured=measured
+        )
+
+
 def compiled_rti_builder(
     params: Params, config: MPCConfig, estimator: EstimatorConfig | None = None
 ):
@@ -229,10 +249,7 @@ def compiled_rti_builder(
     except (ExportError, ValueError) as err:
         return None, f"Python RTI (the C step could not be built: {err})"
 
-    def make(reference: Reference, split: bool = False, measured: bool = False) -> CompiledNMPC:
-        return CompiledNMPC(
-            library, reference, deadline_s=config.deadline_s, split=split, measured=measured
-        )
+    make = CompiledFactory(library, config.deadline_s)
 
     form = (
         "scalar condensing code"

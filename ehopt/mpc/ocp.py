@@ -276,8 +276,7 @@ class RTIProblem:
         """
         N = self.config.horizon
         H, g, A, uba, lbx, ubx, G, c = (
-            np.asarray(o)
-            for o in self.prepare_fn(zbar, ubar, zmeas, zref, uref, side, uprev, dist)
+            np.asarray(o) for o in self.prepare_fn(zbar, ubar, zmeas, zref, uref, side, uprev, dist)
         )
         G = G.reshape(N + 1, 4, N)
         return QPData(

@@ -18,17 +18,31 @@ controller runs on the exact plant:
   step, the Python RTI also runs on the nominal scenarios as the reference
   (deadlines counted, not acted on, as for the C step) and the largest
   command difference is recorded (``rti_c_vs_python``);
+- ``nmpc_measured``: the main NMPC, the one a rig can run: it reads the load
+  angle and the motor speed through the deployable loop's converters and noise
+  at its own sample time with one sample of computation delay, estimates the
+  rest (`ehopt.mpc.estimator`: EKF with the leakage deviation) and keeps the
+  no-overshoot bound tightened for model mismatch (`ehopt.mpc.measured_study`);
+  the compiled C step ``ehopt_mpc_step_measured`` when the study script passes
+  a builder, else the Python `ehopt.mpc.measured.MeasuredNMPC`;
+- ``pd_deployable``: the deployable sampled PD (`ehopt.sim.sampled`), the design
+  the tuning study certifies for the loop as built, when the study script
+  passes one;
 - ``time_optimal``: the minimum-rise-time trajectory (`ehopt.limit.time_optimal`),
   replayed open loop on the exact plant; steps only.
 
-Then the same with plant parameters off nominal (Le, Tc, Kh +/- 30 %) while
-the NMPC keeps the nominal model and the PD its gains.
+``nmpc_converged`` and ``nmpc_rti`` measure the full state, noise-free and
+without delay: the ideal references the measured-output NMPC pays against.
+Then the same with plant parameters off nominal (Le, Tc, Kh +/- 30 %, the hot-
+and cold-oil ends of the uncertainty preset) while the NMPC keeps the nominal
+model and the PD its gains, and a Monte Carlo over the uncertainty preset of
+the measured-output NMPC beside the deployable PD (`ehopt.mpc.measured_study`).
 """
 
 from __future__ import annotations
 
+import functools
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -37,7 +51,9 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.model import references
+from ehopt.model.implementation import DEPLOYABLE, Implementation
 from ehopt.model.params import Params
+from ehopt.model.uncertainty import load_uncertainty
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import (
     NMPC,
@@ -46,22 +62,27 @@ from ehopt.mpc.controller import (
     closed_loop_cost,
     run_closed_loop,
 )
+from ehopt.mpc.estimator import EstimatorConfig
+from ehopt.mpc.measured import estimator_config, rig_implementation
+from ehopt.mpc.measured_study import (
+    SampledPDDesign,
+    mismatch_plants,
+    monte_carlo,
+    python_measured_factory,
+    robust_ocp,
+    run_measured,
+    run_pd_sampled,
+)
+from ehopt.mpc.study_figures import figures
+from ehopt.mpc.study_summary import findings_measured, summary
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import SimResult, simulate
 from ehopt.sim.plant import SampledPlant
-from ehopt.sim.plots import new_figure, styled
 
-CONTROLLERS = ("pd", "nmpc_converged", "nmpc_rti", "time_optimal")
 PYTHON_RTI = "Python RTI (ehopt.mpc.controller.NMPC: compiled QP builder + qpOASES)"
-MISMATCH = {
-    "Le-30%": ("Le", 0.7),
-    "Le+30%": ("Le", 1.3),
-    "Tc-30%": ("Tc", 0.7),
-    "Tc+30%": ("Tc", 1.3),
-    "Kh-30%": ("Kh", 0.7),
-    "Kh+30%": ("Kh", 1.3),
-}
-QUICK_MISMATCH = ("Le+30%", "Tc+30%")
+PYTHON_MEASURED = "Python EKF + RTI (ehopt.mpc.measured.MeasuredNMPC)"
+QUICK_MISMATCH = ("Le+30%", "Tc-30%", "hot_oil")
+MC_DRAWS, MC_DRAWS_QUICK, MC_SEED = 500, 6, 2024
 ROW_KEYS = (
     "rise_time_s",
     "overshoot_pct",
@@ -216,6 +237,30 @@ def _time_optimal(params: Params, amplitude: float, quick: bool):
     return row, res
 
 
+@dataclass(frozen=True)
+class MeasuredSetup:
+    """The measured-output NMPC of the study and the deployable PD beside it.
+
+    Attributes
+    ----------
+    config : its NMPC options (`robust_ocp`, one sample of delay compensated)
+    estimator : its EKF noise levels
+    implementation : the rig's loop at the NMPC's sample time (converters, noise, delay)
+    factory : ``factory(reference)`` -> the controller (compiled C step or Python)
+    python_factory : the Python `MeasuredNMPC` factory (the reference beside the C step)
+    description : which implementation runs
+    pd : the deployable PD (None: not run)
+    """
+
+    config: MPCConfig
+    estimator: EstimatorConfig
+    implementation: Implementation
+    factory: Callable
+    python_factory: Callable
+    description: str
+    pd: SampledPDDesign | None
+
+
 def run_scenario(
     sc: Scenario,
     model_params: Params,
@@ -228,11 +273,14 @@ def run_scenario(
     with_optimal: bool,
     progress: Progress | None = None,
     rti_controller: Callable | None = None,
+    measured: MeasuredSetup | None = None,
 ) -> tuple[dict, dict]:
     """All controllers on one scenario: ``(rows by controller, raw runs for figures)``.
 
     ``rti_controller(reference)`` builds the ``nmpc_rti`` controller (default: the
     Python `NMPC`); with it, the Python RTI also runs as ``runs["nmpc_rti_python"]``.
+    ``measured`` adds ``nmpc_measured`` (and, with a compiled step on the nominal
+    plant, its Python twin as ``runs["nmpc_measured_python"]``) and ``pd_deployable``.
     """
     progress = progress or Progress.off()
     rows, runs = {}, {}
@@ -259,11 +307,61 @@ def run_scenario(
                 sc.t_final,
             )
             runs["nmpc_rti_python"] = ref_run
+    if measured is not None:
+        progress.say(f"{sc.name}: nmpc_measured")
+        imp = measured.implementation
+        res = run_measured(
+            measured.factory(sc.reference), plant_params, sc.reference, sc.t_final, imp
+        )
+        rows["nmpc_measured"] = _row_from_closed_loop(res, model_params, measured.config.ocp)
+        runs["nmpc_measured"] = res
+        if with_optimal and measured.factory is not measured.python_factory:
+            runs["nmpc_measured_python"] = run_measured(
+                measured.python_factory(sc.reference), plant_params, sc.reference, sc.t_final, imp
+            )
+        if measured.pd is not None:
+            sim = run_pd_sampled(measured.pd, plant_params, sc.reference, sc.t_final)
+            rows["pd_deployable"], runs["pd_deployable"] = _row_from_pd(sim), sim
+            rows["pd_deployable"]["note"] = measured.pd.implementation.describe()
     if with_optimal and sc.reference.kind == "step":
         rows["time_optimal"], runs["time_optimal"] = _time_optimal(
             plant_params, sc.reference.amplitude, quick
         )
     return rows, runs
+
+
+def measured_setup(
+    params: Params,
+    mpc: MPCConfig,
+    implementation: Implementation,
+    pd: SampledPDDesign | None,
+    builder: Callable | None,
+    progress: Progress,
+) -> MeasuredSetup:
+    """The measured-output NMPC: `robust_ocp`, delay 1, the EKF for ``implementation``'s sensors.
+
+    ``builder(params, config, estimator) -> (factory | None, description)`` supplies the
+    compiled step (`ehopt.export.mpc_runtime.compiled_rti_builder`); ``factory(reference,
+    measured=True)`` must then give the measured step.
+    """
+    imp = rig_implementation(implementation, mpc.dt, 1)
+    cfg = MPCConfig(**{**vars(mpc), "ocp": robust_ocp(mpc.dt, mpc.ocp.horizon), "delay_samples": 1})
+    est = estimator_config(imp)
+    py = python_measured_factory(params, cfg, est)
+    factory, desc = py, PYTHON_MEASURED
+    # the Python twin beside a compiled step counts late samples as the C step does
+    py_twin = python_measured_factory(
+        params, MPCConfig(**{**vars(cfg), "on_deadline": "count"}), est
+    )
+    if builder is not None:
+        progress.say("building the compiled measured-output step")
+        make, why = builder(params, cfg, est)
+        if make is not None:
+            factory, py = functools.partial(make, measured=True), py_twin
+            desc = why.replace("compiled C step", "compiled C step ehopt_mpc_step_measured", 1)
+        else:
+            desc = f"{PYTHON_MEASURED}; {why}"
+    return MeasuredSetup(cfg, est, imp, factory, py, desc, pd)
 
 
 # --- the whole study ------------------------------------------------------------------------------
@@ -279,13 +377,20 @@ def run(
     horizon: int = 20,
     progress: Progress | None = None,
     rti_builder: Callable | None = None,
+    pd_design: SampledPDDesign | None = None,
+    mc_draws: int | None = None,
+    workers: int = 1,
+    uncertainty: str = "uncertainty",
 ) -> StudyOutput:
-    """Run the comparison (nominal and mismatched plants) and build summary and figures.
+    """Run the comparison (nominal and mismatched plants, Monte Carlo); build summary and figures.
 
     ``progress`` gets a line per scenario and controller (default: none).
-    ``rti_builder(params, mpc_config) -> (controller(reference) | None, description)``
-    supplies the compiled RTI (`ehopt.export.mpc_runtime.compiled_rti_builder`);
-    without it, or when it returns None, the Python RTI runs.
+    ``rti_builder(params, mpc_config, estimator=None) -> (factory | None, description)``
+    supplies the compiled RTI and measured step (`ehopt.export.mpc_runtime.
+    compiled_rti_builder`); without it, or when it returns None, the Python ones run.
+    ``pd_design``: the deployable PD (default: the analog gains ``kp``, ``kd`` in
+    `DEPLOYABLE`'s loop, recorded as such). ``mc_draws``: Monte-Carlo draws (default
+    500, 6 with ``quick``), split over ``workers`` processes.
     """
     progress = progress or Progress.off()
     mpc = MPCConfig(ocp=OCPConfig(dt=dt, horizon=horizon), jit=jit, fallback_kp=kp, fallback_kd=kd)
@@ -293,57 +398,52 @@ def run(
     if rti_builder is not None:
         progress.say("building the compiled RTI step")
         rti_controller, rti_impl = rti_builder(params, mpc)
+    if pd_design is None:
+        pd_design = SampledPDDesign(
+            kp, kd, DEPLOYABLE, f"the analog gains ({gains_source}) in the DEPLOYABLE loop"
+        )
+    unc = load_uncertainty(uncertainty)
+    measured = measured_setup(
+        params, mpc, pd_design.implementation, pd_design, rti_builder, progress
+    )
     out = StudyOutput(summary={})
     nominal, raw = {}, {}
     wall = time.perf_counter()
+    common = {"quick": quick, "rti_controller": rti_controller, "measured": measured}
     for sc in scenarios(quick):
         nominal[sc.name], raw[sc.name] = run_scenario(
-            sc,
-            params,
-            params,
-            kp,
-            kd,
-            mpc,
-            quick=quick,
-            with_optimal=True,
-            progress=progress.child("nominal"),
-            rti_controller=rti_controller,
-        )
-    cases = QUICK_MISMATCH if quick else tuple(MISMATCH)
+            sc, params, params, kp, kd, mpc, with_optimal=True,
+            progress=progress.child("nominal"), **common,
+        )  # fmt: skip
+    plants = mismatch_plants(params, unc)
+    cases = QUICK_MISMATCH if quick else tuple(plants)
     mismatch = {}
     for case in cases:
-        name, factor = MISMATCH[case]
-        plant = params.with_(**{name: factor * getattr(params, name)})
         mismatch[case] = {}
         for sc in scenarios(quick):
             if quick and sc.reference.kind != "step":
                 continue
             mismatch[case][sc.name], _ = run_scenario(
-                sc,
-                params,
-                plant,
-                kp,
-                kd,
-                mpc,
-                quick=quick,
-                with_optimal=False,
-                progress=progress.child(case),
-                rti_controller=rti_controller,
-            )
-    out.summary = _summary(params, kp, kd, gains_source, mpc, quick, nominal, mismatch)
+                sc, params, plants[case][0], kp, kd, mpc, with_optimal=False,
+                progress=progress.child(case), **common,
+            )  # fmt: skip
+    n_mc = mc_draws if mc_draws is not None else (MC_DRAWS_QUICK if quick else MC_DRAWS)
+    mc = monte_carlo(
+        params, unc, n_mc, MC_SEED, measured.factory, measured.implementation, pd_design,
+        t_final=0.4 if not quick else 0.3, workers=workers, progress=progress.child("mc"),
+    )  # fmt: skip
+    info = {
+        sc.name: {"reference": sc.reference.describe(), "t_final_s": sc.t_final}
+        for sc in scenarios(quick)
+    }
+    out.summary = summary(params, kp, kd, gains_source, mpc, quick, nominal, mismatch, info)
     out.summary["mpc_config"]["rti_implementation"] = rti_impl
+    out.summary["mismatch_cases"] = {c: {"plant": plants[c][1]} for c in mismatch}
     if rti_controller is not None:
         out.summary["mpc_config"]["rti_deadline"] = (
             "compiled C step: late samples are counted, the result is applied"
         )
-        out.summary["rti_c_vs_python"] = {
-            sc: {
-                "max_abs_du_v": float(np.max(np.abs(r["nmpc_rti"].u - r["nmpc_rti_python"].u))),
-                "samples": len(r["nmpc_rti"].u),
-                "python_fallbacks": r["nmpc_rti_python"].fallbacks,
-            }
-            for sc, r in raw.items()
-        }
+        out.summary["rti_c_vs_python"] = _c_vs_python(raw, "nmpc_rti", "nmpc_rti_python")
         worst = max(v["max_abs_du_v"] for v in out.summary["rti_c_vs_python"].values())
         out.summary["findings"] = [  # the C step applies late results: say so
             f.replace(" and used the fallback.", " (counted: the C step applies its result).")
@@ -354,247 +454,54 @@ def run(
             f"RTI on the same nominal scenarios commands at most {worst:.3g} V differently "
             "at any sample."
         )
+    if "nmpc_measured_python" in raw[scenarios(quick)[0].name]:
+        out.summary["measured_c_vs_python"] = _c_vs_python(
+            raw, "nmpc_measured", "nmpc_measured_python"
+        )
+    out.summary["measured"] = _measured_block(measured, pd_design, unc, mc)
+    out.summary["findings"] += findings_measured(out.summary)
     out.summary["wall_time_s"] = time.perf_counter() - wall
     out.runs = raw
-    out.figures = _figures(raw, nominal, mismatch, mpc, quick)
+    out.figures = figures(raw, nominal, mismatch, mpc, quick, mc)
     return out
 
 
-def _ratio(a, b):
-    if a is None or b is None or not (math.isfinite(a) and math.isfinite(b)) or b == 0:
-        return None
-    return a / b
-
-
-def _summary(params, kp, kd, source, mpc: MPCConfig, quick, nominal, mismatch) -> dict:
-    ocp = mpc.ocp
-    rti_vs = {}
-    for sc, rows in nominal.items():
-        c_rti, c_conv = (
-            rows["nmpc_rti"]["closed_loop_cost"],
-            rows["nmpc_converged"]["closed_loop_cost"],
-        )
-        ratio = _ratio(c_rti, c_conv)
-        rti_vs[sc] = {
-            "cost_rti": c_rti,
-            "cost_converged": c_conv,
-            "ratio": ratio,
-            "within_10pct": ratio is not None and ratio <= 1.1,
-        }
-    limit = {}
-    for sc, rows in nominal.items():
-        topt = rows.get("time_optimal")
-        if topt is None or topt["rise_time_s"] is None:
-            continue
-        limit[sc] = {
-            c: _ratio(rows[c]["rise_time_s"], topt["rise_time_s"]) for c in CONTROLLERS[:3]
-        }
-    all_rti = [rows["nmpc_rti"] for rows in nominal.values()]
-    findings = _findings(nominal, mismatch, rti_vs, limit, mpc)
+def _c_vs_python(raw: dict, c_name: str, py_name: str) -> dict:
     return {
-        "study": "mpc_compare",
-        "quick": quick,
-        "params": params.to_dict(),
-        "params_table": params.table(),
-        "pd_gains": {"kp": kp, "kd": kd, "source": source},
-        "mpc_config": {
-            "dt_s": ocp.dt,
-            "horizon": ocp.horizon,
-            "horizon_s": ocp.dt * ocp.horizon,
-            "integrator": ocp.integrator,
-            "substeps": ocp.n_substeps,
-            "smoothing": vars(ocp.smoothing),
-            "weights": vars(ocp.weights),
-            "constraints": ocp.constraints,
-            "lead_time_s": ocp.lead,
-            "tail_time_s": ocp.tail_time,
-            "tail_steps": ocp.tail_steps,
-            "tail_model": [list(item) for item in ocp.tail_model],
-            "qp_solver": mpc.qp_solver,
-            "jit": mpc.jit,
-            "deadline_s": mpc.deadline,
-            "deadline_clock": mpc.deadline_clock,
-            "solve_time_ms_is": "wall clock per sample (includes other jobs' time slices)",
-            "cpu_time_ms_is": "CPU time of the computing thread per sample",
-            "state_measurement": "full state measured (no estimator)",
-        },
-        "scenarios": {
-            sc.name: {"reference": sc.reference.describe(), "t_final_s": sc.t_final}
-            for sc in scenarios(quick)
-        },
-        "results": {"nominal": nominal, "mismatch": mismatch},
-        "mismatch_cases": {
-            c: {"param": MISMATCH[c][0], "factor": MISMATCH[c][1]} for c in mismatch
-        },
-        "rti_vs_converged": rti_vs,
-        "rise_time_over_time_optimal": limit,
-        "rti_timing_all_nominal_ms": {
-            "p50_max_over_scenarios": max(r["solve_time_ms_p50"] for r in all_rti),
-            "p99_max_over_scenarios": max(r["solve_time_ms_p99"] for r in all_rti),
-            "max": max(r["solve_time_ms_max"] for r in all_rti),
-            "cpu_p50_max_over_scenarios": max(r["cpu_time_ms_p50"] for r in all_rti),
-            "cpu_p99_max_over_scenarios": max(r["cpu_time_ms_p99"] for r in all_rti),
-            "cpu_max": max(r["cpu_time_ms_max"] for r in all_rti),
-            "deadline_misses": sum(r["deadline_misses"] for r in all_rti),
-            "samples": sum(r["samples"] for r in all_rti),
-        },
-        "findings": findings,
+        sc: {
+            "max_abs_du_v": float(np.max(np.abs(r[c_name].u - r[py_name].u))),
+            "samples": len(r[c_name].u),
+            "python_fallbacks": r[py_name].fallbacks,
+        }
+        for sc, r in raw.items()
     }
 
 
-def _fmt(v, spec=".3g"):
-    return "n/a" if v is None else format(v, spec)
-
-
-def _findings(nominal, mismatch, rti_vs, limit, mpc: MPCConfig) -> list[str]:
-    out = []
-    for sc in ("step_up", "step_down"):
-        if sc not in nominal:
-            continue
-        rows = nominal[sc]
-        topt = rows.get("time_optimal", {}).get("rise_time_s")
-        pd, rti = rows["pd"]["rise_time_s"], rows["nmpc_rti"]["rise_time_s"]
-        conv = rows["nmpc_converged"]["rise_time_s"]
-        gap = ""
-        if topt is not None and pd is not None and rti is not None:
-            ratios = ", ".join(
-                f"{n} {v / topt:.4f}"
-                for n, v in (("PD", pd), ("converged NMPC", conv), ("RTI", rti))
-                if v is not None
-            )
-            gap = f" (rise time / limit: {ratios})"
-        out.append(
-            f"{sc}: rise time PD {_fmt(pd, '.4g')} s, NMPC-RTI {_fmt(rti, '.4g')} s, converged "
-            f"NMPC {_fmt(conv, '.4g')} s, time-optimal limit {_fmt(topt, '.4g')} s"
-            + gap
-            + f"; overshoot PD {_fmt(rows['pd']['overshoot_pct'])} %, RTI "
-            f"{_fmt(rows['nmpc_rti']['overshoot_pct'])} %; final error PD "
-            f"{_fmt(rows['pd']['final_error_pct'])} %, RTI "
-            f"{_fmt(rows['nmpc_rti']['final_error_pct'])} %."
-        )
-    for sc in ("sine", "ramp"):
-        if sc in nominal:
-            rows = nominal[sc]
-            out.append(
-                f"{sc}: IAE PD {_fmt(rows['pd']['iae'])} rad s, NMPC-RTI "
-                f"{_fmt(rows['nmpc_rti']['iae'])} rad s (the NMPC previews the reference over "
-                f"its {1e3 * mpc.ocp.dt * mpc.ocp.horizon:.0f} ms horizon and feeds forward the "
-                "steady valve flow; the PD does neither)."
-            )
-    worst = max((v["ratio"] for v in rti_vs.values() if v["ratio"] is not None), default=None)
-    out.append(
-        f"Closed-loop cost of the RTI relative to converged NMPC: at most {_fmt(worst, '.4f')} "
-        "over the nominal scenarios (goal <= 1.10)."
-    )
-    t = [r["nmpc_rti"] for r in nominal.values()]
-    out.append(
-        f"RTI computation per sample over all nominal scenarios, CPU time of the thread: p50 "
-        f"up to {max(r['cpu_time_ms_p50'] for r in t):.3g} ms, p99 up to "
-        f"{max(r['cpu_time_ms_p99'] for r in t):.3g} ms, max "
-        f"{max(r['cpu_time_ms_max'] for r in t):.3g} ms; wall clock: p50 up to "
-        f"{max(r['solve_time_ms_p50'] for r in t):.3g} ms, p99 up to "
-        f"{max(r['solve_time_ms_p99'] for r in t):.3g} ms, max "
-        f"{max(r['solve_time_ms_max'] for r in t):.3g} ms (the machine is shared: the wall "
-        f"clock includes other jobs' time slices); against Ts = {1e3 * mpc.dt:g} ms, "
-        f"{sum(r['deadline_misses'] for r in t)} of {sum(r['samples'] for r in t)} samples "
-        f"missed the deadline on the {mpc.deadline_clock} clock and used the fallback."
-    )
-    for case, scs in mismatch.items():
-        parts = []
-        for sc, rows in scs.items():
-            parts.append(
-                f"{sc}: overshoot PD {_fmt(rows['pd']['overshoot_pct'])} % / RTI "
-                f"{_fmt(rows['nmpc_rti']['overshoot_pct'])} %, final error PD "
-                f"{_fmt(rows['pd']['final_error_pct'])} % / RTI "
-                f"{_fmt(rows['nmpc_rti']['final_error_pct'])} %"
-                if rows["pd"]["overshoot_pct"] is not None
-                else f"{sc}: IAE PD {_fmt(rows['pd']['iae'])} / RTI {_fmt(rows['nmpc_rti']['iae'])}"
-            )
-        out.append(f"plant {case} (NMPC model nominal): " + "; ".join(parts) + ".")
-    return out
-
-
-# --- figures --------------------------------------------------------------------------------------
-_LABELS = {
-    "pd": "PD (analog, tuned)",
-    "nmpc_converged": "NMPC converged",
-    "nmpc_rti": "NMPC RTI",
-    "nmpc_rti_python": "NMPC RTI, Python reference",
-    "time_optimal": "time-optimal (open loop)",
-}
-
-
-def _trace(run):
-    """(t, theta_load, t_u, u) of any run object."""
-    if isinstance(run, SimResult):
-        return run.t, run.theta_load, run.t, run.u
-    if isinstance(run, ClosedLoopResult):
-        return run.t, run.theta_load, run.t[:-1], run.u
-    t = np.asarray(run.t)
-    return t, np.asarray(run.theta_load), t[:-1], np.asarray(run.u)
-
-
-def _figures(raw, nominal, mismatch, mpc: MPCConfig, quick: bool) -> dict:
-    figs = {}
-    for sc, runs in raw.items():
-        fig, axes = new_figure(2, 1, size=(7.5, 5.5))
-        with styled():
-            ax_y, ax_u = axes[:, 0]
-            ref_run = runs["nmpc_rti"]
-            ax_y.plot(ref_run.t, ref_run.ref, "k--", lw=1.1, label="reference")
-            for name in CONTROLLERS:
-                if name not in runs:
-                    continue
-                t, y, tu, u = _trace(runs[name])
-                style = {"drawstyle": "steps-post"} if name != "pd" else {}
-                ax_y.plot(t, y, label=_LABELS[name])
-                ax_u.plot(tu, u, label=_LABELS[name], **style)
-            ax_y.set_ylabel("theta_load [rad]")
-            ax_y.set_title(f"{sc}: exact plant, nominal parameters")
-            ax_y.legend(loc="best")
-            ax_u.set_ylabel("u [V]")
-            ax_u.set_xlabel("t [s]")
-        figs[f"response_{sc}"] = fig
-    fig, axes = new_figure(1, 1, size=(7.0, 4.0), sharex=False)
-    with styled():
-        ax = axes[0, 0]
-        compiled = all("nmpc_rti_python" in runs for runs in raw.values())
-        for name in ("nmpc_rti", "nmpc_rti_python", "nmpc_converged"):
-            if name == "nmpc_rti_python" and not compiled:
-                continue
-            ms = np.concatenate([1e3 * runs[name].solve_times_s for runs in raw.values()])
-            label = "NMPC RTI, compiled C" if compiled and name == "nmpc_rti" else _LABELS[name]
-            ax.plot(np.sort(ms), np.linspace(0, 1, len(ms)), label=f"{label} (n={len(ms)})")
-        ax.axvline(1e3 * mpc.dt, color="k", ls=":", label=f"Ts = {1e3 * mpc.dt:g} ms")
-        ax.set_xscale("log")
-        ax.set_xlabel("solve time per sample [ms]")
-        ax.set_ylabel("fraction of samples")
-        ax.set_title("Computation time per sample, all nominal scenarios")
-        ax.legend(loc="lower right")
-    figs["solve_times"] = fig
-    if mismatch:
-        cases = list(mismatch)
-        fig, axes = new_figure(1, 3, size=(13.0, 4.2), sharex=False)
-        with styled():
-            for ax, key, label in zip(
-                axes[0],
-                ("rise_time_s", "overshoot_pct", "iae"),
-                ("rise time [s]", "overshoot [%]", "IAE [rad s]"),
-                strict=True,
-            ):
-                width = 0.27
-                x = np.arange(len(cases))
-                for i, name in enumerate(("pd", "nmpc_converged", "nmpc_rti")):
-                    vals = [
-                        np.nan
-                        if mismatch[c]["step_up"][name][key] is None
-                        else mismatch[c]["step_up"][name][key]
-                        for c in cases
-                    ]
-                    ax.bar(x + (i - 1) * width, vals, width, label=_LABELS[name])
-                ax.set_xticks(x, cases, rotation=30)
-                ax.set_ylabel(label)
-                ax.set_title(f"step up 1 rad, plant off nominal: {label}", fontsize=9)
-            axes[0, 0].legend(loc="lower right", fontsize=8)
-        figs["mismatch_step_up"] = fig
-    return figs
+def _measured_block(m: MeasuredSetup, pd: SampledPDDesign, unc, mc: dict) -> dict:
+    ocp = m.config.ocp
+    return {
+        "implementation": m.description,
+        "loop": m.implementation.to_dict(),
+        "loop_description": m.implementation.describe(),
+        "estimator": {
+            "method": "extended Kalman filter on the prediction model, state + leakage "
+            "deviation d (Le (1 + d)) as a random-walk parameter",
+            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(m.estimator).items()},
+        },
+        "tightening": {
+            "lead_time_s": ocp.lead,
+            "tail_lead_time_s": ocp.tail_lead_time,
+            "tail_model": [list(t) for t in ocp.tail_model],
+            "backoff_rad": ocp.backoff_rad,
+        },
+        "delay_samples": m.config.delay_samples,
+        "pd_deployable": {
+            "kp": pd.kp,
+            "kd": pd.kd,
+            "implementation": pd.implementation.to_dict(),
+            "source": pd.source,
+        },
+        "uncertainty": unc.origin,
+        "monte_carlo": {k: v for k, v in mc.items() if k != "draws_table"},
+        "monte_carlo_draws": mc["draws_table"],
+    }
