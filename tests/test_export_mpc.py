@@ -154,6 +154,55 @@ def test_config_from_the_committed_study_is_its_nmpc():
     assert (ocp40.horizon, ocp40.dt, ocp40.lead) == (40, 1e-3, 2e-3)
 
 
+@needs_cc
+def test_measured_step_matches_the_python_estimator_and_rti_under_mismatch(tmp_path):
+    """ehopt_mpc_step_measured vs `MeasuredNMPC` (the same EKF and RTI), hot oil, noisy sensors.
+
+    The tightened NMPC of mpc_compare at N = 10 (a quick build), one sample of delay,
+    the rig's converters and noise on the measurements; no output converter, so the
+    commands are compared unrounded: they agree to 1e-6 V at every sample (measured
+    ~1e-9 V), the C estimate to the Python one to 1e-9 relative, and the bound holds.
+    """
+    from ehopt.model.implementation import DEPLOYABLE
+    from ehopt.model.uncertainty import load_uncertainty
+    from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation, rig_sensor
+    from ehopt.mpc.measured_study import mismatch_plants, robust_ocp
+
+    ref = refs.step(-0.65)
+    cfg = MPCConfig(ocp=robust_ocp(2e-3, 10), on_deadline="count", delay_samples=1)
+    imp = rig_implementation(DEPLOYABLE, 2e-3, 1)
+    est = estimator_config(imp)
+    plant = mismatch_plants(PAPER, load_uncertainty("uncertainty"))["hot_oil"][0]
+    c = CompiledNMPC(build_cached(PAPER, cfg, tmp_path, est), ref, measured=True)
+    py = MeasuredNMPC(PAPER, ref, MPCConfig(**{**vars(cfg), "jit": False}), est)
+    runs = [
+        run_closed_loop(
+            ctrl,
+            SampledPlant(plant, 2e-3),
+            ref,
+            0.3,
+            delay_samples=1,
+            sensor=rig_sensor(imp, PAPER, 150, draw=2),
+        )
+        for ctrl in (c, py)
+    ]
+    np.testing.assert_allclose(runs[0].u, runs[1].u, rtol=0, atol=1e-6)
+    xi_c, xi_py = np.array(c.estimates), np.array(py.estimates)
+    from ehopt.mpc.prediction import SCALE
+
+    np.testing.assert_allclose(xi_c[:, :4] / SCALE, xi_py[:, :4], rtol=0, atol=1e-7)
+    assert runs[0].failures == 0 and runs[0].metrics["step"]["overshoot_pct"] <= 0.1
+    assert abs(xi_c[-1, 4]) > 0.5  # the hot oil's leakage (x2.46) is being found
+    dp = ctypes.POINTER(ctypes.c_double)
+    u = ctypes.c_double()
+    bad = np.array([np.nan, 0.0])
+    r = np.zeros(11)
+    assert (
+        c.lib.ehopt_mpc_step_measured(bad.ctypes.data_as(dp), r.ctypes.data_as(dp), ctypes.byref(u))
+        == -3
+    )
+
+
 @pytest.mark.parametrize(
     "extra, match",
     [

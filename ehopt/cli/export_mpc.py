@@ -66,10 +66,20 @@ def register(subparsers) -> None:
     p.add_argument(
         "--delay-samples",
         type=int,
-        default=0,
+        default=None,
         metavar="D",
         help="computation delay to compensate [samples], 0..N-1: the state is predicted D "
-        "samples ahead with the commands already sent (default %(default)s)",
+        "samples ahead with the commands already sent (default: 0 for --nmpc full-state, the "
+        "study's (else 1) for --nmpc measured)",
+    )
+    p.add_argument(
+        "--nmpc",
+        choices=("full-state", "measured"),
+        default="full-state",
+        help="which NMPC's settings: 'full-state' (the study's ideal NMPC) or 'measured' (its "
+        "main NMPC on the rig's sensors: tightened no-overshoot bound, the estimator's noise "
+        "levels); both folders hold ehopt_mpc_step and ehopt_mpc_step_measured "
+        "(default %(default)s)",
     )
     for gain in ("kp", "kd"):
         p.add_argument(
@@ -86,9 +96,7 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run)
 
 
-def _study(args: argparse.Namespace):
-    from ehopt.export.mpc import config_from_study
-
+def _summary(args: argparse.Namespace) -> dict:
     if args.preset != "paper" or args.sets:
         raise UsageError("--study: the model parameters come from the study; drop --preset/--set")
     path = args.study / "summary.json"
@@ -98,10 +106,32 @@ def _study(args: argparse.Namespace):
         summary = json.loads(path.read_text())
     except (OSError, ValueError) as err:
         raise UsageError(f"--study {args.study}: summary.json is not valid JSON ({err})") from None
+    return summary
+
+
+def _study(args: argparse.Namespace, summary: dict):
+    from ehopt.export.mpc import config_from_study
+
     try:
         return config_from_study(summary, dt=args.sample_time, horizon=args.horizon)
     except ValueError as err:
         raise UsageError(f"--study {args.study}: summary.json {err}") from None
+
+
+def _measured(args: argparse.Namespace, summary: dict | None, ocp):
+    """``(ocp with the measured NMPC's tightening, estimator, delay)`` of the study or defaults."""
+    import dataclasses
+
+    from ehopt.export.mpc import measured_from_study
+    from ehopt.mpc.measured_study import ROBUST
+
+    if summary is None:
+        return dataclasses.replace(ocp, **ROBUST), None, 1
+    try:
+        tightening, estimator, delay = measured_from_study(summary)
+    except ValueError as err:
+        raise UsageError(f"--study {args.study}: summary.json {err}") from None
+    return dataclasses.replace(ocp, **tightening), estimator, delay
 
 
 def run(args: argparse.Namespace) -> int:
@@ -131,8 +161,9 @@ def run(args: argparse.Namespace) -> int:
         check_out_dir(args.out)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    if args.study is not None:
-        params, ocp, kp, kd = _study(args)
+    summary = _summary(args) if args.study is not None else None
+    if summary is not None:
+        params, ocp, kp, kd = _study(args, summary)
         source = f"NMPC of {args.study}"
     else:
         params = params_from_args(args)
@@ -144,9 +175,14 @@ def run(args: argparse.Namespace) -> int:
         source = "default NMPC configuration"
     kp = kp if args.kp is None else args.kp
     kd = kd if args.kd is None else args.kd
-    if not 0 <= args.delay_samples < ocp.horizon:
-        raise UsageError(f"--delay-samples {args.delay_samples}: must lie in 0..{ocp.horizon - 1}")
-    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=args.delay_samples)
+    estimator, delay = None, 0
+    if args.nmpc == "measured":
+        ocp, estimator, delay = _measured(args, summary, ocp)
+        source += " (measured-output NMPC: tightened bound, estimator)"
+    delay = delay if args.delay_samples is None else args.delay_samples
+    if not 0 <= delay < ocp.horizon:
+        raise UsageError(f"--delay-samples {delay}: must lie in 0..{ocp.horizon - 1}")
+    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay)
     try:
         check_config(config)
     except ValueError as err:
@@ -157,7 +193,14 @@ def run(args: argparse.Namespace) -> int:
             "(--no-build writes the sources only)"
         )
     try:
-        result = export_mpc(args.out, params, config, provenance=source, build_it=not args.no_build)
+        result = export_mpc(
+            args.out,
+            params,
+            config,
+            provenance=source,
+            build_it=not args.no_build,
+            estimator=estimator,
+        )
     except ExportError as err:
         print(f"ehopt export mpc: {err}")
         return 1

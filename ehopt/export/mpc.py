@@ -69,6 +69,7 @@ __all__ = [
     "config_from_study",
     "default_estimator",
     "export_mpc",
+    "measured_from_study",
     "source_digest",
     "write_sources",
 ]
@@ -154,7 +155,7 @@ def _functions(
             "sensor (pressure_sigma_pa) is Python-only"
         )
     correct, predict = ekf_functions(params, config.ocp, estimator)
-    preview = preview_function(params, config.ocp.dt, config.ocp.horizon)
+    preview = preview_function(params, config.ocp.dt, config.ocp.horizon, leak_input=True)
     # scalar (SX) condensing skips the structural zeros of the condensed matrices: 12 us
     # instead of 56 us per step at N = 20; its code grows as N^3, so long horizons keep
     # the matrix (MX) form
@@ -445,3 +446,37 @@ def config_from_study(
         if not isinstance(value, (int, float)) or not (value >= 0 and value < float("inf")):
             raise ValueError(f"pd_gains.{name} = {value!r} must be a finite number >= 0")
     return params, ocp, float(kp), float(kd)
+
+
+def measured_from_study(summary: dict) -> tuple[dict, EstimatorConfig, int]:
+    """The measured-output NMPC of a saved ``mpc_compare`` summary (its ``measured`` block).
+
+    Returns ``(tightening, estimator, delay_samples)``: the OCP fields ``lead_time``,
+    ``tail_lead_time``, ``tail_model``, ``backoff_rad``, the EKF's noise levels and the
+    compensated delay. Raises ValueError naming the key.
+    """
+    m = summary.get("measured")
+    if not isinstance(m, dict):
+        raise ValueError("has no 'measured' block (a study run before the measured-output NMPC)")
+    try:
+        t, e = m["tightening"], m["estimator"]
+        tightening = {
+            "lead_time": float(t["lead_time_s"]),
+            "tail_lead_time": float(t["tail_lead_time_s"]),
+            "tail_model": tuple((str(n), float(f)) for n, f in t["tail_model"]),
+            "backoff_rad": float(t["backoff_rad"]),
+        }
+        estimator = EstimatorConfig(
+            position_sigma_rad=float(e["position_sigma_rad"]),
+            speed_sigma_rad_s=float(e["speed_sigma_rad_s"]),
+            pressure_sigma_pa=None,
+            process_sigma=tuple(float(v) for v in e["process_sigma"]),
+            initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
+            leak_range=tuple(float(v) for v in e["leak_range"]),
+        )
+        delay = int(m["delay_samples"])
+    except KeyError as err:
+        raise ValueError(f"measured has no {err.args[0]!r}") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"measured: {err}") from None
+    return tightening, estimator, delay

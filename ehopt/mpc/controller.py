@@ -235,7 +235,7 @@ class NMPC:
         self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
         self.delay = cfg.delay_samples
-        self._preview = preview_function(params, self.dt, self.N)
+        self._preview = preview_function(params, self.dt, self.N, leak_input=True)
         self.reset(np.zeros(4))
 
     # --- horizon data ---------------------------------------------------------------
@@ -262,7 +262,7 @@ class NMPC:
             side_prev, first = 0.0, 1.0
         else:
             (r_prev, side_prev), first = self._memory, 0.0
-        zref, uref, side = self._preview(r, r_prev, side_prev, first)
+        zref, uref, side = self._preview(r, r_prev, side_prev, first, self._dist)
         side = np.asarray(side).ravel()
         return np.asarray(zref), np.asarray(uref).ravel(), side, (float(r[0]), float(side[0]))
 

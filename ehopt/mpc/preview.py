@@ -43,20 +43,29 @@ def jump_threshold(params: Params, dt: float) -> float:
     return abs(params.Kx) * params.u_max / (params.Vm * params.n) * dt
 
 
-def trim_expr(params: Params, omega_load):
-    """Symbolic `ehopt.mpc.prediction.trim`: scaled (omega, p, q) and u at load speed [rad/s]."""
+def trim_expr(params: Params, omega_load, dist=0.0):
+    """Symbolic `ehopt.mpc.prediction.trim`: scaled (omega, p, q) and u at load speed [rad/s].
+
+    ``dist``: the estimated leakage deviation (leakage ``Le (1 + dist)``): the target the
+    NMPC tracks is the steady state of the model it predicts with (offset-free tracking).
+    """
     P = params
     w = P.n * omega_load
     p = (P.B * w + P.Tc * ca.sign(w)) / P.Vm
-    Q = P.Vm * w + P.Le * p
+    Q = P.Vm * w + P.Le * (1 + dist) * p
     q = Q / ca.sqrt(ca.fmax(1 - ca.sign(Q) * p / P.Ps, 1e-6))
     vx = q / P.Kx
     u = vx + P.beta * ca.sign(vx)
     return w / SCALE[1], p / SCALE[2], q / SCALE[3], u
 
 
-def preview_function(params: Params, dt: float, horizon: int) -> ca.Function:
+def preview_function(
+    params: Params, dt: float, horizon: int, *, leak_input: bool = False
+) -> ca.Function:
     """``preview(r (N+1), r_prev, side_prev, first) -> (zref (4, N+1), uref (N), side (N+1))``.
+
+    With ``leak_input`` a fifth input ``dist``: the leakage deviation of the model
+    (`trim_expr`), 0 for the full-state NMPC.
 
     Parameters
     ----------
@@ -92,12 +101,16 @@ def preview_function(params: Params, dt: float, horizon: int) -> ca.Function:
         previous = ca.if_else(ca.fabs(delta) > jump, ca.sign(delta), held)
         sides.append(previous)
     rate = ca.vertcat(*rates)
-    w, p, q, u = trim_expr(params, rate)
+    dist = ca.SX.sym("dist")
+    w, p, q, u = trim_expr(params, rate, dist if leak_input else 0.0)
     zref = ca.horzcat(params.n * r / SCALE[0], w, p, q).T
+    ins, names = [r, r_prev, side_prev, first], ["r", "r_prev", "side_prev", "first"]
+    if leak_input:
+        ins, names = [*ins, dist], [*names, "dist"]
     return ca.Function(
         "ehopt_mpc_preview",
-        [r, r_prev, side_prev, first],
+        ins,
         [ca.densify(zref), ca.densify(u[:N]), ca.densify(ca.vertcat(*sides))],
-        ["r", "r_prev", "side_prev", "first"],
+        names,
         ["zref", "uref", "side"],
     )

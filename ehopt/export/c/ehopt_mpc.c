@@ -70,7 +70,7 @@ static double last_times[3];
 static double dist = 0.0;
 /* estimator: xi = [z (scaled state), d], its covariance (column-major), commands in flight */
 #define NXI 5
-static double xi[NXI], Pxi[NXI * NXI], held_line[D1];
+static double xi[NXI], Pxi[NXI * NXI], held_line[D1], xi_corrected[NXI];
 static int est_started = 0;
 static const double ekf_p0[NXI] = EHOPT_MPC_EKF_P0;
 
@@ -116,6 +116,7 @@ static int preview(double r_prev, double side_prev, double first)
     cg_arg[1] = &r_prev;
     cg_arg[2] = &side_prev;
     cg_arg[3] = &first;
+    cg_arg[4] = &dist;
     cg_res[0] = zref;
     cg_res[1] = uref;
     cg_res[2] = side;
@@ -257,6 +258,7 @@ int ehopt_mpc_init(void)
     dist = 0.0;
     est_started = 0;
     memset(xi, 0, sizeof xi);
+    memset(xi_corrected, 0, sizeof xi_corrected);
     memset(Pxi, 0, sizeof Pxi);
     memset(held_line, 0, sizeof held_line);
     initialised = 1;
@@ -427,6 +429,7 @@ int ehopt_mpc_step_measured(const double y[2], const double *ref, double *u)
     cg_res[0] = xi;
     cg_res[1] = Pxi;
     ehopt_mpc_ekf_correct(cg_arg, cg_res, cg_iw, cg_w, 0);
+    memcpy(xi_corrected, xi, sizeof xi);
     for (int i = 0; i < 4; ++i)
         x[i] = xi[i] * scale[i];
     dist = clip(1.0 + xi[NXI - 1], EHOPT_MPC_LEAK_LO, EHOPT_MPC_LEAK_HI) - 1.0;
@@ -452,8 +455,8 @@ int ehopt_mpc_step_measured(const double y[2], const double *ref, double *u)
 void ehopt_mpc_estimate(double out[5])
 {
     for (int i = 0; i < 4; ++i)
-        out[i] = xi[i] * scale[i];
-    out[4] = xi[NXI - 1];
+        out[i] = xi_corrected[i] * scale[i];
+    out[4] = xi_corrected[NXI - 1];
 }
 
 int ehopt_mpc_prepare(const double *ref)

@@ -1,0 +1,154 @@
+"""The NMPC on the rig's sensors: the estimator, offset-free tracking, the bound under mismatch.
+
+Every closed loop runs on the exact sampled plant (stick/slip friction, hard
+saturation) through the rig's loop: 12-bit converters, sensor noise, one
+sample of computation delay (`ehopt.mpc.measured`), Ts = 2 ms.
+"""
+
+import numpy as np
+import pytest
+
+from ehopt.model import references as refs
+from ehopt.model.implementation import DEPLOYABLE
+from ehopt.model.params import load_preset
+from ehopt.model.uncertainty import load_uncertainty
+from ehopt.mpc.controller import MPCConfig, pd_voltage
+from ehopt.mpc.estimator import EKF, EstimatorConfig, measurement_sigma
+from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation, rig_sensor
+from ehopt.mpc.measured_study import (
+    clopper_pearson_upper,
+    mismatch_plants,
+    robust_ocp,
+    run_measured,
+)
+from ehopt.mpc.prediction import SCALE
+from ehopt.sim.plant import SampledPlant
+
+PAPER = load_preset("paper")
+DT = 2e-3
+RIG = rig_implementation(DEPLOYABLE, DT, 1)
+IDEAL = rig_implementation(
+    DEPLOYABLE.with_(
+        position_noise_rms_rad=0.0,
+        speed_noise_rms_rad_s=0.0,
+        position_bits=0,
+        speed_bits=0,
+        output_bits=0,
+    ),
+    DT,
+    1,
+)
+CONFIG = MPCConfig(ocp=robust_ocp(DT, 20), delay_samples=1, on_deadline="count")
+
+
+@pytest.fixture(scope="module")
+def controllers():
+    """One measured-output NMPC per step (reset by every closed loop), rig noise levels."""
+    est = estimator_config(RIG)
+    return {a: MeasuredNMPC(PAPER, refs.step(a), CONFIG, est) for a in (1.0, -0.65)}
+
+
+def test_estimator_converges_on_the_nominal_plant_from_a_wrong_initial_state():
+    """EKF on a plant the sampled PD drives: 50 mrad, 20 rad/s, 2 MPa, d = 0.5 wrong at start."""
+    ekf = EKF(PAPER, CONFIG.ocp, estimator_config(RIG))
+    plant = SampledPlant(PAPER, DT)
+    sensor = rig_sensor(RIG, PAPER, 150, draw=3)
+    x_true = plant.x.copy()
+    wrong = np.array([0.05 * PAPER.n, 20.0, 2e6, 0.0]) / SCALE
+    ekf.reset(np.concatenate([wrong, [0.5]]))
+    ref, errors = 0.5, []
+    for k in range(150):
+        xi = ekf.correct(sensor(k, plant.x))
+        errors.append(np.abs(xi[:4] * SCALE - plant.x))
+        u = pd_voltage(PAPER, 3.0, 3.0, ref, plant.x)
+        ekf.predict(u)
+        x_true = plant.step(u).x
+    errors = np.array(errors)
+    assert errors[0, 0] / PAPER.n > 0.03 and errors[0, 2] > 1e6  # started wrong
+    late = errors[-50:]  # the last 0.1 s: moving and at rest
+    assert np.max(late[:, 0]) / PAPER.n < 1.5e-3  # load angle [rad]: the converter's step
+    assert np.max(late[:, 1]) < 2.0  # motor speed [rad/s]
+    assert np.max(late[:, 2]) < 0.3e6  # load pressure [Pa]: not measured, estimated
+    assert np.all(np.isfinite(x_true))
+    assert ekf.position_sigma() < 1e-3
+    # the filter's own noise model: sensor noise and converter rounding
+    pos, spd = measurement_sigma(RIG)
+    assert pos == pytest.approx(
+        np.hypot(RIG.position_noise_rms_rad, RIG.position_step_rad / 12**0.5)
+    )
+    assert spd > RIG.speed_noise_rms_rad_s
+
+
+def test_ramp_with_a_constant_leakage_error_is_tracked_without_offset():
+    """Le +30 %: the leakage state converges to 0.3 and removes the offset the error causes.
+
+    Ideal sensors, so the steady ramp error is the loop's own; the reference is the
+    same controller on the nominal plant (its one-sample-delay compensation leaves a
+    ~0.3 ms lead on a ramp, with or without the estimator). With the leakage state
+    frozen at 0 the error moves by the leakage error's share.
+    """
+    ref = refs.ramp(1.0)
+    plant = PAPER.with_(Le=1.3 * PAPER.Le)
+    frozen = EstimatorConfig(
+        process_sigma=(1e-5, 2e-3, 0.05, 0.02, 1e-9),
+        initial_sigma=(1e-3, 0.01, 2.0, 1.0, 1e-9),
+        **dict(
+            zip(("position_sigma_rad", "speed_sigma_rad_s"), measurement_sigma(IDEAL), strict=True)
+        ),
+    )
+    out = {}
+    for name, est, p in (
+        ("nominal", estimator_config(IDEAL), PAPER),
+        ("leak", estimator_config(IDEAL), plant),
+        ("frozen", frozen, plant),
+    ):
+        ctrl = MeasuredNMPC(PAPER, ref, CONFIG, est)
+        res = run_measured(ctrl, p, ref, 0.5, IDEAL)
+        error = res.ref - res.theta_load
+        out[name] = (float(np.mean(error[-75:])), float(np.ptp(error[-75:])), ctrl.estimates[-1][4])
+    assert out["leak"][2] == pytest.approx(0.3, abs=0.02)  # the leakage deviation found
+    assert out["nominal"][2] == pytest.approx(0.0, abs=0.02)
+    assert out["leak"][1] < 2e-5  # steady: no drift of the error along the ramp
+    assert abs(out["leak"][0] - out["nominal"][0]) < 3e-5  # no offset from the leakage error
+    assert abs(out["frozen"][0] - out["nominal"][0]) > 1e-4  # without the state: an offset
+
+
+CASES = ["Le-30%", "Le+30%", "Tc-30%", "Tc+30%", "Kh-30%", "Kh+30%", "cold_oil", "hot_oil"]
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_bound_held_under_mismatch_with_noisy_delayed_sensors(controllers, case):
+    """Steps up 1 rad and down 0.65 rad keep overshoot <= 0.1 % (quick: 0.3 s, one noise draw)."""
+    plant = mismatch_plants(PAPER, load_uncertainty("uncertainty"))[case][0]
+    for amp, ctrl in controllers.items():
+        res = run_measured(ctrl, plant, refs.step(amp), 0.3, RIG, draw=1)
+        step = res.metrics["step"]
+        assert res.failures == 0
+        assert step["overshoot_pct"] <= 0.1, (case, amp, step)
+        assert step["rose"]
+
+
+def test_oil_ends_and_clopper_pearson():
+    unc = load_uncertainty("uncertainty")
+    assert sorted(mismatch_plants(PAPER, unc)) == sorted(CASES)
+    ends = unc.temperature_ends()
+    assert ends == {"cold_oil": 20.0, "hot_oil": 60.0}
+    hot = unc.at_temperature(PAPER, 60.0)
+    assert hot.Le / PAPER.Le == pytest.approx(np.exp(0.045 * 20))
+    assert hot.Kh / PAPER.Kh == pytest.approx(0.9) and hot.Tc == PAPER.Tc
+    assert clopper_pearson_upper(0, 500) == pytest.approx(1 - 0.05 ** (1 / 500))
+    assert clopper_pearson_upper(5, 5) == 1.0
+
+
+def test_bad_estimator_options_and_solver_are_refused():
+    with pytest.raises(ValueError, match="position_sigma_rad"):
+        EstimatorConfig(position_sigma_rad=0.0)
+    with pytest.raises(ValueError, match="process_sigma"):
+        EstimatorConfig(process_sigma=(1.0, 1.0))
+    with pytest.raises(ValueError, match="leak_range"):
+        EstimatorConfig(leak_range=(1.5, 2.0))
+    with pytest.raises(ValueError, match="solver"):
+        MeasuredNMPC(PAPER, refs.step(1.0), MPCConfig(solver="ipopt"))
+    ekf = EKF(PAPER, CONFIG.ocp)
+    with pytest.raises(ValueError, match="y = "):
+        ekf.correct(np.array([np.nan, 0.0]))
