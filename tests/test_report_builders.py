@@ -48,8 +48,8 @@ REQUIRED = {
         "sweep", "solver", "provenance",
     ),
     "mpc_compare": (
-        "findings", "setup", "metrics", "limit", "mismatch", "parameters", "assumptions",
-        "provenance",
+        "findings", "setup", "metrics", "limit", "measured", "mismatch", "parameters",
+        "assumptions", "provenance",
     ),
     "identify": (
         "findings", "setup", "model", "parameters", "assumptions", "estimates", "identifiability",

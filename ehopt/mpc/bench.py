@@ -14,6 +14,13 @@ N = 20, wall clock (``time.perf_counter`` around the controller call):
   condensing, QP; ``clock_gettime`` inside the step) and the largest command
   difference to the Python RTI. Goal: p50 <= 0.3 ms, p99 <= 0.5 ms at N = 20
   over >= 1000 samples.
+- ``measured``: the NMPC on the rig's sensors (`ehopt.mpc.measured`: EKF + RTI,
+  the tightened bound of `ehopt.mpc.measured_study`, one sample of delay, the
+  deployable loop's converters and noise at Ts): the compiled
+  ``ehopt_mpc_step_measured`` beside the full-state C step of the same
+  configuration and beside the Python EKF + RTI, the same closed loop repeated
+  (p50 and p99 of each repeat: the spread), against the same goals (C: p50 <=
+  0.3 ms, p99 <= 0.5 ms; Python: p99 <= Ts = 2 ms).
 - ``same_problem_as_do_mpc``: a problem do-mpc can state (no terminal set:
   do-mpc has no terminal nonlinear constraints), i.e. the same model (smooth
   servo, scaled states), horizon, sample time, input bounds, cost (stage,
@@ -36,9 +43,12 @@ import numpy as np
 
 from ehopt.io import provenance
 from ehopt.model import references
+from ehopt.model.implementation import DEPLOYABLE
 from ehopt.model.params import Params, load_preset
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import NMPC, MPCConfig, closed_loop_cost, run_closed_loop
+from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation
+from ehopt.mpc.measured_study import robust_ocp, run_measured
 from ehopt.mpc.ocp import RTIProblem
 from ehopt.mpc.prediction import SCALE
 from ehopt.sim.plant import SampledPlant
@@ -190,6 +200,69 @@ def _compiled(params, base: dict, builder, horizons, t_final: float, repeats: in
     return out
 
 
+def _repeat_stats(runs) -> dict:
+    """Pooled timing of repeated runs plus each repeat's p50 and p99 (the spread) [ms]."""
+    wall = 1e3 * np.concatenate([r.solve_times_s for r in runs])
+    cpu = 1e3 * np.concatenate([r.cpu_times_s for r in runs])
+    out = _times(wall, runs[0].t[1] - runs[0].t[0])
+    out["cpu"] = {k: v for k, v in _times(cpu, runs[0].t[1] - runs[0].t[0]).items()}
+    out["repeats"] = {
+        "wall_p50_ms": [float(np.percentile(1e3 * r.solve_times_s, 50)) for r in runs],
+        "wall_p99_ms": [float(np.percentile(1e3 * r.solve_times_s, 99)) for r in runs],
+        "cpu_p50_ms": [float(np.percentile(1e3 * r.cpu_times_s, 50)) for r in runs],
+        "cpu_p99_ms": [float(np.percentile(1e3 * r.cpu_times_s, 99)) for r in runs],
+    }
+    out["overshoot_pct"] = runs[-1].metrics["step"]["overshoot_pct"]
+    out["rise_time_s"] = runs[-1].metrics["step"]["rise_time_s"]
+    out["failures"] = sum(r.failures for r in runs)
+    return out
+
+
+def _measured(params, jit: bool, builder, t_final: float, repeats: int) -> dict:
+    """The measured-output NMPC (see the module docstring), C and Python, repeated."""
+    cfg = MPCConfig(ocp=robust_ocp(DT, HORIZON), jit=jit, on_deadline="count", delay_samples=1)
+    imp = rig_implementation(DEPLOYABLE, DT, 1)
+    est = estimator_config(imp)
+    ref = references.step(STEP_RAD)
+    py = MeasuredNMPC(params, ref, cfg, est)
+    py_runs = [run_measured(py, params, ref, t_final, imp, draw=i) for i in range(repeats)]
+    out = {
+        "config": "robust_ocp (tightened bound), delay 1 sample, " + imp.describe(),
+        "python": {"implementation": "Python EKF + RTI (MeasuredNMPC)", **_repeat_stats(py_runs)},
+    }
+    out["python"]["p99_within_sample_time_cpu"] = out["python"]["cpu"]["p99_ms"] <= 1e3 * DT
+    if builder is None:
+        out["c"] = {"skipped": "no compiled-step builder given (Python only)"}
+        return out
+    make, impl = builder(params, cfg, est)
+    if make is None:
+        out["c"] = {"skipped": impl}
+        return out
+    c = make(ref, measured=True)
+    c_runs = [run_measured(c, params, ref, t_final, imp, draw=i) for i in range(repeats)]
+    out["c"] = {"implementation": impl + ", ehopt_mpc_step_measured", **_repeat_stats(c_runs)}
+    full = make(ref)
+    f_runs = [
+        run_closed_loop(full, SampledPlant(params, DT), ref, t_final, delay_samples=1)
+        for _ in range(repeats)
+    ]
+    out["c_full_state_same_config"] = {
+        "implementation": impl + ", ehopt_mpc_step (true state, no noise)",
+        **_repeat_stats(f_runs),
+    }
+    out["max_abs_du_c_vs_python_v"] = float(np.max(np.abs(c_runs[0].u - py_runs[0].u)))
+    c_cpu = out["c"]["cpu"]
+    out["goal"] = {
+        **GOAL_C,
+        "p50_met_cpu": c_cpu["p50_ms"] <= GOAL_C["p50_ms"],
+        "p99_met_cpu": c_cpu["p99_ms"] <= GOAL_C["p99_ms"],
+        "p50_met": out["c"]["p50_ms"] <= GOAL_C["p50_ms"],
+        "p99_met": out["c"]["p99_ms"] <= GOAL_C["p99_ms"],
+        "python_p99_within_ts_cpu": out["python"]["p99_within_sample_time_cpu"],
+    }
+    return out
+
+
 def benchmark_mpc(quick: bool = False, jit: bool = True, compiled_builder=None) -> dict:
     """Measure the NMPC solve times (see the module docstring); returns the ``"mpc"`` block.
 
@@ -246,6 +319,7 @@ def benchmark_mpc(quick: bool = False, jit: bool = True, compiled_builder=None) 
                     **_closed_loop(params, MPCConfig(solver="rti", **base_same), t_final, 1, make),
                 }
             )
+    measured = _measured(params, jit, compiled_builder, 0.2 if quick else 0.4, repeats)
     verdict = (
         f"NMPC RTI at N = {HORIZON}, Ts = {1e3 * DT:g} ms, wall clock: p50 {rti['p50_ms']:.3g} ms "
         f"(goal {GOAL['p50_ms']}), p99 {rti['p99_ms']:.3g} ms (goal {GOAL['p99_ms']}), "
@@ -273,8 +347,20 @@ def benchmark_mpc(quick: bool = False, jit: bool = True, compiled_builder=None) 
             f"{'met' if g['p99_met_cpu'] else 'NOT met'}; {g['samples']} samples"
             f"{'' if g['samples_met'] else ' < ' + str(g['min_samples'])})"
         )
+    mc, mp = measured.get("c", {}), measured["python"]
+    if "cpu" in mc:
+        verdict += (
+            f"; measured-output step (EKF + RTI) in C: CPU p50 {mc['cpu']['p50_ms']:.3g} ms, "
+            f"p99 {mc['cpu']['p99_ms']:.3g} ms (repeats p99 "
+            f"{', '.join(f'{v:.3g}' for v in mc['repeats']['cpu_p99_ms'])})"
+        )
+    verdict += (
+        f"; in Python: CPU p50 {mp['cpu']['p50_ms']:.3g} ms, p99 {mp['cpu']['p99_ms']:.3g} ms "
+        f"(Ts {1e3 * DT:g} ms)"
+    )
     return {
         "quick": quick,
+        "measured": measured,
         "case": {
             "reference": references.step(STEP_RAD).describe(),
             "t_final_s": t_final,

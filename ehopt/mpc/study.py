@@ -390,7 +390,8 @@ def run(
     compiled_rti_builder`); without it, or when it returns None, the Python ones run.
     ``pd_design``: the deployable PD (default: the analog gains ``kp``, ``kd`` in
     `DEPLOYABLE`'s loop, recorded as such). ``mc_draws``: Monte-Carlo draws (default
-    500, 6 with ``quick``), split over ``workers`` processes.
+    500, 6 with ``quick``), split over ``workers`` processes. With ``quick`` the
+    measured-output NMPC runs in Python (its C step is built for full runs only).
     """
     progress = progress or Progress.off()
     mpc = MPCConfig(ocp=OCPConfig(dt=dt, horizon=horizon), jit=jit, fallback_kp=kp, fallback_kd=kd)
@@ -403,8 +404,9 @@ def run(
             kp, kd, DEPLOYABLE, f"the analog gains ({gains_source}) in the DEPLOYABLE loop"
         )
     unc = load_uncertainty(uncertainty)
+    # quick: the Python measured step (no second C build; the C step has its own tests)
     measured = measured_setup(
-        params, mpc, pd_design.implementation, pd_design, rti_builder, progress
+        params, mpc, pd_design.implementation, pd_design, None if quick else rti_builder, progress
     )
     out = StudyOutput(summary={})
     nominal, raw = {}, {}

@@ -107,6 +107,7 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
                     _rti_bullet(cfg),
                     "Time-optimal: minimum 10-90 % rise-time OCP (ehopt.limit.time_optimal), "
                     "its input replayed open loop on the exact plant; steps only.",
+                    *_measured_bullets(summary),
                 )
             ),
         ),
@@ -131,12 +132,27 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
         "Gap to the physical limit, real-time cost",
         (
             Table(
-                ("scenario", "PD / limit", "NMPC converged / limit", "NMPC RTI / limit"),
+                (
+                    "scenario",
+                    "PD / limit",
+                    "PD deployable / limit",
+                    "NMPC converged / limit",
+                    "NMPC RTI (full state) / limit",
+                    "NMPC measured / limit",
+                ),
                 tuple(
-                    (sc, r.get("pd"), r.get("nmpc_converged"), r.get("nmpc_rti"))
+                    (
+                        sc,
+                        r.get("pd"),
+                        r.get("pd_deployable"),
+                        r.get("nmpc_converged"),
+                        r.get("nmpc_rti"),
+                        r.get("nmpc_measured"),
+                    )
                     for sc, r in limit.items()
                 ),
-                "rise time divided by the time-optimal rise time",
+                "rise time divided by the time-optimal rise time (the price of the rig: "
+                "NMPC measured against NMPC RTI)",
             ),
             Table(
                 ("scenario", "cost RTI", "cost converged", "ratio", "within 10 %"),
@@ -161,9 +177,14 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
     blocks = []
     for case, scs in summary["results"]["mismatch"].items():
         blocks.append(Table(_COLS, _rows(scs, list(scs)), f"plant {case}, NMPC model nominal"))
-    if summary["results"]["mismatch"]:
-        blocks.append(figure(folder, "mismatch_step_up", "Step up with the plant off nominal"))
+    cases = summary.get("mismatch_cases", {})
+    if cases:
+        blocks.insert(0, Bullets(tuple(f"{c}: {d.get('plant', d)}" for c, d in cases.items())))
+    for sc in ("step_up", "step_down"):
+        if (folder / f"mismatch_{sc}.png").is_file():
+            blocks.append(figure(folder, f"mismatch_{sc}", f"{sc} with the plant off nominal"))
     mismatch = Section("mismatch", "Model mismatch", tuple(blocks))
+    measured = _measured_section(folder, summary)
     findings = Section("findings", "Findings", (Bullets(tuple(summary["findings"])),))
     extra = [
         f"{sc}: {d['reference']}, simulated for {d['t_final_s']:g} s"
@@ -177,9 +198,91 @@ def build(results_dir: str | Path, summary: Mapping | None = None) -> Report:
             setup,
             metrics,
             compare,
+            *([measured] if measured is not None else []),
             mismatch,
             parameters_section(summary),
             assumptions_section(summary, extra=extra),
             provenance_section(summary),
         ),
     )
+
+
+def _measured_bullets(summary: Mapping) -> tuple[str, ...]:
+    m = summary.get("measured")
+    if m is None:
+        return ()
+    t, e, pd = m["tightening"], m["estimator"], m["pd_deployable"]
+    tail = ", ".join(f"{n} x{f:g}" for n, f in t["tail_model"]) or "nominal"
+    return (
+        f"NMPC measured (the main NMPC): {m['implementation']}; it reads the load angle and "
+        f"the motor speed through {m['loop_description']}; estimator: {e['method']}; the "
+        f"no-overshoot rows tightened: lead {1e3 * t['lead_time_s']:g} ms on the horizon, "
+        f"{1e3 * t['tail_lead_time_s']:g} ms on the brake tail's stopping points (both "
+        f"proportional to the speed, zero at rest), brake tail with {tail}, constant back-off "
+        f"{1e3 * t['backoff_rad']:g} mrad; delay compensated: {m['delay_samples']} sample.",
+        f"PD deployable: kp = {pd['kp']:.4g}, kd = {pd['kd']:.4g}, {pd['source']}.",
+    )
+
+
+def _measured_section(folder: Path, summary: Mapping) -> Section | None:
+    m = summary.get("measured")
+    if m is None:
+        return None
+    mc = m["monte_carlo"]
+    rows = []
+    for ctrl, label in (("nmpc", "NMPC measured"), ("pd", "PD deployable")):
+        c = mc["controllers"][ctrl]
+        for sc in ("step_up", "step_down"):
+            r = c[sc]
+            rows.append(
+                (
+                    label,
+                    sc,
+                    r["violations"],
+                    r["probability"],
+                    r["upper_95"],
+                    r["overshoot_pct"]["p99"],
+                    r["overshoot_pct"]["max"],
+                    r["rise_time_s"]["p5"],
+                    r["rise_time_s"]["p50"],
+                    r["rise_time_s"]["p95"],
+                    r["abs_final_error_pct"]["p95"],
+                )
+            )
+        e = c["either_step"]
+        rows.append((label, "either step", e["violations"], e["probability"], e["upper_95"]))
+    cols = (
+        "controller",
+        "step",
+        "draws > 0.1 %",
+        "P(overshoot > 0.1 %)",
+        "95 % upper bound",
+        "overshoot p99 [%]",
+        "overshoot max [%]",
+        "rise p5 [s]",
+        "rise p50 [s]",
+        "rise p95 [s]",
+        "|final error| p95 [%]",
+    )
+    blocks = [
+        Text(
+            f"Monte Carlo over the uncertainty preset '{m['uncertainty']}': {mc['draws']} draws "
+            f"(seed {mc['seed']}), each a step up 1 rad and a step down 0.65 rad of "
+            f"{mc['t_final_s']:g} s for both controllers, with the noise realisation of its draw "
+            f"({mc['noise']}); upper bounds exact (Clopper-Pearson); wall time "
+            f"{mc['wall_time_s']:.0f} s over {mc['workers']} process(es)."
+        ),
+        Table(cols, tuple(rows), "probability of overshoot above 0.1 % of the step"),
+    ]
+    if (folder / "monte_carlo.png").is_file():
+        blocks.append(figure(folder, "monte_carlo", "Monte Carlo: rise time and overshoot"))
+    cvp = summary.get("measured_c_vs_python")
+    if cvp:
+        blocks.append(
+            Text(
+                "The compiled measured step and the Python EKF + RTI on the same measurements "
+                "(nominal scenarios): largest command difference "
+                f"{max(v['max_abs_du_v'] for v in cvp.values()):.3g} V."
+            )
+        )
+    return Section("measured", "The NMPC on the rig's sensors", tuple(blocks))
