@@ -152,3 +152,35 @@ def test_bad_estimator_options_and_solver_are_refused():
     ekf = EKF(PAPER, CONFIG.ocp)
     with pytest.raises(ValueError, match="y = "):
         ekf.correct(np.array([np.nan, 0.0]))
+
+
+def test_committed_mpc_compare_runs_the_measured_nmpc_of_this_code():
+    """results/mpc_compare: the main NMPC's settings are this code's, its numbers consistent."""
+    import json
+    from pathlib import Path
+
+    from ehopt.export.mpc import measured_from_study
+    from ehopt.mpc.measured_study import ROBUST
+
+    path = Path(__file__).resolve().parents[1] / "results" / "mpc_compare" / "summary.json"
+    s = json.loads(path.read_text())
+    tightening, est, delay = measured_from_study(s)
+    assert tightening == {**ROBUST, "backoff_rad": 0.0} and delay == 1
+    loop = rig_implementation(DEPLOYABLE.with_(**s["measured"]["loop"]), DT, 1)
+    assert est == estimator_config(loop)
+    mc = s["measured"]["monte_carlo"]
+    assert mc["draws"] >= 500 and len(s["measured"]["monte_carlo_draws"]) == mc["draws"]
+    for ctrl in ("nmpc", "pd"):
+        c = mc["controllers"][ctrl]
+        for sc in ("step_up", "step_down"):
+            over = [
+                r[f"{ctrl}_{sc}"]["overshoot_pct"] or 0.0
+                for r in s["measured"]["monte_carlo_draws"]
+            ]
+            k = sum(v > 0.1 for v in over)
+            assert c[sc]["violations"] == k and c[sc]["probability"] == k / mc["draws"]
+            assert c[sc]["upper_95"] == pytest.approx(clopper_pearson_upper(k, mc["draws"]))
+    for case, scs in s["results"]["mismatch"].items():  # the bound the issue asks for
+        for sc in ("step_up", "step_down"):
+            assert scs[sc]["nmpc_measured"]["overshoot_pct"] <= 0.1, (case, sc)
+    assert set(s["results"]["mismatch"]) == set(CASES)
