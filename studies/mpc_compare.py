@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--python-rti", action="store_true", help="run the Python RTI, not the compiled C step"
     )
-    parser.add_argument("--draws", type=int, help="Monte-Carlo draws (default 500, 6 with --quick)")
+    parser.add_argument("--draws", type=int, help="Monte-Carlo draws (default 500, 3 with --quick)")
     parser.add_argument(
         "--workers", type=int, default=1, help="processes for the Monte Carlo (default 1)"
     )

@@ -461,3 +461,8 @@ def test_mpc_compare_study_quick(tmp_path):
     else:
         assert impl.startswith("Python RTI")
     assert impl in (out / "report.md").read_text()
+    meas = summary["results"]["nominal"]["step_up"]["nmpc_measured"]  # the main NMPC
+    assert meas["rise_time_s"] is not None and meas["samples"] == 200
+    mc = summary["measured"]["monte_carlo"]
+    assert mc["draws"] == 3 and len(summary["measured"]["monte_carlo_draws"]) == 3
+    assert set(summary["results"]["mismatch"]) == {"Le+30%", "Tc-30%", "hot_oil"}

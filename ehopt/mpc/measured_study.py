@@ -226,7 +226,8 @@ def monte_carlo(
     """
     start = time.perf_counter()
     samples = uncertainty.sample(params, n, seed)
-    chunks = np.array_split(np.arange(n), max(1, workers) * 4)
+    # several chunks per worker balance the load; one process builds its controllers once
+    chunks = np.array_split(np.arange(n), workers * 4 if workers > 1 else 1)
     jobs = [
         (ids, samples.values[ids], factory, implementation, pd, t_final)
         for ids in chunks

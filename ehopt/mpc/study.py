@@ -82,7 +82,7 @@ from ehopt.sim.plant import SampledPlant
 PYTHON_RTI = "Python RTI (ehopt.mpc.controller.NMPC: compiled QP builder + qpOASES)"
 PYTHON_MEASURED = "Python EKF + RTI (ehopt.mpc.measured.MeasuredNMPC)"
 QUICK_MISMATCH = ("Le+30%", "Tc-30%", "hot_oil")
-MC_DRAWS, MC_DRAWS_QUICK, MC_SEED = 500, 6, 2024
+MC_DRAWS, MC_DRAWS_QUICK, MC_SEED = 500, 3, 2024
 ROW_KEYS = (
     "rise_time_s",
     "overshoot_pct",
@@ -259,6 +259,14 @@ class MeasuredSetup:
     python_factory: Callable
     description: str
     pd: SampledPDDesign | None
+    cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def controller(self, reference: references.Reference, python: bool = False):
+        """The controller for ``reference``, built once per reference (every run resets it)."""
+        key = (reference.describe(), python)
+        if key not in self.cache:
+            self.cache[key] = (self.python_factory if python else self.factory)(reference)
+        return self.cache[key]
 
 
 def run_scenario(
@@ -311,13 +319,17 @@ def run_scenario(
         progress.say(f"{sc.name}: nmpc_measured")
         imp = measured.implementation
         res = run_measured(
-            measured.factory(sc.reference), plant_params, sc.reference, sc.t_final, imp
+            measured.controller(sc.reference), plant_params, sc.reference, sc.t_final, imp
         )
         rows["nmpc_measured"] = _row_from_closed_loop(res, model_params, measured.config.ocp)
         runs["nmpc_measured"] = res
         if with_optimal and measured.factory is not measured.python_factory:
             runs["nmpc_measured_python"] = run_measured(
-                measured.python_factory(sc.reference), plant_params, sc.reference, sc.t_final, imp
+                measured.controller(sc.reference, python=True),
+                plant_params,
+                sc.reference,
+                sc.t_final,
+                imp,
             )
         if measured.pd is not None:
             sim = run_pd_sampled(measured.pd, plant_params, sc.reference, sc.t_final)
@@ -390,7 +402,7 @@ def run(
     compiled_rti_builder`); without it, or when it returns None, the Python ones run.
     ``pd_design``: the deployable PD (default: the analog gains ``kp``, ``kd`` in
     `DEPLOYABLE`'s loop, recorded as such). ``mc_draws``: Monte-Carlo draws (default
-    500, 6 with ``quick``), split over ``workers`` processes. With ``quick`` the
+    500, 3 with ``quick``), split over ``workers`` processes. With ``quick`` the
     measured-output NMPC runs in Python (its C step is built for full runs only).
     """
     progress = progress or Progress.off()
