@@ -62,6 +62,7 @@ def test_folder_is_self_contained_c99_without_allocation(exported):
         "void ehopt_mpc_free(void);",
         "int  ehopt_mpc_horizon(void);",
         "double ehopt_mpc_sample_time(void);",
+        "int  ehopt_mpc_step_measured(const double y[2], const double *ref, double *u);",
     ):
         assert decl in header
     assert "[rad/s]" in header and "[Pa]" in header and "[m^3/s]" in header
