@@ -12,9 +12,15 @@ from ehopt.model import references as refs
 from ehopt.model.implementation import DEPLOYABLE
 from ehopt.model.params import load_preset
 from ehopt.model.uncertainty import load_uncertainty
-from ehopt.mpc.controller import MPCConfig, pd_voltage
+from ehopt.mpc.controller import MPCConfig, pd_voltage, run_closed_loop
 from ehopt.mpc.estimator import EKF, EstimatorConfig, measurement_sigma
-from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation, rig_sensor
+from ehopt.mpc.measured import (
+    MeasuredNMPC,
+    estimator_config,
+    output_converter,
+    rig_implementation,
+    rig_sensor,
+)
 from ehopt.mpc.measured_study import (
     clopper_pearson_upper,
     mismatch_plants,
@@ -111,6 +117,29 @@ def test_ramp_with_a_constant_leakage_error_is_tracked_without_offset():
     assert out["leak"][1] < 2e-5  # steady: no drift of the error along the ramp
     assert abs(out["leak"][0] - out["nominal"][0]) < 3e-5  # no offset from the leakage error
     assert abs(out["frozen"][0] - out["nominal"][0]) > 1e-4  # without the state: an offset
+
+
+def test_optional_load_pressure_sensor_sharpens_the_pressure_estimate():
+    """A third output, p_load with 20 kPa noise: the step keeps the bound, p is tracked closer."""
+    ref, n, sigma_p = refs.step(1.0), 150, 2e4
+    err = {}
+    for name, p_sigma in (("angle+speed", None), ("angle+speed+p", sigma_p)):
+        ctrl = MeasuredNMPC(PAPER, ref, CONFIG, estimator_config(RIG, pressure_sigma_pa=p_sigma))
+        res = run_closed_loop(
+            ctrl,
+            SampledPlant(PAPER, DT),
+            ref,
+            n * DT,
+            delay_samples=1,
+            sensor=rig_sensor(RIG, PAPER, n, draw=2, pressure_sigma_pa=p_sigma),
+            output=output_converter(RIG, PAPER.u_max),
+        )
+        assert ctrl.ekf.config.n_outputs == (2 if p_sigma is None else 3)
+        step = res.metrics["step"]
+        assert res.failures == 0 and step["rose"] and step["overshoot_pct"] <= 0.1, (name, step)
+        p_hat = np.array([xi[2] for xi in ctrl.estimates]) * SCALE[2]
+        err[name] = float(np.sqrt(np.mean((p_hat[20:] - res.x[20:n, 2]) ** 2)))
+    assert err["angle+speed+p"] < 0.5 * err["angle+speed"], err
 
 
 CASES = ["Le-30%", "Le+30%", "Tc-30%", "Tc+30%", "Kh-30%", "Kh+30%", "cold_oil", "hot_oil"]
