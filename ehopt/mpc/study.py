@@ -500,6 +500,11 @@ def _measured_block(m: MeasuredSetup, pd: SampledPDDesign, unc, mc: dict) -> dic
         "estimator": {
             "method": "extended Kalman filter on the prediction model, state + leakage "
             "deviation d (Le (1 + d)) as a random-walk parameter",
+            "why": "the leakage is the parameter that moves most (oil viscosity) and its "
+            "error, a flow dLe p_load, weakens the braking exactly when the motor brakes; "
+            "d absorbs any steady flow error (offset-free tracking while p_load != 0); one "
+            "5-state EKF correction and prediction cost microseconds, where a moving-horizon "
+            "estimator would solve a second optimisation problem every sample",
             **{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(m.estimator).items()},
         },
         "tightening": {

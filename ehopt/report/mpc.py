@@ -215,7 +215,8 @@ def _measured_bullets(summary: Mapping) -> tuple[str, ...]:
     tail = ", ".join(f"{n} x{f:g}" for n, f in t["tail_model"]) or "nominal"
     return (
         f"NMPC measured (the main NMPC): {m['implementation']}; it reads the load angle and "
-        f"the motor speed through {m['loop_description']}; estimator: {e['method']}; the "
+        f"the motor speed through {m['loop_description']}; estimator: {e['method']}"
+        f"{' (why: ' + e['why'] + ')' if e.get('why') else ''}; the "
         f"no-overshoot rows tightened: lead {1e3 * t['lead_time_s']:g} ms on the horizon, "
         f"{1e3 * t['tail_lead_time_s']:g} ms on the brake tail's stopping points (both "
         f"proportional to the speed, zero at rest), brake tail with {tail}, constant back-off "
