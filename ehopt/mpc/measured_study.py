@@ -187,6 +187,11 @@ def _mc_chunk(args) -> list[dict]:
     """Worker: draws ``ids`` of ``values`` (rows of plant parameters) for both controllers."""
     ids, values, factory, imp, pd, t_final = args
     ctrls = {sc: factory(references.step(a)) for sc, a in STEPS.items()}
+    return _mc_rows(ids, values, ctrls, imp, pd, t_final)
+
+
+def _mc_rows(ids, values, ctrls: dict, imp: Implementation, pd, t_final: float) -> list[dict]:
+    """Draws ``ids`` with the measured-output NMPCs ``ctrls`` (one per step) and the PD."""
     rows = []
     for i, row in zip(ids, values, strict=True):
         plant = Params(**dict(zip(Params.names(), row.tolist(), strict=True)))
@@ -226,25 +231,26 @@ def monte_carlo(
     """
     start = time.perf_counter()
     samples = uncertainty.sample(params, n, seed)
-    # several chunks per worker balance the load; one process builds its controllers once
-    chunks = np.array_split(np.arange(n), workers * 4 if workers > 1 else 1)
-    jobs = [
-        (ids, samples.values[ids], factory, implementation, pd, t_final)
-        for ids in chunks
-        if len(ids)
-    ]
+    # several chunks per worker balance the load (each worker builds its controllers per
+    # chunk); serially the controllers are built once and the chunks only pace the progress
+    chunks = np.array_split(np.arange(n), workers * 4 if workers > 1 else max(1, n // 25))
+    chunks = [ids for ids in chunks if len(ids)]
     rows: list[dict] = []
+
+    def done(part: list[dict]) -> None:
+        rows.extend(part)
+        if progress is not None:
+            progress.say(f"Monte Carlo: {len(rows)} of {n} draws")
+
     if workers > 1:
+        jobs = [(ids, samples.values[ids], factory, implementation, pd, t_final) for ids in chunks]
         with concurrent.futures.ProcessPoolExecutor(workers) as pool:
             for part in pool.map(_mc_chunk, jobs):
-                rows.extend(part)
-                if progress is not None:
-                    progress.say(f"Monte Carlo: {len(rows)} of {n} draws")
+                done(part)
     else:
-        for job in jobs:
-            rows.extend(_mc_chunk(job))
-            if progress is not None:
-                progress.say(f"Monte Carlo: {len(rows)} of {n} draws")
+        ctrls = {sc: factory(references.step(a)) for sc, a in STEPS.items()}
+        for ids in chunks:
+            done(_mc_rows(ids, samples.values[ids], ctrls, implementation, pd, t_final))
     rows.sort(key=lambda r: r["draw"])
     block = {
         "draws": n,

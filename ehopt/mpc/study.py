@@ -83,6 +83,9 @@ PYTHON_RTI = "Python RTI (ehopt.mpc.controller.NMPC: compiled QP builder + qpOAS
 PYTHON_MEASURED = "Python EKF + RTI (ehopt.mpc.measured.MeasuredNMPC)"
 QUICK_MISMATCH = ("Le+30%", "Tc-30%", "hot_oil")
 MC_DRAWS, MC_DRAWS_QUICK, MC_SEED = 500, 3, 2024
+# the step scenarios' span: a late overshoot (a PD creeping past the reference after
+# its rise, the tuning study's binding point is near 0.5 s) is inside the window
+MC_T_FINAL, MC_T_FINAL_QUICK = 0.8, 0.3
 ROW_KEYS = (
     "rise_time_s",
     "overshoot_pct",
@@ -444,7 +447,8 @@ def run(
     n_mc = mc_draws if mc_draws is not None else (MC_DRAWS_QUICK if quick else MC_DRAWS)
     mc = monte_carlo(
         params, unc, n_mc, MC_SEED, measured.factory, measured.implementation, pd_design,
-        t_final=0.4 if not quick else 0.3, workers=workers, progress=progress.child("mc"),
+        t_final=MC_T_FINAL_QUICK if quick else MC_T_FINAL, workers=workers,
+        progress=progress.child("mc"),
     )  # fmt: skip
     info = {
         sc.name: {"reference": sc.reference.describe(), "t_final_s": sc.t_final}
