@@ -203,6 +203,11 @@ def findings_measured(summary: dict) -> list[str]:
             f"largest overshoot of the measured-output NMPC {worst:.3g} % ({where}): the 0.1 % "
             f"bound is {verdict}."
         )
+    pd = m["pd_deployable"]
+    out.append(
+        f"Deployable PD beside it (same draws, same noise): kp = {pd['kp']:.4g}, kd = "
+        f"{pd['kd']:.4g}, {pd['source']}."
+    )
     mc = m["monte_carlo"]
     for ctrl, label in (("nmpc", "measured-output NMPC"), ("pd", "deployable PD")):
         c = mc["controllers"][ctrl]
