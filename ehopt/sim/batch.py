@@ -56,6 +56,7 @@ from ehopt.sim.metrics import step_metrics
 
 __all__ = [
     "BatchResult",
+    "plant_step_expr",
     "BatchSimulator",
     "STEP_METRIC_KEYS",
     "compile_function",
@@ -67,26 +68,16 @@ STEP_METRIC_KEYS = ("rise_time_s", "overshoot_pct", "final_error_pct", "settling
 _N_W = len(Params.names()) + 2  # parameters, kp, kd
 
 
-def step_function(reference: Reference, h: float) -> ca.Function:
-    """One time step of the exact closed loop.
+def plant_step_expr(
+    s: ca.SX, u: ca.SX, P: dict, h: float, trapezoidal_angle: bool = False
+) -> ca.SX:
+    """One step of the exact plant under the held amplifier voltage ``u`` [V] (see above).
 
-    Parameters
-    ----------
-    reference : load-angle reference (evaluated at the start of the step)
-    h : step length [s]
-
-    Returns
-    -------
-    CasADi Function ``step(s[5], w[18]) -> s_next[5]`` with
-    ``s = [theta (rad), omega (rad/s), p_load (Pa), q (m^3/s), t (s)]`` and
-    ``w = [params (16, SI, canonical order), kp, kd]``.
+    ``s = [theta, omega, p_load, q, t]`` (SI, time last); returns ``s_next``.
+    ``trapezoidal_angle``: ``theta+ = theta + h (omega + omega+)/2`` instead of
+    ``theta + h omega+`` (halves the scheme's error on overshoot; stuck is still exact).
     """
-    s = ca.SX.sym("s", 5)
-    w = ca.SX.sym("w", _N_W)
     theta, omega, p_load, q, t = (s[i] for i in range(5))
-    P = param_symbols(w[: _N_W - 2])
-    kp, kd = w[_N_W - 2], w[_N_W - 1]
-    u = controller_voltage(s, reference.expr(t), kp, kd, P)
     vx = nl.deadband(nl.saturation(u, P["u_max"]), P["beta"])
     decay = ca.exp(-h / P["tau"])
     q1 = decay * q + (1 - decay) * P["Kx"] * vx
@@ -108,8 +99,30 @@ def step_function(reference: Reference, h: float) -> ca.Function:
     w_fwd, w_bwd = omega_for(P["Tc"]), omega_for(-P["Tc"])
     omega1 = ca.if_else(w_fwd > 0, w_fwd, ca.if_else(w_bwd < 0, w_bwd, 0.0))
     p1 = p0 - b * omega1
-    theta1 = theta + h * omega1
-    s1 = ca.vertcat(theta1, omega1, p1, q1, t + h)
+    theta1 = theta + h * (0.5 * (omega + omega1) if trapezoidal_angle else omega1)
+    return ca.vertcat(theta1, omega1, p1, q1, t + h)
+
+
+def step_function(reference: Reference, h: float) -> ca.Function:
+    """One time step of the exact closed loop (the controller evaluated at the step's start).
+
+    Parameters
+    ----------
+    reference : load-angle reference (evaluated at the start of the step)
+    h : step length [s]
+
+    Returns
+    -------
+    CasADi Function ``step(s[5], w[18]) -> s_next[5]`` with
+    ``s = [theta (rad), omega (rad/s), p_load (Pa), q (m^3/s), t (s)]`` and
+    ``w = [params (16, SI, canonical order), kp, kd]``.
+    """
+    s = ca.SX.sym("s", 5)
+    w = ca.SX.sym("w", _N_W)
+    P = param_symbols(w[: _N_W - 2])
+    kp, kd = w[_N_W - 2], w[_N_W - 1]
+    u = controller_voltage(s, reference.expr(s[4]), kp, kd, P)
+    s1 = plant_step_expr(s, u, P, h)
     return ca.Function("servo_step", [s, w], [s1], ["s", "w"], ["s_next"])
 
 

@@ -24,11 +24,13 @@ from functools import lru_cache
 
 import numpy as np
 
+from ehopt.model.implementation import Implementation
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.model.uncertainty import Samples, Uncertainty
 from ehopt.progress import Progress
 from ehopt.sim.batch import BatchSimulator
+from ehopt.sim.batch_sampled import SampledBatchSimulator
 
 __all__ = [
     "MonteCarloResult",
@@ -61,6 +63,8 @@ class SweepSpec:
     substeps : integration steps per sample
     threads : CasADi map threads per chunk (None: all cores of the worker)
     jit : compile to C (None: when a compiler is found)
+    implementation : a sampled controller (`ehopt.sim.batch_sampled`; ``dt`` and
+        ``substeps`` then follow from its sample time), or None for the analog loop
     """
 
     reference: Reference
@@ -69,11 +73,20 @@ class SweepSpec:
     substeps: int = 10
     threads: int | None = None
     jit: bool | None = None
+    implementation: Implementation | None = None
+
+    @property
+    def sampled(self) -> bool:
+        return self.implementation is not None and self.implementation.sampled
 
 
 @lru_cache(maxsize=8)
-def _simulator(spec: SweepSpec) -> BatchSimulator:
+def _simulator(spec: SweepSpec) -> BatchSimulator | SampledBatchSimulator:
     # One per worker process and spec: building and compiling costs ~0.3 s.
+    if spec.sampled:
+        return SampledBatchSimulator(
+            spec.reference, spec.t_final, spec.implementation, threads=spec.threads, jit=spec.jit
+        )
     return BatchSimulator(
         spec.reference,
         spec.t_final,
@@ -85,7 +98,12 @@ def _simulator(spec: SweepSpec) -> BatchSimulator:
 
 
 def evaluate_chunk(
-    spec: SweepSpec, values: np.ndarray, kp: np.ndarray, kd: np.ndarray, keep: bool = False
+    spec: SweepSpec,
+    values: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    keep: bool = False,
+    draws: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Simulate one chunk and return its step metrics (runs in a worker).
 
@@ -95,6 +113,7 @@ def evaluate_chunk(
     values : (n, 16) parameter sets, SI, `Params.names()` order
     kp, kd : (n,) gains
     keep : also return the load-angle trajectories ``theta_load`` (n, N+1)
+    draws : (n,) noise draw indices of a sampled, noisy controller (default 0..n-1)
 
     Returns
     -------
@@ -102,7 +121,7 @@ def evaluate_chunk(
     ``stuck_at_end``, ``success`` and the wall time of the chunk.
     """
     sim = _simulator(spec)
-    res = sim.run(values, kp, kd)
+    res = sim.run(values, kp, kd, draws=draws) if spec.sampled else sim.run(values, kp, kd)
     out = res.step_metrics()
     out["stuck_at_end"] = res.stuck_at_end
     out["success"] = res.success
@@ -200,8 +219,11 @@ def run_sweep(
     chunk_size: int = 64,
     keep: bool = False,
     progress: Progress | None = None,
+    first_draw: int = 0,
 ) -> dict[str, np.ndarray]:
     """Simulate every row of ``values`` with gains ``kp``, ``kd`` in chunks on ``executor``.
+
+    Row ``i`` of a sampled, noisy sweep sees noise draw ``first_draw + i``.
 
     Returns the concatenated outputs of `evaluate_chunk` (in input order) plus
     ``wall_time_s`` (whole sweep) and ``simulations_per_s``. ``progress`` gets
@@ -219,7 +241,13 @@ def run_sweep(
     bounds = [(i, min(i + chunk_size, n)) for i in range(0, n, chunk_size)]
     futures = [
         executor.submit(
-            evaluate_chunk, spec, values[a:b].copy(), kp[a:b].copy(), kd[a:b].copy(), keep
+            evaluate_chunk,
+            spec,
+            values[a:b].copy(),
+            kp[a:b].copy(),
+            kd[a:b].copy(),
+            keep,
+            np.arange(first_draw + a, first_draw + b),
         )
         for a, b in bounds
     ]
