@@ -62,18 +62,23 @@ class TuningProblem:
     widths : (4,) smoothing widths; p_only : Kd fixed to 0 (by its bounds)
     final_error : impose the final-error tolerance
     kp_min : lower bound on Kp (the stall bound, or a tiny positive number)
+    pm_params : parameter sets the phase margin must hold for (default: every scenario's)
     """
 
-    def __init__(self, scenarios, options, sh, meshes, widths, p_only, final_error, kp_min):
+    def __init__(
+        self, scenarios, options, sh, meshes, widths, p_only, final_error, kp_min, pm_params=None
+    ):
         self.scenarios, self.options, self.sh = tuple(scenarios), options, sh
         self.meshes, self.widths = meshes, np.asarray(widths, float)
         self.p_only, self.final_error, self.kp_min = p_only, final_error, kp_min
         self.n_s = len(self.scenarios)
         self.pm_sets: list[Params] = []
         if options.phase_margin_deg is not None:
-            for sc in self.scenarios:
-                if not any(sc.params == q for q in self.pm_sets):
-                    self.pm_sets.append(sc.params)
+            # the margin holds for every distinct parameter set of the scenarios, or for
+            # the given ones (e.g. the nominal plant only)
+            for params in pm_params or [sc.params for sc in self.scenarios]:
+                if not any(params == q for q in self.pm_sets):
+                    self.pm_sets.append(params)
         self.i_zeta = 2 + 2 * self.n_s
         self.n_v = self.i_zeta + 1 + len(self.pm_sets)
         self.v = ca.MX.sym("v", self.n_v)
@@ -84,6 +89,9 @@ class TuningProblem:
             P[2, 2 + 2 * s] = P[3, 3 + 2 * s] = TIME_SCALE
             self.P.append(P)
         self.y_rows = [self._y_rows(s) for s in range(self.n_s)]
+        # rows of d z0/d theta and d2 z0/d theta2 in the carried state of the shooter
+        self.s_rows = list(_S_ROWS)
+        self.q_rows = list(_Q_ROWS)
 
     # --- variables -----------------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +195,11 @@ class TuningProblem:
             rows[s, 3 + 2 * s], rows[s, self.i_zeta] = 1.0, -1.0
         return rows, [-np.inf] * self.n_s, [0.0] * self.n_s
 
+    @property
+    def n_linear(self) -> int:
+        """Number of linear rows (the epigraph rows first, one per scenario)."""
+        return self._linear_rows()[0].shape[0]
+
     def _margin_rows(self):
         """``|L|^2 - 1 = 0``, ``Re L + cos(PM) >= 0``, ``Im L <= 0`` per parameter set."""
         if not self.pm_sets:
@@ -205,7 +218,7 @@ class TuningProblem:
     def row_offsets(self) -> dict[str, int]:
         """Start index of the linear and the margin rows in g."""
         n_y = sum(len(r[0]) for r in self.y_rows)
-        return {"linear": n_y, "margin": n_y + self.n_s}
+        return {"linear": n_y, "margin": n_y + self.n_linear}
 
     # --- IPOPT functions -------------------------------------------------------------------
     def build(self):
@@ -225,8 +238,10 @@ class TuningProblem:
             g0.append(c * self._grid(s, 0)[0, idx].T)
             Z1 = self._grid(s, 1)
             g1.append(c * Z1[0, idx].T)
-            jac.append(ca.mtimes((c * Z1[_S_ROWS, :][:, idx]).T, Ps))
-            q = ca.mtimes(c * self._grid(s, 2)[_Q_ROWS, :][:, idx], lam[offset : offset + len(idx)])
+            jac.append(ca.mtimes((c * Z1[self.s_rows, :][:, idx]).T, Ps))
+            q = ca.mtimes(
+                c * self._grid(s, 2)[self.q_rows, :][:, idx], lam[offset : offset + len(idx)]
+            )
             Hs = ca.MX.zeros(N_THETA, N_THETA)
             for k, (a, b) in enumerate(PAIRS):
                 Hs[a, b] = Hs[b, a] = q[k]

@@ -1,0 +1,339 @@
+"""Certification of a design by Monte Carlo on the exact loop as built, and the noise margin.
+
+`certify_by_monte_carlo` simulates every step scenario for ``draws``
+parameter sets from an uncertainty preset, each with its own sensor-noise
+realisation, on the batched fixed-step exact-friction plant under the
+controller as built (`ehopt.sim.batch_sampled`: sampled, delayed, converters,
+noise). A draw *fails* when any of its steps overshoots by more than
+``threshold_pct`` of the step. The probability of failure is estimated by
+the failure fraction, with the one-sided Clopper-Pearson upper confidence
+bound (exact for a binomial count, also with no failure at all); the design
+is certified when that bound is at most ``max_probability``.
+
+The batch scheme is first order and under-reads overshoot slightly (see
+`ehopt.sim.batch_sampled`), so the draws whose batch overshoot lies nearest
+the threshold (they decide the count) are simulated again on the
+event-driven exact loop (`ehopt.sim.sampled`, the same noise): the largest
+amount by which the exact overshoot exceeds the batch one is added to every
+draw's batch overshoot before counting (never subtracted), and reported.
+
+`noise_margin_pct` is the NLP's tightening for noise and converter rounding:
+``z`` standard deviations of the load angle of the linearised sampled loop
+(at rest on the slip side, `ehopt.linear`) driven by white sensor noise and
+by the rounding errors of the three converters (uniform, variance
+``step^2/12``), from its stationary discrete Lyapunov equation, in % of the
+step.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+from scipy import stats
+
+from ehopt.linear.linearization import linearize
+from ehopt.linear.operating_points import OperatingSpec
+from ehopt.model.implementation import Implementation
+from ehopt.model.params import Params
+from ehopt.model.references import step
+from ehopt.model.uncertainty import Uncertainty
+from ehopt.progress import Progress
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.sampled import noise_realisation, simulate_sampled
+from ehopt.sim.sweep import SweepSpec, run_sweep
+
+__all__ = [
+    "MonteCarloCertificate",
+    "certify_by_monte_carlo",
+    "clopper_pearson_upper",
+    "noise_margin_pct",
+]
+
+EXACT_CHECKS = 6  # draws closest to failing, re-simulated on the event-driven loop
+MAX_WORST = 20  # failing draws kept in the certificate
+
+
+def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided upper confidence bound of a binomial probability from ``failures`` of ``n``."""
+    if not 0 <= failures <= n or n < 1:
+        raise ValueError(f"failures = {failures} of n = {n} draws is not a count")
+    if failures == n:
+        return 1.0
+    return float(stats.beta.ppf(confidence, failures + 1, n - failures))
+
+
+def noise_margin_pct(
+    params: Params,
+    kp: float,
+    kd: float,
+    implementation: Implementation,
+    amplitude: float,
+    z: float = 3.0,
+) -> float:
+    """Overshoot margin [% of the step] for sensor noise and converter rounding (see above).
+
+    Returns 0 for a loop without noise and rounding, and inf when the linearised
+    sampled loop is unstable.
+    """
+    imp = implementation
+    if not imp.sampled:
+        return 0.0
+    var = np.array(
+        [
+            imp.position_noise_rms_rad**2 + imp.position_step_rad**2 / 12,
+            imp.speed_noise_rms_rad_s**2 + imp.speed_step_rad_s**2 / 12,
+            imp.output_step_V(params.u_max) ** 2 / 12,
+        ]
+    )
+    if not np.any(var > 0):
+        return 0.0
+    plant = linearize(params, OperatingSpec(name="nominal"))
+    A, b = plant.A, plant.B[:, :1]
+    c_th, c_om = plant.C[0], plant.C[1]  # theta_load [rad], omega [rad/s] from scaled states
+    ts, d = imp.sample_time_s, imp.delay_samples
+    n = A.shape[0]
+    M = scipy.linalg.expm(np.block([[A, b], [np.zeros((1, n + 1))]]) * ts)
+    Ad, Bd = M[:n, :n], M[:n, n:]
+    P = params
+    a = 1.0 - math.exp(-ts / imp.speed_filter_s) if imp.speed_filter_s > 0 else 1.0
+    # state X = [x (n), y_f, line (d)]; noise w = [n_theta, n_omega, n_u]
+    nx = n + 1 + d
+    F, G = np.zeros((nx, nx)), np.zeros((nx, 3))
+    # filter: y+ = (1 - a) y + a (c_om x + n_omega)
+    F[n, :n], F[n, n], G[n, 1] = a * c_om, 1 - a, a
+    # law from the measurement at the sample (reference 0: deviations)
+    k_th, k_y = -P.Ka * kp * P.Ks, -P.Ka * kd * P.Kt  # u = k_th*theta_m + k_y*y_new
+    u_x = k_th * c_th + k_y * a * c_om
+    u_y = k_y * (1 - a)
+    u_w = np.array([k_th, k_y * a, 1.0])
+    if d == 0:
+        F[:n, :n] = Ad + Bd @ u_x[None, :]
+        F[:n, n] = (Bd * u_y).ravel()
+        G[:n] = Bd @ u_w[None, :]
+    else:
+        F[:n, :n] = Ad
+        F[:n, n + 1] = Bd.ravel()  # the valve gets the oldest value of the line
+        for i in range(d - 1):
+            F[n + 1 + i, n + 2 + i] = 1.0  # shift the line
+        F[n + d, :n], F[n + d, n], G[n + d] = u_x, u_y, u_w
+    if np.max(np.abs(np.linalg.eigvals(F))) >= 1:
+        return math.inf
+    cov = scipy.linalg.solve_discrete_lyapunov(F, G @ np.diag(var) @ G.T)
+    sigma = math.sqrt(max(float(c_th @ cov[:n, :n] @ c_th), 0.0))
+    return 100.0 * z * sigma / abs(amplitude)
+
+
+@dataclass(frozen=True)
+class MonteCarloCertificate:
+    """Outcome of `certify_by_monte_carlo`.
+
+    Attributes
+    ----------
+    kp, kd : the design; draws : parameter draws (each runs every scenario)
+    threshold_pct : an overshoot above this fails a draw [% of step]
+    failures : draws failing after the batch-scheme correction
+    failures_batch : draws failing on the batch overshoot alone
+    probability_of_overshoot : failures / draws; upper_95 : its one-sided upper bound
+    confidence : of the bound; max_probability : the bound certified against
+    certified : ``upper_95 <= max_probability`` and every simulation succeeded
+    correction_pct : added to each batch overshoot (largest exact - batch difference
+        of the re-simulated draws, >= 0)
+    quantile_pct : the ``1 - max_probability`` quantile of the corrected worst overshoot
+        of a draw over its scenarios [% of step] (what must lie below the threshold)
+    exact_checks : per re-simulated draw: scenario, draw, batch and exact overshoot
+    worst_draws : the failing draws, worst first: scenario, draw, corrected overshoot,
+        parameters (SI, canonical order)
+    per_scenario : per scenario: failures, worst overshoot, median rise time and final error
+    stats : simulations, wall times, uncertainty, implementation
+    """
+
+    kp: float
+    kd: float
+    draws: int
+    threshold_pct: float
+    failures: int
+    failures_batch: int
+    probability_of_overshoot: float
+    upper_95: float
+    confidence: float
+    max_probability: float
+    certified: bool
+    correction_pct: float
+    quantile_pct: float
+    exact_checks: tuple[dict, ...]
+    worst_draws: tuple[dict, ...]
+    per_scenario: tuple[dict, ...]
+    stats: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "draws": self.draws,
+            "threshold_pct": self.threshold_pct,
+            "probability_of_overshoot": self.probability_of_overshoot,
+            "upper_95": self.upper_95,
+            "confidence": self.confidence,
+            "max_probability": self.max_probability,
+            "certified": self.certified,
+            "failures": self.failures,
+            "failures_batch_only": self.failures_batch,
+            "batch_correction_pct": self.correction_pct,
+            "overshoot_quantile_pct": self.quantile_pct,
+            "exact_checks": list(self.exact_checks),
+            "worst_draws": [
+                {k: v for k, v in row.items() if k != "values"} for row in self.worst_draws
+            ],
+            "per_scenario": list(self.per_scenario),
+            "stats": self.stats,
+        }
+
+
+def certify_by_monte_carlo(
+    scenarios,
+    kp: float,
+    kd: float,
+    implementation: Implementation,
+    uncertainty: Uncertainty | None,
+    nominal: Params,
+    *,
+    draws: int = 2000,
+    seed: int = 0,
+    threshold_pct: float = 0.1,
+    max_probability: float = 0.01,
+    confidence: float = 0.95,
+    executor=None,
+    progress: Progress | None = None,
+) -> MonteCarloCertificate:
+    """Monte-Carlo certification of ``(kp, kd)`` on the loop as built (module docstring).
+
+    Parameters
+    ----------
+    scenarios : step scenarios (amplitude, t_final); the draws spread around ``nominal``
+    kp, kd : the design; implementation : the controller as built
+    uncertainty : parameter distributions (None: the nominal plant, noise only)
+    nominal : the parameters the draws spread around
+    draws, seed : number of parameter draws and their seed (noise: draw index)
+    threshold_pct, max_probability, confidence : the certification criterion
+    executor : where the batches run (`ehopt.sim.sweep.sweep_executor`; default here)
+    progress : simulations done (default: none)
+    """
+    if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+        raise ValueError(f"draws = {draws!r} must be an integer >= 1")
+    progress = progress or Progress.off()
+    wall = time.perf_counter()
+    if uncertainty is None:
+        values = np.tile(nominal.to_vector(), (draws, 1))
+    else:
+        values = uncertainty.sample(nominal, draws, seed=seed).values
+    over_all = np.zeros((len(scenarios), draws))
+    rows, sims = [], 0
+    outs = []
+    for s, sc in enumerate(scenarios):
+        imp = implementation if implementation.sampled else None
+        spec = SweepSpec(step(sc.amplitude), sc.t_final, implementation=imp)
+        out = run_sweep(
+            spec,
+            values,
+            kp,
+            kd,
+            executor=executor,
+            progress=progress.child(sc.name),
+            first_draw=s * draws,
+        )
+        outs.append(out)
+        sims += draws
+        over_all[s] = np.where(out["success"], out["overshoot_pct"], np.inf)
+    ok = np.all(np.isfinite(over_all))
+    # the draws whose batch overshoot is nearest the threshold decide the count: again on
+    # the event-driven exact loop (same noise)
+    checks, correction = [], 0.0
+    flat = np.argsort(np.abs(over_all - threshold_pct), axis=None)[:EXACT_CHECKS]
+    for s, i in zip(*np.unravel_index(flat, over_all.shape), strict=True):
+        sc = scenarios[int(s)]
+        params = Params(**dict(zip(Params.names(), values[i].tolist(), strict=True)))
+        exact = _exact_overshoot(params, kp, kd, sc, implementation, int(s) * draws + int(i))
+        batch = float(over_all[s, i])
+        checks.append(
+            {
+                "scenario": sc.name,
+                "draw": int(i),
+                "batch_overshoot_pct": batch,
+                "exact_overshoot_pct": exact,
+            }
+        )
+        if math.isfinite(batch):
+            correction = max(correction, exact - batch)
+    corrected = over_all + correction
+    fail_batch = int(np.sum(np.any(over_all > threshold_pct, axis=0)))
+    fail = int(np.sum(np.any(corrected > threshold_pct, axis=0)))
+    upper = clopper_pearson_upper(fail, draws, confidence)
+    worst = []
+    for s, i in zip(*np.nonzero(corrected > threshold_pct), strict=True):
+        worst.append(
+            {
+                "scenario": scenarios[int(s)].name,
+                "draw": int(i),
+                "overshoot_pct": float(corrected[s, i]),
+                "values": values[i].tolist(),
+            }
+        )
+    worst.sort(key=lambda row: -row["overshoot_pct"])
+    for s, sc in enumerate(scenarios):
+        out = outs[s]
+        rise = out["rise_time_s"][np.isfinite(out["rise_time_s"])]
+        rows.append(
+            {
+                "name": sc.name,
+                "amplitude": sc.amplitude,
+                "failures": int(np.sum(corrected[s] > threshold_pct)),
+                "worst_overshoot_pct": float(np.max(over_all[s])),
+                "median_rise_time_s": float(np.median(rise)) if rise.size else None,
+                "p95_rise_time_s": float(np.percentile(rise, 95)) if rise.size else None,
+                "max_abs_final_error_pct": float(np.nanmax(np.abs(out["final_error_pct"]))),
+                "no_rise": int(np.sum(~out["rose"])),
+            }
+        )
+    return MonteCarloCertificate(
+        kp=float(kp),
+        kd=float(kd),
+        draws=draws,
+        threshold_pct=threshold_pct,
+        failures=fail,
+        failures_batch=fail_batch,
+        probability_of_overshoot=fail / draws,
+        upper_95=upper,
+        confidence=confidence,
+        max_probability=max_probability,
+        certified=bool(ok and upper <= max_probability),
+        correction_pct=correction,
+        quantile_pct=float(np.quantile(np.max(corrected, axis=0), 1 - max_probability)),
+        exact_checks=tuple(checks),
+        worst_draws=tuple(worst[:MAX_WORST]),
+        per_scenario=tuple(rows),
+        stats={
+            "simulations": sims,
+            "wall_time_s": time.perf_counter() - wall,
+            "seed": seed,
+            "uncertainty": None if uncertainty is None else uncertainty.origin,
+            "implementation": implementation.to_dict(),
+            "simulator": "ehopt.sim.batch_sampled (fixed step ~0.1 ms, exact friction)",
+            "all_simulations_succeeded": bool(ok),
+        },
+    )
+
+
+def _exact_overshoot(params, kp, kd, scenario, implementation: Implementation, draw: int) -> float:
+    """Overshoot [% of step] of one draw on the event-driven exact loop, with its noise."""
+    ref = step(scenario.amplitude)
+    if not implementation.sampled:
+        return simulate(params, kp, kd, ref, scenario.t_final).step_metrics().overshoot_pct
+    k = round(scenario.t_final / implementation.sample_time_s)
+    noise = noise_realisation(implementation, k, draw=draw)
+    dt = min(1e-3, implementation.sample_time_s)
+    res = simulate_sampled(
+        params, kp, kd, ref, scenario.t_final, implementation, dt=dt, noise=noise
+    )
+    return res.step_metrics().overshoot_pct
