@@ -19,7 +19,9 @@ ALLOWED = {
     "tuning": {"model", "sim", "linear", "limit"} | BASE,
     "mpc": {"model", "sim", "linear", "limit", "tuning"} | BASE,
     "uq": {"model", "sim", "linear", "limit", "tuning"} | BASE,
+    "export": {"model", "sim", "linear", "limit", "tuning", "mpc"} | BASE,
     "report": {"model", "io"},  # reads saved results: no solver
+    "design": {"model", "sim", "linear", "limit", "tuning", "report"} | BASE,
     "cli": None,  # anything
 }
 MAX_MODULE_LINES = 620

@@ -1,0 +1,401 @@
+"""The NMPC as standalone C: ``ehopt export mpc`` writes a folder that ``make`` builds.
+
+Method: the real-time iteration of `ehopt.mpc.controller.NMPC` (solver "rti")
+split into CasADi-generated pieces and a hand-written C driver:
+
+- ``ehopt_mpc_gen.c`` (CasADi code generation, ``casadi_int = int``): the
+  model's one-sample step ``ehopt_mpc_phi`` (shift, delay compensation), the
+  reference preview ``ehopt_mpc_preview`` (`ehopt.mpc.preview`), the
+  linearisation ``ehopt_mpc_lin`` and the condensing ``ehopt_mpc_condense``
+  (`ehopt.mpc.ocp.RTIProblem.lin_fn` / ``condense_fn``: the very functions the
+  Python RTI chains, the condensing expanded to scalar code up to
+  `EXPAND_MAX_HORIZON`), so both solve the same QP;
+- ``ehopt_qp.c``: a dense primal active-set QP solver (qpOASES, the Python
+  reference's solver, is C++ and not generated), started from ``du = 0`` and
+  the smallest feasible slack, warm-started by the bounds the shifted plan sits on;
+- ``ehopt_mpc_sens`` (generated): the Jacobians of the QP's gradient, row
+  bounds and state corrections with respect to the measured state, in which
+  they are affine: the preparation/feedback split (``ehopt_mpc_prepare`` builds
+  the QP at the predicted state before the measurement, ``ehopt_mpc_feedback``
+  shifts it to the measurement and solves);
+- ``ehopt_mpc.c``: the driver (shift, fallback to the shifted plan, then the
+  saturated PD law), static memory only; ``ehopt_mpc.h`` its documented
+  interface; ``example.c`` a closed loop on the model; ``Makefile``, ``README``.
+
+The soft no-overshoot formulation only (``constraints="soft"``): its QP
+always has the feasible start above. Horizons up to `MAX_HORIZON`: the dense
+QP's cost grows as N^3.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import casadi as ca
+
+from ehopt.model.params import Params, load_preset
+from ehopt.model.servo import Smoothing
+from ehopt.mpc.config import OCPConfig, Weights
+from ehopt.mpc.controller import MPCConfig
+from ehopt.mpc.ocp import RTIProblem
+from ehopt.mpc.prediction import SCALE
+from ehopt.mpc.preview import preview_function
+
+__all__ = [
+    "MAX_HORIZON",
+    "ExportError",
+    "MPCExport",
+    "build",
+    "c_compiler",
+    "check_config",
+    "check_out_dir",
+    "config_from_study",
+    "export_mpc",
+    "source_digest",
+    "write_sources",
+]
+
+MAX_HORIZON = 100
+EXPAND_MAX_HORIZON = 30
+STATIC_FILES = ("ehopt_mpc.c", "ehopt_qp.c", "ehopt_qp.h", "example.c", "Makefile")
+QP_MAX_ITER = 200
+VIOLATION_TOL = 1e-6  # as `RTIProblem.iterate`'s acceptance test
+
+
+class ExportError(RuntimeError):
+    """The export cannot be written or built; the message says why."""
+
+
+@dataclass(frozen=True)
+class MPCExport:
+    """A written (and possibly built) C folder.
+
+    Attributes
+    ----------
+    folder : the output folder
+    files : the files written (names)
+    horizon, dt, delay_samples : N, Ts [s], compensated delay [samples]
+    library : the built ``libehopt_mpc.so`` (None if not built)
+    success : written (and built, if asked)
+    message : what happened
+    stats : ``generate_s``, ``build_s`` wall times [s]
+    """
+
+    folder: Path
+    files: tuple[str, ...]
+    horizon: int
+    dt: float
+    delay_samples: int
+    library: Path | None
+    success: bool
+    message: str
+    stats: dict
+
+
+def c_compiler() -> str | None:
+    """Path of the C compiler the Makefile uses (gcc) and make, or None if either is missing."""
+    cc, make = shutil.which("gcc"), shutil.which("make")
+    return cc if cc and make else None
+
+
+def check_config(config: MPCConfig) -> None:
+    """Raise ValueError naming the option if the C step cannot implement ``config``."""
+    ocp = config.ocp
+    if not 2 <= ocp.horizon <= MAX_HORIZON:
+        raise ValueError(
+            f"horizon = {ocp.horizon} must lie in 2..{MAX_HORIZON} for the C export "
+            "(the dense condensed QP's cost grows as N^3)"
+        )
+    if ocp.constraints != "soft":
+        raise ValueError(
+            f"constraints = {ocp.constraints!r}: the C step implements the soft no-overshoot "
+            "bound only (its QP always has a feasible start)"
+        )
+
+
+def _functions(params: Params, config: MPCConfig) -> tuple[RTIProblem, list[ca.Function]]:
+    prob = RTIProblem(params, config.ocp, jit=False)
+    z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
+    phi = ca.Function("ehopt_mpc_phi", [z, u], [ca.densify(prob.phi(z, u))], ["z", "u"], ["z_next"])
+    preview = preview_function(params, config.ocp.dt, config.ocp.horizon)
+    # scalar (SX) condensing skips the structural zeros of the condensed matrices: 12 us
+    # instead of 56 us per step at N = 20; its code grows as N^3, so long horizons keep
+    # the matrix (MX) form
+    expand = config.ocp.horizon <= EXPAND_MAX_HORIZON
+    condense = prob.condense_fn.expand() if expand else prob.condense_fn
+    # the preparation/feedback split: g, uba and c are affine in the measured state
+    ins = condense.sx_in() if expand else condense.mx_in()
+    outs = condense(*ins)
+    zmeas = ins[condense.index_in("zmeas")]
+    names = ("g", "uba", "c")
+    jac = [ca.densify(ca.jacobian(outs[condense.index_out(n)], zmeas)) for n in names]
+    sens = ca.Function(
+        "ehopt_mpc_sens", ins, jac, condense.name_in(), [f"d{n}_dzmeas" for n in names]
+    )
+    return prob, [phi, preview, prob.lin_fn, condense, sens]
+
+
+def _num(x: float) -> str:
+    return repr(float(x))
+
+
+def _config_header(params: Params, config: MPCConfig, prob: RTIProblem, fns) -> str:
+    ocp, N = config.ocp, config.ocp.horizon
+    sizes = {k: max(getattr(f, f"sz_{k}")() for f in fns) for k in ("arg", "res", "iw", "w")}
+    lines = [
+        "/* ehopt_mpc_config.h: the constants of this export (generated by ehopt). */",
+        "#ifndef EHOPT_MPC_CONFIG_H",
+        "#define EHOPT_MPC_CONFIG_H",
+        f"#define EHOPT_MPC_N {N}  /* horizon [intervals] */",
+        f"#define EHOPT_MPC_NT {prob.n_tail}  /* brake-tail points */",
+        f"#define EHOPT_MPC_TS {_num(ocp.dt)}  /* sample time [s] */",
+        f"#define EHOPT_MPC_DELAY {config.delay_samples}  /* compensated delay [samples] */",
+        f"#define EHOPT_MPC_U_MAX {_num(params.u_max)}  /* input bound [V] */",
+        f"#define EHOPT_MPC_GEAR {_num(params.n)}  /* gear ratio n [1] */",
+        "/* state scales: z = x / scale (theta [rad], omega [rad/s], p_load [Pa], q [m^3/s]) */",
+        "#define EHOPT_MPC_SCALE {" + ", ".join(_num(s) for s in SCALE) + "}",
+        "/* fallback: the paper's PD law u = Ka (Kp e1 + Kd e2), saturated */",
+        f"#define EHOPT_MPC_KA {_num(params.Ka)}  /* [1] */",
+        f"#define EHOPT_MPC_KS {_num(params.Ks)}  /* [V/rad] */",
+        f"#define EHOPT_MPC_KT {_num(params.Kt)}  /* [V s/rad] */",
+        f"#define EHOPT_MPC_KP {_num(config.fallback_kp)}  /* [1] */",
+        f"#define EHOPT_MPC_KD {_num(config.fallback_kd)}  /* [1] */",
+        f"#define EHOPT_MPC_QP_MAX_ITER {QP_MAX_ITER}",
+        f"#define EHOPT_MPC_VIOL_TOL {_num(VIOLATION_TOL)}  /* QP point acceptance, relative */",
+        "/* CasADi work arrays: the largest of the generated functions */",
+        *(f"#define EHOPT_MPC_SZ_{k.upper()} {v}" for k, v in sizes.items()),
+        "#endif",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _qp_config(prob: RTIProblem) -> str:
+    return (
+        "/* ehopt_qp_config.h: QP sizes of this export (generated by ehopt). */\n"
+        "#ifndef EHOPT_QP_CONFIG_H\n#define EHOPT_QP_CONFIG_H\n"
+        f"#define EHOPT_QP_NMAX {prob.nv}  /* N + 1: input corrections and the slack */\n"
+        f"#define EHOPT_QP_MMAX {max(prob.nc, 1)}  /* no-overshoot rows: N + tail points */\n"
+        "#endif\n"
+    )
+
+
+def _header(params: Params, config: MPCConfig, provenance: str) -> str:
+    import ehopt
+
+    ocp = config.ocp
+    text = resources.files("ehopt.export").joinpath("c", "ehopt_mpc.h.in").read_text()
+    values = {
+        "VERSION": ehopt.__version__,
+        "DATE": dt.date.today().isoformat() if provenance else "(cached build)",
+        "PROVENANCE": provenance or "a build for ehopt's own closed loops.",
+        "N": str(ocp.horizon),
+        "TS": _num(ocp.dt),
+        "TS_MS": f"{1e3 * ocp.dt:g}",
+        "HORIZON_MS": f"{1e3 * ocp.dt * ocp.horizon:g}",
+        "U_MAX": f"{params.u_max:g}",
+        "GEAR": f"{params.n:g}",
+        "DELAY": str(config.delay_samples),
+    }
+    for key, value in values.items():
+        text = text.replace(f"@{key}@", value)
+    return text
+
+
+def _readme(params: Params, config: MPCConfig, provenance: str) -> str:
+    ocp = config.ocp
+    return (
+        "# ehopt_mpc: the servo NMPC as C\n\n"
+        f"Nonlinear MPC of the electro-hydraulic servo, N = {ocp.horizon}, "
+        f"Ts = {1e3 * ocp.dt:g} ms, compensated delay {config.delay_samples} sample(s); "
+        f"{provenance or 'generated by ehopt'}.\n\n"
+        "- `make` builds `libehopt_mpc.so` and `example` (C99, gcc, libm only); "
+        "`./example` runs a 1 rad step on the prediction model.\n"
+        "- Interface and units: `ehopt_mpc.h` (`ehopt_mpc_init`, then one `ehopt_mpc_step` "
+        "per sample with the measured state and N+1 references, `ehopt_mpc_free`).\n"
+        "- `ehopt_mpc_gen.c` is CasADi-generated (model step, reference preview, "
+        "linearisation, condensing), `ehopt_qp.c` the dense active-set QP solver, "
+        "`ehopt_mpc.c` the driver; all memory is static.\n"
+        "- Lower latency: `ehopt_mpc_prepare(ref)` before the sample, "
+        "`ehopt_mpc_feedback(x, &u)` at it (same u as `ehopt_mpc_step`).\n"
+        "- Timers: `make EXTRA_CFLAGS=-DEHOPT_MPC_TIMING`, then `ehopt_mpc_timing` "
+        "(linearisation, condensing, QP of the last step).\n"
+    )
+
+
+def write_sources(
+    folder: Path, params: Params, config: MPCConfig, *, provenance: str = ""
+) -> tuple[str, ...]:
+    """Write every source of the C folder into the existing folder ``folder``; returns the names.
+
+    ``provenance``: one line for the header and README (empty: a cache build).
+    """
+    check_config(config)
+    prob, fns = _functions(params, config)
+    gen = ca.CodeGenerator("ehopt_mpc_gen.c", {"with_header": True, "casadi_int": "int"})
+    for f in fns:
+        gen.add(f)
+    gen.generate(str(folder) + os.sep)
+    written = {
+        "ehopt_mpc_config.h": _config_header(params, config, prob, fns),
+        "ehopt_qp_config.h": _qp_config(prob),
+        "ehopt_mpc.h": _header(params, config, provenance),
+        "README.md": _readme(params, config, provenance),
+    }
+    for name, text in written.items():
+        (folder / name).write_text(text)
+    source = resources.files("ehopt.export").joinpath("c")
+    for name in STATIC_FILES:
+        (folder / name).write_text(source.joinpath(name).read_text())
+    return tuple(sorted(["ehopt_mpc_gen.c", "ehopt_mpc_gen.h", *written, *STATIC_FILES]))
+
+
+def build(folder: Path, *, timing: bool = False, timeout: float = 900.0) -> Path:
+    """Run ``make`` in ``folder``; returns ``libehopt_mpc.so``. Raises ExportError on failure."""
+    if c_compiler() is None:
+        raise ExportError("no C compiler: gcc and make must be on PATH to build the C folder")
+    cmd = ["make", "-s", "-C", str(folder)]
+    if timing:
+        cmd.append("EXTRA_CFLAGS=-DEHOPT_MPC_TIMING")
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except (OSError, subprocess.SubprocessError) as err:
+        raise ExportError(f"make in {folder} failed: {err}") from None
+    if proc.returncode != 0:
+        tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
+        raise ExportError(f"make in {folder} failed (exit {proc.returncode}):\n{tail}")
+    return folder / "libehopt_mpc.so"
+
+
+def check_out_dir(out: Path) -> Path:
+    """``out`` may be created (parent exists, writable) and is absent or an empty folder."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        raise ValueError(f"--out {out}: folder exists and is not empty")
+    parent = out.resolve().parent
+    if not parent.is_dir():
+        raise ValueError(f"--out {out}: parent folder {str(parent)!r} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise ValueError(f"--out {out}: parent folder {str(parent)!r} is not writable")
+    return out
+
+
+def export_mpc(
+    out: Path,
+    params: Params,
+    config: MPCConfig,
+    *,
+    provenance: str = "",
+    build_it: bool = True,
+) -> MPCExport:
+    """Write the C folder ``out`` (absent or empty) and build it; atomic: all or nothing.
+
+    The sources are written and built in a temporary sibling folder, which is
+    renamed to ``out`` only once everything succeeded.
+
+    Raises
+    ------
+    ValueError : bad ``out`` or a configuration the C step cannot implement
+    ExportError : no compiler (with ``build_it``), or the build failed
+    """
+    out = check_out_dir(Path(out))
+    check_config(config)
+    if build_it and c_compiler() is None:
+        raise ExportError(
+            "no C compiler: gcc and make must be on PATH to build the folder "
+            "(write the sources only with --no-build)"
+        )
+    parent = out.resolve().parent
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
+    try:
+        start = time.perf_counter()
+        files = write_sources(tmp, params, config, provenance=provenance)
+        generated = time.perf_counter()
+        library = build(tmp) if build_it else None
+        built = time.perf_counter()
+        if out.is_dir():
+            out.rmdir()  # empty (checked): replaced by the finished folder
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    lib = None if library is None else out / library.name
+    return MPCExport(
+        out.resolve(),
+        files,
+        config.ocp.horizon,
+        config.ocp.dt,
+        config.delay_samples,
+        lib,
+        True,
+        "written and built with make" if build_it else "written (not built)",
+        {"generate_s": generated - start, "build_s": built - generated},
+    )
+
+
+def source_digest(folder: Path) -> str:
+    """SHA-256 (16 hex digits) of every file in ``folder``, names included."""
+    h = hashlib.sha256()
+    for path in sorted(Path(folder).iterdir()):
+        if path.is_file():
+            h.update(path.name.encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def config_from_study(
+    summary: dict, *, dt: float | None = None, horizon: int | None = None
+) -> tuple[Params, OCPConfig, float, float]:
+    """Model parameters, OCP and fallback PD gains of a saved ``mpc_compare`` summary.
+
+    ``dt`` [s] and ``horizon`` override the study's; the integrator substeps and
+    the lead time then follow their defaults for the new sample time. Raises
+    ValueError naming the summary key and its value.
+    """
+    if summary.get("study") != "mpc_compare":
+        raise ValueError(f"study = {summary.get('study')!r}: expected 'mpc_compare'")
+    try:
+        cfg, values, gains = summary["mpc_config"], summary["params"], summary["pd_gains"]
+    except KeyError as err:
+        raise ValueError(f"summary.json has no {err.args[0]!r}") from None
+    if not isinstance(values, dict) or set(values) != set(Params.names()):
+        raise ValueError(f"params: expected every parameter of {', '.join(Params.names())}")
+    try:
+        params = load_preset("paper").with_(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"params: {err}") from None
+    same_dt = dt is None or dt == cfg.get("dt_s")
+    try:
+        ocp = OCPConfig(
+            dt=float(cfg["dt_s"]) if dt is None else dt,
+            horizon=int(cfg["horizon"]) if horizon is None else horizon,
+            integrator=cfg["integrator"],
+            substeps=int(cfg["substeps"]) if same_dt else None,
+            smoothing=Smoothing(**cfg["smoothing"]),
+            weights=Weights(**cfg["weights"]),
+            constraints=cfg["constraints"],
+            tail_time=float(cfg["tail_time_s"]),
+            tail_steps=int(cfg["tail_steps"]),
+            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
+            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
+        )
+    except KeyError as err:
+        raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"mpc_config: {err}") from None
+    kp, kd = gains.get("kp"), gains.get("kd")
+    for name, value in (("kp", kp), ("kd", kd)):
+        if not isinstance(value, (int, float)) or not (value >= 0 and value < float("inf")):
+            raise ValueError(f"pd_gains.{name} = {value!r} must be a finite number >= 0")
+    return params, ocp, float(kp), float(kd)
