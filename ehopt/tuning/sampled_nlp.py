@@ -4,21 +4,20 @@ The same problem as `ehopt.tuning.gains` (min-max 10-90 % rise time over the
 scenarios, no overshoot, final error, phase margin), transcribed on the
 smooth *sampled* loop of `ehopt.sim.sampled_shooting`: the controller acts at
 ``t_k = k Ts``, its output reaches the valve ``d`` samples later and is held.
-The grid follows the samples: each interval ``[k Ts, (k+1) Ts]`` is cut into
-``m`` RODAS3 steps (``Ts/m <= h_max``), fixed in time. The crossing times stay
-exact decision variables as in the analog NLP: ``y(t10)`` is found by a side
-integration from the sample node ``k10 Ts`` (the controller update there, then
-``2m`` steps of ``(t10 - k10 Ts)/(2m)`` with the held output), likewise
-``y(t90)`` from ``k90 Ts``; their lengths are affine in the crossing-time
-variables, so every row keeps exact first and second derivatives. The
-sample ``k`` of a crossing is an active set: the side integration is exact
-for ``t`` in ``[k Ts, (k+1) Ts]`` and extends smoothly one sample further
-(the next update ignored), bounds keep ``t`` in ``(k Ts, (k+2) Ts]``, the
-first-crossing and no-overshoot rows skip the grid nodes within a sample of
-the crossings, and when a crossing ends outside its sample interval the
-interval moves and the NLP is solved again from the last point
-(`solve_sampled_gains`): the problem stays feasible while the crossings
-travel, and the answer is exact once both lie inside.
+The grid follows the samples, fixed in time: each interval ``[k Ts, (k+1) Ts]``
+is cut into ``m`` RODAS3 steps (``Ts/m <= h_max``), and every row keeps exact
+first and second derivatives from the carried sensitivities.
+
+Crossing times: ``t10`` and ``t90`` stay decision variables, tied to the
+trajectory by the metric's own definition, the linear interpolation between
+the two grid nodes that bracket the first crossing of the level ``L``:
+``((t - t_a)/h)(y_b - y_a) = L - y_a``, a bilinear row. The brackets are an
+active set: with the crossing off its bracket the row extrapolates the local
+slope (smooth, feasible), and after each solve the brackets move to the main
+grid's crossings and the NLP is solved again from its last point until they
+stay (`solve_sampled_gains`). The first-crossing rows skip the nodes up to
+20 samples before a bracket (so a crossing may travel that far in one solve)
+and, with the no-overshoot rows, two samples after it.
 
 Phase margin of the sampled loop: the zero-order hold and the computation
 delay are taken as a pure delay ``tau = (d + 1/2) Ts`` on the analog loop,
@@ -66,9 +65,10 @@ from ehopt.tuning.nlp import FREQ_SCALE, GAIN_SCALE, TIME_SCALE, TuningProblem, 
 
 __all__ = ["SampledMesh", "SampledTuningProblem", "filter_coefficient", "solve_sampled_gains"]
 
-MAX_SHIFTS = 12  # active-set moves of the crossing intervals per solve
-CAPPED_ITER = 40  # IPOPT iterations of a solve while the crossing samples may still move
-EDGE = 1e-3  # a crossing within this fraction of Ts of its interval's edge has hit it
+MAX_MOVES = 12  # re-solves while the crossing brackets still move
+# the first-crossing rows skip WINDOW_BACK samples before a bracket (a crossing may travel
+# that far earlier in one solve), the first-crossing and overshoot rows WINDOW_AHEAD after it
+WINDOW_BACK, WINDOW_AHEAD = 6, 2
 
 
 def filter_coefficient(implementation: Implementation) -> float:
@@ -84,12 +84,13 @@ def delay_time(implementation: Implementation) -> float:
 
 @dataclass(frozen=True)
 class SampledMesh:
-    """The grid of one scenario: samples, substeps and the samples of the two crossings.
+    """The grid of one scenario: samples, substeps and the brackets of the two crossings.
 
     Attributes
     ----------
     ts : sample time [s]; n_samples : samples in the record; m : steps per sample
-    k10, k90 : samples whose intervals hold t10 and t90 (``k10 + 3 <= k90``)
+    a10, a90 : grid nodes after which y first reaches 10 % and 90 % (the crossing
+        lies between node ``a`` and ``a + 1``; node ``i`` is at ``i Ts/m``)
     peak_span : the overshoot margin applies up to this long after t90 [s]; later
         nodes keep ``y <= 1`` (the smooth model creeps towards the target at rest,
         where the exact one sticks: a margin there would forbid small final errors)
@@ -98,54 +99,53 @@ class SampledMesh:
     ts: float
     n_samples: int
     m: int
-    k10: int
-    k90: int
+    a10: int
+    a90: int
     peak_span: float = 0.2
 
+    @property
+    def h(self) -> float:
+        return self.ts / self.m
+
+    def window(self, a: int) -> tuple[float, float]:
+        """Times [s] a crossing bracketed by node ``a`` may take in one solve."""
+        return (
+            max(a - WINDOW_BACK * self.m, 1) * self.h,
+            (a + 1 + WINDOW_AHEAD * self.m) * self.h,
+        )
+
     def steps(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """Main grid: step lengths (n,), sample flags (n,) and the kind of each node (n,)."""
+        """Step lengths (n,), sample flags (n,) and the kind of each node 1..n (n,)."""
         n = self.n_samples * self.m
-        h = np.full(n, self.ts / self.m)
+        h = np.full(n, self.h)
         flag = np.zeros(n)
         flag[:: self.m] = 1.0
+        back, ahead = WINDOW_BACK * self.m, WINDOW_AHEAD * self.m
+        peak = self.a90 + 1 + ahead + round(self.peak_span / self.h)
         kinds = []
-        for i in range(n):
-            k = (i + 1) / self.m  # node time in samples
-            if k <= self.k10 - 1 + 1e-9:
+        for i in range(1, n + 1):
+            if i < self.a10 - back:
                 kinds.append("before10")
-            elif k < self.k10 + 2 - 1e-9:
+            elif i <= self.a10 + 1 + ahead:
                 kinds.append("window")
-            elif k <= self.k90 - 1 + 1e-9:
+            elif i < self.a90 - back:
                 kinds.append("before90")
-            elif k < self.k90 + 2 - 1e-9:
+            elif i <= self.a90 + 1 + ahead:
                 kinds.append("window")
-            elif k <= self.k90 + 2 + self.peak_span / self.ts + 1e-9:
+            elif i <= peak:
                 kinds.append("peak")
             else:
                 kinds.append("tail")
         return h, flag, kinds
 
-    def side(self, which: int) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        """Side integration to a crossing: start node, h0 (2m,), dh (4, 2m), flags (2m,).
-
-        ``h = (t_cross - k Ts)/(2m)`` per step, ``t_cross = t10`` or ``t10 + rise``.
-        """
-        k = self.k10 if which == 10 else self.k90
-        coef = np.array((0, 0, 1, 0) if which == 10 else (0, 0, 1, 1), dtype=float)
-        n = 2 * self.m
-        h0 = np.full(n, -k * self.ts / n)
-        dh = np.tile(coef[:, None] / n, (1, n))
-        flag = np.zeros(n)
-        flag[0] = 1.0
-        return k * self.m - 1, h0, dh, flag  # main-grid node at k Ts (-1: the start)
-
 
 def _mesh(ts: float, t_final: float, h_max: float, t10: float, t90: float) -> SampledMesh:
     n = round(t_final / ts)
     m = max(1, math.ceil(ts / h_max - 1e-9))
-    k10 = min(max(int(t10 // ts), 1), n - 6)
-    k90 = min(max(int(t90 // ts), k10 + 3), n - 3)
-    return SampledMesh(ts, n, m, k10, k90)
+    h = ts / m
+    a10 = min(max(int(t10 // h), 1), n * m - 8 * m)
+    a90 = min(max(int(t90 // h), a10 + 2 * WINDOW_AHEAD * m + 3), n * m - 4 * m)
+    return SampledMesh(ts, n, m, a10, a90)
 
 
 class SampledTuningProblem(TuningProblem):
@@ -184,21 +184,21 @@ class SampledTuningProblem(TuningProblem):
         self.s_rows = [sh.rows(1, a) for a in range(4)]
         self.q_rows = [sh.rows(2, k) for k in range(len(PAIRS))]
 
-    # --- variables --------------------------------------------------------------------
+    # --- variables and rows -------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """t10 within the window of its bracket, the rise positive (t90: `_linear_rows`)."""
         lbx, ubx = super().bounds()
         for s, mesh in enumerate(self.meshes):
-            eps = EDGE * mesh.ts
-            lbx[2 + 2 * s] = (mesh.k10 * mesh.ts + eps) / TIME_SCALE
-            ubx[2 + 2 * s] = (mesh.k10 + 2) * mesh.ts / TIME_SCALE
-            lbx[3 + 2 * s] = eps / TIME_SCALE
+            lo, hi = mesh.window(mesh.a10)
+            lbx[2 + 2 * s], ubx[2 + 2 * s] = lo / TIME_SCALE, hi / TIME_SCALE
+            lbx[3 + 2 * s] = mesh.h / TIME_SCALE
             ubx[3 + 2 * s] = mesh.n_samples * mesh.ts / TIME_SCALE
         return lbx, ubx
 
     def _linear_rows(self):
-        """The epigraph rows, then ``k90 Ts < t10 + rise <= (k90 + 2) Ts`` per scenario.
+        """The epigraph rows (free past `nominal_scenarios`), then t90 within its window.
 
-        The epigraph rows of scenarios past `nominal_scenarios` are left free.
+        The windows bound how far the crossing rows extrapolate off their brackets.
         """
         rows, lb, ub = super()._linear_rows()
         ub = [u if s < self.nominal_scenarios else np.inf for s, u in enumerate(ub)]
@@ -206,8 +206,9 @@ class SampledTuningProblem(TuningProblem):
         lo, hi = [], []
         for s, mesh in enumerate(self.meshes):
             extra[s, 2 + 2 * s] = extra[s, 3 + 2 * s] = TIME_SCALE
-            lo.append(mesh.k90 * mesh.ts + EDGE * mesh.ts)
-            hi.append((mesh.k90 + 2) * mesh.ts)
+            a, b = mesh.window(mesh.a90)
+            lo.append(a)
+            hi.append(b)
         return np.vstack([rows, extra]), lb + lo, ub + hi
 
     def _margin_rows(self):
@@ -228,32 +229,20 @@ class SampledTuningProblem(TuningProblem):
             ub += [0.0, np.inf, 0.0]
         return ca.vertcat(*rows), lb, ub
 
-    # --- shooting -----------------------------------------------------------------------
     def _grid(self, s: int, order: int) -> ca.MX:
-        """Main-grid carried states, then the two side integrations (10 %, 90 %)."""
-        sc, mesh = self.scenarios[s], self.meshes[s]
+        """Carried states after every step of the main grid, ``(state_size, n)``."""
+        sc = self.scenarios[s]
         h, flag, _ = self._steps[s]
         theta = ca.mtimes(ca.DM(self.P[s]), self.v)
-        kp, kd, t10, rise = theta[0], theta[1], theta[2], theta[3]
+        kp, kd = theta[0], theta[1]
         p, w = ca.DM(sc.params.to_vector()), ca.DM(self.widths)
         za0 = ca.DM.zeros(self.sh.state_size(order))
-        common = (sc.amplitude, kp, kd, self.alpha, p, w)
-        main = self.sh.trajectory(order, len(h))
-        dh0 = [] if order == 0 else [ca.DM.zeros(4, len(h))]
-        Z = main(za0, ca.DM(h).T, *dh0, ca.DM(flag).T, *common)
-        blocks = [Z]
-        for which in (10, 90):
-            start, h0, dh, sflag = mesh.side(which)
-            hs = ca.DM(h0).T + t10 * ca.DM(dh[2]).T + rise * ca.DM(dh[3]).T
-            side = self.sh.trajectory(order, len(h0))
-            dhs = [] if order == 0 else [ca.DM(dh)]
-            z_start = za0 if start < 0 else Z[:, start]
-            blocks.append(side(z_start, hs, *dhs, ca.DM(sflag).T, *common))
-        return ca.horzcat(*blocks)
+        fn = self.sh.trajectory(order, len(h))
+        dh = [] if order == 0 else [ca.DM.zeros(4, len(h))]
+        return fn(za0, ca.DM(h).T, *dh, ca.DM(flag).T, sc.amplitude, kp, kd, self.alpha, p, w)
 
     def _y_rows(self, s: int):
         o = self.options
-        mesh = self.meshes[s]
         _, _, kinds = self._steps[s]
         bounds = {
             "before10": (-np.inf, 0.1, "first crossing"),
@@ -262,44 +251,107 @@ class SampledTuningProblem(TuningProblem):
             "tail": (-np.inf, 1.0, "no overshoot"),
         }
         rows = [(i, *bounds[k]) for i, k in enumerate(kinds) if k in bounds]
-        n, n_side = len(kinds), 2 * mesh.m
-        rows.append((n + n_side - 1, 0.1, 0.1, "y(t10) = 10 %"))
-        rows.append((n + 2 * n_side - 1, 0.9, 0.9, "y(t90) = 90 %"))
         if self.final_error and s < self.nominal_scenarios:
-            rows.append((n - 1, 1 - o.final_error_pct / 100, np.inf, "final error"))
+            rows.append((len(kinds) - 1, 1 - o.final_error_pct / 100, np.inf, "final error"))
         idx, lb, ub, kind = (list(c) for c in zip(*rows, strict=True))
         return idx, lb, ub, kind
 
     def grid_times(self, s: int, x: np.ndarray) -> np.ndarray:
-        mesh = self.meshes[s]
-        h, _, _ = self._steps[s]
-        t10, rise = self.unpack(x)["times"][s]
-        n_side = 2 * mesh.m
-        side10 = mesh.k10 * mesh.ts + (t10 - mesh.k10 * mesh.ts) * np.arange(1, n_side + 1) / n_side
-        t90 = t10 + rise
-        side90 = mesh.k90 * mesh.ts + (t90 - mesh.k90 * mesh.ts) * np.arange(1, n_side + 1) / n_side
-        return np.concatenate([np.cumsum(h), side10, side90])
+        return np.cumsum(self._steps[s][0])
+
+    @property
+    def row_offsets(self) -> dict[str, int]:
+        offsets = super().row_offsets
+        return {**offsets, "crossing": offsets["margin"] + 3 * len(self.pm_sets)}
+
+    # --- the NLP ------------------------------------------------------------------------
+    def build(self):
+        """As `TuningProblem.build`, plus two crossing rows per scenario (see below).
+
+        The crossing of level ``L`` between nodes ``a`` and ``b = a + 1`` (times ``t_a``,
+        ``t_b = t_a + h``) is the metric's linear interpolation; its row is
+        ``r = ((t - t_a)/h)(y_b - y_a) - (L - y_a) = 0``, bilinear in ``t`` and the
+        ``y``: exact first and second derivatives from the carried sensitivities.
+        With ``t`` off the bracket, ``r = 0`` extrapolates the local slope: the
+        problem stays smooth and feasible while the brackets travel.
+        """
+        lin, lin_lb, lin_ub = self._linear_rows()
+        marg, m_lb, m_ub = self._margin_rows()
+        n_cross = 2 * self.n_s
+        lbg = [b for r in self.y_rows for b in r[1]] + lin_lb + m_lb + [0.0] * n_cross
+        ubg = [b for r in self.y_rows for b in r[2]] + lin_ub + m_ub + [0.0] * n_cross
+        lam = ca.MX.sym("lam_g", len(lbg))
+        lam_f = ca.MX.sym("lam_f")
+        g0, g1, jac, cross0, cross1, cross_jac = [], [], [], [], [], []
+        H = ca.MX.zeros(self.n_v, self.n_v)
+        offset, c0 = 0, self.row_offsets["crossing"]
+        for s, (idx, _, _, _) in enumerate(self.y_rows):
+            c = SCALE[0] / (self.scenarios[s].params.n * self.scenarios[s].amplitude)
+            Ps = ca.DM(self.P[s])
+            Z0, Z1, Z2 = (self._grid(s, order) for order in (0, 1, 2))
+            y0 = c * Z0[0, :]
+            y1, S = c * Z1[0, :], c * Z1[self.s_rows, :]
+            Q = c * Z2[self.q_rows, :]
+            g0.append(y0[0, idx].T)
+            g1.append(y1[0, idx].T)
+            jac.append(ca.mtimes(S[:, idx].T, Ps))
+            Hs = _sym(ca.mtimes(Q[:, idx], lam[offset : offset + len(idx)]))
+            theta = ca.mtimes(Ps, self.v)
+            mesh = self.meshes[s]
+            for k, (level, a, dt) in enumerate(((0.1, mesh.a10, (0, 0, 1, 0)),
+                                                 (0.9, mesh.a90, (0, 0, 1, 1)))):  # fmt: skip
+                t_cross = ca.dot(ca.DM(dt), theta)
+                u = (t_cross - a * mesh.h) / mesh.h  # position in the bracket [1]
+                ya, yb = y0[0, a - 1], y0[0, a]  # nodes a, a+1 are columns a-1, a
+                cross0.append(u * (yb - ya) - (level - ya))
+                ya1, yb1 = y1[0, a - 1], y1[0, a]
+                cross1.append(u * (yb1 - ya1) - (level - ya1))
+                Sa, Sb = S[:, a - 1], S[:, a]
+                grad = u * (Sb - Sa) + Sa + (yb1 - ya1) / mesh.h * ca.DM(dt)
+                cross_jac.append(ca.mtimes(grad.T, Ps))
+                mu = lam[c0 + 2 * s + k]
+                Hs = Hs + mu * (_sym(u * (Q[:, a] - Q[:, a - 1]) + Q[:, a - 1]))
+                outer = ca.mtimes(ca.DM(dt), (Sb - Sa).T) / mesh.h
+                Hs = Hs + mu * (outer + outer.T)
+            H = H + ca.mtimes([Ps.T, Hs, Ps])
+            offset += len(idx)
+        lin_g = ca.mtimes(ca.DM(lin), self.v)
+        if marg.shape[0]:
+            m0 = self.row_offsets["margin"]
+            H = H + ca.hessian(ca.dot(lam[m0 : m0 + marg.shape[0]], marg), self.v)[0]
+        tie = self.options.tie_break * sum(self.v[3 + 2 * s] for s in range(self.n_s)) / self.n_s
+        nlp = {
+            "x": self.v,
+            "f": TIME_SCALE * (self.v[self.i_zeta] + tie),
+            "g": ca.vertcat(*g0, lin_g, marg, *cross0),
+        }
+        p = ca.MX.sym("p", 0)
+        jac_g = ca.vertcat(*jac, ca.DM(lin), ca.jacobian(marg, self.v), *cross_jac)
+        g1_all = ca.vertcat(*g1, lin_g, marg, *cross1)
+        fns = {
+            "jac_g": ca.Function("tune_s_jac_g", [self.v, p], [g1_all, jac_g]),
+            "hess_lag": ca.Function("tune_s_hess_l", [self.v, p, lam_f, lam], [ca.triu(H)]),
+        }
+        return nlp, fns, lbg, ubg
 
     def crossings(self, x: np.ndarray) -> list[tuple[float, float] | None]:
         """First 10 % and 90 % crossings of the main grid at the point x, per scenario [s]."""
         out = []
         for s, sc in enumerate(self.scenarios):
             Z = np.asarray(ca.Function("z", [self.v], [self._grid(s, 0)[0, :]])(x)).ravel()
-            n = len(self._steps[s][0])
-            t = np.concatenate([[0.0], np.cumsum(self._steps[s][0])])
-            y = np.concatenate([[0.0], Z[:n]]) * SCALE[0] / (sc.params.n * sc.amplitude)
+            t = np.concatenate([[0.0], self.grid_times(s, x)])
+            y = np.concatenate([[0.0], Z]) * SCALE[0] / (sc.params.n * sc.amplitude)
             m = step_metrics(t, y, 1.0)
             out.append((m.t10_s, m.t90_s) if m.rose else None)
         return out
 
 
-def _shifted(mesh: SampledMesh, which: int, shift: int) -> SampledMesh:
-    k10, k90 = mesh.k10, mesh.k90
-    if which == 10:
-        k10 = min(max(k10 + shift, 1), k90 - 3)
-    else:
-        k90 = min(max(k90 + shift, k10 + 3), mesh.n_samples - 3)
-    return SampledMesh(mesh.ts, mesh.n_samples, mesh.m, k10, k90, mesh.peak_span)
+def _sym(q: ca.MX) -> ca.MX:
+    """The symmetric 4x4 matrix of the upper-triangle entries ``q`` over `PAIRS`."""
+    Hs = ca.MX.zeros(4, 4)
+    for k, (a, b) in enumerate(PAIRS):
+        Hs[a, b] = Hs[b, a] = q[k]
+    return Hs
 
 
 def _initial_times(scenarios, kp, kd, smoothing, implementation, h_max):
@@ -408,8 +460,7 @@ def solve_sampled_gains(
     status, success, problem = "not run", False, None
     for stage, factor in enumerate(factors):
         widths = widths_vector(base.scaled(factor))
-        capped = True  # short solves while the crossing samples still move
-        for shift in range(MAX_SHIFTS + 1):
+        for move in range(MAX_MOVES + 1):
             t_stage = time.perf_counter()
             problem = SampledTuningProblem(
                 scenarios,
@@ -437,7 +488,7 @@ def solve_sampled_gains(
             ipopt = {
                 "print_level": options.print_level,
                 "sb": "yes",
-                "max_iter": min(options.max_iter, CAPPED_ITER) if capped else options.max_iter,
+                "max_iter": options.max_iter,
                 "tol": options.tol,
                 "acceptable_tol": 1e-6,
                 "mu_strategy": "adaptive",
@@ -471,30 +522,20 @@ def solve_sampled_gains(
             x = np.asarray(sol["x"]).ravel()
             lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
             vals = problem.unpack(x)
-            # the crossings of the main grid at this point: their samples are the next
-            # active set (unchanged: the crossings lie where the side integrations are exact)
+            # the brackets of the main grid's crossings at this point are the next active
+            # set; unchanged, the crossing rows are the metric's interpolation itself
             moved = []
             for s, cross in enumerate(problem.crossings(x)):
                 if cross is None:
                     continue
                 new_mesh = _mesh(ts, scenarios[s].t_final, h_max, *cross)
-                # a crossing held at its window's start wants an earlier sample (the
-                # main grid's interpolated crossing cannot tell it lies before)
-                t10, rise = vals["times"][s]
-                low = 2 * EDGE * ts
-                if t10 <= meshes[s].k10 * ts + low:
-                    new_mesh = _shifted(new_mesh, 10, meshes[s].k10 - 1 - new_mesh.k10)
-                if t10 + rise <= meshes[s].k90 * ts + low:
-                    new_mesh = _shifted(new_mesh, 90, meshes[s].k90 - 1 - new_mesh.k90)
-                if (new_mesh.k10, new_mesh.k90) != (meshes[s].k10, meshes[s].k90):
+                if (new_mesh.a10, new_mesh.a90) != (meshes[s].a10, meshes[s].a90):
                     moved.append(s)
                     meshes[s] = new_mesh
-                    x[2 + 2 * s] = cross[0] / TIME_SCALE
-                    x[3 + 2 * s] = (cross[1] - cross[0]) / TIME_SCALE
             progress.say(
                 f"{what}: {status}, {n_it} iterations, {t_solved - t_built:.1f} s; Kp "
                 f"{vals['kp']:.4g}, Kd {vals['kd']:.4g}, rise {1e3 * vals['zeta']:.2f} ms"
-                + (f"; crossing samples moved in {len(moved)} scenario(s)" if moved else "")
+                + (f"; crossing brackets moved in {len(moved)} scenario(s)" if moved else "")
             )
             stages.append(
                 {
@@ -505,18 +546,14 @@ def solve_sampled_gains(
                     "kp": vals["kp"],
                     "kd": vals["kd"],
                     "steps": [len(problem._steps[s][0]) for s in range(len(scenarios))],
-                    "crossing_samples": [[m.k10, m.k90] for m in meshes],
+                    "crossing_nodes": [[m.a10, m.a90] for m in meshes],
                     "warm_start": warm,
                     "setup_time_s": t_built - t_stage,
                     "solve_time_s": t_solved - t_built,
                 }
             )
-            if not moved:
-                if success or not capped:
-                    break
-                capped = False  # settled samples, unsolved: once more, all iterations
-            elif shift == MAX_SHIFTS - 1:
-                capped = False
+            if not moved or not success or move == MAX_MOVES:
+                break
         if not success:
             break
     vals = problem.unpack(x)
