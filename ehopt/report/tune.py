@@ -16,6 +16,12 @@ from pathlib import Path
 
 from ehopt.report.document import Bullets, Report, Section, Table, Text
 from ehopt.report.sections import model_section, saved_figures
+from ehopt.report.tune_deployable import (
+    deployable_findings,
+    deployable_section,
+    overview_section,
+    tradeoff_section,
+)
 from ehopt.report.tune_details import (
     assumptions_of,
     cols,
@@ -36,6 +42,7 @@ _FIGURE_CAPTIONS = {
     "step_responses": "Step responses on the exact plant: PD, P and the time-optimal limit",
     "control_signals": "Amplifier output u (after saturation) and the time-optimal drive",
     "landscape": "Worst-case exact rise time and overshoot over (Kp, Kd); NLP optimum starred",
+    "sample_time_tradeoff": "Deployable design: certified rise time and gains vs sample time",
 }
 
 
@@ -116,6 +123,7 @@ def _findings(s: Mapping) -> Section:
         f"{sv['iterations']} iterations), "
         + ("certified on the exact plant." if pd["is_design"] else "NOT a certified design."),
         *_scenario_findings(pd, limits_by_name(s)),
+        *deployable_findings(s),
     ]
     for row in pd["scenarios"]:
         items.append(
@@ -355,6 +363,8 @@ def build(results_dir: Path, summary: Mapping) -> Report:
     # the landscape is summarised, so its figure must be there; it sits with its numbers,
     # every other PNG goes to "figures"
     own = {"landscape"} if s.get("landscape") is not None else set()
+    if s.get("sample_time_tradeoff"):
+        own.add("sample_time_tradeoff")
     figs = saved_figures(results_dir, _FIGURE_CAPTIONS, required=own)
     rest = tuple(f for st, f in figs.items() if st not in own)
     mode = (
@@ -365,20 +375,27 @@ def build(results_dir: Path, summary: Mapping) -> Report:
         f"PD tuning: fastest rise without overshoot ({s['study']['name']})",
         f"Study tune_pd, {mode}, verdict {verdict}. Every number below is read from the saved "
         "summary.json.",
-        (
-            _findings(s),
-            *_region(s),
-            _design(s),
-            _constraints(s),
-            limit_section(s),
-            margins_section(s),
-            landscape_section(s, figs),
-            Section("figures", "Figures", rest),
-            solver_section(s),
-            model_section(),
-            parameters_of(s),
-            assumptions_of(s),
-            method_section(s),
-            provenance_of(s),
+        tuple(
+            section
+            for section in (
+                _findings(s),
+                overview_section(s),
+                deployable_section(s),
+                tradeoff_section(s, figs),
+                *_region(s),
+                _design(s),
+                _constraints(s),
+                limit_section(s),
+                margins_section(s),
+                landscape_section(s, figs),
+                Section("figures", "Figures", rest),
+                solver_section(s),
+                model_section(),
+                parameters_of(s),
+                assumptions_of(s),
+                method_section(s),
+                provenance_of(s),
+            )
+            if section is not None
         ),
     )

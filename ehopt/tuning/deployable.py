@@ -193,8 +193,9 @@ def _certificate_violators(base, cert: MonteCarloCertificate, spec, known) -> li
     return out
 
 
-def _grid_start(base, scenarios, imp: Implementation, options: TuneOptions, margin, executor,
-                current):  # fmt: skip
+def _grid_start(
+    base, scenarios, imp: Implementation, options: TuneOptions, margin, executor, current
+) -> tuple[float, float]:
     """The best start for the NLP: the fastest feasible point of a coarse gain grid.
 
     Every point of a log grid (and the current gains) runs every scenario on the
@@ -214,13 +215,12 @@ def _grid_start(base, scenarios, imp: Implementation, options: TuneOptions, marg
     for s, sc in enumerate(scenarios):
         spec = SweepSpec(step(sc.amplitude), sc.t_final, implementation=quiet)
         values = np.tile(sc.params.to_vector(), (len(gains), 1))
-        out = run_sweep(spec, values, [g[0] for g in gains], [g[1] for g in gains],
-                        executor=executor)  # fmt: skip
+        kp, kd = [g[0] for g in gains], [g[1] for g in gains]
+        out = run_sweep(spec, values, kp, kd, executor=executor)
         ok &= np.nan_to_num(out["overshoot_pct"], nan=np.inf) <= margin
         if s < len(base):
-            ok &= (
-                np.abs(np.nan_to_num(out["final_error_pct"], nan=np.inf)) <= options.final_error_pct
-            )
+            final = np.abs(np.nan_to_num(out["final_error_pct"], nan=np.inf))
+            ok &= final <= options.final_error_pct
             worst_rise = np.maximum(worst_rise, np.where(out["rose"], out["rise_time_s"], np.inf))
     if options.phase_margin_deg is not None:
         tau = delay_time(imp) if imp.sampled else 0.0

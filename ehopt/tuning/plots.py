@@ -39,10 +39,10 @@ def response_figure(scenarios: Sequence[dict], designs: Sequence[dict], limits: 
             A = sc["amplitude"]
             for j, d in enumerate(designs):
                 r = d["runs"][i]
-                ax.plot(r.t, r.theta_load, color=f"C{j}", label=_label(d))
+                ax.plot(r.t, r.theta_load, color=_color(j), label=_label(d))
                 if d.get("smooth"):
                     s = d["smooth"][i]
-                    ax.plot(s.t, s.theta_load, color=f"C{j}", ls=":", lw=1.0,
+                    ax.plot(s.t, s.theta_load, color=_color(j), ls=":", lw=1.0,
                             label=f"{d['label']} smooth model (NLP)")  # fmt: skip
             lim = limits[i] if limits else None
             if lim is not None and lim.success:
@@ -69,7 +69,7 @@ def control_figure(scenarios: Sequence[dict], designs: Sequence[dict], limits: S
             ax = axes[i, 0]
             for j, d in enumerate(designs):
                 r = d["runs"][i]
-                ax.plot(r.t, r.u, color=f"C{j}", label=_label(d))
+                ax.plot(r.t, r.u, color=_color(j), label=_label(d))
             lim = limits[i] if limits else None
             if lim is not None and lim.success:
                 ax.step(lim.t[:-1], lim.u, where="post", color="C2", lw=1.2,
@@ -130,3 +130,49 @@ def _log_norm(values: np.ndarray):
 
     top = float(np.nanmax(values)) if np.isfinite(values).any() else 1.0
     return LogNorm(vmin=1e-3, vmax=max(top, 1e-2))
+
+
+def _color(j: int) -> str:
+    """Colour of design j: C0, C1, then past C2 (the time-optimal limit's)."""
+    return f"C{j if j < 2 else j + 1}"
+
+
+def tradeoff_figure(rows: Sequence[dict], limits: Sequence, pd_block: dict) -> Figure:
+    """Certified rise time of the deployable design and its gains against the sample time.
+
+    Parameters
+    ----------
+    rows : ``sample_time_tradeoff`` rows (``sample_time_s``, ``rise_time_s``, ``kp``,
+        ``kd``, ``certified``)
+    limits : per scenario the time-optimal result (the worst is drawn), or None
+    pd_block : the analog design's summary block (its worst exact rise is drawn)
+    """
+    fig, axes = new_figure(2, 1, size=(7.0, 5.6))
+    ts = np.array([r["sample_time_s"] for r in rows]) * 1e3
+    rise = np.array([np.nan if r["rise_time_s"] is None else r["rise_time_s"] for r in rows])
+    ok = np.array([bool(r["certified"]) for r in rows])
+    with styled():
+        ax = axes[0, 0]
+        ax.plot(ts, 1e3 * rise, color="C0", lw=1.0)
+        ax.plot(ts[ok], 1e3 * rise[ok], "o", color="C0", label="certified (Monte Carlo)")
+        if (~ok).any():
+            ax.plot(ts[~ok], 1e3 * rise[~ok], "x", color="C3", ms=8, label="not certified")
+        analog = max(r["rise_time_s"] for r in pd_block["scenarios"])
+        label = f"analog design, nominal ({1e3 * analog:.1f} ms)"
+        ax.axhline(1e3 * analog, color="C1", ls="--", lw=1.0, label=label)
+        lims = [lim.rise_time_s for lim in (limits or []) if lim is not None and lim.success]
+        if lims:
+            label = f"time-optimal limit ({1e3 * max(lims):.1f} ms)"
+            ax.axhline(1e3 * max(lims), color="C2", lw=1.0, label=label)
+        ax.set_xscale("log")
+        ax.set_ylabel("worst rise time [ms]")
+        ax.set_title("Deployable design: rise time on the loop as built vs sample time")
+        ax.legend(fontsize=8)
+        ax = axes[1, 0]
+        ax.plot(ts, [r["kp"] for r in rows], "o-", label="Kp")
+        ax.plot(ts, [r["kd"] for r in rows], "s-", label="Kd")
+        ax.set_xscale("log")
+        ax.set_xlabel("sample time Ts [ms] (same delay in samples, converters, noise)")
+        ax.set_ylabel("gain [1]")
+        ax.legend(fontsize=8)
+    return fig

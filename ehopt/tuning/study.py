@@ -33,6 +33,7 @@ from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.shooting import simulate_fixed_step
 from ehopt.tuning.certification import Certification, certify
+from ehopt.tuning.deployable_study import run_deployable
 from ehopt.tuning.gains import (
     Mesh,
     NlpResult,
@@ -40,7 +41,7 @@ from ehopt.tuning.gains import (
     solve_gains,
     stall_voltage,
 )
-from ehopt.tuning.plots import control_figure, landscape_figure, response_figure
+from ehopt.tuning.plots import control_figure, landscape_figure, response_figure, tradeoff_figure
 from ehopt.tuning.study_file import Study, default_study, load_study
 
 __all__ = ["QUICK_MESH", "StudyOutput", "run", "tune", "tune_and_certify", "tune_options"]
@@ -379,6 +380,12 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
         land = landscape(study, quick, opts, progress)
         timing["landscape_s"] = land["wall_time_s"]
 
+    dep = None
+    if study.deployable is not None and pd.success:
+        t0 = time.perf_counter()
+        dep = run_deployable(study, opts, (pd.kp, pd.kd), limits, quick=quick, progress=progress)
+        timing["deployable_s"] = time.perf_counter() - t0
+
     pd_block = _design("PD", pd, cert, limits, study)
     p_block = None if p_nlp is None else _design("P", p_nlp, p_cert, limits, study)
     passed = pd.success and cert.passed
@@ -395,6 +402,10 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
             f"{max(c.exact.rise_time_s for c in cert.checks) * 1e3:.2f} ms, no overshoot beyond "
             f"{opts.certify_overshoot_pct:g} %, final error within {opts.final_error_pct:g} %"
         )
+    if dep is not None:
+        passed = passed and dep.design.certified
+        word = "deployable" if dep.design.certified else "deployable FAILED"
+        message += f"; {word}: {dep.design.message}"
 
     figures = {}
     sc_rows = [{"name": s.name, "amplitude": s.amplitude} for s in scenarios]
@@ -417,8 +428,20 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
                 "runs": [c.exact_result for c in p_cert.checks],
             }
         )
+    if dep is not None:
+        designs.append(
+            {
+                "label": "deployable (as built)",
+                "kp": dep.design.kp,
+                "kd": dep.design.kd,
+                "success": dep.design.certified,
+                "runs": list(dep.design.runs),
+            }
+        )
     figures["step_responses"] = response_figure(sc_rows, designs, limits)
     figures["control_signals"] = control_figure(sc_rows, designs, limits)
+    if dep is not None and dep.tradeoff:
+        figures["sample_time_tradeoff"] = tradeoff_figure(dep.tradeoff, limits, pd_block)
     if land is not None:
         figures["landscape"] = landscape_figure(land, (pd.kp, pd.kd), opts.phase_margin_deg)
 
@@ -461,6 +484,8 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
             "p": None if p_block is None else p_block["margins"],
         },
         "stall": stall,
+        "deployable": None if dep is None else dep.block,
+        "sample_time_tradeoff": None if dep is None else dep.tradeoff,
         "landscape": None
         if land is None
         else {**land, "best_feasible_grid_point": _best_grid_point(land, opts)},

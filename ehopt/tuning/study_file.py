@@ -47,6 +47,13 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
     time_optimal = true            # the physical limit per scenario (ehopt.limit.time_optimal)
     landscape = true               # exact rise/overshoot over a (Kp, Kd) grid
 
+    [implementation]               # the loop as built: sampled, delayed, converters, noise
+    controller = "sampled"         # (keys: ehopt.tuning.deployable_file); with [deployable]
+    sample_time_s = 1e-3           # the study also designs and certifies the deployable
+                                   # gains for it (ehopt.tuning.deployable)
+    [deployable]
+    draws = 2000                   # Monte-Carlo certification, trade-off over Ts, ...
+
     [confidence_region]            # tune for the worst case over identified parameters
     file = "results/identify/summary.json"  # `python studies/identify.py` summary or
                                    # `ehopt identify --json` output; relative to this file
@@ -71,8 +78,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ehopt.limit.time_optimal import slew_rate_bound
+from ehopt.model.implementation import Implementation
 from ehopt.model.params import ParameterError, Params, load_preset
 from ehopt.tuning.confidence_region import REGION_KEYS, ConfidenceRegion, RegionError, parse_region
+from ehopt.tuning.deployable import DeployableSpec
+from ehopt.tuning.deployable_file import DeployableFileError, parse_deployable
 from ehopt.tuning.gains import Scenario, TuneOptions
 from ehopt.tuning.nlp import SEGMENT_FRACTION
 
@@ -136,6 +146,30 @@ tie_break = 0.0
 p_only = true
 time_optimal = true
 landscape = true
+
+[implementation]
+# The loop the deployable design is for: a microcontroller that samples at 1 kHz and
+# writes its output one sample later, 12-bit converters, a noisy tachogenerator. Keys
+# left out take the stated assumptions of ehopt.model.implementation (the report lists
+# them with their sources).
+controller = "sampled"
+sample_time_s = 1e-3
+delay_samples = 1
+position_bits = 12
+speed_bits = 12
+output_bits = 12
+speed_noise_rms_rad_s = 0.2
+
+[deployable]
+# Robust over the oil temperature and rig-to-rig spread of the shipped uncertainty preset,
+# certified by Monte Carlo on the exact sampled plant with noise: P(overshoot > 0.1 %)
+# with its 95 % upper bound at most 1 %. The trade-off curve redoes the design at other
+# sample times (same delay in samples, converters and noise).
+uncertainty = "uncertainty"
+draws = 2000
+threshold_pct = 0.1
+max_probability = 0.01
+tradeoff_sample_times_s = [2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3]
 """
 
 _SECTIONS = {
@@ -149,6 +183,8 @@ _SECTIONS = {
     "objective": {"tie_break"},
     "baselines": {"p_only", "time_optimal", "landscape"},
     "confidence_region": set(REGION_KEYS),
+    "implementation": None,  # keys checked by ehopt.model.implementation
+    "deployable": None,  # keys checked by ehopt.tuning.deployable_file
 }
 
 
@@ -186,6 +222,8 @@ class Study:
     p_only, time_optimal, landscape : which baselines to compute
     source : path of the file, or ``"<default>"``
     region : the ``[confidence_region]``, or None
+    implementation : the ``[implementation]``, or None
+    deployable : the deployable design's settings (``[deployable]``), or None
     """
 
     name: str
@@ -199,6 +237,8 @@ class Study:
     landscape: bool
     source: str
     region: ConfidenceRegion | None = None
+    implementation: Implementation | None = None
+    deployable: DeployableSpec | None = None
 
     @property
     def scenarios(self) -> tuple[Scenario, ...]:
@@ -409,6 +449,17 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         "objective.tie_break", sections["objective"].get("tie_break", 0.0), nonnegative=True
     )
 
+    scen_tuples = [
+        (sp.name, base.with_(**sp.changes) if sp.changes else base, sp.amplitude, sp.t_final)
+        for sp in specs
+    ]
+    try:
+        implementation, deployable = parse_deployable(
+            data.get("implementation"), data.get("deployable"), scen_tuples, base_dir, base
+        )
+    except DeployableFileError as err:
+        raise StudyError(str(err)) from None
+
     b = sections["baselines"]
     options = TuneOptions(
         final_error_pct=fe,
@@ -434,6 +485,8 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         landscape=_bool("baselines.landscape", b.get("landscape", True)),
         source=source,
         region=region,
+        implementation=implementation,
+        deployable=deployable,
     )
 
 
