@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import zipfile
@@ -222,8 +223,10 @@ def test_fmpy_rebuilds_the_binary_from_the_sources(pd_fmu, tmp_path):
 
 def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
     study = make_study(tmp_path / "study")
-    (tmp_path / "only_pd").mkdir()
-    shutil.copy(ROOT / "results" / "tune_pd" / "summary.json", tmp_path / "only_pd")
+    (tmp_path / "only_pd").mkdir()  # a study run without an [implementation] table
+    summary = json.loads((ROOT / "results" / "tune_pd" / "summary.json").read_text())
+    summary.pop("deployable", None)
+    (tmp_path / "only_pd" / "summary.json").write_text(json.dumps(summary))
     out = tmp_path / "servo.fmu"
     cl = ["--kind", "closed-loop"]
     cases = [

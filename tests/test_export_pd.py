@@ -171,9 +171,14 @@ def test_analog_design_needs_a_sample_time(tmp_path, capsys, make_study):
 
 def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
     study = make_study(tmp_path / "study")
+    only_pd = tmp_path / "only_pd"  # a study run without an [implementation] table
+    only_pd.mkdir()
+    summary = json.loads((ROOT / "results" / "tune_pd" / "summary.json").read_text())
+    summary.pop("deployable", None)
+    (only_pd / "summary.json").write_text(json.dumps(summary))
     cases = [
         (["--study", str(tmp_path / "none")], "no summary.json"),
-        (["--study", str(ROOT / "results" / "tune_pd")], "'deployable' is not in"),
+        (["--study", str(only_pd)], "'deployable' is not in"),
         (["--study", str(study), "--sample-time", "1e-3"], "already sampled"),
         (["--study", str(study), "--design", "pd", "--sample-time", "5"], "--sample-time 5"),
         (["--study", str(study), "--design", "p"], "invalid choice: 'p'"),

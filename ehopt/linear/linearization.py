@@ -385,3 +385,50 @@ def loop_margins(
             params, op if op is not None else OperatingSpec(name="nominal"), scaling
         )
     return margins_of(plant, kp, kd)
+
+
+def delayed_phase_margins(
+    params: Params,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    delay_s: float = 0.0,
+    w: np.ndarray | None = None,
+) -> np.ndarray:
+    """Phase margins [deg] of many PD gains at once, the loop delayed by ``delay_s``.
+
+    The loop of `loop_margins` (nominal operating point, broken at the valve input)
+    is linear in the gains, ``L0(jw) = kp La(jw) + kd Lb(jw)``: ``La`` and ``Lb`` are
+    evaluated once on the frequency grid ``w`` (default 4000 points, log-spaced over
+    1e-2 to 1e5 rad/s). The gain crossovers are where ``|L0|`` crosses 1 between grid
+    points (interpolated linearly in log w); the margin is the smallest
+    ``180 + arg L0 - w delay`` there [deg], the phase unwrapped along w (no wrapping:
+    a delay that eats more than the margin gives a negative number, as
+    ``loop_margins(...).phase_margin_deg - degrees(wc * delay)`` does). Where ``|L0|``
+    never crosses 1, the margin is inf. It does not check closed-loop stability.
+
+    Parameters
+    ----------
+    params : plant parameters; kp, kd : (n,) gains; delay_s : pure delay [s]
+    w : frequency grid [rad/s], increasing
+
+    Returns
+    -------
+    (n,) phase margins [deg]
+    """
+    w = np.geomspace(1e-2, 1e5, 4000) if w is None else np.asarray(w, dtype=float)
+    plant = _plant_cached(params, OperatingSpec(name="nominal"), DEFAULT_SCALING)
+    A, b = plant.A, plant.B[:, :1]
+    n = A.shape[0]
+    g = np.stack([np.linalg.solve(1j * wk * np.eye(n) - A, b)[:, 0] for wk in w])  # (m, n)
+    la = g @ feedback_gain(plant, 1.0, 0.0).ravel()
+    lb = g @ feedback_gain(plant, 0.0, 1.0).ravel()
+    kp, kd = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kd, float))
+    L = kp[:, None] * la[None, :] + kd[:, None] * lb[None, :]
+    mag = np.log(np.abs(L))
+    phase = np.degrees(np.unwrap(np.angle(L), axis=1) - w[None, :] * delay_s)
+    out = np.full(len(kp), np.inf)
+    cross = np.signbit(mag[:, :-1]) != np.signbit(mag[:, 1:])
+    for i, k in zip(*np.nonzero(cross), strict=True):
+        f = mag[i, k] / (mag[i, k] - mag[i, k + 1])  # where log|L0| = 0 between k and k+1
+        out[i] = min(out[i], 180.0 + phase[i, k] + f * (phase[i, k + 1] - phase[i, k]))
+    return out

@@ -41,7 +41,8 @@ from ehopt.report.tune_details import (
 _FIGURE_CAPTIONS = {
     "step_responses": "Step responses on the exact plant: PD, P and the time-optimal limit",
     "control_signals": "Amplifier output u (after saturation) and the time-optimal drive",
-    "landscape": "Worst-case exact rise time and overshoot over (Kp, Kd); NLP optimum starred",
+    "landscape": "Worst-case rise time and overshoot over (Kp, Kd) on the batched exact "
+    "plant; NLP optimum starred",
     "sample_time_tradeoff": "Deployable design: certified rise time and gains vs sample time",
 }
 

@@ -332,7 +332,27 @@ def tradeoff_section(s: Mapping, figs: Mapping[str, Figure]) -> Section | None:
         "the deployable design redone at each sample time (same delay in samples, "
         "converters, noise and critical draws); rise on the nominal loop as built",
     )
-    blocks = [table]
+    blocks = []
+    certified = [r for r in rows if r["certified"]]
+    if certified:
+        slow = max(certified, key=lambda r: r["sample_time_s"])
+        fast = min(certified, key=lambda r: r["rise_time_s"])
+        blocks.append(
+            Text(
+                "The longest sample time with a certified design is "
+                f"{1e3 * slow['sample_time_s']:g} ms (worst nominal rise "
+                f"{num(slow['rise_time_s'])}); the fastest certified rise is "
+                f"{num(fast['rise_time_s'])} at {1e3 * fast['sample_time_s']:g} ms."
+            )
+        )
+    else:
+        blocks.append(Text("No sample time of the curve has a certified design."))
+    blocks.append(table)
+    failed = [r for r in rows if not r["certified"]]
+    if failed:
+        blocks.append(
+            Bullets(tuple(f"Ts = {1e3 * r['sample_time_s']:g} ms: {r['message']}." for r in failed))
+        )
     if "sample_time_tradeoff" in figs:
         blocks.append(figs["sample_time_tradeoff"])
     return Section("tradeoff", "How fast must the controller run?", tuple(blocks))

@@ -162,9 +162,7 @@ def margins_section(s: Mapping) -> Section:
 def landscape_section(s: Mapping, figs: Mapping[str, Figure]) -> Section:
     land = s.get("landscape")
     if land is None:
-        return Section(
-            "landscape", "Exact (Kp, Kd) landscape", (Text("Not computed in this run."),)
-        )
+        return Section("landscape", "(Kp, Kd) landscape", (Text("Not computed in this run."),))
     kp, kd = land["kp"], land["kd"]
     items = [
         f"{len(kp)} x {len(kd)} log-spaced grid, Kp {kp[0]:.3g} to {kp[-1]:.3g}, Kd {kd[0]:.3g} "
@@ -180,9 +178,9 @@ def landscape_section(s: Mapping, figs: Mapping[str, Figure]) -> Section:
     best = land.get("best_feasible_grid_point")
     if best:
         items.append(
-            f"Fastest feasible grid point: Kp = {best['kp']:.4g}, Kd = {best['kd']:.4g}, worst "
-            f"rise {num(best['rise_s'])} (the NLP optimum: Kp = {s['pd']['kp']:.6g}, Kd = "
-            f"{s['pd']['kd']:.6g})."
+            f"Fastest feasible grid point, checked on the event-driven exact model: Kp = "
+            f"{best['kp']:.4g}, Kd = {best['kd']:.4g}, worst exact rise {num(best['rise_s'])} "
+            f"(the NLP optimum: Kp = {s['pd']['kp']:.6g}, Kd = {s['pd']['kd']:.6g})."
         )
     else:
         items.append("No grid point is feasible.")
@@ -201,7 +199,7 @@ def landscape_section(s: Mapping, figs: Mapping[str, Figure]) -> Section:
         )
     return Section(
         "landscape",
-        "Exact (Kp, Kd) landscape",
+        "(Kp, Kd) landscape",
         (Bullets(tuple(items)), figs["landscape"]),
     )
 

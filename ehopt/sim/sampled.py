@@ -32,7 +32,7 @@ from ehopt.model.references import Reference
 from ehopt.sim.plant import SampledPlant
 from ehopt.sim.result import SimResult, time_grid
 
-__all__ = ["PDLaw", "measure", "noise_realisation", "simulate_sampled"]
+__all__ = ["PDLaw", "measure", "noise_realisation", "output_step", "simulate_sampled"]
 
 
 class PDLaw:
@@ -106,6 +106,11 @@ def measure(
     y_theta = quantize(theta_load + noise[0], imp.position_step_rad, imp.position_range_rad)
     y_omega = quantize(omega + noise[1], imp.speed_step_rad_s, imp.speed_range_rad_s)
     return y_theta, y_omega
+
+
+def output_step(sample_time_s: float, dt_max: float = 1e-3) -> float:
+    """The longest output step [s] at most ``dt_max`` that divides the sample time."""
+    return sample_time_s / math.ceil(sample_time_s / dt_max - 1e-9)
 
 
 def _ratio(a: float, b: float) -> int | None:

@@ -2,15 +2,19 @@
 
 For an implementation (`ehopt.model.implementation.Implementation`: sampled,
 delayed, converters, noise) and a parameter spread (an uncertainty preset),
-`design_deployable` repeats, at most ``rounds`` times:
+`design_deployable` first adds, as scenarios, the ``critical`` draws of a *pool*
+of parameter draws that the start design (the analog one) overshoots most,
+then repeats, at most ``rounds`` times:
 
-1. the tuning NLP on the loop as built (`ehopt.tuning.sampled_nlp`, or the
+1. from the fastest feasible point of a gain grid (batched exact plant), the
+   tuning NLP on the loop as built (`ehopt.tuning.sampled_nlp`, or the
    analog NLP for an analog implementation), min-max over the study's
    scenarios plus the *critical draws* found so far, with the overshoot bound
    tightened by the noise margin (`ehopt.tuning.monte_carlo.noise_margin_pct`:
    3 standard deviations of the load angle that sensor noise and converter
    rounding cause in the linearised sampled loop) plus any extra margin the
-   certification asked for;
+   certification asked for; its smoothing is `WIDTH_FACTOR` (the Monte Carlo
+   on the exact plant certifies, not the NLP's model);
 2. a check on a *pool* of parameter draws (batched exact-friction plant, the
    controller as built, noise): up to ``critical`` draws that overshoot most
    beyond the threshold join the NLP's scenarios (for the step on which they
@@ -24,9 +28,10 @@ delayed, converters, noise) and a parameter spread (an uncertainty preset),
    next certification uses fresh draws again).
 
 A design that is not certified after ``rounds`` says so; the study then
-exits non-zero. `sample_time_tradeoff` repeats steps 1 and 3 for other
-sample times (the final scenario set kept), answering "how fast must my
-controller run?".
+exits non-zero. `sample_time_tradeoff` redoes the design at other sample
+times (the critical draws found kept, no pool search, the neighbouring
+design's gains a candidate start), answering "how fast must my controller
+run?".
 """
 
 from __future__ import annotations
@@ -38,15 +43,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.linear.linearization import loop_margins
+from ehopt.linear.linearization import delayed_phase_margins
 from ehopt.model.implementation import Implementation
 from ehopt.model.params import Params
 from ehopt.model.references import step
 from ehopt.model.uncertainty import Uncertainty
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
+from ehopt.sim.sampled import output_step
 from ehopt.sim.sweep import SweepSpec, run_sweep
-from ehopt.tuning.gains import NlpResult, Scenario, TuneOptions, solve_gains
+from ehopt.tuning.gains import NlpResult, Scenario, TuneOptions, kp_lower_bound, solve_gains
 from ehopt.tuning.monte_carlo import (
     MonteCarloCertificate,
     certify_by_monte_carlo,
@@ -59,6 +65,13 @@ __all__ = ["DeployableDesign", "DeployableSpec", "design_deployable", "sample_ti
 MARGIN_STEP_PCT = 0.02  # least growth of the margin after a failed certification
 POOL_DRAWS = 10**6  # noise draws of the pool start here (the certification's start at 0)
 GRID_KP, GRID_KD, GRID_N = (1.0, 60.0), (0.5, 60.0), 8  # start grid of the NLP (log-spaced)
+# the NLP's smoothing (`ehopt.model.servo.Smoothing().scaled`): the exact Monte Carlo
+# certifies, and narrower widths move the gains by < 0.1 % while IPOPT cycles on them at
+# short sample times
+WIDTH_FACTOR = 1.0
+# a point of the trade-off curve: no pool search (the main design's critical draws are its
+# scenarios, the certification's failing draws join them), at most this many rounds
+TRADEOFF_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -135,7 +148,7 @@ class DeployableDesign:
     def rise_time_s(self) -> float | None:
         """Worst rise over the study's scenarios on the nominal loop as built [s]."""
         rises = [r["rise_time_s"] for r in self.nominal]
-        return None if any(v is None for v in rises) else max(rises)
+        return None if not rises or any(v is None for v in rises) else max(rises)
 
 
 def _solve(scenarios, n_base: int, imp, options: TuneOptions, warm, progress) -> NlpResult:
@@ -169,7 +182,9 @@ def _pool_violators(base, kp, kd, imp, pool, spec, known, executor) -> list[Scen
         sweep = SweepSpec(step(sc.amplitude), sc.t_final, implementation=loop)
         first = POOL_DRAWS + s * len(pool.values)
         out = run_sweep(sweep, pool.values, kp, kd, executor=executor, first_draw=first)
-        over = np.nan_to_num(out["overshoot_pct"], nan=np.inf)
+        # a run that failed (a diverging loop) ranks no draw: it says nothing about which
+        # parameters are critical
+        over = np.where(out["success"], out["overshoot_pct"], np.nan)
         for i in (int(i) for i in np.flatnonzero(over > spec.threshold_pct)):
             if any(f"{b.name}@pool{i}" in known for b in base):
                 continue  # already a scenario (for one step or the other)
@@ -194,45 +209,75 @@ def _certificate_violators(base, cert: MonteCarloCertificate, spec, known) -> li
 
 
 def _grid_start(
-    base, scenarios, imp: Implementation, options: TuneOptions, margin, executor, current
-) -> tuple[float, float]:
-    """The best start for the NLP: the fastest feasible point of a coarse gain grid.
+    base, scenarios, imp: Implementation, options: TuneOptions, extra, executor, current
+) -> tuple[float, float] | None:
+    """The best start for the NLP: the fastest feasible point of a gain grid, refined once.
 
     Every point of a log grid (and the current gains) runs every scenario on the
     batched exact-friction plant under the controller as built without noise; a
-    point is feasible when no scenario overshoots by more than ``margin`` [% of step],
+    point is feasible when its sampled loop is stable and no scenario overshoots by
+    more than its own noise margin plus ``extra`` [% of step] (the NLP's bound there),
     the study's steps end within the final-error tolerance and the nominal phase
-    margin of the delayed loop (`delay_time`) holds. The NLP is not convex in the
-    gains: this keeps it from settling in a slow local optimum.
+    margin of the delayed loop (`delay_time`) holds. A second, finer grid spans one
+    cell of the first around its best point. The NLP is not convex in the gains:
+    this keeps it from settling in a slow local optimum, and a start near the
+    optimum saves the active-set moves of its crossing brackets.
+
+    With no feasible point, the start is the point that meets the phase margin and
+    the stall bound on Kp (`ehopt.tuning.gains.kp_lower_bound`) with the least
+    overshoot excess: the NLP then decides. None when no point meets those two (the
+    sample time is too long for the phase margin and the final error together).
     """
     kps, kds = np.geomspace(*GRID_KP, GRID_N), np.geomspace(*GRID_KD, GRID_N)
     gains = [current, *((a, b) for a in kps for b in kds)]
+    best = _best_gains(base, scenarios, imp, options, extra, executor, gains)
+    if best is None:
+        return None
+    cell_kp, cell_kd = (kps[1] / kps[0]), (kds[1] / kds[0])
+    kps = best[0] * np.geomspace(1 / cell_kp, cell_kp, GRID_N)
+    kds = best[1] * np.geomspace(1 / cell_kd, cell_kd, GRID_N)
+    fine = [best, *((a, b) for a in kps for b in kds)]
+    return _best_gains(base, scenarios, imp, options, extra, executor, fine) or best
+
+
+def _best_gains(base, scenarios, imp, options, extra, executor, gains):
+    """The best of ``gains`` as `_grid_start` ranks them, or None.
+
+    The linear checks (a stable linearised sampled loop, Kp above the stall bound, the
+    phase margin) come first; only the points that pass them are simulated.
+    """
+    kp, kd = np.array([g[0] for g in gains]), np.array([g[1] for g in gains])
+    base_ok = kp >= kp_lower_bound(base, options.final_error_pct)
+    if options.phase_margin_deg is not None:
+        tau = delay_time(imp) if imp.sampled else 0.0
+        pm = delayed_phase_margins(base[0].params, kp, kd, tau)
+        base_ok &= pm >= options.phase_margin_deg
+    margin = np.full(len(gains), np.inf)
+    for i in np.flatnonzero(base_ok):
+        margin[i] = _noise_margin(base, kp[i], kd[i], imp) + extra
+    base_ok &= np.isfinite(margin)  # inf: the linearised sampled loop is unstable
+    idx = np.flatnonzero(base_ok)
+    if idx.size == 0:
+        return None
     quiet = (
         imp.with_(position_noise_rms_rad=0.0, speed_noise_rms_rad_s=0.0) if imp.sampled else None
     )
-    worst_rise = np.zeros(len(gains))
-    ok = np.ones(len(gains), dtype=bool)
+    worst_rise = np.zeros(idx.size)
+    excess = np.zeros(idx.size)  # worst overshoot beyond the bound [% of step]
+    final_ok = np.ones(idx.size, dtype=bool)
     for s, sc in enumerate(scenarios):
         spec = SweepSpec(step(sc.amplitude), sc.t_final, implementation=quiet)
-        values = np.tile(sc.params.to_vector(), (len(gains), 1))
-        kp, kd = [g[0] for g in gains], [g[1] for g in gains]
-        out = run_sweep(spec, values, kp, kd, executor=executor)
-        ok &= np.nan_to_num(out["overshoot_pct"], nan=np.inf) <= margin
+        values = np.tile(sc.params.to_vector(), (idx.size, 1))
+        out = run_sweep(spec, values, kp[idx], kd[idx], executor=executor)
+        over = np.nan_to_num(out["overshoot_pct"], nan=np.inf)
+        excess = np.maximum(excess, over - margin[idx])
         if s < len(base):
             final = np.abs(np.nan_to_num(out["final_error_pct"], nan=np.inf))
-            ok &= final <= options.final_error_pct
+            final_ok &= final <= options.final_error_pct
             worst_rise = np.maximum(worst_rise, np.where(out["rose"], out["rise_time_s"], np.inf))
-    if options.phase_margin_deg is not None:
-        tau = delay_time(imp) if imp.sampled else 0.0
-        for i, (kp, kd) in enumerate(gains):
-            if ok[i]:
-                m = loop_margins(base[0].params, kp, kd)
-                pm = m.phase_margin_deg - math.degrees(m.gain_crossover_rad_s * tau)
-                ok[i] = m.stable and pm >= options.phase_margin_deg
-    if not ok.any():
-        return current
-    i = int(np.argmin(np.where(ok, worst_rise, np.inf)))
-    return gains[i]
+    ok = final_ok & (excess <= 0)
+    j = int(np.argmin(np.where(ok, worst_rise, np.inf))) if ok.any() else int(np.argmin(excess))
+    return (float(kp[idx[j]]), float(kd[idx[j]]))
 
 
 def _nominal_rows(base, kp, kd, imp: Implementation) -> tuple[list[dict], list]:
@@ -240,7 +285,7 @@ def _nominal_rows(base, kp, kd, imp: Implementation) -> tuple[list[dict], list]:
     quiet = None
     if imp.sampled:
         quiet = imp.with_(position_noise_rms_rad=0.0, speed_noise_rms_rad_s=0.0)
-    dt = min(1e-3, imp.sample_time_s) if imp.sampled else 1e-3
+    dt = output_step(imp.sample_time_s) if imp.sampled else 1e-3
     keys = ("rise_time_s", "overshoot_pct", "final_error_pct", "settling_time_s", "t10_s")
     keys += ("t90_s", "rose", "settled")
     rows, runs = [], []
@@ -284,7 +329,7 @@ def design_deployable(
     base = tuple(base_scenarios)
     nominal = base[0].params
     pool = None
-    if spec.uncertainty is not None:
+    if spec.uncertainty is not None and spec.pool > 0:
         pool = spec.uncertainty.sample(nominal, spec.pool, seed=spec.seed + 1000)
     scenarios = [*base, *critical_scenarios]
     known = {sc.name for sc in critical_scenarios}  # names of the draws in the NLP
@@ -295,18 +340,36 @@ def design_deployable(
     certified, message = False, ""
     warm = None
     mc_seed = spec.seed
+    if (
+        pool is not None
+        and not critical_scenarios
+        and math.isfinite(_noise_margin(base, kp, kd, imp))
+    ):
+        # the draws the start design (e.g. the analog one) fails worst join from round 1
+        # (if its sampled loop is stable: a diverging loop ranks nothing)
+        seeds = _pool_violators(base, kp, kd, imp, pool, spec, known, executor)
+        scenarios += seeds
+        known |= {sc.name for sc in seeds}
+        progress.say(f"{len(seeds)} pool draws the start design overshoots most: scenarios")
     for r in range(spec.rounds):
-        margin = _noise_margin(base, kp, kd, imp) + extra
         if warm is None:  # a new scenario set: start from the best grid point
-            kp, kd = _grid_start(base, scenarios, imp, options, margin, executor, (kp, kd))
+            found = _grid_start(base, scenarios, imp, options, extra, executor, (kp, kd))
+            if found is None:
+                message = (
+                    "no gains of the start grid keep a stable sampled loop with the phase margin"
+                    f" (delay {1e3 * delay_time(imp):.3g} ms included), the final-error "
+                    "tolerance and the overshoot bound together: no design for " + imp.describe()
+                )
+                break
+            kp, kd = found
+            progress.say(f"round {r + 1}: start at the best grid point, Kp {kp:.4g}, Kd {kd:.4g}")
+        margin = _noise_margin(base, kp, kd, imp) + extra
         opts = dataclasses.replace(
             options,
             overshoot_margin_pct=margin,
             kp_initial=kp,
             kd_initial=kd,
-            width_factors=options.width_factors[-2:]
-            if warm is None
-            else options.width_factors[-1:],
+            width_factors=(WIDTH_FACTOR,),
         )
         progress.say(
             f"round {r + 1}: NLP over {len(scenarios)} scenarios, overshoot margin {margin:.3f} %"
@@ -377,7 +440,7 @@ def design_deployable(
             f"{100 * spec.max_probability:g} %): {len(failing)} failing draws added, margin "
             f"+ {step_up:.3f} %"
         )
-    rows, runs = _nominal_rows(base, kp, kd, imp)
+    rows, runs = _nominal_rows(base, kp, kd, imp) if nlp is not None else ([], [])
     if certified:
         message = (
             f"certified for {imp.describe()}: kp = {kp:.6g}, kd = {kd:.6g}; P(overshoot > "
@@ -422,43 +485,66 @@ def sample_time_tradeoff(
     """Certified rise time against sample time: the design redone at each Ts (module doc)."""
     progress = progress or Progress.off()
     base = tuple(base_scenarios)
-    rows = []
-    for ts in spec.tradeoff_sample_times_s:
-        wall = time.perf_counter()
-        imp = design.implementation.with_(sample_time_s=ts)
-        if abs(ts - design.implementation.sample_time_s) <= 1e-12 * ts:
-            rows.append(_tradeoff_row(design.implementation, design, base, design.certificate, 0.0))
-            continue
-        sub = dataclasses.replace(spec, implementation=imp, draws=spec.tradeoff_draws)
-        progress.say(f"trade-off: Ts = {1e3 * ts:g} ms")
-        d = _redesign(design, base, sub, options, executor, progress.child(f"Ts={1e3 * ts:g}ms"))
-        rows.append(_tradeoff_row(imp, d, base, d.certificate, time.perf_counter() - wall))
-    return rows
+    ts0 = design.implementation.sample_time_s
+    times = spec.tradeoff_sample_times_s
+    # outwards from the design's own Ts, each point starting from its neighbour's gains
+    shorter = sorted((t for t in times if t < ts0 * (1 - 1e-12)), reverse=True)
+    longer = sorted(t for t in times if t > ts0 * (1 + 1e-12))
+    rows = {}
+    if len(shorter) + len(longer) < len(times):
+        rows[ts0] = _tradeoff_row(design.implementation, design, design.certificate, 0.0)
+    for chain in (shorter, longer):
+        prev = design
+        for ts in chain:
+            wall = time.perf_counter()
+            imp = design.implementation.with_(sample_time_s=ts)
+            sub = dataclasses.replace(
+                spec,
+                implementation=imp,
+                draws=spec.tradeoff_draws,
+                pool=0,
+                rounds=min(spec.rounds, TRADEOFF_ROUNDS),
+            )
+            progress.say(
+                f"trade-off: Ts = {1e3 * ts:g} ms, from Kp {prev.kp:.4g}, Kd {prev.kd:.4g}"
+            )
+            d = _redesign(
+                design, prev, base, sub, options, executor, progress.child(f"{1e3 * ts:g}ms")
+            )
+            rows[ts] = _tradeoff_row(imp, d, d.certificate, time.perf_counter() - wall)
+            if d.certified:
+                prev = d
+    return [rows[ts] for ts in sorted(rows)]
 
 
-def _redesign(design, base, spec, options, executor, progress) -> DeployableDesign:
-    """The deployable design at another sample time, from the final scenario set."""
+def _redesign(design, prev, base, spec, options, executor, progress) -> DeployableDesign:
+    """The deployable design at another sample time, with the design's critical draws;
+    the neighbouring design's gains are a candidate of the grid start."""
     critical = tuple(sc for sc in design.scenarios if sc not in base)
     return design_deployable(
         base,
         spec,
         options,
-        (design.kp, design.kd),
+        (prev.kp, prev.kd),
         critical_scenarios=critical,
         executor=executor,
         progress=progress,
     )
 
 
-def _tradeoff_row(imp, d: DeployableDesign, base, cert, wall) -> dict:
+def _tradeoff_row(imp, d: DeployableDesign, cert, wall) -> dict:
+    """A point of the curve; without a certified design, no rise time (and no gains if
+    no NLP ran)."""
+    solved = d.nlp is not None
     return {
         "sample_time_s": imp.sample_time_s,
         "delay_samples": imp.delay_samples,
         "equivalent_delay_s": delay_time(imp),
-        "kp": d.kp,
-        "kd": d.kd,
-        "rise_time_s": d.rise_time_s,
+        "kp": d.kp if solved else None,
+        "kd": d.kd if solved else None,
+        "rise_time_s": d.rise_time_s if d.certified else None,
         "certified": d.certified,
+        "message": d.message,
         "probability_of_overshoot": None if cert is None else cert.probability_of_overshoot,
         "upper_95": None if cert is None else cert.upper_95,
         "draws": None if cert is None else cert.draws,

@@ -29,7 +29,7 @@ and says how to certify it::
     pool = 256                      # parameter draws searched for critical scenarios
     critical = 3                    # critical draws added per round
     rounds = 6                      # design rounds at most
-    tradeoff_sample_times_s = [2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3]   # [] for no trade-off curve
+    tradeoff_sample_times_s = [1e-3, 2e-3, 2.5e-3, 4e-3, 5e-3]   # [] for no trade-off curve
     tradeoff_draws = 500            # Monte-Carlo draws per point of the curve
 
 Errors name the key (``implementation.sample_time_s``, ``deployable.draws``)

@@ -27,8 +27,8 @@ from ehopt.tuning.study_file import Study
 
 __all__ = ["DeployableOutput", "QUICK", "run_deployable"]
 
-# --quick: fewer draws (300 with no failure still bound P below 1 %), a small pool,
-# the curve's two ends only
+# --quick: fewer draws (300 with no failure still bound P below 1 %), a small pool, and
+# of the curve only the design's own sample time and the longest one (the cheapest NLPs)
 QUICK = {"draws": 300, "pool": 64, "rounds": 3, "tradeoff_draws": 300}
 
 
@@ -53,7 +53,8 @@ def _spec(study: Study, quick: bool) -> DeployableSpec:
     if not quick:
         return spec
     times = spec.tradeoff_sample_times_s
-    ends = tuple(dict.fromkeys((times[0], times[-1]))) if times else ()
+    own = spec.implementation.sample_time_s
+    ends = tuple(sorted({own, times[-1]})) if times else ()
     return dataclasses.replace(spec, tradeoff_sample_times_s=ends, **QUICK)
 
 

@@ -43,7 +43,7 @@ from ehopt.model.references import step
 from ehopt.model.uncertainty import Uncertainty
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
-from ehopt.sim.sampled import noise_realisation, simulate_sampled
+from ehopt.sim.sampled import noise_realisation, output_step, simulate_sampled
 from ehopt.sim.sweep import SweepSpec, run_sweep
 
 __all__ = [
@@ -332,7 +332,7 @@ def _exact_overshoot(params, kp, kd, scenario, implementation: Implementation, d
         return simulate(params, kp, kd, ref, scenario.t_final).step_metrics().overshoot_pct
     k = round(scenario.t_final / implementation.sample_time_s)
     noise = noise_realisation(implementation, k, draw=draw)
-    dt = min(1e-3, implementation.sample_time_s)
+    dt = output_step(implementation.sample_time_s)
     res = simulate_sampled(
         params, kp, kd, ref, scenario.t_final, implementation, dt=dt, noise=noise
     )

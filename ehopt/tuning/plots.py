@@ -149,14 +149,16 @@ def tradeoff_figure(rows: Sequence[dict], limits: Sequence, pd_block: dict) -> F
     """
     fig, axes = new_figure(2, 1, size=(7.0, 5.6))
     ts = np.array([r["sample_time_s"] for r in rows]) * 1e3
-    rise = np.array([np.nan if r["rise_time_s"] is None else r["rise_time_s"] for r in rows])
     ok = np.array([bool(r["certified"]) for r in rows])
+    rise = np.array([np.nan if r["rise_time_s"] is None else r["rise_time_s"] for r in rows])
     with styled():
         ax = axes[0, 0]
-        ax.plot(ts, 1e3 * rise, color="C0", lw=1.0)
-        ax.plot(ts[ok], 1e3 * rise[ok], "o", color="C0", label="certified (Monte Carlo)")
+        ax.plot(ts[ok], 1e3 * rise[ok], "o-", color="C0", label="certified (Monte Carlo)")
         if (~ok).any():
-            ax.plot(ts[~ok], 1e3 * rise[~ok], "x", color="C3", ms=8, label="not certified")
+            # no certified design there: marked on the top edge
+            top = 1.05 * np.nanmax(1e3 * rise) if ok.any() else 1.0
+            ax.plot(ts[~ok], np.full((~ok).sum(), top), "x", color="C3", ms=8,
+                    label="no certified design")  # fmt: skip
         analog = max(r["rise_time_s"] for r in pd_block["scenarios"])
         label = f"analog design, nominal ({1e3 * analog:.1f} ms)"
         ax.axhline(1e3 * analog, color="C1", ls="--", lw=1.0, label=label)
@@ -169,8 +171,10 @@ def tradeoff_figure(rows: Sequence[dict], limits: Sequence, pd_block: dict) -> F
         ax.set_title("Deployable design: rise time on the loop as built vs sample time")
         ax.legend(fontsize=8)
         ax = axes[1, 0]
-        ax.plot(ts, [r["kp"] for r in rows], "o-", label="Kp")
-        ax.plot(ts, [r["kd"] for r in rows], "s-", label="Kd")
+        kp = np.array([np.nan if r["kp"] is None else r["kp"] for r in rows])
+        kd = np.array([np.nan if r["kd"] is None else r["kd"] for r in rows])
+        ax.plot(ts[ok], kp[ok], "o-", label="Kp")
+        ax.plot(ts[ok], kd[ok], "s-", label="Kd")
         ax.set_xscale("log")
         ax.set_xlabel("sample time Ts [ms] (same delay in samples, converters, noise)")
         ax.set_ylabel("gain [1]")

@@ -32,6 +32,7 @@ from ehopt.model.references import step
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.shooting import simulate_fixed_step
+from ehopt.sim.sweep import SweepSpec, run_sweep
 from ehopt.tuning.certification import Certification, certify
 from ehopt.tuning.deployable_study import run_deployable
 from ehopt.tuning.gains import (
@@ -51,6 +52,7 @@ P_MAX_ITER = {False: 100, True: 25}
 TIGHTEN_ROUNDS = 2
 TIGHTEN_MAX_PCT = 1.0  # larger exact overshoot is a real model gap, not discretisation
 LANDSCAPE_N = {False: 15, True: 4}
+LANDSCAPE_CHECKS = 10  # batch-feasible grid points checked on the exact model, fastest first
 LANDSCAPE_KP = (1.0, 100.0)
 LANDSCAPE_KD = (0.5, 100.0)
 
@@ -258,38 +260,42 @@ def _ocp_solver(r) -> dict | None:
 
 
 def landscape(study: Study, quick: bool, opts, progress: Progress | None = None) -> dict:
-    """Worst-case exact rise time and overshoot over a log grid of (Kp, Kd)."""
+    """Worst-case rise time, overshoot and final error over a log grid of (Kp, Kd).
+
+    The grid runs on the batched exact-friction plant (`ehopt.sim.sweep`: fixed step,
+    every grid point of a scenario in one sweep; it reads overshoot a few hundredths of
+    a percent low); the fastest points it finds feasible are then simulated on the
+    event-driven exact model, and the best grid point reported is the fastest that
+    is feasible there (`_best_grid_point`).
+    """
     progress = progress or Progress.off()
     n = LANDSCAPE_N[quick]
     kp = np.geomspace(*LANDSCAPE_KP, n)
     kd = np.geomspace(*LANDSCAPE_KD, n)
-    rise = np.full((n, n), np.nan)
-    over = np.full((n, n), np.nan)
-    fe = np.full((n, n), np.nan)
-    pm = np.full((n, n), np.nan)
+    KP, KD = np.meshgrid(kp, kd)  # rows Kd, columns Kp
     wall = time.perf_counter()
+    rise = np.zeros(n * n)
+    over = np.zeros(n * n)
+    fe = np.zeros(n * n)
+    ok = np.ones(n * n, dtype=bool)
+    for sc in study.scenarios:
+        values = np.tile(sc.params.to_vector(), (n * n, 1))
+        out = run_sweep(SweepSpec(step(sc.amplitude), sc.t_final), values, KP.ravel(), KD.ravel())
+        ok &= out["success"]
+        rise = np.maximum(rise, np.where(out["rose"], out["rise_time_s"], np.inf))
+        over = np.maximum(over, out["overshoot_pct"])
+        fe = np.maximum(fe, np.abs(out["final_error_pct"]))
+    rise, over, fe = (np.where(ok, a, np.nan).reshape(n, n) for a in (rise, over, fe))
+    rise[~np.isfinite(rise)] = np.nan
+    pm = np.full((n, n), np.nan)
     for i, d in enumerate(kd):
         for j, p in enumerate(kp):
-            worst_r, worst_o, worst_e = 0.0, 0.0, 0.0
-            for sc in study.scenarios:
-                try:
-                    m = simulate(sc.params, p, d, step(sc.amplitude), sc.t_final).step_metrics()
-                except RuntimeError:
-                    worst_r = worst_o = math.nan
-                    break
-                worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
-                worst_o = max(worst_o, m.overshoot_pct)
-                worst_e = max(worst_e, abs(m.final_error_pct))
-            rise[i, j], over[i, j], fe[i, j] = worst_r, worst_o, worst_e
             try:
                 pm[i, j] = loop_margins(study.base, p, d).phase_margin_deg
             except (ValueError, RuntimeError):
                 pm[i, j] = math.nan
-        progress.count(i + 1, n, f"landscape ({n} x {n} gains, exact plant): Kd rows", wall)
-    rise[~np.isfinite(rise)] = np.nan
-    p_line = _p_line(study, quick)
-    return {
-        "p_line": p_line,
+    land = {
+        "p_line": _p_line(study, quick),
         "kp": kp,
         "kd": kd,
         "rise_s": rise,
@@ -297,9 +303,13 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
         "final_error_pct": fe,
         "phase_margin_deg": pm,
         "overshoot_tol_pct": opts.certify_overshoot_pct,
-        "wall_time_s": time.perf_counter() - wall,
-        "note": "exact plant, worst case over the scenarios; rows Kd, columns Kp",
+        "note": "batched exact-friction plant (fixed step 0.1 ms), worst case over the "
+        "scenarios; rows Kd, columns Kp",
     }
+    land["best_feasible_grid_point"] = _best_grid_point(land, opts, study)
+    land["wall_time_s"] = time.perf_counter() - wall
+    progress.say(f"landscape ({n} x {n} gains, batched exact plant): {land['wall_time_s']:.1f} s")
+    return land
 
 
 def _p_line(study: Study, quick: bool) -> dict:
@@ -329,18 +339,33 @@ def _p_line(study: Study, quick: bool) -> dict:
     }
 
 
-def _best_grid_point(land: dict, opts) -> dict | None:
-    """Fastest grid point that is feasible on the exact plant (no overshoot, final error, PM)."""
+def _best_grid_point(land: dict, opts, study: Study) -> dict | None:
+    """Fastest grid point feasible on the exact plant (no overshoot, final error, PM).
+
+    Candidates in the order of the batch's worst rise, the batch-feasible ones first
+    (at most `LANDSCAPE_CHECKS`), each simulated on the event-driven exact model.
+    """
     ok = (land["overshoot_pct"] <= opts.certify_overshoot_pct) & (
         land["final_error_pct"] <= opts.final_error_pct
     )
     if opts.phase_margin_deg is not None:
         ok &= land["phase_margin_deg"] >= opts.phase_margin_deg
     rise = np.where(ok, land["rise_s"], np.nan)
-    if not np.isfinite(rise).any():
-        return None
-    i, j = np.unravel_index(np.nanargmin(rise), rise.shape)
-    return {"kp": float(land["kp"][j]), "kd": float(land["kd"][i]), "rise_s": float(rise[i, j])}
+    order = [i for i in np.argsort(np.where(np.isfinite(rise), rise, np.inf), axis=None)]
+    for flat in order[:LANDSCAPE_CHECKS]:
+        i, j = np.unravel_index(flat, rise.shape)
+        if not np.isfinite(rise[i, j]):
+            break
+        kp, kd = float(land["kp"][j]), float(land["kd"][i])
+        worst_r, worst_o, worst_e = 0.0, 0.0, 0.0
+        for sc in study.scenarios:
+            m = simulate(sc.params, kp, kd, step(sc.amplitude), sc.t_final).step_metrics()
+            worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
+            worst_o = max(worst_o, m.overshoot_pct)
+            worst_e = max(worst_e, abs(m.final_error_pct))
+        if worst_o <= opts.certify_overshoot_pct and worst_e <= opts.final_error_pct:
+            return {"kp": kp, "kd": kd, "rise_s": worst_r, "exact_overshoot_pct": worst_o}
+    return None
 
 
 def run(study: Study, *, quick: bool = False, progress: Progress | None = None) -> StudyOutput:
@@ -383,7 +408,11 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
     dep = None
     if study.deployable is not None and pd.success:
         t0 = time.perf_counter()
-        dep = run_deployable(study, opts, (pd.kp, pd.kd), limits, quick=quick, progress=progress)
+        # the study's own settings (not the tightened re-solve's): a new problem, full continuation
+        dep_opts = tune_options(study, quick)
+        dep = run_deployable(
+            study, dep_opts, (pd.kp, pd.kd), limits, quick=quick, progress=progress
+        )
         timing["deployable_s"] = time.perf_counter() - t0
 
     pd_block = _design("PD", pd, cert, limits, study)
@@ -486,9 +515,7 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
         "stall": stall,
         "deployable": None if dep is None else dep.block,
         "sample_time_tradeoff": None if dep is None else dep.tradeoff,
-        "landscape": None
-        if land is None
-        else {**land, "best_feasible_grid_point": _best_grid_point(land, opts)},
+        "landscape": land,
         "timing": {**timing, "total_s": time.perf_counter() - wall},
     }
     if study.region is not None:

@@ -164,12 +164,14 @@ speed_noise_rms_rad_s = 0.2
 # Robust over the oil temperature and rig-to-rig spread of the shipped uncertainty preset,
 # certified by Monte Carlo on the exact sampled plant with noise: P(overshoot > 0.1 %)
 # with its 95 % upper bound at most 1 %. The trade-off curve redoes the design at other
-# sample times (same delay in samples, converters and noise).
+# sample times (same delay in samples, converters and noise). Each point is a full
+# design whose NLP grid follows the samples: a point below 1 ms (e.g. 5e-4) costs about
+# a minute, so the default curve starts at the design's own 1 ms.
 uncertainty = "uncertainty"
 draws = 2000
 threshold_pct = 0.1
 max_probability = 0.01
-tradeoff_sample_times_s = [2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3]
+tradeoff_sample_times_s = [1e-3, 2e-3, 2.5e-3, 4e-3, 5e-3]
 """
 
 _SECTIONS = {
