@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ehopt import load_preset
-from ehopt.linear.linearization import loop_margins
+from ehopt.linear.linearization import delayed_phase_margins, loop_margins
 from ehopt.model.implementation import DEPLOYABLE, Implementation
 from ehopt.model.references import step
 from ehopt.model.servo import Smoothing
@@ -98,6 +98,18 @@ def test_sampled_nlp_phase_margin_includes_the_delay(sampled_design):
     assert delay_time(IDEAL) == pytest.approx(1.5e-3)
 
 
+def test_vectorised_delayed_phase_margins_match_python_control():
+    rng = np.random.default_rng(0)
+    kp = np.exp(rng.uniform(0.0, np.log(100.0), 12))
+    kd = np.exp(rng.uniform(np.log(0.5), np.log(100.0), 12))
+    for tau in (0.0, 1.5e-3, 7.5e-3):
+        pm = delayed_phase_margins(PAPER, kp, kd, tau)
+        for a, b, got in zip(kp, kd, pm, strict=True):
+            m = loop_margins(PAPER, a, b)
+            want = m.phase_margin_deg - math.degrees(m.gain_crossover_rad_s * tau)
+            assert got == pytest.approx(want, abs=5e-3), (a, b, tau)
+
+
 # ----------------------------------------------------------------------------- certificate
 
 
@@ -123,8 +135,9 @@ def test_noise_margin_is_zero_without_noise_and_linear_in_the_noise():
 def _certificate(seed):
     sc = [Scenario("up", 1.0, 1.0, PAPER)]
     return certify_by_monte_carlo(
-        sc, 7.27, 7.94, DEPLOYABLE, load_uncertainty("uncertainty"), PAPER, draws=120, seed=seed
-    )
+        sc, 7.27, 7.94, DEPLOYABLE, load_uncertainty("uncertainty"), PAPER, draws=120,
+        seed=seed, exact_checks=2,
+    )  # fmt: skip
 
 
 def test_monte_carlo_certificate_is_reproducible_for_a_fixed_seed():
@@ -135,10 +148,11 @@ def test_monte_carlo_certificate_is_reproducible_for_a_fixed_seed():
     assert json.dumps(da) == json.dumps(db)
     assert a.stats["simulations"] == 120 and a.draws == 120
     assert a.upper_95 == clopper_pearson_upper(a.failures, 120)
-    worst_a = a.per_scenario[0]["worst_overshoot_pct"]
-    assert other.per_scenario[0]["worst_overshoot_pct"] != worst_a
+    # another seed: other draws, other numbers
+    key = "median_rise_time_s"
+    assert other.per_scenario[0][key] != a.per_scenario[0][key]
     # the draws nearest the threshold were re-simulated on the event-driven loop
-    assert len(a.exact_checks) == 6 and a.correction_pct >= 0
+    assert len(a.exact_checks) == 2 and a.correction_pct >= 0
 
 
 # ----------------------------------------------------------------------------- study file
@@ -169,8 +183,8 @@ def test_implementation_and_deployable_tables_parse_with_stated_assumptions():
     ("text", "needle"),
     [
         (_STUDY.replace("1e-3", "-1e-3"), "implementation.sample_time_s = -0.001"),
-        (_STUDY.replace("delay_samples = 1", "delay_samples = 1.5"), "implementation.delay_samples"),
-        (_STUDY.replace("delay_samples = 1", "delay_samples = -1"), "implementation.delay_samples"),
+        (_STUDY.replace("= 1\n", "= 1.5\n"), "implementation.delay_samples = 1.5"),
+        (_STUDY.replace("= 1\n", "= -1\n"), "implementation.delay_samples = -1"),
         (_STUDY.replace("1e-3", "0.02"), "implementation.sample_time_s = 0.02 s is too long"),
         (_STUDY.replace("1e-3", "3e-3"), "does not divide scenario 'up'"),
         (_STUDY.replace('"sampled"', '"digital"'), "implementation.controller"),

@@ -16,6 +16,7 @@ from scipy.optimize import brentq
 
 from ehopt.linear.linearization import closed_loop, linearize, loop_margins, reference_path
 from ehopt.linear.operating_points import OperatingSpec
+from ehopt.model.implementation import Implementation
 from ehopt.model.params import load_preset
 from ehopt.model.references import step
 from ehopt.model.servo import Smoothing
@@ -372,12 +373,36 @@ def test_quick_study_smoke(tmp_path):
     assert [r["amplitude"] for r in s["time_optimal"]] == [1.0, -0.65]
     assert all(r["rise_time_s"] > 0 and r["arrival_time_s"] > 0 for r in s["time_optimal"])
     assert s["p"]["kd"] == 0.0
+    # the deployable design: the study's sampled loop, certified by Monte Carlo (quick: 300)
+    dep = s["deployable"]
+    assert dep["certified"] and s["verdict"]["passed"]
+    assert dep["implementation"]["sample_time_s"] == 1e-3
+    assert dep["implementation"]["delay_samples"] == 1
+    mc = dep["monte_carlo"]
+    assert mc["draws"] == 300 and mc["threshold_pct"] == 0.1
+    assert mc["upper_95"] <= 0.01 and 0 <= mc["probability_of_overshoot"] <= mc["upper_95"]
+    imp = Implementation(**dep["implementation"])
+    quiet = imp.with_(position_noise_rms_rad=0.0, speed_noise_rms_rad_s=0.0)
+    for row in dep["scenarios"]:
+        res = simulate(
+            PAPER, dep["kp"], dep["kd"], step(row["amplitude"]), 1.0, dt=1e-3,
+            implementation=quiet,
+        )  # fmt: skip
+        assert res.step_metrics().rise_time_s == pytest.approx(row["rise_time_s"], rel=1e-9)
+        assert row["ratio_to_time_optimal"] > 1.0
+    ts = [r["sample_time_s"] for r in s["sample_time_tradeoff"]]
+    assert ts == [1e-3, 5e-3]  # quick: the design's own Ts and the longest
+    own = s["sample_time_tradeoff"][0]
+    assert (own["kp"], own["kd"], own["certified"]) == (dep["kp"], dep["kd"], True)
+    assert "sample_time_tradeoff.png" in {p.name for p in out.iterdir()}
     for name in ("step_responses.png", "control_signals.png", "landscape.png"):
         assert (out / name).is_file(), name
     # the report is built from the saved folder by ehopt.report.tune (HTML + Markdown twin)
     md, page = (out / "report.md").read_text(), (out / "report.html").read_text()
     assert f"Kp = {pd['kp']:.6g}, Kd = {pd['kd']:.6g}" in md
     assert "verdict PASSED" in md and "](landscape.png)" in md
+    assert f"Kp = {dep['kp']:.6g}, Kd = {dep['kd']:.6g}" in md
+    assert "How fast must the controller run?" in md
     assert page.count("data:image/png;base64,") >= 3  # the three figures embedded
 
 

@@ -14,7 +14,11 @@ then repeats, at most ``rounds`` times:
    3 standard deviations of the load angle that sensor noise and converter
    rounding cause in the linearised sampled loop) plus any extra margin the
    certification asked for; its smoothing is `WIDTH_FACTOR` (the Monte Carlo
-   on the exact plant certifies, not the NLP's model);
+   on the exact plant certifies, not the NLP's model). At its iteration limit
+   the NLP is resumed (`ehopt.tuning.sampled_nlp`); if it still stops there, it
+   is wandering along a flat optimum (the crossing times hop between sample
+   nodes) and its last point goes on when it meets the phase margin and the
+   final error (`_requirements`), the round recording that it did not converge;
 2. a check on a *pool* of parameter draws (batched exact-friction plant, the
    controller as built, noise): up to ``critical`` draws that overshoot most
    beyond the threshold join the NLP's scenarios (for the step on which they
@@ -25,7 +29,9 @@ then repeats, at most ``rounds`` times:
    upper bound of P(overshoot > threshold) is at most ``max_probability``.
    If it fails, the margin grows by the excess of the ``1 - max_probability``
    quantile of the overshoot over the threshold, and the loop goes on (the
-   next certification uses fresh draws again).
+   next certification uses fresh draws again). A design that passes is
+   certified only if it also meets the phase margin and the final error on
+   the exact nominal loop as built.
 
 A design that is not certified after ``rounds`` says so; the study then
 exits non-zero. `sample_time_tradeoff` redoes the design at other sample
@@ -69,6 +75,10 @@ GRID_KP, GRID_KD, GRID_N = (1.0, 60.0), (0.5, 60.0), 8  # start grid of the NLP 
 # certifies, and narrower widths move the gains by < 0.1 % while IPOPT cycles on them at
 # short sample times
 WIDTH_FACTOR = 1.0
+# IPOPT iterations per solve: a solve that stops there with its crossings off their
+# brackets is resumed with the brackets moved (`ehopt.tuning.sampled_nlp`)
+MAX_ITER = 40
+PM_TOL_DEG = 0.01  # the NLP holds its phase-margin row to IPOPT's tolerance
 # a point of the trade-off curve: no pool search (the main design's critical draws are its
 # scenarios, the certification's failing draws join them), at most this many rounds
 TRADEOFF_ROUNDS = 3
@@ -280,6 +290,26 @@ def _best_gains(base, scenarios, imp, options, extra, executor, gains):
     return (float(kp[idx[j]]), float(kd[idx[j]]))
 
 
+def _requirements(base, kp, kd, imp: Implementation, options: TuneOptions) -> list[str]:
+    """The design requirements besides overshoot that ``(kp, kd)`` misses (empty: none).
+
+    The phase margin of the delayed nominal loop (`delay_time`) and the final error of
+    the study's steps on the exact loop as built, nominal parameters, no noise.
+    """
+    unmet = []
+    if options.phase_margin_deg is not None:
+        tau = delay_time(imp) if imp.sampled else 0.0
+        pm = float(delayed_phase_margins(base[0].params, [kp], [kd], tau)[0])
+        if pm < options.phase_margin_deg - PM_TOL_DEG:
+            unmet.append(f"phase margin {pm:.4g} deg < {options.phase_margin_deg:g} deg")
+    rows, _ = _nominal_rows(base, kp, kd, imp)
+    for row in rows:
+        fe = abs(row["final_error_pct"])
+        if not fe <= options.final_error_pct:
+            unmet.append(f"{row['name']}: final error {fe:.3g} % > {options.final_error_pct:g} %")
+    return unmet
+
+
 def _nominal_rows(base, kp, kd, imp: Implementation) -> tuple[list[dict], list]:
     """Exact metrics of the study scenarios on the loop as built, nominal plant, no noise."""
     quiet = None
@@ -370,6 +400,7 @@ def design_deployable(
             kp_initial=kp,
             kd_initial=kd,
             width_factors=(WIDTH_FACTOR,),
+            max_iter=MAX_ITER,
         )
         progress.say(
             f"round {r + 1}: NLP over {len(scenarios)} scenarios, overshoot margin {margin:.3f} %"
@@ -385,7 +416,14 @@ def design_deployable(
             "nlp_rise_time_s": nlp.objective_s,
         }
         history.append(record)
-        if not nlp.success:
+        # at its iteration limit the NLP was wandering along a flat optimum (the crossings
+        # hop between sample nodes); its last point goes on if it meets the requirements
+        # the Monte Carlo does not check, the certification then decides
+        usable = nlp.status == "Maximum_Iterations_Exceeded" and not _requirements(
+            base, nlp.kp, nlp.kd, imp, options
+        )
+        record["converged"] = nlp.success
+        if not nlp.success and not usable:
             message = f"the deployable NLP failed ({nlp.status} after {nlp.iterations} iterations)"
             break
         kp, kd = nlp.kp, nlp.kd
@@ -441,6 +479,10 @@ def design_deployable(
             f"+ {step_up:.3f} %"
         )
     rows, runs = _nominal_rows(base, kp, kd, imp) if nlp is not None else ([], [])
+    unmet = _requirements(base, kp, kd, imp, options) if certified else []
+    if unmet:
+        certified = False
+        message = "Monte Carlo passed, but " + "; ".join(unmet)
     if certified:
         message = (
             f"certified for {imp.describe()}: kp = {kp:.6g}, kd = {kd:.6g}; P(overshoot > "

@@ -29,7 +29,7 @@ __all__ = ["DeployableOutput", "QUICK", "run_deployable"]
 
 # --quick: fewer draws (300 with no failure still bound P below 1 %), a small pool, and
 # of the curve only the design's own sample time and the longest one (the cheapest NLPs)
-QUICK = {"draws": 300, "pool": 64, "rounds": 3, "tradeoff_draws": 300}
+QUICK = {"draws": 300, "pool": 64, "critical": 2, "rounds": 3, "tradeoff_draws": 300}
 
 
 @dataclass(frozen=True)

@@ -204,6 +204,7 @@ def certify_by_monte_carlo(
     threshold_pct: float = 0.1,
     max_probability: float = 0.01,
     confidence: float = 0.95,
+    exact_checks: int = EXACT_CHECKS,
     executor=None,
     progress: Progress | None = None,
 ) -> MonteCarloCertificate:
@@ -217,6 +218,7 @@ def certify_by_monte_carlo(
     nominal : the parameters the draws spread around
     draws, seed : number of parameter draws and their seed (noise: draw index)
     threshold_pct, max_probability, confidence : the certification criterion
+    exact_checks : draws nearest the threshold re-simulated on the event-driven loop
     executor : where the batches run (`ehopt.sim.sweep.sweep_executor`; default here)
     progress : simulations done (default: none)
     """
@@ -250,7 +252,7 @@ def certify_by_monte_carlo(
     # the draws whose batch overshoot is nearest the threshold decide the count: again on
     # the event-driven exact loop (same noise)
     checks, correction = [], 0.0
-    flat = np.argsort(np.abs(over_all - threshold_pct), axis=None)[:EXACT_CHECKS]
+    flat = np.argsort(np.abs(over_all - threshold_pct), axis=None)[:exact_checks]
     for s, i in zip(*np.unravel_index(flat, over_all.shape), strict=True):
         sc = scenarios[int(s)]
         params = Params(**dict(zip(Params.names(), values[i].tolist(), strict=True)))

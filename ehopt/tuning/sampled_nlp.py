@@ -66,6 +66,7 @@ from ehopt.tuning.nlp import FREQ_SCALE, GAIN_SCALE, TIME_SCALE, TuningProblem, 
 __all__ = ["SampledMesh", "SampledTuningProblem", "filter_coefficient", "solve_sampled_gains"]
 
 MAX_MOVES = 12  # re-solves while the crossing brackets still move
+MAX_STALLS = 2  # of them, resumed after the iteration limit
 # the first-crossing rows skip WINDOW_BACK samples before a bracket (a crossing may travel
 # that far earlier in one solve), the first-crossing and overshoot rows WINDOW_AHEAD after it
 WINDOW_BACK, WINDOW_AHEAD = 6, 2
@@ -460,6 +461,7 @@ def solve_sampled_gains(
     status, success, problem = "not run", False, None
     for stage, factor in enumerate(factors):
         widths = widths_vector(base.scaled(factor))
+        stalls = 0
         for move in range(MAX_MOVES + 1):
             t_stage = time.perf_counter()
             problem = SampledTuningProblem(
@@ -552,7 +554,13 @@ def solve_sampled_gains(
                     "solve_time_s": t_solved - t_built,
                 }
             )
-            if not moved or not success or move == MAX_MOVES:
+            # an iteration limit with the brackets moved: IPOPT was chasing crossings off
+            # their brackets; re-solve from its last point with the brackets moved there
+            stalled = status == "Maximum_Iterations_Exceeded" and bool(moved)
+            stalls += stalled
+            if stalls > MAX_STALLS:
+                break
+            if not moved or (not success and not stalled) or move == MAX_MOVES:
                 break
         if not success:
             break

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
-from ehopt.linear.linearization import loop_margins
+from ehopt.linear.linearization import delayed_phase_margins, loop_margins
 from ehopt.model.references import step
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
@@ -274,26 +274,9 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
     kd = np.geomspace(*LANDSCAPE_KD, n)
     KP, KD = np.meshgrid(kp, kd)  # rows Kd, columns Kp
     wall = time.perf_counter()
-    rise = np.zeros(n * n)
-    over = np.zeros(n * n)
-    fe = np.zeros(n * n)
-    ok = np.ones(n * n, dtype=bool)
-    for sc in study.scenarios:
-        values = np.tile(sc.params.to_vector(), (n * n, 1))
-        out = run_sweep(SweepSpec(step(sc.amplitude), sc.t_final), values, KP.ravel(), KD.ravel())
-        ok &= out["success"]
-        rise = np.maximum(rise, np.where(out["rose"], out["rise_time_s"], np.inf))
-        over = np.maximum(over, out["overshoot_pct"])
-        fe = np.maximum(fe, np.abs(out["final_error_pct"]))
-    rise, over, fe = (np.where(ok, a, np.nan).reshape(n, n) for a in (rise, over, fe))
+    rise, over, fe, _ = (a.reshape(n, n) for a in _batch_worst(study, KP.ravel(), KD.ravel()))
     rise[~np.isfinite(rise)] = np.nan
-    pm = np.full((n, n), np.nan)
-    for i, d in enumerate(kd):
-        for j, p in enumerate(kp):
-            try:
-                pm[i, j] = loop_margins(study.base, p, d).phase_margin_deg
-            except (ValueError, RuntimeError):
-                pm[i, j] = math.nan
+    pm = delayed_phase_margins(study.base, KP.ravel(), KD.ravel()).reshape(n, n)
     land = {
         "p_line": _p_line(study, quick),
         "kp": kp,
@@ -312,30 +295,62 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
     return land
 
 
+def _worst_exact(study: Study, kp: float, kd: float) -> tuple[float, float, float, bool]:
+    """Worst rise [s], overshoot [%] and |final error| [%] over the scenarios, exact model."""
+    worst_r, worst_o, worst_e, rose = 0.0, 0.0, 0.0, True
+    for sc in study.scenarios:
+        m = simulate(sc.params, kp, kd, step(sc.amplitude), sc.t_final).step_metrics()
+        worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
+        worst_o = max(worst_o, m.overshoot_pct)
+        worst_e = max(worst_e, abs(m.final_error_pct))
+        rose = rose and m.rose
+    return worst_r, worst_o, worst_e, rose
+
+
+def _batch_worst(study: Study, kp: np.ndarray, kd: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Worst rise [s], overshoot [%], |final error| [%] and "rose on all" per gain pair,
+    on the batched exact-friction plant (NaN where a run failed)."""
+    n = len(kp)
+    rise, over, fe = np.zeros(n), np.zeros(n), np.zeros(n)
+    ok, rose = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
+    for sc in study.scenarios:
+        values = np.tile(sc.params.to_vector(), (n, 1))
+        out = run_sweep(SweepSpec(step(sc.amplitude), sc.t_final), values, kp, kd)
+        ok &= out["success"]
+        rose &= out["rose"]
+        rise = np.maximum(rise, np.where(out["rose"], out["rise_time_s"], np.inf))
+        over = np.maximum(over, out["overshoot_pct"])
+        fe = np.maximum(fe, np.abs(out["final_error_pct"]))
+    rise, over, fe = (np.where(ok, a, np.nan) for a in (rise, over, fe))
+    return rise, over, fe, rose
+
+
 def _p_line(study: Study, quick: bool) -> dict:
-    """P-only (Kd = 0) scan: worst exact overshoot, final error and rise along Kp."""
+    """P-only (Kd = 0) scan along Kp: worst overshoot, final error and rise.
+
+    The scan runs on the batched exact-friction plant; the largest Kp without
+    overshoot is confirmed on the event-driven exact model (the next smaller one is
+    tried while it overshoots there), and its final error is the exact one.
+    """
     kp = np.geomspace(0.02, 30.0, 6 if quick else 24)
-    over, fe, rose = [], [], []
-    for p in kp:
-        o = e = 0.0
-        r = True
-        for sc in study.scenarios:
-            m = simulate(sc.params, p, 0.0, step(sc.amplitude), sc.t_final).step_metrics()
-            o, e, r = max(o, m.overshoot_pct), max(e, abs(m.final_error_pct)), r and m.rose
-        over.append(o)
-        fe.append(e)
-        rose.append(r)
-    over = np.array(over)
-    ok = over <= study.options.certify_overshoot_pct
-    best = int(np.flatnonzero(ok)[-1]) if ok.any() else None
+    _, over, fe, rose = _batch_worst(study, kp, np.zeros_like(kp))
+    tol = study.options.certify_overshoot_pct
+    best = best_fe = best_rose = None
+    for i in np.flatnonzero(over <= tol)[::-1][:LANDSCAPE_CHECKS]:
+        _, o, e, r = _worst_exact(study, float(kp[i]), 0.0)
+        if o <= tol:
+            best, best_fe, best_rose = float(kp[i]), e, r
+            break
     return {
         "kp": kp,
         "overshoot_pct": over,
-        "final_error_pct": np.array(fe),
-        "rose": rose,
-        "largest_kp_without_overshoot": None if best is None else float(kp[best]),
-        "its_final_error_pct": None if best is None else float(fe[best]),
-        "it_rises_on_all_scenarios": None if best is None else bool(rose[best]),
+        "final_error_pct": fe,
+        "rose": [bool(r) for r in rose],
+        "largest_kp_without_overshoot": best,
+        "its_final_error_pct": best_fe,
+        "it_rises_on_all_scenarios": best_rose,
+        "note": "batched exact-friction plant; the largest Kp without overshoot and its "
+        "final error checked on the event-driven exact model",
     }
 
 
@@ -357,12 +372,7 @@ def _best_grid_point(land: dict, opts, study: Study) -> dict | None:
         if not np.isfinite(rise[i, j]):
             break
         kp, kd = float(land["kp"][j]), float(land["kd"][i])
-        worst_r, worst_o, worst_e = 0.0, 0.0, 0.0
-        for sc in study.scenarios:
-            m = simulate(sc.params, kp, kd, step(sc.amplitude), sc.t_final).step_metrics()
-            worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
-            worst_o = max(worst_o, m.overshoot_pct)
-            worst_e = max(worst_e, abs(m.final_error_pct))
+        worst_r, worst_o, worst_e, _ = _worst_exact(study, kp, kd)
         if worst_o <= opts.certify_overshoot_pct and worst_e <= opts.final_error_pct:
             return {"kp": kp, "kd": kd, "rise_s": worst_r, "exact_overshoot_pct": worst_o}
     return None
