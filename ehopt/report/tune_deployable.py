@@ -199,7 +199,11 @@ def deployable_section(s: Mapping) -> Section | None:
             r["kp"],
             r["kd"],
             r["nlp_rise_time_s"],
-            ", ".join(r.get("pool_violators_added", [])) or "-",
+            r["status"],
+            ", ".join(
+                r.get("pool_violators_added", []) + r.get("certification_violators_added", [])
+            )
+            or "-",
             "-"
             if "certification" not in r
             else (
@@ -218,6 +222,7 @@ def deployable_section(s: Mapping) -> Section | None:
                 "Kp",
                 "Kd",
                 "NLP worst rise [s]",
+                "NLP status",
                 "critical draws added",
                 "certification",
             ),
@@ -281,14 +286,24 @@ def deployable_section(s: Mapping) -> Section | None:
                 "a pure delay (d + 1/2) Ts) over the study's steps and the critical draws, "
                 "the no-overshoot bound tightened by the noise margin: 3 standard deviations "
                 "of the load angle that noise and converter rounding cause in the linearised "
-                "sampled loop.",
-                f"Critical draws: up to {settings['critical']} per round from a pool of "
-                f"{settings['pool']} parameter draws (seed {settings['seed'] + 1000}) that "
-                "overshoot beyond the threshold on the loop as built, then the worst failing "
-                "draws of a failed certification (the next certification draws afresh).",
+                "sampled loop (a margin for noise, not noise in the NLP).",
+                "Each NLP starts from the fastest point of a two-level (Kp, Kd) grid that is "
+                "feasible on the batched exact plant under the loop as built (phase margin, "
+                "stall bound on Kp and stability first, then overshoot within the margin and "
+                "final error); the NLP is not convex in the gains. Its smoothing is the "
+                "nominal width (factor 1): the Monte Carlo on the exact plant certifies. An "
+                "NLP that stops at its iteration limit (its crossing times hopping between "
+                "sample nodes along a flat optimum) goes on from its last point only if that "
+                "meets the phase margin and the final error; the round table shows its status.",
+                f"Critical draws: first the {settings['critical']} draws of a pool of "
+                f"{settings['pool']} (seed {settings['seed'] + 1000}) that the analog design "
+                "overshoots most, then per round up to as many pool draws that overshoot "
+                "beyond the threshold on the loop as built, then the worst failing draws of a "
+                "failed certification (the next certification draws afresh).",
                 f"Certification: P(overshoot > {settings['threshold_pct']:g} %) by Monte Carlo, "
-                f"one-sided Clopper-Pearson {100 * 0.95:g} % upper bound at most "
-                f"{100 * settings['max_probability']:g} %.",
+                f"one-sided Clopper-Pearson {100 * settings['confidence']:g} % upper bound at "
+                f"most {100 * settings['max_probability']:g} %, and the phase margin and final "
+                "error met on the exact nominal loop as built.",
                 f"Final NLP overshoot margin {pct(d['overshoot_margin_pct'])}; "
                 f"design wall time {num(d['wall_time_s']['design'])}, trade-off "
                 f"{num(d['wall_time_s']['tradeoff'])}.",

@@ -176,6 +176,9 @@ def tradeoff_figure(rows: Sequence[dict], limits: Sequence, pd_block: dict) -> F
         ax.plot(ts[ok], kp[ok], "o-", label="Kp")
         ax.plot(ts[ok], kd[ok], "s-", label="Kd")
         ax.set_xscale("log")
+        for a in axes[:, 0]:  # the sample times themselves as ticks, in ms
+            a.set_xticks(ts, [f"{t:g}" for t in ts])
+            a.minorticks_off()
         ax.set_xlabel("sample time Ts [ms] (same delay in samples, converters, noise)")
         ax.set_ylabel("gain [1]")
         ax.legend(fontsize=8)
