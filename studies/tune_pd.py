@@ -3,9 +3,12 @@
 The NLP (CasADi + IPOPT, exact derivatives) runs single shooting on the smooth
 closed loop with free crossing times, shared gains over the scenarios
 (min-max), continuation on the smoothing widths, then certifies every scenario
-on the exact plant (stick/slip friction, hard saturation, deadband). Beside it:
-the P-only baseline, the time-optimal limit per scenario, loop margins and the
-exact (Kp, Kd) landscape. Exits 1 if the PD design fails certification.
+on the exact plant (stick/slip friction, hard saturation, deadband). With an
+``[implementation]`` and a ``[deployable]`` table (the default study has both),
+also the deployable design for the loop as built, certified by Monte Carlo, and
+its sample-time trade-off. Beside them: the P-only baseline, the time-optimal
+limit per scenario, loop margins and the (Kp, Kd) landscape. Exits 1 if a
+design fails its certification.
 
 Usage::
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -240,3 +243,26 @@ def test_committed_deployable_design_matches_the_code():
     for r in rows:
         for key in ("sample_time_s", "kp", "kd", "rise_time_s", "certified"):
             assert key in r, key
+
+
+def test_a_loop_without_a_design_fails_the_study_with_exit_1(tmp_path):
+    """At Ts = 5 ms with a sample of delay no PD keeps the phase margin and the stall bound:
+    the study says so and exits non-zero, after writing its results."""
+    study = tmp_path / "slow.toml"
+    study.write_text(
+        _STUDY.replace("1e-3", "5e-3")
+        + "\n[deployable]\ndraws = 100\npool = 16\ntradeoff_sample_times_s = []\n"
+        + "\n[baselines]\np_only = false\ntime_optimal = false\nlandscape = false\n"
+    )
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "studies" / "tune_pd.py"), str(study), "--quick",
+         "--out", str(out)],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "MPLBACKEND": "Agg"},
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["pd"]["certified"] and not s["deployable"]["certified"]
+    assert not s["verdict"]["passed"]
+    assert "no gains of the start grid" in s["deployable"]["message"]
+    assert "deployable FAILED" in s["verdict"]["message"]

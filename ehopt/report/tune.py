@@ -150,8 +150,9 @@ def _findings(s: Mapping) -> Section:
     if best:
         worst = max(r["rise_time_s"] for r in pd["scenarios"])
         items.append(
-            f"Landscape check ({len(land['kp'])} x {len(land['kd'])} exact simulations per "
-            f"scenario): the fastest feasible grid point is Kp = {best['kp']:.4g}, "
+            f"Landscape check ({len(land['kp'])} x {len(land['kd'])} grid on the batched "
+            "exact plant, the fastest feasible points again on the event-driven exact model): "
+            f"the fastest feasible grid point is Kp = {best['kp']:.4g}, "
             f"Kd = {best['kd']:.4g} with worst rise {num(best['rise_s'])}; the NLP optimum's "
             f"worst exact rise is {num(worst)}."
         )

@@ -49,7 +49,11 @@ def deployable_findings(s: Mapping) -> list[str]:
     mc = d.get("monte_carlo") or {}
     items = [
         f"Deployable design for the loop as built ({d['implementation_description']}): "
-        f"Kp = {d['kp']:.6g}, Kd = {d['kd']:.6g}, "
+        + (
+            f"Kp = {d['kp']:.6g}, Kd = {d['kd']:.6g}, "
+            if d["kp"] is not None
+            else "no gains (no NLP ran), "
+        )
         + ("CERTIFIED" if d["certified"] else "NOT certified")
         + f": {d['message']}.",
         f"Price of deployability: worst nominal rise {num(_worst(d['scenarios']))} on the loop "

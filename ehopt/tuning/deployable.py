@@ -387,8 +387,8 @@ def design_deployable(
             if found is None:
                 message = (
                     "no gains of the start grid keep a stable sampled loop with the phase margin"
-                    f" (delay {1e3 * delay_time(imp):.3g} ms included), the final-error "
-                    "tolerance and the overshoot bound together: no design for " + imp.describe()
+                    f" (delay {1e3 * delay_time(imp):.3g} ms included) and Kp above the final "
+                    "error's stall bound together: no design for " + imp.describe()
                 )
                 break
             kp, kd = found

@@ -116,8 +116,9 @@ def run_deployable(
     nlp = design.nlp
     block = {
         "label": "deployable",
-        "kp": design.kp,
-        "kd": design.kd,
+        # no NLP ran (no start found): no gains to speak of
+        "kp": design.kp if nlp is not None else None,
+        "kd": design.kd if nlp is not None else None,
         "implementation": imp.to_dict(),
         "implementation_description": imp.describe(),
         "equivalent_delay_s": delay_time(imp) if imp.sampled else 0.0,

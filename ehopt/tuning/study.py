@@ -467,7 +467,7 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
                 "runs": [c.exact_result for c in p_cert.checks],
             }
         )
-    if dep is not None:
+    if dep is not None and dep.design.runs:  # no runs: no NLP ran (no start found)
         designs.append(
             {
                 "label": "deployable (as built)",
