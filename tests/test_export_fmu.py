@@ -11,6 +11,7 @@ Exchange (FMPy's CVODE with the FMU's event indicators).
 
 from __future__ import annotations
 
+import collections
 import json
 
 import numpy as np
@@ -21,12 +22,13 @@ from fmpy.validation import validate_fmu
 from ehopt.cli import main
 from ehopt.export.cbuild import c_compiler
 from ehopt.export.fmu_variables import FMI_UNITS
-from ehopt.model.implementation import DEPLOYABLE
+from ehopt.model.implementation import DEPLOYABLE, quantize
 from ehopt.model.params import Params, load_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.openloop import replay_open_loop
+from ehopt.sim.sampled import PDLaw, measure
 
 pytestmark = pytest.mark.skipif(
     c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the FMU cannot be built here"
@@ -150,26 +152,47 @@ def test_closed_loop_steps_match_ehopt_simulate(fmus, cli_runs, amplitude, fmi_t
     [(1.0, "CoSimulation"), (-0.65, "CoSimulation"), (1.0, "ModelExchange")],
 )
 def test_deployable_loop_matches_the_sampled_simulation(fmus, amplitude, fmi_type):
-    """The FMU runs the controller as built; noise off on both sides (its realisation differs)."""
+    """The FMU runs the controller as built; noise off on both sides (its realisation differs).
+
+    The metrics match with the converters as built and without them; the trajectory is
+    compared to 1e-5 rad without them: the FMU's integrator (RK4 at 1e-5 s, or FMPy's
+    CVODE for Model Exchange) and the event-driven simulator differ by ~1e-7 rad, enough
+    to flip a 12-bit reading (one step 1.5e-3 rad) at some sample and move the stop point
+    by ~1e-5 rad. The held voltage must be the law applied to the FMU's own samples.
+    """
     paths, summary, _ = fmus
     design = summary["deployable"]
-    imp = DEPLOYABLE.with_(**NO_NOISE)
-    sim = simulate(
-        load_preset("paper"),
-        design["kp"],
-        design["kd"],
-        step(amplitude),
-        T_FINAL,
-        implementation=imp,
-    )
-    res = run(paths["deployable"], fmi_type, ref=amplitude, start_values=NO_NOISE)
-    assert_metrics_match(res["time"], res["theta_load"], amplitude, sim.step_metrics())
-    assert np.max(np.abs(res["theta_load"] - sim.theta_load)) < 1e-5
-    # the voltage at the valve, sample by sample: a co-simulation output at t_k is the value
-    # held over the step that ends there (sim.u[k-1]); model exchange records it after t_k
-    u_fmu, u_sim = (res["u"][1:], sim.u[:-1]) if fmi_type == "CoSimulation" else (res["u"], sim.u)
-    same = np.mean(np.abs(u_fmu - u_sim) <= 1e-12)
-    assert same >= 0.99, f"{same:.1%} of the samples hold the same valve voltage"
+    no_converters = {"position_bits": 0, "speed_bits": 0, "output_bits": 0}
+    runs = []
+    for changes in (NO_NOISE, {**NO_NOISE, **no_converters}):
+        sim = simulate(
+            load_preset("paper"),
+            design["kp"],
+            design["kd"],
+            step(amplitude),
+            T_FINAL,
+            implementation=DEPLOYABLE.with_(**changes),
+        )
+        res = run(paths["deployable"], fmi_type, ref=amplitude, start_values=changes)
+        assert_metrics_match(res["time"], res["theta_load"], amplitude, sim.step_metrics())
+        runs.append((res, sim))
+    (res, sim), (res_ideal, sim_ideal) = runs
+    assert np.max(np.abs(res_ideal["theta_load"] - sim_ideal.theta_load)) < 1e-5
+    # the controller as built, sample by sample: the law (converters, delay line, output
+    # converter) applied to the FMU's own sampled outputs gives the voltage it holds; a
+    # co-simulation output at t_k is the value held over the step that ends there,
+    # model exchange records it after t_k
+    imp, params = DEPLOYABLE.with_(**NO_NOISE), load_preset("paper")
+    law = PDLaw(params, design["kp"], design["kd"], imp)
+    line = collections.deque([0.0] * imp.delay_samples)
+    held = []
+    for theta_k, omega_k in zip(res["theta_load"][:-1], res["omega"][:-1], strict=True):
+        reading = measure(imp, theta_k, omega_k, np.zeros(2))
+        u_k = law.step(amplitude, *reading)[0]
+        line.append(quantize(u_k, imp.output_step_V(params.u_max), params.u_max))
+        held.append(line.popleft())
+    u_fmu = res["u"][1:] if fmi_type == "CoSimulation" else res["u"][:-1]
+    assert np.max(np.abs(u_fmu - np.array(held))) <= 1e-12
 
 
 def test_deployable_noise_is_the_stated_white_noise(fmus):
