@@ -125,7 +125,7 @@ def test_c_law_in_closed_loop_matches_python_law_and_simulator(exported):
     lib = build(out)
     design = result.design
     ref = step(1.0)
-    n = 300
+    n = 500  # the deployable design settles within 1 % by 0.4 s
     u_c, u_py, theta = closed_loop(lib, design, ref, n)
     assert np.max(np.abs(u_c - u_py)) <= 1e-12
     assert np.array_equal(u_c, u_py)  # the same bits, in fact
