@@ -125,7 +125,7 @@ def test_c_law_in_closed_loop_matches_python_law_and_simulator(exported):
     lib = build(out)
     design = result.design
     ref = step(1.0)
-    n = 300
+    n = 500  # the deployable design settles within 1 % by 0.4 s
     u_c, u_py, theta = closed_loop(lib, design, ref, n)
     assert np.max(np.abs(u_c - u_py)) <= 1e-12
     assert np.array_equal(u_c, u_py)  # the same bits, in fact
@@ -171,9 +171,14 @@ def test_analog_design_needs_a_sample_time(tmp_path, capsys, make_study):
 
 def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
     study = make_study(tmp_path / "study")
+    only_pd = tmp_path / "only_pd"  # a study run without an [implementation] table
+    only_pd.mkdir()
+    summary = json.loads((ROOT / "results" / "tune_pd" / "summary.json").read_text())
+    summary.pop("deployable", None)
+    (only_pd / "summary.json").write_text(json.dumps(summary))
     cases = [
         (["--study", str(tmp_path / "none")], "no summary.json"),
-        (["--study", str(ROOT / "results" / "tune_pd")], "'deployable' is not in"),
+        (["--study", str(only_pd)], "'deployable' is not in"),
         (["--study", str(study), "--sample-time", "1e-3"], "already sampled"),
         (["--study", str(study), "--design", "pd", "--sample-time", "5"], "--sample-time 5"),
         (["--study", str(study), "--design", "p"], "invalid choice: 'p'"),

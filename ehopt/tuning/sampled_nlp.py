@@ -1,0 +1,596 @@
+"""The PD tuning NLP for a sampled controller: the held control fits single shooting directly.
+
+The same problem as `ehopt.tuning.gains` (min-max 10-90 % rise time over the
+scenarios, no overshoot, final error, phase margin), transcribed on the
+smooth *sampled* loop of `ehopt.sim.sampled_shooting`: the controller acts at
+``t_k = k Ts``, its output reaches the valve ``d`` samples later and is held.
+The grid follows the samples, fixed in time: each interval ``[k Ts, (k+1) Ts]``
+is cut into ``m`` RODAS3 steps (``Ts/m <= h_max``), and every row keeps exact
+first and second derivatives from the carried sensitivities.
+
+Crossing times: ``t10`` and ``t90`` stay decision variables, tied to the
+trajectory by the metric's own definition, the linear interpolation between
+the two grid nodes that bracket the first crossing of the level ``L``:
+``((t - t_a)/h)(y_b - y_a) = L - y_a``, a bilinear row. The brackets are an
+active set: with the crossing off its bracket the row extrapolates the local
+slope (smooth, feasible), and after each solve the brackets move to the main
+grid's crossings and the NLP is solved again from its last point until they
+stay (`solve_sampled_gains`). The first-crossing rows skip the nodes up to
+20 samples before a bracket (so a crossing may travel that far in one solve)
+and, with the no-overshoot rows, two samples after it.
+
+Phase margin of the sampled loop: the zero-order hold and the computation
+delay are taken as a pure delay ``tau = (d + 1/2) Ts`` on the analog loop,
+``L_s(jw) = L(jw) e^{-jw tau}`` (the standard first-order account of a hold),
+so the margin rows of `ehopt.tuning.nlp.TuningProblem` constrain
+``Re, Im`` of ``L(jwc)`` rotated by ``-wc tau``.
+
+Sensor noise and converter rounding are not in the NLP (they are not smooth);
+the deployable design (`ehopt.tuning.deployable`) accounts for them with an
+overshoot margin and certifies the result by Monte Carlo on the exact plant.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from ehopt.linear.linearization import loop_margins
+from ehopt.model.implementation import Implementation
+from ehopt.model.servo import Smoothing
+from ehopt.progress import Progress
+from ehopt.sim.metrics import step_metrics
+from ehopt.sim.sampled_shooting import (
+    SCALE,
+    SampledShooter,
+    sampled_shooter,
+    simulate_smooth_sampled,
+)
+from ehopt.sim.shooting import PAIRS, widths_vector
+from ehopt.tuning.gains import (
+    KP_MIN,
+    SUCCESS,
+    WARM_START,
+    NlpResult,
+    Scenario,
+    TuneError,
+    TuneOptions,
+    kp_lower_bound,
+)
+from ehopt.tuning.nlp import FREQ_SCALE, GAIN_SCALE, TIME_SCALE, TuningProblem, loop_response
+
+__all__ = ["SampledMesh", "SampledTuningProblem", "filter_coefficient", "solve_sampled_gains"]
+
+MAX_MOVES = 12  # re-solves while the crossing brackets still move
+MAX_STALLS = 2  # of them, resumed after the iteration limit
+# the first-crossing rows skip WINDOW_BACK samples before a bracket (a crossing may travel
+# that far earlier in one solve), the first-crossing and overshoot rows WINDOW_AHEAD after it
+WINDOW_BACK, WINDOW_AHEAD = 6, 2
+
+
+def filter_coefficient(implementation: Implementation) -> float:
+    """``a = 1 - exp(-Ts/tau_f)`` of the speed filter (1: no filter)."""
+    tau = implementation.speed_filter_s
+    return 1.0 - math.exp(-implementation.sample_time_s / tau) if tau > 0 else 1.0
+
+
+def delay_time(implementation: Implementation) -> float:
+    """Equivalent pure delay of the hold and the computation delay, ``(d + 1/2) Ts`` [s]."""
+    return (implementation.delay_samples + 0.5) * implementation.sample_time_s
+
+
+@dataclass(frozen=True)
+class SampledMesh:
+    """The grid of one scenario: samples, substeps and the brackets of the two crossings.
+
+    Attributes
+    ----------
+    ts : sample time [s]; n_samples : samples in the record; m : steps per sample
+    a10, a90 : grid nodes after which y first reaches 10 % and 90 % (the crossing
+        lies between node ``a`` and ``a + 1``; node ``i`` is at ``i Ts/m``)
+    peak_span : the overshoot margin applies up to this long after t90 [s]; later
+        nodes keep ``y <= 1`` (the smooth model creeps towards the target at rest,
+        where the exact one sticks: a margin there would forbid small final errors)
+    """
+
+    ts: float
+    n_samples: int
+    m: int
+    a10: int
+    a90: int
+    peak_span: float = 0.2
+
+    @property
+    def h(self) -> float:
+        return self.ts / self.m
+
+    def window(self, a: int) -> tuple[float, float]:
+        """Times [s] a crossing bracketed by node ``a`` may take in one solve."""
+        return (
+            max(a - WINDOW_BACK * self.m, 1) * self.h,
+            (a + 1 + WINDOW_AHEAD * self.m) * self.h,
+        )
+
+    def steps(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """Step lengths (n,), sample flags (n,) and the kind of each node 1..n (n,)."""
+        n = self.n_samples * self.m
+        h = np.full(n, self.h)
+        flag = np.zeros(n)
+        flag[:: self.m] = 1.0
+        back, ahead = WINDOW_BACK * self.m, WINDOW_AHEAD * self.m
+        peak = self.a90 + 1 + ahead + round(self.peak_span / self.h)
+        kinds = []
+        for i in range(1, n + 1):
+            if i < self.a10 - back:
+                kinds.append("before10")
+            elif i <= self.a10 + 1 + ahead:
+                kinds.append("window")
+            elif i < self.a90 - back:
+                kinds.append("before90")
+            elif i <= self.a90 + 1 + ahead:
+                kinds.append("window")
+            elif i <= peak:
+                kinds.append("peak")
+            else:
+                kinds.append("tail")
+        return h, flag, kinds
+
+
+def _mesh(ts: float, t_final: float, h_max: float, t10: float, t90: float) -> SampledMesh:
+    n = round(t_final / ts)
+    m = max(1, math.ceil(ts / h_max - 1e-9))
+    h = ts / m
+    a10 = min(max(int(t10 // h), 1), n * m - 8 * m)
+    a90 = min(max(int(t90 // h), a10 + 2 * WINDOW_AHEAD * m + 3), n * m - 4 * m)
+    return SampledMesh(ts, n, m, a10, a90)
+
+
+class SampledTuningProblem(TuningProblem):
+    """`TuningProblem` on the sampled grid (see the module docstring).
+
+    Extra parameters: ``implementation`` (a sampled one) and the shooter of its delay;
+    ``meshes`` are `SampledMesh` per scenario; ``pm_params`` as `TuningProblem`;
+    ``nominal_scenarios``: only the first that many scenarios count in the
+    objective and carry the final-error tolerance (default all); the others
+    (parameter draws added for robustness) carry the no-overshoot bound only.
+    """
+
+    def __init__(
+        self,
+        scenarios,
+        options: TuneOptions,
+        sh: SampledShooter,
+        meshes: list[SampledMesh],
+        widths,
+        p_only: bool,
+        final_error: bool,
+        kp_min: float,
+        implementation: Implementation,
+        pm_params=None,
+        nominal_scenarios: int | None = None,
+    ):
+        self.implementation = implementation
+        self.nominal_scenarios = (
+            len(scenarios) if nominal_scenarios is None else int(nominal_scenarios)
+        )
+        self.alpha = filter_coefficient(implementation)
+        self._steps = [mesh.steps() for mesh in meshes]  # before super(): _y_rows reads it
+        super().__init__(
+            scenarios, options, sh, meshes, widths, p_only, final_error, kp_min, pm_params
+        )
+        self.s_rows = [sh.rows(1, a) for a in range(4)]
+        self.q_rows = [sh.rows(2, k) for k in range(len(PAIRS))]
+
+    # --- variables and rows -------------------------------------------------------------
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """t10 within the window of its bracket, the rise positive (t90: `_linear_rows`)."""
+        lbx, ubx = super().bounds()
+        for s, mesh in enumerate(self.meshes):
+            lo, hi = mesh.window(mesh.a10)
+            lbx[2 + 2 * s], ubx[2 + 2 * s] = lo / TIME_SCALE, hi / TIME_SCALE
+            lbx[3 + 2 * s] = mesh.h / TIME_SCALE
+            ubx[3 + 2 * s] = mesh.n_samples * mesh.ts / TIME_SCALE
+        return lbx, ubx
+
+    def _linear_rows(self):
+        """The epigraph rows (free past `nominal_scenarios`), then t90 within its window.
+
+        The windows bound how far the crossing rows extrapolate off their brackets.
+        """
+        rows, lb, ub = super()._linear_rows()
+        ub = [u if s < self.nominal_scenarios else np.inf for s, u in enumerate(ub)]
+        extra = np.zeros((self.n_s, self.n_v))
+        lo, hi = [], []
+        for s, mesh in enumerate(self.meshes):
+            extra[s, 2 + 2 * s] = extra[s, 3 + 2 * s] = TIME_SCALE
+            a, b = mesh.window(mesh.a90)
+            lo.append(a)
+            hi.append(b)
+        return np.vstack([rows, extra]), lb + lo, ub + hi
+
+    def _margin_rows(self):
+        """Phase margin of ``L(jw) e^{-jw tau}``, tau = (d + 1/2) Ts (see the module docstring)."""
+        if not self.pm_sets:
+            return ca.MX(0, 1), [], []
+        tau = delay_time(self.implementation)
+        cos_pm = math.cos(math.radians(self.options.phase_margin_deg))
+        kp, kd = GAIN_SCALE * self.v[0], GAIN_SCALE * self.v[1]
+        rows, lb, ub = [], [], []
+        for j, params in enumerate(self.pm_sets):
+            wc = FREQ_SCALE * self.v[self.i_zeta + 1 + j]
+            re0, im0 = loop_response(params)(wc, kp, kd)
+            c, s = ca.cos(wc * tau), ca.sin(wc * tau)
+            re, im = re0 * c + im0 * s, im0 * c - re0 * s
+            rows += [re**2 + im**2 - 1, re + cos_pm, im]
+            lb += [0.0, 0.0, -np.inf]
+            ub += [0.0, np.inf, 0.0]
+        return ca.vertcat(*rows), lb, ub
+
+    def _grid(self, s: int, order: int) -> ca.MX:
+        """Carried states after every step of the main grid, ``(state_size, n)``."""
+        sc = self.scenarios[s]
+        h, flag, _ = self._steps[s]
+        theta = ca.mtimes(ca.DM(self.P[s]), self.v)
+        kp, kd = theta[0], theta[1]
+        p, w = ca.DM(sc.params.to_vector()), ca.DM(self.widths)
+        za0 = ca.DM.zeros(self.sh.state_size(order))
+        fn = self.sh.trajectory(order, len(h))
+        dh = [] if order == 0 else [ca.DM.zeros(4, len(h))]
+        return fn(za0, ca.DM(h).T, *dh, ca.DM(flag).T, sc.amplitude, kp, kd, self.alpha, p, w)
+
+    def _y_rows(self, s: int):
+        o = self.options
+        _, _, kinds = self._steps[s]
+        bounds = {
+            "before10": (-np.inf, 0.1, "first crossing"),
+            "before90": (-np.inf, 0.9, "first crossing"),
+            "peak": (-np.inf, 1 - o.overshoot_margin_pct / 100, "no overshoot"),
+            "tail": (-np.inf, 1.0, "no overshoot"),
+        }
+        rows = [(i, *bounds[k]) for i, k in enumerate(kinds) if k in bounds]
+        if self.final_error and s < self.nominal_scenarios:
+            rows.append((len(kinds) - 1, 1 - o.final_error_pct / 100, np.inf, "final error"))
+        idx, lb, ub, kind = (list(c) for c in zip(*rows, strict=True))
+        return idx, lb, ub, kind
+
+    def grid_times(self, s: int, x: np.ndarray) -> np.ndarray:
+        return np.cumsum(self._steps[s][0])
+
+    @property
+    def row_offsets(self) -> dict[str, int]:
+        offsets = super().row_offsets
+        return {**offsets, "crossing": offsets["margin"] + 3 * len(self.pm_sets)}
+
+    # --- the NLP ------------------------------------------------------------------------
+    def build(self):
+        """As `TuningProblem.build`, plus two crossing rows per scenario (see below).
+
+        The crossing of level ``L`` between nodes ``a`` and ``b = a + 1`` (times ``t_a``,
+        ``t_b = t_a + h``) is the metric's linear interpolation; its row is
+        ``r = ((t - t_a)/h)(y_b - y_a) - (L - y_a) = 0``, bilinear in ``t`` and the
+        ``y``: exact first and second derivatives from the carried sensitivities.
+        With ``t`` off the bracket, ``r = 0`` extrapolates the local slope: the
+        problem stays smooth and feasible while the brackets travel.
+        """
+        lin, lin_lb, lin_ub = self._linear_rows()
+        marg, m_lb, m_ub = self._margin_rows()
+        n_cross = 2 * self.n_s
+        lbg = [b for r in self.y_rows for b in r[1]] + lin_lb + m_lb + [0.0] * n_cross
+        ubg = [b for r in self.y_rows for b in r[2]] + lin_ub + m_ub + [0.0] * n_cross
+        lam = ca.MX.sym("lam_g", len(lbg))
+        lam_f = ca.MX.sym("lam_f")
+        g0, g1, jac, cross0, cross1, cross_jac = [], [], [], [], [], []
+        H = ca.MX.zeros(self.n_v, self.n_v)
+        offset, c0 = 0, self.row_offsets["crossing"]
+        for s, (idx, _, _, _) in enumerate(self.y_rows):
+            c = SCALE[0] / (self.scenarios[s].params.n * self.scenarios[s].amplitude)
+            Ps = ca.DM(self.P[s])
+            Z0, Z1, Z2 = (self._grid(s, order) for order in (0, 1, 2))
+            y0 = c * Z0[0, :]
+            y1, S = c * Z1[0, :], c * Z1[self.s_rows, :]
+            Q = c * Z2[self.q_rows, :]
+            g0.append(y0[0, idx].T)
+            g1.append(y1[0, idx].T)
+            jac.append(ca.mtimes(S[:, idx].T, Ps))
+            Hs = _sym(ca.mtimes(Q[:, idx], lam[offset : offset + len(idx)]))
+            theta = ca.mtimes(Ps, self.v)
+            mesh = self.meshes[s]
+            for k, (level, a, dt) in enumerate(((0.1, mesh.a10, (0, 0, 1, 0)),
+                                                 (0.9, mesh.a90, (0, 0, 1, 1)))):  # fmt: skip
+                t_cross = ca.dot(ca.DM(dt), theta)
+                u = (t_cross - a * mesh.h) / mesh.h  # position in the bracket [1]
+                ya, yb = y0[0, a - 1], y0[0, a]  # nodes a, a+1 are columns a-1, a
+                cross0.append(u * (yb - ya) - (level - ya))
+                ya1, yb1 = y1[0, a - 1], y1[0, a]
+                cross1.append(u * (yb1 - ya1) - (level - ya1))
+                Sa, Sb = S[:, a - 1], S[:, a]
+                grad = u * (Sb - Sa) + Sa + (yb1 - ya1) / mesh.h * ca.DM(dt)
+                cross_jac.append(ca.mtimes(grad.T, Ps))
+                mu = lam[c0 + 2 * s + k]
+                Hs = Hs + mu * (_sym(u * (Q[:, a] - Q[:, a - 1]) + Q[:, a - 1]))
+                outer = ca.mtimes(ca.DM(dt), (Sb - Sa).T) / mesh.h
+                Hs = Hs + mu * (outer + outer.T)
+            H = H + ca.mtimes([Ps.T, Hs, Ps])
+            offset += len(idx)
+        lin_g = ca.mtimes(ca.DM(lin), self.v)
+        if marg.shape[0]:
+            m0 = self.row_offsets["margin"]
+            H = H + ca.hessian(ca.dot(lam[m0 : m0 + marg.shape[0]], marg), self.v)[0]
+        tie = self.options.tie_break * sum(self.v[3 + 2 * s] for s in range(self.n_s)) / self.n_s
+        nlp = {
+            "x": self.v,
+            "f": TIME_SCALE * (self.v[self.i_zeta] + tie),
+            "g": ca.vertcat(*g0, lin_g, marg, *cross0),
+        }
+        p = ca.MX.sym("p", 0)
+        jac_g = ca.vertcat(*jac, ca.DM(lin), ca.jacobian(marg, self.v), *cross_jac)
+        g1_all = ca.vertcat(*g1, lin_g, marg, *cross1)
+        fns = {
+            "jac_g": ca.Function("tune_s_jac_g", [self.v, p], [g1_all, jac_g]),
+            "hess_lag": ca.Function("tune_s_hess_l", [self.v, p, lam_f, lam], [ca.triu(H)]),
+        }
+        return nlp, fns, lbg, ubg
+
+    def crossings(self, x: np.ndarray) -> list[tuple[float, float] | None]:
+        """First 10 % and 90 % crossings of the main grid at the point x, per scenario [s]."""
+        out = []
+        for s, sc in enumerate(self.scenarios):
+            Z = np.asarray(ca.Function("z", [self.v], [self._grid(s, 0)[0, :]])(x)).ravel()
+            t = np.concatenate([[0.0], self.grid_times(s, x)])
+            y = np.concatenate([[0.0], Z]) * SCALE[0] / (sc.params.n * sc.amplitude)
+            m = step_metrics(t, y, 1.0)
+            out.append((m.t10_s, m.t90_s) if m.rose else None)
+        return out
+
+
+def _sym(q: ca.MX) -> ca.MX:
+    """The symmetric 4x4 matrix of the upper-triangle entries ``q`` over `PAIRS`."""
+    Hs = ca.MX.zeros(4, 4)
+    for k, (a, b) in enumerate(PAIRS):
+        Hs[a, b] = Hs[b, a] = q[k]
+    return Hs
+
+
+def _initial_times(scenarios, kp, kd, smoothing, implementation, h_max):
+    times = []
+    imp = implementation
+    for sc in scenarios:
+        t, th = simulate_smooth_sampled(
+            sc.params,
+            kp,
+            kd,
+            sc.amplitude,
+            sc.t_final,
+            smoothing,
+            imp.sample_time_s,
+            imp.delay_samples,
+            filter_coefficient(imp),
+            h_max=h_max,
+            jit=True,
+        )
+        m = step_metrics(t, th, sc.amplitude)
+        if not m.rose:
+            raise ValueError(
+                f"scenario {sc.name!r}: the starting gains kp = {kp:g}, kd = {kd:g} do not reach "
+                f"90 % of the {sc.amplitude:g} rad step within {sc.t_final:g} s on the smooth "
+                "sampled loop; choose other initial gains"
+            )
+        times.append((m.t10_s, m.t90_s))
+    return times
+
+
+def solve_sampled_gains(
+    scenarios: list[Scenario] | tuple[Scenario, ...],
+    implementation: Implementation,
+    options: TuneOptions | None = None,
+    *,
+    h_max: float = 1e-3,
+    warm_start: NlpResult | None = None,
+    raise_on_failure: bool = True,
+    progress: Progress | None = None,
+    pm_params=None,
+    nominal_scenarios: int | None = None,
+) -> NlpResult:
+    """Minimum-rise-time PD gains with zero overshoot for a sampled controller.
+
+    Parameters
+    ----------
+    scenarios : step scenarios sharing the gains (min-max of their rise times)
+    implementation : the sampled controller (Ts, delay, speed filter; converters and
+        noise are not in the NLP)
+    options : NLP settings (``kp_initial``, ``kd_initial`` start it; default `TuneOptions()`)
+    h_max : largest shooting step [s] (each sample gets ``ceil(Ts/h_max)`` steps)
+    warm_start : a previous result of this function on the same scenarios and
+        implementation: its gains, crossing intervals and multipliers start this one
+    raise_on_failure : raise `TuneError` when a stage fails (else return ``success=False``)
+    progress : a line per stage and active-set move, IPOPT iterations (default: none)
+    pm_params : parameter sets the phase margin holds for (default: every scenario's)
+    nominal_scenarios : only the first that many scenarios count in the objective and
+        carry the final-error tolerance with its stall bound on Kp (default: all); the
+        others only bound the overshoot
+
+    Returns
+    -------
+    NlpResult (``setup["meshes"]`` holds the final crossing intervals)
+    """
+    if not implementation.sampled:
+        raise ValueError("solve_sampled_gains needs a sampled implementation")
+    options = options or TuneOptions()
+    progress = progress or Progress.off()
+    scenarios = tuple(scenarios)
+    if not scenarios:
+        raise ValueError("no scenarios: the NLP needs at least one step")
+    ts = implementation.sample_time_s
+    for sc in scenarios:
+        if abs(round(sc.t_final / ts) * ts - sc.t_final) > 1e-9 * sc.t_final:
+            raise ValueError(
+                f"scenario {sc.name!r}: t_final = {sc.t_final} s is not a multiple of Ts = {ts} s"
+            )
+    wall = time.perf_counter()
+    sh = sampled_shooter(implementation.delay_samples, options.jit)
+    setup = {
+        "scheme": "rodas3, zero-order hold, sampled PD update",
+        "compiled": sh.compiled,
+        "shooter_time_s": time.perf_counter() - wall,
+        "h_max_s": h_max,
+    }
+    base = Smoothing()
+    n_fe = len(scenarios) if nominal_scenarios is None else nominal_scenarios
+    kp_min = kp_lower_bound(scenarios[:n_fe], options.final_error_pct) if n_fe else KP_MIN
+    kp_min = max(kp_min, KP_MIN)
+    if warm_start is not None and warm_start.warm:
+        w = warm_start.warm
+        x, lam_g, lam_x, meshes = w["x"], w["lam_g"], w["lam_x"], w["meshes"]
+        kp, kd = warm_start.kp, warm_start.kd
+        factors = options.width_factors[-1:]
+    else:
+        kp, kd = max(options.kp_initial, kp_min), options.kd_initial
+        first = base.scaled(options.width_factors[0])
+        times = _initial_times(scenarios, kp, kd, first, implementation, h_max)
+        meshes = [
+            _mesh(ts, sc.t_final, h_max, *tt) for sc, tt in zip(scenarios, times, strict=True)
+        ]
+        x = lam_g = lam_x = None
+        factors = options.width_factors
+    stages: list[dict] = []
+    iters, solve_time = 0, 0.0
+    status, success, problem = "not run", False, None
+    for stage, factor in enumerate(factors):
+        widths = widths_vector(base.scaled(factor))
+        stalls = 0
+        for move in range(MAX_MOVES + 1):
+            t_stage = time.perf_counter()
+            problem = SampledTuningProblem(
+                scenarios,
+                options,
+                sh,
+                meshes,
+                widths,
+                False,
+                True,
+                kp_min,
+                implementation,
+                pm_params,
+                n_fe,
+            )
+            nlp, fns, lbg, ubg = problem.build()
+            lbx, ubx = problem.bounds()
+            if x is None:
+                crossovers = []
+                for params in problem.pm_sets:
+                    wc = loop_margins(params, kp, kd).gain_crossover_rad_s
+                    crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
+                t_pairs = [(t10, t90 - t10) for t10, t90 in times]
+                x = problem.pack(kp, kd, t_pairs, crossovers)
+            x = np.clip(x, lbx, ubx)
+            ipopt = {
+                "print_level": options.print_level,
+                "sb": "yes",
+                "max_iter": options.max_iter,
+                "tol": options.tol,
+                "acceptable_tol": 1e-6,
+                "mu_strategy": "adaptive",
+            }
+            args = {}
+            warm = lam_g is not None and len(lam_g) == len(lbg)
+            if warm:
+                ipopt.update(WARM_START)
+                args = {"lam_g0": lam_g, "lam_x0": lam_x}
+            opts = {
+                **fns,
+                "print_time": False,
+                "error_on_fail": False,
+                "calc_lam_p": False,
+                "no_nlp_grad": True,
+                "ipopt": ipopt,
+            }
+            what = f"sampled stage {stage + 1}/{len(factors)} (width factor {factor:g})"
+            callback = progress.ipopt_callback(what, len(lbx), len(lbg))
+            if callback is not None:
+                opts["iteration_callback"] = callback
+            solver = ca.nlpsol("tune_sampled", "ipopt", nlp, opts)
+            t_built = time.perf_counter()
+            sol = solver(x0=x, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg, **args)
+            t_solved = time.perf_counter()
+            st = solver.stats()
+            status, n_it = st["return_status"], int(st["iter_count"])
+            success = status in SUCCESS
+            iters += n_it
+            solve_time += t_solved - t_built
+            x = np.asarray(sol["x"]).ravel()
+            lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
+            vals = problem.unpack(x)
+            # the brackets of the main grid's crossings at this point are the next active
+            # set; unchanged, the crossing rows are the metric's interpolation itself
+            moved = []
+            for s, cross in enumerate(problem.crossings(x)):
+                if cross is None:
+                    continue
+                new_mesh = _mesh(ts, scenarios[s].t_final, h_max, *cross)
+                if (new_mesh.a10, new_mesh.a90) != (meshes[s].a10, meshes[s].a90):
+                    moved.append(s)
+                    meshes[s] = new_mesh
+            progress.say(
+                f"{what}: {status}, {n_it} iterations, {t_solved - t_built:.1f} s; Kp "
+                f"{vals['kp']:.4g}, Kd {vals['kd']:.4g}, rise {1e3 * vals['zeta']:.2f} ms"
+                + (f"; crossing brackets moved in {len(moved)} scenario(s)" if moved else "")
+            )
+            stages.append(
+                {
+                    "width_factor": factor,
+                    "status": status,
+                    "iterations": n_it,
+                    "objective_s": vals["zeta"],
+                    "kp": vals["kp"],
+                    "kd": vals["kd"],
+                    "steps": [len(problem._steps[s][0]) for s in range(len(scenarios))],
+                    "crossing_nodes": [[m.a10, m.a90] for m in meshes],
+                    "warm_start": warm,
+                    "setup_time_s": t_built - t_stage,
+                    "solve_time_s": t_solved - t_built,
+                }
+            )
+            # an iteration limit with the brackets moved: IPOPT was chasing crossings off
+            # their brackets; re-solve from its last point with the brackets moved there
+            stalled = status == "Maximum_Iterations_Exceeded" and bool(moved)
+            stalls += stalled
+            if stalls > MAX_STALLS:
+                break
+            if not moved or (not success and not stalled) or move == MAX_MOVES:
+                break
+        if not success:
+            break
+    vals = problem.unpack(x)
+    result = NlpResult(
+        kp=vals["kp"],
+        kd=vals["kd"],
+        rise_time_s=tuple(r for _, r in vals["times"]),
+        t10_s=tuple(t for t, _ in vals["times"]),
+        t90_s=tuple(t + r for t, r in vals["times"]),
+        crossover_rad_s=tuple(vals["crossovers"]),
+        objective_s=vals["zeta"],
+        success=success,
+        status=status,
+        iterations=iters,
+        wall_time_s=time.perf_counter() - wall,
+        solve_time_s=solve_time,
+        stages=tuple(stages),
+        active=tuple(problem.active(x, lam_g, lam_x)) if success else (),
+        smoothing=base.scaled(stages[-1]["width_factor"]),
+        p_only=False,
+        final_error=True,
+        kp_lower_bound=kp_min,
+        setup={**setup, "meshes": [vars(m) for m in meshes]},
+        warm={"x": x, "lam_g": lam_g, "lam_x": lam_x, "meshes": list(meshes)},
+    )
+    if not success and raise_on_failure:
+        raise TuneError(
+            f"IPOPT did not solve the sampled PD tuning NLP: {status} after {iters} "
+            f"iterations; last iterate kp = {result.kp:.6g}, kd = {result.kd:.6g}",
+            result,
+        )
+    return result
