@@ -27,12 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
-from ehopt.linear.linearization import loop_margins
+from ehopt.linear.linearization import delayed_phase_margins, loop_margins
 from ehopt.model.references import step
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.shooting import simulate_fixed_step
+from ehopt.sim.sweep import SweepSpec, run_sweep
 from ehopt.tuning.certification import Certification, certify
+from ehopt.tuning.deployable_study import run_deployable
 from ehopt.tuning.gains import (
     Mesh,
     NlpResult,
@@ -40,7 +42,7 @@ from ehopt.tuning.gains import (
     solve_gains,
     stall_voltage,
 )
-from ehopt.tuning.plots import control_figure, landscape_figure, response_figure
+from ehopt.tuning.plots import control_figure, landscape_figure, response_figure, tradeoff_figure
 from ehopt.tuning.study_file import Study, default_study, load_study
 
 __all__ = ["QUICK_MESH", "StudyOutput", "run", "tune", "tune_and_certify", "tune_options"]
@@ -50,6 +52,7 @@ P_MAX_ITER = {False: 100, True: 25}
 TIGHTEN_ROUNDS = 2
 TIGHTEN_MAX_PCT = 1.0  # larger exact overshoot is a real model gap, not discretisation
 LANDSCAPE_N = {False: 15, True: 4}
+LANDSCAPE_CHECKS = 10  # batch-feasible grid points checked on the exact model, fastest first
 LANDSCAPE_KP = (1.0, 100.0)
 LANDSCAPE_KD = (0.5, 100.0)
 
@@ -257,38 +260,25 @@ def _ocp_solver(r) -> dict | None:
 
 
 def landscape(study: Study, quick: bool, opts, progress: Progress | None = None) -> dict:
-    """Worst-case exact rise time and overshoot over a log grid of (Kp, Kd)."""
+    """Worst-case rise time, overshoot and final error over a log grid of (Kp, Kd).
+
+    The grid runs on the batched exact-friction plant (`ehopt.sim.sweep`: fixed step,
+    every grid point of a scenario in one sweep; it reads overshoot a few hundredths of
+    a percent low); the fastest points it finds feasible are then simulated on the
+    event-driven exact model, and the best grid point reported is the fastest that
+    is feasible there (`_best_grid_point`).
+    """
     progress = progress or Progress.off()
     n = LANDSCAPE_N[quick]
     kp = np.geomspace(*LANDSCAPE_KP, n)
     kd = np.geomspace(*LANDSCAPE_KD, n)
-    rise = np.full((n, n), np.nan)
-    over = np.full((n, n), np.nan)
-    fe = np.full((n, n), np.nan)
-    pm = np.full((n, n), np.nan)
+    KP, KD = np.meshgrid(kp, kd)  # rows Kd, columns Kp
     wall = time.perf_counter()
-    for i, d in enumerate(kd):
-        for j, p in enumerate(kp):
-            worst_r, worst_o, worst_e = 0.0, 0.0, 0.0
-            for sc in study.scenarios:
-                try:
-                    m = simulate(sc.params, p, d, step(sc.amplitude), sc.t_final).step_metrics()
-                except RuntimeError:
-                    worst_r = worst_o = math.nan
-                    break
-                worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
-                worst_o = max(worst_o, m.overshoot_pct)
-                worst_e = max(worst_e, abs(m.final_error_pct))
-            rise[i, j], over[i, j], fe[i, j] = worst_r, worst_o, worst_e
-            try:
-                pm[i, j] = loop_margins(study.base, p, d).phase_margin_deg
-            except (ValueError, RuntimeError):
-                pm[i, j] = math.nan
-        progress.count(i + 1, n, f"landscape ({n} x {n} gains, exact plant): Kd rows", wall)
+    rise, over, fe, _ = (a.reshape(n, n) for a in _batch_worst(study, KP.ravel(), KD.ravel()))
     rise[~np.isfinite(rise)] = np.nan
-    p_line = _p_line(study, quick)
-    return {
-        "p_line": p_line,
+    pm = delayed_phase_margins(study.base, KP.ravel(), KD.ravel()).reshape(n, n)
+    land = {
+        "p_line": _p_line(study, quick),
         "kp": kp,
         "kd": kd,
         "rise_s": rise,
@@ -296,50 +286,96 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
         "final_error_pct": fe,
         "phase_margin_deg": pm,
         "overshoot_tol_pct": opts.certify_overshoot_pct,
-        "wall_time_s": time.perf_counter() - wall,
-        "note": "exact plant, worst case over the scenarios; rows Kd, columns Kp",
+        "note": "batched exact-friction plant (fixed step 0.1 ms), worst case over the "
+        "scenarios; rows Kd, columns Kp",
     }
+    land["best_feasible_grid_point"] = _best_grid_point(land, opts, study)
+    land["wall_time_s"] = time.perf_counter() - wall
+    progress.say(f"landscape ({n} x {n} gains, batched exact plant): {land['wall_time_s']:.1f} s")
+    return land
+
+
+def _worst_exact(study: Study, kp: float, kd: float) -> tuple[float, float, float, bool]:
+    """Worst rise [s], overshoot [%] and |final error| [%] over the scenarios, exact model."""
+    worst_r, worst_o, worst_e, rose = 0.0, 0.0, 0.0, True
+    for sc in study.scenarios:
+        m = simulate(sc.params, kp, kd, step(sc.amplitude), sc.t_final).step_metrics()
+        worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
+        worst_o = max(worst_o, m.overshoot_pct)
+        worst_e = max(worst_e, abs(m.final_error_pct))
+        rose = rose and m.rose
+    return worst_r, worst_o, worst_e, rose
+
+
+def _batch_worst(study: Study, kp: np.ndarray, kd: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Worst rise [s], overshoot [%], |final error| [%] and "rose on all" per gain pair,
+    on the batched exact-friction plant (NaN where a run failed)."""
+    n = len(kp)
+    rise, over, fe = np.zeros(n), np.zeros(n), np.zeros(n)
+    ok, rose = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
+    for sc in study.scenarios:
+        values = np.tile(sc.params.to_vector(), (n, 1))
+        out = run_sweep(SweepSpec(step(sc.amplitude), sc.t_final), values, kp, kd)
+        ok &= out["success"]
+        rose &= out["rose"]
+        rise = np.maximum(rise, np.where(out["rose"], out["rise_time_s"], np.inf))
+        over = np.maximum(over, out["overshoot_pct"])
+        fe = np.maximum(fe, np.abs(out["final_error_pct"]))
+    rise, over, fe = (np.where(ok, a, np.nan) for a in (rise, over, fe))
+    return rise, over, fe, rose
 
 
 def _p_line(study: Study, quick: bool) -> dict:
-    """P-only (Kd = 0) scan: worst exact overshoot, final error and rise along Kp."""
+    """P-only (Kd = 0) scan along Kp: worst overshoot, final error and rise.
+
+    The scan runs on the batched exact-friction plant; the largest Kp without
+    overshoot is confirmed on the event-driven exact model (the next smaller one is
+    tried while it overshoots there), and its final error is the exact one.
+    """
     kp = np.geomspace(0.02, 30.0, 6 if quick else 24)
-    over, fe, rose = [], [], []
-    for p in kp:
-        o = e = 0.0
-        r = True
-        for sc in study.scenarios:
-            m = simulate(sc.params, p, 0.0, step(sc.amplitude), sc.t_final).step_metrics()
-            o, e, r = max(o, m.overshoot_pct), max(e, abs(m.final_error_pct)), r and m.rose
-        over.append(o)
-        fe.append(e)
-        rose.append(r)
-    over = np.array(over)
-    ok = over <= study.options.certify_overshoot_pct
-    best = int(np.flatnonzero(ok)[-1]) if ok.any() else None
+    _, over, fe, rose = _batch_worst(study, kp, np.zeros_like(kp))
+    tol = study.options.certify_overshoot_pct
+    best = best_fe = best_rose = None
+    for i in np.flatnonzero(over <= tol)[::-1][:LANDSCAPE_CHECKS]:
+        _, o, e, r = _worst_exact(study, float(kp[i]), 0.0)
+        if o <= tol:
+            best, best_fe, best_rose = float(kp[i]), e, r
+            break
     return {
         "kp": kp,
         "overshoot_pct": over,
-        "final_error_pct": np.array(fe),
-        "rose": rose,
-        "largest_kp_without_overshoot": None if best is None else float(kp[best]),
-        "its_final_error_pct": None if best is None else float(fe[best]),
-        "it_rises_on_all_scenarios": None if best is None else bool(rose[best]),
+        "final_error_pct": fe,
+        "rose": [bool(r) for r in rose],
+        "largest_kp_without_overshoot": best,
+        "its_final_error_pct": best_fe,
+        "it_rises_on_all_scenarios": best_rose,
+        "note": "batched exact-friction plant; the largest Kp without overshoot and its "
+        "final error checked on the event-driven exact model",
     }
 
 
-def _best_grid_point(land: dict, opts) -> dict | None:
-    """Fastest grid point that is feasible on the exact plant (no overshoot, final error, PM)."""
+def _best_grid_point(land: dict, opts, study: Study) -> dict | None:
+    """Fastest grid point feasible on the exact plant (no overshoot, final error, PM).
+
+    Candidates in the order of the batch's worst rise, the batch-feasible ones first
+    (at most `LANDSCAPE_CHECKS`), each simulated on the event-driven exact model.
+    """
     ok = (land["overshoot_pct"] <= opts.certify_overshoot_pct) & (
         land["final_error_pct"] <= opts.final_error_pct
     )
     if opts.phase_margin_deg is not None:
         ok &= land["phase_margin_deg"] >= opts.phase_margin_deg
     rise = np.where(ok, land["rise_s"], np.nan)
-    if not np.isfinite(rise).any():
-        return None
-    i, j = np.unravel_index(np.nanargmin(rise), rise.shape)
-    return {"kp": float(land["kp"][j]), "kd": float(land["kd"][i]), "rise_s": float(rise[i, j])}
+    order = [i for i in np.argsort(np.where(np.isfinite(rise), rise, np.inf), axis=None)]
+    for flat in order[:LANDSCAPE_CHECKS]:
+        i, j = np.unravel_index(flat, rise.shape)
+        if not np.isfinite(rise[i, j]):
+            break
+        kp, kd = float(land["kp"][j]), float(land["kd"][i])
+        worst_r, worst_o, worst_e, _ = _worst_exact(study, kp, kd)
+        if worst_o <= opts.certify_overshoot_pct and worst_e <= opts.final_error_pct:
+            return {"kp": kp, "kd": kd, "rise_s": worst_r, "exact_overshoot_pct": worst_o}
+    return None
 
 
 def run(study: Study, *, quick: bool = False, progress: Progress | None = None) -> StudyOutput:
@@ -379,6 +415,16 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
         land = landscape(study, quick, opts, progress)
         timing["landscape_s"] = land["wall_time_s"]
 
+    dep = None
+    if study.deployable is not None and pd.success:
+        t0 = time.perf_counter()
+        # the study's own settings (not the tightened re-solve's): a new problem, full continuation
+        dep_opts = tune_options(study, quick)
+        dep = run_deployable(
+            study, dep_opts, (pd.kp, pd.kd), limits, quick=quick, progress=progress
+        )
+        timing["deployable_s"] = time.perf_counter() - t0
+
     pd_block = _design("PD", pd, cert, limits, study)
     p_block = None if p_nlp is None else _design("P", p_nlp, p_cert, limits, study)
     passed = pd.success and cert.passed
@@ -395,6 +441,10 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
             f"{max(c.exact.rise_time_s for c in cert.checks) * 1e3:.2f} ms, no overshoot beyond "
             f"{opts.certify_overshoot_pct:g} %, final error within {opts.final_error_pct:g} %"
         )
+    if dep is not None:
+        passed = passed and dep.design.certified
+        word = "deployable" if dep.design.certified else "deployable FAILED"
+        message += f"; {word}: {dep.design.message}"
 
     figures = {}
     sc_rows = [{"name": s.name, "amplitude": s.amplitude} for s in scenarios]
@@ -417,8 +467,20 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
                 "runs": [c.exact_result for c in p_cert.checks],
             }
         )
+    if dep is not None and dep.design.runs:  # no runs: no NLP ran (no start found)
+        designs.append(
+            {
+                "label": "deployable (as built)",
+                "kp": dep.design.kp,
+                "kd": dep.design.kd,
+                "success": dep.design.certified,
+                "runs": list(dep.design.runs),
+            }
+        )
     figures["step_responses"] = response_figure(sc_rows, designs, limits)
     figures["control_signals"] = control_figure(sc_rows, designs, limits)
+    if dep is not None and dep.tradeoff:
+        figures["sample_time_tradeoff"] = tradeoff_figure(dep.tradeoff, limits, pd_block)
     if land is not None:
         figures["landscape"] = landscape_figure(land, (pd.kp, pd.kd), opts.phase_margin_deg)
 
@@ -461,9 +523,9 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
             "p": None if p_block is None else p_block["margins"],
         },
         "stall": stall,
-        "landscape": None
-        if land is None
-        else {**land, "best_feasible_grid_point": _best_grid_point(land, opts)},
+        "deployable": None if dep is None else dep.block,
+        "sample_time_tradeoff": None if dep is None else dep.tradeoff,
+        "landscape": land,
         "timing": {**timing, "total_s": time.perf_counter() - wall},
     }
     if study.region is not None:
