@@ -48,17 +48,24 @@ DEFAULT_OUT = ROOT / "results" / STUDY
 
 def deployable_pd(kp: float, kd: float, source: str) -> SampledPDDesign:
     """The tuning study's deployable design, or the tuned gains in the DEPLOYABLE loop."""
+    folder = ROOT / "results" / "tune_pd"
     try:
-        design = load_design(ROOT / "results" / "tune_pd", "deployable")
+        design = load_design(folder, "deployable")
     except DesignError as err:
+        why = str(err).replace(f"{ROOT}/", "")
         return SampledPDDesign(
-            kp, kd, DEPLOYABLE, f"NOT the deployable design ({err}): the PD gains ({source}) "
+            kp, kd, DEPLOYABLE, f"NOT the deployable design ({why}): the PD gains ({source}) "
             "in the DEPLOYABLE loop"
         )  # fmt: skip
-    where = design.describe()
     certified = {True: "certified", False: "NOT certified", None: "certification not stated"}
+    prov = design.provenance
     return SampledPDDesign(
-        design.kp, design.kd, design.implementation, f"{where} ({certified[design.certified]})"
+        design.kp,
+        design.kd,
+        design.implementation,
+        f"the tuning study's design 'deployable', read from "
+        f"{folder.relative_to(ROOT)}/summary.json ({certified[design.certified]} there; study "
+        f"run {prov.get('date_utc') or '?'}, commit {prov.get('git_commit') or '?'})",
     )
 
 
