@@ -213,3 +213,57 @@ def test_committed_mpc_compare_runs_the_measured_nmpc_of_this_code():
         for sc in ("step_up", "step_down"):
             assert scs[sc]["nmpc_measured"]["overshoot_pct"] <= 0.1, (case, sc)
     assert set(s["results"]["mismatch"]) == set(CASES)
+
+
+def test_committed_deployable_pd_is_the_tuning_studys_and_its_draws_rerun():
+    """mpc_compare's PD is results/tune_pd's deployable design; its worst draw re-simulates."""
+    import json
+    from pathlib import Path
+
+    from ehopt.export.design import load_design
+    from ehopt.mpc.measured_study import SampledPDDesign, run_pd_sampled
+
+    results = Path(__file__).resolve().parents[1] / "results"
+    s = json.loads((results / "mpc_compare" / "summary.json").read_text())
+    pd = s["measured"]["pd_deployable"]
+    design = load_design(results / "tune_pd", "deployable")
+    assert (pd["kp"], pd["kd"]) == (design.kp, design.kd)
+    assert pd["implementation"] == design.implementation.to_dict()
+    assert "results/tune_pd/summary.json" in pd["source"]
+    mc = s["measured"]["monte_carlo"]
+    worst = mc["controllers"]["pd"]["step_up"]["worst_draws"][0]["draw"]
+    row = next(r for r in s["measured"]["monte_carlo_draws"] if r["draw"] == worst)
+    plant = load_uncertainty("uncertainty").sample(PAPER, mc["draws"], mc["seed"]).params(worst)
+    sim = run_pd_sampled(
+        SampledPDDesign(design.kp, design.kd, design.implementation, "test"),
+        plant,
+        refs.step(1.0),
+        mc["t_final_s"],
+        draw=worst,
+    )
+    new = sim.step_metrics().to_dict()
+    assert new["overshoot_pct"] == pytest.approx(row["pd_step_up"]["overshoot_pct"], abs=1e-6)
+    assert new["rise_time_s"] == pytest.approx(row["pd_step_up"]["rise_time_s"], abs=1e-6)
+
+
+def test_committed_benchmark_times_the_measured_step_of_this_code():
+    """results/benchmark.json, topic mpc: the measured step of this configuration, repeated."""
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "results" / "benchmark.json"
+    block = json.loads(path.read_text())["mpc"]
+    m = block["measured"]
+    assert m["config"] == "robust_ocp (tightened bound), delay 1 sample, " + RIG.describe()
+    assert block["quick"] is False
+    for side in ("python", "c", "c_full_state_same_config"):
+        r = m[side]
+        reps = r["repeats"]
+        assert len(reps["cpu_p99_ms"]) == len(reps["wall_p50_ms"]) >= 3, side
+        assert r["failures"] == 0 and r["samples"] >= 3 * 200, side
+        assert min(reps["cpu_p99_ms"]) <= r["cpu"]["max_ms"], side
+        assert r["overshoot_pct"] <= 0.1, side
+    assert m["python"]["p99_within_sample_time_cpu"] == (m["python"]["cpu"]["p99_ms"] <= 1e3 * DT)
+    goal = m["goal"]
+    assert goal["p99_met_cpu"] == (m["c"]["cpu"]["p99_ms"] <= goal["p99_ms"])
+    assert goal["p50_met_cpu"] == (m["c"]["cpu"]["p50_ms"] <= goal["p50_ms"])

@@ -241,6 +241,12 @@ def _measured(params, jit: bool, builder, t_final: float, repeats: int) -> dict:
     c = make(ref, measured=True)
     c_runs = [run_measured(c, params, ref, t_final, imp, draw=i) for i in range(repeats)]
     out["c"] = {"implementation": impl + ", ehopt_mpc_step_measured", **_repeat_stats(c_runs)}
+    phases = 1e3 * np.asarray(c.phase_times)  # last run: lin, condense, QP [ms] (EKF apart)
+    out["c"]["split_ms"] = {
+        name: {q: float(np.percentile(col, v)) for q, v in (("p50", 50), ("p99", 99))}
+        for name, col in zip(("linearisation", "condensing", "qp"), phases.T, strict=True)
+    }
+    out["c"]["split_ms"]["clock"] = "CLOCK_MONOTONIC inside the C step, last run"
     full = make(ref)
     f_runs = [
         run_closed_loop(full, SampledPlant(params, DT), ref, t_final, delay_samples=1)
@@ -254,6 +260,8 @@ def _measured(params, jit: bool, builder, t_final: float, repeats: int) -> dict:
     c_cpu = out["c"]["cpu"]
     out["goal"] = {
         **GOAL_C,
+        "samples": out["c"]["samples"],
+        "samples_met": out["c"]["samples"] >= GOAL_C["min_samples"],
         "p50_met_cpu": c_cpu["p50_ms"] <= GOAL_C["p50_ms"],
         "p99_met_cpu": c_cpu["p99_ms"] <= GOAL_C["p99_ms"],
         "p50_met": out["c"]["p50_ms"] <= GOAL_C["p50_ms"],
@@ -319,7 +327,10 @@ def benchmark_mpc(quick: bool = False, jit: bool = True, compiled_builder=None) 
                     **_closed_loop(params, MPCConfig(solver="rti", **base_same), t_final, 1, make),
                 }
             )
-    measured = _measured(params, jit, compiled_builder, 0.2 if quick else 0.4, repeats)
+    # >= 1000 samples of the measured step in the full run (5 repeats of 0.4 s at 2 ms)
+    measured = _measured(
+        params, jit, compiled_builder, 0.2 if quick else 0.4, repeats if quick else 5
+    )
     verdict = (
         f"NMPC RTI at N = {HORIZON}, Ts = {1e3 * DT:g} ms, wall clock: p50 {rti['p50_ms']:.3g} ms "
         f"(goal {GOAL['p50_ms']}), p99 {rti['p99_ms']:.3g} ms (goal {GOAL['p99_ms']}), "
@@ -349,10 +360,14 @@ def benchmark_mpc(quick: bool = False, jit: bool = True, compiled_builder=None) 
         )
     mc, mp = measured.get("c", {}), measured["python"]
     if "cpu" in mc:
+        g, qp = measured["goal"], mc["split_ms"]["qp"]
         verdict += (
-            f"; measured-output step (EKF + RTI) in C: CPU p50 {mc['cpu']['p50_ms']:.3g} ms, "
-            f"p99 {mc['cpu']['p99_ms']:.3g} ms (repeats p99 "
-            f"{', '.join(f'{v:.3g}' for v in mc['repeats']['cpu_p99_ms'])})"
+            f"; measured-output step (EKF + RTI) in C: CPU p50 {mc['cpu']['p50_ms']:.3g} ms "
+            f"({'met' if g['p50_met_cpu'] else 'NOT met'}), p99 {mc['cpu']['p99_ms']:.3g} ms "
+            f"({'met' if g['p99_met_cpu'] else 'NOT met'}; repeats p99 "
+            f"{', '.join(f'{v:.3g}' for v in mc['repeats']['cpu_p99_ms'])}; its QP p50 "
+            f"{qp['p50']:.3g} ms, p99 {qp['p99']:.3g} ms), full-state step of the same "
+            f"configuration p99 {measured['c_full_state_same_config']['cpu']['p99_ms']:.3g} ms"
         )
     verdict += (
         f"; in Python: CPU p50 {mp['cpu']['p50_ms']:.3g} ms, p99 {mp['cpu']['p99_ms']:.3g} ms "
