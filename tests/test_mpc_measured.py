@@ -260,7 +260,7 @@ def test_committed_benchmark_times_the_measured_step_of_this_code():
         r = m[side]
         reps = r["repeats"]
         assert len(reps["cpu_p99_ms"]) == len(reps["wall_p50_ms"]) >= 3, side
-        assert r["failures"] == 0 and r["samples"] >= 3 * 200, side
+        assert r["failures"] == 0 and r["samples"] >= 1000, side
         assert min(reps["cpu_p99_ms"]) <= r["cpu"]["max_ms"], side
         assert r["overshoot_pct"] <= 0.1, side
     assert m["python"]["p99_within_sample_time_cpu"] == (m["python"]["cpu"]["p99_ms"] <= 1e3 * DT)
