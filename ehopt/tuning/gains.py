@@ -263,6 +263,55 @@ class NlpResult:
 # ----------------------------------------------------------------------------- solving
 
 
+def result_from_solution(
+    problem,
+    x,
+    lam_g,
+    lam_x,
+    *,
+    success: bool,
+    status: str,
+    iterations: int,
+    wall_time_s: float,
+    solve_time_s: float,
+    stages: list[dict],
+    smoothing: Smoothing,
+    p_only: bool,
+    final_error: bool,
+    kp_lower_bound: float,
+    setup: dict,
+    meshes: list,
+) -> NlpResult:
+    """The `NlpResult` of a tuning NLP's last iterate ``x`` (multipliers ``lam_g``, ``lam_x``).
+
+    ``problem`` unpacks ``x`` (``unpack``) and names the active constraints
+    (``active``, only for a solved NLP); ``meshes`` are kept for a warm start.
+    """
+    vals = problem.unpack(x)
+    return NlpResult(
+        kp=vals["kp"],
+        kd=vals["kd"],
+        rise_time_s=tuple(r for _, r in vals["times"]),
+        t10_s=tuple(t for t, _ in vals["times"]),
+        t90_s=tuple(t + r for t, r in vals["times"]),
+        crossover_rad_s=tuple(vals["crossovers"]),
+        objective_s=vals["zeta"],
+        success=success,
+        status=status,
+        iterations=iterations,
+        wall_time_s=wall_time_s,
+        solve_time_s=solve_time_s,
+        stages=tuple(stages),
+        active=tuple(problem.active(x, lam_g, lam_x)) if success else (),
+        smoothing=smoothing,
+        p_only=p_only,
+        final_error=final_error,
+        kp_lower_bound=kp_lower_bound,
+        setup=setup,
+        warm={"x": x, "lam_g": lam_g, "lam_x": lam_x, "meshes": meshes},
+    )
+
+
 def _first_crossings(t: np.ndarray, y: np.ndarray) -> tuple[float, float] | None:
     """Interpolated first crossings of 10 % and 90 % of the normalised response ``y``."""
     out = []
@@ -458,28 +507,23 @@ def solve_gains(
         )
         if not success:
             break
-    vals = problem.unpack(x)
-    result = NlpResult(
-        kp=vals["kp"],
-        kd=vals["kd"],
-        rise_time_s=tuple(r for _, r in vals["times"]),
-        t10_s=tuple(t for t, _ in vals["times"]),
-        t90_s=tuple(t + r for t, r in vals["times"]),
-        crossover_rad_s=tuple(vals["crossovers"]),
-        objective_s=vals["zeta"],
+    result = result_from_solution(
+        problem,
+        x,
+        lam_g,
+        lam_x,
         success=success,
         status=status,
         iterations=iters,
         wall_time_s=time.perf_counter() - wall,
         solve_time_s=solve_time,
-        stages=tuple(stages),
-        active=tuple(problem.active(x, lam_g, lam_x)) if success else (),
+        stages=stages,
         smoothing=base.scaled(stages[-1]["width_factor"]),
         p_only=p_only,
         final_error=final_error,
         kp_lower_bound=kp_min,
         setup=setup,
-        warm={"x": x, "lam_g": lam_g, "lam_x": lam_x, "meshes": meshes},
+        meshes=meshes,
     )
     if not success and raise_on_failure:
         raise TuneError(

@@ -60,6 +60,7 @@ from ehopt.tuning.gains import (
     TuneError,
     TuneOptions,
     kp_lower_bound,
+    result_from_solution,
 )
 from ehopt.tuning.nlp import FREQ_SCALE, GAIN_SCALE, TIME_SCALE, TuningProblem, loop_response
 
@@ -564,28 +565,23 @@ def solve_sampled_gains(
                 break
         if not success:
             break
-    vals = problem.unpack(x)
-    result = NlpResult(
-        kp=vals["kp"],
-        kd=vals["kd"],
-        rise_time_s=tuple(r for _, r in vals["times"]),
-        t10_s=tuple(t for t, _ in vals["times"]),
-        t90_s=tuple(t + r for t, r in vals["times"]),
-        crossover_rad_s=tuple(vals["crossovers"]),
-        objective_s=vals["zeta"],
+    result = result_from_solution(
+        problem,
+        x,
+        lam_g,
+        lam_x,
         success=success,
         status=status,
         iterations=iters,
         wall_time_s=time.perf_counter() - wall,
         solve_time_s=solve_time,
-        stages=tuple(stages),
-        active=tuple(problem.active(x, lam_g, lam_x)) if success else (),
+        stages=stages,
         smoothing=base.scaled(stages[-1]["width_factor"]),
         p_only=False,
         final_error=True,
         kp_lower_bound=kp_min,
         setup={**setup, "meshes": [vars(m) for m in meshes]},
-        warm={"x": x, "lam_g": lam_g, "lam_x": lam_x, "meshes": list(meshes)},
+        meshes=list(meshes),
     )
     if not success and raise_on_failure:
         raise TuneError(
