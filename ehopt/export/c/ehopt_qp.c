@@ -1,7 +1,9 @@
-/* ehopt_qp: dense primal active-set QP solver (see ehopt_qp.h for the method). */
+/* ehopt_qp: dense primal active-set QP solver, range-space linear algebra (see ehopt_qp.h). */
 #include "ehopt_qp.h"
 
 #include <math.h>
+
+#define LD EHOPT_QP_NMAX /* leading dimension of J and R */
 
 ehopt_qp_options ehopt_qp_default_options(void)
 {
@@ -10,70 +12,6 @@ ehopt_qp_options ehopt_qp_default_options(void)
     o.tol_feas = 1e-9;
     o.tol_dual = 1e-12;
     return o;
-}
-
-/* LU factorisation with partial pivoting of the s x s column-major matrix a,
- * in place (LAPACK getrf layout: whole rows swapped). 0 ok, -1 singular. */
-static int lu_factor(double *a, int s, int *piv, double anorm)
-{
-    const double tiny = 1e-15 * anorm;
-    for (int k = 0; k < s; ++k) {
-        int r = k;
-        double big = fabs(a[k + k * s]);
-        for (int i = k + 1; i < s; ++i) {
-            const double v = fabs(a[i + k * s]);
-            if (v > big) {
-                big = v;
-                r = i;
-            }
-        }
-        piv[k] = r;
-        if (!(big > tiny)) /* also catches NaN */
-            return -1;
-        if (r != k) {
-            for (int j = 0; j < s; ++j) {
-                const double t = a[k + j * s];
-                a[k + j * s] = a[r + j * s];
-                a[r + j * s] = t;
-            }
-        }
-        const double inv = 1.0 / a[k + k * s];
-        for (int i = k + 1; i < s; ++i)
-            a[i + k * s] *= inv;
-        for (int j = k + 1; j < s; ++j) {
-            const double f = a[k + j * s];
-            if (f != 0.0) {
-                for (int i = k + 1; i < s; ++i)
-                    a[i + j * s] -= a[i + k * s] * f;
-            }
-        }
-    }
-    return 0;
-}
-
-static void lu_solve(const double *a, int s, const int *piv, double *x)
-{
-    for (int k = 0; k < s; ++k) {
-        const int r = piv[k];
-        if (r != k) {
-            const double t = x[k];
-            x[k] = x[r];
-            x[r] = t;
-        }
-    }
-    for (int j = 0; j < s; ++j) {
-        const double xj = x[j];
-        if (xj != 0.0) {
-            for (int i = j + 1; i < s; ++i)
-                x[i] -= a[i + j * s] * xj;
-        }
-    }
-    for (int j = s - 1; j >= 0; --j) {
-        x[j] /= a[j + j * s];
-        const double xj = x[j];
-        for (int i = 0; i < j; ++i)
-            x[i] -= a[i + j * s] * xj;
-    }
 }
 
 static void row_values(int n, int m, const double *A, const double *x, double *ax)
@@ -88,6 +26,122 @@ static void row_values(int n, int m, const double *A, const double *x, double *a
                 ax[i] += col[i] * xj;
         }
     }
+}
+
+/* H = L L' (L lower, kept in R as scratch), then J = L^-T (upper). 0 ok, -1 not positive definite. */
+static int factor(ehopt_qp_work *w, int n, const double *H)
+{
+    double *L = w->R;
+    for (int j = 0; j < n; ++j) {
+        double s = H[j + j * n];
+        for (int k = 0; k < j; ++k)
+            s -= L[j + k * LD] * L[j + k * LD];
+        if (!(s > 1e-14 * fabs(H[j + j * n])) || !(s > 0.0)) /* also catches NaN */
+            return -1;
+        const double ljj = sqrt(s);
+        L[j + j * LD] = ljj;
+        for (int i = j + 1; i < n; ++i) {
+            double t = H[i + j * n];
+            for (int k = 0; k < j; ++k)
+                t -= L[i + k * LD] * L[j + k * LD];
+            L[i + j * LD] = t / ljj;
+        }
+    }
+    /* row r of J = L^-T is column r of L^-1: solve L x = e_r */
+    double *x = w->d;
+    for (int r = 0; r < n; ++r) {
+        for (int i = 0; i < r; ++i)
+            w->J[r + i * LD] = 0.0;
+        for (int i = r; i < n; ++i) {
+            double t = i == r ? 1.0 : 0.0;
+            for (int k = r; k < i; ++k)
+                t -= L[i + k * LD] * x[k];
+            x[i] = t / L[i + i * LD];
+            w->J[r + i * LD] = x[i];
+        }
+    }
+    return 0;
+}
+
+/* rotate columns a and b of J: (a, b) <- (c a + s b, -s a + c b) */
+static void rotate_J(ehopt_qp_work *w, int n, int a, int b, double c, double s)
+{
+    double *ja = w->J + a * LD, *jb = w->J + b * LD;
+    for (int r = 0; r < n; ++r) {
+        const double t1 = ja[r], t2 = jb[r];
+        ja[r] = c * t1 + s * t2;
+        jb[r] = -s * t1 + c * t2;
+    }
+}
+
+/* append the constraint with normal sign * e_var (var >= 0) or row cvec of A (var < 0) to the working
+ * set of size *k: d = J'c, Givens rotations zero d[k+1..n-1], R gains column d[0..k].
+ * 0 ok, -1 when the normal depends on the working set's. */
+static int add_constraint(ehopt_qp_work *w, int n, int *k, const double *cvec, int m, int var,
+                          int row, double sign)
+{
+    double *d = w->d, dmax = 0.0;
+    for (int l = 0; l < n; ++l) {
+        const double *jl = w->J + l * LD;
+        double t = 0.0;
+        if (var >= 0) {
+            t = sign * jl[var];
+        } else {
+            for (int r = 0; r < n; ++r)
+                t += jl[r] * cvec[(long)r * m];
+        }
+        d[l] = t;
+        dmax = fmax(dmax, fabs(t));
+    }
+    const int kk = *k;
+    for (int l = n - 1; l > kk; --l) {
+        if (d[l] == 0.0)
+            continue;
+        const double h = hypot(d[l - 1], d[l]);
+        const double c = d[l - 1] / h, s = d[l] / h;
+        d[l - 1] = h;
+        d[l] = 0.0;
+        rotate_J(w, n, l - 1, l, c, s);
+    }
+    if (!(fabs(d[kk]) > 1e-14 * dmax))
+        return -1;
+    for (int r = 0; r <= kk; ++r)
+        w->R[r + kk * LD] = d[r];
+    w->ws_var[kk] = var;
+    w->ws_row[kk] = row;
+    w->ws_sign[kk] = sign;
+    *k = kk + 1;
+    return 0;
+}
+
+/* delete working-set entry t: R loses column t, Givens rotations restore its triangle */
+static void drop_constraint(ehopt_qp_work *w, int n, int *k, int t)
+{
+    const int kk = *k;
+    double *R = w->R;
+    for (int c = t; c < kk - 1; ++c) {
+        for (int r = 0; r <= c + 1; ++r)
+            R[r + c * LD] = R[r + (c + 1) * LD];
+        w->ws_var[c] = w->ws_var[c + 1];
+        w->ws_row[c] = w->ws_row[c + 1];
+        w->ws_sign[c] = w->ws_sign[c + 1];
+    }
+    for (int c = t; c < kk - 1; ++c) {
+        const double a = R[c + c * LD], b = R[c + 1 + c * LD];
+        if (b == 0.0)
+            continue;
+        const double h = hypot(a, b);
+        const double cs = a / h, sn = b / h;
+        R[c + c * LD] = h;
+        R[c + 1 + c * LD] = 0.0;
+        for (int cc = c + 1; cc < kk - 1; ++cc) {
+            const double t1 = R[c + cc * LD], t2 = R[c + 1 + cc * LD];
+            R[c + cc * LD] = cs * t1 + sn * t2;
+            R[c + 1 + cc * LD] = -sn * t1 + cs * t2;
+        }
+        rotate_J(w, n, c, c + 1, cs, sn);
+    }
+    *k = kk - 1;
 }
 
 int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
@@ -134,96 +188,98 @@ int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
         w->row[i] = 0;
         w->lam_row[i] = 0.0;
     }
+    if (factor(w, n, H) != 0)
+        return EHOPT_QP_SINGULAR;
+    int k = 0; /* working-set size: the first k columns of J span L^-1 C' */
+    for (int j = 0; j < n; ++j) {
+        if (w->bound[j] != 0 && add_constraint(w, n, &k, 0, m, j, -1, w->bound[j] == -1 ? -1.0 : 1.0) != 0)
+            return EHOPT_QP_SINGULAR;
+    }
     int at_minimiser = 0; /* the last step was a full one: x minimises on the working set */
     for (int iter = 0; iter < opt->max_iter; ++iter) {
         w->iter = iter + 1;
-        int nf = 0, mr = 0;
         for (int j = 0; j < n; ++j) {
             double qj = g[j];
             for (int i = 0; i < n; ++i)
                 qj += H[j + i * n] * x[i];
             w->q[j] = qj;
-            if (w->bound[j] == 0)
-                w->free_var[nf++] = j;
         }
-        for (int i = 0; i < m; ++i) {
-            if (w->row[i])
-                w->act_row[mr++] = i;
-        }
-        if (mr > nf)
-            return EHOPT_QP_SINGULAR;
-        const int s = nf + mr;
-        double *K = w->kkt;
-        for (int c = 0; c < nf; ++c) {
-            const int jc = w->free_var[c];
-            for (int r = 0; r < nf; ++r)
-                K[r + c * s] = H[w->free_var[r] + jc * n];
-            for (int r = 0; r < mr; ++r)
-                K[nf + r + c * s] = A[w->act_row[r] + (long)jc * m];
-            w->sol[c] = -w->q[jc];
-        }
-        for (int c = 0; c < mr; ++c) {
-            const int ic = w->act_row[c];
-            for (int r = 0; r < nf; ++r)
-                K[r + (nf + c) * s] = A[ic + (long)w->free_var[r] * m];
-            for (int r = 0; r < mr; ++r)
-                K[nf + r + (nf + c) * s] = 0.0;
-            w->sol[nf + c] = 0.0;
-        }
-        if (s > 0) {
-            if (lu_factor(K, s, w->piv, anorm) != 0)
-                return EHOPT_QP_SINGULAR;
-            lu_solve(K, s, w->piv, w->sol);
+        /* d = J'q; the step p = -J2 (J2'q) lies in the working set's null space */
+        for (int l = 0; l < n; ++l) {
+            const double *jl = w->J + l * LD;
+            double t = 0.0;
+            for (int r = 0; r < n; ++r)
+                t += jl[r] * w->q[r];
+            w->d[l] = t;
         }
         for (int j = 0; j < n; ++j)
             w->p[j] = 0.0;
+        for (int l = k; l < n; ++l) {
+            const double *jl = w->J + l * LD;
+            const double dl = w->d[l];
+            for (int r = 0; r < n; ++r)
+                w->p[r] -= jl[r] * dl;
+        }
         double pmax = 0.0;
-        for (int r = 0; r < nf; ++r) {
-            const double pr = w->sol[r];
-            if (!isfinite(pr))
+        for (int j = 0; j < n; ++j) {
+            if (w->bound[j] != 0) {
+                w->p[j] = 0.0; /* exactly: a bound in the set holds its variable */
+                continue;
+            }
+            if (!isfinite(w->p[j]))
                 return EHOPT_QP_NONFINITE;
-            w->p[w->free_var[r]] = pr;
-            pmax = fmax(pmax, fabs(pr));
+            pmax = fmax(pmax, fabs(w->p[j]));
         }
         if (at_minimiser || pmax == 0.0) {
-            /* multipliers: rows from the KKT solve, bounds from the gradient residual */
+            /* multipliers: R mu = -J1'q, in working-set order */
+            for (int r = k - 1; r >= 0; --r) {
+                double t = -w->d[r];
+                for (int c = r + 1; c < k; ++c)
+                    t -= w->R[r + c * LD] * w->mu[c];
+                w->mu[r] = t / w->R[r + r * LD];
+                if (!isfinite(w->mu[r]))
+                    return EHOPT_QP_NONFINITE;
+            }
+            for (int t = 0; t < k; ++t) {
+                if (w->ws_row[t] >= 0)
+                    w->lam_row[w->ws_row[t]] = w->mu[t];
+                else
+                    w->nu[w->ws_var[t]] = w->mu[t];
+            }
+            /* the most negative: rows first, then bounds, each in index order */
             double worst = -tol_dual;
             int drop_row = -1, drop_var = -1;
-            for (int r = 0; r < mr; ++r) {
-                const double lam = w->sol[nf + r];
-                if (lam < worst) {
-                    worst = lam;
-                    drop_row = w->act_row[r];
-                    drop_var = -1;
+            for (int i = 0; i < m; ++i) {
+                if (w->row[i] && w->lam_row[i] < worst) {
+                    worst = w->lam_row[i];
+                    drop_row = i;
                 }
             }
             for (int j = 0; j < n; ++j) {
                 const int bj = w->bound[j];
-                if (bj != -1 && bj != 1)
-                    continue;
-                double res = w->q[j];
-                for (int r = 0; r < mr; ++r)
-                    res += A[w->act_row[r] + (long)j * m] * w->sol[nf + r];
-                const double nu = bj == -1 ? res : -res;
-                if (nu < worst) {
-                    worst = nu;
+                if ((bj == -1 || bj == 1) && w->nu[j] < worst) {
+                    worst = w->nu[j];
                     drop_var = j;
                     drop_row = -1;
                 }
             }
             if (drop_row < 0 && drop_var < 0) {
-                for (int r = 0; r < mr; ++r)
-                    w->lam_row[w->act_row[r]] = w->sol[nf + r];
-                int na = mr;
-                for (int j = 0; j < n; ++j)
-                    na += w->bound[j] != 0;
-                w->n_active = na;
+                w->n_active = k;
                 return EHOPT_QP_OK;
             }
-            if (drop_row >= 0)
+            for (int t = 0; t < k; ++t) {
+                if ((drop_row >= 0 && w->ws_row[t] == drop_row) ||
+                    (drop_row < 0 && w->ws_row[t] < 0 && w->ws_var[t] == drop_var)) {
+                    drop_constraint(w, n, &k, t);
+                    break;
+                }
+            }
+            if (drop_row >= 0) {
                 w->row[drop_row] = 0;
-            else
+                w->lam_row[drop_row] = 0.0;
+            } else {
                 w->bound[drop_var] = 0;
+            }
             at_minimiser = 0;
             continue;
         }
@@ -234,9 +290,11 @@ int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
             if (w->row[i])
                 continue;
             double ap = 0.0, amax = 0.0;
-            for (int r = 0; r < nf; ++r) {
-                const double a = A[i + (long)w->free_var[r] * m];
-                ap += a * w->sol[r];
+            for (int j = 0; j < n; ++j) {
+                if (w->bound[j] != 0)
+                    continue;
+                const double a = A[i + (long)j * m];
+                ap += a * w->p[j];
                 amax = fmax(amax, fabs(a));
             }
             if (ap > 1e-12 * amax * pmax) {
@@ -249,8 +307,9 @@ int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
                 }
             }
         }
-        for (int r = 0; r < nf; ++r) {
-            const int j = w->free_var[r];
+        for (int j = 0; j < n; ++j) {
+            if (w->bound[j] != 0)
+                continue;
             const double pj = w->p[j];
             double a = 2.0;
             int side = 0;
@@ -268,15 +327,19 @@ int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
                 block_row = -1;
             }
         }
-        for (int r = 0; r < nf; ++r) {
-            const int j = w->free_var[r];
-            x[j] += alpha * w->p[j];
+        for (int j = 0; j < n; ++j) {
+            if (w->bound[j] == 0)
+                x[j] += alpha * w->p[j];
         }
         if (block_var >= 0) {
             x[block_var] = block_side < 0 ? lb[block_var] : ub[block_var];
             w->bound[block_var] = block_side;
+            if (add_constraint(w, n, &k, 0, m, block_var, -1, (double)block_side) != 0)
+                return EHOPT_QP_SINGULAR;
         } else if (block_row >= 0) {
             w->row[block_row] = 1;
+            if (add_constraint(w, n, &k, A + block_row, m, -1, block_row, 1.0) != 0)
+                return EHOPT_QP_SINGULAR;
         }
         row_values(n, m, A, x, w->ax);
         at_minimiser = block_var < 0 && block_row < 0;

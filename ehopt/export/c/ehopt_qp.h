@@ -6,13 +6,20 @@
  * (as CasADi writes dense matrices). Bounds may be +-HUGE_VAL (none).
  *
  * Method (Nocedal & Wright, Numerical Optimization, Alg. 16.3): from a feasible
- * start, each iteration solves the equality-constrained QP on the working set
- * (bounds in it fix their variable, so only the free variables and the active
- * rows enter the KKT system, factorised afresh by LU with partial pivoting),
+ * start, each iteration solves the equality-constrained QP on the working set,
  * steps to the first blocking constraint, and drops the constraint with the
  * most negative multiplier at a working-set minimiser. The start's bounds that
  * x sits on exactly form the initial working set: an RTI step whose previous
  * plan saturated the input starts from those bounds (the warm start).
+ *
+ * Linear algebra (range space, as in Goldfarb & Idnani, Math. Prog. 27, 1983):
+ * H = L L' is factorised once per solve; the working set's normals C (bounds as
+ * rows e_j', general rows of A) are kept as the QR factorisation
+ * L^-1 C' = Q [R; 0], stored as J = L^-T Q (n x n) and R (k x k, upper). The
+ * working-set step is p = -J2 J2' q (J2: the last n - k columns of J, q = Hx + g)
+ * and the multipliers solve R mu = -J1' q: O(n^2) per iteration. A constraint
+ * entering appends a column to R (Givens rotations on J), one leaving deletes a
+ * column (Givens rotations restore R): O(n^2) each, no refactorisation.
  *
  * C99, no allocation: the caller owns the workspace, sized by EHOPT_QP_NMAX and
  * EHOPT_QP_MMAX (from ehopt_qp_config.h).
@@ -32,12 +39,12 @@
 #define EHOPT_QP_OK 0             /* converged: KKT conditions hold to the tolerances */
 #define EHOPT_QP_MAX_ITER 1       /* iteration limit reached; x feasible, not optimal */
 #define EHOPT_QP_INFEASIBLE_START (-1) /* the start violates a bound or a row */
-#define EHOPT_QP_SINGULAR (-2)    /* a KKT system was singular (H not positive definite?) */
+#define EHOPT_QP_SINGULAR (-2)    /* H not positive definite, or a working set dependent */
 #define EHOPT_QP_BAD_SIZE (-3)    /* n or m out of range */
 #define EHOPT_QP_NONFINITE (-4)   /* a non-finite number appeared */
 
 typedef struct {
-    int max_iter;       /* iteration limit (each: one KKT factorisation) */
+    int max_iter;       /* iteration limit (each: one working-set step or drop) */
     double tol_feas;    /* feasibility of the start, relative to 1 + |b_i| */
     double tol_dual;    /* multipliers >= -tol_dual * (1 + max|g|) count as >= 0 */
 } ehopt_qp_options;
@@ -50,11 +57,14 @@ typedef struct {
     int row[EHOPT_QP_MMAX];          /* 1 if the row is in the working set */
     double lam_row[EHOPT_QP_MMAX];   /* row multipliers at the solution (>= 0) */
     /* scratch */
-    double kkt[(EHOPT_QP_NMAX + EHOPT_QP_MMAX) * (EHOPT_QP_NMAX + EHOPT_QP_MMAX)];
-    double sol[EHOPT_QP_NMAX + EHOPT_QP_MMAX];
-    int piv[EHOPT_QP_NMAX + EHOPT_QP_MMAX];
-    int free_var[EHOPT_QP_NMAX];
-    int act_row[EHOPT_QP_MMAX];
+    double J[EHOPT_QP_NMAX * EHOPT_QP_NMAX]; /* L^-T Q, column-major */
+    double R[EHOPT_QP_NMAX * EHOPT_QP_NMAX]; /* upper triangular, leading dimension NMAX */
+    int ws_var[EHOPT_QP_NMAX];       /* working-set entry: variable of a bound, or -1 */
+    int ws_row[EHOPT_QP_NMAX];       /* working-set entry: row of A, or -1 */
+    double ws_sign[EHOPT_QP_NMAX];   /* bound normal: -1 (lower) or +1 (upper, fixed) */
+    double d[EHOPT_QP_NMAX];
+    double mu[EHOPT_QP_NMAX];       /* multipliers in working-set order */
+    double nu[EHOPT_QP_NMAX];       /* bound multipliers by variable */
     double q[EHOPT_QP_NMAX];
     double p[EHOPT_QP_NMAX];
     double ax[EHOPT_QP_MMAX];

@@ -1,0 +1,27 @@
+/* Test shim: the range-space ehopt_qp solver and the previous LU solver (ref_qp.c) on the
+ * same data, each with its own static workspace. Built by tests/test_qp.py. */
+#include "ehopt_qp.h"
+#include "ref_qp.c"
+
+static ehopt_qp_work new_work;
+static ref_qp_work old_work;
+
+int qp_new(int n, int m, const double *H, const double *g, const double *A, const double *b,
+           const double *lb, const double *ub, double *x, int max_iter, int *iter)
+{
+    ehopt_qp_options o = ehopt_qp_default_options();
+    o.max_iter = max_iter;
+    const int rc = ehopt_qp_solve(&new_work, &o, n, m, H, g, A, b, lb, ub, x);
+    *iter = new_work.iter;
+    return rc;
+}
+
+int qp_old(int n, int m, const double *H, const double *g, const double *A, const double *b,
+           const double *lb, const double *ub, double *x, int max_iter, int *iter)
+{
+    ref_qp_options o = ref_qp_default_options();
+    o.max_iter = max_iter;
+    const int rc = ref_qp_solve(&old_work, &o, n, m, H, g, A, b, lb, ub, x);
+    *iter = old_work.iter;
+    return rc;
+}
