@@ -97,7 +97,7 @@ static int add_constraint(ehopt_qp_work *w, int n, int *k, const double *cvec, i
     for (int l = n - 1; l > kk; --l) {
         if (d[l] == 0.0)
             continue;
-        const double h = hypot(d[l - 1], d[l]);
+        const double h = sqrt(d[l - 1] * d[l - 1] + d[l] * d[l]);
         const double c = d[l - 1] / h, s = d[l] / h;
         d[l - 1] = h;
         d[l] = 0.0;
@@ -130,7 +130,7 @@ static void drop_constraint(ehopt_qp_work *w, int n, int *k, int t)
         const double a = R[c + c * LD], b = R[c + 1 + c * LD];
         if (b == 0.0)
             continue;
-        const double h = hypot(a, b);
+        const double h = sqrt(a * a + b * b);
         const double cs = a / h, sn = b / h;
         R[c + c * LD] = h;
         R[c + 1 + c * LD] = 0.0;
