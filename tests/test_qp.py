@@ -13,6 +13,7 @@ so both must stop at the same x (to 1e-10 relative).
 
 import ctypes
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,8 +25,8 @@ from ehopt.model.params import load_preset
 from ehopt.mpc.controller import MPCConfig
 from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation
 from ehopt.mpc.measured_study import robust_ocp, run_measured
-from tests.conftest import ROOT
 
+ROOT = Path(__file__).resolve().parents[1]
 C_DIR = ROOT / "ehopt" / "export" / "c"
 OK, MAX_ITER, INFEASIBLE_START, SINGULAR = 0, 1, -1, -2
 REL_TOL = 1e-10
