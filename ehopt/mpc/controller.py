@@ -37,6 +37,7 @@ model.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -47,7 +48,7 @@ import numpy as np
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.mpc.config import OCPConfig
-from ehopt.mpc.ocp import NLPProblem, RTIProblem
+from ehopt.mpc.ocp import NLPProblem, RTIProblem, compile_function
 from ehopt.mpc.prediction import SCALE, trim
 from ehopt.mpc.preview import preview_function
 from ehopt.sim.metrics import step_metrics, tracking_metrics
@@ -236,6 +237,11 @@ class NMPC:
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
         self.delay = cfg.delay_samples
         self._preview = preview_function(params, self.dt, self.N, leak_input=True)
+        if cfg.jit and cfg.solver == "rti":
+            # one call per sample: compiled, called through ctypes (ehopt.mpc.ccall); without
+            # a compiler the same function, interpreted
+            with contextlib.suppress(RuntimeError):
+                self._preview = compile_function(self._preview)
         self.reset(np.zeros(4))
 
     # --- horizon data ---------------------------------------------------------------

@@ -63,6 +63,7 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model.params import Params
+from ehopt.mpc.ccall import CompiledFunction
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.prediction import SCALE, setup_model
 
@@ -360,10 +361,13 @@ def _qp_options(name: str) -> dict:
     return {"error_on_fail": False}
 
 
-def compile_function(fn: ca.Function) -> ca.Function:
+def compile_function(fn: ca.Function) -> CompiledFunction:
     """``fn`` generated to C, compiled with gcc -O2 and loaded back (cached by source hash).
 
-    Raises RuntimeError if no C compiler works; callers may fall back to ``fn``.
+    Numeric calls go straight to the generated code through ctypes (`CompiledFunction`:
+    the same numbers as ``casadi.external``, without its ~50 us per call); symbolic calls
+    to ``casadi.external``. Raises RuntimeError if no C compiler works; callers may fall
+    back to ``fn``.
     """
     with tempfile.TemporaryDirectory(prefix="ehopt_cg_") as tmp:
         name = fn.name()
@@ -383,7 +387,7 @@ def compile_function(fn: ca.Function) -> ca.Function:
             except (OSError, subprocess.SubprocessError) as err:
                 raise RuntimeError(f"compiling {name}.c with gcc failed: {err}") from None
             os.replace(part, so_file)  # atomic: concurrent runs never load a partial file
-    return ca.external(name, so_file)
+    return CompiledFunction(ca.external(name, so_file), so_file)
 
 
 # --- the full NLP (converged NMPC) ---------------------------------------------------------------
