@@ -7,8 +7,10 @@ both compiled into one library, on QPs recorded from the measured-output NMPC's
 closed loop (tightened no-overshoot rows active during the approach, saturated
 inputs at their bounds) and on edge cases: a duplicated (degenerate) row (which the
 previous solver stops at as singular), a fixed
-variable, an infeasible start, the iteration limit. The QPs are strictly convex,
-so both must stop at the same x (to 1e-10 relative).
+variable, an infeasible start, the iteration limit; and ``ehopt_qp_solve_guess`` from
+the previous solution's working set shifted (as the C step calls it) and from bad
+guesses. The QPs are strictly convex, so all must stop at the same x (to 1e-10
+relative).
 """
 
 import ctypes
@@ -30,7 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 C_DIR = ROOT / "ehopt" / "export" / "c"
 OK, MAX_ITER, INFEASIBLE_START, SINGULAR = 0, 1, -1, -2
 REL_TOL = 1e-10
+N = 20
 D = np.ctypeslib.ndpointer(np.float64, flags="C")
+INT = np.ctypeslib.ndpointer(np.int32, flags="C")
 
 pytestmark = pytest.mark.skipif(c_compiler() is None, reason="no gcc: cannot build the solvers")
 
@@ -47,6 +51,13 @@ def lib(tmp_path_factory):
     lib = ctypes.CDLL(str(so))
     for f in (lib.qp_new, lib.qp_old):
         f.argtypes = [ctypes.c_int] * 2 + [D] * 7 + [ctypes.c_int, ctypes.POINTER(ctypes.c_int)]
+    lib.qp_new_guess.argtypes = (
+        [ctypes.c_int] * 2
+        + [D] * 6
+        + [INT, INT, D, ctypes.c_int]
+        + [ctypes.POINTER(ctypes.c_int)] * 2
+        + [INT, INT]
+    )
     return lib
 
 
@@ -84,6 +95,42 @@ def _solve(fn, qp, x0, max_iter=200):
     Hf, Af = np.ravel(H, order="F").copy(), np.ravel(A, order="F").copy()
     rc = fn(len(g), len(b), Hf, g, Af, b, lb, ub, x, max_iter, ctypes.byref(it))
     return rc, x, it.value
+
+
+def _solve_guess(lib, qp, x0, guess_bound, guess_row, max_iter=200):
+    """ehopt_qp_solve_guess: (rc, x, iterations, warm, working-set bounds, rows)."""
+    H, g, A, b, lb, ub = (np.ascontiguousarray(a, dtype=float) for a in qp)
+    x, it, warm = np.array(x0, dtype=float), ctypes.c_int(), ctypes.c_int()
+    bound, row = np.zeros(len(g), np.int32), np.zeros(len(b), np.int32)
+    Hf, Af = np.ravel(H, order="F").copy(), np.ravel(A, order="F").copy()
+    gb, gr = (np.ascontiguousarray(a, dtype=np.int32) for a in (guess_bound, guess_row))
+    rc = lib.qp_new_guess(
+        len(g),
+        len(b),
+        Hf,
+        g,
+        Af,
+        b,
+        lb,
+        ub,
+        gb,
+        gr,
+        x,
+        max_iter,
+        ctypes.byref(it),
+        ctypes.byref(warm),
+        bound,
+        row,
+    )
+    return rc, x, it.value, warm.value, bound, row
+
+
+def _shifted(bound, row):
+    """The C step's guess for the next sample (ehopt_mpc.c, solve_qp)."""
+    last = [min(j + 1, N - 1) for j in range(N)]
+    gb = np.concatenate([bound[last], bound[N:]])
+    gb[gb == 2] = 0
+    return gb, np.concatenate([row[last], row[N:]])
 
 
 def _rel(x, y):
@@ -143,3 +190,41 @@ def test_infeasible_start_and_iteration_limit(lib, recorded):
     assert rc_new == rc_old == MAX_ITER and it_new == it_old == 6
     assert _rel(x_new, x_old) <= REL_TOL  # the same feasible, not optimal, iterate
     assert np.max(A @ x_new - b) <= 1e-9 and np.all(x_new >= lb) and np.all(x_new <= ub)
+
+
+def test_working_set_guess_same_solution_fewer_iterations(lib, recorded):
+    """The previous solution's working set, shifted, as the C step passes it."""
+    gb, gr = np.zeros(N + 1, np.int32), np.zeros(len(recorded[0][3]), np.int32)
+    warm, iters_new, iters_old = 0, [], []
+    for qp in recorded:
+        x0 = _start(qp)
+        rc_old, x_old, it_old = _solve(lib.qp_old, qp, x0)
+        rc, x, it, w, bound, row = _solve_guess(lib, qp, x0, gb, gr)
+        assert rc == rc_old == OK and _rel(x, x_old) <= REL_TOL
+        warm += w
+        iters_new.append(it)
+        iters_old.append(it_old)
+        gb, gr = _shifted(bound, row)
+    assert warm > len(recorded) // 2  # the guess's minimiser is the start in most samples
+    assert np.median(iters_new) < np.median(iters_old)
+    assert np.percentile(iters_new, 99) < np.percentile(iters_old, 99)
+
+
+def test_bad_guesses_still_give_the_solution(lib, recorded):
+    """Every row and the opposite bounds guessed, none, at the iteration limit: same x."""
+    for qp in recorded[::10]:
+        x0 = _start(qp)
+        _, x_old, _ = _solve(lib.qp_old, qp, x0)
+        m = len(qp[3])
+        cases = [
+            (np.ones(N + 1), np.ones(m)),
+            (np.zeros(N + 1), np.zeros(m)),
+            (np.where(np.arange(N + 1) % 2, 1, -1), (np.arange(m) % 3 == 0)),
+        ]
+        for gb, gr in cases:
+            rc, x, *_ = _solve_guess(lib, qp, x0, gb, gr)
+            assert rc == OK and _rel(x, x_old) <= REL_TOL
+        rc, x, it, *_ = _solve_guess(lib, qp, x0, np.ones(N + 1), np.ones(m), max_iter=1)
+        H, g, A, b, lb, ub = qp
+        assert rc in (OK, MAX_ITER) and it <= 1
+        assert np.max(A @ x - b) <= 1e-9 and np.all(x >= lb - 1e-12) and np.all(x <= ub + 1e-12)

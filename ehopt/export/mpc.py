@@ -10,9 +10,12 @@ split into CasADi-generated pieces and a hand-written C driver:
   (`ehopt.mpc.ocp.RTIProblem.lin_fn` / ``condense_fn``: the very functions the
   Python RTI chains, the condensing expanded to scalar code up to
   `EXPAND_MAX_HORIZON`), so both solve the same QP;
-- ``ehopt_qp.c``: a dense primal active-set QP solver (qpOASES, the Python
-  reference's solver, is C++ and not generated), started from ``du = 0`` and
-  the smallest feasible slack, warm-started by the bounds the shifted plan sits on;
+- ``ehopt_qp.c``: a dense primal active-set QP solver with range-space linear
+  algebra (qpOASES, the Python reference's solver, is C++ and not generated),
+  started from ``du = 0`` and the smallest feasible slack, warm-started by the
+  previous solution's working set shifted one sample (its minimiser, repaired by
+  the constraints it violates, when feasible) or else by the bounds the shifted
+  plan sits on;
 - ``ehopt_mpc_sens`` (generated): the Jacobians of the QP's gradient, row
   bounds and state corrections with respect to the measured state, in which
   they are affine: the preparation/feedback split (``ehopt_mpc_prepare`` builds

@@ -10,7 +10,9 @@
  *      Jacobians, the brake tail), condensing onto the input corrections and
  *      the overshoot slack (ehopt_mpc_condense): CasADi-generated;
  *   4. the dense QP (ehopt_qp.c, primal active set) from the feasible start
- *      du = 0, sigma = the largest row violation; its bounds warm-start it;
+ *      du = 0, sigma = the largest row violation, warm-started by the previous
+ *      solution's working set shifted by one sample (its minimiser, when feasible,
+ *      is the start) or else by the bounds the start sits on;
  *   5. on success the guess and the plan are updated and u = plan[0]; on failure
  *      the previous plan shifted by one sample is applied while it lasts, then
  *      the saturated PD law; then the guess is shifted for the next call.
@@ -85,6 +87,8 @@ static double ref_prepared[N + 1];
 static int prepared = 0, have_ref = 0; /* have_ref: a prepare awaits its feedback */
 static ehopt_qp_work qp_work;
 static ehopt_qp_options qp_options;
+/* the last solution's working set shifted by one sample: the next QP's guess */
+static int guess_bound[NV], guess_row[NC], have_guess = 0;
 
 static double now(void)
 {
@@ -175,10 +179,23 @@ static int solve_qp(void)
         sigma = fmax(sigma, row - uba[i]); /* the slack column of A is -1 */
     }
     v[N] = clip(sigma, lbx[N], ubx[N]);
-    int status = ehopt_qp_solve(&qp_work, &qp_options, NV, NC, H, g, A, uba, lbx, ubx, v);
+    int status = ehopt_qp_solve_guess(&qp_work, &qp_options, NV, NC, H, g, A, uba, lbx, ubx,
+                                      have_guess ? guess_bound : 0, have_guess ? guess_row : 0, v);
     last_qp_iter = qp_work.iter;
+    have_guess = 0;
     if (status != EHOPT_QP_OK)
         return status;
+    /* input k and node k+1's row move one sample earlier; the last repeats (as the
+       shifted plan does), the slack's bound and the tail's rows stay */
+    for (int j = 0; j < N; ++j) {
+        const int bj = qp_work.bound[j + 1 < N ? j + 1 : N - 1];
+        guess_bound[j] = bj == 2 ? 0 : bj;
+        guess_row[j] = qp_work.row[j + 1 < N ? j + 1 : N - 1];
+    }
+    guess_bound[N] = qp_work.bound[N] == 2 ? 0 : qp_work.bound[N];
+    for (int i = N; i < NC; ++i)
+        guess_row[i] = qp_work.row[i];
+    have_guess = 1;
     /* the Python RTI's acceptance test: primal violation of the returned point */
     double viol = 0.0, vmax = 0.0;
     for (int j = 0; j < NV; ++j) {
@@ -252,6 +269,7 @@ int ehopt_mpc_init(void)
     cold = 1;
     have_memory = have_plan = plan_age = 0;
     last_qp_status = last_qp_iter = 0;
+    have_guess = 0;
     last_times[0] = last_times[1] = last_times[2] = 0.0;
     prepared = have_ref = 0;
     memset(ref_prepared, 0, sizeof ref_prepared);
@@ -344,6 +362,8 @@ static int finish(const double x[4], double ref0, double *u, double t_qp0)
     last_times[2] = now() - t_qp0;
     last_qp_status = status;
     const int ok = status == EHOPT_QP_OK;
+    if (!ok)
+        have_guess = 0; /* the next QP starts afresh */
     double u_now;
     if (ok) {
         const int nz = 4 * (N + 1);

@@ -4,6 +4,10 @@
 #include <math.h>
 
 #define LD EHOPT_QP_NMAX /* leading dimension of J and R */
+/* feasibility a working-set guess's start must have to be used (relative to 1 + |bound|) */
+#define GUESS_TOL 1e-12
+/* constraints a guess may gain (the most violated at its minimiser, one at a time) */
+#define GUESS_REPAIRS 16
 
 ehopt_qp_options ehopt_qp_default_options(void)
 {
@@ -80,6 +84,8 @@ static void rotate_J(ehopt_qp_work *w, int n, int a, int b, double c, double s)
 static int add_constraint(ehopt_qp_work *w, int n, int *k, const double *cvec, int m, int var,
                           int row, double sign)
 {
+    if (*k >= n)
+        return -1; /* n independent normals already: any other depends on them */
     double *d = w->d, dmax = 0.0;
     for (int l = 0; l < n; ++l) {
         const double *jl = w->J + l * LD;
@@ -144,12 +150,140 @@ static void drop_constraint(ehopt_qp_work *w, int n, int *k, int t)
     *k = kk - 1;
 }
 
+/* the working-set guess's start: the minimiser x0 + p of the QP on the guessed working set
+ * W (bounds guess_bound[j] = -1 / +1, rows guess_row[i] = 1; dependent members skipped),
+ * p = J1 R^-T r - J2 J2'q with r = b_W - C_W x0 and q = H x0 + g. Accepted (1) when it
+ * satisfies every constraint to GUESS_TOL: x, the flags and *k then hold it; else 0, and
+ * the caller starts over from x0. */
+static int try_guess(ehopt_qp_work *w, int n, int m, const double *H, const double *g,
+                     const double *A, const double *b, const double *lb, const double *ub,
+                     const int *guess_bound, const int *guess_row, const double *x0, double *x,
+                     int *k)
+{
+    *k = 0;
+    for (int j = 0; j < n; ++j) { /* fixed variables always; then the guessed bounds */
+        const int gb = w->bound[j] == 2 ? 2 : (guess_bound != 0 ? guess_bound[j] : 0);
+        const int ok_side = (gb == -1 && lb[j] > -HUGE_VAL) || (gb == 1 && ub[j] < HUGE_VAL) || gb == 2;
+        if (ok_side)
+            add_constraint(w, n, k, 0, m, j, -1, gb == -1 ? -1.0 : 1.0); /* dependent: skipped */
+    }
+    for (int i = 0; i < m; ++i) {
+        if (guess_row != 0 && guess_row[i] && b[i] < HUGE_VAL)
+            add_constraint(w, n, k, A + i, m, -1, i, 1.0);
+    }
+    for (int j = 0; j < n; ++j) {
+        double qj = g[j];
+        for (int i = 0; i < n; ++i)
+            qj += H[j + i * n] * x0[i];
+        w->q[j] = qj;
+    }
+    for (int repair = 0;; ++repair) {
+        /* s = R^-T r (in mu), then x = x0 + J1 s - J2 J2'q */
+        double *s = w->mu;
+        for (int t = 0; t < *k; ++t) {
+            double r;
+            if (w->ws_row[t] >= 0) {
+                r = b[w->ws_row[t]] - w->ax[w->ws_row[t]];
+            } else {
+                const int j = w->ws_var[t];
+                r = w->ws_sign[t] < 0 ? x0[j] - lb[j] : ub[j] - x0[j];
+            }
+            for (int c = 0; c < t; ++c)
+                r -= w->R[c + t * LD] * s[c];
+            s[t] = r / w->R[t + t * LD];
+        }
+        for (int j = 0; j < n; ++j)
+            x[j] = x0[j];
+        for (int l = 0; l < n; ++l) {
+            const double *jl = w->J + l * LD;
+            double coef = 0.0;
+            if (l < *k) {
+                coef = s[l];
+            } else {
+                for (int r = 0; r < n; ++r)
+                    coef -= jl[r] * w->q[r];
+            }
+            for (int r = 0; r < n; ++r)
+                x[r] += jl[r] * coef;
+        }
+        for (int t = 0; t < *k; ++t) { /* the guessed bounds exactly */
+            const int j = w->ws_var[t];
+            if (j >= 0)
+                x[j] = w->bound[j] == 2 || w->ws_sign[t] > 0 ? ub[j] : lb[j];
+        }
+        /* the most violated constraint (relative), if any */
+        double worst = GUESS_TOL;
+        int bad_var = -1, bad_row = -1;
+        double bad_sign = 0.0;
+        for (int j = 0; j < n; ++j) {
+            if (!isfinite(x[j]))
+                return 0;
+            const double lo = (lb[j] - x[j]) / (1.0 + fabs(lb[j]));
+            const double hi = (x[j] - ub[j]) / (1.0 + fabs(ub[j]));
+            if (lo > worst) {
+                worst = lo;
+                bad_var = j;
+                bad_sign = -1.0;
+            } else if (hi > worst) {
+                worst = hi;
+                bad_var = j;
+                bad_sign = 1.0;
+            }
+        }
+        row_values(n, m, A, x, w->axw);
+        for (int i = 0; i < m; ++i) {
+            const double v = (w->axw[i] - b[i]) / (1.0 + fabs(b[i]));
+            if (v > worst) {
+                worst = v;
+                bad_row = i;
+                bad_var = -1;
+            }
+        }
+        if (bad_var < 0 && bad_row < 0)
+            break;
+        /* repair: the violated constraint joins the guess (a bound left in is exact) */
+        if (repair >= GUESS_REPAIRS)
+            return 0;
+        const int k_before = *k;
+        if (bad_var >= 0)
+            add_constraint(w, n, k, 0, m, bad_var, -1, bad_sign);
+        else
+            add_constraint(w, n, k, A + bad_row, m, -1, bad_row, 1.0);
+        if (*k == k_before)
+            return 0; /* dependent on the guess: no start on it */
+    }
+    row_values(n, m, A, x, w->ax);
+    for (int t = 0; t < *k; ++t) {
+        if (w->ws_row[t] >= 0)
+            w->row[w->ws_row[t]] = 1;
+        else if (w->bound[w->ws_var[t]] != 2)
+            w->bound[w->ws_var[t]] = w->ws_sign[t] < 0 ? -1 : 1;
+    }
+    for (int j = 0; j < n; ++j) { /* a start bound the guess left out is not in the set: the step decides */
+        int in_set = 0;
+        for (int t = 0; t < *k; ++t)
+            in_set |= w->ws_var[t] == j;
+        if (!in_set)
+            w->bound[j] = 0;
+    }
+    return 1;
+}
+
 int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
                    const double *H, const double *g, const double *A, const double *b,
                    const double *lb, const double *ub, double *x)
 {
+    return ehopt_qp_solve_guess(w, opt, n, m, H, g, A, b, lb, ub, 0, 0, x);
+}
+
+int ehopt_qp_solve_guess(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
+                         const double *H, const double *g, const double *A, const double *b,
+                         const double *lb, const double *ub, const int *guess_bound,
+                         const int *guess_row, double *x)
+{
     w->iter = 0;
     w->n_active = 0;
+    w->warm = 0;
     if (n < 1 || n > EHOPT_QP_NMAX || m < 0 || m > EHOPT_QP_MMAX)
         return EHOPT_QP_BAD_SIZE;
     double gmax = 0.0, anorm = 0.0;
@@ -191,11 +325,31 @@ int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
     if (factor(w, n, H) != 0)
         return EHOPT_QP_SINGULAR;
     int k = 0; /* working-set size: the first k columns of J span L^-1 C' */
-    for (int j = 0; j < n; ++j) {
-        if (w->bound[j] != 0 && add_constraint(w, n, &k, 0, m, j, -1, w->bound[j] == -1 ? -1.0 : 1.0) != 0)
-            return EHOPT_QP_SINGULAR;
-    }
     int at_minimiser = 0; /* the last step was a full one: x minimises on the working set */
+    if (guess_bound != 0 || guess_row != 0) {
+        for (int j = 0; j < n; ++j)
+            w->x0[j] = x[j];
+        if (try_guess(w, n, m, H, g, A, b, lb, ub, guess_bound, guess_row, w->x0, x, &k)) {
+            w->warm = 1;
+            at_minimiser = 1;
+        } else { /* back to the start and its bounds */
+            for (int j = 0; j < n; ++j) {
+                x[j] = w->x0[j];
+                w->bound[j] = (x[j] == lb[j]) ? (lb[j] == ub[j] ? 2 : -1) : (x[j] == ub[j] ? 1 : 0);
+            }
+            row_values(n, m, A, x, w->ax);
+            if (factor(w, n, H) != 0)
+                return EHOPT_QP_SINGULAR;
+            k = 0;
+        }
+    }
+    if (!w->warm) {
+        for (int j = 0; j < n; ++j) {
+            if (w->bound[j] != 0 &&
+                add_constraint(w, n, &k, 0, m, j, -1, w->bound[j] == -1 ? -1.0 : 1.0) != 0)
+                return EHOPT_QP_SINGULAR;
+        }
+    }
     for (int iter = 0; iter < opt->max_iter; ++iter) {
         w->iter = iter + 1;
         for (int j = 0; j < n; ++j) {

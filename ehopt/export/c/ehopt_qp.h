@@ -31,9 +31,31 @@
 
 #ifndef EHOPT_QP_NMAX
 #define EHOPT_QP_NMAX 64
+/* The same, from a guess of the working set (e.g. the previous sample's, shifted):
+ * guess_bound[j] = -1 / +1 guesses variable j at its lower / upper bound (0: not),
+ * guess_row[i] = 1 guesses row i active (either pointer may be 0: none). The minimiser
+ * on the guessed set (from the start x) is the starting point when it satisfies every
+ * constraint (w->warm = 1); otherwise the solve starts from x as ehopt_qp_solve does.
+ * Either way the answer is the QP's unique solution; only the iterations differ. */
+int ehopt_qp_solve_guess(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
+                         const double *H, const double *g, const double *A, const double *b,
+                         const double *lb, const double *ub, const int *guess_bound,
+                         const int *guess_row, double *x);
+
 #endif
 #ifndef EHOPT_QP_MMAX
 #define EHOPT_QP_MMAX 128
+/* The same, from a guess of the working set (e.g. the previous sample's, shifted):
+ * guess_bound[j] = -1 / +1 guesses variable j at its lower / upper bound (0: not),
+ * guess_row[i] = 1 guesses row i active (either pointer may be 0: none). The minimiser
+ * on the guessed set (from the start x) is the starting point when it satisfies every
+ * constraint (w->warm = 1); otherwise the solve starts from x as ehopt_qp_solve does.
+ * Either way the answer is the QP's unique solution; only the iterations differ. */
+int ehopt_qp_solve_guess(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
+                         const double *H, const double *g, const double *A, const double *b,
+                         const double *lb, const double *ub, const int *guess_bound,
+                         const int *guess_row, double *x);
+
 #endif
 
 #define EHOPT_QP_OK 0             /* converged: KKT conditions hold to the tolerances */
@@ -53,6 +75,7 @@ typedef struct {
     /* result */
     int iter;                        /* iterations of the last solve */
     int n_active;                    /* working-set size at the solution */
+    int warm;                        /* 1: the last solve started from its working-set guess */
     int bound[EHOPT_QP_NMAX];        /* -1 at lower, +1 at upper, 0 free */
     int row[EHOPT_QP_MMAX];          /* 1 if the row is in the working set */
     double lam_row[EHOPT_QP_MMAX];   /* row multipliers at the solution (>= 0) */
@@ -68,6 +91,8 @@ typedef struct {
     double q[EHOPT_QP_NMAX];
     double p[EHOPT_QP_NMAX];
     double ax[EHOPT_QP_MMAX];
+    double x0[EHOPT_QP_NMAX];       /* the start, kept while a guess is tried */
+    double axw[EHOPT_QP_MMAX];      /* row values at a guess's minimiser */
 } ehopt_qp_work;
 
 /* Default options: 200 iterations, tol_feas 1e-9, tol_dual 1e-12. */
@@ -79,5 +104,16 @@ ehopt_qp_options ehopt_qp_default_options(void);
 int ehopt_qp_solve(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
                    const double *H, const double *g, const double *A, const double *b,
                    const double *lb, const double *ub, double *x);
+
+/* The same, from a guess of the working set (e.g. the previous sample's, shifted):
+ * guess_bound[j] = -1 / +1 guesses variable j at its lower / upper bound (0: not),
+ * guess_row[i] = 1 guesses row i active (either pointer may be 0: none). The minimiser
+ * on the guessed set (from the start x) is the starting point when it satisfies every
+ * constraint (w->warm = 1); otherwise the solve starts from x as ehopt_qp_solve does.
+ * Either way the answer is the QP's unique solution; only the iterations differ. */
+int ehopt_qp_solve_guess(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
+                         const double *H, const double *g, const double *A, const double *b,
+                         const double *lb, const double *ub, const int *guess_bound,
+                         const int *guess_row, double *x);
 
 #endif
