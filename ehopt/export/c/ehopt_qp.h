@@ -31,31 +31,9 @@
 
 #ifndef EHOPT_QP_NMAX
 #define EHOPT_QP_NMAX 64
-/* The same, from a guess of the working set (e.g. the previous sample's, shifted):
- * guess_bound[j] = -1 / +1 guesses variable j at its lower / upper bound (0: not),
- * guess_row[i] = 1 guesses row i active (either pointer may be 0: none). The minimiser
- * on the guessed set (from the start x) is the starting point when it satisfies every
- * constraint (w->warm = 1); otherwise the solve starts from x as ehopt_qp_solve does.
- * Either way the answer is the QP's unique solution; only the iterations differ. */
-int ehopt_qp_solve_guess(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
-                         const double *H, const double *g, const double *A, const double *b,
-                         const double *lb, const double *ub, const int *guess_bound,
-                         const int *guess_row, double *x);
-
 #endif
 #ifndef EHOPT_QP_MMAX
 #define EHOPT_QP_MMAX 128
-/* The same, from a guess of the working set (e.g. the previous sample's, shifted):
- * guess_bound[j] = -1 / +1 guesses variable j at its lower / upper bound (0: not),
- * guess_row[i] = 1 guesses row i active (either pointer may be 0: none). The minimiser
- * on the guessed set (from the start x) is the starting point when it satisfies every
- * constraint (w->warm = 1); otherwise the solve starts from x as ehopt_qp_solve does.
- * Either way the answer is the QP's unique solution; only the iterations differ. */
-int ehopt_qp_solve_guess(ehopt_qp_work *w, const ehopt_qp_options *opt, int n, int m,
-                         const double *H, const double *g, const double *A, const double *b,
-                         const double *lb, const double *ub, const int *guess_bound,
-                         const int *guess_row, double *x);
-
 #endif
 
 #define EHOPT_QP_OK 0             /* converged: KKT conditions hold to the tolerances */
