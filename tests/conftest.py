@@ -28,3 +28,10 @@ def make_study():
         return folder
 
     return make
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that copies the committed tuning study (``make_study``) reads ``results/``."""
+    for item in items:
+        if "make_study" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.committed)

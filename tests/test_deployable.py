@@ -213,6 +213,7 @@ def test_bad_implementation_values_name_the_key(text, needle):
 # ----------------------------------------------------------------------------- committed
 
 
+@pytest.mark.committed
 def test_committed_deployable_design_matches_the_code():
     """The committed design re-simulated on the exact sampled loop (nominal, no noise), its
     certificate's size and bound, and the trade-off rows' consistency."""

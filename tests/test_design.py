@@ -200,6 +200,7 @@ def test_linear_view_matches_loop_margins(session, op):
         assert len(out["locus"]["branches"]) == 4
 
 
+@pytest.mark.committed
 def test_landscape_is_the_saved_one_for_the_study_and_computed_otherwise(session):
     st = session.initial_state()
     out = session.landscape(st)
@@ -226,6 +227,7 @@ def test_landscape_is_the_saved_one_for_the_study_and_computed_otherwise(session
     assert ok is None or ok == pytest.approx(worst, rel=1e-6)
 
 
+@pytest.mark.committed
 def test_markers_come_from_the_saved_results(session):
     mk = session.markers()
     pd = read_summary(TUNE)["pd"]

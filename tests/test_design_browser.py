@@ -261,6 +261,7 @@ def test_latency_of_slider_moves_and_a_screenshot(page, tmp_path):
     assert (tmp_path / "screenshot.png").stat().st_size > 50_000
 
 
+@pytest.mark.committed
 def test_committed_latency_record_is_from_the_page():
     path = ROOT / "results" / "design" / "latency.json"
     rec = json.loads(path.read_text())

@@ -140,6 +140,7 @@ def test_c_step_with_delay_compensation_matches_python(tmp_path):
     assert phases.shape == (len(res_c.u), 3) and np.all(phases > 0)  # timers compiled in
 
 
+@pytest.mark.committed
 def test_config_from_the_committed_study_is_its_nmpc():
     from pathlib import Path
 

@@ -231,6 +231,7 @@ def test_report_states_the_saved_numbers(regenerated):
             assert o["operating_point"]["name"] in text
 
 
+@pytest.mark.committed
 def test_committed_reports_are_current():
     """The committed report.md is what the current builders make of the committed summary."""
     for name in GENERATED:
@@ -345,6 +346,7 @@ _PAPER_REFS = {
 }
 
 
+@pytest.mark.committed
 @pytest.mark.parametrize("scenario", sorted(_PAPER_REFS))
 def test_committed_paper_metrics_match_the_code(scenario):
     s = read_summary(RESULTS / "paper")
@@ -379,6 +381,7 @@ def _assert_poles(new, old, what):
     assert np.all(np.abs(np.sort_complex(new) - old) <= LINEAR_REL * scale), what
 
 
+@pytest.mark.committed
 def test_committed_linearization_matches_the_code():
     s = read_summary(RESULTS / "linearize")
     params = load_preset("paper")
@@ -405,6 +408,7 @@ def test_committed_linearization_matches_the_code():
         _close(hyd.delta_h, rec["delta_h"], 0.0, LINEAR_REL, f"{name} delta_h")
 
 
+@pytest.mark.committed
 def test_committed_time_optimal_pd_and_bounds_match_the_code():
     """The PD comparison re-simulated, and the flow bounds from their stated formulas."""
     s = read_summary(RESULTS / "time_optimal")
@@ -430,6 +434,7 @@ def test_committed_time_optimal_pd_and_bounds_match_the_code():
         assert row["rise_time_s"] >= row["slew_bound_s"]  # the limit respects its lower bound
 
 
+@pytest.mark.committed
 def test_committed_mpc_compare_pd_rows_match_the_code():
     """The analog PD rows of the MPC comparison, re-simulated on the exact plant."""
     s = read_summary(RESULTS / "mpc_compare")
@@ -457,6 +462,7 @@ def test_committed_mpc_compare_pd_rows_match_the_code():
         _close(tr["iae"], old["iae"], 1e-12, INTEGRAL_REL, f"{name} PD iae")
 
 
+@pytest.mark.committed
 def test_committed_identify_records_are_the_exact_model_plus_the_stated_noise():
     """fast_step.csv minus a fresh exact simulation is white noise of the stated size."""
     s = read_summary(RESULTS / "identify")
@@ -479,6 +485,7 @@ def test_committed_identify_records_are_the_exact_model_plus_the_stated_noise():
         assert abs(np.mean(noise)) < 5 * sigma / np.sqrt(n), col
 
 
+@pytest.mark.committed
 def test_committed_tune_pd_design_matches_the_code():
     """The certified PD (and the P baseline's last iterate) re-simulated on the exact plant,
     the time-optimal ratios and the margins recomputed from the saved gains."""
@@ -511,6 +518,7 @@ def test_committed_tune_pd_design_matches_the_code():
     assert m["phase_margin_deg"] >= s["options"]["phase_margin_deg"] - 1e-6
 
 
+@pytest.mark.committed
 def test_committed_robustness_worst_cases_match_the_code():
     """Each design's worst draws re-simulated on the exact simulator from their saved
     parameters, against the exact re-check the study saved beside the batch numbers."""

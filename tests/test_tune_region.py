@@ -212,6 +212,7 @@ def test_studies_without_the_section_are_unchanged():
     assert parse_study(DEFAULT_STUDY_TOML, "<default>") == study
 
 
+@pytest.mark.committed
 def test_committed_identify_summary_gives_the_region_it_holds():
     text = _UP + f'\n[confidence_region]\nfile = "{IDENTIFY}"\nexperiment = "fast_step"\n'
     study = parse_study(text + 'parameters = ["Le", "Tc"]\n', "s.toml")

@@ -1,0 +1,60 @@
+"""The README's two commands in order, on a fresh copy of the repository.
+
+The main job (``python studies/tune_pd.py``) rewrites ``results/tune_pd``; every test
+that reads a committed result (marker ``committed``) must still pass after it, since a
+new user runs the main job first and the tests second. The copy holds the repository's
+files as they stand (tracked and new, not ignored), so the check covers the code under
+test, uncommitted edits included; ``PYTHONPATH`` points the study and the tests at the
+copy's package.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _copy_worktree(dest: Path) -> None:
+    listed = subprocess.run(
+        ["git", "-C", str(ROOT), "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+        capture_output=True,
+        check=True,
+    ).stdout.decode()
+    for rel in filter(None, listed.split("\0")):
+        src = ROOT / rel
+        if src.is_file():  # a file deleted in the work tree but still in the index is skipped
+            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dest / rel)
+
+
+@pytest.mark.slow
+def test_main_job_then_the_committed_result_tests_pass(tmp_path):
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("needs the repository's git metadata to list its files")
+    clone = tmp_path / "clone"
+    _copy_worktree(clone)
+    env = {**os.environ, "PYTHONPATH": str(clone), "MPLBACKEND": "Agg"}
+    before = json.loads((clone / "results" / "tune_pd" / "summary.json").read_text())
+    job = subprocess.run(
+        [sys.executable, "studies/tune_pd.py", "--quiet"],
+        cwd=clone, env=env, capture_output=True, text=True, timeout=1200,
+    )  # fmt: skip
+    assert job.returncode == 0, job.stdout + job.stderr
+    after = json.loads((clone / "results" / "tune_pd" / "summary.json").read_text())
+    assert after["provenance"]["date_utc"] != before["provenance"]["date_utc"]  # it did rewrite
+    suite = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-m", "committed", "-n", "0", "-p",
+         "no:cacheprovider", "tests"],
+        cwd=clone, env=env, capture_output=True, text=True, timeout=1800,
+    )  # fmt: skip
+    tail = suite.stdout[-3000:]
+    assert suite.returncode == 0, tail + suite.stderr[-2000:]
+    assert " passed" in tail and " failed" not in tail, tail
