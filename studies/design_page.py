@@ -21,9 +21,8 @@ import os
 import sys
 from pathlib import Path
 
-from ehopt.cli.common import write_atomic
 from ehopt.design.probe import launch, measure_latency, start_server, stop_server, wait_ready
-from ehopt.io import jsonable, provenance
+from ehopt.io import jsonable, provenance, write_file
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "results" / "design"
@@ -73,11 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         "cpus": os.cpu_count(),
         "provenance": provenance("design_page"),
     }
-    write_atomic(args.out / "screenshot.png", lambda p: p.write_bytes(shot))
-    write_atomic(args.out / "latency.json",
-                 lambda p: p.write_text(json.dumps(jsonable(record), indent=2) + "\n"))  # fmt: skip
-    for name in ("screenshot.png", "latency.json"):
-        (args.out / name).chmod(0o644)  # mkstemp made them private
+    write_file(args.out / "screenshot.png", shot)  # atomic, the umask's mode
+    write_file(args.out / "latency.json", json.dumps(jsonable(record), indent=2) + "\n")
     print(f"design_page: {args.moves} Kp slider moves: latency p50 {lat['p50_ms']:.0f} ms, "
           f"p95 {lat['p95_ms']:.0f} ms, max {lat['max_ms']:.0f} ms (target p95 <= "
           f"{TARGET_P95_MS:g} ms); load average {load[0]:.2f}")  # fmt: skip

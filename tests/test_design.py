@@ -127,7 +127,7 @@ def test_overrides_apply_to_every_scenario_and_the_linear_plant(session):
     assert session.params(st).u_max == 2.0
 
 
-def test_step_view_is_the_exact_simulation(session, capsys):
+def test_step_view_is_the_exact_simulation(session, capsys, tmp_path):
     st = session.parse(raw(session, kp="12.5", kd="7.25", amp1="-0.4"))
     out = session.step(st)
     assert out["state"]["kp"] == 12.5
@@ -141,12 +141,12 @@ def test_step_view_is_the_exact_simulation(session, capsys):
         assert block["n"] == len(ref.t)
     # and what `ehopt simulate` prints for the same gains and step
     code = cli.main(["simulate", "--kp", "12.5", "--kd", "7.25", "--amplitude", "-0.4",
-                     "--t-final", "1", "--json", "--out", "/dev/null"])  # fmt: skip
+                     "--t-final", "1", "--json", "--out", str(tmp_path / "run.csv")])  # fmt: skip
     printed = json.loads(capsys.readouterr().out)
     assert code == 0 and printed["metrics"] == out["scenarios"][1]["metrics"]
 
 
-def test_sampled_delayed_controller_is_the_sampled_simulation(session, capsys):
+def test_sampled_delayed_controller_is_the_sampled_simulation(session, capsys, tmp_path):
     st = session.parse(raw(session, kp="20", kd="12", impl={"ts": "0.002", "delay": "1"}))
     assert st.implementation.sample_time_s == 0.002 and st.implementation.delay_samples == 1
     out = session.step(st)
@@ -156,7 +156,7 @@ def test_sampled_delayed_controller_is_the_sampled_simulation(session, capsys):
     assert out["scenarios"][0]["metrics"] == ref
     code = cli.main(["simulate", "--kp", "20", "--kd", "12", "--amplitude", "1", "--t-final",
                      "1", "--sample-time", "0.002", "--delay-samples", "1", "--json",
-                     "--out", "/dev/null"])  # fmt: skip
+                     "--out", str(tmp_path / "run.csv")])  # fmt: skip
     assert code == 0 and json.loads(capsys.readouterr().out)["metrics"] == ref
     analog = session.step(session.parse(raw(session, kp="20", kd="12")))
     assert analog["scenarios"][0]["metrics"] != ref  # the delay shows

@@ -67,11 +67,21 @@ def page(browser, server):
     p.close()
 
 
-def simulate_json(kp: str, kd: str, amplitude: float, capsys, extra=()) -> dict:
-    code = cli.main(["simulate", "--kp", kp, "--kd", kd, "--amplitude", str(amplitude),
-                     "--t-final", "1", "--json", "--out", "/dev/null", *extra])  # fmt: skip
-    assert code == 0
-    return json.loads(capsys.readouterr().out)["metrics"]
+@pytest.fixture
+def simulate_json(capsys, tmp_path):
+    """``simulate_json(kp, kd, amplitude, extra=())``: the metrics `ehopt simulate --json` prints.
+
+    The CSV goes into the test's own temporary folder.
+    """
+
+    def run(kp: str, kd: str, amplitude: float, extra=()) -> dict:
+        code = cli.main(["simulate", "--kp", kp, "--kd", kd, "--amplitude", str(amplitude),
+                         "--t-final", "1", "--json", "--out", str(tmp_path / "simulate.csv"),
+                         *extra])  # fmt: skip
+        assert code == 0
+        return json.loads(capsys.readouterr().out)["metrics"]
+
+    return run
 
 
 def shown(page, i: int, key: str) -> tuple[str, float | None]:
@@ -80,13 +90,13 @@ def shown(page, i: int, key: str) -> tuple[str, float | None]:
     return cell.inner_text(), None if value is None else float(value)
 
 
-def check_metrics_equal_simulate(page, capsys) -> None:
+def check_metrics_equal_simulate(page, simulate_json) -> None:
     kp, kd = page.locator("#in-kp").input_value(), page.locator("#in-kd").input_value()
     assert page.locator("#metrics").get_attribute("data-kp") == kp
     ts, delay = (page.locator(f"#in-impl\\.{k}").input_value() for k in ("ts", "delay"))
     extra = () if float(ts) == 0 else ("--sample-time", ts, "--delay-samples", delay)
     for i, amp in enumerate((1.0, -0.65)):
-        want = simulate_json(kp, kd, amp, capsys, extra)
+        want = simulate_json(kp, kd, amp, extra)
         for key, name, unit in (("rise", "rise_time_s", 1e3), ("overshoot", "overshoot_pct", 1),
                                 ("final_error", "final_error_pct", 1),
                                 ("settling", "settling_time_s", 1e3)):  # fmt: skip
@@ -96,18 +106,18 @@ def check_metrics_equal_simulate(page, capsys) -> None:
             assert shown_number == pytest.approx(unit * want[name], rel=6e-4, abs=1e-12), text
 
 
-def test_slider_move_shows_what_ehopt_simulate_prints(page, capsys):
+def test_slider_move_shows_what_ehopt_simulate_prints(page, simulate_json):
     before = page.locator("#in-kp").input_value()
     move_slider(page, "kp", 3, "ArrowLeft")
     assert page.locator("#in-kp").input_value() != before
-    check_metrics_equal_simulate(page, capsys)
+    check_metrics_equal_simulate(page, simulate_json)
     move_slider(page, "kd", 40, "ArrowLeft")  # less damping: overshoot
-    check_metrics_equal_simulate(page, capsys)
+    check_metrics_equal_simulate(page, simulate_json)
     text, value = shown(page, 0, "overshoot")
     assert value > 0.01 and page.locator("#m-0-overshoot").get_attribute("class") == "bad"
 
 
-def test_sample_time_and_delay_show_the_sampled_loop(page, capsys):
+def test_sample_time_and_delay_show_the_sampled_loop(page, simulate_json):
     drawn = page.evaluate("window.ehoptDesign.drawn()")
     move_slider(page, "impl.ts", 5)  # 0 -> 1 ms (TS_CHOICES)
     move_slider(page, "impl.delay", 1)
@@ -115,7 +125,7 @@ def test_sample_time_and_delay_show_the_sampled_loop(page, capsys):
     assert page.locator("#in-impl\\.delay").input_value() == "1"
     assert page.evaluate("window.ehoptDesign.drawn()") >= drawn + 2
     assert "sampled at 1000 Hz" in page.locator("#status").inner_text()
-    check_metrics_equal_simulate(page, capsys)
+    check_metrics_equal_simulate(page, simulate_json)
     field = page.locator("#in-impl\\.ts")
     field.fill("0.0003")
     field.press("Enter")
@@ -124,7 +134,7 @@ def test_sample_time_and_delay_show_the_sampled_loop(page, capsys):
     move_slider(page, "impl.delay", 1, "ArrowLeft")
     move_slider(page, "impl.ts", 5, "ArrowLeft")  # back to the analog loop
     assert page.locator("#in-impl\\.ts").input_value() == "0"
-    check_metrics_equal_simulate(page, capsys)
+    check_metrics_equal_simulate(page, simulate_json)
 
 
 def test_root_locus_and_bode_follow_the_gains_and_the_operating_point(page):
@@ -148,14 +158,14 @@ def test_root_locus_and_bode_follow_the_gains_and_the_operating_point(page):
         assert f"PM {want.phase_margin_deg:.3g}" in page.locator("#margins").inner_text()
 
 
-def test_clicking_the_landscape_moves_the_gains_there(page, capsys):
+def test_clicking_the_landscape_moves_the_gains_there(page, simulate_json):
     drawn = page.evaluate("window.ehoptDesign.drawn()")
     at = page.evaluate("window.ehoptDesign.landscapePoint(10, 7)")
     page.mouse.click(at["x"], at["y"])
     page.wait_for_function(f"window.ehoptDesign.drawn() > {drawn}")
     kp, kd = (float(page.locator(f"#in-{k}").input_value()) for k in ("kp", "kd"))
     assert kp == pytest.approx(10, rel=0.02) and kd == pytest.approx(7, rel=0.02)
-    check_metrics_equal_simulate(page, capsys)
+    check_metrics_equal_simulate(page, simulate_json)
     assert "saved" in page.locator("#land-status").inner_text()
 
 
@@ -192,7 +202,7 @@ def test_bad_input_shows_a_message_and_keeps_the_last_good_state(page):
     assert page.locator("#metrics").get_attribute("data-kp") == "20"
 
 
-def test_two_tabs_at_once(browser, server, page, capsys):
+def test_two_tabs_at_once(browser, server, page, simulate_json):
     other = browser.new_page(viewport={"width": 1300, "height": 1000})
     try:
         other.goto(server)
@@ -200,13 +210,13 @@ def test_two_tabs_at_once(browser, server, page, capsys):
         move_slider(other, "kd", 30, "ArrowRight")
         move_slider(page, "kp", 5, "ArrowRight")
         assert other.locator("#in-kd").input_value() != page.locator("#in-kd").input_value()
-        check_metrics_equal_simulate(other, capsys)
-        check_metrics_equal_simulate(page, capsys)
+        check_metrics_equal_simulate(other, simulate_json)
+        check_metrics_equal_simulate(page, simulate_json)
     finally:
         other.close()
 
 
-def test_tune_from_here_moves_the_sliders_to_the_result(page, capsys):
+def test_tune_from_here_moves_the_sliders_to_the_result(page, simulate_json):
     page.locator("#in-kp").fill("3")  # the study's own starting gains
     page.locator("#in-kp").press("Enter")
     page.locator("#in-kd").fill("3.5")
@@ -227,7 +237,7 @@ def test_tune_from_here_moves_the_sliders_to_the_result(page, capsys):
     page.wait_for_function(f"document.getElementById('metrics').dataset.kp === '{m.group(1)}'")
     assert page.locator("#in-kp").input_value() == m.group(1)
     assert page.locator("#in-kd").input_value() == m.group(2)
-    check_metrics_equal_simulate(page, capsys)
+    check_metrics_equal_simulate(page, simulate_json)
 
 
 def test_save_writes_a_study_file_for_the_gains(page, tmp_path):

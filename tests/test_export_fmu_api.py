@@ -12,7 +12,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import stat
 import subprocess
 import zipfile
 from pathlib import Path
@@ -258,7 +260,12 @@ def test_bad_input_is_refused_and_writes_nothing(tmp_path, capsys, make_study):
 def test_co_simulation_only(tmp_path):
     out = tmp_path / "cs.fmu"
     args = ["export", "fmu", "--kind", "plant", "--co-simulation-only"]
-    assert main([*args, "--out", str(out)]) == 0
+    old_mask = os.umask(0o022)
+    try:
+        assert main([*args, "--out", str(out)]) == 0
+    finally:
+        os.umask(old_mask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644  # the umask's mode, not mkstemp's 0o600
 
     md = read_model_description(str(out))
     assert md.coSimulation is not None and md.modelExchange is None

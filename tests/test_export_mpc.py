@@ -11,7 +11,9 @@ covers the growth of 1e-10 differences through the plant's stick/slip events).
 
 import ctypes
 import json
+import os
 import re
+import stat
 import subprocess
 
 import numpy as np
@@ -242,7 +244,13 @@ def test_non_empty_out_and_missing_compiler_are_refused(tmp_path, capsys, monkey
 def test_sources_only_without_a_compiler(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path / "empty-bin"))
     out = tmp_path / "src"
-    assert main(["export", "mpc", "--out", str(out), "--no-build", "--horizon", "8"]) == 0
+    old_mask = os.umask(0o022)
+    try:
+        assert main(["export", "mpc", "--out", str(out), "--no-build", "--horizon", "8"]) == 0
+    finally:
+        os.umask(old_mask)
     assert "#define EHOPT_MPC_HORIZON 8" in (out / "ehopt_mpc.h").read_text()
     assert not (out / "libehopt_mpc.so").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["src"]  # no temporary folder left
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755  # the umask's mode, not mkdtemp's 0o700
+    assert {stat.S_IMODE(p.stat().st_mode) for p in out.iterdir() if p.is_file()} == {0o644}

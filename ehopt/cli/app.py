@@ -21,8 +21,12 @@ help text, ends with ``parser.set_defaults(handler=run)``) and ``run(args) ->
 int``. Validate every option before any solver runs and raise
 `ehopt.cli.common.UsageError` naming the option and its value (exit 2);
 `ParameterError`, `ReferenceError` and `SimulationError` escaping a handler are
-reported on one line too (exit 2, 2 and 1). Write files with
-`ehopt.cli.common.write_atomic`. Then append the module to `COMMANDS`.
+reported on one line too (exit 2, 2 and 1). Write a single text file with
+`ehopt.cli.common.write_output` (``--out -`` is standard output; human-readable
+lines then go to `info_stream`, standard error) and anything else through
+`ehopt.io` (`write_file`, `write_results`), which never replaces a FIFO, device
+or symbolic link at the path; a folder-writing ``--out`` calls `reject_stdout`.
+Then append the module to `COMMANDS`.
 
 Exit codes: 0 success, 1 simulation/solver failure, 2 bad input.
 """

@@ -3,17 +3,24 @@
 A command module (``ehopt.cli.<name>``) declares ``NAME``, ``register(subparsers)``
 and ``run(args) -> int``; it validates every option before any solver runs and
 raises `UsageError` naming the option and its value (exit 2).
+
+Output: a single-file ``--out`` is checked by `check_out` and written by
+`write_output`; ``-`` means standard output, and the command's own lines then go
+to standard error (`info_stream`), ``--json`` being refused with it
+(`check_json_with_stdout`). Commands writing a folder or a binary file refuse
+``-`` (`reject_stdout`).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
-import tempfile
+import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TextIO
 
+from ehopt.io import open_output, output_file_problem
 from ehopt.model import references
 from ehopt.model.implementation import Implementation, ImplementationError
 from ehopt.model.params import ParameterError, Params, list_presets, load_preset
@@ -22,6 +29,7 @@ from ehopt.progress import Progress
 
 PROG = "ehopt"
 REFERENCE_KINDS = ("step", "sine", "ramp", "csv")
+STDOUT = "-"  # an --out value: standard output
 
 
 class UsageError(Exception):
@@ -103,16 +111,44 @@ def format_param(params: Params, name: str) -> str:
     return f"{name} = {getattr(params, name):g} {params.unit(name)} ({src.kind}{note})"
 
 
-def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Write a file through ``write(tmp_path)`` in the target folder, then rename into place."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+def is_stdout(path: Path | str | None) -> bool:
+    """Whether an ``--out`` value is ``-``: standard output."""
+    return path is not None and str(path) == STDOUT
+
+
+def reject_stdout(option: str, path: Path | str | None, what: str) -> None:
+    """`UsageError` for ``option -`` where the command writes ``what`` (a folder, binary)."""
+    if is_stdout(path):
+        raise UsageError(f"{option} -: standard output takes one text file; {what}")
+
+
+def write_output(path: Path, write: Callable[[TextIO], None]) -> None:
+    """Write a text file through ``write(handle)``: standard output for ``-``.
+
+    Any other path goes through `ehopt.io.open_output` (atomic onto a regular
+    file or a new path, the target of a symbolic link, a FIFO or device written
+    in place); ``write`` gets a handle opened with ``newline=""`` (for `csv`).
+    """
+    if is_stdout(path):
+        write(sys.stdout)
+        sys.stdout.flush()
+        return
+    with open_output(path, "w", newline="") as fh:
+        write(fh)
+
+
+def info_stream(out: Path | None) -> TextIO:
+    """Where a command prints its human-readable lines: stderr when the CSV goes to stdout."""
+    return sys.stderr if is_stdout(out) else sys.stdout
+
+
+def check_json_with_stdout(out: Path | None, json_flag: bool) -> None:
+    """`UsageError` for ``--out -`` with ``--json``: both would go to standard output."""
+    if json_flag and is_stdout(out):
+        raise UsageError(
+            "--out - with --json: both would go to standard output; write the CSV to a "
+            "file (--out FILE.csv) or drop --json"
+        )
 
 
 def check_finite(option: str, value: float | None) -> None:
@@ -224,12 +260,12 @@ def reference_from_args(args: argparse.Namespace) -> tuple[Reference, float]:
 
 
 def check_out(path: Path) -> Path:
-    if path.is_dir():
-        raise UsageError(f"--out {path}: is a directory, expected a CSV file name")
-    if not path.parent.is_dir():
-        raise UsageError(f"--out {path}: folder {str(path.parent)!r} does not exist")
-    if not os.access(path.parent, os.W_OK):
-        raise UsageError(f"--out {path}: folder {str(path.parent)!r} is not writable")
+    """A single-file ``--out``: ``-`` (standard output) or a path a file can be written at."""
+    if is_stdout(path):
+        return path
+    problem = output_file_problem(path)
+    if problem is not None:
+        raise UsageError(f"--out {path}: {problem}")
     return path
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -14,8 +13,10 @@ from ehopt.cli.common import (
     add_implementation_options,
     implementation_from_args,
     params_from_args,
+    reject_stdout,
 )
 from ehopt.cli.export_pd import warn_uncertified
+from ehopt.io import output_file_problem
 from ehopt.model.params import ParameterError, Params, list_presets, parse_assignment
 
 KIND = "fmu"
@@ -95,20 +96,26 @@ def register(subparsers) -> None:
         action="store_true",
         help="offer Co-Simulation only (default: Model Exchange as well)",
     )
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.fmu", help="FMU to write")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE.fmu",
+        help="FMU to write (a binary zip archive: - for standard output is refused)",
+    )
     add_implementation_options(p)
     p.set_defaults(handler=run)
 
 
 def _check_out(path: Path) -> Path:
-    if path.is_dir():
+    reject_stdout("--out", path, "an FMU is a binary zip archive: name a FILE.fmu")
+    problem = output_file_problem(path)
+    if problem is not None and path.is_dir():
         raise UsageError(f"--out {path}: is a directory, expected FILE.fmu")
     if path.suffix != ".fmu":
         raise UsageError(f"--out {path}: the file name must end in .fmu")
-    if not path.parent.is_dir():
-        raise UsageError(f"--out {path}: folder {str(path.parent)!r} does not exist")
-    if not os.access(path.parent, os.W_OK):
-        raise UsageError(f"--out {path}: folder {str(path.parent)!r} is not writable")
+    if problem is not None:
+        raise UsageError(f"--out {path}: {problem}")
     return path
 
 

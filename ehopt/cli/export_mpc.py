@@ -12,7 +12,7 @@ import json
 import math
 from pathlib import Path
 
-from ehopt.cli.common import UsageError, add_param_options, params_from_args
+from ehopt.cli.common import UsageError, add_param_options, params_from_args, reject_stdout
 from ehopt.io import dumps
 
 KIND = NAME = "mpc"
@@ -157,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
     for option, value in (("--kp", args.kp), ("--kd", args.kd)):
         if value is not None and not (math.isfinite(value) and value >= 0):
             raise UsageError(f"{option} {value}: must be a finite number >= 0")
+    reject_stdout("--out", args.out, "this command writes a folder: name a DIR")
     try:
         check_out_dir(args.out)
     except ValueError as err:

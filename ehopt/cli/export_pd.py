@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from ehopt.cli.common import UsageError
+from ehopt.cli.common import UsageError, reject_stdout
 
 KIND = "pd"
 SUMMARY = "the sampled PD law as C99 (ehopt_pd.h, ehopt_pd.c), gains and limits baked in"
@@ -66,6 +66,7 @@ def register(subparsers) -> None:
 
 def check_out_dir(path: Path) -> Path:
     """An output folder: existing, or creatable in an existing writable parent."""
+    reject_stdout("--out", path, "this command writes a folder: name a DIR")
     if path.exists() and not path.is_dir():
         raise UsageError(f"--out {path}: exists and is not a folder")
     parent = path if path.is_dir() else path.parent

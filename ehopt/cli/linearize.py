@@ -6,7 +6,13 @@ import argparse
 import math
 from pathlib import Path
 
-from ehopt.cli.common import UsageError, add_param_options, float_list, params_from_args
+from ehopt.cli.common import (
+    UsageError,
+    add_param_options,
+    float_list,
+    params_from_args,
+    reject_stdout,
+)
 
 NAME = "linearize"
 
@@ -81,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
     amplitudes = float_list("--amplitudes", args.amplitudes)
     frequencies = float_list("--frequencies", args.frequencies)
     out = args.out
+    reject_stdout("--out", out, "this command writes a folder: name a DIR")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: exists and is not a folder")
     if not out.resolve().parent.is_dir():

@@ -10,6 +10,7 @@ import argparse
 import csv
 import math
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -17,11 +18,14 @@ from ehopt.cli.common import (
     UsageError,
     add_param_options,
     add_reference_options,
+    check_json_with_stdout,
     check_out,
     check_samples,
+    info_stream,
+    is_stdout,
     params_from_args,
     reference_from_args,
-    write_atomic,
+    write_output,
 )
 from ehopt.io import dumps
 
@@ -115,7 +119,14 @@ def register(subparsers) -> None:
         help="the NMPC model ignores --set (plant/model mismatch experiments)",
     )
     p.add_argument(
-        "--out", type=Path, default=None, metavar="FILE.csv", help="CSV file to write (optional)"
+        "--out",
+        type=Path,
+        default=None,
+        metavar="FILE.csv",
+        help=(
+            "CSV file to write (optional); - writes it to standard output (the text summary "
+            "then goes to standard error; --json is refused with it)"
+        ),
     )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
     add_param_options(p)
@@ -142,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
     model_params = load_preset(args.preset) if args.model_nominal else plant_params
     ref, theta0 = reference_from_args(args)
     out = None if args.out is None else check_out(args.out)
+    check_json_with_stdout(out, args.json)
     try:
         ocp = OCPConfig(dt=args.dt, horizon=args.horizon, constraints=args.constraints)
         cfg = MPCConfig(
@@ -158,7 +170,7 @@ def run(args: argparse.Namespace) -> int:
     plant = SampledPlant(plant_params, args.dt, np.array([theta0 * plant_params.n, 0, 0, 0]))
     res = run_closed_loop(ctrl, plant, ref, args.t_final)
     if out is not None:
-        write_atomic(out, lambda tmp: _write_csv(res, tmp))
+        write_output(out, lambda fh: _write_csv(res, fh))
     kind = "step" if "step" in res.metrics else "tracking"
     metrics = res.metrics[kind]
     if args.json:
@@ -193,32 +205,37 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     st = res.metrics["solve_time_ms"]
+    info = info_stream(out)
     print(
         f"{ref.describe()}; NMPC {args.solver}, Ts = {1e3 * args.dt:g} ms, N = {args.horizon}, "
-        f"{args.constraints} no-overshoot constraints; exact plant, t = 0..{args.t_final:g} s"
+        f"{args.constraints} no-overshoot constraints; exact plant, t = 0..{args.t_final:g} s",
+        file=info,
     )
     if out is not None:
-        print(f"wrote {out} ({len(res.t)} rows; columns {', '.join(COLUMNS)})")
-    print(f"{kind} metrics:")
+        shown = "standard output" if is_stdout(out) else out
+        print(f"wrote {shown} ({len(res.t)} rows; columns {', '.join(COLUMNS)})", file=info)
+    print(f"{kind} metrics:", file=info)
     for key, value in metrics.items():
-        print(f"  {key:<18} {'n/a' if value is None else format(value, '.4g')}")
+        print(f"  {key:<18} {'n/a' if value is None else format(value, '.4g')}", file=info)
     print(
         f"solve time per sample: p50 {st['p50']:.3g} ms, p99 {st['p99']:.3g} ms, "
-        f"max {st['max']:.3g} ms (deadline {1e3 * cfg.deadline:g} ms)"
+        f"max {st['max']:.3g} ms (deadline {1e3 * cfg.deadline:g} ms)",
+        file=info,
     )
     print(
         f"samples {len(res.u)}: deadline misses {res.deadline_misses}, failures "
-        f"{res.failures}, fallbacks {res.fallbacks}"
+        f"{res.failures}, fallbacks {res.fallbacks}",
+        file=info,
     )
     return 0
 
 
-def _write_csv(res, path: Path) -> None:
-    with Path(path).open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(COLUMNS)
-        for k in range(len(res.t)):
-            last = k == len(res.u)
-            row = [res.t[k], res.ref[k], res.theta_load[k], *res.x[k, 1:]]
-            row += ["", ""] if last else [res.u[k], 1e3 * res.solve_times_s[k]]
-            writer.writerow([v if v == "" else f"{v:.10g}" for v in row])
+def _write_csv(res, fh: TextIO) -> None:
+    """The closed loop's CSV (columns `COLUMNS`) to the open text stream ``fh``."""
+    writer = csv.writer(fh)
+    writer.writerow(COLUMNS)
+    for k in range(len(res.t)):
+        last = k == len(res.u)
+        row = [res.t[k], res.ref[k], res.theta_load[k], *res.x[k, 1:]]
+        row += ["", ""] if last else [res.u[k], 1e3 * res.solve_times_s[k]]
+        writer.writerow([v if v == "" else f"{v:.10g}" for v in row])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
@@ -14,14 +15,17 @@ from ehopt.cli.common import (
     add_param_options,
     add_reference_options,
     check_finite,
+    check_json_with_stdout,
     check_out,
     check_samples,
     format_param,
     implementation_from_args,
+    info_stream,
+    is_stdout,
     param_rows,
     params_from_args,
     reference_from_args,
-    write_atomic,
+    write_output,
 )
 from ehopt.io import dumps
 from ehopt.model.params import Params
@@ -87,7 +91,16 @@ def register(subparsers) -> None:
     )
     add_param_options(p)
     add_implementation_options(p)
-    p.add_argument("--out", type=Path, required=True, metavar="FILE.csv", help="CSV file to write")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        metavar="FILE.csv",
+        help=(
+            "CSV file to write; - writes it to standard output (the text summary then goes to "
+            "standard error; --json is refused with it)"
+        ),
+    )
     p.add_argument(
         "--json",
         action="store_true",
@@ -120,20 +133,19 @@ def _eq8_flow_column(res: SimResult) -> np.ndarray:
 
 
 def _write_csv(res: SimResult, path: Path) -> int:
-    """Write the result's CSV atomically; returns the number of data rows."""
+    """Write the result's CSV to ``path`` (``-``: standard output); returns the data rows."""
     if res.form == "flow":
-        write_atomic(path, res.to_csv)
+        write_output(path, res.write_csv)
         return len(res.t)
     table = np.column_stack(
         [res.t, res.ref, res.theta_load, res.x[:, 1], res.x[:, 2], _eq8_flow_column(res), res.u]
     )
 
-    def write(tmp: Path) -> None:
-        lines = [",".join(CSV_COLUMNS)]
-        lines += [",".join(f"{v:.10g}" for v in row) for row in table]
-        tmp.write_text("\n".join(lines) + "\n")
+    def write(fh: TextIO) -> None:
+        fh.write(",".join(CSV_COLUMNS) + "\n")
+        fh.writelines(",".join(f"{v:.10g}" for v in row) + "\n" for row in table)
 
-    write_atomic(path, write)
+    write_output(path, write)
     return len(res.t)
 
 
@@ -211,6 +223,7 @@ def run(args: argparse.Namespace) -> int:
     params = params_from_args(args)
     ref, theta0 = reference_from_args(args)
     out = check_out(args.out)
+    check_json_with_stdout(out, args.json)
     implementation = implementation_from_args(args)
     if implementation is not None and args.form != "flow":
         raise UsageError(f"--form {args.form}: a sampled controller runs on the flow form")
@@ -276,19 +289,22 @@ def run(args: argparse.Namespace) -> int:
             end="",
         )
         return 0
+    info = info_stream(out)
     print(
         f"{ref.describe()}; kp = {res.kp:g}, kd = {res.kd:g}; exact model, {res.form} form; "
-        f"t = 0..{args.t_final:g} s, dt = {args.dt:g} s"
+        f"t = 0..{args.t_final:g} s, dt = {args.dt:g} s",
+        file=info,
     )
     if implementation is not None:
-        print(f"controller: {implementation.describe()}")
-    print(f"wrote {out} ({rows} rows; columns {', '.join(CSV_COLUMNS)})")
-    print("parameters (assumed or set here):")
+        print(f"controller: {implementation.describe()}", file=info)
+    shown_out = "standard output" if is_stdout(out) else out
+    print(f"wrote {shown_out} ({rows} rows; columns {', '.join(CSV_COLUMNS)})", file=info)
+    print("parameters (assumed or set here):", file=info)
     for name in shown_params:
-        print(f"  {format_param(params, name)}")
-    print(f"breakaway valve voltage Tc*Le/(Vm*|Kx|) = {params.breakaway_voltage:.4g} V")
-    print(f"friction stick/slip events: {len(res.events)}")
-    print("\n".join(_metric_lines(kind, metrics)))
+        print(f"  {format_param(params, name)}", file=info)
+    print(f"breakaway valve voltage Tc*Le/(Vm*|Kx|) = {params.breakaway_voltage:.4g} V", file=info)
+    print(f"friction stick/slip events: {len(res.events)}", file=info)
+    print("\n".join(_metric_lines(kind, metrics)), file=info)
     return 0
 
 

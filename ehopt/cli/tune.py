@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ehopt.cli.common import UsageError, add_progress_options, progress_from_args
+from ehopt.cli.common import UsageError, add_progress_options, progress_from_args, reject_stdout
 
 NAME = "tune"
 
@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from ehopt.tuning.study import run as run_study
     from ehopt.tuning.study_file import StudyError, default_study, load_study
 
+    reject_stdout("--out", args.out, "this command writes a folder: name a DIR")
     try:
         study = load_study(args.study) if args.study is not None else default_study()
     except StudyError as err:

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-import os
-import tempfile
 import textwrap
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import ehopt
+from ehopt.io import write_files
 
 __all__ = ["c_double", "comment_block", "generator_line", "write_files_atomic"]
 
@@ -62,23 +61,9 @@ def generator_line(command: str) -> str:
 def write_files_atomic(folder: str | Path, files: Mapping[str, str | bytes]) -> list[Path]:
     """Write ``{name: content}`` into ``folder``: every file complete, or none of them.
 
-    Each file goes to a temporary sibling first; only when all are written are they
-    renamed into place, so a failure leaves nothing new behind.
+    `ehopt.io.write_files`: each file goes to a temporary sibling first; only when
+    all are written are they renamed into place, so a failure leaves nothing new
+    behind. A replaced file keeps its mode, a new one gets the umask's; a symbolic
+    link stays a link (its target is written); a FIFO or device is written in place.
     """
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise FileNotFoundError(f"folder {str(folder)!r} does not exist")
-    temps: dict[str, str] = {}
-    try:
-        for name, content in files.items():
-            fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=folder)
-            temps[name] = tmp
-            with os.fdopen(fd, "wb" if isinstance(content, bytes) else "w") as fh:
-                fh.write(content)
-        for name, tmp in temps.items():
-            os.replace(tmp, folder / name)
-    except BaseException:
-        for tmp in temps.values():
-            Path(tmp).unlink(missing_ok=True)
-        raise
-    return [folder / name for name in files]
+    return write_files(folder, files)

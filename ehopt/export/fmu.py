@@ -47,9 +47,10 @@ from pathlib import Path
 import casadi as ca
 
 from ehopt.export.cbuild import C99_FLAGS, compile_shared
-from ehopt.export.cwrite import comment_block, generator_line, write_files_atomic
+from ehopt.export.cwrite import comment_block, generator_line
 from ehopt.export.design import Design
 from ehopt.export.fmu_variables import config_header, fmu_variables, model_description
+from ehopt.io import output_file_problem, write_file
 from ehopt.model import nonlinear as nl
 from ehopt.model.params import Params
 from ehopt.model.servo import STATE_SCALE, controller_voltage, param_symbols, servo_model
@@ -172,7 +173,11 @@ def build_fmu(
     model_exchange: bool = True,
     command: str = "ehopt.export.fmu.build_fmu",
 ) -> FMUExport:
-    """Generate, compile and zip an FMU; write it to ``out`` atomically.
+    """Generate, compile and zip an FMU; write it to ``out`` by `ehopt.io.write_file`.
+
+    Atomic onto a regular file or a new path (a replaced file keeps its mode, a new
+    one gets the umask's), written to a symbolic link's target, in place onto a
+    FIFO or device.
 
     Parameters
     ----------
@@ -189,8 +194,9 @@ def build_fmu(
 
     Raises
     ------
-    ValueError for a bad kind, a missing or superfluous design, or an output folder
-    that does not exist; `ehopt.export.cbuild.CompileError` if compiling fails.
+    ValueError for a bad kind, a missing or superfluous design, or an ``out`` no file
+    can be written at (a directory, a missing folder; the message names ``out``);
+    `ehopt.export.cbuild.CompileError` if compiling fails.
     """
     if kind not in FMU_KINDS:
         raise ValueError(f"kind = {kind!r}: must be one of {', '.join(FMU_KINDS)}")
@@ -198,8 +204,9 @@ def build_fmu(
         need = "needs a design (gains)" if design is None else "takes no controller design"
         raise ValueError(f"kind = {kind!r} {need}")
     out = Path(out)
-    if not out.parent.is_dir():
-        raise ValueError(f"output folder {str(out.parent)!r} does not exist")
+    problem = output_file_problem(out)
+    if problem is not None:
+        raise ValueError(f"output {str(out)!r}: {problem}")
     wall = time.perf_counter()
     implementation = design.implementation if design is not None and design.sampled else None
     reals, integers = fmu_variables(
@@ -256,7 +263,7 @@ def build_fmu(
             for name, text in sources.items():
                 zf.writestr(f"sources/{name}", text)
     data = archive.getvalue()
-    write_files_atomic(out.parent, {out.name: data})
+    write_file(out, data)
     interfaces = ("ModelExchange", "CoSimulation") if model_exchange else ("CoSimulation",)
     stats = {
         "wall_time_s": time.perf_counter() - wall,

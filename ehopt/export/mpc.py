@@ -42,7 +42,6 @@ import hashlib
 import os
 import shutil
 import subprocess
-import tempfile
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -50,6 +49,7 @@ from pathlib import Path
 
 import casadi as ca
 
+from ehopt.io import output_folder
 from ehopt.model.implementation import DEPLOYABLE
 from ehopt.model.params import Params, load_preset
 from ehopt.model.servo import Smoothing
@@ -354,8 +354,10 @@ def export_mpc(
 ) -> MPCExport:
     """Write the C folder ``out`` (absent or empty) and build it; atomic: all or nothing.
 
-    The sources are written and built in a temporary sibling folder, which is
-    renamed to ``out`` only once everything succeeded.
+    The sources are written and built in a temporary sibling folder
+    (`ehopt.io.output_folder`: the umask's mode), which is renamed to ``out`` only
+    once everything succeeded; a symbolic link at ``out`` stays a link (its target
+    folder is written).
 
     Raises
     ------
@@ -369,20 +371,13 @@ def export_mpc(
             "no C compiler: gcc and make must be on PATH to build the folder "
             "(write the sources only with --no-build)"
         )
-    parent = out.resolve().parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=parent))
-    try:
+    # an empty folder at ``out`` (checked) is replaced by the finished one, never a full one
+    with output_folder(out, only_empty=True) as tmp:
         start = time.perf_counter()
         files = write_sources(tmp, params, config, provenance=provenance, estimator=estimator)
         generated = time.perf_counter()
         library = build(tmp) if build_it else None
         built = time.perf_counter()
-        if out.is_dir():
-            out.rmdir()  # empty (checked): replaced by the finished folder
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     lib = None if library is None else out / library.name
     return MPCExport(
         out.resolve(),

@@ -4,7 +4,9 @@ A `Report` is plain data (sections of text, tables, figures, equations) built
 from saved results only; nothing here solves or simulates. Figures are PNG
 bytes embedded as base64 data URIs, equations are rendered to PNG with
 matplotlib's mathtext, so the HTML needs no network and no LaTeX to view.
-The Markdown twin links the PNG files that sit beside it.
+The Markdown twin links the PNG files that sit beside it. Both are written by
+`ehopt.io.write_file` (atomic; a replaced file keeps its mode, a new one gets the
+umask's).
 """
 
 from __future__ import annotations
@@ -12,10 +14,10 @@ from __future__ import annotations
 import base64
 import html
 import io
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from ehopt.io import write_file
 
 
 @dataclass(frozen=True)
@@ -203,22 +205,11 @@ def render_markdown(report: Report) -> str:
     return "\n\n".join(parts) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_report(report: Report, out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``report.html`` and ``report.md`` into ``out_dir``; return both paths."""
     out_dir = Path(out_dir)
     html_text, md_text = render_html(report), render_markdown(report)  # render before writing
     html_path, md_path = out_dir / "report.html", out_dir / "report.md"
-    _write_atomic(html_path, html_text)
-    _write_atomic(md_path, md_text)
+    write_file(html_path, html_text)  # atomic; keeps a replaced file's mode
+    write_file(md_path, md_text)
     return html_path, md_path

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ehopt.io import open_output
+
 __all__ = ["DataError", "Measurement", "load_measurement", "measurement", "REQUIRED", "OPTIONAL"]
 
 REQUIRED = ("t", "ref", "theta_load")
@@ -77,7 +79,7 @@ class Measurement:
         """Write the record as CSV with the columns t, ref, theta_load[, u]."""
         cols = [self.t, self.ref, self.theta_load] + ([self.u] if self.u is not None else [])
         names = list(REQUIRED) + (["u"] if self.u is not None else [])
-        with Path(path).open("w", newline="") as fh:
+        with open_output(path, "w", newline="") as fh:  # atomic; a FIFO or device in place
             writer = csv.writer(fh)
             writer.writerow(names)
             for row in np.column_stack(cols):

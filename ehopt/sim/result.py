@@ -12,9 +12,11 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
+from ehopt.io import open_output
 from ehopt.model.implementation import Implementation
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
@@ -92,15 +94,25 @@ class SimResult:
         return tracking_metrics(self.t, self.ref, self.theta_load)
 
     def to_csv(self, path: str | Path) -> None:
-        """Write columns `CSV_COLUMNS` (units `CSV_UNITS`); flow form only."""
+        """Write columns `CSV_COLUMNS` (units `CSV_UNITS`) to ``path``; flow form only.
+
+        Written by `ehopt.io.open_output`: atomically onto a regular file or a new
+        path, to a symbolic link's target, in place onto a FIFO or device.
+        """
+        if self.form != "flow":
+            raise ValueError(f"CSV export needs the flow form, this result is {self.form!r}")
+        with open_output(path, "w", newline="") as fh:
+            self.write_csv(fh)
+
+    def write_csv(self, fh: TextIO) -> None:
+        """Write the `to_csv` table to the open text stream ``fh``; flow form only."""
         if self.form != "flow":
             raise ValueError(f"CSV export needs the flow form, this result is {self.form!r}")
         table = np.column_stack([self.t, self.ref, self.theta_load, self.x[:, 1:], self.u])
-        with Path(path).open("w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(CSV_COLUMNS)
-            for row in table:
-                writer.writerow([f"{v:.10g}" for v in row])
+        writer = csv.writer(fh)
+        writer.writerow(CSV_COLUMNS)
+        for row in table:
+            writer.writerow([f"{v:.10g}" for v in row])
 
 
 def output_samples(t_final: float, dt: float) -> int:
