@@ -17,6 +17,7 @@ from scipy.optimize import brentq
 
 import ehopt.sim.closed_loop as sim
 from ehopt.model import references as refs
+from ehopt.model.families import ROTARY
 from ehopt.model.params import load_preset
 from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, servo_model
 from ehopt.sim.closed_loop import simulate
@@ -138,7 +139,7 @@ def run_integrator(paper, integ, t_final=1.0):
 
 def test_too_few_steps_raises(paper):
     rhs, n_w, scale = closed_loop_rhs()
-    integ = HybridIntegrator(rhs, n_w, scale, max_steps=20)
+    integ = HybridIntegrator(rhs, n_w, scale, family=ROTARY, max_steps=20)
     with pytest.raises(SimulationError, match=r"t = 0 s .*CV_TOO_MUCH_WORK") as info:
         run_integrator(paper, integ)
     assert info.value.t_fail == 0.0
@@ -147,7 +148,7 @@ def test_too_few_steps_raises(paper):
 def test_nan_rhs_raises_with_time(paper):
     """The RHS turns NaN after 0.5 s: the error names the start of the failing call."""
     rhs, n_w, scale = closed_loop_rhs(poison_after=0.5)
-    integ = HybridIntegrator(rhs, n_w, scale, max_steps=2000)  # fail fast
+    integ = HybridIntegrator(rhs, n_w, scale, family=ROTARY, max_steps=2000)  # fail fast
     with pytest.raises(SimulationError) as info:
         run_integrator(paper, integ)
     t_fail = info.value.t_fail

@@ -16,6 +16,7 @@ import pytest
 
 import ehopt.sim.closed_loop as sim
 from ehopt.model import references as refs
+from ehopt.model.families import ROTARY
 from ehopt.model.params import load_preset
 from ehopt.model.servo import Smoothing
 from ehopt.sim import events, fast_path
@@ -149,9 +150,9 @@ def test_call_override_selects_classic(paper):
 
     x, t, mode, w = ca.SX.sym("x", 4), ca.SX.sym("t"), ca.SX.sym("m"), ca.SX.sym("w", 18)
     rhs = ca.Function("f", [x, t, mode, w], [-x])
-    assert not Hooked(rhs, 18, np.ones(4)).fast
-    assert HybridIntegrator(rhs, 18, np.ones(4), jit=False).fast
-    assert not HybridIntegrator(rhs, 18, np.ones(4), fast=False).fast
+    assert not Hooked(rhs, 18, np.ones(4), family=ROTARY).fast
+    assert HybridIntegrator(rhs, 18, np.ones(4), family=ROTARY, jit=False).fast
+    assert not HybridIntegrator(rhs, 18, np.ones(4), family=ROTARY, fast=False).fast
 
 
 def test_start_map():
@@ -185,7 +186,7 @@ def test_compiled_integrator_same_bits(paper, tmp_path, monkeypatch, fresh_cache
     monkeypatch.chdir(tmp_path)
     ref = refs.step(1.0)
     runs = [sim.simulate(paper, 3.0, 3.0, ref, 1.0) for _ in range(4)]
-    _, integ, _ = sim._closed_loop("flow", None, ref, 1e-8, 1e-9)
+    _, integ, _ = sim._closed_loop(ROTARY, "flow", None, ref, 1e-8, 1e-9)
     if integ.jit:
         assert any(e.compiled for e in integ._long._fns.values())
     for r in runs[1:]:

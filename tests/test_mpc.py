@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from ehopt.model import references as refs
+from ehopt.model.families import ROTARY
 from ehopt.model.params import load_preset
 from ehopt.model.servo import servo_model
 from ehopt.mpc.config import OCPConfig, Weights
@@ -51,7 +52,7 @@ def test_plant_matches_one_hybrid_run_under_constant_input():
     rhs = ca.Function(
         "rhs", [model.x, t, model.mode, w], [ca.substitute(model.xdot, model.t_load, 0)]
     )
-    integ = HybridIntegrator(rhs, 17, model.state_scale)
+    integ = HybridIntegrator(rhs, 17, model.state_scale, family=ROTARY)
     grid = dt * np.arange(n + 1)
     run = integ.run(np.zeros(4), grid, np.concatenate([PAPER.to_vector(), [u]]), PAPER)
     plant = SampledPlant(PAPER, dt)

@@ -53,7 +53,8 @@ def add_param_options(parser: argparse.ArgumentParser) -> None:
         metavar="NAME|FILE.toml",
         help=(
             "parameter preset: a shipped name (%(default)s = Table 1 of the paper, Ps = 70 bar, "
-            "beta = 0 V and u_max = 1 V assumed) or a TOML file with the same layout "
+            "beta = 0 V and u_max = 1 V assumed; cylinder = a 50/36 mm x 300 mm differential "
+            "cylinder with a 40 L/min valve at 140 bar) or a TOML file with the same layout "
             f"(shipped: {', '.join(list_presets())}; default: %(default)s)"
         ),
     )
@@ -65,7 +66,9 @@ def add_param_options(parser: argparse.ArgumentParser) -> None:
         metavar="NAME=VALUE",
         help=(
             "override one parameter in SI units (repeatable), e.g. --set u_max=1.0 --set Tc=0; "
-            f"names: {', '.join(f'{n} [{Params.unit(n)}]' for n in Params.names())}"
+            "names of the paper preset: "
+            + ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names())
+            + " (ehopt params --preset NAME lists each preset's)"
         ),
     )
 
@@ -82,10 +85,11 @@ def params_from_args(args: argparse.Namespace) -> Params:
         name = name.strip()
         if not sep:
             raise UsageError(f"--set {text!r}: expected NAME=VALUE, e.g. u_max=1.0")
-        if name not in Params.names():
+        names = type(params).names()
+        if name not in names:
             raise UsageError(
-                f"--set {text!r}: unknown parameter name {name!r}; "
-                f"known names: {', '.join(Params.names())}"
+                f"--set {text!r}: unknown parameter name {name!r} of the "
+                f"{type(params).family.name} family; known names: {', '.join(names)}"
             )
         try:
             value = float(raw)

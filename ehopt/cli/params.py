@@ -27,21 +27,27 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     params = params_from_args(args)
+    family = type(params).family
+    derived = family.derived(params)
     if args.json:
         data = {
             "preset": str(args.preset),
+            "family": family.name,
             "params": param_rows(params),
-            "derived": {"breakaway_voltage_V": params.breakaway_voltage},
+            "derived": {name: value for name, (value, _, _) in derived.items()},
         }
         print(dumps(data), end="")
         return 0
     rows = params.table()
-    print(f"parameters (preset {args.preset}; SI units)")
-    print(f"{'name':<6} {'value':>12} {'unit':<10} {'source':<10} note")
+    width = max(6, *(len(r["name"]) for r in rows))
+    print(f"parameters (preset {args.preset}, family {family.name}: {family.title}; SI units)")
+    print(f"{'name':<{width}} {'value':>12} {'unit':<10} {'source':<10} note")
     for row in rows:
         note = row["note"] or row["description"]
         print(
-            f"{row['name']:<6} {row['value']:>12.5g} {row['unit']:<10} {row['source']:<10} {note}"
+            f"{row['name']:<{width}} {row['value']:>12.5g} {row['unit']:<10} "
+            f"{row['source']:<10} {note}"
         )
-    print(f"derived: breakaway valve voltage Tc*Le/(Vm*|Kx|) = {params.breakaway_voltage:.4g} V")
+    for value, unit, text in derived.values():
+        print(f"derived: {text} = {value:.4g} {unit}")
     return 0

@@ -28,7 +28,6 @@ from ehopt.cli.common import (
     write_output,
 )
 from ehopt.io import dumps
-from ehopt.model.params import Params
 from ehopt.model.references import Reference
 from ehopt.sim.closed_loop import (
     CSV_COLUMNS,
@@ -46,17 +45,21 @@ def register(subparsers) -> None:
         NAME,
         help="closed-loop simulation of the exact servo model, CSV output and metrics",
         description=(
-            "Simulate the paper's controller u = Ka*(Kp*e1 + Kd*e2) [V] (e1 = Ks*ref - "
-            "Ks*theta/n, e2 = -Kt*omega; kd = 0 is P-control, kd > 0 velocity feedback) on the "
+            "Simulate the paper's controller u = Ka*(Kp*e1 + Kd*e2) [V] (rotary: e1 = Ks*ref - "
+            "Ks*theta/n, e2 = -Kt*omega; cylinder: u = Ka*(Kp*Ks*(x_ref - x) - Kd*Kt*v), "
+            "positive u extends; kd = 0 is P-control, kd > 0 velocity feedback) on the "
             "exact model (stick/slip Coulomb friction, hard saturation at u_max, deadband beta). "
-            "The plant starts at rest at theta_load = the reference's initial value (--initial, "
-            "or the first CSV sample). Writes the CSV and prints step metrics (step reference) "
-            "or tracking metrics (sine, ramp, csv)."
+            "The plant starts at rest at the reference's initial value (--initial, or the first "
+            "CSV sample); a cylinder's references are relative to its x0 (--amplitude 0.05 steps "
+            "from x0 to x0 + 50 mm) and it starts at its null pressures. Writes the CSV and "
+            "prints step metrics (step reference) or tracking metrics (sine, ramp, csv)."
         ),
         epilog=(
-            "CSV columns: "
+            "CSV columns (rotary): "
             + ", ".join(f"{c} [{u}]" for c, u in zip(CSV_COLUMNS, CSV_UNITS, strict=True))
-            + "; ref is the load-angle reference, u the amplifier voltage after saturation. "
+            + "; cylinder: t [s], ref [m], x [m], v [m/s], p_A [Pa], p_B [Pa], s [1], u [V] "
+            "(absolute positions and pressures); ref is the position reference, u the "
+            "amplifier voltage after saturation. "
             "Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing is written)."
         ),
     )
@@ -82,11 +85,11 @@ def register(subparsers) -> None:
     p.add_argument(
         "--form",
         choices=("flow", "eq8"),
-        default="flow",
+        default=None,
         help=(
-            "model state form: flow = [theta, omega, p_load, q] (eqs. 1-5), eq8 = the paper's "
-            "eq. (8) [theta, omega, p_load, dp_load/dt]; the CSV q column is then recovered "
-            "from eq. (4) (default: %(default)s)"
+            "rotary model state form: flow = [theta, omega, p_load, q] (eqs. 1-5), eq8 = the "
+            "paper's eq. (8) [theta, omega, p_load, dp_load/dt]; the CSV q column is then "
+            "recovered from eq. (4) (default: flow; other families have one form)"
         ),
     )
     add_param_options(p)
@@ -134,7 +137,7 @@ def _eq8_flow_column(res: SimResult) -> np.ndarray:
 
 def _write_csv(res: SimResult, path: Path) -> int:
     """Write the result's CSV to ``path`` (``-``: standard output); returns the data rows."""
-    if res.form == "flow":
+    if res.form == type(res.params).family.forms[0]:
         write_output(path, res.write_csv)
         return len(res.t)
     table = np.column_stack(
@@ -225,9 +228,14 @@ def run(args: argparse.Namespace) -> int:
     out = check_out(args.out)
     check_json_with_stdout(out, args.json)
     implementation = implementation_from_args(args)
-    if implementation is not None and args.form != "flow":
+    family = type(params).family
+    form = family.forms[0] if args.form is None else args.form
+    if form not in family.forms:
+        raise UsageError(f"--form {args.form}: the {family.name} family has forms {family.forms}")
+    if implementation is not None and form != family.forms[0]:
         raise UsageError(f"--form {args.form}: a sampled controller runs on the flow form")
-    x0 = np.array([theta0 * params.n, 0.0, 0.0, 0.0])
+    origin = float(family.reference_origin(params))
+    x0 = family.rest_state(params, theta0 if origin == 0.0 else origin + theta0)
     if implementation is not None:
         ts, dt = implementation.sample_time_s, args.dt
         if not (_whole(ts / dt) or _whole(dt / ts)):
@@ -247,15 +255,18 @@ def run(args: argparse.Namespace) -> int:
         args.t_final,
         dt=args.dt,
         x0=x0,
-        form=args.form,
+        form=form,
         implementation=implementation,
     )
     rows = _write_csv(res, out)
     kind = "step" if ref.kind == "step" else "tracking"
     metrics = (res.step_metrics() if kind == "step" else res.tracking_metrics()).to_dict()
     shown_params = [
-        n for n in Params.names() if params.provenance[n].kind in ("assumption", "user")
+        n for n in type(params).names() if params.provenance[n].kind in ("assumption", "user")
     ]
+    derived = family.derived(params)
+    columns = dict(res.csv_columns())
+    pos = family.position.quantity
     if args.json:
         print(
             dumps(
@@ -275,15 +286,16 @@ def run(args: argparse.Namespace) -> int:
                     "dt_s": args.dt,
                     "samples": samples,
                     "out": str(out),
-                    "csv_columns": dict(zip(CSV_COLUMNS, CSV_UNITS, strict=True)),
+                    "family": family.name,
+                    "csv_columns": columns,
                     "metrics_kind": kind,
                     "metrics": metrics,
-                    "final_theta_load_rad": res.theta_load[-1],
+                    f"final_{pos.name}_{pos.unit.replace('/', '_')}": res.theta_load[-1],
                     "friction_events": len(res.events),
                     "stats": res.stats,
                     "preset": str(args.preset),
                     "params": param_rows(params),
-                    "breakaway_voltage_V": params.breakaway_voltage,
+                    **{name: value for name, (value, _, _) in derived.items()},
                 }
             ),
             end="",
@@ -298,11 +310,12 @@ def run(args: argparse.Namespace) -> int:
     if implementation is not None:
         print(f"controller: {implementation.describe()}", file=info)
     shown_out = "standard output" if is_stdout(out) else out
-    print(f"wrote {shown_out} ({rows} rows; columns {', '.join(CSV_COLUMNS)})", file=info)
+    print(f"wrote {shown_out} ({rows} rows; columns {', '.join(columns)})", file=info)
     print("parameters (assumed or set here):", file=info)
     for name in shown_params:
         print(f"  {format_param(params, name)}", file=info)
-    print(f"breakaway valve voltage Tc*Le/(Vm*|Kx|) = {params.breakaway_voltage:.4g} V", file=info)
+    for value, unit, text in derived.values():
+        print(f"{text} = {value:.4g} {unit}", file=info)
     print(f"friction stick/slip events: {len(res.events)}", file=info)
     print("\n".join(_metric_lines(kind, metrics)), file=info)
     return 0

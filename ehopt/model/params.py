@@ -1,25 +1,43 @@
-"""Servo parameters: one source of truth, SI units, provenance per field.
+"""The rotary servo's parameters (Table 1 of the seed paper): SI units, provenance per field.
 
 A `Params` instance is frozen and validated on construction, so every
-downstream function (model, simulation, tuning) can trust its numbers.
-Presets are TOML files shipped in ``ehopt/presets``; each entry carries its
-value, unit and source (``table1``, ``text``, ``assumption`` or ``user``).
+downstream function (model, simulation, tuning) can trust its numbers. It is
+the rotary family's `ehopt.model.paramset.ParamSet`; other families declare
+their own table the same way. Presets are TOML files shipped in
+``ehopt/presets``; each entry carries its value, unit and source (``table1``,
+``text``, ``assumption`` or ``user``), and the preset names its family.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
-import tomllib
 from collections.abc import Mapping
-from dataclasses import dataclass, field
-from importlib import resources
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
+from typing import ClassVar
 
-import numpy as np
+from ehopt.model.paramset import (
+    SOURCES,
+    ParameterError,
+    ParamSet,
+    Source,
+    check_value,
+    param,
+)
+from ehopt.model.paramset import params_from_mapping as _from_mapping
 
-SOURCES = ("table1", "text", "assumption", "user")
+__all__ = [
+    "PHYSICAL_BOUNDS",
+    "SOURCES",
+    "ParameterError",
+    "Params",
+    "Source",
+    "list_presets",
+    "load_preset",
+    "parse_assignment",
+    "params_from_mapping",
+]
 
 # Physically possible ranges [SI] of the parameters an identification may estimate:
 # the identification NLP never leaves them, and confidence regions are clipped to them.
@@ -33,37 +51,16 @@ PHYSICAL_BOUNDS: dict[str, tuple[float, float]] = {
     "J": (1e-5, 1.0),
 }
 
-
-class ParameterError(ValueError):
-    """A parameter value, name, unit or preset is invalid."""
+_p = param
 
 
 @dataclass(frozen=True)
-class Source:
-    """Where a parameter value comes from.
-
-    Attributes
-    ----------
-    kind : one of ``SOURCES``
-    note : one-line description or reason (for assumptions: why)
-    """
-
-    kind: str
-    note: str = ""
-
-
-def _p(unit: str, description: str, rule: str, **alt_units: float):
-    """Field metadata: SI unit, description, sign rule, accepted other units."""
-    units = {unit: 1.0, **{k.replace("_per_", "/"): v for k, v in alt_units.items()}}
-    return field(metadata={"unit": unit, "description": description, "rule": rule, "units": units})
-
-
-@dataclass(frozen=True)
-class Params:
+class Params(ParamSet):
     """Physical parameters of the electro-hydraulic rotary servo (SI units).
 
     Field order is the canonical order of the parameter vector ``p`` used by
     the symbolic model. Use `load_preset` to build one and `with_` to vary it.
+    The rotary family's parameter table (`ehopt.model.families.rotary`).
     """
 
     tau: float = _p("s", "valve time constant", "positive", ms=1e-3)
@@ -82,69 +79,17 @@ class Params:
     Ps: float = _p("Pa", "supply pressure", "positive", bar=1e5, MPa=1e6)
     beta: float = _p("V", "valve deadband half-width", "nonnegative")
     u_max: float = _p("V", "amplifier saturation", "positive")
-    provenance: Mapping[str, Source] = field(
-        default_factory=dict, compare=False, repr=False, metadata={"unit": None}
+
+    PHYSICAL_BOUNDS: ClassVar[Mapping[str, tuple[float, float]]] = MappingProxyType(
+        PHYSICAL_BOUNDS
     )
 
-    def __post_init__(self) -> None:
-        for name in self.names():
-            _check_value(name, getattr(self, name))
+    def check(self) -> None:
         if self.beta >= self.u_max:
             raise ParameterError(
                 f"beta = {self.beta} V must be below u_max = {self.u_max} V, "
                 "otherwise the saturated drive can never open the valve"
             )
-        prov = {name: self.provenance.get(name, Source("user")) for name in self.names()}
-        unknown = set(self.provenance) - set(self.names())
-        if unknown:
-            raise ParameterError(f"provenance for unknown parameter(s): {sorted(unknown)}")
-        object.__setattr__(self, "provenance", MappingProxyType(prov))
-
-    @staticmethod
-    def names() -> tuple[str, ...]:
-        """Canonical parameter names, in vector order."""
-        return tuple(f.name for f in dataclasses.fields(Params) if f.metadata.get("unit"))
-
-    @staticmethod
-    def unit(name: str) -> str:
-        """SI unit of parameter ``name``."""
-        return _field(name).metadata["unit"]
-
-    @staticmethod
-    def description(name: str) -> str:
-        """One-line description of parameter ``name``."""
-        return _field(name).metadata["description"]
-
-    def to_vector(self) -> np.ndarray:
-        """Values in canonical order, shape (16,), SI units."""
-        return np.array([getattr(self, name) for name in self.names()], dtype=float)
-
-    def to_dict(self) -> dict[str, float]:
-        """``{name: value}`` in SI units, canonical order."""
-        return {name: float(getattr(self, name)) for name in self.names()}
-
-    def table(self) -> list[dict[str, str | float]]:
-        """Rows of name, value, unit, description, source and note, for reports."""
-        return [
-            {
-                "name": name,
-                "value": float(getattr(self, name)),
-                "unit": self.unit(name),
-                "description": self.description(name),
-                "source": self.provenance[name].kind,
-                "note": self.provenance[name].note,
-            }
-            for name in self.names()
-        ]
-
-    def with_(self, **changes: float) -> Params:
-        """A copy with some values changed (SI units); changed fields get source ``user``."""
-        for name in changes:
-            _field(name)
-        prov = dict(self.provenance)
-        for name, value in changes.items():
-            prov[name] = Source("user", f"set to {value} {self.unit(name)}")
-        return dataclasses.replace(self, **changes, provenance=prov)
 
     @property
     def breakaway_voltage(self) -> float:
@@ -158,28 +103,11 @@ class Params:
 
 
 def _field(name: str) -> dataclasses.Field:
-    for f in dataclasses.fields(Params):
-        if f.name == name and f.metadata.get("unit"):
-            return f
-    raise ParameterError(
-        f"unknown parameter name {name!r}; known names: {', '.join(Params.names())}"
-    )
+    return Params.field_of(name)
 
 
 def _check_value(name: str, value: object) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ParameterError(f"parameter {name} = {value!r} is not a number")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ParameterError(f"parameter {name} = {value} is not finite")
-    rule = _field(name).metadata["rule"]
-    bad = {
-        "positive": value <= 0,
-        "nonnegative": value < 0,
-        "nonzero": value == 0,
-    }[rule]
-    if bad:
-        raise ParameterError(f"parameter {name} = {value} {Params.unit(name)} must be {rule}")
+    check_value(Params, name, value)
 
 
 def parse_assignment(text: str) -> tuple[str, float]:
@@ -198,70 +126,23 @@ def parse_assignment(text: str) -> tuple[str, float]:
 
 
 def params_from_mapping(data: Mapping[str, object], origin: str = "mapping") -> Params:
-    """Build `Params` from a parsed preset: ``{name: {value, unit, source, note}}``.
+    """Build the rotary `Params` from a parsed preset: ``{name: {value, unit, source, note}}``."""
+    return _from_mapping(Params, data, origin)
 
-    Units other than SI are accepted where listed in the field metadata (e.g.
-    ``bar`` for ``Ps``) and converted; any other unit is an error.
+
+def load_preset(name_or_path: str | Path = "paper"):
+    """Load a preset by name (shipped in ``ehopt/presets``) or from a TOML path.
+
+    The preset's ``family`` key picks the parameter table (see `ehopt.model.presets`):
+    `Params` for the rotary servo (``paper``), the cylinder's table for ``cylinder``.
     """
-    values: dict[str, float] = {}
-    prov: dict[str, Source] = {}
-    for name, entry in data.items():
-        f = _field(name)
-        where = f"{origin}: [{name}]"
-        if not isinstance(entry, Mapping) or "value" not in entry or "unit" not in entry:
-            raise ParameterError(f"{where} needs a table with at least 'value' and 'unit'")
-        extra = set(entry) - {"value", "unit", "source", "note"}
-        if extra:
-            raise ParameterError(f"{where}: unknown key(s) {sorted(extra)}")
-        unit = entry["unit"]
-        units = f.metadata["units"]
-        if unit not in units:
-            raise ParameterError(f"{where}: unit {unit!r} not accepted; use one of {sorted(units)}")
-        value = entry["value"]
-        _check_value(name, value)
-        source = entry.get("source", "user")
-        if source not in SOURCES:
-            raise ParameterError(f"{where}: source {source!r} not one of {SOURCES}")
-        values[name] = float(value) * units[unit]
-        prov[name] = Source(source, str(entry.get("note", "")))
-    missing = [name for name in Params.names() if name not in values]
-    if missing:
-        raise ParameterError(f"{origin}: missing parameter(s) {missing}")
-    return Params(**values, provenance=prov)
+    from ehopt.model.presets import load_preset as load  # the families sit above this module
 
-
-def load_preset(name_or_path: str | Path = "paper") -> Params:
-    """Load a preset by name (shipped in ``ehopt/presets``) or from a TOML path."""
-    path = Path(name_or_path)
-    if path.suffix == ".toml":
-        if not path.is_file():
-            raise ParameterError(f"preset file {str(path)!r} does not exist")
-        text = path.read_text()
-        origin = str(path)
-    else:
-        shipped = resources.files("ehopt") / "presets" / f"{name_or_path}.toml"
-        if not shipped.is_file():
-            raise ParameterError(f"unknown preset {str(name_or_path)!r}; shipped: {list_presets()}")
-        text = shipped.read_text()
-        origin = f"preset {name_or_path}"
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ParameterError(f"{origin}: invalid TOML: {err}") from None
-    return params_from_mapping(data, origin)
+    return load(name_or_path)
 
 
 def list_presets() -> list[str]:
-    """Names of the parameter presets shipped with the package.
+    """Names of the parameter presets shipped with the package (any family)."""
+    from ehopt.model.presets import list_presets as names
 
-    ``ehopt/presets`` also holds other TOML files (operating points,
-    uncertainty); a parameter preset is one whose tables are all parameters.
-    """
-    folder = resources.files("ehopt") / "presets"
-    names = []
-    for entry in folder.iterdir():
-        if entry.name.endswith(".toml"):
-            tables = tomllib.loads(entry.read_text())
-            if tables and set(tables) <= set(Params.names()):
-                names.append(entry.name[:-5])
-    return sorted(names)
+    return names()

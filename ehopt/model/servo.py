@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
+from ehopt.model.family import Smoothing
 from ehopt.model.params import Params
 
 FORMS = ("flow", "eq8")
@@ -45,33 +46,6 @@ STATE_NAMES = {
 STATE_UNITS = {"flow": ("rad", "rad/s", "Pa", "m^3/s"), "eq8": ("rad", "rad/s", "Pa", "Pa/s")}
 # Nominal magnitudes: solvers work on x / STATE_SCALE so every state is O(1).
 STATE_SCALE = {"flow": np.array([1.0, 100.0, 1e6, 1e-4]), "eq8": np.array([1.0, 100.0, 1e6, 1e8])}
-
-
-@dataclass(frozen=True)
-class Smoothing:
-    """Widths of the smooth nonlinearities (units of each argument).
-
-    Attributes
-    ----------
-    voltage : V, for the saturation and deadband corners
-    flow : m^3/s, for the flow-direction sign in the pressure-drop factor
-    pressure_ratio : 1, for the signed square root of ``1 - s*p_load/Ps``
-    speed : rad/s, for the Coulomb friction sign
-    """
-
-    voltage: float = 1e-3
-    flow: float = 1e-7
-    pressure_ratio: float = 1e-3
-    speed: float = 0.1
-
-    def __post_init__(self) -> None:
-        for name, value in vars(self).items():
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"Smoothing.{name} = {value} must be a positive finite width")
-
-    def scaled(self, factor: float) -> Smoothing:
-        """All widths multiplied by ``factor`` (continuation: shrink towards exact)."""
-        return Smoothing(*(factor * v for v in vars(self).values()))
 
 
 @dataclass(frozen=True)
@@ -110,6 +84,11 @@ class ServoModel:
     @property
     def state_scale(self) -> np.ndarray:
         return STATE_SCALE[self.form]
+
+    @property
+    def disturbance(self) -> ca.SX:
+        """The extra input set to zero in closed loop: the load torque."""
+        return self.t_load
 
     def function(self) -> ca.Function:
         """``f(x, u, t_load, mode, p) -> xdot`` as a CasADi Function."""

@@ -15,10 +15,11 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
+from ehopt.model.family import Family, Smoothing
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
-from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, servo_model
 from ehopt.sim.hybrid import HybridIntegrator, SimulationError
 from ehopt.sim.result import (
     CSV_COLUMNS,
@@ -98,39 +99,63 @@ class _Outputs:
             return ucb.copy(), usb.copy()
 
 
-def _affine_voltage(model, kp, kd, P, w) -> ca.Function | None:
+def absolute_reference(family: Family, P, r):
+    """The absolute position reference ``origin + r`` of the relative reference ``r``.
+
+    A family whose references start at 0 (the rotary servo) gets ``r`` itself, the
+    same expression as before families existed.
+    """
+    origin = family.reference_origin(P)
+    if isinstance(origin, float) and origin == 0.0:
+        return r
+    return origin + r
+
+
+def _affine_voltage(family: Family, model, kp, kd, P, w) -> ca.Function | None:
     """``w -> (u0, du/dx, du/dref, u_max)`` if the controller is affine in (x, ref), else None."""
     r = ca.SX.sym("ref")
-    u = controller_voltage(model.x, r, kp, kd, P)
+    u = family.controller(model.x, absolute_reference(family, P, r), kp, kd, P)
     du_dx, du_dr = ca.jacobian(u, model.x), ca.jacobian(u, r)
     if ca.depends_on(ca.vertcat(du_dx.T, du_dr), ca.vertcat(model.x, r)):
         return None
-    u0 = ca.substitute(u, ca.vertcat(model.x, r), ca.SX.zeros(5))
-    dense = [ca.densify(v) for v in (u0, du_dx.T, du_dr, P["u_max"])]
+    u0 = ca.substitute(u, ca.vertcat(model.x, r), ca.SX.zeros(model.x.numel() + 1))
+    dense = [ca.densify(v) for v in (u0, du_dx.T, du_dr, P[family.saturation])]
     return ca.Function("u_affine", [w], dense)
 
 
+def closed_loop_inputs(model, u_cmd) -> tuple[ca.SX, ca.SX]:
+    """``(symbols, values)`` to substitute in the open-loop model: u, and a disturbance at 0."""
+    if model.disturbance is None:
+        return model.u, u_cmd
+    return ca.vertcat(model.u, model.disturbance), ca.vertcat(u_cmd, 0)
+
+
 @lru_cache(maxsize=32)
-def _closed_loop(form: str, smoothing: Smoothing | None, reference: Reference, rtol, atol):
-    """Build (integrator, output function) for one model form and reference."""
-    model = servo_model(form, smoothing)
-    P = param_symbols(model.p)
+def _closed_loop(
+    family: Family, form: str, smoothing: Smoothing | None, reference: Reference, rtol, atol
+):
+    """Build (integrator, output function) for one family, model form and reference."""
+    model = family.model(smoothing, form)
+    P = family.symbols(model.p)
     t, kp, kd = ca.SX.sym("t"), ca.SX.sym("kp"), ca.SX.sym("kd")
     w = ca.vertcat(model.p, kp, kd)
-    u_cmd = controller_voltage(model.x, reference.expr(t), kp, kd, P)
-    xdot = ca.substitute(model.xdot, ca.vertcat(model.u, model.t_load), ca.vertcat(u_cmd, 0))
+    r = absolute_reference(family, P, reference.expr(t))
+    u_cmd = family.controller(model.x, r, kp, kd, P)
+    xdot = ca.substitute(model.xdot, *closed_loop_inputs(model, u_cmd))
     rhs = ca.Function("closed_loop", [model.x, t, model.mode, w], [xdot])
+    u_max = P[family.saturation]
     if smoothing is None:
-        u_sat = nl.saturation(u_cmd, P["u_max"])
-        affine = _affine_voltage(model, kp, kd, P, w)
+        u_sat = nl.saturation(u_cmd, u_max)
+        affine = _affine_voltage(family, model, kp, kd, P, w)
     else:
-        u_sat = nl.saturation_smooth(u_cmd, P["u_max"], smoothing.voltage)
+        u_sat = nl.saturation_smooth(u_cmd, u_max, smoothing.voltage)
         affine = None
     out = _Outputs(ca.Function("outputs", [model.x, t, w], [u_cmd, u_sat]), affine)
     integ = HybridIntegrator(
         rhs,
         w.numel(),
         model.state_scale,
+        family=family,
         rtol=rtol,
         atol=atol,
         breakpoints=reference.breakpoints,
@@ -156,23 +181,27 @@ def simulate(
     *,
     dt: float = 1e-3,
     x0: np.ndarray | None = None,
-    form: str = "flow",
+    form: str | None = None,
     smoothing: Smoothing | None = None,
     rtol: float = 1e-8,
     atol: float = 1e-9,
     implementation: Implementation | None = None,
 ) -> SimResult:
-    """Simulate the closed loop ``u = Ka*(Kp*e1 + Kd*e2)`` on the servo model.
+    """Simulate the paper's closed loop (the family's controller law) on the servo model.
 
     Parameters
     ----------
-    params : plant parameters (SI)
+    params : plant parameters (SI); their family (rotary, cylinder, yours) sets the model
     kp, kd : position and velocity-feedback gains (>= 0; kd = 0 is P-control)
-    reference : load-angle reference, see `ehopt.model.references`
+    reference : position reference relative to the family's origin (the rotary servo:
+        the load angle; the cylinder: the piston position less ``x0``), see
+        `ehopt.model.references`
     t_final : end time [s], a multiple of ``dt``
     dt : output sample time [s] (the integrator's own steps are adaptive)
-    x0 : (4,) initial state of the chosen form, SI units (default: at rest, zero)
-    form : ``"flow"`` or ``"eq8"``
+    x0 : (n,) initial state of the chosen form, SI units (default: the family's rest
+        state at its origin: zero for the rotary servo)
+    form : one of the family's forms (default its first: ``"flow"`` for the rotary
+        servo, which also has ``"eq8"``)
     smoothing : None for the exact model, or widths for the smooth model
     rtol, atol : CVODES relative tolerance and absolute tolerance on scaled states
     implementation : the controller as built; None or analog: the paper's continuous
@@ -185,29 +214,38 @@ def simulate(
 
     Raises
     ------
-    ValueError for bad arguments; SimulationError if the integration fails.
+    ValueError for bad arguments; SimulationError if the integration fails or the
+    load leaves the family's position range (the cylinder's stroke), naming the time.
     """
     kp, kd = _check_gain("kp", kp), _check_gain("kd", kd)
+    family = family_of(params)
+    form = family.forms[0] if form is None else form
     if implementation is not None and implementation.sampled:
-        if form != "flow" or smoothing is not None:
-            raise ValueError("a sampled controller runs on the exact model in the flow form")
+        if form != family.forms[0] or smoothing is not None:
+            raise ValueError(
+                f"a sampled controller runs on the exact model in the {family.forms[0]} form"
+            )
         return simulate_sampled(
             params, kp, kd, reference, t_final, implementation, dt=dt, x0=x0, rtol=rtol, atol=atol
         )
     t = time_grid(t_final, dt)
-    x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=float)
-    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"x0 = {x0!r} must be 4 finite numbers")
-    model, integ, out = _closed_loop(form, smoothing, reference, rtol, atol)
+    origin = float(family.reference_origin(params))
+    n = family.n_states
+    x0 = family.rest_state(params, origin) if x0 is None else np.asarray(x0, dtype=float)
+    if x0.shape != (n,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 = {x0!r} must be {n} finite numbers")
+    model, integ, out = _closed_loop(family, form, smoothing, reference, rtol, atol)
     w = np.concatenate([params.to_vector(), [kp, kd]])
     run = integ.run(x0, t, w, params)
+    position = family.position_of(run.x, params)
+    check_position_range(family, params, t, position)
     ref_t = reference(t)
     u_cmd, u_sat = out(run.x, t, w, ref_t)
     return SimResult(
         t=t,
         x=run.x,
-        ref=ref_t,
-        theta_load=run.x[:, 0] / params.n,
+        ref=ref_t if origin == 0.0 else origin + ref_t,
+        theta_load=position,
         u=u_sat,
         u_command=u_cmd,
         modes=run.modes,
@@ -224,4 +262,23 @@ def simulate(
         message="integration successful",
         stats=run.stats,
         implementation=implementation,
+        reference_origin=origin,
     )
+
+
+def check_position_range(family: Family, params: Params, t: np.ndarray, position) -> None:
+    """SimulationError naming the first time the load position leaves the family's range."""
+    limits = family.limits(params)
+    if limits.position is None:
+        return
+    lo, hi = limits.position
+    out = np.flatnonzero((position < lo) | (position > hi))
+    if out.size:
+        k = int(out[0])
+        q = family.position.quantity
+        raise SimulationError(
+            f"the {q.description or q.name} leaves its range [{lo:g}, {hi:g}] {q.unit} at "
+            f"t = {t[k]:.6g} s ({q.name} = {position[k]:.6g} {q.unit}): the reference or the "
+            "gains drive the load past its end stop",
+            float(t[k - 1] if k else t[k]),
+        )

@@ -46,7 +46,7 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
 from ehopt.sim.events import (
     MAX_EVENTS_PER_SAMPLE,
     STENCIL,
@@ -135,6 +135,11 @@ def _start_map(tau: ca.SX) -> tuple[ca.SX, ca.SX]:
     return phi, ca.jacobian(phi, tau)
 
 
+def _frozen(Z: np.ndarray) -> bool:
+    """Whether two consecutive sub-samples are identical: the armed call's freeze held them."""
+    return bool(np.any(np.all(Z[1:] == Z[:-1], axis=1)))
+
+
 class Buffered:
     """A CasADi Function evaluated in place on numpy buffers (no DM conversions).
 
@@ -176,17 +181,20 @@ class LongCalls:
         self.owner = owner
         self.scale = owner.scale
         self.rhs = rhs
-        names = Params.names()
-        self.i_vm, self.i_tc = names.index("Vm"), names.index("Tc")
-        z, tau = ca.SX.sym("z", 4), ca.SX.sym("tau")
+        fr = self.friction = owner.friction
+        names = owner.param_names
+        self.i_tc = names.index(fr.coulomb)
+        self.ip, self.iv = fr.position_state, fr.speed_state
+        n_x = len(self.scale)
+        z, tau = ca.SX.sym("z", n_x), ca.SX.sym("tau")
         mode, sigma, theta0, band = (ca.SX.sym(s) for s in ("mode", "sigma", "theta0", "band"))
         w = ca.SX.sym("w", n_w)
         t_base, dt, delta = ca.SX.sym("t_base"), ca.SX.sym("dt"), ca.SX.sym("delta")
         phi, dphi = _start_map(tau)
         x = z * self.scale
         if owner.events:
-            drive = w[self.i_vm] * x[2]
-            moving = ca.logic_or(sigma * drive > w[self.i_tc], sigma * (x[0] - theta0) > band)
+            drive = fr.drive_expr(x, lambda name: w[names.index(name)])
+            moving = ca.logic_or(sigma * drive > w[self.i_tc], sigma * (x[self.ip] - theta0) > band)
             m_eff = ca.if_else(mode == 0, ca.if_else(moving, sigma, 0), mode)
             # Past a slip exit the solution is discarded; continuing it (the motor
             # reversing with the wrong friction sign) costs CVODES more than the whole
@@ -197,7 +205,7 @@ class LongCalls:
             # still shows at the next sample if the drive torque falls back meanwhile.
             reverse = ca.logic_and(mode == 0, -sigma * drive > w[self.i_tc])
             live = ca.logic_and(
-                m_eff * x[1] >= -_FREEZE * owner.atol * float(self.scale[1]),
+                m_eff * x[self.iv] >= -_FREEZE * owner.atol * float(self.scale[self.iv]),
                 ca.logic_not(ca.logic_and(reverse, ca.logic_not(moving))),
             )
         else:
@@ -225,7 +233,7 @@ class LongCalls:
         self._n_p = int(p_all.numel())
         self._fns: OrderedDict[tuple[int, bool], Buffered] = OrderedDict()
         # the model's right-hand side on numpy buffers, for the direction predictor
-        self._rhs_buf = Buffered(rhs, 0, inputs=(4, 1, 1, n_w), outputs=4)
+        self._rhs_buf = Buffered(rhs, 0, inputs=(n_x, 1, 1, n_w), outputs=n_x)
         self._tau_sub = np.arange(1, _SUB + 1) / _SUB
         # plain modes (classic DAE, p = [mode, w, t0, h]) on SUB sub-samples of one interval
         sub = ca.integrator("sub", "cvodes", dae, 0.0, self._tau_sub.tolist(), owner._opts_fast)
@@ -235,7 +243,7 @@ class LongCalls:
         self._ladder = sorted({math.ceil(64 * 2 ** (j / 4)) for j in range(60)})
         # A slip exit counts once omega is past zero by more than the absolute tolerance:
         # a motor creeping to rest (omega -> 0+) must not stick on integration noise.
-        self.omega_noise = owner.atol * float(self.scale[1])
+        self.omega_noise = owner.atol * float(self.scale[self.iv])
         self.accepted = 0  # last sample index handed over as final
         self.events_at_accept = 0
 
@@ -308,9 +316,9 @@ class LongCalls:
         """Sign the drive torque is heading in while stuck (two Euler steps ahead)."""
         x0 = z * self.scale
         x1 = x0 + _PREDICT_DT * self._xdot(x0, t, w)
-        p2 = x1[2] + _PREDICT_DT * self._xdot(x1, t + _PREDICT_DT, w)[2]
-        d0 = params.Vm * x0[2]
-        for v in (params.Vm * p2 - d0, d0):
+        x2 = x1 + _PREDICT_DT * self._xdot(x1, t + _PREDICT_DT, w)
+        d0 = self.friction.drive(x0, params)
+        for v in (self.friction.drive(x2, params) - d0, d0):
             if np.isfinite(v) and v != 0:
                 return int(np.sign(v))
         return 1
@@ -378,7 +386,8 @@ class LongCalls:
         owner = self.owner
         n = len(t) - 1
         dt = float(t[1] - t[0])
-        vm, tc = params.Vm, params.Tc
+        tc = self.friction.level(params)
+        ip, iv = self.ip, self.iv
         self.accepted, self.events_at_accept = 0, len(events)
         # breakpoints: on the grid (restart there) or inside an interval (classic there)
         bp_grid, bp_inside = [], []
@@ -433,7 +442,10 @@ class LongCalls:
                     length = limit  # never integrate across a breakpoint
                 t_base, h = float(t[k]), dt
                 wanted = min(wanted, length)
-            theta0 = float(z_s[0])
+            # the position held while stuck: scaled (the integrator's state) and in SI (what
+            # the armed latch compares x with); the same number where the scale is 1
+            theta0_z = float(z_s[ip])
+            theta0 = theta0_z * float(self.scale[ip])
             out = self._call(length, z_s, mode, sigma, theta0, t_base, h, delta, w)
             sub_t = t_base + h * self._tau_sub + delta * self._phi_sub
             sub_t[-1] = t[k + 1]
@@ -447,7 +459,7 @@ class LongCalls:
             if not owner.events:
                 accept(m, block, mode)
             elif mode != 0:
-                hits = np.flatnonzero(mode * x[:, 1] < -self.omega_noise)
+                hits = np.flatnonzero(mode * x[:, iv] < -self.omega_noise)
                 je = int(hits[0]) + 1 if hits.size else None
                 if je is None:
                     accept(m, block, mode)
@@ -455,16 +467,16 @@ class LongCalls:
                     accept(je - 1, block, mode)
                     event = self._exit(je, mode, k, t, t_s, z_s, T0, Z0, block, w, params)
             else:
-                drive = vm * x[:, 2]
+                drive = self.friction.drive(x, params)
                 band = _THETA_BAND * max(1.0, abs(theta0))
-                moved = (sigma * drive > tc) | (sigma * (x[:, 0] - theta0) > band)
+                moved = (sigma * drive > tc) | (sigma * (x[:, ip] - theta0) > band)
                 reverse = (-sigma * drive > tc) & ~moved
                 hb, hr = np.flatnonzero(moved), np.flatnonzero(reverse)
                 jb = int(hb[0]) + 1 if hb.size else None
                 jr = int(hr[0]) + 1 if hr.size else None
                 stuck_end = min(v for v in (jb, jr, m + 1) if v is not None) - 1
                 held = block[:stuck_end].copy()
-                held[:, 0], held[:, 1] = z_s[0], 0.0  # exactly at rest (drop CVODES rounding)
+                held[:, ip], held[:, iv] = z_s[ip], 0.0  # exactly at rest (drop CVODES rounding)
                 accept(stuck_end, held, 0)
                 if jr is not None and (jb is None or jr < jb):
                     # breaks away against sigma: an ordinary stuck exit
@@ -472,7 +484,7 @@ class LongCalls:
                 elif jb is not None:
                     t_b, z_b = self._breakaway(jb, sigma, k, t, t_s, z_s, T0, Z0, held, w, params)
                     events.append(FrictionEvent(t_b, 0, sigma))
-                    slip = x[jb - 1 :, 1] * sigma
+                    slip = x[jb - 1 :, iv] * sigma
                     hits = np.flatnonzero(slip < -self.omega_noise)
                     if hits.size and hits[0] == 0:
                         # it broke away and its slip ended within one output interval
@@ -494,7 +506,7 @@ class LongCalls:
                 self.accepted, self.events_at_accept = k, len(events)
                 t_s, z_s = float(t[k]), zs[k].copy()
                 if mode == 0:
-                    z_s[0], z_s[1] = theta0, 0.0
+                    z_s[ip], z_s[iv] = theta0_z, 0.0
                 continue
             # --- an exit: restart at the switching time ------------------------------------
             t_e, z_e, before, after, j = event
@@ -533,20 +545,23 @@ class LongCalls:
         t_a, z_a = self._left(j, k, t, t_s, z_s, block) if left is None else left
         if mode == 0:
             z_a = z_a.copy()
-            z_a[0], z_a[1] = z_s[0], 0.0
-            vm, tc, s2 = params.Vm, params.Tc, self.scale[2]
+            z_a[self.ip], z_a[self.iv] = z_s[self.ip], 0.0
+            fr, tc, scale = self.friction, self.friction.level(params), self.scale
 
             def margin(Z):
-                return np.abs(vm * s2 * Z[:, 2]) - tc
+                return np.abs(fr.drive(Z, params, scale)) - tc
         else:
-            s1 = self.scale[1]
+            s1, iv = self.scale[self.iv], self.iv
 
             def margin(Z):
-                return -mode * s1 * Z[:, 1]
+                return -mode * s1 * Z[:, iv]
 
         found = None
-        if j == 1 and mode == 0 and left is None:
-            # the first interval's sub-samples of a stuck phase are plain stuck dynamics
+        if j == 1 and mode == 0 and left is None and not _frozen(Z0):
+            # the first interval's sub-samples of a stuck phase are plain stuck dynamics,
+            # unless the armed call froze them at a breakaway against sigma: a kink there
+            # the interpolation must not straddle (a leak moving the drive at rest, as in a
+            # differential cylinder, can point the two-step prediction the wrong way)
             found = self._locate_in(T0, Z0, margin, 0, w)
         if found is None:
             T, Z = self._resolve(z_a, t_a, float(t[k + j]), mode, w)
@@ -555,9 +570,9 @@ class LongCalls:
             raise FallbackError(f"exit of mode {mode} not confirmed by sub-samples")
         t_e, z_e = found
         z_e = z_e.copy()
-        z_e[1] = 0.0  # every transition happens at omega = 0
+        z_e[self.iv] = 0.0  # every transition happens at zero sliding speed
         if mode == 0:
-            z_e[0] = z_s[0]
+            z_e[self.ip] = z_s[self.ip]
         after = self.owner._next_mode(mode, z_e * self.scale, params)
         return t_e, z_e, mode, after, j
 
@@ -567,10 +582,10 @@ class LongCalls:
         The breakaway lies inside the interval ending at sample k+j; at it the motor
         is still at rest (theta held, omega = 0).
         """
-        vm, tc, s2 = params.Vm, params.Tc, self.scale[2]
+        fr, tc, scale = self.friction, self.friction.level(params), self.scale
 
         def margin(Z):
-            return sigma * vm * s2 * Z[:, 2] - tc
+            return sigma * fr.drive(Z, params, scale) - tc
 
         found = None
         if j == 1:
@@ -585,5 +600,5 @@ class LongCalls:
             raise FallbackError("breakaway not confirmed by sub-samples")
         t_b, z_b = found
         z_b = z_b.copy()
-        z_b[0], z_b[1] = z_s[0], 0.0
+        z_b[self.ip], z_b[self.iv] = z_s[self.ip], 0.0
         return t_b, z_b

@@ -38,7 +38,8 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from ehopt.model.params import Params
+from ehopt.model.family import Family
+from ehopt.model.paramset import ParamSet as Params
 from ehopt.sim.events import MAX_EVENTS_PER_SAMPLE, FallbackError, FrictionEvent, SimulationError
 from ehopt.sim.fast_path import Buffered, LongCalls, c_compiler
 
@@ -49,7 +50,7 @@ _CHUNK = 50  # classic path: output samples per CVODES call
 
 @dataclass(frozen=True)
 class HybridRun:
-    """Raw output of `HybridIntegrator.run`: states (N+1, 4) in SI units on ``t``."""
+    """Raw output of `HybridIntegrator.run`: states (N+1, n) in SI units on ``t``."""
 
     t: np.ndarray
     x: np.ndarray
@@ -63,9 +64,10 @@ class HybridIntegrator:
 
     Parameters
     ----------
-    rhs : CasADi Function ``(x[4], t, mode, w) -> xdot[4]``, SI units
-    n_w : length of the run-time parameter vector ``w`` (params first, 16 entries)
-    scale : (4,) nominal state magnitudes; CVODES integrates ``x / scale``
+    rhs : CasADi Function ``(x[n], t, mode, w) -> xdot[n]``, SI units
+    n_w : length of the run-time parameter vector ``w`` (the family's parameters first)
+    scale : (n,) nominal state magnitudes; CVODES integrates ``x / scale``
+    family : the servo family: its friction element decides the stick/slip events
     rtol, atol : CVODES tolerances (atol on the scaled states)
     breakpoints : times where the input is discontinuous (integration restarts there)
     events : False for a smooth model (no friction modes)
@@ -83,6 +85,7 @@ class HybridIntegrator:
         n_w: int,
         scale: np.ndarray,
         *,
+        family: Family,
         rtol: float = 1e-8,
         atol: float = 1e-9,
         breakpoints: tuple[float, ...] = (),
@@ -94,6 +97,8 @@ class HybridIntegrator:
         if not (0 < rtol < 1) or not (0 < atol < 1):
             raise ValueError(f"rtol = {rtol}, atol = {atol} must lie in (0, 1)")
         self.scale = np.asarray(scale, dtype=float)
+        self.friction = family.friction
+        self.param_names = family.params_type.names()
         self.breakpoints = tuple(sorted(breakpoints))
         self.events = events
         self.rtol, self.atol = rtol, atol
@@ -102,7 +107,7 @@ class HybridIntegrator:
         self.fast = bool(fast)
         self.jit = (c_compiler() is not None) if jit is None else bool(jit)
         self._lock = threading.Lock()
-        z, tau = ca.SX.sym("z", 4), ca.SX.sym("tau")
+        z, tau = ca.SX.sym("z", len(self.scale)), ca.SX.sym("tau")
         mode, w = ca.SX.sym("mode"), ca.SX.sym("w", n_w)
         t0, h = ca.SX.sym("t0"), ca.SX.sym("h")
         xdot = rhs(z * self.scale, t0 + h * tau, mode, w)
@@ -148,7 +153,7 @@ class HybridIntegrator:
                         failed = f"return code {buf.buffer.ret()}"
                 except RuntimeError as err:
                     failed = str(err).splitlines()[-1]
-                out = buf.xf.T.copy()  # (4, output times)
+                out = buf.xf.T.copy()  # (n, output times)
         if failed is not None:
             raise SimulationError(
                 f"CVODES failed integrating from t = {t0:.6g} s over {h:.3g} s "
@@ -158,10 +163,10 @@ class HybridIntegrator:
         if not np.all(np.isfinite(out)):
             raise SimulationError(f"non-finite state after t = {t0:.6g} s (mode {mode})", t0)
         if mode == 0 and self.events:
-            # stuck: theta' = omega = 0 exactly; CVODES's Newton solve leaves ~1e-20 of
+            # stuck: position' = speed = 0 exactly; CVODES's Newton solve leaves ~1e-20 of
             # rounding in both, which would make a motor that never moves look like it crept
-            out[0, :] = z[0]
-            out[1, :] = 0.0
+            out[self.friction.position_state, :] = z[self.friction.position_state]
+            out[self.friction.speed_state, :] = 0.0
         return out
 
     def _to(self, z, t0: float, t1: float, mode: int, w) -> np.ndarray:
@@ -169,24 +174,25 @@ class HybridIntegrator:
 
     # --- friction logic ------------------------------------------------------
     def _exited(self, mode: int, x: np.ndarray, params: Params) -> np.ndarray:
-        """Boolean per sample: the mode's exit condition holds (x: (..., 4) SI)."""
+        """Boolean per sample: the mode's exit condition holds (x: (..., n) SI)."""
+        fr = self.friction
         if mode == 0:
-            return np.abs(params.Vm * x[..., 2]) > params.Tc
-        return mode * x[..., 1] < 0
+            return np.abs(fr.drive(x, params)) > fr.level(params)
+        return mode * x[..., fr.speed_state] < 0
 
     def _next_mode(self, mode: int, x: np.ndarray, params: Params) -> int:
-        drive = params.Vm * x[2]
-        if mode != 0 and abs(drive) <= params.Tc:
+        drive = self.friction.drive(x, params)
+        if mode != 0 and abs(drive) <= self.friction.level(params):
             return 0
         return int(np.sign(drive))
 
-    @staticmethod
-    def initial_mode(x0: np.ndarray, params: Params) -> int:
+    def initial_mode(self, x0: np.ndarray, params: Params) -> int:
         """Friction mode at the initial state: slipping if moving or if it breaks away."""
-        if x0[1] != 0:
-            return int(np.sign(x0[1]))
-        drive = params.Vm * x0[2]
-        return 0 if abs(drive) <= params.Tc else int(np.sign(drive))
+        fr = self.friction
+        if x0[fr.speed_state] != 0:
+            return int(np.sign(x0[fr.speed_state]))
+        drive = fr.drive(x0, params)
+        return 0 if abs(drive) <= fr.level(params) else int(np.sign(drive))
 
     def _locate(self, z_a, t_a: float, t_b: float, mode: int, w, params: Params) -> float:
         """Earliest time in (t_a, t_b] at which the mode's exit condition holds."""
@@ -194,14 +200,17 @@ class HybridIntegrator:
         def exited(t: float) -> bool:
             return bool(self._exited(mode, self._to(z_a, t_a, t, mode, w) * self.scale, params))
 
-        def margin(t: float) -> float:
-            x = self._to(z_a, t_a, t, mode, w) * self.scale
-            if mode == 0:
-                return abs(params.Vm * x[2]) - params.Tc
-            return -mode * x[1]
+        fr = self.friction
 
-        x_a = z_a * self.scale
-        start = (abs(params.Vm * x_a[2]) - params.Tc) if mode == 0 else -mode * x_a[1]
+        def margin_at(x: np.ndarray) -> float:
+            if mode == 0:
+                return abs(fr.drive(x, params)) - fr.level(params)
+            return -mode * x[fr.speed_state]
+
+        def margin(t: float) -> float:
+            return margin_at(self._to(z_a, t_a, t, mode, w) * self.scale)
+
+        start = margin_at(z_a * self.scale)
         lo, hi = t_a, t_b
         if start < 0:
             t_root = brentq(margin, t_a, t_b, xtol=1e-14, rtol=4 * np.finfo(float).eps)
@@ -224,7 +233,7 @@ class HybridIntegrator:
 
     # --- main loop -------------------------------------------------------------
     def run(self, x0: np.ndarray, t: np.ndarray, w: np.ndarray, params: Params) -> HybridRun:
-        """Integrate from ``x0`` (SI, (4,)) over the uniform grid ``t`` (N+1,)."""
+        """Integrate from ``x0`` (SI, (n,)) over the uniform grid ``t`` (N+1,)."""
         with self._lock:  # the integrators' work buffers and call counters are shared
             return self._run(x0, t, w, params)
 
@@ -237,8 +246,8 @@ class HybridIntegrator:
         z = np.asarray(x0, dtype=float) / self.scale
         mode = self.initial_mode(np.asarray(x0, float), params) if self.events else 1
         if mode == 0:
-            z[1] = 0.0
-        zs = np.empty((n + 1, 4))
+            z[self.friction.speed_state] = 0.0
+        zs = np.empty((n + 1, len(self.scale)))
         zs[0] = z
         modes = np.empty(n + 1, dtype=int)
         modes[0] = mode
@@ -310,7 +319,7 @@ class HybridIntegrator:
                 z_e = self._to(z, t_a, t_e, mode, w) if t_e < t_end else z_end
                 new = self._next_mode(mode, z_e * self.scale, params)
                 z_e = z_e.copy()
-                z_e[1] = 0.0  # every transition happens at omega = 0
+                z_e[self.friction.speed_state] = 0.0  # every transition at zero sliding speed
                 events.append(FrictionEvent(t_e, mode, new))
                 z, t_a, mode = z_e, t_e, new
                 continue

@@ -17,8 +17,9 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ehopt.model.params import Params
-from ehopt.model.servo import servo_model
+from ehopt.model.family import Family
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.sim.hybrid import FrictionEvent, HybridIntegrator
 
 __all__ = ["OpenLoopRun", "replay_open_loop"]
@@ -31,8 +32,8 @@ class OpenLoopRun:
     Attributes
     ----------
     t : (M+1,) time [s]
-    x : (M+1, 4) flow-form states [theta, omega, p_load, q], SI units
-    theta_load : (M+1,) load angle theta/n [rad]
+    x : (M+1, n) states of the family's exact model, SI units
+    theta_load : (M+1,) load position (the family's position output) [rad or m]
     u : (M+1,) amplifier voltage applied on [t_i, t_i+1) (last entry repeated) [V]
     modes : (M+1,) friction mode (-1, 0 stuck, +1)
     events : stick/slip transitions in time order
@@ -49,18 +50,23 @@ class OpenLoopRun:
 
 
 @lru_cache(maxsize=8)
-def open_loop_integrator(rtol: float, atol: float) -> HybridIntegrator:
-    """The exact servo (flow form, no load torque) driven by the amplifier voltage ``u``.
+def open_loop_integrator(rtol: float, atol: float, family: Family) -> HybridIntegrator:
+    """The family's exact servo (no disturbance) driven by the amplifier voltage ``u``.
 
-    Its run-time vector is ``w = [params (16), u]``; stick/slip events on. One cached
-    integrator per tolerance pair, shared by the open-loop replay and `ehopt.sim.plant`.
+    Its run-time vector is ``w = [params, u]``; stick/slip events on. One cached
+    integrator per tolerance pair and family, shared by the open-loop replay and
+    `ehopt.sim.plant`.
     """
-    model = servo_model("flow", None)
+    model = family.model(None)
     t = ca.SX.sym("t")
     w = ca.vertcat(model.p, model.u)
-    xdot = ca.substitute(model.xdot, model.t_load, ca.SX(0))
+    xdot = model.xdot
+    if model.disturbance is not None:
+        xdot = ca.substitute(xdot, model.disturbance, ca.SX(0))
     rhs = ca.Function("open_loop", [model.x, t, model.mode, w], [xdot])
-    return HybridIntegrator(rhs, w.numel(), model.state_scale, rtol=rtol, atol=atol, events=True)
+    return HybridIntegrator(
+        rhs, w.numel(), model.state_scale, family=family, rtol=rtol, atol=atol, events=True
+    )
 
 
 def replay_open_loop(
@@ -80,7 +86,7 @@ def replay_open_loop(
     params : plant parameters (SI)
     t_nodes : (N+1,) strictly increasing interval boundaries [s]
     u : (N,) amplifier voltage per interval [V] (saturated at ``u_max`` by the plant)
-    x0 : (4,) initial flow-form state, SI (default: at rest, zero)
+    x0 : (n,) initial state, SI (default: the family's rest state at its reference origin)
     samples_per_interval : output samples per interval (>= 1)
     rtol, atol : CVODES tolerances (atol on scaled states)
 
@@ -100,9 +106,13 @@ def replay_open_loop(
         raise ValueError("t_nodes must be strictly increasing and u finite")
     if samples_per_interval < 1:
         raise ValueError(f"samples_per_interval = {samples_per_interval} must be >= 1")
-    x = np.zeros(4) if x0 is None else np.asarray(x0, dtype=float)
+    family = family_of(params)
+    if x0 is None:
+        x = family.rest_state(params, family.reference_origin(params))
+    else:
+        x = np.asarray(x0, dtype=float)
     wall = time.perf_counter()
-    integ = open_loop_integrator(rtol, atol)
+    integ = open_loop_integrator(rtol, atol, family)
     p_vec = params.to_vector()
     ts, xs, us, modes, events = [t_nodes[:1]], [x[None, :]], [], [], []
     calls = 0
@@ -131,7 +141,7 @@ def replay_open_loop(
     return OpenLoopRun(
         t=np.concatenate(ts),
         x=x_all,
-        theta_load=x_all[:, 0] / params.n,
+        theta_load=family.position_of(x_all, params),
         u=u_all,
         modes=np.concatenate(modes),
         events=tuple(events),

@@ -26,8 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ehopt.model.params import Params
-from ehopt.sim.hybrid import FrictionEvent, HybridIntegrator, SimulationError
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
+from ehopt.sim.hybrid import FrictionEvent, SimulationError
 from ehopt.sim.openloop import open_loop_integrator
 
 __all__ = ["SampledPlant", "PlantStep", "SimulationError"]
@@ -40,7 +41,7 @@ class PlantStep:
     Attributes
     ----------
     t : time at the end of the period [s]
-    x : (4,) state at the end of the period, SI units (theta, omega, p_load, q)
+    x : (n,) state at the end of the period, SI units (the family's states)
     mode : friction mode at the end of the period (-1, 0 stuck, +1)
     events : stick/slip transitions inside the period
     """
@@ -52,13 +53,14 @@ class PlantStep:
 
 
 class SampledPlant:
-    """The exact servo (flow form) driven by a piecewise-constant voltage ``u``.
+    """The exact servo of ``params``' family driven by a piecewise-constant voltage ``u``.
 
     Parameters
     ----------
     params : plant parameters (SI); may differ from a controller's model
     dt : sample period Ts [s]
-    x0 : (4,) initial state, SI units (default: at rest, zero)
+    x0 : (n,) initial state, SI units (default: the family's rest state at its
+        reference origin; zero for the rotary servo)
     rtol, atol : CVODES tolerances (atol on the scaled states)
 
     Notes
@@ -79,19 +81,23 @@ class SampledPlant:
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt} s must be positive and finite")
         self.params = params
+        self.family = family_of(params)
         self.dt = float(dt)
-        self._integ = open_loop_integrator(float(rtol), float(atol))
+        self._integ = open_loop_integrator(float(rtol), float(atol), self.family)
         self._w = np.concatenate([params.to_vector(), [0.0]])
         self.reset(x0)
 
     def reset(self, x0: np.ndarray | None = None, t0: float = 0.0) -> None:
-        """Restart at state ``x0`` (SI, default zero) and time ``t0`` [s]."""
-        x0 = np.zeros(4) if x0 is None else np.array(x0, dtype=float)
-        if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"x0 = {x0!r} must be 4 finite numbers")
-        self.mode = HybridIntegrator.initial_mode(x0, self.params)
+        """Restart at state ``x0`` (SI, default the rest state) and time ``t0`` [s]."""
+        fam, n = self.family, self.family.n_states
+        if x0 is None:
+            x0 = fam.rest_state(self.params, fam.reference_origin(self.params))
+        x0 = np.array(x0, dtype=float)
+        if x0.shape != (n,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 = {x0!r} must be {n} finite numbers")
+        self.mode = self._integ.initial_mode(x0, self.params)
         if self.mode == 0:
-            x0[1] = 0.0
+            x0[fam.friction.speed_state] = 0.0
         self.x = x0
         self.t0 = float(t0)
         self.k = 0  # periods done; t = t0 + k*dt without accumulated round-off
@@ -126,6 +132,8 @@ class SampledPlant:
         return PlantStep(self.t, self.x.copy(), self.mode, tuple(self.events[before:]))
 
     @property
-    def theta_load(self) -> float:
-        """Current load angle theta/n [rad]."""
-        return float(self.x[0] / self.params.n)
+    def position(self) -> float:
+        """Current load position (the family's position output) [rad or m]."""
+        return float(self.family.position_of(self.x, self.params))
+
+    theta_load = position  # the rotary servo's name for it

@@ -18,7 +18,8 @@ import numpy as np
 
 from ehopt.io import open_output
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
 from ehopt.model.servo import Smoothing
 from ehopt.sim.events import FrictionEvent
@@ -81,36 +82,56 @@ class SimResult:
     message: str
     stats: dict
     implementation: Implementation | None = None
+    reference_origin: float = 0.0
+
+    @property
+    def position(self) -> np.ndarray:
+        """(N+1,) the family's load position output (rotary: theta/n [rad]; cylinder: x [m])."""
+        return self.theta_load
+
+    def _absolute(self, value: float) -> float:
+        return value if self.reference_origin == 0.0 else self.reference_origin + value
 
     def step_metrics(self, **kwargs) -> StepMetrics:
-        """Step metrics of theta_load against the step reference (see `metrics.step_metrics`)."""
+        """Step metrics of the position against the step reference (see `metrics.step_metrics`)."""
         ref = self.reference
         return step_metrics(
-            self.t, self.theta_load, ref.target, y_start=ref.initial, t_step=ref.t_start, **kwargs
-        )
+            self.t, self.theta_load, self._absolute(ref.target),
+            y_start=self._absolute(ref.initial), t_step=ref.t_start, **kwargs,
+        )  # fmt: skip
 
     def tracking_metrics(self) -> TrackingMetrics:
         """Tracking error metrics of theta_load against the reference."""
         return tracking_metrics(self.t, self.ref, self.theta_load)
 
+    def csv_columns(self) -> tuple[tuple[str, str], ...]:
+        """``(name, unit)`` of the CSV columns: t, ref, position, the other states, u."""
+        return family_of(self.params).csv_columns()
+
     def to_csv(self, path: str | Path) -> None:
-        """Write columns `CSV_COLUMNS` (units `CSV_UNITS`) to ``path``; flow form only.
+        """Write `csv_columns` (rotary: `CSV_COLUMNS`) to ``path``; the family's first form only.
 
         Written by `ehopt.io.open_output`: atomically onto a regular file or a new
         path, to a symbolic link's target, in place onto a FIFO or device.
         """
-        if self.form != "flow":
-            raise ValueError(f"CSV export needs the flow form, this result is {self.form!r}")
+        self._check_form()
         with open_output(path, "w", newline="") as fh:
             self.write_csv(fh)
 
+    def _check_form(self) -> None:
+        family = family_of(self.params)
+        if self.form != family.forms[0]:
+            raise ValueError(
+                f"CSV export needs the {family.forms[0]} form, this result is {self.form!r}"
+            )
+
     def write_csv(self, fh: TextIO) -> None:
-        """Write the `to_csv` table to the open text stream ``fh``; flow form only."""
-        if self.form != "flow":
-            raise ValueError(f"CSV export needs the flow form, this result is {self.form!r}")
-        table = np.column_stack([self.t, self.ref, self.theta_load, self.x[:, 1:], self.u])
+        """Write the `to_csv` table to the open text stream ``fh``; the family's first form."""
+        self._check_form()
+        others = np.delete(self.x, family_of(self.params).friction.position_state, axis=1)
+        table = np.column_stack([self.t, self.ref, self.theta_load, others, self.u])
         writer = csv.writer(fh)
-        writer.writerow(CSV_COLUMNS)
+        writer.writerow([name for name, _ in self.csv_columns()])
         for row in table:
             writer.writerow([f"{v:.10g}" for v in row])
 

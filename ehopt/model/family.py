@@ -1,0 +1,296 @@
+"""The servo-family interface: what every stage of the pipeline asks of a servo.
+
+A family is data plus CasADi expressions, not a subclass tree (the shape of
+acados' ``AcadosModel`` and PyBaMM's model dictionaries): its states with units
+and solver scales, its parameter table (a `ParamSet` subclass), the smooth and
+the exact right-hand sides, its friction element (which state slides, the
+driving force or torque as an affine form of the states, the Coulomb level) from
+which the exact simulator's stick/slip logic works, its load position and speed
+outputs with the transducer gains, the paper's controller law in its own units,
+the rest state at a position, and the limits a design must respect.
+
+Simulation, linearisation, tuning and reports read these fields instead of a
+servo's own names. A user's family is the same object built in their own file
+(`studies/custom_servo.py`); ``load_preset(path, family=...)`` or the preset's
+``family`` key picks it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import casadi as ca
+import numpy as np
+
+from ehopt.model.paramset import ParamSet
+
+__all__ = [
+    "Family",
+    "FamilyModel",
+    "FrictionElement",
+    "Limits",
+    "Output",
+    "Quantity",
+    "Smoothing",
+]
+
+
+@dataclass(frozen=True)
+class Smoothing:
+    """Widths of the smooth nonlinearities (units of each argument).
+
+    Attributes
+    ----------
+    voltage : V, for the saturation and deadband corners
+    flow : m^3/s (rotary: the flow-direction sign) or 1 (cylinder: the spool-position sign)
+    pressure_ratio : 1, for the signed square roots of pressure drops over the supply pressure
+    speed : unit of the family's sliding speed (rad/s, m/s), for the Coulomb friction sign
+    """
+
+    voltage: float = 1e-3
+    flow: float = 1e-7
+    pressure_ratio: float = 1e-3
+    speed: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name, value in vars(self).items():
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"Smoothing.{name} = {value} must be a positive finite width")
+
+    def scaled(self, factor: float) -> Smoothing:
+        """All widths multiplied by ``factor`` (continuation: shrink towards exact)."""
+        return Smoothing(*(factor * v for v in vars(self).values()))
+
+
+@dataclass(frozen=True)
+class Quantity:
+    """A named physical quantity: a state or an output.
+
+    Attributes
+    ----------
+    name : identifier used in CSV columns, JSON and FMUs
+    unit : SI unit
+    scale : nominal magnitude [unit]; solvers work on value / scale
+    description : one line for tables and reports
+    display_unit, display_factor : how reports and the page show it (value * factor)
+    """
+
+    name: str
+    unit: str
+    scale: float = 1.0
+    description: str = ""
+    display_unit: str = ""
+    display_factor: float = 1.0
+
+    @property
+    def shown_unit(self) -> str:
+        return self.display_unit or self.unit
+
+
+@dataclass(frozen=True)
+class Output:
+    """A measured output: its quantity and the parameter of its transducer gain [V per unit]."""
+
+    quantity: Quantity
+    gain: str
+
+
+@dataclass(frozen=True)
+class FrictionElement:
+    """Coulomb friction with stiction at one sliding contact, as the exact simulator needs it.
+
+    The driving force or torque is affine in the states:
+    ``drive(x) = sum(sign * p[name] * x[i] for i, name, sign in drive_terms)
+    + sum(sign * p[name] for name, sign in drive_offset)``. Stuck, the contact breaks
+    away when ``|drive| > p[coulomb]``; slipping with sign s, it sticks when ``s*speed``
+    turns negative and ``|drive| <= p[coulomb]``.
+
+    Attributes
+    ----------
+    speed_state, position_state : state indices of the sliding speed and its position
+        (both held while stuck)
+    drive_terms : ``(state index, parameter name, sign)`` of the drive
+    drive_offset : ``(parameter name, sign)`` constant part of the drive
+    coulomb : parameter name of the Coulomb level (stiction at the same level)
+    kind, unit : "torque" [N m] or "force" [N], for messages and reports
+    """
+
+    speed_state: int
+    position_state: int
+    drive_terms: tuple[tuple[int, str, float], ...]
+    coulomb: str
+    kind: str
+    unit: str
+    drive_offset: tuple[tuple[str, float], ...] = ()
+
+    def coefficients(self, params: ParamSet) -> tuple[tuple[tuple[int, float], ...], float | None]:
+        """``((state index, coefficient), ...), offset`` of the drive for ``params`` (SI)."""
+        terms = tuple((i, sign * getattr(params, name)) for i, name, sign in self.drive_terms)
+        if not self.drive_offset:
+            return terms, None
+        return terms, float(sum(sign * getattr(params, n) for n, sign in self.drive_offset))
+
+    def drive(self, x: np.ndarray, params: ParamSet, scale: np.ndarray | None = None):
+        """Driving force/torque at states ``x`` (..., n) [SI]; ``scale``: x is scaled by it."""
+        terms, offset = self.coefficients(params)
+        total = None
+        for i, c in terms:
+            term = (c if scale is None else c * scale[i]) * x[..., i]
+            total = term if total is None else total + term
+        return total if offset is None else total + offset
+
+    def drive_expr(self, x, value_of: Callable[[str], Any]):
+        """The drive as a CasADi expression of states ``x``; ``value_of(name)`` gives each
+        parameter's symbol (a term of sign +1 is the plain product, as the rotary servo's
+        ``Vm*p_load`` has always been written)."""
+        total = None
+        for i, name, sign in self.drive_terms:
+            c = value_of(name) if sign == 1.0 else sign * value_of(name)
+            total = c * x[i] if total is None else total + c * x[i]
+        for name, sign in self.drive_offset:
+            total = total + (value_of(name) if sign == 1.0 else sign * value_of(name))
+        return total
+
+    def level(self, params: ParamSet) -> float:
+        """Coulomb (and stiction) level [N or N m]."""
+        return float(getattr(params, self.coulomb))
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a design must respect.
+
+    Attributes
+    ----------
+    position : (low, high) absolute load-position range [position unit], None: unbounded
+    pressure : (low, high) pressure range [Pa] of the pressure states, None: not checked
+    pressure_states : indices of the states that are pressures
+    """
+
+    position: tuple[float, float] | None = None
+    pressure: tuple[float, float] | None = None
+    pressure_states: tuple[int, ...] = ()
+
+
+class FamilyModel(Protocol):
+    """The symbolic model a family builds (a frozen container of CasADi symbols).
+
+    ``x`` (n,), ``u`` (1,) amplifier voltage before saturation [V], ``mode`` (1,) friction
+    mode -1/0/+1 (exact model only), ``p`` the parameter vector in the table's order,
+    ``xdot`` (n,) [SI], ``disturbance`` an extra input set to 0 in closed loop (or None).
+    """
+
+    x: ca.SX
+    u: ca.SX
+    mode: ca.SX
+    p: ca.SX
+    xdot: ca.SX
+    smoothing: Smoothing | None
+
+    @property
+    def state_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def state_units(self) -> tuple[str, ...]: ...
+
+    @property
+    def state_scale(self) -> np.ndarray: ...
+
+    @property
+    def disturbance(self) -> ca.SX | None: ...
+
+
+@dataclass(frozen=True)
+class Family:
+    """A servo family: everything the pipeline asks of a servo (see the module docstring).
+
+    Attributes
+    ----------
+    name : identifier (``rotary``, ``cylinder``), as a preset's ``family`` key names it
+    title : one line for reports
+    params_type : its `ParamSet` subclass (linked back: ``params_type.family is self``)
+    states : the state quantities, in vector order (the exact and smooth models' ``x``)
+    position, speed : the measured load position and speed (quantity, transducer gain)
+    friction : the stick/slip element of the exact model
+    build : ``build(smoothing, form) -> FamilyModel``; smoothing None: the exact model
+        with friction modes; ``form`` one of ``forms`` (state forms of the same physics)
+    position_of, speed_of : ``f(x, params) -> value`` on states (..., n) for numpy
+        arrays with a `ParamSet`, or on SX with a ``{name: SX}`` mapping
+    controller : ``u(x, r, kp, kd, P)`` [V] before saturation, the paper's law in the
+        family's units, with ``r`` the absolute position reference
+    reference_origin : ``P -> position`` of reference 0 (references are relative to it);
+        ``P`` a `ParamSet` (a number) or a ``{name: SX}`` mapping (an expression)
+    rest_state : ``(params, position) -> x`` (n,), the servo at rest at that position
+    limits : ``params -> Limits``
+    default_smoothing : widths of the smooth twin, in the family's units
+    saturation : parameter name of the amplifier saturation [V]
+    forms : names of the state forms ``build`` accepts; the first is the default
+    derived : ``params -> {name: (value, unit, description)}``, figures derived from the
+        table that ``ehopt params`` shows
+    """
+
+    name: str
+    title: str
+    params_type: type[ParamSet]
+    states: tuple[Quantity, ...]
+    position: Output
+    speed: Output
+    friction: FrictionElement
+    build: Callable[[Smoothing | None, str], Any]
+    position_of: Callable[[Any, Any], Any]
+    speed_of: Callable[[Any, Any], Any]
+    controller: Callable[..., ca.SX]
+    reference_origin: Callable[[Any], Any]
+    rest_state: Callable[[ParamSet, float], np.ndarray]
+    limits: Callable[[ParamSet], Limits]
+    default_smoothing: Smoothing = field(default_factory=Smoothing)
+    saturation: str = "u_max"
+    forms: tuple[str, ...] = ("default",)
+    derived: Callable[[ParamSet], dict[str, tuple[float, str, str]]] = lambda params: {}
+
+    def __post_init__(self) -> None:
+        linked = self.params_type.__dict__.get("family")
+        if linked is not None and linked.name != self.name:
+            raise ValueError(
+                f"{self.params_type.__name__} already belongs to family {linked.name!r}"
+            )
+        self.params_type.family = self  # a table belongs to its one family
+
+    def model(self, smoothing: Smoothing | None = None, form: str | None = None):
+        """The symbolic model (`FamilyModel`) in ``form`` (default: the first of ``forms``)."""
+        form = self.forms[0] if form is None else form
+        if form not in self.forms:
+            raise ValueError(f"form = {form!r}: the {self.name} family has forms {self.forms}")
+        return self.build(smoothing, form)
+
+    @property
+    def n_states(self) -> int:
+        return len(self.states)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return tuple(q.name for q in self.states)
+
+    @property
+    def state_units(self) -> tuple[str, ...]:
+        return tuple(q.unit for q in self.states)
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        return np.array([q.scale for q in self.states], dtype=float)
+
+    def symbols(self, p: ca.SX) -> Mapping[str, ca.SX]:
+        """Name each entry of the parameter vector ``p`` (the table's order)."""
+        return {name: p[i] for i, name in enumerate(self.params_type.names())}
+
+    def csv_columns(self) -> tuple[tuple[str, str], ...]:
+        """``(name, unit)`` of a simulation record: t, ref, position, the other states, u."""
+        pos = self.position.quantity
+        rest = [(q.name, q.unit) for i, q in enumerate(self.states) if i != self._position_index]
+        return (("t", "s"), ("ref", pos.unit), (pos.name, pos.unit), *rest, ("u", "V"))
+
+    @property
+    def _position_index(self) -> int:
+        return self.friction.position_state
