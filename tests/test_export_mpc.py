@@ -37,11 +37,15 @@ def _python_rti(ref, **kwargs) -> NMPC:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """The folder as a user gets it: ``ehopt export mpc`` (defaults), built by make."""
+    """The full-state NMPC as a user gets it: ``ehopt export mpc --nmpc full-state`` of the
+    default configuration (``--no-study``: whatever the current directory), built by make.
+
+    The default export, the measured-output NMPC, is tests/test_export_mpc_default.py's.
+    """
     if c_compiler() is None:
         pytest.skip("no gcc/make: cannot build the C folder")
     out = tmp_path_factory.mktemp("export") / "nmpc"
-    assert main(["export", "mpc", "--out", str(out)]) == 0
+    assert main(["export", "mpc", "--out", str(out), "--nmpc", "full-state", "--no-study"]) == 0
     return out
 
 
@@ -62,7 +66,7 @@ def test_folder_is_self_contained_c99_without_allocation(exported):
         "void ehopt_mpc_free(void);",
         "int  ehopt_mpc_horizon(void);",
         "double ehopt_mpc_sample_time(void);",
-        "int  ehopt_mpc_step_measured(const double y[2], const double *ref, double *u);",
+        "int  ehopt_mpc_delay_samples(void);",
     ):
         assert decl in header
     assert "[rad/s]" in header and "[Pa]" in header and "[m^3/s]" in header
@@ -70,6 +74,32 @@ def test_folder_is_self_contained_c99_without_allocation(exported):
     run = subprocess.run([str(exported / "example")], capture_output=True, text=True, check=True)
     final = float(run.stdout.strip().splitlines()[-1].split()[-2])
     assert final == pytest.approx(1.0, abs=1e-3)
+
+
+@needs_cc
+def test_full_state_folder_has_no_measured_step(exported):
+    """The full-state export says what it is and leaves the measured step and its EKF out."""
+    header = (exported / "ehopt_mpc.h").read_text()
+    assert " * NMPC:     full-state" in header
+    assert "#define EHOPT_MPC_MEASURED 0" in header
+    flat = " ".join(header.replace("\n *", " ").split())  # the comment's text, unwrapped
+    assert "The measured-output step (ehopt_mpc_step_measured, with its estimator) is NOT" in flat
+    assert "ehopt_mpc_step needs the whole state x[4]" in flat
+    assert "int  ehopt_mpc_step_measured" not in header
+    assert "ehopt_mpc_estimate(double" not in header
+    assert "ehopt_mpc_ekf" not in (exported / "ehopt_mpc_gen.c").read_text()  # not generated
+    assert "EHOPT_MPC_EKF_P0" not in (exported / "ehopt_mpc_config.h").read_text()
+    lib = exported / "libehopt_mpc.so"
+    symbols = subprocess.run(["nm", "-D", str(lib)], capture_output=True, text=True, check=True)
+    for name in ("ehopt_mpc_step_measured", "ehopt_mpc_estimate", "ehopt_mpc_ekf_correct"):
+        assert name not in symbols.stdout
+    for name in ("ehopt_mpc_step", "ehopt_mpc_delay_samples", "ehopt_mpc_feedback"):
+        assert f" T {name}\n" in symbols.stdout
+    c = CompiledNMPC(lib, refs.step(1.0))
+    assert not c.has_measured and not hasattr(c.lib, "ehopt_mpc_step_measured")
+    assert c.lib.ehopt_mpc_delay_samples() == 0
+    with pytest.raises(ValueError, match="full-state export without ehopt_mpc_step_measured"):
+        CompiledNMPC(lib, refs.step(1.0), measured=True)
 
 
 @needs_cc
@@ -215,6 +245,10 @@ def test_measured_step_matches_the_python_estimator_and_rti_under_mismatch(tmp_p
         (["--kp", "nan"], "--kp nan"),
         (["--set", "Le=-1"], "Le"),
         (["--study", "no/such/folder"], "no summary.json"),
+        (["--study", "results/mpc_compare", "--set", "Tc=0"], "drop --preset/--set"),
+        (["--study", "results/mpc_compare", "--preset", "paper"], "drop --preset/--set"),
+        (["--study", "results/mpc_compare", "--no-study"], "not allowed with argument"),
+        (["--nmpc", "observer"], "--nmpc"),
     ],
 )
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, match):

@@ -1,5 +1,13 @@
 """``ehopt export mpc``: the NMPC as a self-contained C folder (`ehopt.export.mpc`).
 
+Which NMPC and whose settings (`ehopt.export.mpc_settings`): ``--nmpc`` picks the
+measured-output NMPC (default) or the full-state one; the settings are those of
+``--study DIR``, else of ``results/mpc_compare`` when that folder is in the
+current directory and no ``--preset``/``--set`` asks for other parameters, else
+(or with ``--no-study``) ehopt's defaults. A default study folder that cannot be
+read is an error (naming ``--no-study``), never silently skipped; the output, the
+JSON and the header's "Settings:" line say which source was used.
+
 Every option, the study file and the compiler are checked before any code is
 generated; the folder is written and built in a temporary sibling and renamed
 into place only when everything succeeded (nothing half-written).
@@ -11,23 +19,40 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from ehopt.cli.common import UsageError, add_param_options, params_from_args
+from ehopt.cli.common import UsageError, params_from_args
 from ehopt.io import dumps
 
+if TYPE_CHECKING:
+    from ehopt.export.mpc_settings import ExportSettings
+
 KIND = NAME = "mpc"
-HELP = SUMMARY = "the NMPC as C: generated real-time-iteration step, Makefile, example"
+HELP = SUMMARY = "the NMPC as C: the measured-output NMPC (default) or the full-state one"
+DEFAULT_STUDY = Path("results") / "mpc_compare"
 DESCRIPTION = (
     "Write a self-contained C folder with the NMPC of ehopt (the mpc_compare NMPC: smooth "
     "servo model, ROS2 multiple shooting, soft no-overshoot rows, brake-tail terminal set, "
-    "LQR terminal cost), one real-time iteration per call of ehopt_mpc_step: CasADi-generated "
-    "model step, reference preview, linearisation and condensing, a dense active-set QP "
-    "solver and a driver, C99, static memory, libm only. 'make' in the folder builds "
-    "libehopt_mpc.so and an example program; the export builds it once to check."
+    "LQR terminal cost), one real-time iteration per call. By default the measured-output "
+    "NMPC, the one for the rig's sensors: ehopt_mpc_step_measured(y, ref, &u) with y = load "
+    "angle [rad] and motor speed [rad/s], an extended Kalman filter for the rest of the state "
+    "and the leakage, the no-overshoot bound tightened for model mismatch and noise, one "
+    "sample of computation delay compensated (ehopt_mpc_step, from a measured full state, is "
+    "in the folder too, with the same settings). --nmpc full-state exports the study's ideal "
+    "NMPC instead: ehopt_mpc_step only, which needs the full state without noise. Settings: "
+    "those of --study DIR; without --study, those of results/mpc_compare when that folder "
+    "exists in the current directory and neither --preset nor --set is given (the output "
+    "and the header say so); else, or with --no-study, ehopt's defaults (for the "
+    "measured-output NMPC the same tightening, the deployable loop's sensors, delay 1) with "
+    "the --preset/--set parameters. CasADi-generated model step, reference preview, "
+    "linearisation and condensing (and filter), a dense active-set QP solver and a driver, "
+    "C99, static memory, libm only. 'make' in the folder builds libehopt_mpc.so and an "
+    "example program; the export builds it once to check."
 )
 EPILOG = (
-    "Interface and units: ehopt_mpc.h in the folder. Exit codes: 0 written, 1 the build "
-    "failed, 2 bad input or no compiler (nothing is written)."
+    "Interface and units: ehopt_mpc.h in the folder (it states the NMPC, the delay, the "
+    "sensors and the settings' source). Exit codes: 0 written, 1 the build failed, 2 bad "
+    "input or no compiler (nothing is written)."
 )
 DT_RANGE = (1e-4, 0.05)
 
@@ -35,18 +60,36 @@ DT_RANGE = (1e-4, 0.05)
 def register(subparsers) -> None:
     """Declare ``ehopt export mpc`` and its options (units in every help text)."""
     from ehopt.export.mpc import MAX_HORIZON
+    from ehopt.model.params import Params, list_presets
 
     p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG)
     p.add_argument(
         "--out", type=Path, required=True, metavar="DIR", help="folder to write (absent or empty)"
     )
     p.add_argument(
+        "--nmpc",
+        choices=("measured", "full-state"),
+        default="measured",
+        help="which NMPC: 'measured' (the measured-output NMPC on the rig's load-angle and "
+        "motor-speed sensors: estimator, tightened bound; ehopt_mpc_step_measured and "
+        "ehopt_mpc_step) or 'full-state' (the ideal NMPC on the measured, noise-free full "
+        "state; ehopt_mpc_step only) (default %(default)s)",
+    )
+    source = p.add_mutually_exclusive_group()
+    source.add_argument(
         "--study",
         type=Path,
         default=None,
         metavar="DIR",
-        help="an mpc_compare results folder (e.g. results/mpc_compare): its NMPC settings, "
-        "model parameters and PD gains (default: the default NMPC, --preset/--set parameters)",
+        help="an mpc_compare results folder: its NMPC settings, model parameters and PD gains "
+        f"(default: {DEFAULT_STUDY} when that folder exists in the current directory and "
+        "neither --preset nor --set is given; else ehopt's default configuration)",
+    )
+    source.add_argument(
+        "--no-study",
+        action="store_true",
+        help=f"ignore {DEFAULT_STUDY} in the current directory: ehopt's default configuration "
+        "with the --preset/--set parameters",
     )
     p.add_argument(
         "--horizon",
@@ -69,17 +112,8 @@ def register(subparsers) -> None:
         default=None,
         metavar="D",
         help="computation delay to compensate [samples], 0..N-1: the state is predicted D "
-        "samples ahead with the commands already sent (default: 0 for --nmpc full-state, the "
-        "study's (else 1) for --nmpc measured)",
-    )
-    p.add_argument(
-        "--nmpc",
-        choices=("full-state", "measured"),
-        default="full-state",
-        help="which NMPC's settings: 'full-state' (the study's ideal NMPC) or 'measured' (its "
-        "main NMPC on the rig's sensors: tightened no-overshoot bound, the estimator's noise "
-        "levels); both folders hold ehopt_mpc_step and ehopt_mpc_step_measured "
-        "(default %(default)s)",
+        "samples ahead with the commands already sent (default: the study's, else 1, for "
+        "--nmpc measured; 0 for --nmpc full-state)",
     )
     for gain in ("kp", "kd"):
         p.add_argument(
@@ -89,49 +123,113 @@ def register(subparsers) -> None:
             help=f"{gain.capitalize()} [1] of the PD fallback (default: the study's, else 3)",
         )
     p.add_argument(
+        "--preset",
+        default=None,
+        metavar="NAME|FILE.toml",
+        help="model parameters without a study: a shipped preset or a TOML file (shipped: "
+        f"{', '.join(list_presets())}; default paper); not with --study, and given, it "
+        f"keeps {DEFAULT_STUDY} from being read",
+    )
+    p.add_argument(
+        "--set",
+        dest="sets",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override one parameter in SI units (repeatable; as --preset, not with a study); "
+        "names: " + ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names()),
+    )
+    p.add_argument(
         "--no-build", action="store_true", help="write the sources only (no compiler needed)"
     )
     p.add_argument("--json", action="store_true", help="print a JSON object instead of text")
-    add_param_options(p)
     p.set_defaults(handler=run)
 
 
-def _summary(args: argparse.Namespace) -> dict:
-    if args.preset != "paper" or args.sets:
-        raise UsageError("--study: the model parameters come from the study; drop --preset/--set")
-    path = args.study / "summary.json"
+def _study_folder(args: argparse.Namespace) -> tuple[Path | None, str]:
+    """The study folder to read (None: the defaults) and the option it stands for."""
+    params_given = args.preset is not None or bool(args.sets)
+    if args.study is not None:
+        if params_given:
+            raise UsageError(
+                f"--study {args.study}: the model parameters come from the study; "
+                "drop --preset/--set (or drop --study)"
+            )
+        return args.study, f"--study {args.study}"
+    if args.no_study or params_given or not DEFAULT_STUDY.is_dir():
+        return None, ""
+    return DEFAULT_STUDY, (
+        f"--study {DEFAULT_STUDY} (the default: that folder is in the current directory; "
+        "--no-study ignores it)"
+    )
+
+
+def _summary(folder: Path, option: str) -> dict:
+    path = folder / "summary.json"
     if not path.is_file():
-        raise UsageError(f"--study {args.study}: no summary.json in that folder")
+        raise UsageError(f"{option}: no summary.json in that folder")
     try:
         summary = json.loads(path.read_text())
     except (OSError, ValueError) as err:
-        raise UsageError(f"--study {args.study}: summary.json is not valid JSON ({err})") from None
+        raise UsageError(f"{option}: summary.json is not valid JSON ({err})") from None
+    if not isinstance(summary, dict):
+        raise UsageError(f"{option}: summary.json is not a JSON object")
     return summary
 
 
-def _study(args: argparse.Namespace, summary: dict):
-    from ehopt.export.mpc import config_from_study
+def _settings(args: argparse.Namespace) -> tuple[ExportSettings, str]:
+    """`ExportSettings` of the options; every error names its option (`UsageError`)."""
+    from ehopt.export.mpc_settings import default_settings, study_settings
 
-    try:
-        return config_from_study(summary, dt=args.sample_time, horizon=args.horizon)
-    except ValueError as err:
-        raise UsageError(f"--study {args.study}: summary.json {err}") from None
-
-
-def _measured(args: argparse.Namespace, summary: dict | None, ocp):
-    """``(ocp with the measured NMPC's tightening, estimator, delay)`` of the study or defaults."""
-    import dataclasses
-
-    from ehopt.export.mpc import measured_from_study
-    from ehopt.mpc.measured_study import ROBUST
-
+    folder, option = _study_folder(args)
+    summary = None if folder is None else _summary(folder, option)
+    params = None
     if summary is None:
-        return dataclasses.replace(ocp, **ROBUST), None, 1
-    try:
-        tightening, estimator, delay = measured_from_study(summary)
-    except ValueError as err:
-        raise UsageError(f"--study {args.study}: summary.json {err}") from None
-    return dataclasses.replace(ocp, **tightening), estimator, delay
+        params = params_from_args(argparse.Namespace(preset=args.preset or "paper", sets=args.sets))
+    common = {"dt": args.sample_time, "horizon": args.horizon, "kp": args.kp, "kd": args.kd}
+
+    def make(delay: int | None) -> ExportSettings:
+        try:
+            if summary is None:
+                return default_settings(params, args.nmpc, delay_samples=delay, **common)
+            return study_settings(
+                summary, args.nmpc, label=str(folder), delay_samples=delay, **common
+            )
+        except ValueError as err:
+            where = option if summary is not None else "the default configuration"
+            raise UsageError(f"{where}: {err}") from None
+
+    settings = make(None)
+    if args.delay_samples is not None:
+        n = settings.config.ocp.horizon
+        if not 0 <= args.delay_samples < n:
+            raise UsageError(f"--delay-samples {args.delay_samples}: must lie in 0..{n - 1}")
+        settings = make(args.delay_samples)
+    return settings, option
+
+
+def _provenance(args: argparse.Namespace, settings: ExportSettings, option: str) -> str:
+    """The header's "Settings:" line: the source, how the study was chosen, the overrides."""
+    text = settings.source
+    if option and args.study is None:
+        text += (
+            f"; {DEFAULT_STUDY} read as the default --study (it is in the current directory; "
+            "--no-study ignores it)"
+        )
+    changed = [
+        f"{flag} {value:g}"
+        for flag, value in (
+            ("--horizon", args.horizon),
+            ("--sample-time", args.sample_time),
+            ("--delay-samples", args.delay_samples),
+            ("--kp", args.kp),
+            ("--kd", args.kd),
+        )
+        if value is not None
+    ]
+    changed += [f"--preset {args.preset}"] if args.preset is not None else []
+    changed += [f"--set {text}" for text in args.sets]
+    return text + (f"; options: {' '.join(changed)}" if changed else "")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -144,8 +242,6 @@ def run(args: argparse.Namespace) -> int:
         check_out_dir,
         export_mpc,
     )
-    from ehopt.mpc.config import OCPConfig
-    from ehopt.mpc.controller import MPCConfig
 
     if args.horizon is not None and not 2 <= args.horizon <= MAX_HORIZON:
         raise UsageError(f"--horizon {args.horizon}: must lie in 2..{MAX_HORIZON}")
@@ -161,61 +257,52 @@ def run(args: argparse.Namespace) -> int:
         check_out_dir(args.out)
     except ValueError as err:
         raise UsageError(str(err)) from None
-    summary = _summary(args) if args.study is not None else None
-    if summary is not None:
-        params, ocp, kp, kd = _study(args, summary)
-        source = f"NMPC of {args.study}"
-    else:
-        params = params_from_args(args)
-        ocp = OCPConfig(
-            dt=2e-3 if args.sample_time is None else args.sample_time,
-            horizon=20 if args.horizon is None else args.horizon,
-        )
-        kp = kd = 3.0
-        source = "default NMPC configuration"
-    kp = kp if args.kp is None else args.kp
-    kd = kd if args.kd is None else args.kd
-    estimator, delay = None, 0
-    if args.nmpc == "measured":
-        ocp, estimator, delay = _measured(args, summary, ocp)
-        source += " (measured-output NMPC: tightened bound, estimator)"
-    delay = delay if args.delay_samples is None else args.delay_samples
-    if not 0 <= delay < ocp.horizon:
-        raise UsageError(f"--delay-samples {delay}: must lie in 0..{ocp.horizon - 1}")
-    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay)
+    settings, option = _settings(args)
     try:
-        check_config(config)
+        check_config(settings.config)
     except ValueError as err:
-        raise UsageError(f"--study {args.study}: {err}") from None
+        raise UsageError(f"{option or 'the default configuration'}: {err}") from None
     if not args.no_build and c_compiler() is None:
         raise UsageError(
             "no C compiler: gcc and make must be on PATH to build the folder "
             "(--no-build writes the sources only)"
         )
+    provenance = _provenance(args, settings, option)
     try:
         result = export_mpc(
             args.out,
-            params,
-            config,
-            provenance=source,
+            settings.params,
+            settings.config,
+            provenance=provenance,
             build_it=not args.no_build,
-            estimator=estimator,
+            estimator=settings.estimator,
         )
     except ExportError as err:
         print(f"ehopt export mpc: {err}")
         return 1
+    measured = settings.estimator is not None
+    step = (
+        "ehopt_mpc_step_measured(y, ref, &u), y = load angle [rad], motor speed [rad/s]"
+        if measured
+        else "ehopt_mpc_step(x, ref, &u), x = the full state (no measured step in this folder)"
+    )
     if args.json:
+        cfg = settings.config
         print(
             dumps(
                 {
                     "command": "export mpc",
                     "out": str(result.folder),
                     "files": list(result.files),
+                    "nmpc": result.nmpc,
+                    "step": step,
                     "horizon": result.horizon,
                     "sample_time_s": result.dt,
                     "delay_samples": result.delay_samples,
-                    "fallback_pd": {"kp": kp, "kd": kd},
-                    "source": source,
+                    "fallback_pd": {"kp": cfg.fallback_kp, "kd": cfg.fallback_kd},
+                    "study": None if not option else str(args.study or DEFAULT_STUDY),
+                    "source": provenance,
+                    "estimator": None if not measured else vars(settings.estimator),
                     "built": result.library is not None,
                     "library": None if result.library is None else str(result.library),
                     "stats": result.stats,
@@ -225,9 +312,11 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     print(
-        f"wrote {result.folder}: the NMPC as C ({source}), N = {result.horizon}, "
+        f"wrote {result.folder}: the {result.nmpc} NMPC as C, N = {result.horizon}, "
         f"Ts = {1e3 * result.dt:g} ms, delay compensated {result.delay_samples} sample(s)"
     )
+    print(f"settings: {provenance}")
+    print(f"step: {step}")
     print(f"files: {', '.join(result.files)}")
     if result.library is not None:
         print(f"built with make in {result.stats['build_s']:.1f} s: {result.library.name}, example")

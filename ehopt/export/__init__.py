@@ -3,7 +3,9 @@
 ``pd``       ``ehopt_pd.h`` / ``ehopt_pd.c``: the sampled PD law, bit-identical to the Python law
 ``fmu``      FMI 2.0 FMUs of the plant and of the closed loop (CasADi-generated model equations)
 ``mpc``      the NMPC as a self-contained C folder (one real-time iteration per call);
-             ``mpc_runtime`` builds it and runs it through ctypes as a controller
+             ``mpc_settings`` which NMPC (measured-output or full-state) and its settings,
+             from a saved study or the defaults; ``mpc_runtime`` builds the folder and
+             runs it through ctypes as a controller
 ``design``   the design an artefact is built from (a saved tuning study, or given gains)
 ``cbuild``, ``cwrite``  compiling C with the system compiler; exact constants and atomic files
 

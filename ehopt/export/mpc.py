@@ -21,14 +21,21 @@ split into CasADi-generated pieces and a hand-written C driver:
   they are affine: the preparation/feedback split (``ehopt_mpc_prepare`` builds
   the QP at the predicted state before the measurement, ``ehopt_mpc_feedback``
   shifts it to the measurement and solves);
-- ``ehopt_mpc_ekf_correct`` / ``ehopt_mpc_ekf_predict`` (generated): the
-  extended Kalman filter of `ehopt.mpc.estimator` (the state and the leakage
-  deviation from the measured load angle and motor speed), which
+- ``ehopt_mpc_ekf_correct`` / ``ehopt_mpc_ekf_predict`` (generated, measured-output
+  NMPC only): the extended Kalman filter of `ehopt.mpc.estimator` (the state and
+  the leakage deviation from the measured load angle and motor speed), which
   ``ehopt_mpc_step_measured`` runs around the same real-time iteration;
 - ``ehopt_mpc.c``: the driver (shift, fallback to the shifted plan, then the
   saturated PD law; the estimator's thin driver), static memory only;
   ``ehopt_mpc.h`` its documented interface; ``example.c`` a closed loop on the
   model; ``Makefile``, ``README``.
+
+Which NMPC a folder holds (`ehopt.export.mpc_settings`): given an estimator, the
+measured-output NMPC (``EHOPT_MPC_MEASURED 1``: ``ehopt_mpc_step_measured`` and,
+with the same settings, ``ehopt_mpc_step``); without one, the full-state NMPC
+(``EHOPT_MPC_MEASURED 0``: ``ehopt_mpc_step`` only; the estimator's functions are
+neither generated nor compiled). The header says which, the delay it
+compensates, the sensors it expects and where the settings come from.
 
 The soft no-overshoot formulation only (``constraints="soft"``): its QP
 always has the feasible start above. Horizons up to `MAX_HORIZON`: the dense
@@ -40,9 +47,11 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
+import textwrap
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -50,13 +59,15 @@ from pathlib import Path
 
 import casadi as ca
 
-from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import Params, load_preset
-from ehopt.model.servo import Smoothing
-from ehopt.mpc.config import OCPConfig, Weights
+from ehopt.export.mpc_settings import (
+    config_from_study,
+    default_estimator,
+    measured_from_study,
+    nmpc_name,
+)
+from ehopt.model.params import Params
 from ehopt.mpc.controller import MPCConfig
 from ehopt.mpc.estimator import EstimatorConfig, ekf_functions
-from ehopt.mpc.measured import estimator_config, rig_implementation
 from ehopt.mpc.ocp import RTIProblem
 from ehopt.mpc.prediction import SCALE
 from ehopt.mpc.preview import preview_function
@@ -73,6 +84,7 @@ __all__ = [
     "default_estimator",
     "export_mpc",
     "measured_from_study",
+    "nmpc_name",
     "source_digest",
     "write_sources",
 ]
@@ -97,6 +109,8 @@ class MPCExport:
     folder : the output folder
     files : the files written (names)
     horizon, dt, delay_samples : N, Ts [s], compensated delay [samples]
+    nmpc : ``"measured-output"`` (``ehopt_mpc_step_measured`` and ``ehopt_mpc_step``) or
+        ``"full-state"`` (``ehopt_mpc_step`` only)
     library : the built ``libehopt_mpc.so`` (None if not built)
     success : written (and built, if asked)
     message : what happened
@@ -108,6 +122,7 @@ class MPCExport:
     horizon: int
     dt: float
     delay_samples: int
+    nmpc: str
     library: Path | None
     success: bool
     message: str
@@ -135,13 +150,8 @@ def check_config(config: MPCConfig) -> None:
         )
 
 
-def default_estimator(config: MPCConfig) -> EstimatorConfig:
-    """The EKF of a C folder when none is given: the deployable loop's sensors at Ts."""
-    return estimator_config(rig_implementation(DEPLOYABLE, config.ocp.dt, config.delay_samples))
-
-
 def _functions(
-    params: Params, config: MPCConfig, estimator: EstimatorConfig
+    params: Params, config: MPCConfig, estimator: EstimatorConfig | None
 ) -> tuple[RTIProblem, list[ca.Function]]:
     prob = RTIProblem(params, config.ocp, jit=False)
     z, u, d = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("dist")
@@ -152,12 +162,14 @@ def _functions(
         ["z", "u", "dist"],
         ["z_next"],
     )
-    if estimator.n_outputs != 2:
-        raise ValueError(
-            "estimator: the C step reads y[2] (load angle, motor speed); a load-pressure "
-            "sensor (pressure_sigma_pa) is Python-only"
-        )
-    correct, predict = ekf_functions(params, config.ocp, estimator)
+    ekf: list[ca.Function] = []
+    if estimator is not None:
+        if estimator.n_outputs != 2:
+            raise ValueError(
+                "estimator: the C step reads y[2] (load angle, motor speed); a load-pressure "
+                "sensor (pressure_sigma_pa) is Python-only"
+            )
+        ekf = list(ekf_functions(params, config.ocp, estimator))
     preview = preview_function(params, config.ocp.dt, config.ocp.horizon, leak_input=True)
     # scalar (SX) condensing skips the structural zeros of the condensed matrices: 12 us
     # instead of 56 us per step at N = 20; its code grows as N^3, so long horizons keep
@@ -173,7 +185,7 @@ def _functions(
     sens = ca.Function(
         "ehopt_mpc_sens", ins, jac, condense.name_in(), [f"d{n}_dzmeas" for n in names]
     )
-    return prob, [phi, preview, prob.lin_fn, condense, sens, correct, predict]
+    return prob, [phi, preview, prob.lin_fn, condense, sens, *ekf]
 
 
 def _num(x: float) -> str:
@@ -181,12 +193,20 @@ def _num(x: float) -> str:
 
 
 def _config_header(
-    params: Params, config: MPCConfig, prob: RTIProblem, fns, estimator: EstimatorConfig
+    params: Params, config: MPCConfig, prob: RTIProblem, fns, estimator: EstimatorConfig | None
 ) -> str:
     ocp, N = config.ocp, config.ocp.horizon
-    p0 = [float(v) ** 2 for v in estimator.initial_sigma]
-    lo, hi = estimator.leak_range
     sizes = {k: max(getattr(f, f"sz_{k}")() for f in fns) for k in ("arg", "res", "iw", "w")}
+    ekf = []
+    if estimator is not None:
+        p0 = [float(v) ** 2 for v in estimator.initial_sigma]
+        lo, hi = estimator.leak_range
+        ekf = [
+            "/* estimator (ehopt.mpc.estimator): initial covariance diagonal of xi = [z, d] */",
+            "#define EHOPT_MPC_EKF_P0 {" + ", ".join(_num(v) for v in p0) + "}",
+            f"#define EHOPT_MPC_LEAK_LO {_num(lo)}  /* leakage factor 1 + d used by the NMPC */",
+            f"#define EHOPT_MPC_LEAK_HI {_num(hi)}",
+        ]
     lines = [
         "/* ehopt_mpc_config.h: the constants of this export (generated by ehopt). */",
         "#ifndef EHOPT_MPC_CONFIG_H",
@@ -207,10 +227,7 @@ def _config_header(
         f"#define EHOPT_MPC_KD {_num(config.fallback_kd)}  /* [1] */",
         f"#define EHOPT_MPC_QP_MAX_ITER {QP_MAX_ITER}",
         f"#define EHOPT_MPC_VIOL_TOL {_num(VIOLATION_TOL)}  /* QP point acceptance, relative */",
-        "/* estimator (ehopt.mpc.estimator): initial covariance diagonal of xi = [z, d] */",
-        "#define EHOPT_MPC_EKF_P0 {" + ", ".join(_num(v) for v in p0) + "}",
-        f"#define EHOPT_MPC_LEAK_LO {_num(lo)}  /* leakage factor 1 + d used by the NMPC */",
-        f"#define EHOPT_MPC_LEAK_HI {_num(hi)}",
+        *ekf,
         "/* CasADi work arrays: the largest of the generated functions */",
         *(f"#define EHOPT_MPC_SZ_{k.upper()} {v}" for k, v in sizes.items()),
         "#endif",
@@ -229,15 +246,90 @@ def _qp_config(prob: RTIProblem) -> str:
     )
 
 
-def _header(params: Params, config: MPCConfig, provenance: str) -> str:
+def _ms(seconds: float) -> str:
+    return f"{1e3 * seconds:g} ms"
+
+
+def _nmpc_note(config: MPCConfig, estimator: EstimatorConfig | None) -> str:
+    """The header's paragraph on which NMPC this is, its sensors and its bound."""
+    ocp = config.ocp
+    if estimator is None:
+        text = (
+            "This folder holds the FULL-STATE NMPC (mpc_compare's ideal reference): ehopt_mpc_step "
+            "needs the whole state x[4] = theta, omega, p_load, q measured every sample, without "
+            f"noise; its no-overshoot bound is the nominal one (lead {_ms(ocp.lead)}), not "
+            "tightened for model mismatch or sensor noise. The measured-output step "
+            "(ehopt_mpc_step_measured, with its estimator) is NOT in this folder: for the rig's "
+            "sensors (load angle and motor speed) export the measured-output NMPC "
+            "(`ehopt export mpc`, its default, or --nmpc measured)."
+        )
+    else:
+        tail = ", ".join(f"{n} x{f:g}" for n, f in ocp.tail_model) or "the nominal model"
+        text = (
+            "This folder holds the MEASURED-OUTPUT NMPC, the one to run on the rig: call "
+            "ehopt_mpc_step_measured once per sample with the sensors' readings at t_k, "
+            "y[0] = load angle theta_load [rad] and y[1] = motor speed omega [rad/s] (nothing "
+            "else is measured). An extended Kalman filter (ehopt.mpc.estimator) estimates the "
+            "load pressure, the valve flow and the leakage deviation d (the model's leakage "
+            "Le (1 + d)); it assumes measurement noise of rms "
+            f"{estimator.position_sigma_rad:.3g} rad (angle) and "
+            f"{estimator.speed_sigma_rad_s:.3g} rad/s (speed), sensor noise and converter "
+            "rounding together. No load-pressure sensor: ehopt's Python estimator takes one "
+            "as an optional third output [Pa], this C step reads y[2] = {angle, speed} only. "
+            "The no-overshoot bound is tightened for model mismatch and noise: the horizon's "
+            f"rows keep theta_load + {_ms(ocp.lead)} * omega_load, the brake tail's stopping "
+            f"points {_ms(ocp.tail_lead_time)} * omega_load on the near side of the reference, "
+            f"and the brake tail brakes with {tail}"
+            + (f", back-off {ocp.backoff_rad:g} rad" if ocp.backoff_rad else "")
+            + ". ehopt_mpc_step (the full state measured, nominal leakage) is here too, with "
+            "the same settings."
+        )
+    return _comment_wrap(text)
+
+
+def _comment_wrap(text: str, width: int = 92, indent: int = 0) -> str:
+    """``text`` as comment lines `` * ...`` of at most ``width`` characters, for a template
+    place after `` * `` and ``indent`` more characters (the continuation lines' indent)."""
+    pad = " " * indent
+    lines = textwrap.wrap(
+        text, width - 3, initial_indent=pad, subsequent_indent=pad, break_on_hyphens=False
+    )
+    return "\n * ".join([lines[0][indent:], *lines[1:]])
+
+
+def _select(text: str, measured: bool) -> str:
+    """Keep the template's ``@IF_MEASURED@`` or ``@IF_FULL_STATE@`` blocks, drop the other."""
+    keep, drop = ("MEASURED", "FULL_STATE") if measured else ("FULL_STATE", "MEASURED")
+    text = re.sub(rf"@IF_{drop}@\n.*?@END_{drop}@\n", "", text, flags=re.S)
+    return text.replace(f"@IF_{keep}@\n", "").replace(f"@END_{keep}@\n", "")
+
+
+def _header(
+    params: Params, config: MPCConfig, provenance: str, estimator: EstimatorConfig | None
+) -> str:
     import ehopt
 
     ocp = config.ocp
     text = resources.files("ehopt.export").joinpath("c", "ehopt_mpc.h.in").read_text()
+    measured = estimator is not None
+    text = _select(text, measured)
     values = {
         "VERSION": ehopt.__version__,
         "DATE": dt.date.today().isoformat() if provenance else "(cached build)",
-        "PROVENANCE": provenance or "a build for ehopt's own closed loops.",
+        "PROVENANCE": _comment_wrap(
+            provenance or "a build for ehopt's own closed loops", indent=10
+        ),
+        "NMPC": nmpc_name(estimator),
+        "NMPC_NOTE": _nmpc_note(config, estimator),
+        "MEASURED": "1" if measured else "0",
+        "SENSORS": _comment_wrap(
+            "y[2] = load angle theta_load [rad], motor speed omega [rad/s] "
+            "(ehopt_mpc_step_measured); no load-pressure sensor"
+            if measured
+            else "the full state x[4] = theta [rad], omega [rad/s], p_load [Pa], q [m^3/s] "
+            "(ehopt_mpc_step); no estimator in this folder",
+            indent=10,
+        ),
         "N": str(ocp.horizon),
         "TS": _num(ocp.dt),
         "TS_MS": f"{1e3 * ocp.dt:g}",
@@ -251,26 +343,40 @@ def _header(params: Params, config: MPCConfig, provenance: str) -> str:
     return text
 
 
-def _readme(params: Params, config: MPCConfig, provenance: str) -> str:
+def _readme(
+    params: Params, config: MPCConfig, provenance: str, estimator: EstimatorConfig | None
+) -> str:
     ocp = config.ocp
+    if estimator is None:
+        use = (
+            "- The full-state NMPC: `ehopt_mpc_step(x, ref, &u)` needs the measured state "
+            "x = theta [rad], omega [rad/s], p_load [Pa], q [m^3/s]. There is no "
+            "`ehopt_mpc_step_measured` in this folder: export the measured-output NMPC "
+            "(`ehopt export mpc`, the default) for the rig's sensors.\n"
+        )
+    else:
+        use = (
+            "- The measured-output NMPC, for the rig's sensors: "
+            "`ehopt_mpc_step_measured(y, ref, &u)` with y = measured load angle [rad] and motor "
+            "speed [rad/s]: the generated extended Kalman filter (`ehopt_mpc_ekf_correct`, "
+            "`ehopt_mpc_ekf_predict`) estimates the state and the leakage deviation, the "
+            "iteration runs from the estimate (`ehopt_mpc_estimate` reads it). "
+            "`ehopt_mpc_step(x, ref, &u)` runs the same settings from a measured full state.\n"
+        )
     return (
         "# ehopt_mpc: the servo NMPC as C\n\n"
-        f"Nonlinear MPC of the electro-hydraulic servo, N = {ocp.horizon}, "
-        f"Ts = {1e3 * ocp.dt:g} ms, compensated delay {config.delay_samples} sample(s); "
-        f"{provenance or 'generated by ehopt'}.\n\n"
+        f"Nonlinear MPC of the electro-hydraulic servo ({nmpc_name(estimator)}), "
+        f"N = {ocp.horizon}, Ts = {1e3 * ocp.dt:g} ms, compensated delay "
+        f"{config.delay_samples} sample(s); settings: {provenance or 'generated by ehopt'}.\n\n"
         "- `make` builds `libehopt_mpc.so` and `example` (C99, gcc, libm only); "
         "`./example` runs a 1 rad step on the prediction model.\n"
-        "- Interface and units: `ehopt_mpc.h` (`ehopt_mpc_init`, then one `ehopt_mpc_step` "
-        "per sample with the measured state and N+1 references, `ehopt_mpc_free`).\n"
+        "- Interface and units: `ehopt_mpc.h` (`ehopt_mpc_init`, then one step per sample "
+        "with the measurements and N+1 references, `ehopt_mpc_free`).\n"
+        f"{use}"
         "- `ehopt_mpc_gen.c` is CasADi-generated (model step, reference preview, "
         "linearisation, condensing), `ehopt_qp.c` the dense active-set QP solver, "
         "`ehopt_mpc.c` the driver; all memory is static.\n"
-        "- On the rig's sensors: `ehopt_mpc_step_measured(y, ref, &u)` with y = measured load "
-        "angle [rad] and motor speed [rad/s]: the generated extended Kalman filter "
-        "(`ehopt_mpc_ekf_correct`, `ehopt_mpc_ekf_predict`) estimates the state and the "
-        "leakage deviation, the same iteration runs from the estimate "
-        "(`ehopt_mpc_estimate` reads it).\n"
-        "- Lower latency: `ehopt_mpc_prepare(ref)` before the sample, "
+        "- Lower latency for the full-state step: `ehopt_mpc_prepare(ref)` before the sample, "
         "`ehopt_mpc_feedback(x, &u)` at it (same u as `ehopt_mpc_step`).\n"
         "- Timers: `make EXTRA_CFLAGS=-DEHOPT_MPC_TIMING`, then `ehopt_mpc_timing` "
         "(linearisation, condensing, QP of the last step).\n"
@@ -287,11 +393,13 @@ def write_sources(
 ) -> tuple[str, ...]:
     """Write every source of the C folder into the existing folder ``folder``; returns the names.
 
-    ``provenance``: one line for the header and README (empty: a cache build).
-    ``estimator``: the EKF of ``ehopt_mpc_step_measured`` (default `default_estimator`).
+    ``provenance``: where the settings come from, one line for the header and README
+    (empty: a cache build). ``estimator``: the EKF of ``ehopt_mpc_step_measured``: the
+    measured-output NMPC (`ehopt.export.mpc_settings.default_estimator` for the
+    deployable loop's sensors); None: the full-state NMPC, whose folder has no
+    ``ehopt_mpc_step_measured``, no ``ehopt_mpc_estimate`` and no estimator code.
     """
     check_config(config)
-    estimator = estimator or default_estimator(config)
     prob, fns = _functions(params, config, estimator)
     gen = ca.CodeGenerator("ehopt_mpc_gen.c", {"with_header": True, "casadi_int": "int"})
     for f in fns:
@@ -300,8 +408,8 @@ def write_sources(
     written = {
         "ehopt_mpc_config.h": _config_header(params, config, prob, fns, estimator),
         "ehopt_qp_config.h": _qp_config(prob),
-        "ehopt_mpc.h": _header(params, config, provenance),
-        "README.md": _readme(params, config, provenance),
+        "ehopt_mpc.h": _header(params, config, provenance, estimator),
+        "README.md": _readme(params, config, provenance, estimator),
     }
     for name, text in written.items():
         (folder / name).write_text(text)
@@ -355,7 +463,8 @@ def export_mpc(
     """Write the C folder ``out`` (absent or empty) and build it; atomic: all or nothing.
 
     The sources are written and built in a temporary sibling folder, which is
-    renamed to ``out`` only once everything succeeded.
+    renamed to ``out`` only once everything succeeded. ``estimator``: as
+    `write_sources` (None: the full-state NMPC, without ``ehopt_mpc_step_measured``).
 
     Raises
     ------
@@ -390,6 +499,7 @@ def export_mpc(
         config.ocp.horizon,
         config.ocp.dt,
         config.delay_samples,
+        nmpc_name(estimator),
         lib,
         True,
         "written and built with make" if build_it else "written (not built)",
@@ -405,86 +515,3 @@ def source_digest(folder: Path) -> str:
             h.update(path.name.encode())
             h.update(path.read_bytes())
     return h.hexdigest()[:16]
-
-
-def config_from_study(
-    summary: dict, *, dt: float | None = None, horizon: int | None = None
-) -> tuple[Params, OCPConfig, float, float]:
-    """Model parameters, OCP and fallback PD gains of a saved ``mpc_compare`` summary.
-
-    ``dt`` [s] and ``horizon`` override the study's; the integrator substeps and
-    the lead time then follow their defaults for the new sample time. Raises
-    ValueError naming the summary key and its value.
-    """
-    if summary.get("study") != "mpc_compare":
-        raise ValueError(f"study = {summary.get('study')!r}: expected 'mpc_compare'")
-    try:
-        cfg, values, gains = summary["mpc_config"], summary["params"], summary["pd_gains"]
-    except KeyError as err:
-        raise ValueError(f"summary.json has no {err.args[0]!r}") from None
-    if not isinstance(values, dict) or set(values) != set(Params.names()):
-        raise ValueError(f"params: expected every parameter of {', '.join(Params.names())}")
-    try:
-        params = load_preset("paper").with_(**values)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"params: {err}") from None
-    same_dt = dt is None or dt == cfg.get("dt_s")
-    try:
-        ocp = OCPConfig(
-            dt=float(cfg["dt_s"]) if dt is None else dt,
-            horizon=int(cfg["horizon"]) if horizon is None else horizon,
-            integrator=cfg["integrator"],
-            substeps=int(cfg["substeps"]) if same_dt else None,
-            smoothing=Smoothing(**cfg["smoothing"]),
-            weights=Weights(**cfg["weights"]),
-            constraints=cfg["constraints"],
-            tail_time=float(cfg["tail_time_s"]),
-            tail_steps=int(cfg["tail_steps"]),
-            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
-            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
-            tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
-            backoff_rad=float(cfg.get("backoff_rad", 0.0)),
-        )
-    except KeyError as err:
-        raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"mpc_config: {err}") from None
-    kp, kd = gains.get("kp"), gains.get("kd")
-    for name, value in (("kp", kp), ("kd", kd)):
-        if not isinstance(value, (int, float)) or not (value >= 0 and value < float("inf")):
-            raise ValueError(f"pd_gains.{name} = {value!r} must be a finite number >= 0")
-    return params, ocp, float(kp), float(kd)
-
-
-def measured_from_study(summary: dict) -> tuple[dict, EstimatorConfig, int]:
-    """The measured-output NMPC of a saved ``mpc_compare`` summary (its ``measured`` block).
-
-    Returns ``(tightening, estimator, delay_samples)``: the OCP fields ``lead_time``,
-    ``tail_lead_time``, ``tail_model``, ``backoff_rad``, the EKF's noise levels and the
-    compensated delay. Raises ValueError naming the key.
-    """
-    m = summary.get("measured")
-    if not isinstance(m, dict):
-        raise ValueError("has no 'measured' block (a study run before the measured-output NMPC)")
-    try:
-        t, e = m["tightening"], m["estimator"]
-        tightening = {
-            "lead_time": float(t["lead_time_s"]),
-            "tail_lead_time": float(t["tail_lead_time_s"]),
-            "tail_model": tuple((str(n), float(f)) for n, f in t["tail_model"]),
-            "backoff_rad": float(t["backoff_rad"]),
-        }
-        estimator = EstimatorConfig(
-            position_sigma_rad=float(e["position_sigma_rad"]),
-            speed_sigma_rad_s=float(e["speed_sigma_rad_s"]),
-            pressure_sigma_pa=None,
-            process_sigma=tuple(float(v) for v in e["process_sigma"]),
-            initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
-            leak_range=tuple(float(v) for v in e["leak_range"]),
-        )
-        delay = int(m["delay_samples"])
-    except KeyError as err:
-        raise ValueError(f"measured has no {err.args[0]!r}") from None
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"measured: {err}") from None
-    return tightening, estimator, delay

@@ -8,7 +8,10 @@ the horizon, ``r(t + k Ts)``, k = 0..N, exactly what a target would. The
 C library keeps one controller in static memory: `reset` re-initialises it.
 `build_cached` generates the folder for a configuration and builds it once
 per source digest in a per-user cache (``$TMPDIR/ehopt-cmpc-<uid>``), with the
-phase timers compiled in (``-DEHOPT_MPC_TIMING``).
+phase timers compiled in (``-DEHOPT_MPC_TIMING``). A library built with an
+estimator (the measured-output NMPC) has ``ehopt_mpc_step_measured``; one built
+without (the full-state NMPC) has not, and `CompiledNMPC` refuses ``measured``
+for it.
 """
 
 from __future__ import annotations
@@ -32,10 +35,12 @@ from ehopt.mpc.estimator import EstimatorConfig
 __all__ = [
     "CompiledFactory",
     "CompiledNMPC",
+    "MEASURED_FUNCTIONS",
     "QP_STATUS",
     "build_cached",
     "compiled_nmpc",
     "compiled_rti_builder",
+    "has_measured_step",
     "load_library",
 ]
 
@@ -51,8 +56,15 @@ QP_STATUS = {
 _DP = ctypes.POINTER(ctypes.c_double)
 
 
+MEASURED_FUNCTIONS = ("ehopt_mpc_step_measured", "ehopt_mpc_estimate")
+
+
 def load_library(path: Path) -> ctypes.CDLL:
-    """Open a built ``libehopt_mpc.so`` and declare its functions' signatures."""
+    """Open a built ``libehopt_mpc.so`` and declare its functions' signatures.
+
+    The measured step's functions (`MEASURED_FUNCTIONS`) are declared when the library
+    has them (a measured-output export); every other function must be there.
+    """
     lib = ctypes.CDLL(str(Path(path).resolve()))
     for name, res, args in (
         ("ehopt_mpc_init", ctypes.c_int, []),
@@ -69,9 +81,16 @@ def load_library(path: Path) -> ctypes.CDLL:
         ("ehopt_mpc_step_measured", ctypes.c_int, [_DP, _DP, _DP]),
         ("ehopt_mpc_estimate", None, [_DP]),
     ):
+        if name in MEASURED_FUNCTIONS and not hasattr(lib, name):
+            continue  # a full-state export
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = res, args
     return lib
+
+
+def has_measured_step(lib: ctypes.CDLL) -> bool:
+    """Whether a loaded library is a measured-output export (``ehopt_mpc_step_measured``)."""
+    return all(hasattr(lib, name) for name in MEASURED_FUNCTIONS)
 
 
 def build_cached(
@@ -81,6 +100,9 @@ def build_cached(
     estimator: EstimatorConfig | None = None,
 ) -> Path:
     """``libehopt_mpc.so`` of ``(params, config, estimator)``, built once per source digest.
+
+    ``estimator``: the EKF of ``ehopt_mpc_step_measured`` (a measured-output library);
+    None: a full-state library (``ehopt_mpc_step`` and its split only).
 
     Raises ExportError if no compiler works, ValueError for a configuration the
     C step cannot implement.
@@ -118,7 +140,8 @@ class CompiledNMPC:
     split : call ``ehopt_mpc_prepare`` (not timed as the solve) then ``ehopt_mpc_feedback``
         (timed: the latency from measurement to u) instead of ``ehopt_mpc_step``
     measured : call ``ehopt_mpc_step_measured`` with the measured load angle and motor
-        speed (``step(t, y)``, y (2,)): the estimator + RTI (name ``nmpc_measured_c``)
+        speed (``step(t, y)``, y (2,)): the estimator + RTI (name ``nmpc_measured_c``);
+        the library must be a measured-output export (ValueError otherwise)
     """
 
     name = "nmpc_rti_c"
@@ -142,6 +165,12 @@ class CompiledNMPC:
         self._xhat = (ctypes.c_double * 5)()
         self.estimates: list[np.ndarray] = []
         self.lib = load_library(self.library)
+        self.has_measured = has_measured_step(self.lib)
+        if measured and not self.has_measured:
+            raise ValueError(
+                f"measured: {self.library} is a full-state export without "
+                "ehopt_mpc_step_measured (build it with an estimator: the measured-output NMPC)"
+            )
         self.reference = reference
         self.N = int(self.lib.ehopt_mpc_horizon())
         self.dt = float(self.lib.ehopt_mpc_sample_time())
@@ -238,7 +267,8 @@ def compiled_rti_builder(
 
     For studies that run the RTI as C when they can (`ehopt.mpc.study.run`,
     `ehopt.mpc.bench.benchmark_mpc`): builds once, returns a factory per reference;
-    ``measured=True`` gives the estimator + RTI step (``ehopt_mpc_step_measured``).
+    with ``estimator`` (a measured-output library) ``measured=True`` gives the estimator
+    + RTI step (``ehopt_mpc_step_measured``), without it only the full-state step exists.
     """
     from ehopt.export.mpc import EXPAND_MAX_HORIZON, c_compiler
 

@@ -26,7 +26,9 @@
  * corrects its estimate of the state and of the leakage deviation d with the measured
  * load angle and motor speed, the iteration runs from the estimate with the model's
  * leakage Le (1 + d), and the filter predicts one sample ahead (ehopt_mpc_ekf_predict)
- * with the command the valve holds over the coming sample.
+ * with the command the valve holds over the coming sample. It and the estimator are
+ * compiled only in a measured-output export (EHOPT_MPC_MEASURED 1 in ehopt_mpc.h); a
+ * full-state export has ehopt_mpc_step and its split only.
  * All memory is static: nothing is allocated, ever.
  */
 #ifdef EHOPT_MPC_TIMING
@@ -42,6 +44,10 @@
 #include "ehopt_mpc_config.h"
 #include "ehopt_mpc_gen.h"
 #include "ehopt_qp.h"
+
+#ifndef EHOPT_MPC_MEASURED
+#error "EHOPT_MPC_MEASURED is not defined: ehopt_mpc.h of another export?"
+#endif
 
 #define N EHOPT_MPC_N
 #define NT EHOPT_MPC_NT
@@ -70,11 +76,13 @@ static int last_qp_status = 0, last_qp_iter = 0;
 static double last_times[3];
 /* leakage deviation the model runs with: 0 for the full-state step, the estimate's otherwise */
 static double dist = 0.0;
+#if EHOPT_MPC_MEASURED
 /* estimator: xi = [z (scaled state), d], its covariance (column-major), commands in flight */
 #define NXI 5
 static double xi[NXI], Pxi[NXI * NXI], held_line[D1], xi_corrected[NXI];
 static int est_started = 0;
 static const double ekf_p0[NXI] = EHOPT_MPC_EKF_P0;
+#endif
 
 /* per-call data */
 static double zmeas[4], rnode[N + 1], zref[4 * (N + 1)], uref[N], side[N + 1];
@@ -257,8 +265,10 @@ int ehopt_mpc_init(void)
     ehopt_mpc_phi_incref();
     ehopt_mpc_preview_incref();
     ehopt_mpc_sens_incref();
+#if EHOPT_MPC_MEASURED
     ehopt_mpc_ekf_correct_incref();
     ehopt_mpc_ekf_predict_incref();
+#endif
     qp_options = ehopt_qp_default_options();
     qp_options.max_iter = EHOPT_MPC_QP_MAX_ITER;
     memset(zbar, 0, sizeof zbar);
@@ -274,11 +284,13 @@ int ehopt_mpc_init(void)
     prepared = have_ref = 0;
     memset(ref_prepared, 0, sizeof ref_prepared);
     dist = 0.0;
+#if EHOPT_MPC_MEASURED
     est_started = 0;
     memset(xi, 0, sizeof xi);
     memset(xi_corrected, 0, sizeof xi_corrected);
     memset(Pxi, 0, sizeof Pxi);
     memset(held_line, 0, sizeof held_line);
+#endif
     initialised = 1;
     return 0;
 }
@@ -292,8 +304,10 @@ void ehopt_mpc_free(void)
     ehopt_mpc_phi_decref();
     ehopt_mpc_preview_decref();
     ehopt_mpc_sens_decref();
+#if EHOPT_MPC_MEASURED
     ehopt_mpc_ekf_correct_decref();
     ehopt_mpc_ekf_predict_decref();
+#endif
     initialised = 0;
 }
 
@@ -421,6 +435,7 @@ int ehopt_mpc_step(const double x[4], const double *ref, double *u)
     return step_from(x, ref, u);
 }
 
+#if EHOPT_MPC_MEASURED
 /* the estimator's thin driver: correct, iterate from the estimate, predict */
 int ehopt_mpc_step_measured(const double y[2], const double *ref, double *u)
 {
@@ -478,6 +493,7 @@ void ehopt_mpc_estimate(double out[5])
         out[i] = xi_corrected[i] * scale[i];
     out[4] = xi_corrected[NXI - 1];
 }
+#endif /* EHOPT_MPC_MEASURED */
 
 int ehopt_mpc_prepare(const double *ref)
 {

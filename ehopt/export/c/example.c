@@ -1,8 +1,10 @@
 /* example: the exported NMPC on a 1 rad step, closed loop on its own prediction model.
  *
  * A stand-in for the real servo (the exact plant, with stick/slip friction, lives in
- * ehopt's Python simulator): each sample the controller measures the model state and
- * the model integrates one sample under the command (ehopt_mpc_phi, scaled states).
+ * ehopt's Python simulator): each sample the controller reads the model's outputs (a
+ * measured-output export: load angle and motor speed, ehopt_mpc_step_measured) or its
+ * whole state (a full-state export: ehopt_mpc_step), and the model integrates one
+ * sample under the command (ehopt_mpc_phi, scaled states).
  * Prints the load angle and the command every 10 samples.
  */
 #include <stdio.h>
@@ -25,10 +27,17 @@ int main(void)
         return 1;
     for (int k = 0; k <= n; ++k)
         ref[k] = 1.0; /* step of the load angle to 1 rad at t = 0 */
-    printf("# N = %d, Ts = %g s, delay %d sample(s)\n# t [s]  theta_load [rad]  u [V]  status\n",
-           n, ehopt_mpc_sample_time(), ehopt_mpc_delay_samples());
+    printf("# %s NMPC, N = %d, Ts = %g s, delay %d sample(s)\n"
+           "# t [s]  theta_load [rad]  u [V]  status\n",
+           EHOPT_MPC_MEASURED ? "measured-output" : "full-state", n, ehopt_mpc_sample_time(),
+           ehopt_mpc_delay_samples());
     for (int k = 0; k < 200; ++k) {
+#if EHOPT_MPC_MEASURED
+        const double y[2] = {x[0] / EHOPT_MPC_GEAR, x[1]}; /* load angle [rad], motor speed */
+        const int status = ehopt_mpc_step_measured(y, ref, &u);
+#else
         const int status = ehopt_mpc_step(x, ref, &u);
+#endif
         if (status < 0)
             return 2;
         /* the plant gets the command computed EHOPT_MPC_DELAY_SAMPLES samples ago */
@@ -43,6 +52,7 @@ int main(void)
             z[i] = x[i] / scale[i];
         arg[0] = z;
         arg[1] = &u_applied;
+        arg[2] = 0; /* leakage deviation d: a NULL input is zero (the nominal model) */
         res[0] = z;
         ehopt_mpc_phi(arg, res, iw, w, 0);
         for (int i = 0; i < 4; ++i)

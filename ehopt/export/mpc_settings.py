@@ -1,0 +1,277 @@
+"""Which NMPC a C export holds, and its settings: from a saved ``mpc_compare`` study or defaults.
+
+Method: an export holds one of two NMPCs (`NMPC_KINDS`), both the real-time
+iteration of `ehopt.mpc.controller.NMPC` on the same model:
+
+- ``"measured"`` (the measured-output NMPC, the default of ``ehopt export mpc``):
+  the NMPC a user runs on the rig's sensors. The OCP's no-overshoot rows are
+  tightened for model mismatch and noise (`ehopt.mpc.measured_study.ROBUST`, or
+  the study's ``measured.tightening``), an extended Kalman filter
+  (`ehopt.mpc.estimator`) estimates the state and the leakage deviation from
+  the load angle and the motor speed (the study's ``measured.estimator``, or
+  `default_estimator`: the deployable loop's noise and converters at Ts), and
+  one sample of computation delay is compensated (the study's
+  ``measured.delay_samples``, else 1). Its folder holds ``ehopt_mpc_step_measured``
+  and, with the same settings, the full-state ``ehopt_mpc_step``.
+- ``"full-state"``: the study's ideal NMPC (nominal bound, the state measured
+  without noise, no delay unless asked); its folder holds ``ehopt_mpc_step``
+  only (no estimator: its bound is not made for noisy, estimated states).
+
+`study_settings` reads them from a study's ``summary.json`` (`config_from_study`,
+`measured_from_study`), `default_settings` forms them from model parameters;
+both take the same overrides and raise ValueError naming the key or field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from ehopt.model.implementation import DEPLOYABLE
+from ehopt.model.params import Params, load_preset
+from ehopt.model.servo import Smoothing
+from ehopt.mpc.config import OCPConfig, Weights
+from ehopt.mpc.controller import MPCConfig
+from ehopt.mpc.estimator import EstimatorConfig
+from ehopt.mpc.measured import estimator_config, rig_implementation
+from ehopt.mpc.measured_study import ROBUST
+
+__all__ = [
+    "DEFAULT_DELAY_SAMPLES",
+    "NMPC_KINDS",
+    "ExportSettings",
+    "config_from_study",
+    "default_estimator",
+    "default_settings",
+    "measured_from_study",
+    "nmpc_name",
+    "study_settings",
+]
+
+NMPC_KINDS = ("measured", "full-state")
+DEFAULT_DELAY_SAMPLES = {"measured": 1, "full-state": 0}
+DEFAULT_DT, DEFAULT_HORIZON, DEFAULT_GAIN = 2e-3, 20, 3.0
+
+
+@dataclass(frozen=True)
+class ExportSettings:
+    """Everything an export of the NMPC is generated from.
+
+    Attributes
+    ----------
+    params : model parameters of the prediction model (and the PD fallback)
+    config : NMPC options: OCP (horizon, Ts [s], bound), PD fallback gains [1],
+        compensated delay [samples]
+    estimator : the EKF of ``ehopt_mpc_step_measured`` (measured-output NMPC); None for
+        the full-state NMPC (no estimator, no measured step in the folder)
+    source : where the settings come from (one line, for the header and the CLI)
+    """
+
+    params: Params
+    config: MPCConfig
+    estimator: EstimatorConfig | None
+    source: str
+
+    @property
+    def nmpc(self) -> str:
+        """``"measured-output"`` or ``"full-state"`` (the header's words)."""
+        return nmpc_name(self.estimator)
+
+
+def nmpc_name(estimator: EstimatorConfig | None) -> str:
+    """``"measured-output"`` with an estimator, else ``"full-state"`` (a folder's NMPC)."""
+    return "full-state" if estimator is None else "measured-output"
+
+
+def default_estimator(config: MPCConfig) -> EstimatorConfig:
+    """The EKF of the defaults: the deployable loop's sensors (noise, converters) at Ts."""
+    return estimator_config(rig_implementation(DEPLOYABLE, config.ocp.dt, config.delay_samples))
+
+
+def _check_kind(nmpc: str) -> None:
+    if nmpc not in NMPC_KINDS:
+        raise ValueError(f"nmpc = {nmpc!r} must be one of {', '.join(NMPC_KINDS)}")
+
+
+def _finish(
+    params: Params,
+    ocp: OCPConfig,
+    nmpc: str,
+    *,
+    tightening: dict,
+    estimator: EstimatorConfig | None,
+    delay: int,
+    kp: float,
+    kd: float,
+    source: str,
+) -> ExportSettings:
+    if nmpc == "measured":
+        ocp = dataclasses.replace(ocp, **tightening)
+    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay)
+    if nmpc == "measured" and estimator is None:
+        estimator = default_estimator(config)
+    return ExportSettings(params, config, estimator if nmpc == "measured" else None, source)
+
+
+def default_settings(
+    params: Params,
+    nmpc: str = "measured",
+    *,
+    dt: float | None = None,
+    horizon: int | None = None,
+    delay_samples: int | None = None,
+    kp: float | None = None,
+    kd: float | None = None,
+) -> ExportSettings:
+    """The NMPC ``nmpc`` of the default configuration for ``params``.
+
+    Ts ``dt`` [s] (default 2 ms), ``horizon`` [intervals] (default 20), the compensated
+    delay [samples] (default `DEFAULT_DELAY_SAMPLES`), the PD fallback's ``kp``, ``kd``
+    [1] (default 3); the measured-output NMPC adds `ROBUST` and `default_estimator`.
+    Raises ValueError naming the field (e.g. a delay not below the horizon).
+    """
+    _check_kind(nmpc)
+    ocp = OCPConfig(
+        dt=DEFAULT_DT if dt is None else dt,
+        horizon=DEFAULT_HORIZON if horizon is None else horizon,
+    )
+    what = (
+        "tightened bound ehopt.mpc.measured_study.ROBUST, the deployable loop's sensors"
+        if nmpc == "measured"
+        else "nominal bound"
+    )
+    return _finish(
+        params,
+        ocp,
+        nmpc,
+        tightening=ROBUST,
+        estimator=None,
+        delay=DEFAULT_DELAY_SAMPLES[nmpc] if delay_samples is None else delay_samples,
+        kp=DEFAULT_GAIN if kp is None else kp,
+        kd=DEFAULT_GAIN if kd is None else kd,
+        source=f"ehopt's default configuration ({what}; no study)",
+    )
+
+
+def study_settings(
+    summary: dict,
+    nmpc: str = "measured",
+    *,
+    label: str = "the study",
+    dt: float | None = None,
+    horizon: int | None = None,
+    delay_samples: int | None = None,
+    kp: float | None = None,
+    kd: float | None = None,
+) -> ExportSettings:
+    """The NMPC ``nmpc`` of a saved ``mpc_compare`` summary (``label``: its folder, for
+    the source line); the overrides as `default_settings` (defaults: the study's).
+
+    The measured-output NMPC takes the study's ``measured`` block (its tightening,
+    estimator and delay); the full-state one its ``mpc_config`` with delay 0. Raises
+    ValueError naming the summary key.
+    """
+    _check_kind(nmpc)
+    params, ocp, kp0, kd0 = config_from_study(summary, dt=dt, horizon=horizon)
+    tightening, estimator, delay = {}, None, DEFAULT_DELAY_SAMPLES[nmpc]
+    if nmpc == "measured":
+        tightening, estimator, delay = measured_from_study(summary)
+        source = f"the measured-output NMPC of {label} (summary.json: mpc_config, measured)"
+    else:
+        source = f"the full-state NMPC of {label} (summary.json: mpc_config)"
+    return _finish(
+        params,
+        ocp,
+        nmpc,
+        tightening=tightening,
+        estimator=estimator,
+        delay=delay if delay_samples is None else delay_samples,
+        kp=kp0 if kp is None else kp,
+        kd=kd0 if kd is None else kd,
+        source=source,
+    )
+
+
+def config_from_study(
+    summary: dict, *, dt: float | None = None, horizon: int | None = None
+) -> tuple[Params, OCPConfig, float, float]:
+    """Model parameters, OCP and fallback PD gains of a saved ``mpc_compare`` summary.
+
+    ``dt`` [s] and ``horizon`` override the study's; the integrator substeps and
+    the lead time then follow their defaults for the new sample time. Raises
+    ValueError naming the summary key and its value.
+    """
+    if summary.get("study") != "mpc_compare":
+        raise ValueError(f"study = {summary.get('study')!r}: expected 'mpc_compare'")
+    try:
+        cfg, values, gains = summary["mpc_config"], summary["params"], summary["pd_gains"]
+    except KeyError as err:
+        raise ValueError(f"summary.json has no {err.args[0]!r}") from None
+    if not isinstance(values, dict) or set(values) != set(Params.names()):
+        raise ValueError(f"params: expected every parameter of {', '.join(Params.names())}")
+    try:
+        params = load_preset("paper").with_(**values)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"params: {err}") from None
+    same_dt = dt is None or dt == cfg.get("dt_s")
+    try:
+        ocp = OCPConfig(
+            dt=float(cfg["dt_s"]) if dt is None else dt,
+            horizon=int(cfg["horizon"]) if horizon is None else horizon,
+            integrator=cfg["integrator"],
+            substeps=int(cfg["substeps"]) if same_dt else None,
+            smoothing=Smoothing(**cfg["smoothing"]),
+            weights=Weights(**cfg["weights"]),
+            constraints=cfg["constraints"],
+            tail_time=float(cfg["tail_time_s"]),
+            tail_steps=int(cfg["tail_steps"]),
+            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
+            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
+            tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
+            backoff_rad=float(cfg.get("backoff_rad", 0.0)),
+        )
+    except KeyError as err:
+        raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"mpc_config: {err}") from None
+    kp, kd = gains.get("kp"), gains.get("kd")
+    for name, value in (("kp", kp), ("kd", kd)):
+        if not isinstance(value, (int, float)) or not (value >= 0 and value < float("inf")):
+            raise ValueError(f"pd_gains.{name} = {value!r} must be a finite number >= 0")
+    return params, ocp, float(kp), float(kd)
+
+
+def measured_from_study(summary: dict) -> tuple[dict, EstimatorConfig, int]:
+    """The measured-output NMPC of a saved ``mpc_compare`` summary (its ``measured`` block).
+
+    Returns ``(tightening, estimator, delay_samples)``: the OCP fields ``lead_time``,
+    ``tail_lead_time``, ``tail_model``, ``backoff_rad``, the EKF's noise levels and the
+    compensated delay. Raises ValueError naming the key.
+    """
+    m = summary.get("measured")
+    if not isinstance(m, dict):
+        raise ValueError(
+            "summary.json has no 'measured' block (a study run before the measured-output NMPC)"
+        )
+    try:
+        t, e = m["tightening"], m["estimator"]
+        tightening = {
+            "lead_time": float(t["lead_time_s"]),
+            "tail_lead_time": float(t["tail_lead_time_s"]),
+            "tail_model": tuple((str(n), float(f)) for n, f in t["tail_model"]),
+            "backoff_rad": float(t["backoff_rad"]),
+        }
+        estimator = EstimatorConfig(
+            position_sigma_rad=float(e["position_sigma_rad"]),
+            speed_sigma_rad_s=float(e["speed_sigma_rad_s"]),
+            pressure_sigma_pa=None,
+            process_sigma=tuple(float(v) for v in e["process_sigma"]),
+            initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
+            leak_range=tuple(float(v) for v in e["leak_range"]),
+        )
+        delay = int(m["delay_samples"])
+    except KeyError as err:
+        raise ValueError(f"measured has no {err.args[0]!r}") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"measured: {err}") from None
+    return tightening, estimator, delay
