@@ -11,7 +11,8 @@ computation delay: `ehopt.mpc.measured_study.run_measured`, 0.3 s, noise draw 1
 as tests/test_mpc_measured.py), at nominal parameters and on every mismatch
 case of mpc_compare (`mismatch_plants`: Le, Tc, Kh +-30 %, cold and hot oil).
 Measured: 0 % in all 36 runs (the full-state settings' measured step, as the
-old default export shipped it, overshoots 0.7-4.7 % in the same runs).
+old default export shipped it, overshoots by up to 4.7 % in the same runs, 2.7 %
+at nominal parameters).
 Which settings the CLI reads (study, defaults, --no-study) is checked without
 generating code.
 """
