@@ -13,6 +13,7 @@ import json
 import math
 import os
 import platform
+import secrets
 import shutil
 import subprocess
 import sys
@@ -130,7 +131,7 @@ def write_results(
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     data = {**summary, "provenance": provenance(study, study_file)}
     text = dumps(data)  # fails before anything touches the disk
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp = _new_folder(out_dir.parent, f".{out_dir.name}.")
     try:
         (tmp / "summary.json").write_text(text)
         for stem, fig in (figures or {}).items():
@@ -152,6 +153,22 @@ def write_results(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
+
+
+def _new_folder(parent: Path, prefix: str) -> Path:
+    """A new empty folder ``parent/prefix<random>`` with the umask's permissions.
+
+    (`tempfile.mkdtemp` makes it 0o700, and the results folder it becomes would keep
+    that: unreadable to the user's group, unlike every folder they make themselves.)
+    """
+    for _ in range(100):
+        path = parent / f"{prefix}{secrets.token_hex(6)}"
+        try:
+            path.mkdir()  # mode 0o777 minus the umask
+        except FileExistsError:
+            continue
+        return path
+    raise FileExistsError(f"no free temporary folder name {prefix}* in {parent}")
 
 
 def _close(fig) -> None:

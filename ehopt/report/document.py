@@ -13,7 +13,7 @@ import base64
 import html
 import io
 import os
-import tempfile
+import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -204,7 +204,17 @@ def render_markdown(report: Report) -> str:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    # not tempfile.mkstemp: its 0o600 would stay on the report; O_EXCL with mode 0o666
+    # gives the umask's permissions, as a plain open() would
+    for _ in range(100):
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}")
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+        except FileExistsError:
+            continue
+        break
+    else:
+        raise FileExistsError(f"no free temporary name for {path}")
     try:
         with os.fdopen(fd, "w") as fh:
             fh.write(text)
