@@ -304,8 +304,9 @@ def test_region_study_keeps_its_region_with_an_absolute_file(tmp_path):
 
 def test_save_writes_study_file_summary_and_report(session, tmp_path):
     st = session.parse(raw(session, kp="26.18", kd="16.96", param_B="0.003"))
-    out = save_design(session, st, str(tmp_path / "mine"))
+    out = save_design(session, st, "mine", root=tmp_path)
     folder = Path(out["folder"])
+    assert folder == (tmp_path / "mine").resolve()
     names = set(out["files"])
     assert {"study.toml", "summary.json", "report.html", "report.md", "step_responses.png",
             "root_locus.png", "bode_open_loop.png", "control_signals.png"} <= names  # fmt: skip
@@ -324,26 +325,52 @@ def test_save_writes_study_file_summary_and_report(session, tmp_path):
     # `ehopt report` rebuilds it from the folder alone
     assert cli.main(["report", str(folder)]) == 0
     # a second save into the same folder replaces it; a foreign folder is refused
-    save_design(session, st, str(folder))
+    save_design(session, st, "mine", root=tmp_path)
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
     with pytest.raises(FieldError, match="holds other files") as err:
-        save_design(session, st, str(foreign))
+        save_design(session, st, "foreign", root=tmp_path)
     assert err.value.field == "folder"
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
 
 
 @pytest.mark.parametrize(
     ("folder", "words"),
-    [("", "name a folder"), ("no/such/parent/x", "does not exist"), (3, "name a folder")],
+    [
+        ("", "name a folder"),
+        ("no/such/parent/x", "does not exist"),
+        (3, "name a folder"),
+        ("/tmp/x", "not an absolute path"),
+        ("~/x", "not an absolute path"),
+        ("../x", "outside the save root"),
+        ("a/../../x", "outside the save root"),
+        (".", "the save root"),
+        ("a/..", "the save root"),
+        ("x\0y", "not a usable folder name"),
+    ],
 )
 def test_save_refuses_bad_folders_before_writing(tmp_path, folder, words):
-    if isinstance(folder, str) and folder:
-        folder = str(tmp_path / folder)
-    with pytest.raises(FieldError, match=words):
-        check_folder(folder)
-    assert list(tmp_path.iterdir()) == []
+    root = tmp_path / "root"
+    root.mkdir()
+    with pytest.raises(FieldError, match=words) as err:
+        check_folder(folder, root)
+    assert err.value.field == "folder"
+    assert list(tmp_path.iterdir()) == [root] and list(root.iterdir()) == []
+
+
+def test_save_folder_through_a_symlink_out_of_the_root_is_refused(tmp_path):
+    root, outside = tmp_path / "root", tmp_path / "outside"
+    root.mkdir()
+    outside.mkdir()
+    (root / "link").symlink_to(outside, target_is_directory=True)
+    (root / "inner").mkdir()
+    (root / "back").symlink_to(root / "inner", target_is_directory=True)
+    with pytest.raises(FieldError, match="outside the save root"):
+        check_folder("link/x", root)
+    assert check_folder("back/x", root) == (root / "inner" / "x").resolve()  # stays inside
+    assert check_folder("designs/../kp26", root) == (root / "kp26").resolve()
+    assert list(outside.iterdir()) == []
 
 
 def test_cli_rejects_bad_options_before_serving(tmp_path, capsys):
@@ -357,3 +384,11 @@ def test_cli_rejects_bad_options_before_serving(tmp_path, capsys):
     assert "no [[scenarios]]" in capsys.readouterr().err
     assert cli.main(["design", "--study", str(tmp_path / "none.toml"), "--no-browser"]) == 2
     assert "does not exist" in capsys.readouterr().err
+    missing = tmp_path / "no_such_root"
+    assert cli.main(["design", "--save-root", str(missing), "--no-browser", "--port", "0"]) == 2
+    assert f"--save-root {missing}: does not exist (name an existing folder)" in (
+        capsys.readouterr().err
+    )
+    assert cli.main(["design", "--save-root", str(bad), "--no-browser", "--port", "0"]) == 2
+    assert f"--save-root {bad}: is not a folder" in capsys.readouterr().err
+    assert not missing.exists()

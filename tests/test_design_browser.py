@@ -40,8 +40,13 @@ if chromium_path() is None:
 
 
 @pytest.fixture(scope="module")
-def server():
-    proc, url = start_server("--quick", cwd=ROOT)
+def save_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("save_root")
+
+
+@pytest.fixture(scope="module")
+def server(save_root):
+    proc, url = start_server("--quick", "--save-root", str(save_root), cwd=ROOT)
     yield url
     code, out = stop_server(proc, "SIGINT")
     assert code == 0 and "Traceback" not in out, out
@@ -230,20 +235,26 @@ def test_tune_from_here_moves_the_sliders_to_the_result(page, capsys):
     check_metrics_equal_simulate(page, capsys)
 
 
-def test_save_writes_a_study_file_for_the_gains(page, tmp_path):
+def test_save_writes_a_study_file_for_the_gains(page, save_root):
     from ehopt.tuning.study_file import load_study
 
-    page.locator("#folder").fill(str(tmp_path / "saved"))
+    assert str(save_root.resolve()) in page.locator("#save-root").inner_text()
+    page.locator("#folder").fill("designs_saved")  # relative to the save root
     page.locator("#save").click()
     page.wait_for_function("document.getElementById('save-note').textContent.startsWith('wrote')",
                            timeout=300_000)  # fmt: skip
-    study = load_study(tmp_path / "saved" / "study.toml")
+    study = load_study(save_root / "designs_saved" / "study.toml")
     assert study.options.kp_initial == float(page.locator("#in-kp").input_value())
-    assert (tmp_path / "saved" / "report.html").is_file()
-    page.locator("#folder").fill("")
-    page.locator("#save").click()
-    page.wait_for_function("document.getElementById('msg-folder').textContent.length > 0")
-    assert "name a folder" in page.locator("#msg-folder").inner_text()
+    assert (save_root / "designs_saved" / "report.html").is_file()
+    for folder, words in (("", "name a folder"), (str(save_root / "abs"), "not an absolute"),
+                          ("../escaped", "outside the save root")):  # fmt: skip
+        page.locator("#folder").fill(folder)
+        page.evaluate("document.getElementById('msg-folder').textContent = ''")
+        page.locator("#save").click()
+        page.wait_for_function("document.getElementById('msg-folder').textContent.length > 0")
+        assert words in page.locator("#msg-folder").inner_text()
+    assert sorted(p.name for p in save_root.iterdir()) == ["designs_saved"]
+    assert not (save_root.parent / "escaped").exists()
 
 
 def test_latency_of_slider_moves_and_a_screenshot(page, tmp_path):

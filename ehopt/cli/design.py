@@ -1,4 +1,4 @@
-"""``ehopt design [--study FILE] [--port N] [--no-browser]``: the interactive design page."""
+"""``ehopt design [--study FILE] [--port N] [--no-browser] [--save-root DIR]``: the design page."""
 
 from __future__ import annotations
 
@@ -20,7 +20,11 @@ DESCRIPTION = (
     "landscape (click it to move the gains); the root locus and the open-loop Bode with the "
     "margins at a named operating point; 'tune from here' (the tuning NLP warm-started at the "
     "current gains, certified on the exact plant) and 'save' (a study file and the report of "
-    "the current design into a folder). Everything is served from the package (no network). "
+    "the current design into a folder under the save root). Everything is served from the "
+    "package (no network). The server obeys no other web page: it refuses (403) a request "
+    "whose Host is not 127.0.0.1:PORT or localhost:PORT and a POST from another Origin, "
+    "accepts only application/json bodies (415 otherwise), and saves only into folders "
+    "named relative to the save root (422 for an absolute path or one leaving it). "
     "Needs the optional extra: pip install -e '.[design]'."
 )
 EPILOG = (
@@ -50,6 +54,10 @@ def register(subparsers) -> None:
                    help="saved tune_pd results of the same study, for its landscape and NLP "
                         "optimum (used only if its scenarios equal the study's; default "
                         "%(default)s in the current directory)")  # fmt: skip
+    p.add_argument("--save-root", type=Path, default=None, metavar="DIR",
+                   help="an existing folder: the page's save writes only inside it, into "
+                        "the folder named relative to it (default: the current "
+                        "directory)")  # fmt: skip
     p.set_defaults(handler=run)
 
 
@@ -60,6 +68,12 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--port {args.port}: must be in 0..65535 (0: any free port)")
     if args.tune_results.exists() and not args.tune_results.is_dir():
         raise UsageError(f"--tune-results {args.tune_results}: is not a folder")
+    save_root = Path.cwd() if args.save_root is None else args.save_root
+    if not save_root.is_dir():
+        raise UsageError(f"--save-root {save_root}: "
+                         + ("is not a folder" if save_root.exists() else "does not exist")
+                         + " (name an existing folder)")  # fmt: skip
+    save_root = save_root.resolve()
     try:
         import starlette  # noqa: F401
         import uvicorn  # noqa: F401
@@ -92,9 +106,10 @@ def run(args: argparse.Namespace) -> int:
           + (f"saved results {session.saved_source}" if session.saved_source
              else "no matching saved tune results: the landscape is computed here"),
           flush=True)  # fmt: skip
+    print(f"ehopt design: saves go into folders under {save_root}", flush=True)
     print("ehopt design: building the integrators ...", flush=True)
     print(f"ehopt design: ready after {session.warm_up(args.warm_up):.1f} s", flush=True)
-    stopped = serve(session, sock, open_browser=not args.no_browser,
+    stopped = serve(session, sock, save_root=save_root, open_browser=not args.no_browser,
                     say=lambda text: print(text, flush=True))  # fmt: skip
     print(f"ehopt design: stopped ({stopped})", flush=True)
     return 0

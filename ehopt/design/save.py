@@ -12,6 +12,11 @@ per scenario, the time-optimal limit, margins at the operating point), the figur
 and ``report.html`` / ``report.md`` built from the saved folder by `ehopt.report`,
 written through `ehopt.io.write_results` (atomically). An existing folder is
 replaced only if it is empty or was written by a previous save.
+
+The folder is named relative to the save root (the folder ``ehopt design`` was
+started in, or its ``--save-root``), passed in by the caller: `check_folder` refuses
+an absolute path, a ``~`` path and any path that leaves the root once ``..`` and
+symbolic links are resolved (the root itself included), before anything is written.
 """
 
 from __future__ import annotations
@@ -114,12 +119,37 @@ def study_toml(source_text: str, base_dir: Path | None, state: DesignState) -> s
     return toml_text(ordered, f"# Tuning study saved by `ehopt design` ({note}).")
 
 
-def check_folder(raw: object) -> Path:
-    """The folder a save may write; FieldError ``folder`` otherwise (nothing is written)."""
+def check_folder(raw: object, root: Path) -> Path:
+    """The folder a save may write, resolved; FieldError ``folder`` otherwise.
+
+    Parameters
+    ----------
+    raw : the folder named on the page, relative to ``root``
+    root : the save root (an existing folder); the result lies strictly inside it,
+        after ``..`` and symbolic links are resolved
+
+    Returns
+    -------
+    The resolved folder (nothing is written here).
+    """
     if not isinstance(raw, str) or not raw.strip():
         raise FieldError("folder", raw, "name a folder to save into, e.g. designs/kp26")
-    path = Path(raw.strip()).expanduser()
-    parent = path.resolve().parent
+    text = raw.strip()
+    base = Path(root).resolve()
+    if Path(text).is_absolute() or text.startswith("~"):
+        raise FieldError("folder", raw, f"name a folder relative to the save root {str(base)!r} "
+                         "(e.g. designs/kp26), not an absolute path")  # fmt: skip
+    try:
+        path = (base / text).resolve()
+    except (OSError, ValueError, RuntimeError) as err:  # a NUL byte, a symlink loop
+        raise FieldError("folder", raw, f"not a usable folder name ({err})") from None
+    if path == base:
+        raise FieldError("folder", raw, f"{text!r} is the save root {str(base)!r} itself: name "
+                         "a folder inside it, e.g. designs/kp26")  # fmt: skip
+    if not path.is_relative_to(base):
+        raise FieldError("folder", raw, f"{text!r} leads to {str(path)!r}, outside the save root "
+                         f"{str(base)!r}: name a folder inside it")  # fmt: skip
+    parent = path.parent
     if not parent.is_dir():
         raise FieldError("folder", raw, f"folder {str(parent)!r} (the parent) does not exist")
     if path.exists():
@@ -153,20 +183,21 @@ def _verdict(block: dict, tol: dict) -> list[str]:
     return reasons
 
 
-def save_design(session, state: DesignState, folder: object) -> dict:
+def save_design(session, state: DesignState, folder: object, *, root: Path) -> dict:
     """Write the study file, summary, figures and report of ``state`` into ``folder``.
 
     Parameters
     ----------
     session : the `ehopt.design.session.DesignSession`
     state : the validated page state
-    folder : the folder named on the page (checked by `check_folder`)
+    folder : the folder named on the page, relative to ``root`` (checked by `check_folder`)
+    root : the save root: nothing is written outside it
 
     Returns
     -------
     ``{"folder": path, "files": [...], "verdict": ...}``
     """
-    path = check_folder(folder)
+    path = check_folder(folder, root)
     study = session.study
     text = study_toml(session.study_text, session.study_dir, state)
     try:  # the file must load back to the page's design, or nothing is written

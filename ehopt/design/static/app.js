@@ -595,6 +595,8 @@ async function start() {
   S.cfg = cfg;
   $("study-name").textContent = `study ${cfg.study.name} (${cfg.study.source})`
     + (cfg.quick ? " — quick mode" : "");
+  $("save-root").textContent = `relative to ${cfg.save_root}`;
+  $("folder").title = `a folder relative to the save root ${cfg.save_root} (no absolute paths)`;
   for (const f of cfg.fields) {
     S.fields[f.key] = f;
     const parent = f.key.startsWith("amp.") ? "fields-steps" : f.key.startsWith("param.")
