@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 from pathlib import Path
 
 import pytest
@@ -35,3 +37,17 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "make_study" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.committed)
+
+
+def _null_is_the_device() -> bool:
+    return stat.S_ISCHR(os.stat(os.devnull).st_mode)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Fail the run if anything replaced the null device (writing a result over it as root
+    once left a regular file there, which broke apt and every later ``> /dev/null``)."""
+    if hasattr(session.config, "workerinput"):  # an xdist worker: the controller checks
+        return
+    if not _null_is_the_device():
+        session.exitstatus = 1
+        print(f"\nERROR: {os.devnull} is no longer a character device after the tests")

@@ -2,10 +2,10 @@
 
 The main job (``python studies/tune_pd.py``) rewrites ``results/tune_pd``; every test
 that reads a committed result (marker ``committed``) must still pass after it, since a
-new user runs the main job first and the tests second. The copy holds the repository's
-files as they stand (tracked and new, not ignored), so the check covers the code under
-test, uncommitted edits included; ``PYTHONPATH`` points the study and the tests at the
-copy's package.
+new user runs the main job first and the tests second. The copy is a ``git clone`` with
+the work tree's files laid over it (tracked and new, not ignored), so the check covers
+the code under test, uncommitted edits included, with the git metadata a clone has;
+``PYTHONPATH`` points the study and the tests at the copy's package.
 """
 
 from __future__ import annotations
@@ -22,17 +22,21 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _copy_worktree(dest: Path) -> None:
+def _clone_worktree(dest: Path) -> None:
+    """``git clone`` of the repository, then its work tree as it stands laid over it."""
+    subprocess.run(["git", "clone", "-q", "--no-hardlinks", str(ROOT), str(dest)], check=True)
     listed = subprocess.run(
         ["git", "-C", str(ROOT), "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
         capture_output=True,
         check=True,
     ).stdout.decode()
     for rel in filter(None, listed.split("\0")):
-        src = ROOT / rel
-        if src.is_file():  # a file deleted in the work tree but still in the index is skipped
-            (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dest / rel)
+        src, dst = ROOT / rel, dest / rel
+        if src.is_file():
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src, dst)
+        elif dst.is_file():  # deleted in the work tree, not yet committed
+            dst.unlink()
 
 
 @pytest.mark.slow
@@ -40,7 +44,7 @@ def test_main_job_then_the_committed_result_tests_pass(tmp_path):
     if shutil.which("git") is None or not (ROOT / ".git").exists():
         pytest.skip("needs the repository's git metadata to list its files")
     clone = tmp_path / "clone"
-    _copy_worktree(clone)
+    _clone_worktree(clone)
     env = {**os.environ, "PYTHONPATH": str(clone), "MPLBACKEND": "Agg"}
     before = json.loads((clone / "results" / "tune_pd" / "summary.json").read_text())
     job = subprocess.run(

@@ -327,3 +327,10 @@ def test_a_failed_write_leaves_the_old_file(tmp_path):
         write_files(tmp_path, {"a.txt": "fine", "keep.txt": 3})  # type: ignore[dict-item]
     assert path.read_text() == "old" and not (tmp_path / "a.txt").exists()
     assert leftovers(tmp_path) == []
+
+
+def test_null_device_is_still_a_character_device():
+    """The suite writes nothing onto it (conftest checks again when the whole run ends)."""
+    import stat as _stat
+
+    assert _stat.S_ISCHR(os.stat(os.devnull).st_mode)
