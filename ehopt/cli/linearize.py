@@ -75,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from ehopt.linear.linearization import SCALINGS
     from ehopt.linear.operating_points import TrimError, parse_op
     from ehopt.linear.study import run
+    from ehopt.model.params import Params
 
     params = params_from_args(args)
     for option, value in (("--kp", args.kp), ("--kd", args.kd)):
@@ -92,6 +93,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: exists and is not a folder")
     if not out.resolve().parent.is_dir():
         raise UsageError(f"--out {out}: parent folder {str(out.resolve().parent)!r} does not exist")
+    if not isinstance(params, Params):  # another family: its own operating points
+        return _run_family(args, params, out)
     try:
         spec = parse_op(args.op or ["rest"], args.ops_file)
         result = run(
@@ -124,5 +127,44 @@ def run(args: argparse.Namespace) -> int:
         f"(at {m.gain_crossover_rad_s:.4g} rad/s), closed-loop bandwidth "
         f"{m.bandwidth_rad_s:.4g} rad/s, {'stable' if m.stable else 'UNSTABLE'}"
     )
+    print(f"wrote {path}")
+    return 0
+
+
+def _run_family(args: argparse.Namespace, params, out: Path) -> int:
+    """``ehopt linearize`` of a family other than the seed's: `ehopt.linear.family_study`."""
+    from ehopt.io import write_results
+    from ehopt.linear.family_linear import TrimFailed
+    from ehopt.linear.family_study import run_family_study
+    from ehopt.report.builders import build_report
+    from ehopt.report.document import write_report
+
+    family = type(params).family
+    names = list(family.operating_points(params))
+    if len(args.op) > 1 or (args.op and args.op[0] not in names):
+        raise UsageError(
+            f"--op {' '.join(args.op)}: the {family.name} family has the named points "
+            f"{', '.join(names)} (one at a time)"
+        )
+    for option in ("ops_file",):
+        if getattr(args, option, None):
+            raise UsageError(
+                f"--{option.replace('_', '-')}: not used with the {family.name} family"
+            )
+    try:
+        result = run_family_study(params, args.op[0] if args.op else None, args.kp, args.kd)
+    except TrimFailed as err:
+        raise UsageError(f"--op {' '.join(args.op) or names[0]}: {err}") from None
+    path = write_results(out, result.summary, result.figures, study="linearize_family")
+    write_report(build_report(path), path)
+    for p in result.summary["points"]:
+        m = p["margins"]
+        closed = p.get("omega_h_closed_form_rad_s")
+        extra = "" if closed is None else f" (closed form {closed:.4g})"
+        print(
+            f"{p['name']}: omega_h = {p['omega_h_rad_s']:.4g} rad/s{extra}, delta_h = "
+            f"{p['delta_h']:.3g}; gain margin {m['gain_margin_db']:.3g} dB, phase margin "
+            f"{m['phase_margin_deg']:.3g} deg, {'stable' if m['stable'] else 'UNSTABLE'}"
+        )
     print(f"wrote {path}")
     return 0

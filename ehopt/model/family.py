@@ -31,6 +31,7 @@ __all__ = [
     "FamilyModel",
     "FrictionElement",
     "Limits",
+    "OperatingPointSpec",
     "Output",
     "Quantity",
     "Smoothing",
@@ -174,6 +175,24 @@ class Limits:
     pressure_states: tuple[int, ...] = ()
 
 
+@dataclass(frozen=True)
+class OperatingPointSpec:
+    """A named operating point of a family: at rest (``u = 0``) or slewing at drive ``u``.
+
+    Attributes
+    ----------
+    description : one line
+    position : load position [the family's position unit] where it is taken
+    u : valve drive [V]; 0 is at rest in the family's rest state
+    direction : sign of the motion the drive ``u`` gives (+1, -1; ignored at rest)
+    """
+
+    description: str
+    position: float
+    u: float = 0.0
+    direction: int = 1
+
+
 class FamilyModel(Protocol):
     """The symbolic model a family builds (a frozen container of CasADi symbols).
 
@@ -226,9 +245,14 @@ class Family:
     limits : ``params -> Limits``
     default_smoothing : widths of the smooth twin, in the family's units
     saturation : parameter name of the amplifier saturation [V]
+    deadband : parameter name of the valve deadband half-width [V] (None: no deadband)
     forms : names of the state forms ``build`` accepts; the first is the default
     derived : ``params -> {name: (value, unit, description)}``, figures derived from the
         table that ``ehopt params`` shows
+    operating_points : ``params -> {name: OperatingPointSpec}``, where linear analysis
+        may be asked for (the first is the default)
+    rest_frequency : ``(params, position) -> omega_h`` [rad/s], the family's closed form
+        of its hydraulic natural frequency at rest (None: none stated)
     """
 
     name: str
@@ -247,8 +271,11 @@ class Family:
     limits: Callable[[ParamSet], Limits]
     default_smoothing: Smoothing = field(default_factory=Smoothing)
     saturation: str = "u_max"
+    deadband: str | None = "beta"
     forms: tuple[str, ...] = ("default",)
     derived: Callable[[ParamSet], dict[str, tuple[float, str, str]]] = lambda params: {}
+    operating_points: Callable[[ParamSet], dict[str, OperatingPointSpec]] = lambda params: {}
+    rest_frequency: Callable[[ParamSet, float], float] | None = None
 
     def __post_init__(self) -> None:
         linked = self.params_type.__dict__.get("family")

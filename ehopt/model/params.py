@@ -80,9 +80,7 @@ class Params(ParamSet):
     beta: float = _p("V", "valve deadband half-width", "nonnegative")
     u_max: float = _p("V", "amplifier saturation", "positive")
 
-    PHYSICAL_BOUNDS: ClassVar[Mapping[str, tuple[float, float]]] = MappingProxyType(
-        PHYSICAL_BOUNDS
-    )
+    PHYSICAL_BOUNDS: ClassVar[Mapping[str, tuple[float, float]]] = MappingProxyType(PHYSICAL_BOUNDS)
 
     def check(self) -> None:
         if self.beta >= self.u_max:

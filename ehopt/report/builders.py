@@ -21,6 +21,7 @@ from ehopt.report.document import Report
 BUILDERS: dict[str, str] = {
     "reproduce_paper": "paper",
     "linearize": "linear",
+    "linearize_family": "family_linear",  # a family's linearisation (ehopt linearize --preset)
     "time_optimal": "time_optimal",
     "tune_pd": "tune",
     "mpc_compare": "mpc",  # written with the mpc_compare study

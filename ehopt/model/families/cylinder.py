@@ -42,7 +42,15 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
-from ehopt.model.family import Family, FrictionElement, Limits, Output, Quantity, Smoothing
+from ehopt.model.family import (
+    Family,
+    FrictionElement,
+    Limits,
+    OperatingPointSpec,
+    Output,
+    Quantity,
+    Smoothing,
+)
 from ehopt.model.paramset import ParameterError, ParamSet, param
 
 __all__ = ["CYLINDER", "CylinderModel", "CylinderParams", "cylinder_model", "null_pressures"]
@@ -286,6 +294,18 @@ def _derived(p: CylinderParams) -> dict[str, tuple[float, str, str]]:
     }  # fmt: skip
 
 
+def _operating_points(p: CylinderParams) -> dict[str, OperatingPointSpec]:
+    """At rest mid-stroke and near each end (10 % of the stroke from it), slewing at half drive."""
+    half = 0.5 * p.u_max
+    return {
+        "rest_mid": OperatingPointSpec("at rest mid-stroke, valve at null", 0.5 * p.stroke),
+        "rest_retracted": OperatingPointSpec("at rest near the retracted end", 0.1 * p.stroke),
+        "rest_extended": OperatingPointSpec("at rest near the extended end", 0.9 * p.stroke),
+        "slew_out": OperatingPointSpec(f"extending at u = {half:g} V, at x0", p.x0, half, 1),
+        "slew_in": OperatingPointSpec(f"retracting at u = {-half:g} V, at x0", p.x0, -half, -1),
+    }
+
+
 def _limits(params: CylinderParams) -> Limits:
     return Limits(position=(0.0, params.stroke), pressure=(0.0, params.Ps), pressure_states=(2, 3))
 
@@ -323,4 +343,6 @@ CYLINDER = Family(
     default_smoothing=Smoothing(voltage=1e-3, flow=1e-3, pressure_ratio=1e-3, speed=1e-3),
     forms=("cylinder",),
     derived=_derived,
+    operating_points=_operating_points,
+    rest_frequency=hydraulic_frequency,
 )

@@ -15,7 +15,15 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from ehopt.model.family import Family, FrictionElement, Limits, Output, Quantity, Smoothing
+from ehopt.model.family import (
+    Family,
+    FrictionElement,
+    Limits,
+    OperatingPointSpec,
+    Output,
+    Quantity,
+    Smoothing,
+)
 from ehopt.model.params import Params
 from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, servo_model
 
@@ -79,6 +87,9 @@ ROTARY = Family(
     limits=_limits,
     default_smoothing=Smoothing(),
     forms=FORMS,
+    operating_points=lambda p: {
+        "rest": OperatingPointSpec("at rest, no load pressure, valve at null", 0.0)
+    },
     derived=lambda p: {
         "breakaway_voltage_V": (p.breakaway_voltage, "V", "breakaway valve voltage Tc*Le/(Vm*|Kx|)")
     },
