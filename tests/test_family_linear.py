@@ -10,7 +10,7 @@ import pytest
 
 from ehopt import cli
 from ehopt.linear.family_linear import (
-    TrimFailed,
+    FamilyTrimError,
     _functions,
     family_margins,
     linearize_family,
@@ -76,7 +76,7 @@ def test_margins_fall_with_the_gain_and_velocity_feedback_has_a_limit():
 
 
 def test_unknown_point_is_a_clear_error():
-    with pytest.raises(TrimFailed, match="'slew_up' is not one of the cylinder family's"):
+    with pytest.raises(FamilyTrimError, match="'slew_up' is not one of the cylinder family's"):
         trim_family(CYL, "slew_up")
     assert list(ROTARY.operating_points(PAPER)) == ["rest"]
 

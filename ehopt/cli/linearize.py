@@ -134,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
 def _run_family(args: argparse.Namespace, params, out: Path) -> int:
     """``ehopt linearize`` of a family other than the seed's: `ehopt.linear.family_study`."""
     from ehopt.io import write_results
-    from ehopt.linear.family_linear import TrimFailed
+    from ehopt.linear.family_linear import FamilyTrimError
     from ehopt.linear.family_study import run_family_study
     from ehopt.report.builders import build_report
     from ehopt.report.document import write_report
@@ -153,7 +153,7 @@ def _run_family(args: argparse.Namespace, params, out: Path) -> int:
             )
     try:
         result = run_family_study(params, args.op[0] if args.op else None, args.kp, args.kd)
-    except TrimFailed as err:
+    except FamilyTrimError as err:
         raise UsageError(f"--op {' '.join(args.op) or names[0]}: {err}") from None
     path = write_results(out, result.summary, result.figures, study="linearize_family")
     write_report(build_report(path), path)

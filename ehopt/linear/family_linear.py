@@ -4,14 +4,16 @@ The family's exact model (`ehopt.model.family.Family.model`) is differentiated b
 CasADi AD with the friction mode held: slipping (mode = sign of the speed, or +1
 at rest, where the Coulomb force acts as a constant and its derivative is 0, the
 load free to move) or stuck. States are scaled by the family's nominal magnitudes
-(``z = x / scale``) so the matrices stay well conditioned for python-control.
+(``z = x / scale``) so the matrices stay well conditioned for python-control. The
+input matrix is taken on the open-valve branch (dVx/du = 1 at rest, where the
+deadband's corner would give AD's 0.5-weighted tie).
 
-The input matrix is taken on the open-valve branch (dVx/du = 1 at rest, where the
-deadband's corner would give AD's 0.5-weighted tie). Operating points are the family's own (`Family.operating_points`): at rest at a
+Operating points are the family's own (`Family.operating_points`): at rest at a
 position (the family's rest state) or slewing at a constant valve drive, trimmed
 here by Newton's method on the non-position states (speed, pressures, valve
-state) with the position held, started from where the exact open loop settles. The paper's controller closes the loop through its
-Jacobian: ``u = -K z + k_r r`` with ``K = -du/dz`` and ``k_r = du/dr``.
+state) with the position held, started from where the exact open loop settles.
+The paper's controller closes the loop through its Jacobian: ``u = -K z + k_r r``
+with ``K = -du/dz`` and ``k_r = du/dr``.
 
 Margins are those of the loop broken at the valve input, as for the rotary servo
 (`ehopt.linear.linearization.loop_margins`).
@@ -37,7 +39,7 @@ __all__ = [
     "FamilyMargins",
     "FamilyOperatingPoint",
     "FamilyPlant",
-    "TrimFailed",
+    "FamilyTrimError",
     "family_margins",
     "linearize_family",
     "trim_family",
@@ -47,7 +49,7 @@ __all__ = [
 SETTLE_S = 0.1  # [s] open-loop run whose end state starts the trim's Newton iterations
 
 
-class TrimFailed(ValueError):
+class FamilyTrimError(ValueError):
     """No steady state at the requested operating point (the message says why)."""
 
 
@@ -121,11 +123,11 @@ def _functions(family: Family):
 
 
 def trim_family(params: ParamSet, name: str) -> FamilyOperatingPoint:
-    """The family's operating point ``name`` trimmed (TrimFailed if it has no steady state)."""
+    """The family's operating point ``name`` trimmed (FamilyTrimError if it has no steady state)."""
     family = family_of(params)
     points = family.operating_points(params)
     if name not in points:
-        raise TrimFailed(
+        raise FamilyTrimError(
             f"operating point {name!r} is not one of the {family.name} family's: "
             f"{', '.join(points)}"
         )
@@ -154,7 +156,7 @@ def trim_family(params: ParamSet, name: str) -> FamilyOperatingPoint:
     x = x0.copy()
     x[free] = sol * scale[free]
     if ok != 1 or np.max(np.abs(residual(sol))) > 1e-8 or mode * x[fr.speed_state] <= 0:
-        raise TrimFailed(f"operating point {name!r} ({spec.description}) did not trim: {msg}")
+        raise FamilyTrimError(f"operating point {name!r} ({spec.description}) did not trim: {msg}")
     return FamilyOperatingPoint(name, spec.description, x, float(spec.u), mode)
 
 
@@ -187,7 +189,7 @@ def linearize_family(params: ParamSet, op: FamilyOperatingPoint | str) -> Family
     _, B = (np.asarray(v, float) for v in jac(op.x / scale, _open_valve(params, op.u),
                                              op.mode, p, scale))  # fmt: skip
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
-        raise TrimFailed(f"the linearisation at {op.name!r} is not finite")
+        raise FamilyTrimError(f"the linearisation at {op.name!r} is not finite")
     C = np.zeros((1, family.n_states))
     pos = family.position_of(np.eye(family.n_states), params)  # d position / d x, (n,)
     C[0] = np.asarray(pos, float) * scale
