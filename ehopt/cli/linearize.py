@@ -161,9 +161,15 @@ def _run_family(args: argparse.Namespace, params, out: Path) -> int:
         m = p["margins"]
         closed = p.get("omega_h_closed_form_rad_s")
         extra = "" if closed is None else f" (closed form {closed:.4g})"
+        gm = m["gain_margin_db"]
+        gm_text = "inf" if gm is None or gm == float("inf") else f"{gm:.3g}"
+        mode = (
+            "no oscillatory mode"
+            if p["omega_h_rad_s"] is None
+            else f"omega_h = {p['omega_h_rad_s']:.4g} rad/s{extra}, delta_h = {p['delta_h']:.3g}"
+        )
         print(
-            f"{p['name']}: omega_h = {p['omega_h_rad_s']:.4g} rad/s{extra}, delta_h = "
-            f"{p['delta_h']:.3g}; gain margin {m['gain_margin_db']:.3g} dB, phase margin "
+            f"{p['name']}: {mode}; gain margin {gm_text} dB, phase margin "
             f"{m['phase_margin_deg']:.3g} deg, {'stable' if m['stable'] else 'UNSTABLE'}"
         )
     print(f"wrote {path}")

@@ -9,6 +9,7 @@ chosen point. Nothing is solved here.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -35,13 +36,22 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
         if not m["stable"]:
             findings.append(f"At {p['name']} the PD loop (Kp = {s['kp']:g}, Kd = {s['kd']:g}) "
                             "is unstable in the linearisation.")  # fmt: skip
-    worst = min(s["points"], key=lambda p: p["margins"]["gain_margin_db"])
-    findings.insert(0, f"Smallest gain margin at {worst['name']}: "
-                       f"{worst['margins']['gain_margin_db']:.3g} dB.")  # fmt: skip
-    lightest = min(s["points"], key=lambda p: p["delta_h"])
-    findings.append(f"Lightest-damped hydraulic mode at {lightest['name']}: "
-                    f"omega_h = {lightest['omega_h_rad_s']:.4g} rad/s, "
-                    f"delta_h = {lightest['delta_h']:.3g}.")  # fmt: skip
+
+    def gm(p) -> float:  # JSON has no infinity: None is a loop whose phase never crosses -180
+        value = p["margins"]["gain_margin_db"]
+        return math.inf if value is None else value
+
+    worst = min(s["points"], key=gm)
+    shown = "infinite (no phase crossover)" if gm(worst) == math.inf else f"{gm(worst):.3g} dB"
+    findings.insert(0, f"Smallest gain margin at {worst['name']}: {shown}.")
+    modes = [p for p in s["points"] if p["delta_h"] is not None]  # None: no complex pair
+    if modes:
+        lightest = min(modes, key=lambda p: p["delta_h"])
+        findings.append(f"Lightest-damped oscillatory mode at {lightest['name']}: "
+                        f"omega_h = {lightest['omega_h_rad_s']:.4g} rad/s, "
+                        f"delta_h = {lightest['delta_h']:.3g}.")  # fmt: skip
+    else:
+        findings.append("No operating point has an oscillatory open-loop mode.")
     figures = tuple(
         Figure((folder / name).read_bytes(), name, _CAPTIONS.get(name[:-4], name))
         for name in s["figures"]

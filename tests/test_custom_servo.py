@@ -1,0 +1,28 @@
+"""``studies/custom_servo.py``: a family written outside the package runs through the interface."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_custom_servo_study_simulates_linearises_and_reports(tmp_path):
+    out = tmp_path / "drive"
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "studies" / "custom_servo.py"), "--out", str(out)],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "MPLBACKEND": "Agg"},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["family"] == "linear_drive" and [q["name"] for q in s["states"]] == ["x", "v", "i"]
+    for name, m in s["steps"].items():  # the exact simulation of each step rose and settled
+        assert m["rose"] and m["overshoot_pct"] <= 1.0, name
+    assert all(p["margins"]["stable"] for p in s["points"])
+    assert "electric linear drive" in (out / "report.md").read_text()
+    assert {"steps.png", "bode_open_loop.png"} <= {p.name for p in out.glob("*.png")}
+    assert "custom_servo: step +0.05 m: rise" in done.stdout
