@@ -302,8 +302,10 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     info = info_stream(out)
+    relative = "" if origin == 0.0 else f" from {pos.name}0 = {origin:g} {pos.unit}"
     print(
-        f"{ref.describe()}; kp = {res.kp:g}, kd = {res.kd:g}; exact model, {res.form} form; "
+        f"{ref.describe(pos.unit)}{relative}; kp = {res.kp:g}, kd = {res.kd:g}; exact model, "
+        f"{res.form} form; "
         f"t = 0..{args.t_final:g} s, dt = {args.dt:g} s",
         file=info,
     )

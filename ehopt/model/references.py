@@ -78,17 +78,20 @@ class Reference:
             raise ReferenceError(f"a {self.kind} reference has no step target")
         return self.initial + self.amplitude
 
-    def describe(self) -> str:
-        """One-line human description, e.g. ``step 0 -> 1 rad at t = 0 s``."""
+    def describe(self, unit: str = "rad") -> str:
+        """One-line human description, e.g. ``step 0 -> 1 rad at t = 0 s``.
+
+        ``unit``: of the position (the rotary servo's load angle: rad; a cylinder: m).
+        """
         if self.kind == "step":
-            return f"step {self.initial:g} -> {self.target:g} rad at t = {self.t_start:g} s"
+            return f"step {self.initial:g} -> {self.target:g} {unit} at t = {self.t_start:g} s"
         if self.kind == "sine":
             return (
-                f"sine {self.amplitude:g} rad at {self.frequency_hz:g} Hz, "
-                f"offset {self.initial:g} rad"
+                f"sine {self.amplitude:g} {unit} at {self.frequency_hz:g} Hz, "
+                f"offset {self.initial:g} {unit}"
             )
         if self.kind == "ramp":
-            return f"ramp {self.amplitude:g} rad/s from t = {self.t_start:g} s"
+            return f"ramp {self.amplitude:g} {unit}/s from t = {self.t_start:g} s"
         return (
             f"time series of {len(self.times)} samples over {self.times[0]:g}..{self.times[-1]:g} s"
         )
