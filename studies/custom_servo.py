@@ -35,6 +35,7 @@ from ehopt.model.family import (
     OperatingPointSpec,
     Output,
     Quantity,
+    state_output,
 )
 from ehopt.model.paramset import ParamSet, Source, param
 from ehopt.model.references import step
@@ -98,13 +99,6 @@ def build(smoothing, form: str) -> DriveModel:
     return DriveModel(x, u, mode, p, ca.vertcat(x[1], v_dot, i_dot), smoothing)
 
 
-def _pick(i):
-    def get(x, P):
-        return x[i] if isinstance(P, Mapping) else np.asarray(x)[..., i]
-
-    return get
-
-
 DRIVE = Family(
     name="linear_drive",
     title="electric linear drive: DC motor on a ball screw",
@@ -125,8 +119,8 @@ DRIVE = Family(
         unit="N",
     ),  # fmt: skip
     build=build,
-    position_of=_pick(0),
-    speed_of=_pick(1),
+    position_of=state_output(0),
+    speed_of=state_output(1),
     controller=lambda x, r, kp, kd, P: P["Ka"] * (kp * P["Ks"] * (r - x[0]) - kd * P["Kt"] * x[1]),
     reference_origin=lambda P: P["x0"] if isinstance(P, Mapping) else P.x0,
     rest_state=lambda p, position: np.array([position, 0.0, 0.0]),

@@ -35,6 +35,7 @@ __all__ = [
     "Output",
     "Quantity",
     "Smoothing",
+    "state_output",
 ]
 
 
@@ -157,6 +158,18 @@ class FrictionElement:
     def level(self, params: ParamSet) -> float:
         """Coulomb (and stiction) level [N or N m]."""
         return float(getattr(params, self.coulomb))
+
+
+def state_output(index: int) -> Callable[[Any, Any], Any]:
+    """``f(x, P) -> x[index]`` for `Family.position_of` / `speed_of`: numpy states (..., n)
+    with a `ParamSet`, or an SX state vector with a ``{name: SX}`` mapping."""
+
+    def output(x, P):
+        if isinstance(P, Mapping):
+            return x[index]
+        return np.asarray(x)[..., index]
+
+    return output
 
 
 @dataclass(frozen=True)

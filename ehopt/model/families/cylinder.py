@@ -50,6 +50,7 @@ from ehopt.model.family import (
     Output,
     Quantity,
     Smoothing,
+    state_output,
 )
 from ehopt.model.paramset import ParameterError, ParamSet, param
 
@@ -245,20 +246,6 @@ def cylinder_model(smoothing: Smoothing | None = None, form: str = "cylinder") -
     return CylinderModel(x, u, mode, p, xdot, smoothing)
 
 
-def _position(x, P):
-    """Piston position [m]."""
-    if isinstance(P, Mapping):
-        return x[0]
-    return np.asarray(x)[..., 0]
-
-
-def _speed(x, P):
-    """Piston velocity [m/s]."""
-    if isinstance(P, Mapping):
-        return x[1]
-    return np.asarray(x)[..., 1]
-
-
 def controller_voltage(x, x_ref, kp, kd, P):
     """``u = Ka (Kp Ks (x_ref - x) - Kd Kt v)`` [V] before saturation (positive extends)."""
     return P["Ka"] * (kp * P["Ks"] * (x_ref - x[0]) - kd * P["Kt"] * x[1])
@@ -333,8 +320,8 @@ CYLINDER = Family(
         unit="N",
     ),
     build=cylinder_model,
-    position_of=_position,
-    speed_of=_speed,
+    position_of=state_output(0),  # piston position [m]
+    speed_of=state_output(1),  # piston velocity [m/s]
     controller=controller_voltage,
     reference_origin=lambda P: P["x0"] if isinstance(P, Mapping) else P.x0,
     rest_state=rest_state,

@@ -23,6 +23,7 @@ from ehopt.model.family import (
     Output,
     Quantity,
     Smoothing,
+    state_output,
 )
 from ehopt.model.params import Params
 from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, servo_model
@@ -39,13 +40,6 @@ def _position(x, P):
     if isinstance(P, Mapping):
         return x[0] / P["n"]
     return np.asarray(x)[..., 0] / P.n
-
-
-def _speed(x, P):
-    """Motor speed omega [rad/s] (what the tachogenerator reads)."""
-    if isinstance(P, Mapping):
-        return x[1]
-    return np.asarray(x)[..., 1]
 
 
 def _rest(params: Params, position: float) -> np.ndarray:
@@ -80,7 +74,7 @@ ROTARY = Family(
     ),
     build=_build,
     position_of=_position,
-    speed_of=_speed,
+    speed_of=state_output(1),  # motor speed omega [rad/s], what the tachogenerator reads
     controller=controller_voltage,
     reference_origin=lambda P: 0.0,
     rest_state=_rest,
