@@ -212,3 +212,50 @@ def test_leaving_the_stroke_names_the_time():
     with pytest.raises(SimulationError, match=r"leaves its range \[0, 0.3\] m at t = ") as info:
         simulate(CYL, 5.0, 0.5, step(0.2), 1.0)  # 0.15 + 0.2 m is past the end stop
     assert 0 < info.value.t_fail < 1.0
+
+
+# ----------------------------------------------------------------------------- sampled loop
+
+
+def test_sampled_loop_without_a_speed_sensor_converges_to_the_analog_loop():
+    """Speed from the differenced position, ideal converters: the error falls like Ts."""
+    from ehopt.model.implementation import Implementation
+
+    analog = simulate(CYL, 20.0, 0.05, step(0.05), 0.2)
+    errors = []
+    for ts in (2e-4, 1e-4):
+        imp = Implementation(controller="sampled", sample_time_s=ts,
+                             speed_source="position_difference")  # fmt: skip
+        res = simulate(CYL, 20.0, 0.05, step(0.05), 0.2, implementation=imp)
+        assert res.x.shape == analog.x.shape and res.state_names == CYLINDER.state_names
+        errors.append(np.max(np.abs(res.x[:, 0] - analog.x[:, 0])))
+    assert errors[1] < 2e-5 and errors[1] == pytest.approx(errors[0] / 2, rel=0.2)  # O(Ts)
+
+
+def test_position_difference_feeds_the_law_the_differenced_readings():
+    from ehopt.model.implementation import Implementation
+    from ehopt.sim.sampled import PDLaw
+
+    imp = Implementation(controller="sampled", sample_time_s=1e-3,
+                         speed_source="position_difference")  # fmt: skip
+    law = PDLaw(CYL, 20.0, 0.5, imp)
+    ref = CYL.x0 + 0.05
+    for y_prev, y in ((CYL.x0, CYL.x0), (CYL.x0, CYL.x0 + 1e-4), (CYL.x0 + 1e-4, CYL.x0 + 3e-4)):
+        u, u_law = law.step(ref, y, 123.0)  # a speed reading, unused without a sensor
+        v = (y - y_prev) / 1e-3
+        assert u_law == pytest.approx(CYL.Ka * (20.0 * CYL.Ks * (ref - y) - 0.5 * CYL.Kt * v))
+        assert u == min(max(u_law, -CYL.u_max), CYL.u_max)
+
+
+def test_speed_source_is_validated():
+    from ehopt.model.implementation import Implementation, ImplementationError
+
+    with pytest.raises(ImplementationError, match="speed_source = 'tacho'"):
+        Implementation(controller="sampled", sample_time_s=1e-3, speed_source="tacho")
+    with pytest.raises(ImplementationError, match="speed_source"):
+        Implementation(speed_source="position_difference")  # only a sampled loop differences
+    imp = Implementation(controller="sampled", sample_time_s=1e-3)
+    assert "speed_source" not in imp.to_dict()  # tables saved before the option read back equal
+    assert imp.with_(speed_source="position_difference").to_dict()["speed_source"] == (
+        "position_difference"
+    )

@@ -343,6 +343,13 @@ _IMPLEMENTATION_OPTIONS = (
     ("--speed-noise", "speed_noise_rms_rad_s", float, "RAD/S", "motor-speed noise rms [rad/s] (0)"),
     ("--speed-filter", "speed_filter_s", float, "SECONDS", "speed filter time constant [s] (0)"),
     ("--seed", "noise_seed", int, "N", "seed of the sensor noise (default 0)"),
+    (
+        "--speed-source",
+        "speed_source",
+        str,
+        "sensor|position_difference",
+        "speed from its sensor, or the position differenced over Ts (default sensor)",
+    ),
 )
 
 

@@ -266,6 +266,10 @@ class Family:
         may be asked for (the first is the default)
     rest_frequency : ``(params, position) -> omega_h`` [rad/s], the family's closed form
         of its hydraulic natural frequency at rest (None: none stated)
+    sampled_law : ``(params, kp, kd, r, y, v) -> u`` [V] before saturation: the law a
+        sampled controller computes from the position reading ``y`` and speed ``v``
+        (the operations in the order the exported C performs them); None: the symbolic
+        ``controller`` evaluated on ``x = (y, v)``
     """
 
     name: str
@@ -289,6 +293,7 @@ class Family:
     derived: Callable[[ParamSet], dict[str, tuple[float, str, str]]] = lambda params: {}
     operating_points: Callable[[ParamSet], dict[str, OperatingPointSpec]] = lambda params: {}
     rest_frequency: Callable[[ParamSet, float], float] | None = None
+    sampled_law: Callable[..., float] | None = None
 
     def __post_init__(self) -> None:
         linked = self.params_type.__dict__.get("family")

@@ -10,8 +10,10 @@ digital. `Implementation` states it, in the order a sample goes through it
    ``position_noise_rms_rad``, ``speed_noise_rms_rad_s``), clipped to the
    converter's range and rounded to its resolution (``*_bits`` over
    ``+-*_range``; 0 bits: ideal);
-2. the controller filters the speed (first order, time constant
-   ``speed_filter_s``; 0: none), computes the paper's law, saturates at
+2. the controller takes the speed from its sensor (``speed_source = "sensor"``)
+   or, where the servo has none (most cylinders), as the difference of two
+   position readings over Ts (``"position_difference"``), filters it (first
+   order, time constant ``speed_filter_s``; 0: none), computes the paper's law, saturates at
    ``+-u_max`` and the output converter rounds it (``output_bits`` over
    ``+-u_max``);
 3. that value reaches the valve amplifier ``delay_samples`` samples later, at
@@ -35,10 +37,12 @@ __all__ = [
     "DEPLOYABLE",
     "Implementation",
     "ImplementationError",
+    "SPEED_SOURCES",
     "quantize",
 ]
 
 CONTROLLERS = ("analog", "sampled")
+SPEED_SOURCES = ("sensor", "position_difference")
 MAX_BITS = 24
 MAX_DELAY_SAMPLES = 7  # the exported C controller keeps no delay line; 7 is already 7 Ts late
 
@@ -62,6 +66,12 @@ class Implementation:
     position_noise_rms_rad, speed_noise_rms_rad_s : white sensor noise, rms per sample
     noise_seed : seed of the noise realisation (the same seed, the same noise)
     speed_filter_s : time constant of the first-order speed filter [s], 0 = none
+    speed_source : ``"sensor"`` (a tachogenerator or velocity transducer) or
+        ``"position_difference"`` (the sampled position differenced over Ts: no speed
+        converter, its noise that of the position transducer)
+
+    Positions and speeds are in the servo family's units (the names say rad for the
+    rotary servo, which came first; a cylinder's are metres and m/s).
     """
 
     controller: str = "analog"
@@ -76,11 +86,16 @@ class Implementation:
     speed_noise_rms_rad_s: float = 0.0
     noise_seed: int = 0
     speed_filter_s: float = 0.0
+    speed_source: str = "sensor"
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ImplementationError(
                 f"controller = {self.controller!r}: must be one of {', '.join(CONTROLLERS)}"
+            )
+        if self.speed_source not in SPEED_SOURCES:
+            raise ImplementationError(
+                f"speed_source = {self.speed_source!r}: must be one of {', '.join(SPEED_SOURCES)}"
             )
         for name in ("delay_samples", "position_bits", "speed_bits", "output_bits", "noise_seed"):
             _integer(name, getattr(self, name))
@@ -108,9 +123,11 @@ class Implementation:
                 f.name
                 for f in fields(self)
                 if f.name not in ("controller", "position_range_rad", "speed_range_rad_s")
-                and f.name != "noise_seed"
+                and f.name not in ("noise_seed", "speed_source")
                 and getattr(self, f.name) != 0
             ]
+            if self.speed_source != "sensor":
+                digital.append("speed_source")
             if digital:
                 raise ImplementationError(
                     f"{digital[0]} = {getattr(self, digital[0])}: only with controller = "
@@ -153,8 +170,20 @@ class Implementation:
         return Implementation(**{**values, **changes})
 
     def to_dict(self) -> dict:
-        """The fields as plain values (what a study file's ``[implementation]`` table holds)."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """The fields as plain values (what a study file's ``[implementation]`` table holds).
+
+        ``speed_source`` is written only when it is not the sensor, so the tables of
+        results saved before it existed read back equal.
+        """
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        if out["speed_source"] == "sensor":
+            del out["speed_source"]
+        return out
+
+    @property
+    def differentiates_position(self) -> bool:
+        """The speed is the differenced position (no speed sensor)."""
+        return self.speed_source == "position_difference"
 
     def describe(self) -> str:
         """One line, e.g. ``sampled at 1 kHz (Ts = 1 ms), 1 sample delay, 12-bit ...``."""
@@ -178,6 +207,8 @@ class Implementation:
             )
         if self.speed_filter_s > 0:
             parts.append(f"speed filter {1e3 * self.speed_filter_s:g} ms")
+        if self.differentiates_position:
+            parts.append("speed from the position difference (no speed sensor)")
         return "; ".join(parts)
 
 

@@ -29,7 +29,7 @@ from ehopt.sim.result import (
     output_samples,
     time_grid,
 )
-from ehopt.sim.sampled import simulate_sampled
+from ehopt.sim.sampled import check_position_range, simulate_sampled
 
 __all__ = [
     "CSV_COLUMNS",
@@ -264,21 +264,3 @@ def simulate(
         implementation=implementation,
         reference_origin=origin,
     )
-
-
-def check_position_range(family: Family, params: Params, t: np.ndarray, position) -> None:
-    """SimulationError naming the first time the load position leaves the family's range."""
-    limits = family.limits(params)
-    if limits.position is None:
-        return
-    lo, hi = limits.position
-    out = np.flatnonzero((position < lo) | (position > hi))
-    if out.size:
-        k = int(out[0])
-        q = family.position.quantity
-        raise SimulationError(
-            f"the {q.description or q.name} leaves its range [{lo:g}, {hi:g}] {q.unit} at "
-            f"t = {t[k]:.6g} s ({q.name} = {position[k]:.6g} {q.unit}): the reference or the "
-            "gains drive the load past its end stop",
-            float(t[k - 1] if k else t[k]),
-        )

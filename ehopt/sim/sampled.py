@@ -5,11 +5,14 @@ module runs it against the exact servo (`ehopt.sim.plant.SampledPlant`:
 stick/slip friction by events, hard saturation, deadband) in the order of
 design.md's sampled-loop convention:
 
-- at ``t_k = k*Ts`` the sensors read the load angle and the motor speed, plus
-  white noise (`noise_realisation`), clipped and rounded by the converters;
-- `PDLaw` filters the speed, computes ``u = Ka*(Kp*e1 + Kd*e2)`` and saturates
-  it at ``+-u_max`` (exactly what the exported C controller computes); the
-  output converter rounds it;
+- at ``t_k = k*Ts`` the sensors read the load position and speed (the servo
+  family's outputs: the rotary servo's load angle and motor speed), plus white
+  noise (`noise_realisation`), clipped and rounded by the converters; without a
+  speed sensor (``speed_source = "position_difference"``) the speed is the
+  difference of two position readings over Ts;
+- `PDLaw` filters the speed, computes the family's law (``u = Ka*(Kp*e1 + Kd*e2)``
+  for the rotary servo, exactly what the exported C controller computes) and
+  saturates it at ``+-u_max``; the output converter rounds it;
 - the value reaches the valve ``delay_samples`` samples later and is held
   (zero-order hold); until the first one arrives the valve sees 0 V.
 
@@ -27,8 +30,10 @@ import time
 import numpy as np
 
 from ehopt.model.implementation import Implementation, quantize
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
+from ehopt.sim.events import SimulationError
 from ehopt.sim.plant import SampledPlant
 from ehopt.sim.result import SimResult, time_grid
 
@@ -38,17 +43,21 @@ __all__ = ["PDLaw", "measure", "noise_realisation", "output_step", "simulate_sam
 class PDLaw:
     """The paper's PD law as one sampled controller: speed filter, law, saturation.
 
-    ``step(ref, theta_load, omega)`` takes the measured load angle [rad] and motor
-    speed [rad/s] (already converted) and returns ``(u, u_law)``: the amplifier
-    voltage saturated at ``+-u_max`` and the law's value before saturation [V].
-    The operations and their order are those of the exported C (``ehopt_pd_step``):
+    ``step(ref, theta_load, omega)`` takes the measured load position and speed (the
+    rotary servo's load angle [rad] and motor speed [rad/s]; already converted) and
+    returns ``(u, u_law)``: the amplifier voltage saturated at ``+-u_max`` and the
+    law's value before saturation [V]. ``ref`` is the absolute position reference.
+    For the rotary servo the operations and their order are those of the exported C
+    (``ehopt_pd_step``):
 
         y    = y + a*(omega - y)          (a = 1 - exp(-Ts/tau_f); y = omega without filter)
         e1   = Ks*ref - Ks*theta_load
         e2   = -Kt*y
         u    = Ka*(kp*e1 + kd*e2),  then clipped to [-u_max, u_max]
 
-    The filter state starts at 0 (the motor at rest).
+    With ``speed_source = "position_difference"`` the speed fed to the filter is
+    ``(position - previous position)/Ts``, the previous reading starting at the
+    first one (the servo at rest). The filter state starts at 0.
     """
 
     def __init__(self, params: Params, kp: float, kd: float, implementation: Implementation):
@@ -63,21 +72,28 @@ class PDLaw:
         ts = implementation.sample_time_s
         self.alpha = 1.0 - math.exp(-ts / tau) if tau > 0 else 1.0
         self.filtered = 0.0
+        self.previous: float | None = None  # last position reading (position_difference)
+        self.family = family_of(params)
+        if self.family.sampled_law is None:
+            raise ValueError(f"the {self.family.name} family states no sampled_law")
+        self.u_max = float(getattr(params, self.family.saturation))
 
     def reset(self) -> None:
-        """Back to the state after init (filter at 0)."""
+        """Back to the state after init (filter at 0, no previous reading)."""
         self.filtered = 0.0
+        self.previous = None
 
     def step(self, ref: float, theta_load: float, omega: float) -> tuple[float, float]:
-        p = self.params
+        if self.implementation.differentiates_position:
+            before = theta_load if self.previous is None else self.previous
+            omega = (theta_load - before) / self.implementation.sample_time_s
+            self.previous = theta_load
         if self.alpha == 1.0:
             self.filtered = omega
         else:
             self.filtered = self.filtered + self.alpha * (omega - self.filtered)
-        e1 = p.Ks * ref - p.Ks * theta_load
-        e2 = -p.Kt * self.filtered
-        u = p.Ka * (self.kp * e1 + self.kd * e2)
-        return min(max(u, -p.u_max), p.u_max), u
+        u = self.family.sampled_law(self.params, self.kp, self.kd, ref, theta_load, self.filtered)
+        return min(max(u, -self.u_max), self.u_max), u
 
 
 def noise_realisation(
@@ -143,7 +159,8 @@ def simulate_sampled(
     t_final : end time [s], a multiple of ``dt`` and of the plant step ``min(Ts, dt)``
     implementation : a sampled `Implementation`
     dt : output sample time [s]; ``Ts/dt`` or ``dt/Ts`` must be a whole number
-    x0 : (4,) initial state, SI (default: at rest, zero, as `ehopt.sim.closed_loop.simulate`)
+    x0 : (n,) initial state, SI (default: the family's rest state at its reference origin,
+        as `ehopt.sim.closed_loop.simulate`: zero for the rotary servo)
     noise : (samples, 2) sensor noise to use instead of `noise_realisation`
     rtol, atol : CVODES tolerances of the plant
 
@@ -175,15 +192,20 @@ def simulate_sampled(
     noise = np.asarray(noise, dtype=float)
     if noise.shape != (n_samples, 2) or not np.all(np.isfinite(noise)):
         raise ValueError(f"noise must be finite with shape ({n_samples}, 2), got {noise.shape}")
-    x0 = np.zeros(4) if x0 is None else np.asarray(x0, dtype=float)
-    if x0.shape != (4,) or not np.all(np.isfinite(x0)):
-        raise ValueError(f"x0 = {x0!r} must be 4 finite numbers")
+    family = family_of(params)
+    origin = float(family.reference_origin(params))
+    n_x = family.n_states
+    x0 = family.rest_state(params, origin) if x0 is None else np.asarray(x0, dtype=float)
+    if x0.shape != (n_x,) or not np.all(np.isfinite(x0)):
+        raise ValueError(f"x0 = {x0!r} must be {n_x} finite numbers")
     law = PDLaw(params, kp, kd, imp)
     plant = SampledPlant(params, h, x0, rtol=rtol, atol=atol)
-    out_step = imp.output_step_V(params.u_max)
+    u_max = float(getattr(params, family.saturation))
+    out_step = imp.output_step_V(u_max)
+    iv = family.friction.speed_state
     line = collections.deque([(0.0, 0.0)] * imp.delay_samples)  # (u at the valve, u_law)
     n_out = len(t)
-    xs, modes = np.empty((n_out, 4)), np.empty(n_out, dtype=int)
+    xs, modes = np.empty((n_out, n_x)), np.empty(n_out, dtype=int)
     us, u_cmds = np.empty(n_out), np.empty(n_out)
     xs[0], modes[0] = plant.x, plant.mode
     held = (0.0, 0.0)
@@ -191,9 +213,10 @@ def simulate_sampled(
     for j in range(n_steps):
         if j % per_sample == 0:
             k = j // per_sample
-            y_theta, y_omega = measure(imp, plant.theta_load, float(plant.x[1]), noise[k])
-            u, u_law = law.step(float(reference(j * h)), y_theta, y_omega)
-            line.append((quantize(u, out_step, params.u_max), u_law))
+            y_theta, y_omega = measure(imp, plant.position, float(plant.x[iv]), noise[k])
+            r = float(reference(j * h))
+            u, u_law = law.step(r if origin == 0.0 else origin + r, y_theta, y_omega)
+            line.append((quantize(u, out_step, u_max), u_law))
             held = line.popleft()
         if j % per_output == 0:  # u of a row: the value held from its time on
             us[j // per_output], u_cmds[j // per_output] = held
@@ -211,25 +234,46 @@ def simulate_sampled(
         "atol_scaled": atol,
         "wall_time_s": time.perf_counter() - wall,
     }
+    position = family.position_of(xs, params)
+    check_position_range(family, params, t, position)
     return SimResult(
         t=t,
         x=xs,
-        ref=reference(t),
-        theta_load=xs[:, 0] / params.n,
+        ref=reference(t) if origin == 0.0 else origin + reference(t),
+        theta_load=position,
         u=us,
         u_command=u_cmds,
         modes=modes,
         events=tuple(plant.events),
-        state_names=("theta", "omega", "p_load", "q"),
-        state_units=("rad", "rad/s", "Pa", "m^3/s"),
+        state_names=family.state_names,
+        state_units=family.state_units,
         kp=law.kp,
         kd=law.kd,
         params=params,
         reference=reference,
-        form="flow",
+        form=family.forms[0],
         smoothing=None,
         success=True,
         message="integration successful",
         stats=stats,
         implementation=imp,
+        reference_origin=origin,
     )
+
+
+def check_position_range(family, params: Params, t: np.ndarray, position) -> None:
+    """SimulationError naming the first time the load position leaves the family's range."""
+    limits = family.limits(params)
+    if limits.position is None:
+        return
+    lo, hi = limits.position
+    out = np.flatnonzero((position < lo) | (position > hi))
+    if out.size:
+        k = int(out[0])
+        q = family.position.quantity
+        raise SimulationError(
+            f"the {q.description or q.name} leaves its range [{lo:g}, {hi:g}] {q.unit} at "
+            f"t = {t[k]:.6g} s ({q.name} = {position[k]:.6g} {q.unit}): the reference or the "
+            "gains drive the load past its end stop",
+            float(t[k - 1] if k else t[k]),
+        )

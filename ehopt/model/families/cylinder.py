@@ -251,6 +251,11 @@ def controller_voltage(x, x_ref, kp, kd, P):
     return P["Ka"] * (kp * P["Ks"] * (x_ref - x[0]) - kd * P["Kt"] * x[1])
 
 
+def sampled_law(p: CylinderParams, kp: float, kd: float, r: float, y: float, v: float) -> float:
+    """``Ka (Kp Ks (r - y) - Kd Kt v)`` [V] from the position reading y [m] and speed v [m/s]."""
+    return p.Ka * (kp * p.Ks * (r - y) - kd * p.Kt * v)
+
+
 def rest_state(params: CylinderParams, position: float) -> np.ndarray:
     """At rest at ``position`` [m]: no speed, valve at null, the null pressures."""
     p_a, p_b = null_pressures(params)
@@ -323,6 +328,7 @@ CYLINDER = Family(
     position_of=state_output(0),  # piston position [m]
     speed_of=state_output(1),  # piston velocity [m/s]
     controller=controller_voltage,
+    sampled_law=sampled_law,
     reference_origin=lambda P: P["x0"] if isinstance(P, Mapping) else P.x0,
     rest_state=rest_state,
     limits=_limits,

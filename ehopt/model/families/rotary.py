@@ -42,6 +42,13 @@ def _position(x, P):
     return np.asarray(x)[..., 0] / P.n
 
 
+def _sampled_law(p: Params, kp: float, kd: float, r: float, y: float, v: float) -> float:
+    """``Ka*(kp*e1 + kd*e2)`` from the load-angle reading y [rad] and motor speed v [rad/s]."""
+    e1 = p.Ks * r - p.Ks * y
+    e2 = -p.Kt * v
+    return p.Ka * (kp * e1 + kd * e2)
+
+
 def _rest(params: Params, position: float) -> np.ndarray:
     """At rest at load angle ``position`` [rad]: no speed, no load pressure, no flow."""
     return np.array([position * params.n, 0.0, 0.0, 0.0])
@@ -81,6 +88,7 @@ ROTARY = Family(
     limits=_limits,
     default_smoothing=Smoothing(),
     forms=FORMS,
+    sampled_law=_sampled_law,
     operating_points=lambda p: {
         "rest": OperatingPointSpec("at rest, no load pressure, valve at null", 0.0)
     },
