@@ -9,11 +9,13 @@ Topics (each merged into the JSON file under its own key, others kept):
   Carlo (`ehopt.sim.bench.benchmark_sweep`);
 - ``mpc``: NMPC solve time per sample, Python RTI and the compiled C step, against
   do-mpc (`ehopt.mpc.bench`);
-- ``tune``: the tuning NLP against Nelder-Mead (`ehopt.tuning.bench`).
+- ``tune``: the tuning NLP against Nelder-Mead (`ehopt.tuning.bench`);
+- ``families``: a 1 s exact step of each servo family, rotary and cylinder
+  (`ehopt.sim.bench_families`).
 
 Usage::
 
-    python studies/benchmark.py [--quick] [--topic simulate|robustness|mpc|tune|all]
+    python studies/benchmark.py [--quick] [--topic simulate|robustness|mpc|tune|families|all]
         [--out results/benchmark.json]
 
 Timings are wall-clock on a possibly shared machine: the load average before
@@ -29,7 +31,7 @@ from pathlib import Path
 from ehopt.io import merge_topic, read_topics
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "benchmark.json"
-TOPICS = ("simulate", "robustness", "mpc", "tune")
+TOPICS = ("simulate", "robustness", "mpc", "tune", "families")
 
 
 def _simulate(quick: bool) -> tuple[dict, str]:
@@ -72,7 +74,20 @@ def _tune(quick: bool) -> tuple[dict, str]:
     return block, f"tune: {block['verdict']}"
 
 
-RUNNERS = {"simulate": _simulate, "robustness": _robustness, "mpc": _mpc, "tune": _tune}
+def _families(quick: bool) -> tuple[dict, str]:
+    from ehopt.sim.bench_families import benchmark_families
+
+    block = benchmark_families(quick=quick)
+    return block, f"families: {block['verdict']}"
+
+
+RUNNERS = {
+    "simulate": _simulate,
+    "robustness": _robustness,
+    "mpc": _mpc,
+    "tune": _tune,
+    "families": _families,
+}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,9 +117,9 @@ def main(argv: list[str] | None = None) -> int:
         # the tune topic takes minutes: in "all" only for full runs (the quick smoke
         # test keeps a sentinel "tune" key)
         topics = (
-            ("tune", "mpc", "robustness", "simulate")
+            ("tune", "mpc", "robustness", "simulate", "families")
             if not args.quick
-            else ("mpc", "robustness", "simulate")
+            else ("mpc", "robustness", "simulate", "families")
         )
     for topic in topics:
         block, line = RUNNERS[topic](args.quick)

@@ -38,6 +38,14 @@ def test_benchmark_quick_merges_topic(tmp_path):
     assert block["batch"]["max_abs_theta_load_diff_serial_vs_pool_rad"] == 0.0
     assert block["provenance"]["study"] == "benchmark"
     assert "faster" in proc.stdout
+    fam = data["families"]  # both families timed in the same run, the goal stated
+    assert {c["family"] for c in fam["cases"]} == {"rotary", "cylinder"}
+    for c in fam["cases"]:
+        assert c["wall_min_s"] <= c["wall_median_s"] <= c["wall_max_s"] and c["repeats"] == 5
+        assert c["step_metrics"]["rose"]
+    cyl = [c["wall_median_s"] for c in fam["cases"] if c["family"] == "cylinder"]
+    assert fam["goal_met"] == (max(cyl) <= fam["goal_cylinder_step_s"])
+    assert "families: 1 s exact step" in proc.stdout
 
 
 def test_benchmark_refuses_corrupt_output(tmp_path):

@@ -1,0 +1,95 @@
+"""Benchmark topic ``"families"``: a 1 s exact closed-loop step of each shipped family.
+
+For the rotary servo (paper preset, kp = kd = 3, 1 rad) and the differential cylinder
+(cylinder preset, extend and retract 50 mm from x0 at kp = 20, kd = 0.05 and kp = 10,
+kd = 0.1), all on `ehopt.sim.closed_loop.simulate` with the same tolerances in the
+same run: the first call (integrator build), then the wall time of repeated calls
+(min, median, max: the machine is shared), the friction events and the step metrics.
+The goal of the servo-families issue, a 1 s exact cylinder step in under 10 ms, is
+checked against the median and stated in the verdict.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+
+from ehopt.io import provenance
+from ehopt.model import references
+from ehopt.model.params import load_preset
+from ehopt.sim.closed_loop import simulate
+
+__all__ = ["GOAL_S", "benchmark_families"]
+
+GOAL_S = 0.010  # a 1 s exact cylinder step
+T_FINAL, DT = 1.0, 1e-3
+CASES = (
+    ("rotary", "paper", 3.0, 3.0, 1.0),
+    ("cylinder", "cylinder", 20.0, 0.05, 0.05),
+    ("cylinder", "cylinder", 20.0, 0.05, -0.05),
+    ("cylinder", "cylinder", 10.0, 0.1, 0.05),
+    ("cylinder", "cylinder", 10.0, 0.1, -0.05),
+)
+
+
+def _case(preset: str, kp: float, kd: float, amplitude: float, repeats: int) -> dict:
+    params = load_preset(preset)
+    ref = references.step(amplitude)
+    w0 = time.perf_counter()
+    simulate(params, kp, kd, ref, T_FINAL, dt=DT)  # builds the integrators
+    first = time.perf_counter() - w0
+    walls = []
+    for _ in range(repeats):  # the third call of a long grid compiles it (fast path's JIT)
+        w = time.perf_counter()
+        res = simulate(params, kp, kd, ref, T_FINAL, dt=DT)
+        walls.append(time.perf_counter() - w)
+    return {
+        "preset": preset,
+        "kp": kp,
+        "kd": kd,
+        "reference": ref.describe(type(params).family.position.quantity.unit),
+        "first_call_s": first,
+        "repeats": repeats,
+        "wall_min_s": min(walls),
+        "wall_median_s": statistics.median(walls),
+        "wall_max_s": max(walls),
+        "friction_events": len(res.events),
+        "step_metrics": res.step_metrics().to_dict(),
+    }
+
+
+def benchmark_families(quick: bool = False) -> dict:
+    """Topic ``"families"`` (see the module docstring)."""
+    load_before = os.getloadavg()
+    repeats = 5 if quick else 25
+    cases = [{"family": fam, **_case(preset, kp, kd, a, repeats)}
+             for fam, preset, kp, kd, a in CASES]  # fmt: skip
+    load_after = os.getloadavg()
+    cyl = [c for c in cases if c["family"] == "cylinder"]
+    worst = max(cyl, key=lambda c: c["wall_median_s"])
+    met = worst["wall_median_s"] <= GOAL_S
+    verdict = (
+        f"1 s exact step: rotary {1e3 * cases[0]['wall_median_s']:.1f} ms; cylinder "
+        + ", ".join(
+            f"{1e3 * c['wall_median_s']:.1f} ms ({c['reference']}, kp {c['kp']:g}, "
+            f"{c['friction_events']} events)"
+            for c in cyl
+        )  # fmt: skip
+        + f"; goal {1e3 * GOAL_S:g} ms {'met' if met else 'NOT met'} (median of {repeats})"
+    )
+    return {
+        "quick": quick,
+        "t_final_s": T_FINAL,
+        "dt_s": DT,
+        "cases": cases,
+        "goal_cylinder_step_s": GOAL_S,
+        "goal_met": met,
+        "verdict": verdict,
+        "machine": {
+            "os_cpu_count": os.cpu_count(),
+            "load_average_before": list(load_before),
+            "load_average_after": list(load_after),
+        },  # fmt: skip
+        "provenance": provenance(study="benchmark", study_file=None),
+    }
