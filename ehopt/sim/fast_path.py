@@ -6,9 +6,11 @@ order 1 with tiny steps), so they are avoided where the physics allows:
 
 * A stuck phase is integrated *armed* in the direction ``sigma`` the drive
   torque is heading: its right-hand side switches itself to slipping in
-  ``sigma`` once ``sigma*Vm*p_load > Tc`` or theta has moved, a latch.
+  ``sigma`` once ``sigma*D > F_c`` (the friction element's drive and Coulomb
+  level; the rotary servo's ``Vm*p_load`` and ``Tc``) or the position has moved,
+  a latch.
   Breakaway is continuous in the right-hand side (the acceleration is
-  zero on both sides of ``|Vm*p_load| = Tc``), so CVODES integrates across
+  zero on both sides of ``|D| = F_c``), so CVODES integrates across
   it under error control like the saturation corners; its time is
   recovered afterwards from dense sub-samples (see below). A breakaway
   against ``sigma`` is an ordinary exit.

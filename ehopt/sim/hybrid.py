@@ -1,12 +1,14 @@
-"""Event-driven stick/slip integration of the exact servo model with CVODES.
+"""Event-driven stick/slip integration of a family's exact servo model with CVODES.
 
 Coulomb friction with stiction is a discontinuity no smooth integrator
-should step across. The exact model runs in one friction mode at a time:
+should step across. The exact model runs in one friction mode at a time; the
+family's friction element (`ehopt.model.family.FrictionElement`) names the
+sliding speed v, the driving force or torque D (the rotary servo's ``Vm*p_load``,
+a cylinder's ``A_A p_A - A_B p_B - F_ext``) and the Coulomb level F_c:
 
-- slipping with sign s: exits when ``s*omega`` turns negative; at ``omega = 0``
-  the motor sticks if the drive torque ``|Vm*p_load| <= Tc``, else
-  it reverses.
-- stuck (omega = 0, theta fixed): breaks away when ``|Vm*p_load| > Tc``.
+- slipping with sign s: exits when ``s*v`` turns negative; at ``v = 0``
+  the load sticks if ``|D| <= F_c``, else it reverses.
+- stuck (v = 0, position fixed): breaks away when ``|D| > F_c``.
 
 All other nonlinearities (saturation, deadband, sqrt flow law) are
 continuous and handled by CVODES's error control. Exits are checked on the
