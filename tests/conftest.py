@@ -32,11 +32,36 @@ def make_study():
     return make
 
 
+# The files that take longest (measured, seconds on the 2-core machine), run first: with
+# ``--dist loadfile`` each file goes whole to the next free worker in collection order, so
+# starting the long ones first keeps both cores busy to the end (longest-first scheduling).
+# The order decides only which worker runs a file, never a result.
+SLOW_FILES = (
+    "test_mpc.py",
+    "test_identify.py",
+    "test_tune.py",
+    "test_fresh_clone.py",
+    "test_robust.py",
+    "test_export_mpc.py",
+    "test_design_browser.py",
+    "test_export_mpc_default.py",
+    "test_benchmark.py",
+    "test_reproduce_paper.py",
+    "test_tune_region.py",
+    "test_design.py",
+)
+
+
 def pytest_collection_modifyitems(config, items):
-    """A test that copies the committed tuning study (``make_study``) reads ``results/``."""
+    """Mark tests that read ``results/``; put the slowest files first (see `SLOW_FILES`).
+
+    A test that copies the committed tuning study (``make_study``) reads ``results/``.
+    """
     for item in items:
         if "make_study" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.committed)
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable
 
 
 def _null_is_the_device() -> bool:
