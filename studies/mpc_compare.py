@@ -71,7 +71,11 @@ def deployable_pd(kp: float, kd: float, source: str) -> SampledPDDesign:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="short runs, two mismatch cases")
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help="short runs, three mismatch cases (steps, no converged NMPC), 2 Monte-Carlo draws",
+    )
     parser.add_argument(
         "--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})"
     )
@@ -87,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--python-rti", action="store_true", help="run the Python RTI, not the compiled C step"
     )
-    parser.add_argument("--draws", type=int, help="Monte-Carlo draws (default 500, 3 with --quick)")
+    parser.add_argument("--draws", type=int, help="Monte-Carlo draws (default 500, 2 with --quick)")
     parser.add_argument(
         "--workers", type=int, default=1, help="processes for the Monte Carlo (default 1)"
     )

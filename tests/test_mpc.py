@@ -465,5 +465,9 @@ def test_mpc_compare_study_quick(tmp_path):
     meas = summary["results"]["nominal"]["step_up"]["nmpc_measured"]  # the main NMPC
     assert meas["rise_time_s"] is not None and meas["samples"] == 200
     mc = summary["measured"]["monte_carlo"]
-    assert mc["draws"] == 3 and len(summary["measured"]["monte_carlo_draws"]) == 3
+    assert mc["draws"] == 2 and len(summary["measured"]["monte_carlo_draws"]) == 2
     assert set(summary["results"]["mismatch"]) == {"Le+30%", "Tc-30%", "hot_oil"}
+    for case in summary["results"]["mismatch"].values():  # quick: no converged NMPC there
+        assert set(case) == {"step_up", "step_down"}
+        for rows in case.values():
+            assert set(rows) == {"pd", "nmpc_rti", "nmpc_measured", "pd_deployable"}

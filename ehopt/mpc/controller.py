@@ -220,18 +220,37 @@ class NMPC:
     params : parameters of the prediction model (nominal; the plant may differ)
     reference : load-angle reference; the controller previews it over the horizon
     config : options
+    problems : a dict that shares the built OCPs (`RTIProblem`, `NLPProblem`, ~0.3-1 s
+        each to build) between the controllers given the same dict, keyed by the model
+        parameters and OCP options (default None: this controller builds its own); a
+        shared `NLPProblem` carries its IPOPT multipliers from one controller to the next
     """
 
-    def __init__(self, params: Params, reference: Reference, config: MPCConfig | None = None):
+    def __init__(
+        self,
+        params: Params,
+        reference: Reference,
+        config: MPCConfig | None = None,
+        *,
+        problems: dict | None = None,
+    ):
         self.params, self.reference = params, reference
         self.config = config or MPCConfig()
         cfg = self.config
         self.N = cfg.ocp.horizon
         self.dt = cfg.ocp.dt
+        self._problems = problems
         if cfg.solver == "ipopt":
-            self.problem = NLPProblem(params, cfg.ocp)
+            self.problem = self._shared(("nlp", params, cfg.ocp), NLPProblem, params, cfg.ocp)
         else:
-            self.problem = RTIProblem(params, cfg.ocp, jit=cfg.jit, qp_solver=cfg.qp_solver)
+            self.problem = self._shared(
+                ("rti", params, cfg.ocp, cfg.jit, cfg.qp_solver),
+                RTIProblem,
+                params,
+                cfg.ocp,
+                jit=cfg.jit,
+                qp_solver=cfg.qp_solver,
+            )
         self.name = {"rti": "nmpc_rti", "ipopt": "nmpc_ipopt", "sqp": "nmpc_sqp"}[cfg.solver]
         self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
@@ -243,6 +262,14 @@ class NMPC:
             with contextlib.suppress(RuntimeError):
                 self._preview = compile_function(self._preview)
         self.reset(np.zeros(4))
+
+    def _shared(self, key: tuple, build, *args, **kwargs):
+        """``build(*args, **kwargs)``, or the one in ``problems`` under ``key`` (stored there)."""
+        if self._problems is None:
+            return build(*args, **kwargs)
+        if key not in self._problems:
+            self._problems[key] = build(*args, **kwargs)
+        return self._problems[key]
 
     # --- horizon data ---------------------------------------------------------------
     def reference_samples(self, t: float) -> np.ndarray:
@@ -352,7 +379,9 @@ class NMPC:
             # full-step Gauss-Newton SQP has no globalisation and can cycle between
             # active sets: finish this sample with IPOPT on the same NLP
             if self._ipopt is None:
-                self._ipopt = NLPProblem(self.params, cfg.ocp)
+                self._ipopt = self._shared(
+                    ("nlp", self.params, cfg.ocp), NLPProblem, self.params, cfg.ocp
+                )
             Z, U, _, ok, status, iters = self._ipopt.solve(
                 self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev
             )

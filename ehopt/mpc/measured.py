@@ -98,6 +98,7 @@ class MeasuredNMPC:
         computation delay of the loop (the command reaches the valve that many samples
         after its measurement)
     estimator : EKF noise levels (default `EstimatorConfig()`)
+    problems : built OCPs shared between controllers (`NMPC`'s ``problems``; default none)
     """
 
     def __init__(
@@ -106,6 +107,8 @@ class MeasuredNMPC:
         reference: Reference,
         config: MPCConfig | None = None,
         estimator: EstimatorConfig | None = None,
+        *,
+        problems: dict | None = None,
     ):
         config = config or MPCConfig()
         if config.solver != "rti":
@@ -113,7 +116,7 @@ class MeasuredNMPC:
                 f"solver = {config.solver!r}: the measured-output NMPC runs the real-time "
                 "iteration ('rti'), the one with an input-disturbance model"
             )
-        self.nmpc = NMPC(params, reference, config)
+        self.nmpc = NMPC(params, reference, config, problems=problems)
         self.ekf = EKF(params, config.ocp, estimator, jit=config.jit)
         self.params, self.reference, self.config = params, reference, config
         self.dt, self.N, self.delay = self.nmpc.dt, self.nmpc.N, config.delay_samples

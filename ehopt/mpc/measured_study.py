@@ -173,14 +173,17 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
 
 
 def python_measured_factory(
-    params: Params, config: MPCConfig, estimator: EstimatorConfig
+    params: Params, config: MPCConfig, estimator: EstimatorConfig, problems: dict | None = None
 ) -> Callable:
-    """``factory(reference) -> MeasuredNMPC`` (picklable, for worker processes)."""
-    return functools.partial(_python_measured, params, config, estimator)
+    """``factory(reference) -> MeasuredNMPC`` (picklable, for worker processes, without
+    ``problems``: the built OCPs the controllers share, `MeasuredNMPC`'s)."""
+    if problems is None:
+        return functools.partial(_python_measured, params, config, estimator)
+    return functools.partial(_python_measured, params, config, estimator, problems=problems)
 
 
-def _python_measured(params, config, estimator, reference):
-    return MeasuredNMPC(params, reference, config, estimator)
+def _python_measured(params, config, estimator, reference, problems=None):
+    return MeasuredNMPC(params, reference, config, estimator, problems=problems)
 
 
 def _mc_chunk(args) -> list[dict]:

@@ -82,7 +82,7 @@ from ehopt.sim.plant import SampledPlant
 PYTHON_RTI = "Python RTI (ehopt.mpc.controller.NMPC: compiled QP builder + qpOASES)"
 PYTHON_MEASURED = "Python EKF + RTI (ehopt.mpc.measured.MeasuredNMPC)"
 QUICK_MISMATCH = ("Le+30%", "Tc-30%", "hot_oil")
-MC_DRAWS, MC_DRAWS_QUICK, MC_SEED = 500, 3, 2024
+MC_DRAWS, MC_DRAWS_QUICK, MC_SEED = 500, 2, 2024
 # the step scenarios' span: a late overshoot (a PD creeping past the reference after
 # its rise, the tuning study's binding point is near 0.5 s) is inside the window
 MC_T_FINAL, MC_T_FINAL_QUICK = 0.8, 0.3
@@ -116,13 +116,14 @@ class Scenario:
 
 
 def scenarios(quick: bool) -> list[Scenario]:
-    """The paper's four references; shorter spans in quick mode."""
+    """The paper's four references; shorter spans in quick mode (sine: its first quarter
+    period, ramp: 0.25 s, past the NMPC's 40 ms preview)."""
     step_t = 0.4 if quick else 0.8
     return [
         Scenario("step_up", references.step(1.0), step_t),
         Scenario("step_down", references.step(-0.65), step_t),
-        Scenario("sine", references.sine(1.0, 0.5), 1.0 if quick else 4.0),
-        Scenario("ramp", references.ramp(1.0), 0.5 if quick else 2.0),
+        Scenario("sine", references.sine(1.0, 0.5), 0.5 if quick else 4.0),
+        Scenario("ramp", references.ramp(1.0), 0.25 if quick else 2.0),
     ]
 
 
@@ -285,6 +286,8 @@ def run_scenario(
     progress: Progress | None = None,
     rti_controller: Callable | None = None,
     measured: MeasuredSetup | None = None,
+    converged: bool = True,
+    problems: dict | None = None,
 ) -> tuple[dict, dict]:
     """All controllers on one scenario: ``(rows by controller, raw runs for figures)``.
 
@@ -292,6 +295,8 @@ def run_scenario(
     Python `NMPC`); with it, the Python RTI also runs as ``runs["nmpc_rti_python"]``.
     ``measured`` adds ``nmpc_measured`` (and, with a compiled step on the nominal
     plant, its Python twin as ``runs["nmpc_measured_python"]``) and ``pd_deployable``.
+    ``converged=False`` leaves ``nmpc_converged`` out (the quick run's mismatched plants).
+    ``problems``: the built OCPs the Python NMPCs share (`NMPC`'s; default: each its own).
     """
     progress = progress or Progress.off()
     rows, runs = {}, {}
@@ -301,10 +306,16 @@ def run_scenario(
         "nmpc_converged": MPCConfig(**{**vars(mpc), "solver": "sqp", "on_deadline": "count"}),
         "nmpc_rti": MPCConfig(**{**vars(mpc), "solver": "rti", "on_deadline": "fallback"}),
     }
+    if not converged:
+        del variants["nmpc_converged"]
     for name, cfg in variants.items():
         progress.say(f"{sc.name}: {name}")
         compiled = name == "nmpc_rti" and rti_controller is not None
-        ctrl = rti_controller(sc.reference) if compiled else NMPC(model_params, sc.reference, cfg)
+        ctrl = (
+            rti_controller(sc.reference)
+            if compiled
+            else NMPC(model_params, sc.reference, cfg, problems=problems)
+        )
         plant = SampledPlant(plant_params, cfg.dt)
         res = run_closed_loop(ctrl, plant, sc.reference, sc.t_final)
         rows[name], runs[name] = _row_from_closed_loop(res, model_params, cfg.ocp), res
@@ -312,7 +323,7 @@ def run_scenario(
             # deadlines counted, as for the C step: the same solves applied
             ideal = MPCConfig(**{**vars(cfg), "on_deadline": "count"})
             ref_run = run_closed_loop(
-                NMPC(model_params, sc.reference, ideal),
+                NMPC(model_params, sc.reference, ideal, problems=problems),
                 SampledPlant(plant_params, cfg.dt),
                 sc.reference,
                 sc.t_final,
@@ -352,17 +363,19 @@ def measured_setup(
     pd: SampledPDDesign | None,
     builder: Callable | None,
     progress: Progress,
+    problems: dict | None = None,
 ) -> MeasuredSetup:
     """The measured-output NMPC: `robust_ocp`, delay 1, the EKF for ``implementation``'s sensors.
 
     ``builder(params, config, estimator) -> (factory | None, description)`` supplies the
     compiled step (`ehopt.export.mpc_runtime.compiled_rti_builder`); ``factory(reference,
-    measured=True)`` must then give the measured step.
+    measured=True)`` must then give the measured step. ``problems``: the built OCPs the
+    Python measured-output NMPCs share (`NMPC`'s; default: each its own).
     """
     imp = rig_implementation(implementation, mpc.dt, 1)
     cfg = MPCConfig(**{**vars(mpc), "ocp": robust_ocp(mpc.dt, mpc.ocp.horizon), "delay_samples": 1})
     est = estimator_config(imp)
-    py = python_measured_factory(params, cfg, est)
+    py = python_measured_factory(params, cfg, est, problems)
     factory, desc = py, PYTHON_MEASURED
     # the Python twin beside a compiled step counts late samples as the C step does
     py_twin = python_measured_factory(
@@ -405,8 +418,10 @@ def run(
     compiled_rti_builder`); without it, or when it returns None, the Python ones run.
     ``pd_design``: the deployable PD (default: the analog gains ``kp``, ``kd`` in
     `DEPLOYABLE`'s loop, recorded as such). ``mc_draws``: Monte-Carlo draws (default
-    500, 3 with ``quick``), split over ``workers`` processes. With ``quick`` the
-    measured-output NMPC runs in Python (its C step is built for full runs only).
+    500, 2 with ``quick``), split over ``workers`` processes. With ``quick`` the
+    measured-output NMPC runs in Python (its C step is built for full runs only), the
+    Python NMPCs share their built OCPs and the mismatched plants run without the
+    converged NMPC.
     """
     progress = progress or Progress.off()
     mpc = MPCConfig(ocp=OCPConfig(dt=dt, horizon=horizon), jit=jit, fallback_kp=kp, fallback_kd=kd)
@@ -419,14 +434,19 @@ def run(
             kp, kd, DEPLOYABLE, f"the analog gains ({gains_source}) in the DEPLOYABLE loop"
         )
     unc = load_uncertainty(uncertainty)
+    # quick: the OCPs built once for all Python NMPCs of a model (each build ~0.3-1 s)
+    problems = {} if quick else None
     # quick: the Python measured step (no second C build; the C step has its own tests)
     measured = measured_setup(
-        params, mpc, pd_design.implementation, pd_design, None if quick else rti_builder, progress
-    )
+        params, mpc, pd_design.implementation, pd_design, None if quick else rti_builder,
+        progress, problems,
+    )  # fmt: skip
     out = StudyOutput(summary={})
     nominal, raw = {}, {}
     wall = time.perf_counter()
     common = {"quick": quick, "rti_controller": rti_controller, "measured": measured}
+    if quick:
+        common["problems"] = problems
     for sc in scenarios(quick):
         nominal[sc.name], raw[sc.name] = run_scenario(
             sc, params, params, kp, kd, mpc, with_optimal=True,
@@ -440,13 +460,18 @@ def run(
         for sc in scenarios(quick):
             if quick and sc.reference.kind != "step":
                 continue
+            # quick: no converged NMPC off nominal (the mismatch figures and findings compare
+            # the PDs, the RTI and the measured-output NMPC; nmpc_converged runs nominally)
             mismatch[case][sc.name], _ = run_scenario(
                 sc, params, plants[case][0], kp, kd, mpc, with_optimal=False,
-                progress=progress.child(case), **common,
+                progress=progress.child(case), converged=not quick, **common,
             )  # fmt: skip
     n_mc = mc_draws if mc_draws is not None else (MC_DRAWS_QUICK if quick else MC_DRAWS)
+    mc_factory = measured.factory
+    if problems is not None and workers > 1:  # worker processes: a picklable factory
+        mc_factory = python_measured_factory(params, measured.config, measured.estimator)
     mc = monte_carlo(
-        params, unc, n_mc, MC_SEED, measured.factory, measured.implementation, pd_design,
+        params, unc, n_mc, MC_SEED, mc_factory, measured.implementation, pd_design,
         t_final=MC_T_FINAL_QUICK if quick else MC_T_FINAL, workers=workers,
         progress=progress.child("mc"),
     )  # fmt: skip
