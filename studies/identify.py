@@ -45,7 +45,9 @@ DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / STUDY
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="shorter sine, no stalled step")
+    ap.add_argument(
+        "--quick", action="store_true", help="shorter sine, no stalled step, coarser fit grid"
+    )
     ap.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder ({DEFAULT_OUT})")
     ap.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     ap.add_argument("--progress", action="store_true", help="progress lines even if not a tty")

@@ -79,7 +79,10 @@ def _assumptions(s: Mapping) -> Section:
         f"Measurement noise (assumed, white): {1e3 * s['noise_std']['theta_load_rad']:g} mrad on "
         f"the load angle, {1e3 * s['noise_std']['u_V']:g} mV on u.",
         f"Smooth model inside the fit, smoothing widths: {sm}.",
-        f"Start of every fit: {s['start_factor']:g} x the truth.",
+        f"Start of every fit: {s['start_factor']:g} x the truth."
+        if not any("start" in b["noise_free"] for b in s["experiments"].values())
+        else f"Start of the noisy fits: {s['start_factor']:g} x the truth; of the noise-free "
+        "fits (quick run): the noisy fit's estimates.",
         "beta and u_max are not recorded in this summary (the records come from the study's "
         "preset).",
     ]
@@ -240,7 +243,11 @@ def build(results_dir: Path, s: Mapping) -> Report:
     """The ``identify`` report; figures read from ``results_dir``."""
     stems = [p.stem for p in sorted(Path(results_dir).glob("*.png"))]
     figs = [figure(results_dir, st, _FIGURE_CAPTIONS.get(st, st)) for st in stems]
-    mode = "--quick run (shorter sine, no stalled step)" if s["quick"] else "full run"
+    mode = (
+        "--quick run (shorter sine, no stalled step, coarser fit grid)"
+        if s["quick"]
+        else "full run"
+    )
     sections = [
         Section("findings", "Findings", (Bullets(tuple(s["findings"])),)),
         _setup(s),

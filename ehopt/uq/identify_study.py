@@ -49,6 +49,8 @@ FIT = ("Le", "Tc", "B")
 WIDE = ("Le", "Tc", "B", "Kh", "tau")
 FRICTION_HYDRAULICS = ("Tc", "B", "Kh", "tau")  # leakage known
 START_FACTOR = 1.3
+# quick: the coarser fit grid, 5 ROS2 steps per sample (the full run: identify's default, 8)
+QUICK_FIT = {"substeps": 5}
 
 
 @dataclass(frozen=True)
@@ -61,8 +63,11 @@ class StudyOutput:
 
 
 def experiments(quick: bool) -> dict[str, tuple]:
-    """name -> (reference, record length [s], description)."""
-    sine = (references.sine(0.2, 2.0), 0.5) if quick else (references.sine(0.2, 0.5), 2.0)
+    """name -> (reference, record length [s], description).
+
+    ``quick``: the sine one period at 4 Hz (two speed reversals, 251 samples), no stalled step.
+    """
+    sine = (references.sine(0.2, 4.0), 0.25) if quick else (references.sine(0.2, 0.5), 2.0)
     out = {
         "fast_step": (references.step(2.0), 0.3, "2 rad step, first 0.3 s"),
         "slow_sine": (*sine, f"0.2 rad sine at {sine[0].frequency_hz:g} Hz, {sine[1]:g} s"),
@@ -81,11 +86,16 @@ def record(params, ref, t_final, seed, noise=True) -> Experiment:
     return Experiment(measurement(sim.t, sim.ref, y, u, origin="synthetic"), KP, KD)
 
 
-def fit(exp, params, names, warn=True, progress: Progress | None = None):
-    start = {n: getattr(params, n) * START_FACTOR for n in names}
+def fit(exp, params, names, warn=True, progress: Progress | None = None, start=None, **opts):
+    """``identify`` from ``start`` (default: `START_FACTOR` x the truth): (result, warnings).
+
+    ``opts``: more options of `identify` (the quick run's `QUICK_FIT`).
+    """
+    if start is None:
+        start = {n: getattr(params, n) * START_FACTOR for n in names}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", IdentifiabilityWarning)
-        res = identify(exp, params, names, initial=start, warn=warn, progress=progress)
+        res = identify(exp, params, names, initial=start, warn=warn, progress=progress, **opts)
     return res, [str(w.message) for w in caught]
 
 
@@ -128,14 +138,19 @@ def run(quick: bool = False, progress: Progress | None = None) -> StudyOutput:
     params = load_preset("paper")
     wall = time.perf_counter()
     blocks, fits, files, findings = {}, [], {}, []
+    opts = QUICK_FIT if quick else {}
     cases = experiments(quick)
     for k, (name, (ref, t_final, desc)) in enumerate(cases.items()):
         progress.say(f"experiment {k + 1}/{len(cases)}: {name} ({desc}): noisy and noise-free fits")
         exp = record(params, ref, t_final, seed=k)
-        noisy, msgs = fit(exp, params, FIT, progress=progress)
+        noisy, msgs = fit(exp, params, FIT, progress=progress, **opts)
+        # quick: the noise-free fit starts at the noisy fit's estimates (the same optimum in
+        # fewer iterations); the full run starts it START_FACTOR off the truth as well
+        start = {n: noisy.value(n) for n in FIT} if quick and noisy.success else None
         clean, _ = fit(
-            record(params, ref, t_final, seed=k, noise=False), params, FIT, False, progress
-        )
+            record(params, ref, t_final, seed=k, noise=False),
+            params, FIT, False, progress, start, **opts,
+        )  # fmt: skip
         nr, cr = rows(noisy, params), rows(clean, params)
         ratio = max(abs(c["error"]) / (1.96 * r["std"]) for r, c in zip(nr, cr, strict=True))
         blocks[name] = {
@@ -146,6 +161,8 @@ def run(quick: bool = False, progress: Progress | None = None) -> StudyOutput:
             "all_truths_in_ci95": all(r["truth_in_ci95"] for r in nr),
             "max_bias_over_ci_half_width": ratio,
         }
+        if start is not None:  # quick only: the full summary has no such key
+            blocks[name]["noise_free"]["start"] = start
         findings.append(
             f"{name}: truth inside the 95 % interval for "
             f"{sum(r['truth_in_ci95'] for r in nr)}/{len(nr)} parameters; model-mismatch bias "
@@ -171,7 +188,9 @@ def run(quick: bool = False, progress: Progress | None = None) -> StudyOutput:
     for k, (name, names) in enumerate(cases):
         progress.say(f"identifiability {k + 1}/{len(cases)}: {', '.join(names)} from {name}")
         ref, t_final, _ = experiments(quick)[name]
-        res, msgs = fit(record(params, ref, t_final, seed=10 + k), params, names, True, progress)
+        res, msgs = fit(
+            record(params, ref, t_final, seed=10 + k), params, names, True, progress, **opts
+        )
         ident[f"{name}: {', '.join(names)}"] = {
             "parameters": rows(res, params),
             "issues": list(res.issues),
@@ -214,5 +233,7 @@ def run(quick: bool = False, progress: Progress | None = None) -> StudyOutput:
         ),
         "wall_time_s": time.perf_counter() - wall,
     }
+    if quick:  # the full summary has no such key: identify's defaults
+        summary["fit_options"] = dict(QUICK_FIT)
     figures = {"fits": fit_figure(fits), "confidence": confidence_figure(blocks)}
     return StudyOutput(summary, figures, files)
