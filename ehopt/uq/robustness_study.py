@@ -105,7 +105,12 @@ QUICK = {
 
 
 def _tune(specs, quick: bool, name: str):
-    """Run the project's tuner (`ehopt.tuning.study`) on these scenarios, PD design only."""
+    """Run the project's tuner (`ehopt.tuning.study`) on these scenarios, PD design only.
+
+    ``quick``: the analog PD design and its certification on the exact plant only, without
+    the default study's deployable (sampled-loop) design, which this study does not use
+    (it runs the analog gains); the full run keeps the tuner's whole default study.
+    """
     from ehopt.tuning.study_file import default_study
 
     study = dataclasses.replace(
@@ -116,6 +121,8 @@ def _tune(specs, quick: bool, name: str):
         time_optimal=False,
         landscape=False,
     )
+    if quick:
+        study = dataclasses.replace(study, deployable=None)
     out = tune_run(study, quick=quick)
     return float(out.summary["pd"]["kp"]), float(out.summary["pd"]["kd"]), out
 
