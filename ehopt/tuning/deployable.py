@@ -60,6 +60,7 @@ from ehopt.sim.sampled import output_step
 from ehopt.sim.sweep import SweepSpec, run_sweep
 from ehopt.tuning.gains import NlpResult, Scenario, TuneOptions, kp_lower_bound, solve_gains
 from ehopt.tuning.monte_carlo import (
+    EXACT_CHECKS,
     MonteCarloCertificate,
     certify_by_monte_carlo,
     noise_margin_pct,
@@ -338,6 +339,7 @@ def design_deployable(
     critical_scenarios: tuple[Scenario, ...] = (),
     executor=None,
     progress: Progress | None = None,
+    exact_checks: int = EXACT_CHECKS,
 ) -> DeployableDesign:
     """The deployable design for ``spec`` (see the module docstring).
 
@@ -352,6 +354,8 @@ def design_deployable(
         in the NLP from the start
     executor : where the batched simulations run (default: this process)
     progress : progress lines (default: none)
+    exact_checks : draws of each certification re-simulated on the event-driven loop
+        (`certify_by_monte_carlo`; the quick study's fewer)
     """
     progress = progress or Progress.off()
     wall = time.perf_counter()
@@ -450,6 +454,7 @@ def design_deployable(
             threshold_pct=spec.threshold_pct,
             max_probability=spec.max_probability,
             confidence=spec.confidence,
+            exact_checks=exact_checks,
             executor=executor,
             progress=progress,
         )
@@ -523,8 +528,12 @@ def sample_time_tradeoff(
     *,
     executor=None,
     progress: Progress | None = None,
+    exact_checks: int = EXACT_CHECKS,
 ) -> list[dict]:
-    """Certified rise time against sample time: the design redone at each Ts (module doc)."""
+    """Certified rise time against sample time: the design redone at each Ts (module doc).
+
+    ``exact_checks``: as for `design_deployable`.
+    """
     progress = progress or Progress.off()
     base = tuple(base_scenarios)
     ts0 = design.implementation.sample_time_s
@@ -551,15 +560,18 @@ def sample_time_tradeoff(
                 f"trade-off: Ts = {1e3 * ts:g} ms, from Kp {prev.kp:.4g}, Kd {prev.kd:.4g}"
             )
             d = _redesign(
-                design, prev, base, sub, options, executor, progress.child(f"{1e3 * ts:g}ms")
-            )
+                design, prev, base, sub, options, executor, progress.child(f"{1e3 * ts:g}ms"),
+                exact_checks,
+            )  # fmt: skip
             rows[ts] = _tradeoff_row(imp, d, d.certificate, time.perf_counter() - wall)
             if d.certified:
                 prev = d
     return [rows[ts] for ts in sorted(rows)]
 
 
-def _redesign(design, prev, base, spec, options, executor, progress) -> DeployableDesign:
+def _redesign(
+    design, prev, base, spec, options, executor, progress, exact_checks=EXACT_CHECKS
+) -> DeployableDesign:
     """The deployable design at another sample time, with the design's critical draws;
     the neighbouring design's gains are a candidate of the grid start."""
     critical = tuple(sc for sc in design.scenarios if sc not in base)
@@ -571,6 +583,7 @@ def _redesign(design, prev, base, spec, options, executor, progress) -> Deployab
         critical_scenarios=critical,
         executor=executor,
         progress=progress,
+        exact_checks=exact_checks,
     )
 
 

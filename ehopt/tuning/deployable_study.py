@@ -27,9 +27,16 @@ from ehopt.tuning.study_file import Study
 
 __all__ = ["DeployableOutput", "QUICK", "run_deployable"]
 
-# --quick: fewer draws (300 with no failure still bound P below 1 %), a small pool, and
-# of the curve only the design's own sample time and the longest one (the cheapest NLPs)
-QUICK = {"draws": 300, "pool": 64, "critical": 2, "rounds": 3, "tradeoff_draws": 300}
+# --quick: fewer draws (300 with no failure still bound P below 1 %), fewer rounds, and of
+# the curve only the design's own sample time and the longest one (the cheapest NLPs); the
+# study's pool (at most `QUICK_POOL` draws, the default study's) and critical draws: with
+# a 64-draw pool and 2 critical draws the default study's first design failed its
+# certification, and the second round's NLP cost far more than the batch sweeps of the
+# larger pool; `QUICK_EXACT_CHECKS` draws of each certification re-simulated on the
+# event-driven loop (the full run: `ehopt.tuning.monte_carlo.EXACT_CHECKS`, 6)
+QUICK = {"draws": 300, "rounds": 3, "tradeoff_draws": 300}
+QUICK_POOL = 256
+QUICK_EXACT_CHECKS = 2
 
 
 @dataclass(frozen=True)
@@ -55,7 +62,8 @@ def _spec(study: Study, quick: bool) -> DeployableSpec:
     times = spec.tradeoff_sample_times_s
     own = spec.implementation.sample_time_s
     ends = tuple(sorted({own, times[-1]})) if times else ()
-    return dataclasses.replace(spec, tradeoff_sample_times_s=ends, **QUICK)
+    pool = min(spec.pool, QUICK_POOL)
+    return dataclasses.replace(spec, tradeoff_sample_times_s=ends, pool=pool, **QUICK)
 
 
 def _ratio(value, limit) -> float | None:
@@ -84,6 +92,7 @@ def run_deployable(
     """
     progress = progress or Progress.off()
     spec = _spec(study, quick)
+    checks = {"exact_checks": QUICK_EXACT_CHECKS} if quick else {}
     imp = spec.implementation
     wall = time.perf_counter()
     progress.say(f"deployable design for {imp.describe()}")
@@ -94,6 +103,7 @@ def run_deployable(
         start,
         executor=executor,
         progress=progress.child("deployable"),
+        **checks,
     )
     t_design = time.perf_counter() - wall
     tradeoff = []
@@ -107,6 +117,7 @@ def run_deployable(
             options,
             executor=executor,
             progress=progress.child("tradeoff"),
+            **checks,
         )
     rows = []
     for i, row in enumerate(design.nominal):
@@ -130,6 +141,7 @@ def run_deployable(
         "settings": {
             **{k: v for k, v in spec.to_dict().items() if k != "implementation"},
             "quick": quick,
+            **checks,
         },
         "design_scenarios": [
             {"name": sc.name, "amplitude": sc.amplitude, "params": sc.params.to_dict()}
