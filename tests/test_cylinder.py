@@ -259,3 +259,12 @@ def test_speed_source_is_validated():
     assert imp.with_(speed_source="position_difference").to_dict()["speed_source"] == (
         "position_difference"
     )
+
+
+def test_parameter_sets_pickle_for_worker_processes():
+    import pickle
+
+    for params in (CYL.with_(m=30.0), load_preset("paper")):
+        back = pickle.loads(pickle.dumps(params))
+        assert back == params and type(back) is type(params)
+        assert dict(back.provenance) == dict(params.provenance)

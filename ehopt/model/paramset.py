@@ -97,6 +97,11 @@ class ParamSet:
             raise ParameterError(f"provenance for unknown parameter(s): {sorted(unknown)}")
         object.__setattr__(self, "provenance", MappingProxyType(prov))
 
+    def __reduce__(self):
+        # the read-only provenance view cannot be pickled: rebuild from plain dicts, so a
+        # parameter set crosses to worker processes (Monte Carlo, mpc_compare --workers)
+        return (_rebuild, (type(self), self.to_dict(), dict(self.provenance)))
+
     def check(self) -> None:
         """Cross-field rules of the family (raise `ParameterError` naming the fields)."""
 
@@ -155,6 +160,10 @@ class ParamSet:
         for name, value in changes.items():
             prov[name] = Source("user", f"set to {value} {self.unit(name)}")
         return dataclasses.replace(self, **changes, provenance=prov)
+
+
+def _rebuild(cls: type[ParamSet], values: dict, provenance: dict) -> ParamSet:
+    return cls(**values, provenance=provenance)
 
 
 def check_value(cls: type[ParamSet], name: str, value: object) -> None:
