@@ -46,12 +46,29 @@ class Parser(argparse.ArgumentParser):
 # ----------------------------------------------------------------------------- shared options
 
 
-def add_param_options(parser: argparse.ArgumentParser) -> None:
+def param_names_help() -> str:
+    """``name [unit], ...`` of the paper preset's parameters, for ``--set`` help texts."""
+    return ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names())
+
+
+def add_param_options(
+    parser: argparse.ArgumentParser,
+    *,
+    default: str | None = "paper",
+    preset_help: str | None = None,
+    set_help: str | None = None,
+) -> None:
+    """Declare ``--preset`` and ``--set`` (read by `params_from_args`).
+
+    ``default``: the preset without the option (None: the command decides, e.g. a
+    study's plant); ``preset_help``, ``set_help``: a command's own wording of them.
+    """
     parser.add_argument(
         "--preset",
-        default="paper",
+        default=default,
         metavar="NAME|FILE.toml",
-        help=(
+        help=preset_help
+        or (
             "parameter preset: a shipped name (%(default)s = Table 1 of the paper, Ps = 70 bar, "
             "beta = 0 V and u_max = 1 V assumed; cylinder = a 50/36 mm x 300 mm differential "
             "cylinder with a 40 L/min valve at 140 bar) or a TOML file with the same layout "
@@ -64,10 +81,11 @@ def add_param_options(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help=(
+        help=set_help
+        or (
             "override one parameter in SI units (repeatable), e.g. --set u_max=1.0 --set Tc=0; "
             "names of the paper preset: "
-            + ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names())
+            + param_names_help()
             + " (ehopt params --preset NAME lists each preset's)"
         ),
     )

@@ -11,7 +11,9 @@ from pathlib import Path
 from ehopt.cli.common import (
     UsageError,
     add_implementation_options,
+    add_param_options,
     implementation_from_args,
+    param_names_help,
     params_from_args,
     reject_stdout,
 )
@@ -71,25 +73,13 @@ def register(subparsers) -> None:
         default=None,
         help="velocity-feedback gain Kd [1], >= 0 (with --kp; default 0)",
     )
-    p.add_argument(
-        "--preset",
+    add_param_options(
+        p,
         default=None,
-        metavar="NAME|FILE.toml",
-        help=(
-            "parameter start values: a shipped preset or a TOML file (shipped: "
-            f"{', '.join(list_presets())}; default: the study's plant with --study, else paper)"
-        ),
-    )
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help=(
-            "override one parameter's start value in SI units (repeatable); names: "
-            + ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names())
-        ),
+        preset_help="parameter start values: a shipped preset or a TOML file (shipped: "
+        f"{', '.join(list_presets())}; default: the study's plant with --study, else paper)",
+        set_help="override one parameter's start value in SI units (repeatable); names: "
+        + param_names_help(),
     )
     p.add_argument(
         "--co-simulation-only",

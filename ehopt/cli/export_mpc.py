@@ -21,7 +21,13 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ehopt.cli.common import UsageError, params_from_args, reject_stdout
+from ehopt.cli.common import (
+    UsageError,
+    add_param_options,
+    param_names_help,
+    params_from_args,
+    reject_stdout,
+)
 from ehopt.io import dumps
 
 if TYPE_CHECKING:
@@ -60,7 +66,7 @@ DT_RANGE = (1e-4, 0.05)
 def register(subparsers) -> None:
     """Declare ``ehopt export mpc`` and its options (units in every help text)."""
     from ehopt.export.mpc import MAX_HORIZON
-    from ehopt.model.params import Params, list_presets
+    from ehopt.model.params import list_presets
 
     p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG)
     p.add_argument(
@@ -122,22 +128,14 @@ def register(subparsers) -> None:
             default=None,
             help=f"{gain.capitalize()} [1] of the PD fallback (default: the study's, else 3)",
         )
-    p.add_argument(
-        "--preset",
+    add_param_options(
+        p,
         default=None,
-        metavar="NAME|FILE.toml",
-        help="model parameters without a study: a shipped preset or a TOML file (shipped: "
-        f"{', '.join(list_presets())}; default paper); not with --study, and given, it "
-        f"keeps {DEFAULT_STUDY} from being read",
-    )
-    p.add_argument(
-        "--set",
-        dest="sets",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="override one parameter in SI units (repeatable; as --preset, not with a study); "
-        "names: " + ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names()),
+        preset_help="model parameters without a study: a shipped preset or a TOML file "
+        f"(shipped: {', '.join(list_presets())}; default paper); not with --study, and given, "
+        f"it keeps {DEFAULT_STUDY} from being read",
+        set_help="override one parameter in SI units (repeatable; as --preset, not with a "
+        "study); names: " + param_names_help(),
     )
     p.add_argument(
         "--no-build", action="store_true", help="write the sources only (no compiler needed)"
