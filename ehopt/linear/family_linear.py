@@ -225,8 +225,11 @@ class FamilyMargins:
         return d
 
 
-def family_margins(params: ParamSet, kp: float, kd: float, op: str) -> FamilyMargins:
-    """Gain and phase margins, bandwidth and closed-loop poles of the PD loop at ``op``."""
+def family_margins(
+    params: ParamSet, kp: float, kd: float, op: str | FamilyOperatingPoint
+) -> FamilyMargins:
+    """Gain and phase margins, bandwidth and closed-loop poles of the PD loop at ``op``
+    (a trimmed point or the name of one of the family's operating points)."""
     for name, g in (("kp", kp), ("kd", kd)):
         if not (isinstance(g, (int, float)) and math.isfinite(g) and g >= 0):
             raise ValueError(f"{name} = {g!r} must be a finite number >= 0")
@@ -244,5 +247,6 @@ def family_margins(params: ParamSet, kp: float, kd: float, op: str) -> FamilyMar
         gain_margin_db=float(20 * np.log10(gm)) if np.isfinite(gm) and gm > 0 else math.inf,
         phase_margin_deg=float(pm), gain_crossover_rad_s=float(wgc),
         phase_crossover_rad_s=float(wpc), bandwidth_rad_s=bw, stable=stable,
-        closed_loop_poles=tuple(complex(p) for p in poles), operating_point=op,
+        closed_loop_poles=tuple(complex(p) for p in poles),
+        operating_point=op if isinstance(op, str) else op.name,
     )  # fmt: skip

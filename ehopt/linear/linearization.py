@@ -415,13 +415,33 @@ def delayed_phase_margins(
     -------
     (n,) phase margins [deg]
     """
-    w = np.geomspace(1e-2, 1e5, 4000) if w is None else np.asarray(w, dtype=float)
     plant = _plant_cached(params, OperatingSpec(name="nominal"), DEFAULT_SCALING)
-    A, b = plant.A, plant.B[:, :1]
+    ka = feedback_gain(plant, 1.0, 0.0).ravel()
+    kb = feedback_gain(plant, 0.0, 1.0).ravel()
+    return loop_phase_margins(plant.A, plant.B[:, :1], ka, kb, kp, kd, delay_s, w)
+
+
+def loop_phase_margins(
+    A: np.ndarray,
+    b: np.ndarray,
+    ka: np.ndarray,
+    kb: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    delay_s: float = 0.0,
+    w: np.ndarray | None = None,
+) -> np.ndarray:
+    """Phase margins [deg] of the loop ``(kp ka + kd kb) (jwI - A)^-1 b`` delayed by ``delay_s``.
+
+    The computation of `delayed_phase_margins` on a given linear loop: ``A`` (n, n),
+    ``b`` (n, 1) from the valve input, ``ka``, ``kb`` (n,) the feedback rows of unit Kp
+    and unit Kd (any family's, on its scaled states).
+    """
+    w = np.geomspace(1e-2, 1e5, 4000) if w is None else np.asarray(w, dtype=float)
     n = A.shape[0]
     g = np.stack([np.linalg.solve(1j * wk * np.eye(n) - A, b)[:, 0] for wk in w])  # (m, n)
-    la = g @ feedback_gain(plant, 1.0, 0.0).ravel()
-    lb = g @ feedback_gain(plant, 0.0, 1.0).ravel()
+    la = g @ ka
+    lb = g @ kb
     kp, kd = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kd, float))
     L = kp[:, None] * la[None, :] + kd[:, None] * lb[None, :]
     mag = np.log(np.abs(L))

@@ -270,6 +270,14 @@ class Family:
         sampled controller computes from the position reading ``y`` and speed ``v``
         (the operations in the order the exported C performs them); None: the symbolic
         ``controller`` evaluated on ``x = (y, v)``
+    stall_voltage : ``params -> |u|`` [V], the largest amplifier output at which the
+        servo, at rest, stays stuck for good against its Coulomb friction (the final
+        error of a P/PD loop is then at most ``stall_voltage / (|Ka| Kp Ks)``); None:
+        no bound stated (taken as 0)
+    slew_speed : ``(params, direction) -> speed`` [position unit/s], an upper bound of the
+        load speed at full drive in direction +1 / -1 with no load to help it (what a
+        study checks its horizons against: a 10-90 % rise takes at least
+        ``0.8 |A| / slew_speed``); None: none stated
     """
 
     name: str
@@ -294,6 +302,14 @@ class Family:
     operating_points: Callable[[ParamSet], dict[str, OperatingPointSpec]] = lambda params: {}
     rest_frequency: Callable[[ParamSet, float], float] | None = None
     sampled_law: Callable[..., float] | None = None
+    stall_voltage: Callable[[ParamSet], float] | None = None
+    slew_speed: Callable[[ParamSet, int], float] | None = None
+
+    def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
+        """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""
+        if self.slew_speed is None:
+            return 0.0
+        return 0.8 * abs(amplitude) / self.slew_speed(params, 1 if amplitude > 0 else -1)
 
     def __post_init__(self) -> None:
         linked = self.params_type.__dict__.get("family")

@@ -84,7 +84,13 @@ class _Outputs:
                 if len(self._maps) >= 16:
                     self._maps.pop(next(iter(self._maps)))
                 fmap = self.fn.map(f"outputs_{n}", "serial", n, [2], [])  # w shared
-                bufs = (np.zeros((n, 4)), np.zeros(n), np.zeros(len(w)), np.zeros(n), np.zeros(n))
+                bufs = (
+                    np.zeros((n, x.shape[1])),
+                    np.zeros(n),
+                    np.zeros(len(w)),
+                    np.zeros(n),
+                    np.zeros(n),
+                )
                 fb, evaluate = fmap.buffer()
                 for i in range(3):
                     fb.set_arg(i, memoryview(bufs[i]))
@@ -92,7 +98,7 @@ class _Outputs:
                 fb.set_res(1, memoryview(bufs[4]))
                 entry = self._maps[n] = (fmap, fb, evaluate, bufs)
             _, fb, evaluate, (xb, tb, wb, ucb, usb) = entry
-            xb[:], tb[:], wb[:] = x, t, w  # (n, 4) C-order = x.T column-major, as map wants
+            xb[:], tb[:], wb[:] = x, t, w  # (n, n_states) C-order = x.T column-major, as map wants
             evaluate()
             if fb.ret() != 0:
                 raise RuntimeError(f"output evaluation failed (code {fb.ret()})")

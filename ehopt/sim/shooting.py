@@ -1,12 +1,15 @@
 """Compiled fixed-step integrator of the smooth closed loop, for single shooting.
 
-The PD tuning NLP (`ehopt.tuning.gains`) integrates the *smooth* closed-loop model
-(``servo_model("flow", Smoothing)`` under ``u = Ka*(Kp*e1 + Kd*e2)``, step
-reference from rest) on fixed grids whose step lengths are decision
-variables. This module builds that integrator once, as CasADi SX functions
-of one step on the scaled states ``z = x / STATE_SCALE["flow"]``, with the
-smoothing widths, parameters, amplitude and gains as *inputs* (so one
-compiled function serves every scenario, continuation stage and design).
+The PD tuning NLP (`ehopt.tuning.gains`) integrates a family's *smooth* closed-loop
+model (`ehopt.model.family.Family.model` with smoothing widths, under the family's
+``controller``, a step reference from rest at the reference origin) on fixed grids
+whose step lengths are decision variables. This module builds that integrator once
+per family, as CasADi SX functions of one step on the scaled states
+``z = x / Family.state_scale``, with the smoothing widths, parameters, amplitude and
+gains as *inputs* (so one compiled function serves every scenario, continuation
+stage and design); the start state (the family's rest state) is an input too.
+The stiffness figures below are the rotary servo's (Table 1); the cylinder's
+pressure modes are of the same kind, and the same scheme serves both.
 
 Scheme, chosen by measurement (see ``results/benchmark.json`` and
 ``tests/test_tune.py``): the closed loop is stiff. The pressure mode relaxes
@@ -17,7 +20,7 @@ at 1/tau = 435 rad/s, and the smooth Coulomb friction adds ``Tc/(w*J)``
 only for h < 2.8/|lambda|, i.e. below ~0.25 ms at Table 1 and lower for
 lower Ps or narrower friction widths (measured: RK4 at 0.2 ms diverges at
 Ps = 40 bar). The default is therefore RODAS3 (Sandu et al. / Hairer-Wanner
-form, 4 stages, order 3, L-stable and stiffly accurate): one 4x4 linear solve
+form, 4 stages, order 3, L-stable and stiffly accurate): one n x n linear solve
 per stage with the exact Jacobian, eliminated symbolically without pivoting
 (the matrix ``I/(gamma*h) - J`` has positive pivots for this loop). At
 h = 0.5 ms it matches CVODES (rtol 1e-11) to ~1e-5 rad and its step is stable
@@ -50,8 +53,10 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
-from ehopt.model.params import Params
-from ehopt.model.servo import STATE_SCALE, Smoothing, controller_voltage, param_symbols, servo_model
+from ehopt.model.families import ROTARY
+from ehopt.model.family import Family, Smoothing
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 
 __all__ = [
     "N_THETA",
@@ -67,8 +72,6 @@ SCHEMES = ("rodas3", "rk4")
 N_THETA = 4  # sensitivity directions: kp, kd and two segment-time variables
 N_SYM = N_THETA * (N_THETA + 1) // 2  # upper-triangle entries of a symmetric 4x4
 PAIRS = tuple((a, b) for a in range(N_THETA) for b in range(a, N_THETA))
-SCALE = STATE_SCALE["flow"]
-N_P = len(Params.names())
 WIDTH_NAMES = ("voltage", "flow", "pressure_ratio", "speed")
 
 # RODAS3 in the Hairer-Wanner form: (I/(gamma h) - J) U_i = f(z + sum a_ij U_j) + sum c_ij/h U_j,
@@ -83,7 +86,7 @@ _RODAS3 = {
 
 @dataclass(frozen=True)
 class _SymbolicWidths:
-    """Smoothing widths as CasADi symbols (duck-types `Smoothing` for `servo_model`)."""
+    """Smoothing widths as CasADi symbols (duck-types `Smoothing` for a family's ``build``)."""
 
     voltage: ca.SX
     flow: ca.SX
@@ -96,34 +99,45 @@ def widths_vector(smoothing: Smoothing) -> np.ndarray:
     return np.array([getattr(smoothing, name) for name in WIDTH_NAMES], dtype=float)
 
 
-def _symbols():
-    z = ca.SX.sym("z", 4)
+def _symbols(family: Family):
+    z = ca.SX.sym("z", family.n_states)
     h, amp, kp, kd = (ca.SX.sym(n) for n in ("h", "amp", "kp", "kd"))
-    p, w = ca.SX.sym("p", N_P), ca.SX.sym("w", 4)
+    p, w = ca.SX.sym("p", len(family.params_type.names())), ca.SX.sym("w", 4)
     return z, h, amp, kp, kd, p, w
 
 
-def _closed_loop_expr(z, amp, kp, kd, p, w):
-    """Scaled state derivative and amplifier output of the smooth closed loop."""
-    model = servo_model("flow", _SymbolicWidths(*(w[i] for i in range(4))))
-    P = param_symbols(model.p)
-    x = z * SCALE
-    u_cmd = controller_voltage(x, amp, kp, kd, P)
-    xdot = ca.substitute(
-        model.xdot, ca.vertcat(model.x, model.u, model.t_load), ca.vertcat(x, u_cmd, 0)
-    )
+def _closed_loop_expr(family: Family, z, amp, kp, kd, p, w):
+    """Scaled state derivative and amplifier output of the smooth closed loop.
+
+    The model is the family's first state form with symbolic widths; the reference is
+    the step ``amp`` from the family's reference origin (a rotary origin of 0 adds
+    nothing to the expression).
+    """
+    model = family.model(_SymbolicWidths(*(w[i] for i in range(4))))
+    P = family.symbols(model.p)
+    scale = family.state_scale
+    x = z * scale
+    origin = family.reference_origin(P)
+    r = amp if isinstance(origin, (int, float)) and origin == 0 else origin + amp
+    u_cmd = family.controller(x, r, kp, kd, P)
+    if model.disturbance is not None:  # e.g. the rotary servo's load torque: none in closed loop
+        inputs, values = ca.vertcat(model.x, model.u, model.disturbance), ca.vertcat(x, u_cmd, 0)
+    else:
+        inputs, values = ca.vertcat(model.x, model.u), ca.vertcat(x, u_cmd)
+    xdot = ca.substitute(model.xdot, inputs, values)
     xdot = ca.substitute(xdot, model.p, p)
-    u_sat = nl.saturation_smooth(u_cmd, P["u_max"], w[0])
+    u_sat = nl.saturation_smooth(u_cmd, P[family.saturation], w[0])
     u_sat = ca.substitute(u_sat, model.p, p)
-    return xdot / SCALE, u_sat
+    return xdot / scale, u_sat
 
 
 def _solve_no_pivot(M: ca.SX, b: ca.SX) -> ca.SX:
-    """Solve ``M x = b`` (4x4) by Gaussian elimination without pivoting.
+    """Solve ``M x = b`` (n x n) by Gaussian elimination without pivoting.
 
     Structural zeros of M stay out of the expression (CasADi folds ``0*x``),
     so this is several times smaller than ``ca.solve`` on SX, and so are its
-    derivatives. Valid here because ``I/(gamma*h) - J`` has positive pivots.
+    derivatives. Valid here because ``I/(gamma*h) - J`` has positive pivots
+    (checked for each family's loop in ``tests/test_tune.py``).
     """
     n = M.shape[0]
     A = [[M[i, j] for j in range(n)] for i in range(n)]
@@ -146,8 +160,11 @@ def _solve_no_pivot(M: ca.SX, b: ca.SX) -> ca.SX:
     return ca.vertcat(*x)
 
 
-def _step_expr(scheme: str, z, h, amp, kp, kd, p, w):
-    f = ca.Function("f", [z, amp, kp, kd, p, w], [_closed_loop_expr(z, amp, kp, kd, p, w)[0]])
+def _step_expr(family: Family, scheme: str, z, h, amp, kp, kd, p, w):
+    n = family.n_states
+    f = ca.Function(
+        "f", [z, amp, kp, kd, p, w], [_closed_loop_expr(family, z, amp, kp, kd, p, w)[0]]
+    )
 
     def rhs(zz):
         return f(zz, amp, kp, kd, p, w)
@@ -160,37 +177,45 @@ def _step_expr(scheme: str, z, h, amp, kp, kd, p, w):
         return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     tab = _RODAS3
     jac = ca.densify(ca.jacobian(rhs(z), z))
-    M = ca.SX.eye(4) / (tab["gamma"] * h) - jac
+    M = ca.SX.eye(n) / (tab["gamma"] * h) - jac
     stages: list[ca.SX] = []
     for i in range(4):
-        zi, corr = z, ca.SX.zeros(4)
+        zi, corr = z, ca.SX.zeros(n)
         for j in range(i):
             zi = zi + tab["a"][i][j] * stages[j]
             corr = corr + tab["c"][i][j] / h * stages[j]
         stages.append(_solve_no_pivot(M, rhs(zi) + corr))
-    return z + sum((tab["m"][i] * stages[i] for i in range(4)), ca.SX.zeros(4))
+    return z + sum((tab["m"][i] * stages[i] for i in range(4)), ca.SX.zeros(n))
 
 
-def _build_functions(scheme: str) -> dict[str, ca.Function]:
+def _prefix(family: Family) -> str:
+    """Function-name prefix: ``cl`` for the rotary servo (its cached libraries keep their
+    names), ``cl_<family>`` for any other family."""
+    return "cl" if family is ROTARY else f"cl_{family.name}"
+
+
+def _build_functions(family: Family, scheme: str) -> dict[str, ca.Function]:
     """The step, its first- and second-order sensitivity versions, the output map."""
     if scheme not in SCHEMES:
         raise ValueError(f"scheme = {scheme!r} must be one of {SCHEMES}")
-    z, h, amp, kp, kd, p, w = _symbols()
+    n = family.n_states
+    pre = _prefix(family)
+    z, h, amp, kp, kd, p, w = _symbols(family)
     step = ca.Function(
-        f"cl_step_{scheme}",
+        f"{pre}_step_{scheme}",
         [z, h, amp, kp, kd, p, w],
-        [_step_expr(scheme, z, h, amp, kp, kd, p, w)],
+        [_step_expr(family, scheme, z, h, amp, kp, kd, p, w)],
         ["z", "h", "amp", "kp", "kd", "p", "w"],
         ["z_next"],
     )
-    _, u_sat = _closed_loop_expr(z, amp, kp, kd, p, w)
-    out = ca.Function("cl_u", [z, amp, kp, kd, p, w], [u_sat])
+    _, u_sat = _closed_loop_expr(family, z, amp, kp, kd, p, w)
+    out = ca.Function(f"{pre}_u", [z, amp, kp, kd, p, w], [u_sat])
     funcs = {"step": step, "u": out}
     # Taylor-mode sensitivities w.r.t. theta = (kp, kd, t3, t4): kp, kd enter
     # directly, the step length as h + dh.d.
     d = ca.SX.sym("d", N_THETA)
-    S = ca.SX.sym("S", 4, N_THETA)
-    Q = ca.SX.sym("Q", 4, N_SYM)
+    S = ca.SX.sym("S", n, N_THETA)
+    Q = ca.SX.sym("Q", n, N_SYM)
     dh = ca.SX.sym("dh", N_THETA)
     for order in (1, 2):
         z_d = z + ca.mtimes(S, d)
@@ -200,14 +225,14 @@ def _build_functions(scheme: str) -> dict[str, ca.Function]:
         z_next = step(z_d, h + ca.dot(dh, d), amp, kp + d[0], kd + d[1], p, w)
         outs = [z_next, ca.jacobian(z_next, d)]
         if order == 2:
-            hess = [ca.hessian(z_next[i], d)[0] for i in range(4)]
+            hess = [ca.hessian(z_next[i], d)[0] for i in range(n)]
             outs.append(ca.horzcat(*[ca.vertcat(*[H[a, b] for H in hess]) for a, b in PAIRS]))
         ins = [z, S] + ([Q] if order == 2 else [])
         taylor = ca.Function("taylor", [d, *ins, h, dh, amp, kp, kd, p, w], outs)
         at_zero = taylor(ca.DM.zeros(N_THETA), *ins, h, dh, amp, kp, kd, p, w)
         za = ca.vertcat(*[ca.vec(v) for v in ins])
         funcs[f"sens{order}"] = ca.Function(
-            f"cl_sens{order}_{scheme}",
+            f"{pre}_sens{order}_{scheme}",
             [za, h, dh, amp, kp, kd, p, w],
             [ca.vertcat(*[ca.vec(v) for v in at_zero])],
             ["za", "h", "dh", "amp", "kp", "kd", "p", "w"],
@@ -272,29 +297,50 @@ def _compile(fn: ca.Function, flags: tuple[str, ...]) -> tuple[ca.Function, dict
 
 @dataclass
 class Shooter:
-    """Compiled one-step functions of the smooth closed loop and their maps.
+    """Compiled one-step functions of a family's smooth closed loop and their maps.
 
     Attributes
     ----------
     scheme : ``"rodas3"`` or ``"rk4"``
     compiled : whether the step functions run as compiled C (else CasADi's VM)
-    functions : ``step`` ``(z, h, amp, kp, kd, p, w) -> z_next`` (scaled states);
+    functions : ``step`` ``(z, h, amp, kp, kd, p, w) -> z_next`` (scaled states, n);
         ``sens1`` / ``sens2`` ``(za, h, dh, amp, kp, kd, p, w) -> za_next`` with
-        ``za = [z; vec(S)]`` (20) or ``[z; vec(S); vec(Q)]`` (60), ``S = dz/dtheta``
-        (4 x 4, column-major), ``Q`` (4 x 10) the second derivatives over `PAIRS`;
-        ``u`` ``(z, amp, kp, kd, p, w) -> u`` amplifier output after saturation [V]
+        ``za = [z; vec(S)]`` (n (1 + 4)) or ``[z; vec(S); vec(Q)]`` (n (1 + 4 + 10)),
+        ``S = dz/dtheta`` (n x 4, column-major), ``Q`` (n x 10) the second derivatives
+        over `PAIRS`; ``u`` ``(z, amp, kp, kd, p, w) -> u`` amplifier output after
+        saturation [V]
     build_info : build and compile times, compiler notes
+    family : the servo family whose loop this is
     """
 
     scheme: str
     compiled: bool
     functions: dict[str, ca.Function]
     build_info: dict
+    family: Family = ROTARY
     _maps: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_states(self) -> int:
+        return self.family.n_states
+
+    @property
+    def scale(self) -> np.ndarray:
+        """State scales, (n,): ``x = z * scale``."""
+        return self.family.state_scale
 
     def state_size(self, order: int) -> int:
         """Length of the carried state for sensitivity order 0, 1 or 2."""
-        return {0: 4, 1: 4 + 4 * N_THETA, 2: 4 + 4 * N_THETA + 4 * N_SYM}[order]
+        n = self.n_states
+        return {0: n, 1: n + n * N_THETA, 2: n + n * N_THETA + n * N_SYM}[order]
+
+    def sensitivity_rows(self, state: int, order: int) -> list[int]:
+        """Rows of ``d z[state]/d theta_a`` (order 1, per a) or of the second derivatives
+        over `PAIRS` (order 2) in the carried state."""
+        n = self.n_states
+        if order == 1:
+            return [n + n * a + state for a in range(N_THETA)]
+        return [n + n * N_THETA + n * k + state for k in range(len(PAIRS))]
 
     def trajectory(self, order: int, n_steps: int) -> ca.Function:
         """``mapaccum`` of the order-``order`` step over ``n_steps`` steps (cached).
@@ -309,9 +355,13 @@ class Shooter:
         return self._maps[key]
 
 
-@lru_cache(maxsize=4)
-def shooter(scheme: str = "rodas3", jit: bool = True, flags: tuple[str, ...] = ("-O1",)) -> Shooter:
-    """Build (and with ``jit`` compile, cached on disk) the shooting functions.
+def shooter(
+    scheme: str = "rodas3",
+    jit: bool = True,
+    flags: tuple[str, ...] = ("-O1",),
+    family: Family = ROTARY,
+) -> Shooter:
+    """Build (and with ``jit`` compile, cached on disk) the shooting functions of a family.
 
     Parameters
     ----------
@@ -321,13 +371,19 @@ def shooter(scheme: str = "rodas3", jit: bool = True, flags: tuple[str, ...] = (
         ``~/.cache/ehopt/jit``) by a hash of their source, so only the first
         run pays the compile time. Falls back to CasADi's VM without a compiler.
     flags : compiler flags
+    family : the servo family (default: the rotary servo)
 
     Returns
     -------
     Shooter
     """
+    return _shooter(scheme, jit, tuple(flags), family)
+
+
+@lru_cache(maxsize=8)
+def _shooter(scheme: str, jit: bool, flags: tuple[str, ...], family: Family) -> Shooter:
     wall = time.perf_counter()
-    funcs = _build_functions(scheme)
+    funcs = _build_functions(family, scheme)
     info: dict = {
         "build_time_s": time.perf_counter() - wall,
         "jit_requested": jit,
@@ -343,7 +399,41 @@ def shooter(scheme: str = "rodas3", jit: bool = True, flags: tuple[str, ...] = (
         info["compile"] = notes
         info["compile_time_s"] = sum(n["compile_time_s"] for n in notes.values())
         funcs = out if compiled else funcs
-    return Shooter(scheme, compiled, funcs, info)
+    return Shooter(scheme, compiled, funcs, info, family)
+
+
+def position_readout(params: ParamSet) -> tuple[int, float, float]:
+    """``(k, scale_k, divisor)``: the load position is ``scale_k * z[k] / divisor``.
+
+    The tuning rows are written on this readout (the rotary servo's ``theta/n``: k = 0,
+    divisor n); a family whose position is not a linear function of a single state
+    cannot be tuned by this integrator (an error naming its gradient).
+    """
+    family = family_of(params)
+    n = family.n_states
+    probe = ca.SX.sym("x", n)
+    values = {name: getattr(params, name) for name in family.params_type.names()}
+    pos = family.position_of(probe, values)
+    grad = np.asarray(ca.evalf(ca.jacobian(pos, probe)), float).ravel()
+    nonzero = np.flatnonzero(grad)
+    curved = np.any(np.asarray(ca.evalf(ca.hessian(pos, probe)[0])) != 0)
+    if nonzero.size != 1 or curved:
+        raise ValueError(
+            f"the {family.name} family's position_of must read one state linearly for the "
+            f"shooting integrator; its gradient is {grad.tolist()}"
+        )
+    k = int(nonzero[0])
+    return k, float(family.state_scale[k]), float(1.0 / grad[k])
+
+
+def rest_start(params: ParamSet, sh: Shooter, order: int = 0) -> np.ndarray:
+    """Carried start state at rest at the reference origin (no sensitivity), (state_size,)."""
+    family = sh.family
+    origin = float(family.reference_origin(params))
+    z0 = np.asarray(family.rest_state(params, origin), float) / family.state_scale
+    za = np.zeros(sh.state_size(order))
+    za[: family.n_states] = z0
+    return za
 
 
 # ----------------------------------------------------------------------------- plain simulation
@@ -355,22 +445,30 @@ class FixedStepResult:
 
     Attributes
     ----------
-    t : (N+1,) time [s]; x : (N+1, 4) flow-form states, SI
-    theta_load : (N+1,) load angle [rad]; u : (N+1,) amplifier output [V]
+    t : (N+1,) time [s]; x : (N+1, n) states of the family's first form, SI
+    position : (N+1,) load position [the family's position unit, absolute]
+    u : (N+1,) amplifier output [V]
     scheme, h : integration scheme and step [s]; smoothing : widths used
+    origin : the reference origin [position unit]: the step is ``position - origin``
     """
 
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray
     scheme: str
     h: float
     smoothing: Smoothing
+    origin: float = 0.0
+
+    @property
+    def response(self) -> np.ndarray:
+        """Position relative to the reference origin, (N+1,)."""
+        return self.position - self.origin if self.origin else self.position
 
 
 def simulate_fixed_step(
-    params: Params,
+    params: ParamSet,
     kp: float,
     kd: float,
     amplitude: float,
@@ -385,7 +483,8 @@ def simulate_fixed_step(
 
     Parameters
     ----------
-    params : plant parameters; kp, kd : gains; amplitude : signed step [rad]
+    params : plant parameters (any family's); kp, kd : gains
+    amplitude : signed step from the reference origin [position unit]
     t_final : horizon [s], rounded to a whole number of steps of about ``h``
     smoothing : smoothing widths; h : target step [s]; scheme : one of `SCHEMES`
     jit : use the compiled functions
@@ -396,13 +495,17 @@ def simulate_fixed_step(
     """
     if not (math.isfinite(h) and h > 0 and math.isfinite(t_final) and t_final > 0):
         raise ValueError(f"h = {h} s and t_final = {t_final} s must be positive and finite")
-    sh = shooter(scheme, jit)
+    family = family_of(params)
+    sh = shooter(scheme, jit, family=family)
     n = max(1, round(t_final / h))
     h = t_final / n
     p, w = params.to_vector(), widths_vector(smoothing)
-    z = np.asarray(sh.trajectory(0, n)(np.zeros(4), h, amplitude, kp, kd, p, w))
-    z = np.hstack([np.zeros((4, 1)), z])
+    z0 = rest_start(params, sh)
+    z = np.asarray(sh.trajectory(0, n)(z0, h, amplitude, kp, kd, p, w))
+    z = np.hstack([z0[:, None], z])
     u = np.asarray(sh.functions["u"].map(n + 1)(z, amplitude, kp, kd, p, w)).ravel()
-    x = (z * SCALE[:, None]).T
+    x = (z * sh.scale[:, None]).T
     t = np.arange(n + 1) * h
-    return FixedStepResult(t, x, x[:, 0] / params.n, u, scheme, h, smoothing)
+    position = np.asarray(family.position_of(x, params), float)
+    origin = float(family.reference_origin(params))
+    return FixedStepResult(t, x, position, u, scheme, h, smoothing, origin)

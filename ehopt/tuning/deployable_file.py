@@ -44,13 +44,13 @@ import math
 from collections.abc import Mapping
 from pathlib import Path
 
-from ehopt.limit.time_optimal import slew_rate_bound
 from ehopt.model.implementation import (
     DEPLOYABLE,
     Implementation,
     ImplementationError,
     implementation_from_mapping,
 )
+from ehopt.model.presets import family_of
 from ehopt.model.uncertainty import UncertaintyError, load_uncertainty
 from ehopt.tuning.deployable import DeployableSpec
 
@@ -98,7 +98,7 @@ def check_sample_time(where: str, ts: float, scenarios) -> None:
     ``scenarios``: ``(name, params, amplitude, t_final)`` tuples.
     """
     for name, params, amplitude, t_final in scenarios:
-        bound = slew_rate_bound(params, amplitude)
+        bound = family_of(params).rise_time_bound(params, amplitude)
         if ts > bound / MIN_SAMPLES_PER_RISE:
             raise DeployableFileError(
                 f"{where} = {ts:g} s is too long for scenario {name!r}: even at full valve "

@@ -11,7 +11,8 @@ fixed-step RODAS3 integrator of `ehopt.sim.shooting` on three free-time
 segments ``[0, t10]``, ``[t10, t90]``, ``[t90, t_final]``; every segment has
 its own step (length / steps, graded in the third), so the crossing times
 are exact decision variables, not read off a sampled grid. Constraints on
-the normalised load angle ``y = theta_load / A`` at every grid point:
+the normalised load position ``y = (position - origin) / A`` at every grid point
+(the family's position and reference origin; the rotary servo's load angle from 0):
 
 - ``y(t10) = 0.1``, ``y(t90) = 0.9`` and ``y < 0.1`` before t10, ``y < 0.9``
   before t90 (the *first* crossings: the metric's definition);
@@ -20,14 +21,14 @@ the normalised load angle ``y = theta_load / A`` at every grid point:
 - ``y(t_final) >= 1 - final_error`` (arrived within the tolerance);
 - ``t90 - t10 <= zeta`` for every scenario; objective ``zeta``.
 
-Friction makes the exact final error a *stall*: the motor stops for good
+Friction makes the exact final error a *stall*: the motor or piston stops for good
 once the valve drive cannot hold the breakaway pressure, ``|u| <=
-stall_voltage(params)``, i.e. ``|e_final| <= stall_voltage/(|Ka|*Kp*Ks)``
-(load rad). The smooth model creeps past this, so the NLP also bounds Kp
-below by that exact, smooth-in-Kp condition.
+stall_voltage(params)`` (the family's `Family.stall_voltage`), i.e. ``|e_final| <=
+stall_voltage/(|Ka|*Kp*Ks)`` (position unit). The smooth model creeps past this, so
+the NLP also bounds Kp below by that exact, smooth-in-Kp condition.
 
-Phase margin (optional): at the nominal operating point (`ehopt.linear.linearization`,
-the same plant as `loop_margins`), the loop ``L(jw) = K(kp, kd) (jwI - A)^-1
+Phase margin (optional): at rest at the reference origin (`ehopt.linear.loop`,
+the same plant as `rest_margins`), the loop ``L(jw) = K(kp, kd) (jwI - A)^-1
 B`` is built symbolically; with ``wc`` a decision variable, ``|L(jwc)| = 1``,
 ``Im L(jwc) <= 0`` and ``Re L(jwc) >= -cos(PM_min)`` state ``PM >= PM_min``
 exactly (for a single gain crossover, which is checked afterwards with
@@ -40,7 +41,7 @@ derivatives of the discretised problem at a fraction of the cost of AD
 through the long map.
 
 Continuation: the NLP is solved for each smoothing width factor in turn
-(``Smoothing().scaled(f)``), each stage warm-started from the previous.
+(the family's ``default_smoothing.scaled(f)``), each stage warm-started from the previous.
 
 Certification on the exact plant is `ehopt.tuning.certification`.
 """
@@ -54,9 +55,10 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-from ehopt.linear.linearization import loop_margins
-from ehopt.model.params import Params
-from ehopt.model.servo import Smoothing
+from ehopt.linear.loop import rest_margins
+from ehopt.model.family import Smoothing
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.progress import Progress
 from ehopt.sim.shooting import shooter, simulate_fixed_step, widths_vector
 from ehopt.tuning.nlp import SEGMENT_FRACTION, TuningProblem
@@ -101,15 +103,16 @@ class Scenario:
 
     Attributes
     ----------
-    name : label; amplitude : signed step of the load angle from rest [rad]
+    name : label; amplitude : signed step of the load position from rest at the
+        family's reference origin [the family's position unit: rad, m]
     t_final : horizon of the NLP and of the certification [s]
-    params : plant parameters of this scenario (SI)
+    params : plant parameters of this scenario (any family's, SI)
     """
 
     name: str
     amplitude: float
     t_final: float
-    params: Params
+    params: ParamSet
 
 
 @dataclass(frozen=True)
@@ -154,9 +157,13 @@ class TuneOptions:
     ----------
     final_error_pct : allowed |final error| in % of the step (NLP and certification)
     overshoot_margin_pct : the NLP keeps the smooth response at or below
-        ``1 - margin`` of the step (0: at most the target) [% of step]
+        ``1 - margin`` of the step (0: at most the target; negative: an overshoot of
+        up to ``-margin``, for a servo whose every step creeps a little past the target,
+        below ``certify_overshoot_pct``) [% of step]
     certify_overshoot_pct : allowed overshoot of the exact model [% of step]
     phase_margin_deg : lower bound on the nominal phase margin, or None
+    modulus_margin : lower bound on the nominal loop's least distance from -1 (the
+        inverse sensitivity peak, 1 / Ms) over frequency, or None
     width_factors : continuation on ``Smoothing().scaled(f)``, solved in order
     tie_break : weight of the mean rise time beside the largest one in the objective
         (selects, among gains with the same worst-case rise time, the one that is
@@ -172,6 +179,7 @@ class TuneOptions:
     overshoot_margin_pct: float = 0.0
     certify_overshoot_pct: float = 0.01
     phase_margin_deg: float | None = 45.0
+    modulus_margin: float | None = None
     width_factors: tuple[float, ...] = (10.0, 1.0, 0.1)
     tie_break: float = 0.0
     kp_initial: float = 3.0
@@ -189,23 +197,16 @@ class TuneOptions:
 # ----------------------------------------------------------------------------- analytic facts
 
 
-def stall_voltage(params: Params) -> float:
-    """Largest amplifier output |u| [V] at which the motor, at rest, stays stuck for good.
-
-    At rest the valve flow ``Kx*Vx*sqrt(1 - p/Ps)`` feeds only the leakage
-    ``Le*p``; the motor breaks away once ``Vm*|p| > Tc``. So it stays stuck
-    while ``|Vx| <= Tc*Le / (Vm*|Kx|*sqrt(1 - Tc/(Vm*Ps)))``, plus the
-    deadband ``beta`` between u and Vx.
-    """
-    p_break = params.Tc / params.Vm
-    if p_break >= params.Ps:
-        return math.inf  # the supply cannot move the motor at all
-    vx = params.Tc * params.Le / (params.Vm * abs(params.Kx) * math.sqrt(1 - p_break / params.Ps))
-    return params.beta + vx
+def stall_voltage(params: ParamSet) -> float:
+    """Largest amplifier output |u| [V] at which the servo, at rest, stays stuck for good
+    (the family's `ehopt.model.family.Family.stall_voltage`; 0 when it states none)."""
+    fn = family_of(params).stall_voltage
+    return 0.0 if fn is None else float(fn(params))
 
 
-def stall_error_bound(params: Params, kp: float) -> float:
-    """Largest |final error| [load rad] of a P/PD loop at rest: stall_voltage/(|Ka|*Kp*Ks)."""
+def stall_error_bound(params: ParamSet, kp: float) -> float:
+    """Largest |final error| [position unit] of a P/PD loop at rest:
+    stall_voltage/(|Ka|*Kp*Ks)."""
     return stall_voltage(params) / (abs(params.Ka) * kp * params.Ks) if kp > 0 else math.inf
 
 
@@ -329,11 +330,12 @@ def _initial_times(scenarios, kp, kd, smoothing, h) -> list[tuple[float, float]]
     times = []
     for sc in scenarios:
         r = simulate_fixed_step(sc.params, kp, kd, sc.amplitude, sc.t_final, smoothing, h=h)
-        cross = _first_crossings(r.t, r.theta_load / sc.amplitude)
+        cross = _first_crossings(r.t, r.response / sc.amplitude)
         if cross is None:
+            unit = family_of(sc.params).position.quantity.unit
             raise ValueError(
                 f"scenario {sc.name!r}: the starting gains kp = {kp:g}, kd = {kd:g} do not "
-                f"reach 90 % of the {sc.amplitude:g} rad step within t_final = "
+                f"reach 90 % of the {sc.amplitude:g} {unit} step within t_final = "
                 f"{sc.t_final:g} s on the smooth model; choose other initial gains"
             )
         t10, t90 = cross
@@ -359,10 +361,11 @@ def _similar(old, new, rel: float = 0.4) -> bool:
 def kp_lower_bound(scenarios, final_error_pct: float) -> float:
     """Smallest Kp whose stall-error bound meets the final-error tolerance on every scenario."""
     fe = final_error_pct / 100
-    return max(
+    bound = max(
         stall_voltage(sc.params) / (abs(sc.params.Ka) * sc.params.Ks * fe * abs(sc.amplitude))
         for sc in scenarios
     )
+    return bound if bound > 0 else KP_MIN  # a family without friction bound: any Kp > 0
 
 
 def solve_gains(
@@ -401,14 +404,18 @@ def solve_gains(
     if not scenarios:
         raise ValueError("no scenarios: the NLP needs at least one step")
     wall = time.perf_counter()
-    sh = shooter(options.scheme, options.jit)
+    families = {family_of(sc.params).name: family_of(sc.params) for sc in scenarios}
+    if len(families) != 1:
+        raise ValueError(f"the scenarios mix servo families: {sorted(families)}")
+    family = next(iter(families.values()))
+    sh = shooter(options.scheme, options.jit, family=family)
     setup = {
         "scheme": options.scheme,
         "compiled": sh.compiled,
         "build": {k: v for k, v in sh.build_info.items() if k != "compile"},
         "shooter_time_s": time.perf_counter() - wall,
     }
-    base = Smoothing()
+    base = family.default_smoothing
     kp_min = kp_lower_bound(scenarios, options.final_error_pct) if final_error else KP_MIN
     kp, kd = max(options.kp_initial, kp_min), 0.0 if p_only else options.kd_initial
     crossovers: list[float] = []
@@ -418,7 +425,7 @@ def solve_gains(
         times = _initial_times(scenarios, kp, kd, first, options.mesh.h_rise)
     if not use_warm and options.phase_margin_deg is not None:
         for params in dict.fromkeys(sc.params for sc in scenarios):
-            wc = loop_margins(params, kp, kd).gain_crossover_rad_s
+            wc = rest_margins(params, kp, kd)["gain_crossover_rad_s"]
             crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
     x = lam_g = lam_x = None
     stages: list[dict] = []
@@ -484,6 +491,9 @@ def solve_gains(
         iters += n_it
         solve_time += t_solved - t_built
         x = np.asarray(sol["x"]).ravel()
+        # IPOPT relaxes bounds by ~1e-8: a gain at its lower bound 0 can come back as
+        # -1e-8, which no simulator accepts; a gain is never negative
+        x[:2] = np.maximum(x[:2], 0.0)
         lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
         vals = problem.unpack(x)
         kp, kd, times = vals["kp"], vals["kd"], vals["times"]

@@ -23,26 +23,25 @@ import math
 import casadi as ca
 import numpy as np
 
-from ehopt.linear.linearization import feedback_gain, linearize
-from ehopt.linear.operating_points import OperatingSpec
-from ehopt.model.params import Params
-from ehopt.sim.shooting import N_THETA, PAIRS, SCALE
+from ehopt.linear.loop import rest_loop
+from ehopt.model.paramset import ParamSet
+from ehopt.sim.shooting import N_THETA, PAIRS, position_readout, rest_start
 
 GAIN_SCALE, TIME_SCALE, FREQ_SCALE = 10.0, 0.1, 100.0
 SEGMENT_FRACTION = 0.4  # t10 and the rise each at most this share of t_final
-_S_ROWS = [4 + 4 * a for a in range(N_THETA)]  # rows of dz0/dtheta in the carried state
-_Q_ROWS = [4 + 4 * N_THETA + 4 * k for k in range(len(PAIRS))]  # rows of d2 z0/dtheta2
+# frequencies [rad/s] where the modulus margin is imposed: 40 points per decade, so a
+# lightly damped resonance (the cylinder's, zeta ~ 0.05) falls within 3 % of a point
+MODULUS_GRID = np.geomspace(0.1, 1e5, 241)
 
 
-def loop_response(params: Params) -> ca.Function:
+def loop_response(params: ParamSet) -> ca.Function:
     """``(w [rad/s], kp, kd) -> (Re L, Im L)`` of the nominal loop ``K (jwI - A)^-1 B``.
 
-    Same plant and loop break (valve input) as `ehopt.linear.linearization.loop_margins`.
+    Same plant and loop break (valve input, at rest) as `ehopt.linear.loop.rest_margins`.
     """
-    plant = linearize(params, OperatingSpec(name="nominal"))
-    A, b = plant.A, plant.B[:, :1]
-    ka = feedback_gain(plant, 1.0, 0.0).ravel()  # K is linear: K = kp*ka + kd*kb
-    kb = feedback_gain(plant, 0.0, 1.0).ravel()
+    loop = rest_loop(params)
+    A, b = loop.A, loop.b
+    ka, kb = loop.ka, loop.kb  # K is linear: K = kp*ka + kd*kb
     w, kp, kd = ca.SX.sym("w"), ca.SX.sym("kp"), ca.SX.sym("kd")
     n = A.shape[0]
     # (jwI - A)(gr + j gi) = b  <=>  [[-A, -wI], [wI, -A]] [gr; gi] = [b; 0]
@@ -72,13 +71,18 @@ class TuningProblem:
         self.meshes, self.widths = meshes, np.asarray(widths, float)
         self.p_only, self.final_error, self.kp_min = p_only, final_error, kp_min
         self.n_s = len(self.scenarios)
-        self.pm_sets: list[Params] = []
+        self.pm_sets: list[ParamSet] = []
         if options.phase_margin_deg is not None:
             # the margin holds for every distinct parameter set of the scenarios, or for
             # the given ones (e.g. the nominal plant only)
             for params in pm_params or [sc.params for sc in self.scenarios]:
                 if not any(params == q for q in self.pm_sets):
                     self.pm_sets.append(params)
+        self.mm_sets: list[ParamSet] = []
+        if getattr(options, "modulus_margin", None) is not None:
+            for params in pm_params or [sc.params for sc in self.scenarios]:
+                if not any(params == q for q in self.mm_sets):
+                    self.mm_sets.append(params)
         self.i_zeta = 2 + 2 * self.n_s
         self.n_v = self.i_zeta + 1 + len(self.pm_sets)
         self.v = ca.MX.sym("v", self.n_v)
@@ -89,9 +93,14 @@ class TuningProblem:
             P[2, 2 + 2 * s] = P[3, 3 + 2 * s] = TIME_SCALE
             self.P.append(P)
         self.y_rows = [self._y_rows(s) for s in range(self.n_s)]
-        # rows of d z0/d theta and d2 z0/d theta2 in the carried state of the shooter
-        self.s_rows = list(_S_ROWS)
-        self.q_rows = list(_Q_ROWS)
+        # the load position is scale_k * z[k] / divisor (the family's readout); its
+        # rows of d z_k/d theta and d2 z_k/d theta2 in the carried state of the shooter
+        self.readouts = [position_readout(sc.params) for sc in self.scenarios]
+        if len({k for k, _, _ in self.readouts}) != 1:
+            raise ValueError("the scenarios read the position from different states")
+        k = self.readouts[0][0]
+        self.s_rows = sh.sensitivity_rows(k, 1)
+        self.q_rows = sh.sensitivity_rows(k, 2)
 
     # --- variables -----------------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -143,7 +152,7 @@ class TuningProblem:
             (rise, (0, 0, 0, 1), np.full(n2, 1 / n2)),
             (sc.t_final - t10 - rise, (0, 0, -1, -1), frac3),
         )
-        za = ca.DM.zeros(self.sh.state_size(order))
+        za = ca.DM(rest_start(sc.params, self.sh, order))
         blocks = []
         for length, dlength, frac in segments:
             h = length * ca.DM(frac).T
@@ -212,7 +221,38 @@ class TuningProblem:
             rows += [re**2 + im**2 - 1, re + cos_pm, im]
             lb += [0.0, 0.0, -np.inf]
             ub += [0.0, np.inf, 0.0]
-        return ca.vertcat(*rows), lb, ub
+        mod, mod_lb, mod_ub = self._modulus_rows()
+        return ca.vertcat(*rows, mod), lb + mod_lb, ub + mod_ub
+
+    def _modulus_rows(self, delay_s: float = 0.0):
+        """``|1 + L(jw) e^{-jw delay}|^2 >= s_min^2`` on `MODULUS_GRID`, per parameter set.
+
+        The modulus margin ``s_min`` (the Nyquist curve's least distance from -1, the
+        inverse of the sensitivity peak) bounds the gain margin (``>= 1/(1 - s_min)``)
+        and the phase margin (``>= 2 asin(s_min/2)``) at *every* crossing, where the
+        phase-margin rows follow one gain crossover only: a lightly damped hydraulic
+        resonance (the cylinder's) can cross again far above it.
+        """
+        s_min = getattr(self.options, "modulus_margin", None)
+        if s_min is None or not self.mm_sets:
+            return ca.MX(0, 1), [], []
+        kp, kd = GAIN_SCALE * self.v[0], GAIN_SCALE * self.v[1]
+        w = ca.DM(MODULUS_GRID).T
+        rows = []
+        for params in self.mm_sets:
+            re, im = loop_response(params).map(MODULUS_GRID.size)(w, kp, kd)
+            if delay_s:
+                c, s = np.cos(MODULUS_GRID * delay_s), np.sin(MODULUS_GRID * delay_s)
+                c, s = ca.DM(c).T, ca.DM(s).T
+                re, im = re * c + im * s, im * c - re * s
+            rows.append(((1 + re) ** 2 + im**2).T)
+        n = MODULUS_GRID.size * len(self.mm_sets)
+        return ca.vertcat(*rows), [s_min**2] * n, [np.inf] * n
+
+    @property
+    def n_modulus(self) -> int:
+        """Number of modulus-margin rows (after the phase-margin rows)."""
+        return MODULUS_GRID.size * len(self.mm_sets)
 
     @property
     def row_offsets(self) -> dict[str, int]:
@@ -233,11 +273,18 @@ class TuningProblem:
         H = ca.MX.zeros(self.n_v, self.n_v)
         offset = 0
         for s, (idx, _, _, _) in enumerate(self.y_rows):
-            c = SCALE[0] / (self.scenarios[s].params.n * self.scenarios[s].amplitude)
+            sc = self.scenarios[s]
+            k, scale_k, divisor = self.readouts[s]
+            c = scale_k / (divisor * sc.amplitude)
+            # y = (position - origin)/amplitude; the rotary servo's origin is 0
+            origin = float(self.sh.family.reference_origin(sc.params))
+            shift = origin / sc.amplitude
             Ps = ca.DM(self.P[s])
-            g0.append(c * self._grid(s, 0)[0, idx].T)
+            y0 = c * self._grid(s, 0)[k, idx].T
             Z1 = self._grid(s, 1)
-            g1.append(c * Z1[0, idx].T)
+            y1 = c * Z1[k, idx].T
+            g0.append(y0 - shift if shift else y0)
+            g1.append(y1 - shift if shift else y1)
             jac.append(ca.mtimes((c * Z1[self.s_rows, :][:, idx]).T, Ps))
             q = ca.mtimes(
                 c * self._grid(s, 2)[self.q_rows, :][:, idx], lam[offset : offset + len(idx)]
@@ -288,6 +335,13 @@ class TuningProblem:
         for j in range(len(self.pm_sets)):
             if abs(lam_g[m0 + 3 * j + 1]) > thr:
                 notes.append(f"phase margin >= {self.options.phase_margin_deg:g} deg (set {j})")
+        k0 = m0 + 3 * len(self.pm_sets)
+        for j in range(len(self.mm_sets)):
+            lam = lam_g[k0 + j * MODULUS_GRID.size : k0 + (j + 1) * MODULUS_GRID.size]
+            if lam.size and np.max(np.abs(lam)) > thr:
+                w = MODULUS_GRID[int(np.argmax(np.abs(lam)))]
+                s_min = self.options.modulus_margin
+                notes.append(f"modulus margin >= {s_min:g} (set {j}, binding at {w:.4g} rad/s)")
         lbx, ubx = self.bounds()
         names = ["Kp", "Kd"] + [
             f"{'t10' if i % 2 == 0 else 'rise'} of {self.scenarios[i // 2].name}"

@@ -214,10 +214,12 @@ class SampledTuningProblem(TuningProblem):
         return np.vstack([rows, extra]), lb + lo, ub + hi
 
     def _margin_rows(self):
-        """Phase margin of ``L(jw) e^{-jw tau}``, tau = (d + 1/2) Ts (see the module docstring)."""
-        if not self.pm_sets:
-            return ca.MX(0, 1), [], []
+        """Phase margin of ``L(jw) e^{-jw tau}``, tau = (d + 1/2) Ts (see the module docstring),
+        then the modulus margin of the same delayed loop."""
         tau = delay_time(self.implementation)
+        mod, mod_lb, mod_ub = self._modulus_rows(tau)
+        if not self.pm_sets:
+            return mod, mod_lb, mod_ub
         cos_pm = math.cos(math.radians(self.options.phase_margin_deg))
         kp, kd = GAIN_SCALE * self.v[0], GAIN_SCALE * self.v[1]
         rows, lb, ub = [], [], []
@@ -229,7 +231,7 @@ class SampledTuningProblem(TuningProblem):
             rows += [re**2 + im**2 - 1, re + cos_pm, im]
             lb += [0.0, 0.0, -np.inf]
             ub += [0.0, np.inf, 0.0]
-        return ca.vertcat(*rows), lb, ub
+        return ca.vertcat(*rows, mod), lb + mod_lb, ub + mod_ub
 
     def _grid(self, s: int, order: int) -> ca.MX:
         """Carried states after every step of the main grid, ``(state_size, n)``."""
@@ -264,7 +266,8 @@ class SampledTuningProblem(TuningProblem):
     @property
     def row_offsets(self) -> dict[str, int]:
         offsets = super().row_offsets
-        return {**offsets, "crossing": offsets["margin"] + 3 * len(self.pm_sets)}
+        crossing = offsets["margin"] + 3 * len(self.pm_sets) + self.n_modulus
+        return {**offsets, "crossing": crossing}
 
     # --- the NLP ------------------------------------------------------------------------
     def build(self):

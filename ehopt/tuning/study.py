@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
-from ehopt.linear.linearization import delayed_phase_margins, loop_margins
+from ehopt.linear.loop import rest_delayed_phase_margins, rest_margins
+from ehopt.model.presets import family_of
 from ehopt.model.references import step
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
@@ -141,7 +142,7 @@ def tune_and_certify(
 
 def _margins(params, kp, kd) -> dict:
     try:
-        return loop_margins(params, kp, kd).to_dict()
+        return rest_margins(params, kp, kd)
     except (ValueError, RuntimeError) as err:  # python-control can fail on odd loops
         return {"error": str(err)}
 
@@ -176,7 +177,9 @@ def _design(label: str, nlp: NlpResult, cert: Certification, limits, study: Stud
         ok = lim is not None and lim.success and row["rise_time_s"] is not None
         row["ratio_to_time_optimal"] = row["rise_time_s"] / lim.rise_time_s if ok else None
         r = chk.exact_result
-        row["saturated_until_s"] = _saturated_until(r.t, r.u, chk.scenario.params.u_max)
+        params = chk.scenario.params
+        u_max = getattr(params, family_of(params).saturation)
+        row["saturated_until_s"] = _saturated_until(r.t, r.u, u_max)
         row["braking_starts_s"] = drive_reversal_time(r.t, r.u)
         rows.append(row)
     return {
@@ -276,7 +279,7 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
     wall = time.perf_counter()
     rise, over, fe, _ = (a.reshape(n, n) for a in _batch_worst(study, KP.ravel(), KD.ravel()))
     rise[~np.isfinite(rise)] = np.nan
-    pm = delayed_phase_margins(study.base, KP.ravel(), KD.ravel()).reshape(n, n)
+    pm = rest_delayed_phase_margins(study.base, KP.ravel(), KD.ravel()).reshape(n, n)
     land = {
         "p_line": _p_line(study, quick),
         "kp": kp,
@@ -487,7 +490,8 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
     stall = {
         "stall_voltage_V": {s.name: stall_voltage(s.params) for s in scenarios},
         "kp_lower_bound_for_tolerance": kp_lower_bound(scenarios, opts.final_error_pct),
-        "formula": "|e_final| <= stall_voltage/(|Ka|*Kp*Ks) [load rad]",
+        "formula": "|e_final| <= stall_voltage/(|Ka|*Kp*Ks) "
+        f"[load {family_of(study.base).position.quantity.unit}]",
     }
     summary = {
         "study": {

@@ -10,7 +10,8 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
 
     [study]
     name = "tune_pd"               # results folder name, letters/digits/_/-
-    preset = "paper"               # shipped preset name or a preset TOML path
+    preset = "paper"               # shipped preset name or a preset TOML path (its family:
+                                   # "paper" the rotary servo, "cylinder" the cylinder)
     description = "..."
 
     [parameters]                   # overrides of the preset for all scenarios [SI]
@@ -18,7 +19,7 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
 
     [[scenarios]]                  # one per step response the gains must satisfy
     name = "step_up"
-    amplitude = 1.0                # signed load-angle step from rest [rad]
+    amplitude = 1.0                # signed step from rest at the reference origin [rad, m]
     t_final = 1.0                  # horizon of NLP and certification [s]
     parameters = { Kh = 1.2e9 }    # variation of this scenario [SI], canonical names
 
@@ -26,9 +27,11 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
     final_error_pct = 1.0          # |final error| allowed [% of step] (NLP + certification)
     overshoot_pct = 0.01           # overshoot allowed on the exact plant [% of step]
     overshoot_margin_pct = 0.0     # NLP keeps the smooth response this far below target
+                                   # (negative: lets it overshoot by less than overshoot_pct)
 
     [margins]
     phase_margin_deg = 45.0        # NLP constraint at the nominal point; false: none
+    modulus_margin = 0.5           # least |1 + L(jw)| over frequency (1/Ms); default: none
 
     [continuation]
     width_factors = [10.0, 1.0, 0.1]   # Smoothing().scaled(f), solved in this order
@@ -77,9 +80,9 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ehopt.limit.time_optimal import slew_rate_bound
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import ParameterError, Params, load_preset
+from ehopt.model.paramset import ParameterError, ParamSet
+from ehopt.model.presets import family_of, load_preset
 from ehopt.tuning.confidence_region import REGION_KEYS, ConfidenceRegion, RegionError, parse_region
 from ehopt.tuning.deployable import DeployableSpec
 from ehopt.tuning.deployable_file import DeployableFileError, parse_deployable
@@ -176,10 +179,10 @@ tradeoff_sample_times_s = [1e-3, 2e-3, 2.5e-3, 4e-3, 5e-3]
 
 _SECTIONS = {
     "study": {"name", "preset", "description"},
-    "parameters": None,  # parameter names, checked against Params
+    "parameters": None,  # parameter names, checked against the preset's table
     "scenarios": {"name", "amplitude", "t_final", "parameters"},
     "tolerances": {"final_error_pct", "overshoot_pct", "overshoot_margin_pct"},
-    "margins": {"phase_margin_deg"},
+    "margins": {"phase_margin_deg", "modulus_margin"},
     "continuation": {"width_factors"},
     "gains": {"kp_initial", "kd_initial", "kp_max", "kd_max"},
     "objective": {"tie_break"},
@@ -231,7 +234,7 @@ class Study:
     name: str
     description: str
     preset: str
-    base: Params
+    base: ParamSet
     scenario_specs: tuple[ScenarioSpec, ...]
     options: TuneOptions
     p_only: bool
@@ -300,9 +303,9 @@ def _known(where: str, table: dict, allowed: set[str]) -> None:
         )
 
 
-def _changes(where: str, table) -> dict[str, float]:
+def _changes(where: str, table, params_type: type[ParamSet]) -> dict[str, float]:
     table = _table(where, table)
-    names = Params.names()
+    names = params_type.names()
     out = {}
     for key, value in table.items():
         if key not in names:
@@ -364,7 +367,7 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         preset_ref = str(base_dir / preset)
     try:
         base = load_preset(preset_ref)
-        changes = _changes("parameters", sections["parameters"])
+        changes = _changes("parameters", sections["parameters"], type(base))
         base = base.with_(**changes) if changes else base
     except ParameterError as err:
         raise StudyError(f"study.preset / [parameters]: {err}") from None
@@ -382,13 +385,16 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         raw = _table(where, raw)
         _known(where, raw, _SECTIONS["scenarios"])
         if "amplitude" not in raw:
-            raise StudyError(f"{where}.amplitude is missing (signed step in load rad)")
+            unit = family_of(base).position.quantity.unit
+            raise StudyError(
+                f"{where}.amplitude is missing (signed step from the reference origin [{unit}])"
+            )
         sname = _text(f"{where}.name", raw.get("name", f"scenario_{i}"))
         amp = _number(f"{where}.amplitude", raw["amplitude"], nonzero=True)
         t_final = _number(f"{where}.t_final", raw.get("t_final", 1.0), positive=True)
         if t_final > MAX_T_FINAL:
             raise StudyError(f"{where}.t_final = {t_final:g} s exceeds {MAX_T_FINAL:g} s")
-        sch = _changes(f"{where}.parameters", raw.get("parameters", {}))
+        sch = _changes(f"{where}.parameters", raw.get("parameters", {}), type(base))
         try:
             params = base.with_(**sch) if sch else base
         except ParameterError as err:
@@ -415,9 +421,13 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
     if fe >= 100:
         raise StudyError(f"tolerances.final_error_pct = {fe:g} must be below 100")
     os_tol = _number("tolerances.overshoot_pct", tol.get("overshoot_pct", 0.01), nonnegative=True)
-    margin = _number(
-        "tolerances.overshoot_margin_pct", tol.get("overshoot_margin_pct", 0.0), nonnegative=True
-    )
+    margin = _number("tolerances.overshoot_margin_pct", tol.get("overshoot_margin_pct", 0.0))
+    if margin <= -os_tol and margin < 0:
+        raise StudyError(
+            f"tolerances.overshoot_margin_pct = {margin:g}: a negative margin lets the NLP's "
+            f"smooth response overshoot by |margin|, which must stay below "
+            f"tolerances.overshoot_pct = {os_tol:g}"
+        )
     if margin >= 10:
         raise StudyError(f"tolerances.overshoot_margin_pct = {margin:g} must be below 10")
 
@@ -429,6 +439,15 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         if not 0 < pm < 90:
             raise StudyError(
                 f"margins.phase_margin_deg = {pm:g} must lie in (0, 90) deg, or be false"
+            )
+
+    mm = sections["margins"].get("modulus_margin")
+    if mm is not None:
+        mm = _number("margins.modulus_margin", mm)
+        if not 0 < mm < 1:
+            raise StudyError(
+                f"margins.modulus_margin = {mm:g} must lie in (0, 1) (the least distance of "
+                "the Nyquist curve from -1; 0.5 means a sensitivity peak of 2, 6 dB)"
             )
 
     wf = sections["continuation"].get("width_factors", [10.0, 1.0, 0.1])
@@ -468,6 +487,7 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         overshoot_margin_pct=margin,
         certify_overshoot_pct=os_tol,
         phase_margin_deg=pm,
+        modulus_margin=mm,
         width_factors=factors,
         tie_break=tie,
         kp_initial=kp0,
@@ -492,21 +512,33 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
     )
 
 
-def _check_horizon(where: str, params: Params, amp: float, t_final: float) -> None:
-    """The rise and t10 must each fit in SEGMENT_FRACTION*t_final even at full valve flow."""
-    slew = slew_rate_bound(params, amp)
+def _check_horizon(where: str, params: ParamSet, amp: float, t_final: float) -> None:
+    """The rise and t10 must each fit in SEGMENT_FRACTION*t_final even at full valve flow;
+    the step must stay inside the family's position range."""
+    family = family_of(params)
+    unit = family.position.quantity.unit
+    span = family.limits(params).position
+    if span is not None:
+        target = float(family.reference_origin(params)) + amp
+        if not span[0] < target < span[1]:
+            raise StudyError(
+                f"{where.rsplit('.', 1)[0]}.amplitude = {amp:g} {unit} leaves the "
+                f"{family.name}'s position range ({span[0]:g}, {span[1]:g}) {unit}: the target "
+                f"is {target:g} {unit}"
+            )
+    slew = family.rise_time_bound(params, amp)
     need = slew / SEGMENT_FRACTION
     if t_final < need:
         raise StudyError(
-            f"{where} = {t_final:g} s is too short for a {amp:g} rad step: even at "
+            f"{where} = {t_final:g} s is too short for a {amp:g} {unit} step: even at "
             f"full valve flow the 10-90 % rise takes >= {slew:.4g} s (slew-rate bound "
-            f"0.8*|A|*n*Vm/(|Kx|*u_max)), and the rise and t10 must each fit in "
-            f"{SEGMENT_FRACTION:g}*t_final: use t_final >= {need:.3g} s"
+            f"0.8*|A|/v_max, v_max the largest no-load speed), and the rise and t10 must "
+            f"each fit in {SEGMENT_FRACTION:g}*t_final: use t_final >= {need:.3g} s"
         )
 
 
 def _expand(
-    specs: list[ScenarioSpec], region: ConfidenceRegion, base: Params, changes: dict[str, float]
+    specs: list[ScenarioSpec], region: ConfidenceRegion, base: ParamSet, changes: dict[str, float]
 ) -> list[ScenarioSpec]:
     """Every written scenario at the region's centre and corners (``name@point``)."""
     spanned = f"confidence_region.parameters = {list(region.names)}"

@@ -11,6 +11,7 @@ References are absolute load angles (origin 0); the servo rests with no pressure
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -28,7 +29,7 @@ from ehopt.model.family import (
 from ehopt.model.params import Params
 from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, servo_model
 
-__all__ = ["ROTARY"]
+__all__ = ["ROTARY", "stall_voltage"]
 
 
 def _build(smoothing: Smoothing | None, form: str):
@@ -52,6 +53,27 @@ def _sampled_law(p: Params, kp: float, kd: float, r: float, y: float, v: float) 
 def _rest(params: Params, position: float) -> np.ndarray:
     """At rest at load angle ``position`` [rad]: no speed, no load pressure, no flow."""
     return np.array([position * params.n, 0.0, 0.0, 0.0])
+
+
+def stall_voltage(params: Params) -> float:
+    """Largest amplifier output |u| [V] at which the motor, at rest, stays stuck for good.
+
+    At rest the valve flow ``Kx*Vx*sqrt(1 - p/Ps)`` feeds only the leakage
+    ``Le*p``; the motor breaks away once ``Vm*|p| > Tc``. So it stays stuck
+    while ``|Vx| <= Tc*Le / (Vm*|Kx|*sqrt(1 - Tc/(Vm*Ps)))``, plus the
+    deadband ``beta`` between u and Vx.
+    """
+    p_break = params.Tc / params.Vm
+    if p_break >= params.Ps:
+        return math.inf  # the supply cannot move the motor at all
+    vx = params.Tc * params.Le / (params.Vm * abs(params.Kx) * math.sqrt(1 - p_break / params.Ps))
+    return params.beta + vx
+
+
+def slew_speed(params: Params, direction: int) -> float:
+    """Largest load speed [rad/s] at full valve flow: ``|Kx| u_max / (Vm n)`` (no leakage,
+    no compressibility release, no assisting load), the same either way."""
+    return abs(params.Kx) * params.u_max / (params.Vm * params.n)
 
 
 def _limits(params: Params) -> Limits:
@@ -89,6 +111,8 @@ ROTARY = Family(
     default_smoothing=Smoothing(),
     forms=FORMS,
     sampled_law=_sampled_law,
+    stall_voltage=stall_voltage,
+    slew_speed=slew_speed,
     operating_points=lambda p: {
         "rest": OperatingPointSpec("at rest, no load pressure, valve at null", 0.0)
     },

@@ -1,0 +1,89 @@
+"""The PD loop at rest, broken at the valve input, for any servo family.
+
+Tuning and reports need the loop at the nominal point (at rest at the reference
+origin, valve at null, friction on its slip side): its matrices for the phase-margin
+rows of the NLPs, its margins for the summaries, its delayed phase margins for the
+sample-time trade-off. This module is the one place that chooses how it is
+linearised: the rotary servo keeps its own linearisation
+(`ehopt.linear.linearization`, whose numbers its committed results carry); every
+other family goes through the family-generic one (`ehopt.linear.family_linear`:
+CasADi AD of the family's exact model on its scaled states).
+
+The loop is ``L(s) = K (sI - A)^-1 b`` with ``K = kp ka + kd kb``: the paper's law is
+linear in the gains, so ``ka``, ``kb`` are the feedback rows of unit Kp and unit Kd.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from ehopt.linear import family_linear as fl
+from ehopt.linear import linearization as lin
+from ehopt.linear.operating_points import OperatingSpec
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
+
+__all__ = ["RestLoop", "rest_delayed_phase_margins", "rest_loop", "rest_margins", "rest_point"]
+
+# families with a linearisation of their own (the seed servo's, with its scaling)
+_OWN = ("rotary",)
+
+
+@dataclass(frozen=True)
+class RestLoop:
+    """The loop at rest: ``A`` (n, n), ``b`` (n, 1) from the valve input [V], and the
+    feedback rows ``ka``, ``kb`` (n,) of unit Kp and Kd, on the linearisation's states."""
+
+    A: np.ndarray
+    b: np.ndarray
+    ka: np.ndarray
+    kb: np.ndarray
+
+
+def rest_point(params: ParamSet) -> fl.FamilyOperatingPoint:
+    """The family's rest state at its reference origin, slipping side of the friction."""
+    family = family_of(params)
+    origin = float(family.reference_origin(params))
+    x = np.asarray(family.rest_state(params, origin), float)
+    return fl.FamilyOperatingPoint(
+        "rest", "at rest at the reference origin, valve at null", x, 0.0, 1
+    )
+
+
+@lru_cache(maxsize=64)
+def rest_loop(params: ParamSet) -> RestLoop:
+    """The linear loop at rest of ``params``' family (see the module docstring)."""
+    if family_of(params).name in _OWN:
+        plant = lin.linearize(params, OperatingSpec(name="nominal"))
+        ka = lin.feedback_gain(plant, 1.0, 0.0).ravel()
+        kb = lin.feedback_gain(plant, 0.0, 1.0).ravel()
+        return RestLoop(plant.A, plant.B[:, :1], ka, kb)
+    plant = fl.linearize_family(params, rest_point(params))
+    ka = fl.feedback(plant, 1.0, 0.0)[0].ravel()
+    kb = fl.feedback(plant, 0.0, 1.0)[0].ravel()
+    return RestLoop(plant.A, plant.B[:, :1], ka, kb)
+
+
+def rest_margins(params: ParamSet, kp: float, kd: float) -> dict:
+    """Margins, bandwidth and closed-loop poles of the PD loop at rest, as a dict."""
+    if family_of(params).name in _OWN:
+        return lin.loop_margins(params, kp, kd).to_dict()
+    return fl.family_margins(params, kp, kd, rest_point(params)).to_dict()
+
+
+def rest_delayed_phase_margins(
+    params: ParamSet,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    delay_s: float = 0.0,
+    w: np.ndarray | None = None,
+) -> np.ndarray:
+    """Phase margins [deg] of many gains at once, the loop at rest delayed by ``delay_s``
+    (`ehopt.linear.linearization.loop_phase_margins`); (m,) for (m,) gains."""
+    if family_of(params).name in _OWN:
+        return lin.delayed_phase_margins(params, kp, kd, delay_s, w)
+    loop = rest_loop(params)
+    return lin.loop_phase_margins(loop.A, loop.b, loop.ka, loop.kb, kp, kd, delay_s, w)
