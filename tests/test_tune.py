@@ -58,8 +58,8 @@ def test_rodas3_matches_cvodes_on_the_smooth_model(kp, kd, amp, factor, tol, ris
     ref = simulate(PAPER, kp, kd, step(amp), 1.0, dt=5e-4, smoothing=sm, rtol=1e-11, atol=1e-12)
     r = simulate_fixed_step(PAPER, kp, kd, amp, 1.0, sm, h=5e-4)
     assert np.allclose(r.t, ref.t)
-    assert np.max(np.abs(r.theta_load - ref.theta_load)) < tol * abs(amp)
-    m, mr = step_metrics(r.t, r.theta_load, amp), ref.step_metrics()
+    assert np.max(np.abs(r.position - ref.position)) < tol * abs(amp)
+    m, mr = step_metrics(r.t, r.position, amp), ref.step_metrics()
     assert m.rise_time_s == pytest.approx(mr.rise_time_s, abs=rise_tol)
     assert m.overshoot_pct == pytest.approx(mr.overshoot_pct, abs=0.01)
 
@@ -74,8 +74,8 @@ def test_rodas3_stays_stable_where_rk4_diverges():
     rk4 = simulate_fixed_step(params, 8.0, 6.0, 1.0, 0.5, sm, h=2.5e-4, scheme="rk4")
     ros = simulate_fixed_step(params, 8.0, 6.0, 1.0, 0.5, sm, h=1e-3, scheme="rodas3")
     with np.errstate(invalid="ignore", over="ignore"):
-        err_rk4 = np.max(np.abs(rk4.theta_load[::2] - ref.theta_load))
-    err_ros = np.max(np.abs(ros.theta_load - ref.theta_load[::2]))
+        err_rk4 = np.max(np.abs(rk4.position[::2] - ref.position))
+    err_ros = np.max(np.abs(ros.position - ref.position[::2]))
     assert not (err_rk4 < 1e-3)  # diverged (or NaN) at 0.2 ms
     assert err_ros < 2e-4  # fine at 1 ms
 

@@ -210,18 +210,24 @@ class FamilyMargins:
 
     kp: float
     kd: float
+    gain_margin: float
     gain_margin_db: float
     phase_margin_deg: float
     gain_crossover_rad_s: float
     phase_crossover_rad_s: float
+    stability_margin: float
     bandwidth_rad_s: float
     stable: bool
     closed_loop_poles: tuple[complex, ...]
     operating_point: str
+    regime: str = ""
+    scaling: str = "the family's state scales"
+    linearization: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
         d["closed_loop_poles"] = [[p.real, p.imag] for p in self.closed_loop_poles]
+        d["linearization"] = list(self.linearization)
         return d
 
 
@@ -236,7 +242,7 @@ def family_margins(
     plant = linearize_family(params, op)
     K, k_r = feedback(plant, kp, kd)
     loop = ct.ss(plant.A, plant.B, K, 0.0)
-    gm, pm, wpc, wgc = ct.margin(loop)
+    gm, pm, sm, wpc, wgc, _ = ct.stability_margins(loop)
     a_cl = plant.A - plant.B @ K
     poles = np.sort_complex(np.linalg.eigvals(a_cl))
     cl = ct.ss(a_cl, plant.B * k_r, plant.C, 0.0)
@@ -244,9 +250,17 @@ def family_margins(
     bw = float(ct.bandwidth(cl)) if stable and kp > 0 else math.nan
     return FamilyMargins(
         kp=float(kp), kd=float(kd),
+        gain_margin=float(gm),
         gain_margin_db=float(20 * np.log10(gm)) if np.isfinite(gm) and gm > 0 else math.inf,
+        stability_margin=float(sm),
         phase_margin_deg=float(pm), gain_crossover_rad_s=float(wgc),
         phase_crossover_rad_s=float(wpc), bandwidth_rad_s=bw, stable=stable,
         closed_loop_poles=tuple(complex(p) for p in poles),
         operating_point=op if isinstance(op, str) else op.name,
+        regime="slipping" if plant.op.mode else "stuck",
+        linearization=(
+            "CasADi AD of the family's exact model with the friction mode held: slipping, "
+            "Coulomb friction a constant force or torque (derivative 0)",
+            "valve input slope on the open-valve branch (dVx/du = 1, outside any deadband)",
+        ),
     )  # fmt: skip

@@ -1,17 +1,20 @@
 """Compiled fixed-step integrator of the smooth *sampled* loop, for single shooting.
 
-The sampled counterpart of `ehopt.sim.shooting`: the PD tuning NLP of a
-sampled controller (`ehopt.tuning.sampled_nlp`) integrates the smooth servo
-model under the held output of the sampled PD law. The carried state is
+The sampled counterpart of `ehopt.sim.shooting`, for any servo family: the PD
+tuning NLP of a sampled controller (`ehopt.tuning.sampled_nlp`) integrates the
+family's smooth model under the held output of the sampled PD law. The carried
+state is
 
-    za = [z (4, scaled plant states), u_valve (V), y_f (scaled speed), line (d values, V)]
+    za = [z (n, scaled plant states), u_valve (V), y_f (scaled speed), line (d values, V),
+          (y_prev, the last position reading, with a position-difference speed)]
 
 and one step of the grid is: if the step starts a controller sample (input
 ``flag = 1``), the update of `ehopt.sim.sampled.PDLaw` without converters or
-noise (speed filter ``y_f += a (omega - y_f)``, law, *smooth* saturation of
-width ``w[0]``, delay line: the valve gets the value of ``d`` samples ago);
-then one RODAS3 step of length ``h`` of the plant with ``u_valve`` held (the
-same scheme and 4x4 elimination as `ehopt.sim.shooting`). Every step of a
+noise (speed filter ``y_f += a (v - y_f)`` on the family's speed reading, or on
+``(y - y_prev)/Ts`` when the loop has no speed sensor, the family's
+``sampled_law``, *smooth* saturation of width ``w[0]``, delay line: the valve gets
+the value of ``d`` samples ago); then one RODAS3 step of length ``h`` of the plant
+with ``u_valve`` held (the same scheme and elimination as `ehopt.sim.shooting`). Every step of a
 sample interval has ``flag = 0`` but the first, so a grid may split an
 interval into steps of any lengths (the NLP puts its free crossing times
 t10 and t90 on grid nodes inside their intervals).
@@ -28,13 +31,16 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
+from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
-from ehopt.model.params import Params
-from ehopt.model.servo import STATE_SCALE, param_symbols, servo_model
+from ehopt.model.families import ROTARY
+from ehopt.model.family import Family
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.sim.shooting import (
     _RODAS3,
     N_SYM,
@@ -54,85 +60,111 @@ __all__ = [
     "state_size",
 ]
 
-SCALE = STATE_SCALE["flow"]
-N_P = len(Params.names())
 
-
-def state_size(delay_samples: int) -> int:
+def state_size(delay_samples: int, family: Family = ROTARY, difference: bool = False) -> int:
     """Length of the carried (order-0) state for a delay of ``delay_samples``."""
-    return 6 + delay_samples
+    return family.n_states + 2 + delay_samples + (1 if difference else 0)
 
 
-def _symbols(d: int):
-    za = ca.SX.sym("za", state_size(d))
-    h, flag, amp, kp, kd, alpha = (ca.SX.sym(n) for n in ("h", "flag", "amp", "kp", "kd", "a"))
-    p, w = ca.SX.sym("p", N_P), ca.SX.sym("w", 4)
+def _symbols(family: Family, d: int, difference: bool):
+    za = ca.SX.sym("za", state_size(d, family, difference))
+    h, flag, amp, kp, kd = (ca.SX.sym(n) for n in ("h", "flag", "amp", "kp", "kd"))
+    # the filter coefficient, and 1/Ts with a position-difference speed
+    alpha = ca.SX.sym("a", 2) if difference else ca.SX.sym("a")
+    p, w = ca.SX.sym("p", len(family.params_type.names())), ca.SX.sym("w", 4)
     return za, h, flag, amp, kp, kd, alpha, p, w
 
 
-def _plant_rhs() -> tuple[ca.Function, ca.Function]:
+def _plant_rhs(family: Family) -> tuple[ca.Function, ca.Function]:
     """``f(z, u, p, w) -> dz/dt`` of the smooth plant on scaled states (u held [V]), and df/dz."""
-    z, u, p, w = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("p", N_P), ca.SX.sym("w", 4)
-    model = servo_model("flow", _SymbolicWidths(*(w[i] for i in range(4))))
-    xdot = ca.substitute(
-        model.xdot, ca.vertcat(model.x, model.u, model.t_load), ca.vertcat(z * SCALE, u, 0)
-    )
-    zdot = ca.substitute(xdot, model.p, p) / SCALE
+    n = family.n_states
+    z, u = ca.SX.sym("z", n), ca.SX.sym("u")
+    p, w = ca.SX.sym("p", len(family.params_type.names())), ca.SX.sym("w", 4)
+    scale = family.state_scale
+    model = family.model(_SymbolicWidths(*(w[i] for i in range(4))))
+    inputs, values = ca.vertcat(model.x, model.u), ca.vertcat(z * scale, u)
+    if model.disturbance is not None:  # e.g. the rotary servo's load torque: none in closed loop
+        inputs, values = ca.vertcat(inputs, model.disturbance), ca.vertcat(values, 0)
+    xdot = ca.substitute(model.xdot, inputs, values)
+    zdot = ca.substitute(xdot, model.p, p) / scale
     jac = ca.densify(ca.jacobian(zdot, z))
     return ca.Function("f_hold", [z, u, p, w], [zdot]), ca.Function("j_hold", [z, u, p, w], [jac])
 
 
-def _update_expr(za, flag, amp, kp, kd, alpha, p, w, d: int):
+def _update_expr(family: Family, za, flag, amp, kp, kd, alpha, p, w, d: int, difference: bool):
     """The controller sample at the start of a step (identity when ``flag = 0``)."""
-    P = param_symbols(p)
-    z, y_f = za[:4], za[5]
-    line = [za[6 + i] for i in range(d)]
-    theta_load = z[0] * SCALE[0] / P["n"]
-    omega = z[1] * SCALE[1]
-    y_new = y_f + alpha * (omega / SCALE[1] - y_f)
-    e1 = P["Ks"] * amp - P["Ks"] * theta_load
-    e2 = -P["Kt"] * y_new * SCALE[1]
-    u = nl.saturation_smooth(P["Ka"] * (kp * e1 + kd * e2), P["u_max"], w[0])
+    n = family.n_states
+    P = family.symbols(p)
+    scale = family.state_scale
+    v_scale = family.speed.quantity.scale
+    z, y_f = za[:n], za[n + 1]
+    line = [za[n + 2 + i] for i in range(d)]
+    x = z * scale
+    position = family.position_of(x, P)
+    if difference:
+        y_prev = za[n + 2 + d]
+        speed = (position - y_prev) * alpha[1]
+        a = alpha[0]
+    else:
+        speed = family.speed_of(x, P)
+        a = alpha
+    y_new = y_f + a * (speed / v_scale - y_f)
+    origin = family.reference_origin(P)
+    r = amp if isinstance(origin, (int, float)) and origin == 0 else origin + amp
+    if "Ka" in P:
+        # the paper's law in the family's units, u = Ka (Kp e1 + Kd e2), written on the
+        # scaled filter state as the rotary servo's committed designs were computed
+        e1 = P[family.position.gain] * r - P[family.position.gain] * position
+        e2 = -P[family.speed.gain] * y_new * v_scale
+        law = P["Ka"] * (kp * e1 + kd * e2)
+    else:  # a family with a law of its own
+        law = family.sampled_law(SimpleNamespace(**P), kp, kd, r, position, y_new * v_scale)
+    u = nl.saturation_smooth(law, P[family.saturation], w[0])
     if d:
         valve_new, line_new = line[0], [*line[1:], u]
     else:
         valve_new, line_new = u, []
-    updated = ca.vertcat(z, valve_new, y_new, *line_new)
+    tail = [position] if difference else []
+    updated = ca.vertcat(z, valve_new, y_new, *line_new, *tail)
     return flag * updated + (1 - flag) * za
 
 
-def _step_expr(za, h, flag, amp, kp, kd, alpha, p, w, d: int):
-    za = _update_expr(za, flag, amp, kp, kd, alpha, p, w, d)
-    f_hold, j_hold = _plant_rhs()
-    z, u = za[:4], za[4]
+def _step_expr(family: Family, za, h, flag, amp, kp, kd, alpha, p, w, d: int, difference: bool):
+    n = family.n_states
+    za = _update_expr(family, za, flag, amp, kp, kd, alpha, p, w, d, difference)
+    f_hold, j_hold = _plant_rhs(family)
+    z, u = za[:n], za[n]
 
     def f(zz, uu):
         return f_hold(zz, uu, p, w)
 
     tab = _RODAS3
     jac = j_hold(z, u, p, w)
-    M = ca.SX.eye(4) / (tab["gamma"] * h) - jac
+    M = ca.SX.eye(n) / (tab["gamma"] * h) - jac
     stages: list[ca.SX] = []
     for i in range(4):
-        zi, corr = z, ca.SX.zeros(4)
+        zi, corr = z, ca.SX.zeros(n)
         for j in range(i):
             zi = zi + tab["a"][i][j] * stages[j]
             corr = corr + tab["c"][i][j] / h * stages[j]
         stages.append(_solve_no_pivot(M, f(zi, u) + corr))
-    z_next = z + sum((tab["m"][i] * stages[i] for i in range(4)), ca.SX.zeros(4))
-    return ca.vertcat(z_next, za[4:])
+    z_next = z + sum((tab["m"][i] * stages[i] for i in range(4)), ca.SX.zeros(n))
+    return ca.vertcat(z_next, za[n:])
 
 
-def _build_functions(d: int) -> dict[str, ca.Function]:
+def _build_functions(family: Family, d: int, difference: bool) -> dict[str, ca.Function]:
     """The step and its first- and second-order sensitivity versions, for delay ``d``."""
-    za, h, flag, amp, kp, kd, alpha, p, w = _symbols(d)
-    na = state_size(d)
+    za, h, flag, amp, kp, kd, alpha, p, w = _symbols(family, d, difference)
+    na = state_size(d, family, difference)
     ins = [h, flag, amp, kp, kd, alpha, p, w]
     names = ["h", "flag", "amp", "kp", "kd", "alpha", "p", "w"]
+    # the rotary servo's libraries keep their names (and cache entries)
+    pre = "zoh" if family is ROTARY else f"zoh_{family.name}"
+    pre += "_diff" if difference else ""
     step = ca.Function(
-        f"zoh_step_d{d}",
+        f"{pre}_step_d{d}",
         [za, *ins],
-        [_step_expr(za, h, flag, amp, kp, kd, alpha, p, w, d)],
+        [_step_expr(family, za, h, flag, amp, kp, kd, alpha, p, w, d, difference)],
         ["za", *names],
         ["za_next"],
     )
@@ -156,7 +188,7 @@ def _build_functions(d: int) -> dict[str, ca.Function]:
         at_zero = taylor(ca.DM.zeros(N_THETA), *carried, dh, *ins)
         flat = ca.vertcat(*[ca.vec(v) for v in carried])
         funcs[f"sens{order}"] = ca.Function(
-            f"zoh_sens{order}_d{d}",
+            f"{pre}_sens{order}_d{d}",
             [flat, h, dh, flag, amp, kp, kd, alpha, p, w],
             [ca.vertcat(*[ca.vec(v) for v in at_zero])],
             ["za", "h", "dh", "flag", "amp", "kp", "kd", "alpha", "p", "w"],
@@ -172,6 +204,8 @@ class SampledShooter:
     Attributes
     ----------
     delay_samples : d; compiled : whether the functions run as compiled C
+    family : the servo family; difference : the speed is the difference of the sampled
+        position (``alpha`` is then ``[a, 1/Ts]``), not a speed sensor's reading
     functions : ``step`` ``(za, h, flag, amp, kp, kd, alpha, p, w) -> za_next``;
         ``sens1`` / ``sens2`` ``(za, h, dh, flag, amp, kp, kd, alpha, p, w) -> za_next``
         with ``za = [z; vec(S); (vec(Q))]``, ``S = dza/dtheta`` (na x 4), ``Q`` (na x 10)
@@ -182,21 +216,45 @@ class SampledShooter:
     compiled: bool
     functions: dict[str, ca.Function]
     build_info: dict
+    family: Family = ROTARY
+    difference: bool = False
     _maps: dict = field(default_factory=dict, repr=False)
 
     @property
     def n_states(self) -> int:
-        return state_size(self.delay_samples)
+        return state_size(self.delay_samples, self.family, self.difference)
+
+    @property
+    def scale(self) -> np.ndarray:
+        """Plant state scales (n,)."""
+        return self.family.state_scale
 
     def state_size(self, order: int) -> int:
         """Length of the carried state for sensitivity order 0, 1 or 2."""
         na = self.n_states
         return {0: na, 1: na * (1 + N_THETA), 2: na * (1 + N_THETA + N_SYM)}[order]
 
-    def rows(self, order: int, a: int) -> int:
-        """Row of ``d z[0] / d theta_a`` (order 1) or of the pair ``a`` (order 2) in za."""
+    def rows(self, order: int, a: int, state: int = 0) -> int:
+        """Row of ``d z[state] / d theta_a`` (order 1) or of the pair ``a`` (order 2) in za."""
         na = self.n_states
-        return na + na * a if order == 1 else na + na * N_THETA + na * a
+        return na + na * a + state if order == 1 else na + na * N_THETA + na * a + state
+
+    def sensitivity_rows(self, state: int, order: int) -> list[int]:
+        """Rows of ``d z[state]/d theta_a`` (order 1, per a) or over `PAIRS` (order 2)."""
+        count = N_THETA if order == 1 else len(PAIRS)
+        return [self.rows(order, a, state) for a in range(count)]
+
+    def start(self, params: ParamSet, order: int = 0) -> np.ndarray:
+        """Carried start state at rest at the reference origin, (state_size(order),)."""
+        family = self.family
+        n = family.n_states
+        origin = float(family.reference_origin(params))
+        x0 = np.asarray(family.rest_state(params, origin), float)
+        za = np.zeros(self.state_size(order))
+        za[:n] = x0 / family.state_scale
+        if self.difference:  # the previous reading starts at the first one (at rest)
+            za[self.n_states - 1] = float(family.position_of(x0, params))
+        return za
 
     def trajectory(self, order: int, n_steps: int) -> ca.Function:
         """``mapaccum`` of the order-``order`` step over ``n_steps`` steps (cached).
@@ -210,11 +268,23 @@ class SampledShooter:
         return self._maps[key]
 
 
+def sampled_shooter(
+    delay_samples: int, jit: bool = True, family: Family = ROTARY, difference: bool = False
+) -> SampledShooter:
+    """Build (and with ``jit`` compile, cached on disk) the functions for delay ``d``.
+
+    ``family``: the servo family (default the rotary servo); ``difference``: the loop
+    has no speed sensor and differentiates the sampled position.
+    """
+    return _sampled_shooter(delay_samples, jit, family, difference)
+
+
 @lru_cache(maxsize=8)
-def sampled_shooter(delay_samples: int, jit: bool = True) -> SampledShooter:
-    """Build (and with ``jit`` compile, cached on disk) the functions for delay ``d``."""
+def _sampled_shooter(delay_samples: int, jit: bool, family: Family, difference: bool):
+    if family.sampled_law is None:
+        raise ValueError(f"the {family.name} family states no sampled_law")
     wall = time.perf_counter()
-    funcs = _build_functions(delay_samples)
+    funcs = _build_functions(family, delay_samples, difference)
     info: dict = {"build_time_s": time.perf_counter() - wall, "jit_requested": jit}
     compiled = False
     if jit:
@@ -225,7 +295,7 @@ def sampled_shooter(delay_samples: int, jit: bool = True) -> SampledShooter:
         info["compile"] = notes
         info["compile_time_s"] = sum(n["compile_time_s"] for n in notes.values())
         funcs = out if compiled else funcs
-    return SampledShooter(delay_samples, compiled, funcs, info)
+    return SampledShooter(delay_samples, compiled, funcs, info, family, difference)
 
 
 def sampled_grid(ts: float, t_final: float, h_max: float) -> tuple[np.ndarray, np.ndarray]:
@@ -239,7 +309,7 @@ def sampled_grid(ts: float, t_final: float, h_max: float) -> tuple[np.ndarray, n
 
 
 def simulate_smooth_sampled(
-    params: Params,
+    params: ParamSet,
     kp: float,
     kd: float,
     amplitude: float,
@@ -251,15 +321,22 @@ def simulate_smooth_sampled(
     *,
     h_max: float = 1e-3,
     jit: bool = False,
+    difference: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Step response from rest of the smooth sampled loop: times (n+1,) and theta_load (n+1,)."""
-    sh = sampled_shooter(delay_samples, jit)
+    """Step response from rest of the smooth sampled loop: times (n+1,) and the load
+    position relative to the reference origin (n+1,) [position unit]."""
+    family = family_of(params)
+    sh = sampled_shooter(delay_samples, jit, family, difference)
     h, flag = sampled_grid(ts, t_final, h_max)
     p, w = params.to_vector(), widths_vector(smoothing)
-    za0 = np.zeros(sh.n_states)
+    za0 = sh.start(params)
+    a = np.array([alpha, 1.0 / ts]) if difference else alpha
     Z = np.asarray(
-        sh.trajectory(0, len(h))(za0, h[None, :], flag[None, :], amplitude, kp, kd, alpha, p, w)
+        sh.trajectory(0, len(h))(za0, h[None, :], flag[None, :], amplitude, kp, kd, a, p, w)
     )
     t = np.concatenate([[0.0], np.cumsum(h)])
-    theta = np.concatenate([[0.0], Z[0] * SCALE[0] / params.n])
-    return t, theta
+    n = family.n_states
+    x = np.hstack([za0[:n, None], Z[:n]]).T * family.state_scale
+    origin = float(family.reference_origin(params))
+    position = np.asarray(family.position_of(x, params), float)
+    return t, position - origin if origin else position

@@ -18,9 +18,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import minimize
 
-from ehopt.linear.linearization import loop_margins
-from ehopt.model.servo import Smoothing
-from ehopt.sim.shooting import SCALE, shooter, widths_vector
+from ehopt.linear.loop import rest_margins
+from ehopt.model.family import Smoothing
+from ehopt.model.presets import family_of
+from ehopt.sim.shooting import position_readout, rest_start, shooter, widths_vector
 from ehopt.tuning.gains import Scenario, TuneOptions, kp_lower_bound
 
 __all__ = [
@@ -73,7 +74,7 @@ def penalised_objective(
     scenarios, options: TuneOptions, smoothing: Smoothing, h: float = 5e-4
 ):  # fmt: skip
     """``f(kp, kd) -> (objective [s], worst rise [s], violation)`` on the smooth model."""
-    sh = shooter(options.scheme, options.jit)
+    sh = shooter(options.scheme, options.jit, family=family_of(scenarios[0].params))
     w = widths_vector(smoothing)
     kp_min = kp_lower_bound(scenarios, options.final_error_pct)
     fe = options.final_error_pct / 100
@@ -86,8 +87,12 @@ def penalised_objective(
     def f(kp: float, kd: float) -> tuple[float, float, float]:
         worst, viol = 0.0, 0.0
         for sc, (traj, hs, t) in zip(scenarios, grids, strict=True):
-            z = np.asarray(traj(np.zeros(4), hs, sc.amplitude, kp, kd, sc.params.to_vector(), w))
-            y = z[0] * SCALE[0] / (sc.params.n * sc.amplitude)
+            za0 = rest_start(sc.params, sh)
+            z = np.asarray(traj(za0, hs, sc.amplitude, kp, kd, sc.params.to_vector(), w))
+            k, scale_k, divisor = position_readout(sc.params)
+            y = z[k] * scale_k / (divisor * sc.amplitude)
+            origin = float(sh.family.reference_origin(sc.params))
+            y = y - origin / sc.amplitude if origin else y
             if not np.all(np.isfinite(y)):
                 return math.inf, math.inf, math.inf
             t10, t90 = _crossing(t, y, 0.1), _crossing(t, y, 0.9)
@@ -99,7 +104,7 @@ def penalised_objective(
             viol += max(0.0, float(np.max(y)) - top) + max(0.0, (1 - fe) - float(y[-1]))
         viol += max(0.0, kp_min - kp) / kp_min
         if options.phase_margin_deg is not None:
-            pm = min(loop_margins(q, kp, kd).phase_margin_deg for q in _param_sets(scenarios))
+            pm = min(rest_margins(q, kp, kd)["phase_margin_deg"] for q in _param_sets(scenarios))
             pm = pm if math.isfinite(pm) else 180.0
             viol += max(0.0, options.phase_margin_deg - pm) / options.phase_margin_deg
         return worst + PENALTY * viol, worst, viol
@@ -140,7 +145,9 @@ def nelder_mead_gains(
     maxfev : evaluation budget
     """
     options = options or TuneOptions()
-    smoothing = smoothing or Smoothing().scaled(options.width_factors[-1])
+    smoothing = smoothing or family_of(scenarios[0].params).default_smoothing.scaled(
+        options.width_factors[-1]
+    )
     f = penalised_objective(tuple(scenarios), options, smoothing, h)
     wall = time.perf_counter()
 
@@ -222,7 +229,9 @@ def nelder_mead_to_target(
     """
     if not (target_max_rise_s > 0 and math.isfinite(target_max_rise_s)):
         raise ValueError(f"target_max_rise_s = {target_max_rise_s}: must be positive and finite")
-    smoothing = smoothing or Smoothing().scaled(options.width_factors[-1])
+    smoothing = smoothing or family_of(scenarios[0].params).default_smoothing.scaled(
+        options.width_factors[-1]
+    )
     f = penalised_objective(tuple(scenarios), options, smoothing, h)
     limit = target_max_rise_s * (1 + rel_tol)
     rng = np.random.default_rng(seed)

@@ -21,7 +21,20 @@ def _label(design: dict) -> str:
     return f"{design['label']} Kp = {design['kp']:.4g}, Kd = {design['kd']:.4g}{tag}"
 
 
-def response_figure(scenarios: Sequence[dict], designs: Sequence[dict], limits: Sequence) -> Figure:
+def _response(run, origin: float, factor: float) -> np.ndarray:
+    """A run's load position relative to the reference origin, in display units."""
+    pos = getattr(run, "position", None)
+    pos = run.theta_load if pos is None else pos
+    return (np.asarray(pos) - origin) * factor if (origin or factor != 1.0) else pos
+
+
+def response_figure(
+    scenarios: Sequence[dict],
+    designs: Sequence[dict],
+    limits: Sequence,
+    family=None,
+    origin: float = 0.0,
+) -> Figure:
     """One axes per scenario: load angle of each design (exact plant) and the time-optimal limit.
 
     Parameters
@@ -30,7 +43,15 @@ def response_figure(scenarios: Sequence[dict], designs: Sequence[dict], limits: 
     designs : dicts with ``label``, ``kp``, ``kd``, ``success`` and ``runs`` (a
         `SimResult` per scenario, exact plant) and optionally ``smooth`` (per scenario)
     limits : per scenario a `TimeOptimalResult` or None
+    family : the servo family (axis names and display units; default the rotary servo's
+        load angle in rad); origin : its reference origin [position unit]
     """
+    q = None if family is None else family.position.quantity
+    factor = 1.0 if q is None else q.display_factor
+    unit = "rad" if q is None else q.shown_unit
+    name = "θ_load" if q is None or q.name == "theta_load" else q.name
+    if origin:
+        name = f"{name} - {name}_0"
     n = len(scenarios)
     fig, axes = new_figure(n, 1, size=(7.4, 2.9 * n), sharex=False)
     with styled():
@@ -39,22 +60,22 @@ def response_figure(scenarios: Sequence[dict], designs: Sequence[dict], limits: 
             A = sc["amplitude"]
             for j, d in enumerate(designs):
                 r = d["runs"][i]
-                ax.plot(r.t, r.theta_load, color=_color(j), label=_label(d))
+                ax.plot(r.t, _response(r, origin, factor), color=_color(j), label=_label(d))
                 if d.get("smooth"):
                     s = d["smooth"][i]
-                    ax.plot(s.t, s.theta_load, color=_color(j), ls=":", lw=1.0,
+                    ax.plot(s.t, _response(s, origin, factor), color=_color(j), ls=":", lw=1.0,
                             label=f"{d['label']} smooth model (NLP)")  # fmt: skip
             lim = limits[i] if limits else None
             if lim is not None and lim.success:
                 label = f"time-optimal limit (rise {lim.rise_time_s * 1e3:.1f} ms)"
-                ax.plot(lim.t, lim.theta_load, color="C2", lw=1.4, label=label)
-            ax.axhline(A, color="black", ls="--", lw=1.0, label="reference")
+                ax.plot(lim.t, _response(lim, origin, factor), color="C2", lw=1.4, label=label)
+            ax.axhline(A * factor, color="black", ls="--", lw=1.0, label="reference")
             for level in (0.1, 0.9):
-                ax.axhline(level * A, color="grey", ls=":", lw=0.7)
+                ax.axhline(level * A * factor, color="grey", ls=":", lw=0.7)
             t_end = max(d["runs"][i].t[-1] for d in designs)
             ax.set_xlim(0, min(t_end, 0.6))
-            ax.set_ylabel("θ_load [rad]")
-            ax.set_title(f"{sc['name']}: step {A:+g} rad (exact plant)")
+            ax.set_ylabel(f"{name} [{unit}]")
+            ax.set_title(f"{sc['name']}: step {A * factor:+g} {unit} (exact plant)")
             ax.legend(loc="lower right" if A > 0 else "upper right", fontsize=7)
         axes[-1, 0].set_xlabel("t [s]")
     return fig

@@ -39,13 +39,12 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ehopt.linear.linearization import loop_margins
+from ehopt.linear.loop import rest_margins
 from ehopt.model.implementation import Implementation
-from ehopt.model.servo import Smoothing
+from ehopt.model.presets import family_of
 from ehopt.progress import Progress
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.sampled_shooting import (
-    SCALE,
     SampledShooter,
     sampled_shooter,
     simulate_smooth_sampled,
@@ -77,6 +76,20 @@ def filter_coefficient(implementation: Implementation) -> float:
     """``a = 1 - exp(-Ts/tau_f)`` of the speed filter (1: no filter)."""
     tau = implementation.speed_filter_s
     return 1.0 - math.exp(-implementation.sample_time_s / tau) if tau > 0 else 1.0
+
+
+def differentiates(implementation: Implementation) -> bool:
+    """Whether the loop has no speed sensor and differentiates the sampled position."""
+    return getattr(implementation, "speed_source", "sensor") == "position_difference"
+
+
+def _alpha_input(implementation: Implementation):
+    """The shooter's ``alpha`` input: the filter coefficient, with ``1/Ts`` beside it
+    when the speed is the difference of the sampled position."""
+    a = filter_coefficient(implementation)
+    if differentiates(implementation):
+        return np.array([a, 1.0 / implementation.sample_time_s])
+    return a
 
 
 def delay_time(implementation: Implementation) -> float:
@@ -178,13 +191,14 @@ class SampledTuningProblem(TuningProblem):
         self.nominal_scenarios = (
             len(scenarios) if nominal_scenarios is None else int(nominal_scenarios)
         )
-        self.alpha = filter_coefficient(implementation)
+        self.alpha = _alpha_input(implementation)
         self._steps = [mesh.steps() for mesh in meshes]  # before super(): _y_rows reads it
         super().__init__(
             scenarios, options, sh, meshes, widths, p_only, final_error, kp_min, pm_params
         )
-        self.s_rows = [sh.rows(1, a) for a in range(4)]
-        self.q_rows = [sh.rows(2, k) for k in range(len(PAIRS))]
+        k = self.readouts[0][0]
+        self.s_rows = [sh.rows(1, a, k) for a in range(4)]
+        self.q_rows = [sh.rows(2, j, k) for j in range(len(PAIRS))]
 
     # --- variables and rows -------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -240,7 +254,7 @@ class SampledTuningProblem(TuningProblem):
         theta = ca.mtimes(ca.DM(self.P[s]), self.v)
         kp, kd = theta[0], theta[1]
         p, w = ca.DM(sc.params.to_vector()), ca.DM(self.widths)
-        za0 = ca.DM.zeros(self.sh.state_size(order))
+        za0 = ca.DM(self.sh.start(sc.params, order))
         fn = self.sh.trajectory(order, len(h))
         dh = [] if order == 0 else [ca.DM.zeros(4, len(h))]
         return fn(za0, ca.DM(h).T, *dh, ca.DM(flag).T, sc.amplitude, kp, kd, self.alpha, p, w)
@@ -291,11 +305,17 @@ class SampledTuningProblem(TuningProblem):
         H = ca.MX.zeros(self.n_v, self.n_v)
         offset, c0 = 0, self.row_offsets["crossing"]
         for s, (idx, _, _, _) in enumerate(self.y_rows):
-            c = SCALE[0] / (self.scenarios[s].params.n * self.scenarios[s].amplitude)
+            sc = self.scenarios[s]
+            k, scale_k, divisor = self.readouts[s]
+            c = scale_k / (divisor * sc.amplitude)
+            # y = (position - origin)/amplitude; the rotary servo's origin is 0
+            shift = float(self.sh.family.reference_origin(sc.params)) / sc.amplitude
             Ps = ca.DM(self.P[s])
             Z0, Z1, Z2 = (self._grid(s, order) for order in (0, 1, 2))
-            y0 = c * Z0[0, :]
-            y1, S = c * Z1[0, :], c * Z1[self.s_rows, :]
+            y0, y1 = c * Z0[k, :], c * Z1[k, :]
+            if shift:
+                y0, y1 = y0 - shift, y1 - shift
+            S = c * Z1[self.s_rows, :]
             Q = c * Z2[self.q_rows, :]
             g0.append(y0[0, idx].T)
             g1.append(y1[0, idx].T)
@@ -343,9 +363,13 @@ class SampledTuningProblem(TuningProblem):
         """First 10 % and 90 % crossings of the main grid at the point x, per scenario [s]."""
         out = []
         for s, sc in enumerate(self.scenarios):
-            Z = np.asarray(ca.Function("z", [self.v], [self._grid(s, 0)[0, :]])(x)).ravel()
+            k, scale_k, divisor = self.readouts[s]
+            Z = np.asarray(ca.Function("z", [self.v], [self._grid(s, 0)[k, :]])(x)).ravel()
             t = np.concatenate([[0.0], self.grid_times(s, x)])
-            y = np.concatenate([[0.0], Z]) * SCALE[0] / (sc.params.n * sc.amplitude)
+            z0 = float(self.sh.start(sc.params)[k])
+            y = np.concatenate([[z0], Z]) * scale_k / (divisor * sc.amplitude)
+            shift = float(self.sh.family.reference_origin(sc.params)) / sc.amplitude
+            y = y - shift if shift else y
             m = step_metrics(t, y, 1.0)
             out.append((m.t10_s, m.t90_s) if m.rose else None)
         return out
@@ -375,6 +399,7 @@ def _initial_times(scenarios, kp, kd, smoothing, implementation, h_max):
             filter_coefficient(imp),
             h_max=h_max,
             jit=True,
+            difference=differentiates(imp),
         )
         m = step_metrics(t, th, sc.amplitude)
         if not m.rose:
@@ -435,14 +460,20 @@ def solve_sampled_gains(
                 f"scenario {sc.name!r}: t_final = {sc.t_final} s is not a multiple of Ts = {ts} s"
             )
     wall = time.perf_counter()
-    sh = sampled_shooter(implementation.delay_samples, options.jit)
+    families = {family_of(sc.params).name: family_of(sc.params) for sc in scenarios}
+    if len(families) != 1:
+        raise ValueError(f"the scenarios mix servo families: {sorted(families)}")
+    family = next(iter(families.values()))
+    sh = sampled_shooter(
+        implementation.delay_samples, options.jit, family, differentiates(implementation)
+    )
     setup = {
         "scheme": "rodas3, zero-order hold, sampled PD update",
         "compiled": sh.compiled,
         "shooter_time_s": time.perf_counter() - wall,
         "h_max_s": h_max,
     }
-    base = Smoothing()
+    base = family.default_smoothing
     n_fe = len(scenarios) if nominal_scenarios is None else nominal_scenarios
     kp_min = kp_lower_bound(scenarios[:n_fe], options.final_error_pct) if n_fe else KP_MIN
     kp_min = max(kp_min, KP_MIN)
@@ -486,7 +517,7 @@ def solve_sampled_gains(
             if x is None:
                 crossovers = []
                 for params in problem.pm_sets:
-                    wc = loop_margins(params, kp, kd).gain_crossover_rad_s
+                    wc = rest_margins(params, kp, kd)["gain_crossover_rad_s"]
                     crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
                 t_pairs = [(t10, t90 - t10) for t10, t90 in times]
                 x = problem.pack(kp, kd, t_pairs, crossovers)

@@ -480,7 +480,9 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
                 "runs": list(dep.design.runs),
             }
         )
-    figures["step_responses"] = response_figure(sc_rows, designs, limits)
+    family = family_of(study.base)
+    origin = float(family.reference_origin(study.base))
+    figures["step_responses"] = response_figure(sc_rows, designs, limits, family, origin)
     figures["control_signals"] = control_figure(sc_rows, designs, limits)
     if dep is not None and dep.tradeoff:
         figures["sample_time_tradeoff"] = tradeoff_figure(dep.tradeoff, limits, pd_block)
