@@ -274,6 +274,7 @@ class Family:
         servo, at rest, stays stuck for good against its Coulomb friction (the final
         error of a P/PD loop is then at most ``stall_voltage / (|Ka| Kp Ks)``); None:
         no bound stated (taken as 0)
+    moving_part : what moves against the friction, in words ("motor", "piston")
     slew_speed : ``(params, direction) -> speed`` [position unit/s], an upper bound of the
         load speed at full drive in direction +1 / -1 with no load to help it (what a
         study checks its horizons against: a 10-90 % rise takes at least
@@ -304,6 +305,7 @@ class Family:
     sampled_law: Callable[..., float] | None = None
     stall_voltage: Callable[[ParamSet], float] | None = None
     slew_speed: Callable[[ParamSet, int], float] | None = None
+    moving_part: str = "load"
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""

@@ -18,7 +18,7 @@ from ehopt.model.families import FAMILIES
 from ehopt.model.family import Family
 from ehopt.model.paramset import ParameterError, ParamSet, params_from_mapping
 
-__all__ = ["family_of", "list_presets", "load_preset", "params_from_preset"]
+__all__ = ["family_of", "family_of_table", "list_presets", "load_preset", "params_from_preset"]
 
 DEFAULT_FAMILY = "rotary"
 
@@ -29,6 +29,17 @@ def family_of(params: ParamSet) -> Family:
     if family is None:
         raise ParameterError(f"{type(params).__name__} belongs to no servo family")
     return family
+
+
+def family_of_table(names) -> Family:
+    """The shipped family whose parameter table has exactly these names (a saved summary's
+    ``params`` keys); the rotary servo when none matches (summaries written before
+    families, whose tables were always the rotary servo's)."""
+    names = set(names)
+    for family in FAMILIES.values():
+        if set(family.params_type.names()) == names:
+            return family
+    return FAMILIES[DEFAULT_FAMILY]
 
 
 def params_from_preset(data: dict, origin: str, family: Family | None = None) -> ParamSet:

@@ -26,6 +26,7 @@ from ehopt.report.tune_details import (
     assumptions_of,
     cols,
     design_blocks,
+    family_of_summary,
     landscape_section,
     limit_section,
     limits_by_name,
@@ -36,6 +37,7 @@ from ehopt.report.tune_details import (
     pct,
     provenance_of,
     solver_section,
+    step_unit,
 )
 
 _FIGURE_CAPTIONS = {
@@ -136,7 +138,7 @@ def _findings(s: Mapping) -> Section:
     items += [f"Certification: {r}" for r in pd["certification_reasons"]]
     stall = s["stall"]
     items.append(
-        f"Friction stall: at rest the motor stays stuck while |u| <= "
+        f"Friction stall: at rest the {family_of_summary(s).moving_part} stays stuck while |u| <= "
         f"{min(stall['stall_voltage_V'].values()):.4g} V, so a P/PD loop stops up to "
         f"stall_voltage/(|Ka| Kp Ks) short of the target; the {o['final_error_pct']:g} % "
         f"tolerance needs Kp >= {stall['kp_lower_bound_for_tolerance']:.4g} (a bound in the NLP)."
@@ -250,19 +252,20 @@ def _region(s: Mapping) -> tuple[Section, ...]:
 # ----------------------------------------------------------------------------- design
 
 
-_DESIGN_COLS = cols(
-    "design; scenario; step [rad]; exact rise [s]; limit [s]; rise / limit; "
-    "overshoot [%]; final error [%]; settling [s]; smooth rise [s]; "
-    "NLP rise [s]; exact - smooth rise [s]; passed"
-)
+def _design_cols(unit: str):
+    return cols(
+        f"design; scenario; step [{unit}]; exact rise [s]; limit [s]; rise / limit; "
+        "overshoot [%]; final error [%]; settling [s]; smooth rise [s]; "
+        "NLP rise [s]; exact - smooth rise [s]; passed"
+    )
 
 
-def _design_rows(block: Mapping, limits: Mapping[str, Mapping]) -> list[tuple]:
+def _design_rows(block: Mapping, limits: Mapping[str, Mapping], factor: float = 1.0) -> list:
     return [
         (
             block["label"],
             row["name"],
-            row["amplitude"],
+            row["amplitude"] * factor,
             row["rise_time_s"],
             (limits.get(row["name"]) or {}).get("rise_time_s"),
             row.get("ratio_to_time_optimal"),
@@ -281,7 +284,8 @@ def _design_rows(block: Mapping, limits: Mapping[str, Mapping]) -> list[tuple]:
 def _design(s: Mapping) -> Section:
     limits = limits_by_name(s)
     designs = design_blocks(s)
-    rows = [r for block in designs for r in _design_rows(block, limits)]
+    unit, factor = step_unit(s)
+    rows = [r for block in designs for r in _design_rows(block, limits, factor)]
     notes = []
     p = s.get("p")
     if p is not None and not p["is_design"]:
@@ -310,7 +314,7 @@ def _design(s: Mapping) -> Section:
                 "of the NLP."
             ),
             Table(
-                _DESIGN_COLS,
+                _design_cols(unit),
                 tuple(rows),
                 "; ".join(f"{b['label']}: Kp = {b['kp']:.6g}, Kd = {b['kd']:.6g}" for b in designs)
                 + "; passed = certified on the exact plant",

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from ehopt.report.document import Bullets, Figure, Section, Table, Text
-from ehopt.report.tune_details import limits_by_name, num, pct
+from ehopt.report.tune_details import family_of_summary, limits_by_name, num, pct, step_unit
 
 __all__ = ["deployable_findings", "deployable_section", "overview_section", "tradeoff_section"]
 
@@ -159,10 +159,11 @@ def deployable_section(s: Mapping) -> Section | None:
         if imp["controller"] == "sampled" or key == "controller"
     )
     limits = limits_by_name(s)
+    unit, factor = step_unit(s)
     sc_rows = tuple(
         (
             r["name"],
-            r["amplitude"],
+            r["amplitude"] * factor,
             r["rise_time_s"],
             r.get("ratio_to_time_optimal"),
             (limits.get(r["name"]) or {}).get("rise_time_s"),
@@ -172,10 +173,14 @@ def deployable_section(s: Mapping) -> Section | None:
         )
         for r in d["scenarios"]
     )
+    fam = family_of_summary(s)
+    read = f"{fam.position.quantity.description} and the {fam.speed.quantity.description}"
+    if imp.get("speed_source") == "position_difference":
+        read = f"{fam.position.quantity.description} (the speed is its difference over Ts)"
     blocks = [
         Text(
             "The loop the design is for (design.md, 'Sampled loop'): the converters read the "
-            "load angle and the motor speed at t_k = k Ts with white noise, the PD law "
+            f"{read} at t_k = k Ts with white noise, the PD law "
             "(speed filter, Ka (Kp e1 + Kd e2), saturation) computes u, the output converter "
             "rounds it and it reaches the valve delay_samples later, held until the next."
         ),
@@ -183,7 +188,7 @@ def deployable_section(s: Mapping) -> Section | None:
         Table(
             (
                 "scenario",
-                "step [rad]",
+                f"step [{unit}]",
                 "rise [s]",
                 "rise / limit",
                 "limit [s]",

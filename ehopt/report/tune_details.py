@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+from ehopt.model.presets import family_of_table
 from ehopt.report.document import Bullets, Figure, Section, Table, Text
 from ehopt.report.sections import assumptions_section, parameters_section, provenance_section
 
@@ -26,6 +27,17 @@ def pct(value, digits: int = 3) -> str:
     return "–" if value is None else f"{value:.{digits}g} %"
 
 
+def family_of_summary(s: Mapping):
+    """The servo family of a saved study, from its parameter table's names."""
+    return family_of_table(s["params"])
+
+
+def step_unit(s: Mapping) -> tuple[str, float]:
+    """``(unit, factor)`` the study's steps are shown in (rad; the cylinder's mm)."""
+    q = family_of_summary(s).position.quantity
+    return q.shown_unit, q.display_factor
+
+
 def limits_by_name(s: Mapping) -> dict[str, Mapping]:
     """Time-optimal rows by scenario name (empty when the study skipped the limit)."""
     return {row["name"]: row for row in s.get("time_optimal") or []}
@@ -40,12 +52,13 @@ def design_blocks(s: Mapping) -> list[Mapping]:
 
 def limit_section(s: Mapping) -> Section:
     rows, notes = [], []
+    unit, factor = step_unit(s)
     for row in s.get("time_optimal") or []:
         replay = row.get("exact_open_loop_replay") or {}
         rows.append(
             (
                 row["name"],
-                row["amplitude"],
+                row["amplitude"] * factor,
                 row["rise_time_s"],
                 row["t10_s"],
                 row["t90_s"],
@@ -66,14 +79,15 @@ def limit_section(s: Mapping) -> Section:
         (
             Table(
                 cols(
-                    "scenario; step [rad]; min rise [s]; t10 [s]; t90 [s]; "
+                    f"scenario; step [{unit}]; min rise [s]; t10 [s]; t90 [s]; "
                     "arrival of that trajectory [s]; min arrival at rest [s]; "
                     "slew bound [s]; exact replay rise [s]; status (rise); status (arrival)"
                 ),
                 tuple(rows),
                 "Minimum 10-90 % rise time and minimum time to arrive at rest within ±u_max "
-                "(smooth model, collocation); slew bound = 80 % of the step at the no-load "
-                "flow |Kx| u_max; exact replay = the min-rise drive open loop on the exact plant",
+                "(smooth model); slew bound = 80 % of the step at the largest no-load "
+                "speed at full drive; exact replay = the min-rise drive open loop on the "
+                "exact plant",
             ),
             *([Bullets(tuple(notes))] if notes else []),
         ),

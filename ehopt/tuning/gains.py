@@ -168,6 +168,9 @@ class TuneOptions:
     tie_break : weight of the mean rise time beside the largest one in the objective
         (selects, among gains with the same worst-case rise time, the one that is
         fastest on the other scenarios; 0 for the pure min-max)
+    gain_weight : cost [s per unit gain] of ``Kp + Kd`` beside the rise time: picks the
+        smallest gains where the rise time is flat in them (a step that saturates the
+        valve); 0: none
     kp_initial, kd_initial : starting gains
     kp_max, kd_max : upper bounds on the gains
     mesh : shooting grid; scheme, jit : integrator (see `ehopt.sim.shooting.shooter`)
@@ -182,6 +185,7 @@ class TuneOptions:
     modulus_margin: float | None = None
     width_factors: tuple[float, ...] = (10.0, 1.0, 0.1)
     tie_break: float = 0.0
+    gain_weight: float = 0.0
     kp_initial: float = 3.0
     kd_initial: float = 3.0
     kp_max: float = 100.0

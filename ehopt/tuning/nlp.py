@@ -29,9 +29,10 @@ from ehopt.sim.shooting import N_THETA, PAIRS, position_readout, rest_start
 
 GAIN_SCALE, TIME_SCALE, FREQ_SCALE = 10.0, 0.1, 100.0
 SEGMENT_FRACTION = 0.4  # t10 and the rise each at most this share of t_final
-# frequencies [rad/s] where the modulus margin is imposed: 40 points per decade, so a
-# lightly damped resonance (the cylinder's, zeta ~ 0.05) falls within 3 % of a point
-MODULUS_GRID = np.geomspace(0.1, 1e5, 241)
+# frequencies [rad/s] where the modulus margin is imposed: 200 points per decade (1.2 %
+# apart), fine enough for a lightly damped hydraulic resonance's peak; the rows are
+# quadratic in (kp, kd) and cost little
+MODULUS_GRID = np.geomspace(0.1, 1e5, 1201)
 
 
 def loop_response(params: ParamSet) -> ca.Function:
@@ -224,14 +225,16 @@ class TuningProblem:
         mod, mod_lb, mod_ub = self._modulus_rows()
         return ca.vertcat(*rows, mod), lb + mod_lb, ub + mod_ub
 
-    def _modulus_rows(self, delay_s: float = 0.0):
+    def _modulus_rows(self, delay_s: float = 0.0, speed_path=None):
         """``|1 + L(jw) e^{-jw delay}|^2 >= s_min^2`` on `MODULUS_GRID`, per parameter set.
 
         The modulus margin ``s_min`` (the Nyquist curve's least distance from -1, the
         inverse of the sensitivity peak) bounds the gain margin (``>= 1/(1 - s_min)``)
         and the phase margin (``>= 2 asin(s_min/2)``) at *every* crossing, where the
         phase-margin rows follow one gain crossover only: a lightly damped hydraulic
-        resonance (the cylinder's) can cross again far above it.
+        resonance (the cylinder's) can cross again far above it. ``speed_path``:
+        ``(Re, Im)`` on the grid of what the Kd term reads per unit speed (a sampled
+        loop's filter and position difference; None: the speed itself).
         """
         s_min = getattr(self.options, "modulus_margin", None)
         if s_min is None or not self.mm_sets:
@@ -240,7 +243,14 @@ class TuningProblem:
         w = ca.DM(MODULUS_GRID).T
         rows = []
         for params in self.mm_sets:
-            re, im = loop_response(params).map(MODULUS_GRID.size)(w, kp, kd)
+            fn = loop_response(params).map(MODULUS_GRID.size)
+            if speed_path is None:
+                re, im = fn(w, kp, kd)
+            else:
+                ra, ia = fn(w, kp, 0.0)
+                rb, ib = fn(w, 0.0, kd)
+                hr, hi = (ca.DM(np.asarray(v, float)).T for v in speed_path)
+                re, im = ra + rb * hr - ib * hi, ia + rb * hi + ib * hr
             if delay_s:
                 c, s = np.cos(MODULUS_GRID * delay_s), np.sin(MODULUS_GRID * delay_s)
                 c, s = ca.DM(c).T, ca.DM(s).T
@@ -248,6 +258,14 @@ class TuningProblem:
             rows.append(((1 + re) ** 2 + im**2).T)
         n = MODULUS_GRID.size * len(self.mm_sets)
         return ca.vertcat(*rows), [s_min**2] * n, [np.inf] * n
+
+    def _gain_cost(self):
+        """``gain_weight (Kp + Kd)`` [s]: among gains of the same rise time (a saturated
+        step's plateau), the smallest; 0 (no term) by default."""
+        weight = getattr(self.options, "gain_weight", 0.0)
+        if not weight:
+            return 0
+        return weight * GAIN_SCALE * (self.v[0] + self.v[1])
 
     @property
     def n_modulus(self) -> int:
@@ -300,7 +318,7 @@ class TuningProblem:
         tie = self.options.tie_break * sum(self.v[3 + 2 * s] for s in range(self.n_s)) / self.n_s
         nlp = {
             "x": self.v,
-            "f": TIME_SCALE * (self.v[self.i_zeta] + tie),
+            "f": TIME_SCALE * (self.v[self.i_zeta] + tie) + self._gain_cost(),
             "g": ca.vertcat(*g0, lin_g, marg),
         }
         p = ca.MX.sym("p", 0)

@@ -61,7 +61,14 @@ from ehopt.tuning.gains import (
     kp_lower_bound,
     result_from_solution,
 )
-from ehopt.tuning.nlp import FREQ_SCALE, GAIN_SCALE, TIME_SCALE, TuningProblem, loop_response
+from ehopt.tuning.nlp import (
+    FREQ_SCALE,
+    GAIN_SCALE,
+    MODULUS_GRID,
+    TIME_SCALE,
+    TuningProblem,
+    loop_response,
+)
 
 __all__ = ["SampledMesh", "SampledTuningProblem", "filter_coefficient", "solve_sampled_gains"]
 
@@ -90,6 +97,37 @@ def _alpha_input(implementation: Implementation):
     if differentiates(implementation):
         return np.array([a, 1.0 / implementation.sample_time_s])
     return a
+
+
+def speed_path(implementation: Implementation, w):
+    """``(Re, Im)`` of the speed reading's response to the true speed at ``w`` [rad/s].
+
+    The first-order filter ``y += a (v - y)`` is ``a / (1 - (1 - a) e^{-jwTs})``; a
+    position-difference speed ``(x_k - x_(k-1))/Ts`` adds ``(1 - e^{-jwTs})/(jwTs)``
+    (both 1 at w = 0). ``w`` a number, an array or a CasADi expression; (1, 0) for a
+    speed sensor without filter.
+    """
+    a = filter_coefficient(implementation)
+    diff = differentiates(implementation)
+    lib = ca if isinstance(w, (ca.SX, ca.MX)) else np
+    theta = w * implementation.sample_time_s
+    c, s = lib.cos(theta), lib.sin(theta)
+    re, im = 1.0 + 0.0 * theta, 0.0 * theta
+    if diff:  # (1 - cos + j sin)/(j theta) = (sin - j (1 - cos))/theta, -> 1 at theta -> 0
+        small = (theta * theta) < 1e-12
+        safe = lib.fmax(theta, 1e-9) if lib is ca else np.maximum(theta, 1e-9)
+        re = lib.if_else(small, 1.0, s / safe) if lib is ca else np.where(small, 1.0, s / safe)
+        im = (
+            lib.if_else(small, 0.0, -(1 - c) / safe)
+            if lib is ca
+            else np.where(small, 0.0, -(1 - c) / safe)
+        )
+    if a < 1.0:  # a / ((1 - (1-a) cos) + j (1-a) sin)
+        dr, di = 1 - (1 - a) * c, (1 - a) * s
+        mag = dr * dr + di * di
+        fr, fi = a * dr / mag, -a * di / mag
+        re, im = re * fr - im * fi, re * fi + im * fr
+    return re, im
 
 
 def delay_time(implementation: Implementation) -> float:
@@ -231,15 +269,27 @@ class SampledTuningProblem(TuningProblem):
         """Phase margin of ``L(jw) e^{-jw tau}``, tau = (d + 1/2) Ts (see the module docstring),
         then the modulus margin of the same delayed loop."""
         tau = delay_time(self.implementation)
-        mod, mod_lb, mod_ub = self._modulus_rows(tau)
+        imp = self.implementation
+        filtered = differentiates(imp) or filter_coefficient(imp) < 1.0
+        h = speed_path(imp, MODULUS_GRID) if filtered else None
+        mod, mod_lb, mod_ub = self._modulus_rows(tau, h)
         if not self.pm_sets:
             return mod, mod_lb, mod_ub
         cos_pm = math.cos(math.radians(self.options.phase_margin_deg))
         kp, kd = GAIN_SCALE * self.v[0], GAIN_SCALE * self.v[1]
         rows, lb, ub = [], [], []
+        filtered = (
+            differentiates(self.implementation) or filter_coefficient(self.implementation) < 1.0
+        )
         for j, params in enumerate(self.pm_sets):
             wc = FREQ_SCALE * self.v[self.i_zeta + 1 + j]
-            re0, im0 = loop_response(params)(wc, kp, kd)
+            if filtered:  # the Kd path sees the speed reading, not the speed
+                ra, ia = loop_response(params)(wc, kp, 0.0)
+                rb, ib = loop_response(params)(wc, 0.0, kd)
+                hr, hi = speed_path(self.implementation, wc)
+                re0, im0 = ra + rb * hr - ib * hi, ia + rb * hi + ib * hr
+            else:
+                re0, im0 = loop_response(params)(wc, kp, kd)
             c, s = ca.cos(wc * tau), ca.sin(wc * tau)
             re, im = re0 * c + im0 * s, im0 * c - re0 * s
             rows += [re**2 + im**2 - 1, re + cos_pm, im]
@@ -266,7 +316,8 @@ class SampledTuningProblem(TuningProblem):
             "before10": (-np.inf, 0.1, "first crossing"),
             "before90": (-np.inf, 0.9, "first crossing"),
             "peak": (-np.inf, 1 - o.overshoot_margin_pct / 100, "no overshoot"),
-            "tail": (-np.inf, 1.0, "no overshoot"),
+            # a negative margin (an allowed creep past the target) holds in the tail too
+            "tail": (-np.inf, 1 - min(o.overshoot_margin_pct, 0.0) / 100, "no overshoot"),
         }
         rows = [(i, *bounds[k]) for i, k in enumerate(kinds) if k in bounds]
         if self.final_error and s < self.nominal_scenarios:
@@ -347,7 +398,7 @@ class SampledTuningProblem(TuningProblem):
         tie = self.options.tie_break * sum(self.v[3 + 2 * s] for s in range(self.n_s)) / self.n_s
         nlp = {
             "x": self.v,
-            "f": TIME_SCALE * (self.v[self.i_zeta] + tie),
+            "f": TIME_SCALE * (self.v[self.i_zeta] + tie) + self._gain_cost(),
             "g": ca.vertcat(*g0, lin_g, marg, *cross0),
         }
         p = ca.MX.sym("p", 0)

@@ -182,14 +182,21 @@ def _design(label: str, nlp: NlpResult, cert: Certification, limits, study: Stud
         row["saturated_until_s"] = _saturated_until(r.t, r.u, u_max)
         row["braking_starts_s"] = drive_reversal_time(r.t, r.u)
         rows.append(row)
+    margins = _margins(study.base, nlp.kp, nlp.kd)
+    # a step on the exact plant can look fine while the loop at rest is unstable (a lightly
+    # damped hydraulic mode the saturated step never excites): no design then
+    unstable = margins.get("stable") is False
+    reasons = list(cert.reasons)
+    if unstable:
+        reasons.append("the loop linearised at rest is unstable (closed-loop poles in the RHP)")
     return {
         "label": label,
         "kp": nlp.kp,
         "kd": nlp.kd,
         "success": nlp.success,
-        "is_design": nlp.success and cert.passed,
-        "certified": cert.passed,
-        "certification_reasons": cert.reasons,
+        "is_design": nlp.success and cert.passed and not unstable,
+        "certified": cert.passed and not unstable,
+        "certification_reasons": reasons if unstable else cert.reasons,
         "solver": {
             "status": nlp.status,
             "iterations": nlp.iterations,
@@ -210,7 +217,7 @@ def _design(label: str, nlp: NlpResult, cert: Certification, limits, study: Stud
         },
         "active_constraints": list(nlp.active),
         "scenarios": rows,
-        "margins": _margins(study.base, nlp.kp, nlp.kd),
+        "margins": margins,
     }
 
 
@@ -430,14 +437,16 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
 
     pd_block = _design("PD", pd, cert, limits, study)
     p_block = None if p_nlp is None else _design("P", p_nlp, p_cert, limits, study)
-    passed = pd.success and cert.passed
+    passed = pd_block["is_design"]
     if not pd.success:
         message = (
             f"FAILED: the PD tuning NLP did not converge ({pd.status} after {pd.iterations} "
             f"iterations); last iterate kp = {pd.kp:.6g}, kd = {pd.kd:.6g} is not a design"
         )
-    elif not cert.passed:
-        message = "FAILED certification on the exact plant: " + "; ".join(cert.reasons)
+    elif not pd_block["certified"]:
+        message = "FAILED certification on the exact plant: " + "; ".join(
+            pd_block["certification_reasons"]
+        )
     else:
         message = (
             f"certified: kp = {pd.kp:.6g}, kd = {pd.kd:.6g}; worst exact rise "

@@ -44,6 +44,7 @@ Schema (all keys optional except at least one ``[[scenarios]]`` entry with
 
     [objective]
     tie_break = 0.0                # weight of the mean rise time beside the max (0: min-max)
+    gain_weight = 0.0              # [s] per unit of Kp + Kd: the smallest gains on a plateau
 
     [baselines]
     p_only = true                  # also tune the best P-only design
@@ -185,7 +186,7 @@ _SECTIONS = {
     "margins": {"phase_margin_deg", "modulus_margin"},
     "continuation": {"width_factors"},
     "gains": {"kp_initial", "kd_initial", "kp_max", "kd_max"},
-    "objective": {"tie_break"},
+    "objective": {"tie_break", "gain_weight"},
     "baselines": {"p_only", "time_optimal", "landscape"},
     "confidence_region": set(REGION_KEYS),
     "implementation": None,  # keys checked by ehopt.model.implementation
@@ -469,6 +470,9 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
     tie = _number(
         "objective.tie_break", sections["objective"].get("tie_break", 0.0), nonnegative=True
     )
+    gain_weight = _number(
+        "objective.gain_weight", sections["objective"].get("gain_weight", 0.0), nonnegative=True
+    )
 
     scen_tuples = [
         (sp.name, base.with_(**sp.changes) if sp.changes else base, sp.amplitude, sp.t_final)
@@ -490,6 +494,7 @@ def _parse(data: dict, source: str, base_dir: Path | None) -> Study:
         modulus_margin=mm,
         width_factors=factors,
         tie_break=tie,
+        gain_weight=gain_weight,
         kp_initial=kp0,
         kd_initial=kd0,
         kp_max=kp_max,

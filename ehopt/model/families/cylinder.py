@@ -386,4 +386,5 @@ CYLINDER = Family(
     rest_frequency=hydraulic_frequency,
     stall_voltage=stall_voltage,
     slew_speed=slew_speed,
+    moving_part="piston",
 )

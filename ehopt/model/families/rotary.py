@@ -113,6 +113,7 @@ ROTARY = Family(
     sampled_law=_sampled_law,
     stall_voltage=stall_voltage,
     slew_speed=slew_speed,
+    moving_part="motor",
     operating_points=lambda p: {
         "rest": OperatingPointSpec("at rest, no load pressure, valve at null", 0.0)
     },
