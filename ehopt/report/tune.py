@@ -137,12 +137,23 @@ def _findings(s: Mapping) -> Section:
         )
     items += [f"Certification: {r}" for r in pd["certification_reasons"]]
     stall = s["stall"]
-    items.append(
-        f"Friction stall: at rest the {family_of_summary(s).moving_part} stays stuck while |u| <= "
-        f"{min(stall['stall_voltage_V'].values()):.4g} V, so a P/PD loop stops up to "
-        f"stall_voltage/(|Ka| Kp Ks) short of the target; the {o['final_error_pct']:g} % "
-        f"tolerance needs Kp >= {stall['kp_lower_bound_for_tolerance']:.4g} (a bound in the NLP)."
-    )
+    v_stall = min(stall["stall_voltage_V"].values())
+    part = family_of_summary(s).moving_part
+    if v_stall > 0:
+        items.append(
+            f"Friction stall: at rest the {part} stays stuck while |u| <= "
+            f"{v_stall:.4g} V, so a P/PD loop stops up to "
+            f"stall_voltage/(|Ka| Kp Ks) short of the target; the {o['final_error_pct']:g} % "
+            f"tolerance needs Kp >= {stall['kp_lower_bound_for_tolerance']:.4g} "
+            "(a bound in the NLP)."
+        )
+    else:
+        items.append(
+            f"Friction stall: the {part} has no static stall band (any valve opening breaks "
+            "it away in the end), so the NLP has no stall bound on Kp; the final errors "
+            "above are the exact plant's at t_final, stuck by stiction while the pressures "
+            "build."
+        )
     items.append(f"PD margins (linearised at rest): {_margins_text(s['margins']['pd'])}.")
     p_text = _p_finding(s)
     if p_text:

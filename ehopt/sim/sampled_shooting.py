@@ -49,6 +49,7 @@ from ehopt.sim.shooting import (
     _compile,
     _solve_no_pivot,
     _SymbolicWidths,
+    compile_flags,
     widths_vector,
 )
 
@@ -290,7 +291,7 @@ def _sampled_shooter(delay_samples: int, jit: bool, family: Family, difference: 
     if jit:
         out, notes = {}, {}
         for name, fn in funcs.items():
-            out[name], notes[name] = _compile(fn, ("-O1",))
+            out[name], notes[name] = _compile(fn, compile_flags(fn, ("-O1",)))
         compiled = all(n["compiled"] for n in notes.values())
         info["compile"] = notes
         info["compile_time_s"] = sum(n["compile_time_s"] for n in notes.values())

@@ -250,6 +250,21 @@ def _cache_dir() -> Path:
     return (base if os.environ.get("EHOPT_CACHE") else base / "ehopt") / "jit"
 
 
+# GCC's -O1 takes minutes on one function of ~1e5 instructions (the cylinder's second-
+# order step: 176 s, against 14 s at -O0, measured on the 2-core machine) for a 3x faster
+# evaluation; above this size an -O1 request compiles at -O0 (the rotary servo's
+# functions, 4.4e4 instructions at most, keep -O1)
+LARGE_FUNCTION = 60_000
+
+
+def compile_flags(fn: ca.Function, flags: tuple[str, ...]) -> tuple[str, ...]:
+    """The flags ``fn`` is compiled with: ``flags``, with -O1 lowered to -O0 for a function
+    of more than `LARGE_FUNCTION` instructions."""
+    if fn.n_instructions() > LARGE_FUNCTION and "-O1" in flags:
+        return tuple("-O0" if f == "-O1" else f for f in flags)
+    return flags
+
+
 def _compile(fn: ca.Function, flags: tuple[str, ...]) -> tuple[ca.Function, dict]:
     """C code of ``fn`` compiled to a shared library, cached by a hash of the source.
 
@@ -394,7 +409,7 @@ def _shooter(scheme: str, jit: bool, flags: tuple[str, ...], family: Family) -> 
         out = {}
         notes = {}
         for name, fn in funcs.items():
-            out[name], notes[name] = _compile(fn, flags)
+            out[name], notes[name] = _compile(fn, compile_flags(fn, flags))
         compiled = all(n["compiled"] for n in notes.values())
         info["compile"] = notes
         info["compile_time_s"] = sum(n["compile_time_s"] for n in notes.values())

@@ -49,9 +49,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.linear.linearization import delayed_phase_margins
+from ehopt.linear.loop import rest_delayed_phase_margins
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
 from ehopt.model.references import step
 from ehopt.model.uncertainty import Uncertainty
 from ehopt.progress import Progress
@@ -214,7 +213,8 @@ def _certificate_violators(base, cert: MonteCarloCertificate, spec, known) -> li
         if name in known or len(out) == spec.critical:
             continue
         sc = next(s for s in base if s.name == row["scenario"])
-        params = Params(**dict(zip(Params.names(), row["values"], strict=True)))
+        table = type(sc.params)
+        params = table(**dict(zip(table.names(), row["values"], strict=True)))
         out.append(Scenario(name, sc.amplitude, sc.t_final, params))
     return out
 
@@ -261,7 +261,7 @@ def _best_gains(base, scenarios, imp, options, extra, executor, gains):
     base_ok = kp >= kp_lower_bound(base, options.final_error_pct)
     if options.phase_margin_deg is not None:
         tau = delay_time(imp) if imp.sampled else 0.0
-        pm = delayed_phase_margins(base[0].params, kp, kd, tau)
+        pm = rest_delayed_phase_margins(base[0].params, kp, kd, tau)
         base_ok &= pm >= options.phase_margin_deg
     margin = np.full(len(gains), np.inf)
     for i in np.flatnonzero(base_ok):
@@ -300,7 +300,7 @@ def _requirements(base, kp, kd, imp: Implementation, options: TuneOptions) -> li
     unmet = []
     if options.phase_margin_deg is not None:
         tau = delay_time(imp) if imp.sampled else 0.0
-        pm = float(delayed_phase_margins(base[0].params, [kp], [kd], tau)[0])
+        pm = float(rest_delayed_phase_margins(base[0].params, [kp], [kd], tau)[0])
         if pm < options.phase_margin_deg - PM_TOL_DEG:
             unmet.append(f"phase margin {pm:.4g} deg < {options.phase_margin_deg:g} deg")
     rows, _ = _nominal_rows(base, kp, kd, imp)

@@ -61,7 +61,6 @@ __all__ = [
     "cylinder_model",
     "null_pressures",
     "slew_speed",
-    "stall_voltage",
 ]
 
 STATES = ("x", "v", "p_A", "p_B", "s")
@@ -270,35 +269,6 @@ def rest_state(params: CylinderParams, position: float) -> np.ndarray:
     return np.array([float(position), 0.0, p_a, p_b, 0.0])
 
 
-def stall_voltage(params: CylinderParams) -> float:
-    """Largest amplifier output |u| [V] at which the piston, at rest, stays stuck for good.
-
-    Held still, the steady valve flows feed only the internal leakage
-    ``L = Ci (p_A - p_B)``: into A ``Q_A = L`` and out of B ``Q_Bo = L``. With matched
-    lands that makes the two metering drops equal (``Ps - p_A = p_B - Pt`` extending,
-    ``p_A - Pt = Ps - p_B`` retracting), so ``p_A + p_B = Ps + Pt``, and the piston
-    breaks away once the drive ``A_A p_A - A_B p_B - F_ext`` reaches ``+-Fc``. The spool
-    opening that holds those pressures, ``|s| = |L| / (Cv sqrt(drop))``, times ``u_max``,
-    plus the deadband, is the stall voltage: the smaller of the two directions.
-    """
-    cv = params.Qn / math.sqrt(params.dpn / 2)
-    total = params.Ps + params.Pt
-    drives = []
-    for direction in (1.0, -1.0):
-        # A_A p_A - A_B (total - p_A) - F_ext = direction*Fc
-        p_a = (direction * params.Fc + params.F_ext + params.A_B * total) / (
-            params.A_A + params.A_B
-        )
-        p_b = total - p_a
-        if not (params.Pt < p_a < params.Ps and params.Pt < p_b < params.Ps):
-            drives.append(math.inf)  # the supply cannot break it away this way
-            continue
-        drop = params.Ps - p_a if direction > 0 else p_a - params.Pt
-        spool = abs(params.Ci * (p_a - p_b)) / (cv * math.sqrt(drop))
-        drives.append(spool * params.u_max)
-    return params.beta + min(drives)
-
-
 def slew_speed(params: CylinderParams, direction: int) -> float:
     """Largest piston speed [m/s] at full spool: the whole supply pressure over the inlet
     land, ``Cv sqrt(Ps - Pt) / A_A`` extending, ``/ A_B`` retracting (no compressibility
@@ -384,7 +354,10 @@ CYLINDER = Family(
     derived=_derived,
     operating_points=_operating_points,
     rest_frequency=hydraulic_frequency,
-    stall_voltage=stall_voltage,
+    # no static stall band: at equal pressures the cap side's larger area pushes
+    # (A_A - A_B) p >> Fc, so any valve opening (and even the internal leakage at null)
+    # breaks the piston away in the end; the final error is the exact plant's at t_final
+    stall_voltage=None,
     slew_speed=slew_speed,
     moving_part="piston",
 )

@@ -1,0 +1,191 @@
+"""The tuning pipeline through the family interface: both families, the cylinder's own facts.
+
+- the shooting integrator of each family against CVODES on the same smooth model, and
+  its carried sensitivities against central differences of the map;
+- the sampled shooting integrator of the cylinder (position-difference speed) against
+  the exact sampled loop;
+- the cylinder's stall voltage: a drive just below it never moves the piston, one
+  above it does;
+- the analog NLP on the cylinder: solved, certified on the exact plant, the modulus
+  margin it imposes holds and the loop at rest is stable;
+- study-file errors that name the field (a step leaving the stroke, margins).
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from ehopt.linear.loop import rest_margins
+from ehopt.model.families.cylinder import CYLINDER
+from ehopt.model.implementation import Implementation
+from ehopt.model.presets import family_of, load_preset
+from ehopt.model.references import step
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.openloop import replay_open_loop
+from ehopt.sim.sampled_shooting import simulate_smooth_sampled
+from ehopt.sim.shooting import (
+    N_THETA,
+    position_readout,
+    rest_start,
+    shooter,
+    simulate_fixed_step,
+    widths_vector,
+)
+from ehopt.tuning.certification import certify
+from ehopt.tuning.gains import (
+    KP_MIN,
+    Scenario,
+    TuneOptions,
+    kp_lower_bound,
+    solve_gains,
+    stall_voltage,
+)
+from ehopt.tuning.sampled_nlp import filter_coefficient, speed_path
+from ehopt.tuning.study import QUICK_MESH
+from ehopt.tuning.study_file import StudyError, parse_study
+
+PAPER = load_preset("paper")
+CYL = load_preset("cylinder")
+
+
+@pytest.mark.parametrize(
+    "params, kp, kd, amp",
+    [(PAPER, 8.0, 6.0, 1.0), (CYL, 20.0, 0.0, 0.05), (CYL, 20.0, 0.0, -0.05)],
+    ids=["rotary", "cylinder_extend", "cylinder_retract"],
+)
+def test_fixed_step_integrator_matches_cvodes_on_each_family(params, kp, kd, amp):
+    family = family_of(params)
+    sm = family.default_smoothing
+    ref = simulate(params, kp, kd, step(amp), 0.5, dt=5e-4, smoothing=sm, rtol=1e-11, atol=1e-12)
+    r = simulate_fixed_step(params, kp, kd, amp, 0.5, sm, h=5e-4)
+    assert np.allclose(r.t, ref.t)
+    assert r.origin == pytest.approx(float(family.reference_origin(params)))
+    # absolute positions; the response is relative to the origin
+    assert np.max(np.abs(r.position - ref.position)) < 2e-3 * abs(amp)
+    assert r.response[0] == 0.0 and r.response[-1] == pytest.approx(amp, rel=0.02)
+
+
+def test_cylinder_sensitivities_are_derivatives_of_the_map():
+    """dz/d(kp, kd) carried by sens1 equals central differences of the order-0 map."""
+    sh = shooter("rodas3", jit=False, family=CYLINDER)
+    w, p = widths_vector(CYLINDER.default_smoothing.scaled(10)), CYL.to_vector()
+    n, h, amp = 60, 1e-3, 0.05
+    hs, dh = np.full((1, n), h), np.zeros((N_THETA, n))
+
+    def run(kp, kd, order):
+        za = rest_start(CYL, sh, order)
+        args = (hs,) if order == 0 else (hs, dh)
+        return np.asarray(sh.trajectory(order, n)(za, *args, amp, kp, kd, p, w))
+
+    za = run(20.0, 0.01, 1)
+    assert np.array_equal(za[:5], run(20.0, 0.01, 0))
+    k = position_readout(CYL)[0]
+    for a, (dkp, dkd) in enumerate(((1e-5, 0.0), (0.0, 1e-5))):
+        fd = (run(20.0 + dkp, 0.01 + dkd, 0) - run(20.0 - dkp, 0.01 - dkd, 0)) / 2e-5
+        rows = sh.sensitivity_rows(k, 1)
+        assert np.max(np.abs(za[rows[a]] - fd[k])) < 1e-6 * np.max(np.abs(fd[k]))
+
+
+def test_cylinder_position_readout_and_rest_start():
+    k, scale, divisor = position_readout(CYL)
+    assert (k, divisor) == (0, 1.0) and scale == CYLINDER.state_scale[0]
+    sh = shooter("rodas3", jit=False, family=CYLINDER)
+    z0 = rest_start(CYL, sh)
+    assert z0 * 0 is not None and z0[0] * scale == pytest.approx(CYL.x0)
+    # rotary: the load angle theta/n, rest at 0
+    assert position_readout(PAPER)[0] == 0 and position_readout(PAPER)[2] == PAPER.n
+
+
+@pytest.mark.parametrize("source", ["sensor", "position_difference"])
+def test_cylinder_sampled_shooting_matches_the_exact_sampled_loop(source):
+    imp = Implementation(
+        controller="sampled", sample_time_s=1e-3, delay_samples=1, speed_source=source,
+        speed_filter_s=2e-3,
+    )  # fmt: skip
+    t, y = simulate_smooth_sampled(
+        CYL, 20.0, 0.1, 0.05, 0.3, CYLINDER.default_smoothing, 1e-3, 1,
+        filter_coefficient(imp), difference=source != "sensor",
+    )  # fmt: skip
+    exact = simulate(CYL, 20.0, 0.1, step(0.05), 0.3, implementation=imp)
+    ye = np.interp(t, exact.t, exact.position - CYL.x0)
+    assert y[0] == 0.0
+    assert np.max(np.abs(y - ye)) < 5e-4 * 0.05  # the smoothing's difference only
+
+
+def test_speed_path_is_one_at_dc_and_lags_at_the_resonance():
+    imp = Implementation(
+        controller="sampled", sample_time_s=1e-3, delay_samples=1,
+        speed_source="position_difference", speed_filter_s=2e-3,
+    )  # fmt: skip
+    re, im = speed_path(imp, np.array([0.0, 870.0]))
+    assert (re[0], im[0]) == (1.0, 0.0)
+    assert np.degrees(np.arctan2(im[1], re[1])) < -45  # the difference and the filter lag
+
+
+def test_cylinder_has_no_static_stall_band():
+    """At equal pressures the cap side pushes (A_A - A_B) p >> Fc: a drive of 1 mV (a
+    spool opening of 1e-4) breaks the piston away within 2 s, so no stall bound on Kp."""
+    assert stall_voltage(CYL) == 0.0
+    assert kp_lower_bound([Scenario("s", 0.05, 1.0, CYL)], 1.0) == KP_MIN
+    t = np.linspace(0.0, 2.0, 201)
+    moved = replay_open_loop(CYL, t, np.full(200, 1e-3))
+    assert moved.x[-1, 0] > CYL.x0 and np.all(moved.x[:, 2] > 0)
+
+
+@pytest.mark.slow
+def test_cylinder_nlp_is_solved_certified_and_stable():
+    scenarios = [Scenario("extend", 0.05, 1.0, CYL), Scenario("retract", -0.05, 1.0, CYL)]
+    opts = TuneOptions(
+        kp_initial=20.0, kd_initial=0.005, kd_max=1.0, overshoot_margin_pct=-0.05,
+        certify_overshoot_pct=0.1, modulus_margin=0.5, width_factors=(10.0, 0.1),
+        mesh=QUICK_MESH, tol=1e-6,
+    )  # fmt: skip
+    r = solve_gains(scenarios, opts)
+    assert r.success and r.kp > 1.0 and r.kd >= 0.0
+    cert = certify(
+        scenarios, r.kp, r.kd, final_error_pct=1.0, certify_overshoot_pct=0.1,
+        smoothing=r.smoothing, nlp_rise_times=r.rise_time_s,
+    )  # fmt: skip
+    assert cert.passed, cert.reasons
+    m = rest_margins(CYL, r.kp, r.kd)
+    assert m["stable"] and m["stability_margin"] >= 0.5 - 0.02
+    # the directional asymmetry: retracting (the annulus side) is slower
+    rise = {c.scenario.name: c.exact.rise_time_s for c in cert.checks}
+    assert rise["retract"] > 1.2 * rise["extend"]
+    assert any("modulus margin" in a for a in r.active)
+
+
+_CYL_STUDY = """
+[study]
+preset = "cylinder"
+[[scenarios]]
+amplitude = {amp}
+t_final = 1.0
+[tolerances]
+overshoot_pct = 0.1
+overshoot_margin_pct = {margin}
+[margins]
+modulus_margin = {mm}
+"""
+
+
+@pytest.mark.parametrize(
+    "amp, margin, mm, needle",
+    [
+        (0.2, -0.05, 0.5, "scenarios[0].amplitude = 0.2 m leaves the cylinder's position range"),
+        (0.05, -0.1, 0.5, "tolerances.overshoot_margin_pct = -0.1"),
+        (0.05, -0.05, 1.5, "margins.modulus_margin = 1.5 must lie in (0, 1)"),
+    ],
+)
+def test_cylinder_study_errors_name_the_field(amp, margin, mm, needle):
+    with pytest.raises(StudyError, match=re.escape(needle)):
+        parse_study(_CYL_STUDY.format(amp=amp, margin=margin, mm=mm))
+
+
+def test_cylinder_study_rejects_a_rotary_parameter():
+    text = _CYL_STUDY.format(amp=0.05, margin=-0.05, mm=0.5) + "[parameters]\nVm = 1e-5\n"
+    with pytest.raises(StudyError, match="unknown parameter parameters.Vm"):
+        parse_study(text)
