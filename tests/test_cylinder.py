@@ -8,6 +8,7 @@ the tolerances asked of both.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -151,17 +152,28 @@ def test_effective_bulk_modulus_falls_to_zero_with_the_pressure():
     assert float(effective_bulk_modulus(0.0, 1.4e9, 0.005, 1e5)) == 0.0
 
 
-@pytest.mark.parametrize("kp, kd, amplitude", [(5.0, 0.5, 0.05), (8.0, 0.3, -0.05)])
-def test_closed_loop_step_matches_scipy_with_events(kp, kd, amplitude):
-    t_final = 0.2
-    res = simulate(CYL, kp, kd, step(amplitude), t_final, dt=1e-3)
+@functools.cache
+def _scipy_step(kp: float, kd: float, amplitude: float, t_final: float):
+    """The scipy reference of a step from rest at x0 on the 1 ms grid (computed once)."""
     p = CYL
 
     def u_of(t, x):
         ref = p.x0 + (amplitude if t > 0 else 0.0)
         return p.Ka * (kp * p.Ks * (ref - x[0]) - kd * p.Kt * x[1])
 
-    ref_x, events = _scipy_run(p, u_of, CYLINDER.rest_state(p, p.x0), res.t)
+    grid = np.linspace(0.0, t_final, round(t_final / 1e-3) + 1)
+    return _scipy_run(p, u_of, CYLINDER.rest_state(p, p.x0), grid)
+
+
+@pytest.mark.parametrize("integrator", ["dopri5", "cvodes"])  # the family's, the other
+@pytest.mark.parametrize("kp, kd, amplitude", [(5.0, 0.5, 0.05), (8.0, 0.3, -0.05)])
+def test_closed_loop_step_matches_scipy_with_events(kp, kd, amplitude, integrator):
+    t_final = 0.2
+    res = simulate(CYL, kp, kd, step(amplitude), t_final, dt=1e-3, integrator=integrator)
+    assert res.stats["path"] == ("compiled" if integrator == "dopri5" else "fast")
+    assert np.array_equal(res.t, np.linspace(0.0, t_final, len(res.t)))
+    p = CYL
+    ref_x, events = _scipy_step(kp, kd, amplitude, t_final)
     assert events and events[0][1] == np.sign(amplitude)  # breaks away in the step's direction
     np.testing.assert_allclose(res.x[:, 0], ref_x[:, 0], rtol=0, atol=2e-7)  # m
     np.testing.assert_allclose(res.x[:, 1], ref_x[:, 1], rtol=0, atol=2e-5)  # m/s

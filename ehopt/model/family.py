@@ -27,6 +27,7 @@ import numpy as np
 from ehopt.model.paramset import ParamSet
 
 __all__ = [
+    "EXACT_INTEGRATORS",
     "Family",
     "FamilyModel",
     "FrictionElement",
@@ -37,6 +38,8 @@ __all__ = [
     "Smoothing",
     "state_output",
 ]
+
+EXACT_INTEGRATORS = ("cvodes", "dopri5")  # see `Family.exact_integrator`
 
 
 @dataclass(frozen=True)
@@ -279,6 +282,11 @@ class Family:
         load speed at full drive in direction +1 / -1 with no load to help it (what a
         study checks its horizons against: a 10-90 % rise takes at least
         ``0.8 |A| / slew_speed``); None: none stated
+    exact_integrator : what integrates the exact closed loop (`ehopt.sim.closed_loop`):
+        ``"cvodes"`` (default: the event-driven CVODES paths of `ehopt.sim.hybrid`) or
+        ``"dopri5"`` (`ehopt.sim.compiled_hybrid`: the whole event-driven run in compiled
+        C, explicit Dormand-Prince 5(4), for a model that is not stiff at its operating
+        points; CVODES without a C compiler, or if the run stops)
     """
 
     name: str
@@ -306,6 +314,7 @@ class Family:
     stall_voltage: Callable[[ParamSet], float] | None = None
     slew_speed: Callable[[ParamSet, int], float] | None = None
     moving_part: str = "load"
+    exact_integrator: str = "cvodes"
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""
@@ -314,6 +323,10 @@ class Family:
         return 0.8 * abs(amplitude) / self.slew_speed(params, 1 if amplitude > 0 else -1)
 
     def __post_init__(self) -> None:
+        if self.exact_integrator not in EXACT_INTEGRATORS:
+            raise ValueError(
+                f"exact_integrator = {self.exact_integrator!r}: one of {EXACT_INTEGRATORS}"
+            )
         linked = self.params_type.__dict__.get("family")
         if linked is not None and linked.name != self.name:
             raise ValueError(

@@ -3,22 +3,30 @@
 For the rotary servo (paper preset, kp = kd = 3, 1 rad) and the differential cylinder
 (cylinder preset, extend and retract 50 mm from x0 at kp = 20, kd = 0.05 and kp = 10,
 kd = 0.1), all on `ehopt.sim.closed_loop.simulate` with the same tolerances in the
-same run: the first call (integrator build), then the wall time of repeated calls
-(min, median, max: the machine is shared), the friction events and the step metrics.
-The goal of the servo-families issue, a 1 s exact cylinder step in under 10 ms, is
-checked against the median and stated in the verdict.
+same run: the first call in the process (``first_call_s``: the one-off build of the
+symbolic model and its integrators, for the cylinder its compiled library, loaded
+from the disk cache when it is there, plus one run), then the steady-state wall
+time of repeated calls (min, median, max: the machine is shared), the integrator
+that ran, the friction events and the step metrics. The cylinder's compiled library
+is also built once in an empty cache (``compiled_build``: ``cold_s`` generates and
+compiles the C, ``disk_cache_s`` loads the same library again), since a first call
+may or may not find it on disk. The goal of the servo-families issue, a 1 s exact
+cylinder step in under 10 ms, is checked against the median of the repeated calls
+and stated in the verdict.
 """
 
 from __future__ import annotations
 
 import os
 import statistics
+import tempfile
 import time
 
 from ehopt.io import provenance
 from ehopt.model import references
 from ehopt.model.params import load_preset
-from ehopt.sim.closed_loop import simulate
+from ehopt.model.presets import family_of
+from ehopt.sim.closed_loop import _compiled_loop, simulate
 
 __all__ = ["GOAL_S", "benchmark_families"]
 
@@ -54,9 +62,32 @@ def _case(preset: str, kp: float, kd: float, amplitude: float, repeats: int) -> 
         "wall_min_s": min(walls),
         "wall_median_s": statistics.median(walls),
         "wall_max_s": max(walls),
+        "integrator": res.stats["integrator"],
+        "path": res.stats["path"],
         "friction_events": len(res.events),
         "step_metrics": res.step_metrics().to_dict(),
     }
+
+
+def _compiled_build(preset: str) -> dict:
+    """Build time of a family's compiled closed loop in an empty cache, then from disk."""
+    params = load_preset(preset)
+    family = family_of(params)
+    before = os.environ.get("EHOPT_CACHE")
+    times = {}
+    with tempfile.TemporaryDirectory(prefix="ehopt_bench_cache_") as tmp:
+        os.environ["EHOPT_CACHE"] = tmp
+        try:
+            for label in ("cold_s", "disk_cache_s"):
+                w = time.perf_counter()
+                parts = _compiled_loop.__wrapped__(family, family.forms[0], "step")
+                times[label] = time.perf_counter() - w
+        finally:
+            if before is None:
+                del os.environ["EHOPT_CACHE"]
+            else:
+                os.environ["EHOPT_CACHE"] = before
+    return {"family": family.name, "compiled": parts is not None, **times}
 
 
 def benchmark_families(quick: bool = False) -> dict:
@@ -65,6 +96,7 @@ def benchmark_families(quick: bool = False) -> dict:
     repeats = 5 if quick else 25
     cases = [{"family": fam, **_case(preset, kp, kd, a, repeats)}
              for fam, preset, kp, kd, a in CASES]  # fmt: skip
+    build = _compiled_build("cylinder")
     load_after = os.getloadavg()
     cyl = [c for c in cases if c["family"] == "cylinder"]
     worst = max(cyl, key=lambda c: c["wall_median_s"])
@@ -76,13 +108,16 @@ def benchmark_families(quick: bool = False) -> dict:
             f"{c['friction_events']} events)"
             for c in cyl
         )  # fmt: skip
-        + f"; goal {1e3 * GOAL_S:g} ms {'met' if met else 'NOT met'} (median of {repeats})"
+        + f"; goal {1e3 * GOAL_S:g} ms {'met' if met else 'NOT met'} (median of {repeats} "
+        f"warm calls; the cylinder's compiled library builds once in {build['cold_s']:.2f} s, "
+        f"{1e3 * build['disk_cache_s']:.0f} ms from the disk cache)"
     )
     return {
         "quick": quick,
         "t_final_s": T_FINAL,
         "dt_s": DT,
         "cases": cases,
+        "compiled_build": build,
         "goal_cylinder_step_s": GOAL_S,
         "goal_met": met,
         "verdict": verdict,

@@ -1,8 +1,10 @@
 """Closed-loop simulation of the servo under the paper's P / PD controller.
 
 The exact model (stiction, hard saturation, deadband) runs on the
-event-driven CVODES integrator of `ehopt.sim.hybrid`; a smooth model (given
-`Smoothing`) runs on the same integrator without friction events.
+event-driven CVODES integrator of `ehopt.sim.hybrid`, or, for a family whose
+``exact_integrator`` is ``"dopri5"`` (the differential cylinder), as one compiled
+event-driven run (`ehopt.sim.compiled_hybrid`), CVODES being its fallback; a smooth
+model (given `Smoothing`) runs on the CVODES integrator without friction events.
 """
 
 from __future__ import annotations
@@ -15,12 +17,20 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
-from ehopt.model.family import Family, Smoothing
+from ehopt.model.family import EXACT_INTEGRATORS, Family, Smoothing
 from ehopt.model.implementation import Implementation
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
-from ehopt.sim.hybrid import HybridIntegrator, SimulationError
+from ehopt.sim.compiled_hybrid import (
+    N_Q,
+    CompiledHybrid,
+    reference_inputs,
+    reference_key,
+    symbolic_reference,
+)
+from ehopt.sim.events import initial_mode
+from ehopt.sim.hybrid import HybridIntegrator, HybridRun, SimulationError
 from ehopt.sim.result import (
     CSV_COLUMNS,
     CSV_UNITS,
@@ -170,6 +180,39 @@ def _closed_loop(
     return model, integ, out
 
 
+@lru_cache(maxsize=32)
+def _compiled_loop(family: Family, form: str, ref_key):
+    """``(model, CompiledHybrid, outputs)`` of the exact closed loop, or None (no C compiler,
+    or a controller that is not affine). Parameters, gains and the reference's numbers
+    are inputs: one library per family, form and reference kind."""
+    model = family.model(None, form)
+    P = family.symbols(model.p)
+    t, kp, kd, q = ca.SX.sym("t"), ca.SX.sym("kp"), ca.SX.sym("kd"), ca.SX.sym("q", N_Q)
+    w = ca.vertcat(model.p, kp, kd)
+    affine = _affine_voltage(family, model, kp, kd, P, w)
+    if affine is None:
+        return None
+    r = absolute_reference(family, P, symbolic_reference(ref_key, t, q))
+    u_cmd = family.controller(model.x, r, kp, kd, P)
+    xdot = ca.substitute(model.xdot, *closed_loop_inputs(model, u_cmd))
+    rhs = ca.Function("closed_loop", [model.x, t, model.mode, w, q], [xdot])
+    compiled = CompiledHybrid.build(rhs, model.state_scale, family)
+    return None if compiled is None else (model, compiled, _Outputs(None, affine))
+
+
+def _compiled_run(family, form, reference, x0, t, w, params, rtol, atol):
+    """``((model, HybridRun, outputs), None)`` of the compiled run, or ``(None, reason)``:
+    take the CVODES path."""
+    parts = _compiled_loop(family, form, reference_key(reference))
+    if parts is None:
+        return None, "no compiled run (no C compiler, or a controller not affine)"
+    model, compiled, out = parts
+    mode0 = initial_mode(family.friction, x0, params)
+    res, reason = compiled.run(x0, t, w, reference_inputs(reference), params, mode0=mode0,
+                               rtol=rtol, atol=atol, breakpoints=reference.breakpoints)  # fmt: skip
+    return (None, reason) if res is None else ((model, HybridRun(*res), out), None)
+
+
 def _check_gain(name: str, value: float) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
         raise ValueError(f"{name} = {value!r} is not a number")
@@ -192,6 +235,7 @@ def simulate(
     rtol: float = 1e-8,
     atol: float = 1e-9,
     implementation: Implementation | None = None,
+    integrator: str | None = None,
 ) -> SimResult:
     """Simulate the paper's closed loop (the family's controller law) on the servo model.
 
@@ -213,6 +257,11 @@ def simulate(
     implementation : the controller as built; None or analog: the paper's continuous
         loop; sampled: `ehopt.sim.sampled.simulate_sampled` (sampled, delayed, converted,
         noisy; exact model, flow form only)
+    integrator : the exact model's integrator, ``"cvodes"`` or ``"dopri5"`` (see
+        `Family.exact_integrator`); None: the family's choice. ``rtol``, ``atol`` are
+        its tolerances either way. A compiled run that cannot finish (no C compiler,
+        a step limit on a stiff model, chattering) is run again on CVODES, which then
+        reports any failure
 
     Returns
     -------
@@ -240,9 +289,20 @@ def simulate(
     x0 = family.rest_state(params, origin) if x0 is None else np.asarray(x0, dtype=float)
     if x0.shape != (n,) or not np.all(np.isfinite(x0)):
         raise ValueError(f"x0 = {x0!r} must be {n} finite numbers")
-    model, integ, out = _closed_loop(family, form, smoothing, reference, rtol, atol)
     w = np.concatenate([params.to_vector(), [kp, kd]])
-    run = integ.run(x0, t, w, params)
+    integrator = family.exact_integrator if integrator is None else integrator
+    if integrator not in EXACT_INTEGRATORS:
+        raise ValueError(f"integrator = {integrator!r}: one of {EXACT_INTEGRATORS}")
+    done, reason = None, None
+    if smoothing is None and integrator == "dopri5":
+        done, reason = _compiled_run(family, form, reference, x0, t, w, params, rtol, atol)
+    if done is None:
+        model, integ, out = _closed_loop(family, form, smoothing, reference, rtol, atol)
+        run = integ.run(x0, t, w, params)
+        if reason is not None:
+            run.stats["compiled_fallback"] = reason
+    else:
+        model, run, out = done
     position = family.position_of(run.x, params)
     check_position_range(family, params, t, position)
     ref_t = reference(t)

@@ -21,6 +21,7 @@ __all__ = [
     "FrictionEvent",
     "MAX_EVENTS_PER_SAMPLE",
     "SimulationError",
+    "initial_mode",
     "interpolated_root",
     "lagrange_weights",
     "stencil",
@@ -45,6 +46,14 @@ class FrictionEvent:
     t: float
     mode_before: int
     mode_after: int
+
+
+def initial_mode(friction, x0: np.ndarray, params) -> int:
+    """Friction mode at the initial state ``x0`` (SI): slipping if moving or if it breaks away."""
+    if x0[friction.speed_state] != 0:
+        return int(np.sign(x0[friction.speed_state]))
+    drive = friction.drive(x0, params)
+    return 0 if abs(drive) <= friction.level(params) else int(np.sign(drive))
 
 
 class FallbackError(Exception):

@@ -27,6 +27,10 @@ Two paths compute the same trajectories (to the integrator tolerance):
     time-scaled integrator, and the integration restarts in the new mode. A
     subclass that overrides `HybridIntegrator._call` (fault injection) always
     gets this path, since the hook is defined per classic call.
+
+A family whose ``exact_integrator`` is ``"dopri5"`` (the differential cylinder) runs
+its exact closed loop as one compiled C call instead (`ehopt.sim.compiled_hybrid`);
+this module is then its fallback.
 """
 
 from __future__ import annotations
@@ -42,7 +46,13 @@ from scipy.optimize import brentq
 
 from ehopt.model.family import Family
 from ehopt.model.paramset import ParamSet as Params
-from ehopt.sim.events import MAX_EVENTS_PER_SAMPLE, FallbackError, FrictionEvent, SimulationError
+from ehopt.sim.events import (
+    MAX_EVENTS_PER_SAMPLE,
+    FallbackError,
+    FrictionEvent,
+    SimulationError,
+    initial_mode,
+)
 from ehopt.sim.fast_path import Buffered, LongCalls, c_compiler
 
 __all__ = ["FrictionEvent", "HybridIntegrator", "HybridRun", "SimulationError"]
@@ -190,11 +200,7 @@ class HybridIntegrator:
 
     def initial_mode(self, x0: np.ndarray, params: Params) -> int:
         """Friction mode at the initial state: slipping if moving or if it breaks away."""
-        fr = self.friction
-        if x0[fr.speed_state] != 0:
-            return int(np.sign(x0[fr.speed_state]))
-        drive = fr.drive(x0, params)
-        return 0 if abs(drive) <= fr.level(params) else int(np.sign(drive))
+        return initial_mode(self.friction, x0, params)
 
     def _locate(self, z_a, t_a: float, t_b: float, mode: int, w, params: Params) -> float:
         """Earliest time in (t_a, t_b] at which the mode's exit condition holds."""

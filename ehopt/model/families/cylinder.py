@@ -387,4 +387,7 @@ CYLINDER = Family(
     stall_voltage=stall_voltage,
     slew_speed=slew_speed,
     moving_part="piston",
+    # not stiff at a servo's operating points (fastest: the hydraulic mode, ~900 rad/s);
+    # the compiled explicit run takes a 1 s step in a few ms (issue 20's speed goal)
+    exact_integrator="dopri5",
 )
