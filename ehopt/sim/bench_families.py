@@ -7,7 +7,9 @@ same run: the first call in the process (``first_call_s``: the one-off build of 
 symbolic model and its integrators, for the cylinder its compiled library, loaded
 from the disk cache when it is there, plus one run), then the steady-state wall
 time of repeated calls (min, median, max: the machine is shared), the integrator
-that ran, the friction events and the step metrics. The cylinder's compiled library
+that ran, the friction events and the step metrics; for a family on the compiled
+run (the cylinder), the CVODES path timed on the same step (``cvodes``) and the
+largest state difference between the two. The cylinder's compiled library
 is also built once in an empty cache (``compiled_build``: ``cold_s`` generates and
 compiles the C, ``disk_cache_s`` loads the same library again), since a first call
 may or may not find it on disk. The goal of the servo-families issue, a 1 s exact
@@ -21,6 +23,8 @@ import os
 import statistics
 import tempfile
 import time
+
+import numpy as np
 
 from ehopt.io import provenance
 from ehopt.model import references
@@ -41,22 +45,17 @@ CASES = (
 )
 
 
-def _case(preset: str, kp: float, kd: float, amplitude: float, repeats: int) -> dict:
-    params = load_preset(preset)
-    ref = references.step(amplitude)
+def _timed(params, kp: float, kd: float, ref, repeats: int, **kwargs) -> tuple[dict, object]:
+    """First call and ``repeats`` warm calls of one 1 s step; the last result."""
     w0 = time.perf_counter()
-    simulate(params, kp, kd, ref, T_FINAL, dt=DT)  # builds the integrators
+    simulate(params, kp, kd, ref, T_FINAL, dt=DT, **kwargs)  # builds the integrators
     first = time.perf_counter() - w0
     walls = []
     for _ in range(repeats):  # the third call of a long grid compiles it (fast path's JIT)
         w = time.perf_counter()
-        res = simulate(params, kp, kd, ref, T_FINAL, dt=DT)
+        res = simulate(params, kp, kd, ref, T_FINAL, dt=DT, **kwargs)
         walls.append(time.perf_counter() - w)
-    return {
-        "preset": preset,
-        "kp": kp,
-        "kd": kd,
-        "reference": ref.describe(type(params).family.position.quantity.unit),
+    timing = {
         "first_call_s": first,
         "repeats": repeats,
         "wall_min_s": min(walls),
@@ -65,8 +64,30 @@ def _case(preset: str, kp: float, kd: float, amplitude: float, repeats: int) -> 
         "integrator": res.stats["integrator"],
         "path": res.stats["path"],
         "friction_events": len(res.events),
+    }
+    return timing, res
+
+
+def _case(preset: str, kp: float, kd: float, amplitude: float, repeats: int) -> dict:
+    params = load_preset(preset)
+    ref = references.step(amplitude)
+    timing, res = _timed(params, kp, kd, ref, repeats)
+    entry = {
+        "preset": preset,
+        "kp": kp,
+        "kd": kd,
+        "reference": ref.describe(family_of(params).position.quantity.unit),
+        **timing,
         "step_metrics": res.step_metrics().to_dict(),
     }
+    if family_of(params).exact_integrator != "cvodes":
+        # the CVODES path on the same step in the same run: its time and the difference
+        cvodes, other = _timed(params, kp, kd, ref, repeats, integrator="cvodes")
+        diff = np.max(np.abs(res.x - other.x), axis=0)
+        names = family_of(params).state_names
+        cvodes["max_abs_state_diff"] = dict(zip(names, diff.tolist(), strict=True))
+        entry["cvodes"] = cvodes
+    return entry
 
 
 def _compiled_build(preset: str) -> dict:
@@ -105,7 +126,8 @@ def benchmark_families(quick: bool = False) -> dict:
         f"1 s exact step: rotary {1e3 * cases[0]['wall_median_s']:.1f} ms; cylinder "
         + ", ".join(
             f"{1e3 * c['wall_median_s']:.1f} ms ({c['reference']}, kp {c['kp']:g}, "
-            f"{c['friction_events']} events)"
+            f"{c['friction_events']} events"
+            + (f"; CVODES {1e3 * c['cvodes']['wall_median_s']:.1f} ms)" if "cvodes" in c else ")")
             for c in cyl
         )  # fmt: skip
         + f"; goal {1e3 * GOAL_S:g} ms {'met' if met else 'NOT met'} (median of {repeats} "
