@@ -6,7 +6,8 @@ kd = 0.1), all on `ehopt.sim.closed_loop.simulate` with the same tolerances in t
 same run: the first call in the process (``first_call_s``: the one-off build of the
 symbolic model and its integrators, for the cylinder its compiled library, loaded
 from the disk cache when it is there, plus one run), then the steady-state wall
-time of repeated calls (min, median, max: the machine is shared), the integrator
+time of repeated calls (min, median, max: the machine is shared) and their CPU time
+(``cpu_*``: this process's, less disturbed by other jobs on the machine), the integrator
 that ran, the friction events and the step metrics; for a family on the compiled
 run (the cylinder), the CVODES path timed on the same step (``cvodes``) and the
 largest state difference between the two. The cylinder's compiled library
@@ -50,17 +51,21 @@ def _timed(params, kp: float, kd: float, ref, repeats: int, **kwargs) -> tuple[d
     w0 = time.perf_counter()
     simulate(params, kp, kd, ref, T_FINAL, dt=DT, **kwargs)  # builds the integrators
     first = time.perf_counter() - w0
-    walls = []
+    walls, cpus = [], []
     for _ in range(repeats):  # the third call of a long grid compiles it (fast path's JIT)
-        w = time.perf_counter()
+        w, c = time.perf_counter(), time.process_time()
         res = simulate(params, kp, kd, ref, T_FINAL, dt=DT, **kwargs)
         walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
     timing = {
         "first_call_s": first,
         "repeats": repeats,
         "wall_min_s": min(walls),
         "wall_median_s": statistics.median(walls),
         "wall_max_s": max(walls),
+        "cpu_min_s": min(cpus),
+        "cpu_median_s": statistics.median(cpus),
+        "cpu_max_s": max(cpus),
         "integrator": res.stats["integrator"],
         "path": res.stats["path"],
         "friction_events": len(res.events),
@@ -131,7 +136,8 @@ def benchmark_families(quick: bool = False) -> dict:
             for c in cyl
         )  # fmt: skip
         + f"; goal {1e3 * GOAL_S:g} ms {'met' if met else 'NOT met'} (median of {repeats} "
-        f"warm calls; the cylinder's compiled library builds once in {build['cold_s']:.2f} s, "
+        f"warm calls, the slowest {1e3 * worst['cpu_median_s']:.1f} ms of CPU; the cylinder's "
+        f"compiled library builds once in {build['cold_s']:.2f} s, "
         f"{1e3 * build['disk_cache_s']:.0f} ms from the disk cache)"
     )
     return {
