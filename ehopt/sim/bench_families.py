@@ -136,7 +136,7 @@ def benchmark_families(quick: bool = False) -> dict:
             for c in cyl
         )  # fmt: skip
         + f"; goal {1e3 * GOAL_S:g} ms {'met' if met else 'NOT met'} (median of {repeats} "
-        f"warm calls, the slowest {1e3 * worst['cpu_median_s']:.1f} ms of CPU; the cylinder's "
+        f"warm calls, {1e3 * worst['cpu_median_s']:.1f} ms of CPU in the slowest; the cylinder's "
         f"compiled library builds once in {build['cold_s']:.2f} s, "
         f"{1e3 * build['disk_cache_s']:.0f} ms from the disk cache)"
     )

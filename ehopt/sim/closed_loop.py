@@ -258,10 +258,10 @@ def simulate(
         loop; sampled: `ehopt.sim.sampled.simulate_sampled` (sampled, delayed, converted,
         noisy; exact model, flow form only)
     integrator : the exact model's integrator, ``"cvodes"`` or ``"dopri5"`` (see
-        `Family.exact_integrator`); None: the family's choice. ``rtol``, ``atol`` are
-        its tolerances either way. A compiled run that cannot finish (no C compiler,
-        a step limit on a stiff model, chattering) is run again on CVODES, which then
-        reports any failure
+        `Family.exact_integrator`; a smooth model always runs on CVODES); None: the
+        family's choice. ``rtol``, ``atol`` are its tolerances either way. A compiled
+        run that cannot finish (no C compiler, a step limit on a stiff model,
+        chattering) is run again on CVODES, which then reports any failure
 
     Returns
     -------
