@@ -278,6 +278,12 @@ class Family:
         load speed at full drive in direction +1 / -1 with no load to help it (what a
         study checks its horizons against: a 10-90 % rise takes at least
         ``0.8 |A| / slew_speed``); None: none stated
+    fixed_step : ``(s, u, P, h, trapezoidal) -> s_next``, the family's own fixed-step
+        scheme of its exact plant for the batch simulators (`ehopt.sim.batch`): ``s`` the
+        states with time appended (SX, n + 1), ``u`` the held amplifier voltage [V], ``P``
+        the ``{name: SX}`` parameters, ``h`` the step [s], ``trapezoidal`` the position by
+        the trapezoidal rule (the sampled batch asks for it); None: the batch simulators'
+        generic scheme from ``build`` and ``friction`` (`ehopt.sim.batch.generic_step_expr`)
     """
 
     name: str
@@ -304,6 +310,7 @@ class Family:
     sampled_law: Callable[..., float] | None = None
     stall_voltage: Callable[[ParamSet], float] | None = None
     slew_speed: Callable[[ParamSet, int], float] | None = None
+    fixed_step: Callable[..., Any] | None = None
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""

@@ -23,6 +23,10 @@ digital. `Implementation` states it, in the order a sample goes through it
 The analog loop is the limit ``Ts -> 0``, ``d = 0``, ideal converters, no noise:
 ``controller = "analog"`` (and nothing else may be set then). Every hardware
 figure of `DEPLOYABLE` is an assumption; `ASSUMPTIONS` says where it comes from.
+
+Each servo family has its own deployable loop: `default_implementation` gives it
+(the rotary servo's `DEPLOYABLE`; the cylinder's `CYLINDER_DEPLOYABLE`, a linear
+position transducer and no velocity sensor) and `default_assumptions` the reasons.
 """
 
 from __future__ import annotations
@@ -34,10 +38,14 @@ from dataclasses import dataclass, fields
 __all__ = [
     "ASSUMPTIONS",
     "CONTROLLERS",
+    "CYLINDER_ASSUMPTIONS",
+    "CYLINDER_DEPLOYABLE",
     "DEPLOYABLE",
     "Implementation",
     "ImplementationError",
     "SPEED_SOURCES",
+    "default_assumptions",
+    "default_implementation",
     "quantize",
 ]
 
@@ -212,8 +220,14 @@ class Implementation:
         return "; ".join(parts)
 
 
-def implementation_from_mapping(data: Mapping[str, object], origin: str) -> Implementation:
-    """An `Implementation` from a parsed ``[implementation]`` table; errors name the key."""
+def implementation_from_mapping(
+    data: Mapping[str, object], origin: str, defaults: Implementation | None = None
+) -> Implementation:
+    """An `Implementation` from a parsed ``[implementation]`` table; errors name the key.
+
+    A sampled table's unset hardware figures are those of ``defaults`` (default:
+    `DEPLOYABLE`, the rotary servo's; a cylinder study: ``default_implementation(family)``).
+    """
     known = {f.name for f in fields(Implementation)}
     unknown = sorted(set(data) - known)
     if unknown:
@@ -222,7 +236,8 @@ def implementation_from_mapping(data: Mapping[str, object], origin: str) -> Impl
         )
     values = dict(data)
     if values.get("controller", "analog") == "sampled":
-        values = {**DEPLOYABLE.to_dict(), **values}  # unset hardware figures: the stated defaults
+        base = DEPLOYABLE if defaults is None else defaults
+        values = {**base.to_dict(), **values}  # unset hardware figures: the stated defaults
     try:
         return Implementation(**values)
     except ImplementationError as err:
@@ -302,3 +317,100 @@ ASSUMPTIONS: dict[str, str] = {
     ),
     "speed_filter_s": "none: the paper's loop feeds the tachogenerator back unfiltered",
 }
+
+
+# The differential cylinder's deployable loop (preset "cylinder": 300 mm stroke, a
+# 33.33 V/m transducer, +-10 V valve command). Every figure is an assumption
+# (CYLINDER_ASSUMPTIONS): a typical PLC or motion controller with a linear position
+# transducer and no velocity sensor. Positions are metres, speeds m/s (the field names
+# say rad for the rotary servo, which came first).
+CYLINDER_DEPLOYABLE = Implementation(
+    controller="sampled",
+    sample_time_s=1e-3,
+    delay_samples=1,
+    position_bits=16,
+    speed_bits=0,
+    output_bits=16,
+    position_range_rad=0.3,
+    speed_range_rad_s=1.0,
+    position_noise_rms_rad=5e-6,
+    speed_noise_rms_rad_s=0.0,
+    noise_seed=0,
+    speed_filter_s=1e-3,
+    speed_source="position_difference",
+)
+
+CYLINDER_ASSUMPTIONS: dict[str, str] = {
+    "sample_time_s": (
+        "1 kHz: a common cycle of PLC and motion-controller position loops (the rotary "
+        "servo's rate too)"
+    ),
+    "delay_samples": (
+        "one sample: the controller reads, computes and writes its output at the next tick"
+    ),
+    "position_bits": (
+        "16-bit +-10 V input converter (a common PLC analog input) reading the 0-10 V "
+        "transducer over the 300 mm stroke: +-0.3 m full scale, 9.2 um steps"
+    ),
+    "position_range_rad": (
+        "+-0.3 m: the +-10 V input over the 33.33 V/m transducer (the piston position is "
+        "absolute, 0 to 0.3 m)"
+    ),
+    "position_noise_rms_rad": (
+        "5 um rms (0.17 mV on the 33.33 V/m signal): a contactless (magnetostrictive) "
+        "linear transducer with analog output and a shielded cable, repeatability of a "
+        "few um; of the order of the converter's own rounding (2.6 um rms)"
+    ),
+    "speed_source": (
+        "no velocity sensor, as on most cylinders: the speed is the position reading "
+        "differenced over Ts (9.2 mm/s per converter step at 1 kHz)"
+    ),
+    "speed_filter_s": (
+        "1 ms first-order filter on the differenced speed (corner 1000 rad/s, above the "
+        "preset's hydraulic mode of about 870 rad/s): it smooths the converter steps of "
+        "the difference without much lag at the loop's frequencies"
+    ),
+    "speed_bits": "no speed converter (the speed is differenced from the position)",
+    "speed_range_rad_s": "unused: no speed converter (1 m/s, above the preset's speeds)",
+    "speed_noise_rms_rad_s": "no speed sensor: its noise is the position's, differenced",
+    "output_bits": "16-bit +-10 V output converter (a common PLC analog output) over +-u_max",
+}
+
+_DEFAULTS = {
+    "rotary": (DEPLOYABLE, ASSUMPTIONS),
+    "cylinder": (CYLINDER_DEPLOYABLE, CYLINDER_ASSUMPTIONS),
+}
+
+
+def _family_name(family) -> str:
+    if isinstance(family, str):
+        return family
+    name = getattr(family, "name", None)  # a Family
+    if name is None and getattr(type(family), "family", None) is not None:
+        name = type(family).family.name  # a parameter set
+    if not isinstance(name, str):
+        raise ImplementationError(f"{family!r} is neither a servo family nor its parameters")
+    return name
+
+
+def default_implementation(family) -> Implementation:
+    """The deployable loop a family's design is for: its stated assumptions.
+
+    ``family``: a `Family`, its name or one of its parameter sets. The rotary servo:
+    `DEPLOYABLE`; the cylinder: `CYLINDER_DEPLOYABLE`. A family of your own has none:
+    state its ``[implementation]`` in the study file.
+    """
+    name = _family_name(family)
+    if name not in _DEFAULTS:
+        raise ImplementationError(
+            f"the {name} family has no default deployable implementation; state every "
+            "hardware figure in the study file's [implementation] table"
+        )
+    return _DEFAULTS[name][0]
+
+
+def default_assumptions(family) -> dict[str, str]:
+    """Where each hardware figure of `default_implementation` comes from."""
+    name = _family_name(family)
+    default_implementation(name)
+    return dict(_DEFAULTS[name][1])

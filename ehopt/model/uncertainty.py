@@ -1,6 +1,6 @@
 """Parameter uncertainty: distributions from TOML, strict validation, sampling.
 
-A `Uncertainty` describes how the servo's parameters spread around their
+A `Uncertainty` describes how a servo family's parameters spread around their
 nominal values: an oil temperature ``T`` (which moves the bulk modulus, the
 leakage and the viscous friction through per-parameter temperature laws)
 and independent per-parameter distributions (uniform, normal with optional
@@ -8,6 +8,14 @@ truncation, lognormal), either as factors on the nominal value or as
 absolute values with a unit. The shipped ``uncertainty.toml`` documents the
 schema; every key is checked and unknown ones rejected, naming the table and
 key, before anything is sampled.
+
+An uncertainty file belongs to one family's parameter table: ``family = "name"``
+in its ``[settings]`` (without it the rotary servo's, as every file was before
+families; not at the top level, which marks a parameter preset) picks the table its
+parameter names are checked against, and `Uncertainty.sample` refuses a nominal of
+another family. Each family's shipped preset is named by `uncertainty_preset`
+(``uncertainty`` for the rotary servo, ``uncertainty_<family>`` for the others:
+``uncertainty_cylinder``); `default_uncertainty` loads it.
 """
 
 from __future__ import annotations
@@ -22,7 +30,10 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from ehopt.model.params import ParameterError, Params, _field
+from ehopt.model.families import FAMILIES
+from ehopt.model.family import Family
+from ehopt.model.params import ParameterError, Params
+from ehopt.model.paramset import ParamSet
 
 __all__ = [
     "Distribution",
@@ -30,9 +41,13 @@ __all__ = [
     "Samples",
     "Uncertainty",
     "UncertaintyError",
+    "default_uncertainty",
     "load_uncertainty",
     "uncertainty_from_mapping",
+    "uncertainty_preset",
 ]
+
+DEFAULT_FAMILY = "rotary"  # the family of a file without a ``family`` key
 
 DISTRIBUTIONS = {
     "uniform": ("low", "high"),
@@ -109,37 +124,49 @@ class ParameterSpread:
 
 @dataclass(frozen=True)
 class Samples:
-    """Parameter samples: ``values`` (n, 16) SI in `Params.names()` order, ``temperature`` (n,)."""
+    """Parameter samples: ``values`` (n, n_p) SI in the table's order (rotary: (n, 16) in
+    `Params.names()` order), ``temperature`` (n,); ``params_type`` the family's table."""
 
     values: np.ndarray
     temperature: np.ndarray
     varied: tuple[str, ...]
     seed: int | None
+    params_type: type[ParamSet] = Params
 
-    def params(self, i: int) -> Params:
-        """Sample ``i`` as a validated `Params`."""
-        return Params(**dict(zip(Params.names(), self.values[i].tolist(), strict=True)))
+    def params(self, i: int) -> ParamSet:
+        """Sample ``i`` as a validated parameter set of the family."""
+        names = self.params_type.names()
+        return self.params_type(**dict(zip(names, self.values[i].tolist(), strict=True)))
 
     def column(self, name: str) -> np.ndarray:
         """All samples of one parameter (n,) [SI]."""
-        return self.values[:, Params.names().index(name)]
+        return self.values[:, self.params_type.names().index(name)]
 
 
 @dataclass(frozen=True)
 class Uncertainty:
-    """Oil temperature plus per-parameter spreads (see module docstring)."""
+    """Oil temperature plus per-parameter spreads (see module docstring).
+
+    ``params_type`` is the parameter table of the family the spreads are for.
+    """
 
     temperature: Distribution
     reference_temperature: float
     spreads: tuple[ParameterSpread, ...]
     description: str = ""
     origin: str = "uncertainty"
+    params_type: type[ParamSet] = Params
+
+    @property
+    def family(self) -> Family:
+        """The servo family whose parameters the spreads are for."""
+        return self.params_type.family
 
     @property
     def varied(self) -> tuple[str, ...]:
         return tuple(s.name for s in self.spreads)
 
-    def sample(self, nominal: Params, n: int, seed: int | None = 0) -> Samples:
+    def sample(self, nominal: ParamSet, n: int, seed: int | None = 0) -> Samples:
         """Draw ``n`` parameter sets around ``nominal`` (reproducible with ``seed``).
 
         Raises
@@ -149,11 +176,12 @@ class Uncertainty:
         """
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise UncertaintyError(f"number of samples n = {n!r} must be an integer >= 1")
+        self._check_nominal(nominal)
         rng = np.random.default_rng(seed)
         temp = self.temperature.sample(rng, n)
         dT = temp - self.reference_temperature
         values = np.tile(nominal.to_vector(), (n, 1))
-        names = Params.names()
+        names = self.params_type.names()
         for spread in self.spreads:
             if spread.scale == "relative" and getattr(nominal, spread.name) == 0:
                 raise UncertaintyError(
@@ -165,10 +193,21 @@ class Uncertainty:
             if spread.scale == "absolute":
                 base = base * spread.to_si
             values[:, names.index(spread.name)] = base * spread.temperature_factor(dT)
-        _check_samples(values, self.origin)
-        return Samples(values, temp, self.varied, seed)
+        _check_samples(values, self.origin, self.params_type)
+        return Samples(values, temp, self.varied, seed, self.params_type)
 
-    def at_temperature(self, nominal: Params, temperature: float) -> Params:
+    def _check_nominal(self, nominal: ParamSet) -> None:
+        if not isinstance(nominal, self.params_type):
+            theirs = type(nominal).family
+            raise UncertaintyError(
+                f"{self.origin} spreads the {self.family.name} family's parameters; the "
+                f"nominal is a {theirs.name if theirs else type(nominal).__name__} parameter "
+                f"set (use that family's uncertainty, e.g. {uncertainty_preset(theirs)!r})"
+                if theirs is not None
+                else f"{self.origin}: the nominal is not a {self.params_type.__name__}"
+            )
+
+    def at_temperature(self, nominal: ParamSet, temperature: float) -> ParamSet:
         """``nominal`` moved by the temperature laws alone to oil at ``temperature`` [degC].
 
         Every other spread stays at the nominal value (no rig-to-rig spread): the
@@ -177,6 +216,7 @@ class Uncertainty:
         """
         if not math.isfinite(temperature):
             raise UncertaintyError(f"temperature = {temperature} degC must be finite")
+        self._check_nominal(nominal)
         dT = np.array([temperature - self.reference_temperature])
         changes = {
             s.name: float(getattr(nominal, s.name) * s.temperature_factor(dT)[0])
@@ -204,7 +244,9 @@ class Uncertainty:
         return lines + [s.describe() for s in self.spreads]
 
     def to_dict(self) -> dict:
+        family = {} if self.family.name == DEFAULT_FAMILY else {"family": self.family.name}
         return {
+            **family,
             "origin": self.origin,
             "description": self.description,
             "temperature": {
@@ -227,28 +269,44 @@ class Uncertainty:
         }
 
 
-def _check_samples(values: np.ndarray, origin: str) -> None:
-    names = Params.names()
+def _check_samples(values: np.ndarray, origin: str, cls: type[ParamSet] = Params) -> None:
+    """Every draw a valid parameter set of ``cls``: its sign rules, the deadband below the
+    saturation, then the table's own cross-field rules (`ParamSet.check`), naming the draw."""
+    names = cls.names()
     for j, name in enumerate(names):
         col = values[:, j]
-        rule = _field(name).metadata["rule"]
+        rule = cls.field_of(name).metadata["rule"]
         bad = {
             "positive": ~(col > 0),
             "nonnegative": ~(col >= 0),
             "nonzero": ~(col != 0),
+            "any": np.zeros(col.shape, dtype=bool),
         }[rule] | ~np.isfinite(col)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise UncertaintyError(
-                f"{origin}: sample {i} has {name} = {col[i]:g} {Params.unit(name)}, "
+                f"{origin}: sample {i} has {name} = {col[i]:g} {cls.unit(name)}, "
                 f"which must be {rule}; narrow the distribution of {name}"
             )
-    beta, u_max = values[:, names.index("beta")], values[:, names.index("u_max")]
-    if np.any(beta >= u_max):
-        i = int(np.flatnonzero(beta >= u_max)[0])
-        raise UncertaintyError(
-            f"{origin}: sample {i} has beta = {beta[i]:g} V >= u_max = {u_max[i]:g} V"
-        )
+    family = cls.family
+    if family is not None and family.deadband is not None:
+        beta = values[:, names.index(family.deadband)]
+        u_max = values[:, names.index(family.saturation)]
+        if np.any(beta >= u_max):
+            i = int(np.flatnonzero(beta >= u_max)[0])
+            raise UncertaintyError(
+                f"{origin}: sample {i} has {family.deadband} = {beta[i]:g} V >= "
+                f"{family.saturation} = {u_max[i]:g} V"
+            )
+    for row in np.unique(values, axis=0) if len(values) > 1 else values:
+        try:
+            cls(**dict(zip(names, row.tolist(), strict=True)))
+        except ParameterError as err:
+            k = int(np.flatnonzero(np.all(values == row, axis=1))[0])
+            raise UncertaintyError(
+                f"{origin}: sample {k} is not a valid parameter set: {err}; narrow the "
+                "distributions"
+            ) from None
 
 
 def _number(where: str, key: str, value: object) -> float:
@@ -300,13 +358,22 @@ def _distribution(where: str, table: Mapping, extra_keys: set[str]) -> Distribut
 _SPREAD_KEYS = {"scale", "unit", "temperature_law", "temperature_coefficient", "note"}
 
 
-def _spread(name: str, table: object, origin: str, t_range: tuple[float, float], t_ref: float):
+def _spread(
+    name: str,
+    table: object,
+    origin: str,
+    t_range: tuple[float, float],
+    t_ref: float,
+    cls: type[ParamSet] = Params,
+):
     where = f"{origin}: [parameters.{name}]"
     try:
-        f = _field(name)
+        f = cls.field_of(name)
     except ParameterError:
+        family = cls.family.name if cls.family is not None else cls.__name__
         raise UncertaintyError(
-            f"{where}: unknown parameter {name!r}; known: {', '.join(Params.names())}"
+            f"{where}: unknown parameter {name!r} of the {family} family; known: "
+            f"{', '.join(cls.names())}"
         ) from None
     if not isinstance(table, Mapping):
         raise UncertaintyError(f"{where} must be a table")
@@ -366,16 +433,43 @@ def _spread(name: str, table: object, origin: str, t_range: tuple[float, float],
     return ParameterSpread(name, dist, scale, unit, to_si, law, coef, note)
 
 
-def uncertainty_from_mapping(data: Mapping, origin: str = "uncertainty") -> Uncertainty:
-    """Build and validate an `Uncertainty` from a parsed TOML mapping."""
+def _family(settings: Mapping, origin: str, family: Family | None) -> Family:
+    """The family of a parsed file: its ``[settings] family`` (default rotary), or ``family``."""
+    name = settings.get("family")
+    if name is not None and not isinstance(name, str):
+        raise UncertaintyError(f"{origin}: [settings] family = {name!r} must be a string")
+    if family is None:
+        key = DEFAULT_FAMILY if name is None else name
+        if key not in FAMILIES:
+            raise UncertaintyError(
+                f"{origin}: family = {key!r} is not a known servo family; known: "
+                f"{', '.join(FAMILIES)} (or pass your own Family)"
+            )
+        return FAMILIES[key]
+    if name is not None and name != family.name:
+        raise UncertaintyError(
+            f"{origin}: family = {name!r} but the family given is {family.name!r}"
+        )
+    return family
+
+
+def uncertainty_from_mapping(
+    data: Mapping, origin: str = "uncertainty", family: Family | None = None
+) -> Uncertainty:
+    """Build and validate an `Uncertainty` from a parsed TOML mapping.
+
+    ``family``: the servo family whose table the names are checked against (default:
+    the file's ``[settings] family``, the rotary servo without one; given, it must match).
+    """
     unknown = sorted(set(data) - {"settings", "temperature", "parameters"})
     if unknown:
         raise UncertaintyError(
             f"{origin}: unknown table(s) {unknown}; allowed: settings, temperature, parameters"
         )
     settings = data.get("settings", {})
-    if not isinstance(settings, Mapping) or set(settings) - {"description"}:
-        raise UncertaintyError(f"{origin}: [settings] may only hold 'description'")
+    if not isinstance(settings, Mapping) or set(settings) - {"description", "family"}:
+        raise UncertaintyError(f"{origin}: [settings] may only hold 'description' and 'family'")
+    cls = _family(settings, origin, family).params_type
     if "temperature" not in data or not isinstance(data["temperature"], Mapping):
         raise UncertaintyError(f"{origin}: missing [temperature] table")
     ttable = data["temperature"]
@@ -394,15 +488,57 @@ def uncertainty_from_mapping(data: Mapping, origin: str = "uncertainty") -> Unce
     params = data.get("parameters", {})
     if not isinstance(params, Mapping) or not params:
         raise UncertaintyError(f"{origin}: [parameters] needs at least one [parameters.NAME] table")
-    spreads = tuple(_spread(n, t, origin, t_range, t_ref) for n, t in params.items())
+    unknown = [name for name in params if name not in cls.names()]
+    if unknown:
+        family = cls.family.name if cls.family is not None else cls.__name__
+        raise UncertaintyError(
+            f"{origin}: [parameters]: unknown parameter{'s' if len(unknown) > 1 else ''} "
+            f"{', '.join(map(repr, unknown))} of the {family} family; known: "
+            f"{', '.join(cls.names())}"
+        )
+    spreads = tuple(_spread(n, t, origin, t_range, t_ref, cls) for n, t in params.items())
     description = settings.get("description", "")
     if not isinstance(description, str):
         raise UncertaintyError(f"{origin}: [settings] description must be text")
-    return Uncertainty(temp, t_ref, spreads, description, origin)
+    return Uncertainty(temp, t_ref, spreads, description, origin, cls)
 
 
-def load_uncertainty(name_or_path: str | Path = "uncertainty") -> Uncertainty:
-    """Load a shipped uncertainty preset by name or a TOML file by path."""
+def uncertainty_preset(family: Family | ParamSet | str) -> str:
+    """Name of the family's shipped uncertainty preset: ``uncertainty`` for the rotary
+    servo (the name it had before families), ``uncertainty_<name>`` for the others."""
+    if isinstance(family, ParamSet):
+        family = type(family).family
+    name = family if isinstance(family, str) else family.name
+    return "uncertainty" if name == DEFAULT_FAMILY else f"uncertainty_{name}"
+
+
+def default_uncertainty(family: Family | ParamSet | str) -> Uncertainty:
+    """The shipped uncertainty preset of ``family`` (a family, its name or a parameter set).
+
+    Raises
+    ------
+    UncertaintyError if the family has none shipped (a user's family: load your own file).
+    """
+    if isinstance(family, ParamSet):
+        family = type(family).family
+    name = uncertainty_preset(family)
+    shipped = resources.files("ehopt") / "presets" / f"{name}.toml"
+    label = family if isinstance(family, str) else family.name
+    if not shipped.is_file():
+        raise UncertaintyError(
+            f"the {label} family ships no uncertainty preset ({name}.toml); load your own "
+            "file with load_uncertainty(path)"
+        )
+    return load_uncertainty(name, family=None if isinstance(family, str) else family)
+
+
+def load_uncertainty(
+    name_or_path: str | Path = "uncertainty", family: Family | None = None
+) -> Uncertainty:
+    """Load a shipped uncertainty preset by name or a TOML file by path.
+
+    ``family``: a family of your own for the file's names (default: its ``family`` key).
+    """
     path = Path(name_or_path)
     if path.suffix == ".toml":
         if not path.is_file():
@@ -417,4 +553,4 @@ def load_uncertainty(name_or_path: str | Path = "uncertainty") -> Uncertainty:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise UncertaintyError(f"{origin}: invalid TOML: {err}") from None
-    return uncertainty_from_mapping(data, origin)
+    return uncertainty_from_mapping(data, origin, family)

@@ -1,4 +1,4 @@
-"""Batched fixed-step closed-loop simulation of the EXACT servo model in CasADi.
+"""Batched fixed-step closed-loop simulation of a servo family's EXACT model in CasADi.
 
 Many closed loops (parameter sets x gain pairs) at once: one CasADi step
 function is folded over the substeps of a sample, accumulated over the
@@ -6,31 +6,33 @@ samples of the record (``mapaccum``) and mapped over the batch
 (``Function.map(n, "thread", os.cpu_count())``), so a Monte-Carlo sweep runs
 in compiled CasADi code on every core with no Python in the time loop.
 
-The time-stepping scheme (step ``h``, controller held over a step):
+Everything comes from the servo family (`ehopt.model.family.Family`): its states,
+its controller law in its own units, its position output, its rest state (the
+initial state of every run, at the family's reference origin plus the reference's
+initial value: the cylinder's chamber pressures in force balance), its position
+range (a run that leaves it, the cylinder's stroke, is not a success) and its
+friction element. The step of the plant under the controller's held voltage is
+the family's own scheme where it states one (`Family.fixed_step`: the rotary
+servo's, `ehopt.model.families.rotary_step`, the scheme all its committed results
+were computed with) and otherwise `generic_step_expr`:
 
-- controller ``u_k = Ka*(Kp*e1 + Kd*e2)`` from the state at ``t_k``, hard
-  saturation ``+-u_max`` and hard deadband ``beta`` (the exact nonlinearities);
-- valve lag integrated exactly for the held drive:
-  ``q+ = q e^{-h/tau} + (1 - e^{-h/tau}) Kx Vx``  (the stiff -1/tau = -435 rad/s pole);
-- pressure and speed by backward Euler, the loaded flow ``Q = q+ F(p)``
-  linearised at ``p_k`` (``F = ssqrt(1 - sign(q) p/Ps)``), which treats the
-  stiff leakage pole ``-4 Kh Le / Vc ~ -7650 rad/s`` and the load-pressure
-  feedback of ``F`` implicitly: unconditionally stable;
-- Coulomb friction with stiction by the Moreau (maximal-dissipation)
-  projection of the same implicit step: the speed is affine and decreasing in
-  the friction torque ``lam``, ``omega+(lam)``; slip forward if
-  ``omega+(Tc) > 0``, slip backward if ``omega+(-Tc) < 0``, else the motor is
-  stuck, ``omega+ = 0`` exactly, and the friction torque needed to hold it,
-  ``J omega_k/h + Vm p+ ``, lies within ``[-Tc, Tc]``. At rest
-  (``omega_k = 0``) this is the drive-torque test ``|Vm p+| <= Tc`` of the
-  event-driven simulator; the three cases are mutually exclusive, so every
-  step has exactly one solution;
-- ``theta+ = theta_k + h omega+`` (semi-implicit: stuck means theta is fixed).
+- the exact model at slip with the friction force a free variable ``lam`` (the
+  family's Coulomb parameter replaced by it at friction mode +1), ``f(x) + g lam``;
+- a linearly implicit theta step (``THETA = 0.5``, the trapezoidal rule: no
+  numerical damping of the lightly damped hydraulic mode, second order away from
+  the friction events): ``(I - THETA h J) dx = h (f + g lam)`` with the exact
+  model's Jacobian ``J`` at the step's start;
+- Coulomb friction with stiction by the Moreau projection of that step (the
+  Moreau-Jean scheme of non-smooth mechanics): the new speed is affine and
+  decreasing in ``lam``; slip forward if ``v+(Fc) > 0``, backward if
+  ``v+(-Fc) < 0``, else stuck, ``v+ = 0`` exactly with the friction force that
+  holds it inside ``[-Fc, Fc]``;
+- the position by the same rule from the old and new speed (stuck at rest: held).
 
-The scheme is first order; the default substep ``h = dt/10 = 1e-4 s`` was
-chosen by measuring rise time, overshoot and final error against the
-event-driven exact simulator `ehopt.sim.closed_loop.simulate` (see
-``tests/test_robust.py`` and ``convergence_table``).
+The generic scheme at the default ``h = dt/10 = 1e-4 s`` matches the event-driven
+exact simulator `ehopt.sim.closed_loop.simulate` on the cylinder preset to about
+1e-4 s in rise time and 1e-4 % of the step in overshoot over kp 5-40, kd 0-0.3
+(``tests/test_batch_families.py``); `convergence_table` measures it for any family.
 """
 
 from __future__ import annotations
@@ -49,80 +51,129 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
-from ehopt.model.params import Params
+from ehopt.model.families import ROTARY
+from ehopt.model.families.rotary_step import plant_step_expr
+from ehopt.model.family import Family
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
-from ehopt.model.servo import controller_voltage, param_symbols
+from ehopt.sim.closed_loop import absolute_reference
 from ehopt.sim.metrics import step_metrics
 
 __all__ = [
     "BatchResult",
-    "plant_step_expr",
     "BatchSimulator",
     "STEP_METRIC_KEYS",
+    "THETA",
     "compile_function",
     "convergence_table",
+    "generic_step_expr",
+    "initial_states",
+    "param_matrix",
+    "plant_step_expr",
     "step_function",
 ]
 
 STEP_METRIC_KEYS = ("rise_time_s", "overshoot_pct", "final_error_pct", "settling_time_s", "iae")
-_N_W = len(Params.names()) + 2  # parameters, kp, kd
+THETA = 0.5  # implicitness of the generic step (0.5: trapezoidal; 1: backward Euler)
 
 
-def plant_step_expr(
-    s: ca.SX, u: ca.SX, P: dict, h: float, trapezoidal_angle: bool = False
-) -> ca.SX:
-    """One step of the exact plant under the held amplifier voltage ``u`` [V] (see above).
+def _n_params(family: Family) -> int:
+    return len(family.params_type.names())
 
-    ``s = [theta, omega, p_load, q, t]`` (SI, time last); returns ``s_next``.
-    ``trapezoidal_angle``: ``theta+ = theta + h (omega + omega+)/2`` instead of
-    ``theta + h omega+`` (halves the scheme's error on overshoot; stuck is still exact).
+
+@lru_cache(maxsize=16)
+def _generic_pieces(family: Family) -> ca.Function:
+    """``(x, u, p) -> (f, g, J)``: the exact model at slip with friction force ``lam``,
+    ``xdot = f + g lam``, and ``J = df/dx`` (NaN entries, a derivative of sqrt|z| at
+    z = 0, taken as 0)."""
+    model = family.model(None)
+    x, u, mode, p = model.x, model.u, model.mode, model.p
+    xdot = model.xdot
+    if model.disturbance is not None:
+        xdot = ca.substitute(xdot, model.disturbance, ca.SX.zeros(model.disturbance.shape))
+    fr = family.friction
+    names = family.params_type.names()
+    lam = ca.SX.sym("lam")
+    coulomb = p[names.index(fr.coulomb)]
+    slip = ca.substitute(xdot, ca.vertcat(mode, coulomb), ca.vertcat(ca.SX(1.0), lam))
+    g = ca.jacobian(slip, lam)
+    if ca.depends_on(g, lam) or ca.depends_on(g[fr.position_state], ca.vertcat(x, u, p)):
+        raise ValueError(
+            f"the {family.name} family's exact model is not affine in its friction force "
+            f"{fr.coulomb} at slip: the generic batch step needs it (or a Family.fixed_step)"
+        )
+    f = ca.substitute(slip, lam, ca.SX(0.0))
+    J = ca.jacobian(f, x)
+    J = ca.if_else(J != J, 0.0, J)  # NaN != NaN
+    return ca.Function("slip_pieces", [x, u, p], [f, ca.densify(g), ca.densify(J)])
+
+
+def generic_step_expr(family: Family, s: ca.SX, u: ca.SX, p: ca.SX, h: float) -> ca.SX:
+    """One step of the generic scheme (module docstring) of ``family``'s exact plant.
+
+    ``s = [x (n), t]`` (SI, time last), ``u`` the held amplifier voltage [V], ``p`` the
+    parameter vector (the table's order), ``h`` the step [s]; returns ``s_next``.
     """
-    theta, omega, p_load, q, t = (s[i] for i in range(5))
-    vx = nl.deadband(nl.saturation(u, P["u_max"]), P["beta"])
-    decay = ca.exp(-h / P["tau"])
-    q1 = decay * q + (1 - decay) * P["Kx"] * vx
-    # loaded flow Q = q1*F(p), linearised at p_k; dF/dp capped where F -> 0 (p -> Ps)
-    arg = 1 - nl.sign(q1) * p_load / P["Ps"]
-    root = ca.sqrt(ca.fmax(ca.fabs(arg), 1e-4))
-    flow = q1 * nl.signed_sqrt(arg)
-    dflow_dp = -ca.fabs(q1) / (2 * P["Ps"] * root)  # <= 0: extra damping
-    c_h = 4 * P["Kh"] / P["Vc"]
-    a = 1 + h * c_h * (P["Le"] - dflow_dp)
-    p0 = (p_load + h * c_h * (flow - dflow_dp * p_load)) / a  # p+ = p0 - b*omega+
-    b = h * c_h * P["Vm"] / a
-    d = 1 + h * (P["B"] + P["Vm"] * b) / P["J"]
-    free = omega + h / P["J"] * P["Vm"] * p0  # J*omega+ * d/h = J*free/h - lam
-
-    def omega_for(lam):
-        return (free - h / P["J"] * lam) / d
-
-    w_fwd, w_bwd = omega_for(P["Tc"]), omega_for(-P["Tc"])
-    omega1 = ca.if_else(w_fwd > 0, w_fwd, ca.if_else(w_bwd < 0, w_bwd, 0.0))
-    p1 = p0 - b * omega1
-    theta1 = theta + h * (0.5 * (omega + omega1) if trapezoidal_angle else omega1)
-    return ca.vertcat(theta1, omega1, p1, q1, t + h)
+    n = family.n_states
+    fr = family.friction
+    iv, ip = fr.speed_state, fr.position_state
+    x = s[:n]
+    f, g, J = _generic_pieces(family)(x, u, p)
+    M = ca.SX.eye(n) - THETA * h * J
+    D = ca.solve(M, h * ca.horzcat(f, g))
+    d0, dg = D[:, 0], D[:, 1]
+    fc = p[family.params_type.names().index(fr.coulomb)]
+    v = x[iv]
+    free = v + d0[iv]  # v+(lam) = free + lam*dg[iv], dg[iv] < 0
+    w_fwd, w_bwd = free + fc * dg[iv], free - fc * dg[iv]
+    lam = ca.if_else(w_fwd > 0, fc, ca.if_else(w_bwd < 0, -fc, -free / dg[iv]))
+    v1 = ca.if_else(w_fwd > 0, w_fwd, ca.if_else(w_bwd < 0, w_bwd, 0.0))
+    x1 = x + d0 + lam * dg
+    out = [x1[i] for i in range(n)]
+    out[iv] = v1
+    out[ip] = x[ip] + h * ((1 - THETA) * v + THETA * v1)
+    return ca.vertcat(*out, s[n] + h)
 
 
-def step_function(reference: Reference, h: float) -> ca.Function:
+def _plant_step(family: Family, s, u, P: dict, p, h: float, trapezoidal: bool = False):
+    """The family's own step (`Family.fixed_step`) or the generic one."""
+    if family.fixed_step is not None:
+        return family.fixed_step(s, u, P, h, trapezoidal)
+    return generic_step_expr(family, s, u, p, h)
+
+
+def _controller(family: Family, reference: Reference, s, kp, kd, P):
+    """The family's law at the state ``s = [x, t]`` against the reference at ``t``."""
+    n = family.n_states
+    r = absolute_reference(family, P, reference.expr(s[n]))
+    return family.controller(s[:n], r, kp, kd, P)
+
+
+def step_function(reference: Reference, h: float, family: Family | None = None) -> ca.Function:
     """One time step of the exact closed loop (the controller evaluated at the step's start).
 
     Parameters
     ----------
-    reference : load-angle reference (evaluated at the start of the step)
+    reference : position reference relative to the family's origin (at the step's start)
     h : step length [s]
+    family : the servo family (default: the rotary servo)
 
     Returns
     -------
-    CasADi Function ``step(s[5], w[18]) -> s_next[5]`` with
-    ``s = [theta (rad), omega (rad/s), p_load (Pa), q (m^3/s), t (s)]`` and
-    ``w = [params (16, SI, canonical order), kp, kd]``.
+    CasADi Function ``step(s[n+1], w[n_p+2]) -> s_next[n+1]`` with ``s`` the family's
+    states (SI) and the time [s], and ``w = [params (SI, the table's order), kp, kd]``
+    (rotary: ``s = [theta, omega, p_load, q, t]``, ``w`` 18 entries).
     """
-    s = ca.SX.sym("s", 5)
-    w = ca.SX.sym("w", _N_W)
-    P = param_symbols(w[: _N_W - 2])
-    kp, kd = w[_N_W - 2], w[_N_W - 1]
-    u = controller_voltage(s, reference.expr(s[4]), kp, kd, P)
-    s1 = plant_step_expr(s, u, P, h)
+    family = family or ROTARY
+    n, n_p = family.n_states, _n_params(family)
+    s = ca.SX.sym("s", n + 1)
+    w = ca.SX.sym("w", n_p + 2)
+    p = w[:n_p]
+    P = family.symbols(p)
+    kp, kd = w[n_p], w[n_p + 1]
+    u = _controller(family, reference, s, kp, kd, P)
+    s1 = _plant_step(family, s, u, P, p, h)
     return ca.Function("servo_step", [s, w], [s1], ["s", "w"], ["s_next"])
 
 
@@ -161,33 +212,47 @@ def compile_function(fn: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.F
         return ca.external(name, str(lib))
 
 
+def _sample_function(family: Family, reference: Reference, dt: float, substeps: int):
+    """``sample(s, w) -> s`` over one output sample ``dt`` (``substeps`` steps)."""
+    n, n_p = family.n_states, _n_params(family)
+    step = step_function(reference, dt / substeps, family)
+    s, w = ca.SX.sym("s", n + 1), ca.SX.sym("w", n_p + 2)
+    if family.fixed_step is not None:
+        # Unroll the substeps of one sample into one SX expression: a CasADi call
+        # costs ~1 us, more than the ~60 flops of a rotary step, so calls per sample
+        # matter (and the rotary servo's generated C stays what it always was).
+        s_k = s
+        for _ in range(substeps):
+            s_k = step(s_k, w)
+        return ca.Function("servo_sample", [s, w], [s_k])
+    # the generic step (a linear solve, ~500 operations) is folded: its C is a loop,
+    # compiled in well under a second, where the unrolled sample takes several
+    return step.fold(substeps)
+
+
 @lru_cache(maxsize=16)
 def _trajectory_function(
-    reference: Reference, dt: float, n_samples: int, substeps: int, jit: bool
+    family: Family, reference: Reference, dt: float, n_samples: int, substeps: int, jit: bool
 ) -> ca.Function:
-    """``traj(s0[5], w[18]) -> (theta_load[1, N+1], u_sat[1, N+1], s_final[5])``."""
-    step = step_function(reference, dt / substeps)
-    # Unroll the substeps of one sample into one SX expression: a CasADi call
-    # costs ~1 us, more than the ~60 flops of a step, so calls per sample matter.
-    s, w = ca.SX.sym("s", 5), ca.SX.sym("w", _N_W)
-    s_k = s
-    for _ in range(substeps):
-        s_k = step(s_k, w)
-    sample = ca.Function("servo_sample", [s, w], [s_k])
+    """``traj(s0[n+1], w[n_p+2]) -> (position[1, N+1], u_sat[1, N+1], s_final[n+1])``."""
+    n, n_p = family.n_states, _n_params(family)
+    sample = _sample_function(family, reference, dt, substeps)
     if jit:
         sample = compile_function(sample)
     accum = sample.mapaccum("accum", n_samples)
-    s0 = ca.MX.sym("s0", 5)
-    w = ca.MX.sym("w", _N_W)
-    states = ca.horzcat(s0, accum(s0, w))  # (5, N+1)
-    xs = ca.SX.sym("x", 5)
-    ws = ca.SX.sym("w", _N_W)
-    P = param_symbols(ws[: _N_W - 2])
-    u = controller_voltage(xs, reference.expr(xs[4]), ws[_N_W - 2], ws[_N_W - 1], P)
-    out = ca.Function("out", [xs, ws], [xs[0] / P["n"], nl.saturation(u, P["u_max"])])
-    theta_load, u_sat = out.map(n_samples + 1)(states, w)
+    s0 = ca.MX.sym("s0", n + 1)
+    w = ca.MX.sym("w", n_p + 2)
+    states = ca.horzcat(s0, accum(s0, w))  # (n+1, N+1)
+    xs = ca.SX.sym("x", n + 1)
+    ws = ca.SX.sym("w", n_p + 2)
+    P = family.symbols(ws[:n_p])
+    u = _controller(family, reference, xs, ws[n_p], ws[n_p + 1], P)
+    out = ca.Function(
+        "out", [xs, ws], [family.position_of(xs, P), nl.saturation(u, P[family.saturation])]
+    )
+    position, u_sat = out.map(n_samples + 1)(states, w)
     return ca.Function(
-        "trajectory", [s0, w], [theta_load, u_sat, states[:, -1]], ["s0", "w"], ["y", "u", "sf"]
+        "trajectory", [s0, w], [position, u_sat, states[:, -1]], ["s0", "w"], ["y", "u", "sf"]
     )
 
 
@@ -198,12 +263,15 @@ class BatchResult:
     Attributes
     ----------
     t : (N+1,) sample times [s]
-    theta_load : (n, N+1) load angle [rad]
+    theta_load : (n, N+1) the family's load position (the name is the rotary servo's:
+        its load angle [rad]; the cylinder's piston position [m], absolute)
     u : (n, N+1) amplifier voltage after saturation [V]
-    stuck_at_end : (n,) the motor is at rest (omega = 0 exactly) at the end
-    success : (n,) every sample finite
-    reference : the reference of the whole batch
+    stuck_at_end : (n,) the load is at rest (its sliding speed = 0 exactly) at the end
+    success : (n,) every sample finite and the position inside the family's range
+    reference : the reference of the whole batch (relative to the origin)
     stats : wall time, simulations per second, threads, step size
+    origin : (n,) reference origin of each run [position unit] (None: 0, the rotary servo)
+    left_range : (n,) the position left the family's range (the cylinder's stroke)
     """
 
     t: np.ndarray
@@ -213,6 +281,13 @@ class BatchResult:
     success: np.ndarray
     reference: Reference
     stats: dict = field(default_factory=dict)
+    origin: np.ndarray | None = None
+    left_range: np.ndarray | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        """(n, N+1) the load position (`theta_load` by its family-neutral name)."""
+        return self.theta_load
 
     def step_metrics(self, **kwargs) -> dict[str, np.ndarray]:
         """Step metrics of every response: ``{key: (n,) array}`` for `STEP_METRIC_KEYS`.
@@ -221,11 +296,21 @@ class BatchResult:
         ``settled`` are boolean arrays. ``kwargs`` go to `ehopt.sim.metrics.step_metrics`.
         """
         ref = self.reference
+        n = len(self.success)
+        origin = np.zeros(n) if self.origin is None else self.origin
+
+        def metrics(y, o):
+            if o == 0.0:
+                return step_metrics(
+                    self.t, y, ref.target, y_start=ref.initial, t_step=ref.t_start, **kwargs
+                )
+            return step_metrics(
+                self.t, y, o + ref.target, y_start=o + ref.initial, t_step=ref.t_start, **kwargs
+            )
+
         rows = [
-            step_metrics(self.t, y, ref.target, y_start=ref.initial, t_step=ref.t_start, **kwargs)
-            if ok
-            else None
-            for y, ok in zip(self.theta_load, self.success, strict=True)
+            metrics(y, float(o)) if ok else None
+            for y, ok, o in zip(self.theta_load, self.success, origin, strict=True)
         ]
         out = {
             key: np.array([math.nan if r is None else getattr(r, key) for r in rows])
@@ -241,13 +326,14 @@ class BatchSimulator:
 
     Parameters
     ----------
-    reference : load-angle reference shared by the batch
+    reference : position reference shared by the batch, relative to the family's origin
     t_final : end time [s], a multiple of ``dt``
     dt : output sample time [s]
     substeps : integration steps per sample (``h = dt/substeps``)
     threads : CasADi map threads (default ``os.cpu_count()``)
     jit : compile the sample function to C (about 3x faster); None (default):
         whenever a C compiler is found
+    family : the servo family of every run (default: the rotary servo)
     """
 
     def __init__(
@@ -259,6 +345,7 @@ class BatchSimulator:
         substeps: int = 10,
         threads: int | None = None,
         jit: bool | None = None,
+        family: Family | None = None,
     ):
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt = {dt} s must be positive and finite")
@@ -267,12 +354,13 @@ class BatchSimulator:
             raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps = {substeps!r} must be an integer >= 1")
+        self.family = family or ROTARY
         self.reference = reference
         self.t_final, self.dt, self.substeps = float(t_final), float(dt), substeps
         self.n_samples = n
         self.threads = threads or os.cpu_count() or 1
         self.jit = c_compiler() is not None if jit is None else bool(jit)
-        self._traj = _trajectory_function(reference, self.dt, n, substeps, self.jit)
+        self._traj = _trajectory_function(self.family, reference, self.dt, n, substeps, self.jit)
         self._mapped: dict[int, ca.Function] = {}
 
     @property
@@ -287,7 +375,7 @@ class BatchSimulator:
 
     def run(
         self,
-        params: Params | np.ndarray | list,
+        params: ParamSet | np.ndarray | list,
         kp: float | np.ndarray,
         kd: float | np.ndarray,
         x0: np.ndarray | None = None,
@@ -296,42 +384,36 @@ class BatchSimulator:
 
         Parameters
         ----------
-        params : a `Params`, a list of `Params`, or an array (n, 16) of SI
-            values in `Params.names()` order (values are not re-validated)
+        params : a parameter set of the simulator's family, a list of them, or an array
+            (n, n_p) of SI values in the table's order (rotary: (n, 16) in
+            `Params.names()` order; values are not re-validated)
         kp, kd : scalars or (n,) gains; broadcast against the parameter sets
-        x0 : (4,) or (n, 4) initial states [theta, omega, p_load, q], SI
-            (default: at rest at the reference's initial angle)
+        x0 : (n_x,) or (n, n_x) initial states, SI (default: the family's rest state at
+            its origin plus the reference's initial value; the rotary servo:
+            ``[theta, omega, p_load, q]`` at rest at the initial load angle)
 
         Returns
         -------
         BatchResult
         """
-        P = _param_matrix(params)
-        kp = np.asarray(kp, dtype=float)
-        kd = np.asarray(kd, dtype=float)
-        n = max(P.shape[0], kp.size, kd.size)
-        P = np.broadcast_to(P, (n, P.shape[1]))
-        kp, kd = np.broadcast_to(kp.ravel(), (n,)), np.broadcast_to(kd.ravel(), (n,))
-        if not (np.all(np.isfinite(kp)) and np.all(np.isfinite(kd))):
-            raise ValueError("kp, kd must be finite")
-        if np.any(kp < 0) or np.any(kd < 0):
-            raise ValueError("kp, kd must be >= 0")
-        if x0 is None:
-            X0 = np.zeros((n, 4))
-            X0[:, 0] = self.reference.initial * P[:, 12]  # theta = n * theta_load
-        else:
-            X0 = np.broadcast_to(np.asarray(x0, dtype=float), (n, 4))
-        S0 = np.column_stack([X0, np.zeros(n)]).T  # (5, n)
-        W = np.column_stack([P, kp, kd]).T  # (18, n)
+        P, kp, kd = _broadcast(param_matrix(params, self.family), kp, kd)
+        n = P.shape[0]
+        X0, origin, limits = initial_states(self.family, P, self.reference.initial, x0)
+        S0 = np.column_stack([X0, np.zeros(n)]).T  # (n_x + 1, n)
+        W = np.column_stack([P, kp, kd]).T  # (n_p + 2, n)
         wall = time.perf_counter()
         y, u, sf = self._map(n)(S0, W)
         wall = time.perf_counter() - wall
         y = np.asarray(y).reshape(n, self.n_samples + 1)
         u = np.asarray(u).reshape(n, self.n_samples + 1)
         sf = np.asarray(sf)
-        success = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(u), axis=1)
+        success, left = _success(y, u, limits)
         stats = {
-            "simulator": "fixed-step semi-implicit Euler, Moreau stick/slip projection",
+            "simulator": (
+                "fixed-step semi-implicit Euler, Moreau stick/slip projection"
+                if self.family.fixed_step is not None
+                else f"fixed-step linearly implicit theta = {THETA}, Moreau stick/slip projection"
+            ),
             "n": n,
             "dt_s": self.dt,
             "substeps": self.substeps,
@@ -341,24 +423,105 @@ class BatchSimulator:
             "wall_time_s": wall,
             "simulations_per_s": n / wall if wall > 0 else math.inf,
         }
-        return BatchResult(self.t, y, u, sf[1] == 0, success, self.reference, stats)
+        stuck = sf[self.family.friction.speed_state] == 0
+        return BatchResult(self.t, y, u, stuck, success, self.reference, stats, origin, left)
 
 
-def _param_matrix(params) -> np.ndarray:
-    if isinstance(params, Params):
-        return params.to_vector()[None, :]
-    if isinstance(params, (list, tuple)) and params and isinstance(params[0], Params):
-        return np.array([p.to_vector() for p in params])
+def _broadcast(P: np.ndarray, kp, kd) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Parameter rows and gains broadcast to one length n, the gains checked."""
+    kp = np.asarray(kp, dtype=float)
+    kd = np.asarray(kd, dtype=float)
+    n = max(P.shape[0], kp.size, kd.size)
+    P = np.broadcast_to(P, (n, P.shape[1]))
+    kp, kd = np.broadcast_to(kp.ravel(), (n,)), np.broadcast_to(kd.ravel(), (n,))
+    if not (np.all(np.isfinite(kp)) and np.all(np.isfinite(kd))):
+        raise ValueError("kp, kd must be finite")
+    if np.any(kp < 0) or np.any(kd < 0):
+        raise ValueError("kp, kd must be >= 0")
+    return P, kp, kd
+
+
+def param_matrix(params, family: Family | None = None) -> np.ndarray:
+    """Parameter rows (n, n_p) [SI, the table's order] of a parameter set, a list of them
+    or an array; a parameter set of another family than ``family`` is an error."""
+    family = family or ROTARY
+    cls = family.params_type
+    names = cls.names()
+    sets = [params] if isinstance(params, ParamSet) else None
+    if isinstance(params, (list, tuple)) and params and isinstance(params[0], ParamSet):
+        sets = list(params)
+    if sets is not None:
+        for p in sets:
+            if not isinstance(p, cls):
+                raise ValueError(
+                    f"a {family_of(p).name} parameter set given to a simulator of the "
+                    f"{family.name} family (pass family=...)"
+                )
+        return np.array([p.to_vector() for p in sets])
     P = np.atleast_2d(np.asarray(params, dtype=float))
-    if P.ndim != 2 or P.shape[1] != len(Params.names()):
-        raise ValueError(f"params array must have shape (n, {len(Params.names())}), got {P.shape}")
+    if P.ndim != 2 or P.shape[1] != len(names):
+        raise ValueError(
+            f"params array must have shape (n, {len(names)}) (the {family.name} family's "
+            f"table), got {P.shape}"
+        )
     if not np.all(np.isfinite(P)):
         raise ValueError("params array has non-finite entries")
     return P
 
 
+_param_matrix = param_matrix  # the name the sampled batch and older callers import
+
+
+def initial_states(family: Family, P: np.ndarray, initial: float, x0=None):
+    """``(X0 (n, n_x), origin (n,) or None, limits (n, 2) or None)`` of parameter rows ``P``.
+
+    ``X0``: ``x0`` broadcast, or the family's rest state at its reference origin plus
+    ``initial`` (the reference's initial value) for each row; ``origin`` None where every
+    row's origin is 0 (the rotary servo); ``limits`` the position range of each row.
+    """
+    n = P.shape[0]
+    n_x = family.n_states
+    unique, index = np.unique(P, axis=0, return_inverse=True)
+    index = index.ravel()
+    cls, names = family.params_type, family.params_type.names()
+    sets = [_param_set(cls, names, row) for row in unique]
+    origins = np.array([float(family.reference_origin(p)) for p in sets])
+    ranges = [family.limits(p).position for p in sets]
+    limits = None
+    if any(r is not None for r in ranges):
+        limits = np.array([(-np.inf, np.inf) if r is None else r for r in ranges])[index]
+    if x0 is None:
+        rest = np.array(
+            [
+                family.rest_state(p, initial if o == 0.0 else o + initial)
+                for p, o in zip(sets, origins, strict=True)
+            ]
+        )
+        X0 = rest[index]
+    else:
+        X0 = np.broadcast_to(np.asarray(x0, dtype=float), (n, n_x))
+    origin = origins[index]
+    return X0, (None if np.all(origin == 0.0) else origin), limits
+
+
+def _param_set(cls, names, row: np.ndarray) -> ParamSet:
+    try:
+        return cls(**dict(zip(names, row.tolist(), strict=True)))
+    except ValueError as err:
+        raise ValueError(f"a parameter row is not a valid {cls.__name__}: {err}") from None
+
+
+def _success(y: np.ndarray, u: np.ndarray, limits) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(success, left_range)``: every sample finite and inside the position range."""
+    finite = np.all(np.isfinite(y), axis=1) & np.all(np.isfinite(u), axis=1)
+    if limits is None:
+        return finite, None
+    left = np.any((y < limits[:, :1]) | (y > limits[:, 1:]), axis=1)
+    return finite & ~left, left
+
+
 def convergence_table(
-    params: Params,
+    params: ParamSet,
     kp: float,
     kd: float,
     reference: Reference,
@@ -371,17 +534,21 @@ def convergence_table(
 
     Returns one row per substep count: ``h_s``, the batch metrics, the exact
     metrics and their differences (rise time [s], overshoot and final error
-    [% of the step]) and the largest load-angle difference [rad].
+    [% of the step]) and the largest position difference [position unit].
     """
     from ehopt.sim.closed_loop import simulate  # the reference solution, not used by the scheme
 
+    family = family_of(params)
     if x0 is None:
-        x0 = np.array([reference.initial * params.n, 0.0, 0.0, 0.0])
+        origin = float(family.reference_origin(params))
+        start = reference.initial if origin == 0.0 else origin + reference.initial
+        x0 = family.rest_state(params, start)
     exact = simulate(params, kp, kd, reference, t_final, dt=dt, x0=x0)
     me = exact.step_metrics()
     rows = []
     for m in substeps:
-        res = BatchSimulator(reference, t_final, dt=dt, substeps=m).run(params, kp, kd, x0=x0)
+        sim = BatchSimulator(reference, t_final, dt=dt, substeps=m, family=family)
+        res = sim.run(params, kp, kd, x0=x0)
         mb = res.step_metrics()
         row = {"substeps": m, "h_s": dt / m}
         for key in ("rise_time_s", "overshoot_pct", "final_error_pct"):

@@ -1,7 +1,8 @@
 """Monte-Carlo sweeps of the exact closed loop: many parameter sets, batched, on any executor.
 
-Thousands of closed loops of the exact servo model (stiction, hard
-saturation, deadband) are simulated with the batched fixed-step simulator
+Thousands of closed loops of a servo family's exact model (stiction, hard
+saturation, deadband; the family named by `SweepSpec.family`, the rotary servo
+by default) are simulated with the batched fixed-step simulator
 of `ehopt.sim.batch`, in chunks. Each chunk is one CasADi ``map`` over the
 machine's cores; the chunks go to any `concurrent.futures.Executor`: the
 calling process (``"threads"``), a process pool (``"processes"``), a local
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import dataclasses
 import math
 import os
 import time
@@ -24,8 +26,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from ehopt.model.families import FAMILIES, ROTARY
+from ehopt.model.family import Family
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
 from ehopt.model.uncertainty import Samples, Uncertainty
 from ehopt.progress import Progress
@@ -39,6 +44,7 @@ __all__ = [
     "metric_summary",
     "monte_carlo",
     "run_sweep",
+    "spec_family",
     "summarize",
     "sweep_executor",
     "SCHEDULERS",
@@ -57,7 +63,7 @@ class SweepSpec:
 
     Attributes
     ----------
-    reference : load-angle reference (a step for step metrics)
+    reference : position reference relative to the family's origin (a step for step metrics)
     t_final : record length [s]
     dt : sample time [s]
     substeps : integration steps per sample
@@ -65,6 +71,10 @@ class SweepSpec:
     jit : compile to C (None: when a compiler is found)
     implementation : a sampled controller (`ehopt.sim.batch_sampled`; ``dt`` and
         ``substeps`` then follow from its sample time), or None for the analog loop
+    family : the servo family of the rows: a name of `ehopt.model.families.FAMILIES`
+        (picklable, for process and Dask workers), a `Family` of your own (in-process
+        executors only), or None: the rotary servo (`monte_carlo` and the certificate
+        set it from their nominal parameters)
     """
 
     reference: Reference
@@ -74,18 +84,55 @@ class SweepSpec:
     threads: int | None = None
     jit: bool | None = None
     implementation: Implementation | None = None
+    family: str | Family | None = None
 
     @property
     def sampled(self) -> bool:
         return self.implementation is not None and self.implementation.sampled
 
 
+def spec_family(spec: SweepSpec) -> Family:
+    """The `Family` a spec names (None: the rotary servo)."""
+    f = spec.family
+    if f is None:
+        return ROTARY
+    if isinstance(f, Family):
+        return f
+    if f not in FAMILIES:
+        raise ValueError(
+            f"SweepSpec.family = {f!r} is not a known servo family; known: "
+            f"{', '.join(FAMILIES)} (or pass your own Family)"
+        )
+    return FAMILIES[f]
+
+
+def family_spec(spec: SweepSpec, params: ParamSet) -> SweepSpec:
+    """``spec`` for the family of ``params``: its ``family`` set where None (a name where the
+    family is a shipped one), a ValueError where it names another family."""
+    family = family_of(params)
+    if spec.family is None:
+        name = family.name if FAMILIES.get(family.name) is family else family
+        return dataclasses.replace(spec, family=name)
+    if spec_family(spec) is not family:
+        raise ValueError(
+            f"the sweep is for the {spec_family(spec).name} family, the parameters are "
+            f"{family.name} ones"
+        )
+    return spec
+
+
 @lru_cache(maxsize=8)
 def _simulator(spec: SweepSpec) -> BatchSimulator | SampledBatchSimulator:
     # One per worker process and spec: building and compiling costs ~0.3 s.
+    family = spec_family(spec)
     if spec.sampled:
         return SampledBatchSimulator(
-            spec.reference, spec.t_final, spec.implementation, threads=spec.threads, jit=spec.jit
+            spec.reference,
+            spec.t_final,
+            spec.implementation,
+            threads=spec.threads,
+            jit=spec.jit,
+            family=family,
         )
     return BatchSimulator(
         spec.reference,
@@ -94,6 +141,7 @@ def _simulator(spec: SweepSpec) -> BatchSimulator | SampledBatchSimulator:
         substeps=spec.substeps,
         threads=spec.threads,
         jit=spec.jit,
+        family=family,
     )
 
 
@@ -110,21 +158,26 @@ def evaluate_chunk(
     Parameters
     ----------
     spec : the sweep definition
-    values : (n, 16) parameter sets, SI, `Params.names()` order
+    values : (n, n_p) parameter sets of the spec's family, SI, the table's order
+        (rotary: (n, 16), `Params.names()` order)
     kp, kd : (n,) gains
-    keep : also return the load-angle trajectories ``theta_load`` (n, N+1)
+    keep : also return the load-position trajectories ``theta_load`` (n, N+1) (the
+        rotary servo's name; the family's position, absolute)
     draws : (n,) noise draw indices of a sampled, noisy controller (default 0..n-1)
 
     Returns
     -------
     ``{metric: (n,)}`` for ``METRICS`` plus ``rose``, ``settled``,
-    ``stuck_at_end``, ``success`` and the wall time of the chunk.
+    ``stuck_at_end``, ``success`` and the wall time of the chunk (and ``left_range``,
+    the position left the family's range, for a family with one: the cylinder).
     """
     sim = _simulator(spec)
     res = sim.run(values, kp, kd, draws=draws) if spec.sampled else sim.run(values, kp, kd)
     out = res.step_metrics()
     out["stuck_at_end"] = res.stuck_at_end
     out["success"] = res.success
+    if res.left_range is not None:
+        out["left_range"] = res.left_range
     out["wall_time_s"] = np.array([res.stats["wall_time_s"]])
     if keep:
         out["theta_load"] = res.theta_load
@@ -291,9 +344,9 @@ class MonteCarloResult:
     Attributes
     ----------
     kp, kd : the gains
-    samples : the parameter samples (values (n, 16), temperature (n,))
+    samples : the parameter samples (values (n, n_p), temperature (n,))
     metrics : ``{name: (n,)}`` rise time [s], overshoot and final error [% of
-        the step], settling time [s], IAE [rad s]; NaN where undefined
+        the step], settling time [s], IAE [position unit s]; NaN where undefined
     rose, settled, stuck_at_end, success : (n,) booleans
     summary : distributions (see `metric_summary`), probabilities and worst cases
     stats : sweep wall time, simulations per second, backend
@@ -361,7 +414,7 @@ def summarize(
 
 
 def monte_carlo(
-    nominal: Params,
+    nominal: ParamSet,
     kp: float,
     kd: float,
     uncertainty: Uncertainty,
@@ -378,11 +431,13 @@ def monte_carlo(
 
     Parameters
     ----------
-    nominal : nominal parameters the uncertainty spreads around
+    nominal : nominal parameters the uncertainty spreads around (any family: the
+        uncertainty must be for the same one)
     kp, kd : controller gains (>= 0)
     uncertainty : parameter distributions (see `ehopt.model.uncertainty`)
     n_samples : number of parameter sets drawn (ignored if ``samples`` given)
-    spec : reference (a step), record length and integration settings
+    spec : reference (a step), record length and integration settings (its family:
+        None, set from ``nominal``, or the nominal's)
     seed : random seed of the draw (the same seed gives the same samples, so
         two designs can be compared on identical plants)
     samples : use these samples instead of drawing
@@ -401,6 +456,7 @@ def monte_carlo(
     for name, g in (("kp", kp), ("kd", kd)):
         if not (isinstance(g, (int, float, np.floating)) and math.isfinite(g) and g >= 0):
             raise ValueError(f"{name} = {g!r} must be a finite number >= 0")
+    spec = family_spec(spec, nominal)
     if samples is None:
         samples = uncertainty.sample(nominal, n_samples, seed=seed)
     out = run_sweep(

@@ -18,11 +18,19 @@ amount by which the exact overshoot exceeds the batch one is added to every
 draw's batch overshoot before counting (never subtracted), and reported.
 
 `noise_margin_pct` is the NLP's tightening for noise and converter rounding:
-``z`` standard deviations of the load angle of the linearised sampled loop
-(at rest on the slip side, `ehopt.linear`) driven by white sensor noise and
-by the rounding errors of the three converters (uniform, variance
-``step^2/12``), from its stationary discrete Lyapunov equation, in % of the
-step.
+``z`` standard deviations of the load position of the linearised sampled loop
+(at rest at the reference origin on the slip side) driven by white sensor noise and
+by the rounding errors of the converters (uniform, variance ``step^2/12``), from its
+stationary discrete Lyapunov equation, in % of the step. Without a speed sensor
+(``speed_source = "position_difference"``) the speed is the differenced position
+reading, so the position noise enters the speed too (a state holds the previous
+reading). The plant is the family's linearisation (`ehopt.linear.family_linear`);
+the rotary servo keeps its own (`ehopt.linear.linearization.linearize` at the
+``nominal`` point, the same plant), with which its committed margins were computed.
+
+Everything runs on any servo family: the draws spread the nominal's own table
+(an uncertainty preset of its family), the batches run its model
+(`ehopt.sim.sweep.SweepSpec.family`), the exact checks its event-driven loop.
 """
 
 from __future__ import annotations
@@ -31,20 +39,24 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 import scipy.linalg
 from scipy import stats
 
+from ehopt.linear.family_linear import FamilyOperatingPoint, linearize_family
 from ehopt.linear.linearization import linearize
 from ehopt.linear.operating_points import OperatingSpec
+from ehopt.model.families import ROTARY
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.model.references import step
 from ehopt.model.uncertainty import Uncertainty
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.sampled import noise_realisation, output_step, simulate_sampled
-from ehopt.sim.sweep import SweepSpec, run_sweep
+from ehopt.sim.sweep import SweepSpec, family_spec, run_sweep
 
 __all__ = [
     "MonteCarloCertificate",
@@ -66,8 +78,37 @@ def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> fl
     return float(stats.beta.ppf(confidence, failures + 1, n - failures))
 
 
+def _rotary_loop(params, kp: float, kd: float):
+    """The rotary servo's linear plant and law gains, as its committed margins had them."""
+    plant = linearize(params, OperatingSpec(name="nominal"))
+    A, b = plant.A, plant.B[:, :1]
+    c_th, c_om = plant.C[0], plant.C[1]  # theta_load [rad], omega [rad/s] from scaled states
+    P = params
+    k_th, k_y = -P.Ka * kp * P.Ks, -P.Ka * kd * P.Kt  # u = k_th*theta_m + k_y*y_new
+    return A, b, c_th, c_om, k_th, k_y
+
+
+def _family_loop(params: ParamSet, kp: float, kd: float):
+    """``(A, b, c_position, c_speed, k_position, k_speed)`` of any family: its exact model
+    linearised at rest at the reference origin (slip side, open valve) on scaled states,
+    and the derivatives of its sampled law by the position reading and the speed."""
+    family = family_of(params)
+    origin = float(family.reference_origin(params))
+    x = family.rest_state(params, origin)
+    op = FamilyOperatingPoint("origin", "at rest at the reference origin", x, 0.0, 1)
+    plant = linearize_family(params, op)
+    n = family.n_states
+    c_sp = np.asarray(family.speed_of(np.eye(n), params), float) * plant.scale
+    if family.sampled_law is None:
+        raise ValueError(f"the {family.name} family states no sampled_law")
+    y, v = ca.SX.sym("y"), ca.SX.sym("v")
+    u = family.sampled_law(params, kp, kd, origin, y, v)
+    k_y, k_v = (float(ca.evalf(ca.jacobian(u, q))) for q in (y, v))
+    return plant.A, plant.B[:, :1], plant.C[0], c_sp, k_y, k_v
+
+
 def noise_margin_pct(
-    params: Params,
+    params: ParamSet,
     kp: float,
     kd: float,
     implementation: Implementation,
@@ -82,37 +123,48 @@ def noise_margin_pct(
     imp = implementation
     if not imp.sampled:
         return 0.0
+    family = family_of(params)
+    diff = imp.differentiates_position
     var = np.array(
         [
             imp.position_noise_rms_rad**2 + imp.position_step_rad**2 / 12,
-            imp.speed_noise_rms_rad_s**2 + imp.speed_step_rad_s**2 / 12,
-            imp.output_step_V(params.u_max) ** 2 / 12,
+            0.0 if diff else imp.speed_noise_rms_rad_s**2 + imp.speed_step_rad_s**2 / 12,
+            imp.output_step_V(getattr(params, family.saturation)) ** 2 / 12,
         ]
     )
     if not np.any(var > 0):
         return 0.0
-    plant = linearize(params, OperatingSpec(name="nominal"))
-    A, b = plant.A, plant.B[:, :1]
-    c_th, c_om = plant.C[0], plant.C[1]  # theta_load [rad], omega [rad/s] from scaled states
+    loop = _rotary_loop if family is ROTARY else _family_loop
+    A, b, c_th, c_om, k_th, k_y = loop(params, kp, kd)
     ts, d = imp.sample_time_s, imp.delay_samples
     n = A.shape[0]
     M = scipy.linalg.expm(np.block([[A, b], [np.zeros((1, n + 1))]]) * ts)
     Ad, Bd = M[:n, :n], M[:n, n:]
-    P = params
     a = 1.0 - math.exp(-ts / imp.speed_filter_s) if imp.speed_filter_s > 0 else 1.0
-    # state X = [x (n), y_f, line (d)]; noise w = [n_theta, n_omega, n_u]
-    nx = n + 1 + d
+    # state X = [x (n), y_f, line (d), previous position reading (position difference)];
+    # noise w = [n_position, n_speed, n_u]
+    nx = n + 1 + d + (1 if diff else 0)
     F, G = np.zeros((nx, nx)), np.zeros((nx, 3))
-    # filter: y+ = (1 - a) y + a (c_om x + n_omega)
-    F[n, :n], F[n, n], G[n, 1] = a * c_om, 1 - a, a
-    # law from the measurement at the sample (reference 0: deviations)
-    k_th, k_y = -P.Ka * kp * P.Ks, -P.Ka * kd * P.Kt  # u = k_th*theta_m + k_y*y_new
-    u_x = k_th * c_th + k_y * a * c_om
+    # law from the measurement at the sample (reference 0: deviations):
+    # u = k_th*position_m + k_y*y_new
+    if diff:
+        j = n + 1 + d  # the previous reading; speed_m = (position_m - previous)/Ts
+        F[j, :n], G[j, 0] = c_th, 1.0
+        F[n, :n], F[n, n], F[n, j], G[n, 0] = a * c_th / ts, 1 - a, -a / ts, a / ts
+        u_x = k_th * c_th + k_y * a * c_th / ts
+        u_prev = -k_y * a / ts
+        u_w = np.array([k_th + k_y * a / ts, 0.0, 1.0])
+    else:
+        # filter: y+ = (1 - a) y + a (c_om x + n_omega)
+        F[n, :n], F[n, n], G[n, 1] = a * c_om, 1 - a, a
+        u_x = k_th * c_th + k_y * a * c_om
+        u_w = np.array([k_th, k_y * a, 1.0])
     u_y = k_y * (1 - a)
-    u_w = np.array([k_th, k_y * a, 1.0])
     if d == 0:
         F[:n, :n] = Ad + Bd @ u_x[None, :]
         F[:n, n] = (Bd * u_y).ravel()
+        if diff:
+            F[:n, j] = (Bd * u_prev).ravel()
         G[:n] = Bd @ u_w[None, :]
     else:
         F[:n, :n] = Ad
@@ -120,6 +172,8 @@ def noise_margin_pct(
         for i in range(d - 1):
             F[n + 1 + i, n + 2 + i] = 1.0  # shift the line
         F[n + d, :n], F[n + d, n], G[n + d] = u_x, u_y, u_w
+        if diff:
+            F[n + d, j] = u_prev
     if np.max(np.abs(np.linalg.eigvals(F))) >= 1:
         return math.inf
     cov = scipy.linalg.solve_discrete_lyapunov(F, G @ np.diag(var) @ G.T)
@@ -197,7 +251,7 @@ def certify_by_monte_carlo(
     kd: float,
     implementation: Implementation,
     uncertainty: Uncertainty | None,
-    nominal: Params,
+    nominal: ParamSet,
     *,
     draws: int = 2000,
     seed: int = 0,
@@ -214,8 +268,10 @@ def certify_by_monte_carlo(
     ----------
     scenarios : step scenarios (amplitude, t_final); the draws spread around ``nominal``
     kp, kd : the design; implementation : the controller as built
-    uncertainty : parameter distributions (None: the nominal plant, noise only)
-    nominal : the parameters the draws spread around
+    uncertainty : parameter distributions (None: the nominal plant, noise only), for the
+        nominal's family (e.g. `ehopt.model.uncertainty.default_uncertainty`)
+    nominal : the parameters the draws spread around; their family (rotary, cylinder,
+        yours) is the plant of every draw
     draws, seed : number of parameter draws and their seed (noise: draw index)
     threshold_pct, max_probability, confidence : the certification criterion
     exact_checks : draws nearest the threshold re-simulated on the event-driven loop
@@ -235,7 +291,7 @@ def certify_by_monte_carlo(
     outs = []
     for s, sc in enumerate(scenarios):
         imp = implementation if implementation.sampled else None
-        spec = SweepSpec(step(sc.amplitude), sc.t_final, implementation=imp)
+        spec = family_spec(SweepSpec(step(sc.amplitude), sc.t_final, implementation=imp), nominal)
         out = run_sweep(
             spec,
             values,
@@ -255,7 +311,8 @@ def certify_by_monte_carlo(
     flat = np.argsort(np.abs(over_all - threshold_pct), axis=None)[:exact_checks]
     for s, i in zip(*np.unravel_index(flat, over_all.shape), strict=True):
         sc = scenarios[int(s)]
-        params = Params(**dict(zip(Params.names(), values[i].tolist(), strict=True)))
+        cls = type(nominal)
+        params = cls(**dict(zip(cls.names(), values[i].tolist(), strict=True)))
         exact = _exact_overshoot(params, kp, kd, sc, implementation, int(s) * draws + int(i))
         batch = float(over_all[s, i])
         checks.append(

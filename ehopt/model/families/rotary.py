@@ -16,6 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ehopt.model.families.rotary_step import plant_step_expr
 from ehopt.model.family import (
     Family,
     FrictionElement,
@@ -119,4 +120,5 @@ ROTARY = Family(
     derived=lambda p: {
         "breakaway_voltage_V": (p.breakaway_voltage, "V", "breakaway valve voltage Tc*Le/(Vm*|Kx|)")
     },
+    fixed_step=plant_step_expr,  # the batch scheme its committed results were computed with
 )
