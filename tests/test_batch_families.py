@@ -287,6 +287,8 @@ def test_cylinder_deployable_implementation_is_stated():
     assert assumptions == CYLINDER_ASSUMPTIONS
     changed = {k for k, v in imp.to_dict().items() if k != "controller" and v != 0}
     assert changed - {"noise_seed"} <= set(assumptions)
+    assert "noise 0.005 mm rms" in imp.describe(CYLINDER)  # the family's units
+    assert "noise 0.2 mrad and 0.2 rad/s rms" in DEPLOYABLE.describe()  # unchanged
     assert default_implementation("rotary") is DEPLOYABLE
     with pytest.raises(ImplementationError, match="no default deployable implementation"):
         default_implementation("linear_drive")

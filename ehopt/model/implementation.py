@@ -193,8 +193,12 @@ class Implementation:
         """The speed is the differenced position (no speed sensor)."""
         return self.speed_source == "position_difference"
 
-    def describe(self) -> str:
-        """One line, e.g. ``sampled at 1 kHz (Ts = 1 ms), 1 sample delay, 12-bit ...``."""
+    def describe(self, family=None) -> str:
+        """One line, e.g. ``sampled at 1 kHz (Ts = 1 ms), 1 sample delay, 12-bit ...``.
+
+        ``family``: a servo family whose position and speed units the noise is shown in
+        (e.g. the cylinder's um and mm/s); None: the rotary servo's mrad and rad/s.
+        """
         if not self.sampled:
             return "analog controller (continuous, ideal sensors, no noise)"
         parts = [
@@ -208,11 +212,18 @@ class Implementation:
         }
         conv = ", ".join(f"{k} {b}-bit" if b else f"{k} ideal" for k, b in bits.items())
         parts.append(f"converters: {conv}")
-        if self.noisy:
+        if self.noisy and family is None:
             parts.append(
                 f"noise {1e3 * self.position_noise_rms_rad:g} mrad and "
                 f"{self.speed_noise_rms_rad_s:g} rad/s rms"
             )
+        elif self.noisy:
+            pos, spd = family.position.quantity, family.speed.quantity
+            noise = [f"{pos.display_factor * self.position_noise_rms_rad:g} {pos.shown_unit}"]
+            if not self.differentiates_position:
+                speed = spd.display_factor * self.speed_noise_rms_rad_s
+                noise.append(f"{speed:g} {spd.shown_unit}")
+            parts.append(f"noise {' and '.join(noise)} rms")
         if self.speed_filter_s > 0:
             parts.append(f"speed filter {1e3 * self.speed_filter_s:g} ms")
         if self.differentiates_position:

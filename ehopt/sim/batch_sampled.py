@@ -306,6 +306,7 @@ class SampledBatchSimulator:
             "simulations_per_s": n / wall if wall > 0 else math.inf,
         }
         if self.family.fixed_step is None:
+            stats["controller"] = self.implementation.describe(self.family)
             stats["simulator"] = (
                 "fixed-step linearly implicit, Moreau stick/slip, sampled controller"
             )

@@ -44,6 +44,7 @@ __all__ = [
     "metric_summary",
     "monte_carlo",
     "run_sweep",
+    "family_spec",
     "spec_family",
     "summarize",
     "sweep_executor",
