@@ -34,6 +34,7 @@ __all__ = [
     "check_value",
     "param",
     "params_from_mapping",
+    "unchecked",
 ]
 
 SOURCES = ("table1", "text", "assumption", "user")
@@ -164,6 +165,21 @@ class ParamSet:
 
 def _rebuild(cls: type[ParamSet], values: dict, provenance: dict) -> ParamSet:
     return cls(**values, provenance=provenance)
+
+
+def unchecked(cls: type[ParamSet], values: Mapping[str, float]) -> ParamSet:
+    """A ``cls`` table of ``values`` [SI] built without validation (no rules, no `check`).
+
+    For rows already checked elsewhere (the batch simulators' parameter rows, uncertainty
+    draws checked column-wise), where building a validated table per row would cost more
+    than the check: ``cls.check(table)`` then runs the cross-field rules alone. Every
+    parameter must be given; provenance is empty.
+    """
+    table = object.__new__(cls)
+    for name in cls.names():
+        object.__setattr__(table, name, float(values[name]))
+    object.__setattr__(table, "provenance", MappingProxyType({}))
+    return table
 
 
 def check_value(cls: type[ParamSet], name: str, value: object) -> None:

@@ -33,7 +33,7 @@ from scipy import stats
 from ehopt.model.families import FAMILIES
 from ehopt.model.family import Family
 from ehopt.model.params import ParameterError, Params
-from ehopt.model.paramset import ParamSet
+from ehopt.model.paramset import ParamSet, unchecked
 
 __all__ = [
     "Distribution",
@@ -299,8 +299,8 @@ def _check_samples(values: np.ndarray, origin: str, cls: type[ParamSet] = Params
                 f"{family.saturation} = {u_max[i]:g} V"
             )
     for row in np.unique(values, axis=0) if len(values) > 1 else values:
-        try:
-            cls(**dict(zip(names, row.tolist(), strict=True)))
+        try:  # the sign rules hold column-wise (above): the cross-field rules alone
+            cls.check(unchecked(cls, dict(zip(names, row.tolist(), strict=True))))
         except ParameterError as err:
             k = int(np.flatnonzero(np.all(values == row, axis=1))[0])
             raise UncertaintyError(

@@ -54,7 +54,7 @@ from ehopt.model import nonlinear as nl
 from ehopt.model.families import ROTARY
 from ehopt.model.families.rotary_step import plant_step_expr
 from ehopt.model.family import Family
-from ehopt.model.paramset import ParamSet
+from ehopt.model.paramset import ParamSet, unchecked
 from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
 from ehopt.sim.closed_loop import absolute_reference
@@ -505,10 +505,9 @@ def initial_states(family: Family, P: np.ndarray, initial: float, x0=None):
 
 
 def _param_set(cls, names, row: np.ndarray) -> ParamSet:
-    try:
-        return cls(**dict(zip(names, row.tolist(), strict=True)))
-    except ValueError as err:
-        raise ValueError(f"a parameter row is not a valid {cls.__name__}: {err}") from None
+    """The row as a table for the family's rest state, origin and limits (values are not
+    re-validated, as the rows themselves are not)."""
+    return unchecked(cls, dict(zip(names, row.tolist(), strict=True)))
 
 
 def _success(y: np.ndarray, u: np.ndarray, limits) -> tuple[np.ndarray, np.ndarray | None]:
