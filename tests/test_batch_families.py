@@ -25,6 +25,7 @@ from ehopt.model.implementation import (
     CYLINDER_ASSUMPTIONS,
     CYLINDER_DEPLOYABLE,
     DEPLOYABLE,
+    Implementation,
     ImplementationError,
     default_assumptions,
     default_implementation,
@@ -184,6 +185,17 @@ def test_monte_carlo_certificate_runs_on_the_cylinder():
     assert rows["retract"]["worst_overshoot_pct"] == 0.0
     assert 0.05 < rows["extend"]["median_rise_time_s"] < 0.1
     assert cert.stats["uncertainty"] == "preset uncertainty_cylinder"
+
+
+def test_analog_certificate_on_the_nominal_cylinder():
+    """No uncertainty, the analog loop: every draw is the nominal plant on the analog batch."""
+    scenarios = [Scenario("extend", 0.05, T_FINAL, CYL)]
+    cert = certify_by_monte_carlo(
+        scenarios, 20.0, 0.05, Implementation(), None, CYL, draws=2, exact_checks=1
+    )
+    (check,) = cert.exact_checks
+    assert cert.stats["all_simulations_succeeded"] and cert.stats["uncertainty"] is None
+    assert abs(check["exact_overshoot_pct"] - check["batch_overshoot_pct"]) < 2e-3
 
 
 def test_noise_margin_through_the_family_linearisation():
