@@ -219,6 +219,10 @@ def test_noise_margin_through_the_family_linearisation():
     quiet = cyl.with_(position_noise_rms_rad=0.0, position_bits=0, output_bits=0)
     assert noise_margin_pct(CYL, 20.0, 0.05, quiet, 0.05) == 0.0
     assert noise_margin_pct(CYL, 20.0, 0.05, cyl.with_(position_noise_rms_rad=1e-5), 0.05) > one
+    # near the loop's stability edge the slow leakage modes sit near 1: the balanced
+    # Lyapunov solve gives its answer without an ill-conditioning warning (an error here)
+    edge = noise_margin_pct(CYL, 1.0, 0.77, cyl, 0.05)
+    assert edge == pytest.approx(0.0231245630542, rel=1e-8)  # the series sum, 2e5 terms
 
 
 # ------------------------------------------------------------- uncertainty and the loop

@@ -107,6 +107,17 @@ def _family_loop(params: ParamSet, kp: float, kd: float):
     return plant.A, plant.B[:, :1], plant.C[0], c_sp, k_y, k_v
 
 
+def _balanced_lyapunov(F: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """``X = F X F' + Q`` solved on the balanced ``D^-1 F D`` (powers of 2, exact): the
+    cylinder's states span metres, pascals and volts and its slow leakage modes lie near
+    1, where the plain solve's linear system is ill-conditioned (LinAlgWarning) though
+    its answer holds; balanced, the same answer comes with a well-conditioned solve."""
+    _, (d, _) = scipy.linalg.matrix_balance(F, permute=False, separate=True)
+    fb = F / d[:, None] * d[None, :]
+    qb = Q / d[:, None] / d[None, :]
+    return scipy.linalg.solve_discrete_lyapunov(fb, qb) * d[:, None] * d[None, :]
+
+
 def noise_margin_pct(
     params: ParamSet,
     kp: float,
@@ -176,7 +187,11 @@ def noise_margin_pct(
             F[n + d, j] = u_prev
     if np.max(np.abs(np.linalg.eigvals(F))) >= 1:
         return math.inf
-    cov = scipy.linalg.solve_discrete_lyapunov(F, G @ np.diag(var) @ G.T)
+    Q = G @ np.diag(var) @ G.T
+    if loop is _rotary_loop:
+        cov = scipy.linalg.solve_discrete_lyapunov(F, Q)
+    else:
+        cov = _balanced_lyapunov(F, Q)
     sigma = math.sqrt(max(float(c_th @ cov[:n, :n] @ c_th), 0.0))
     return 100.0 * z * sigma / abs(amplitude)
 
