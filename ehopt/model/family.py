@@ -287,6 +287,12 @@ class Family:
         ``"dopri5"`` (`ehopt.sim.compiled_hybrid`: the whole event-driven run in compiled
         C, explicit Dormand-Prince 5(4), for a model that is not stiff at its operating
         points; CVODES without a C compiler, or if the run stops)
+    fixed_step : ``(s, u, P, h, trapezoidal) -> s_next``, the family's own fixed-step
+        scheme of its exact plant for the batch simulators (`ehopt.sim.batch`): ``s`` the
+        states with time appended (SX, n + 1), ``u`` the held amplifier voltage [V], ``P``
+        the ``{name: SX}`` parameters, ``h`` the step [s], ``trapezoidal`` the position by
+        the trapezoidal rule (the sampled batch asks for it); None: the batch simulators'
+        generic scheme from ``build`` and ``friction`` (`ehopt.sim.batch.generic_step_expr`)
     """
 
     name: str
@@ -315,6 +321,7 @@ class Family:
     slew_speed: Callable[[ParamSet, int], float] | None = None
     moving_part: str = "load"
     exact_integrator: str = "cvodes"
+    fixed_step: Callable[..., Any] | None = None
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""

@@ -56,7 +56,7 @@ from ehopt.model.uncertainty import Uncertainty
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.sampled import output_step
-from ehopt.sim.sweep import SweepSpec, run_sweep
+from ehopt.sim.sweep import SweepSpec, family_spec, run_sweep
 from ehopt.tuning.gains import NlpResult, Scenario, TuneOptions, kp_lower_bound, solve_gains
 from ehopt.tuning.monte_carlo import (
     EXACT_CHECKS,
@@ -189,7 +189,9 @@ def _pool_violators(base, kp, kd, imp, pool, spec, known, executor) -> list[Scen
     worst: dict[int, tuple[float, Scenario]] = {}
     for s, sc in enumerate(base):
         loop = imp if imp.sampled else None
-        sweep = SweepSpec(step(sc.amplitude), sc.t_final, implementation=loop)
+        sweep = family_spec(
+            SweepSpec(step(sc.amplitude), sc.t_final, implementation=loop), sc.params
+        )
         first = POOL_DRAWS + s * len(pool.values)
         out = run_sweep(sweep, pool.values, kp, kd, executor=executor, first_draw=first)
         # a run that failed (a diverging loop) ranks no draw: it says nothing about which
@@ -277,7 +279,9 @@ def _best_gains(base, scenarios, imp, options, extra, executor, gains):
     excess = np.zeros(idx.size)  # worst overshoot beyond the bound [% of step]
     final_ok = np.ones(idx.size, dtype=bool)
     for s, sc in enumerate(scenarios):
-        spec = SweepSpec(step(sc.amplitude), sc.t_final, implementation=quiet)
+        spec = family_spec(
+            SweepSpec(step(sc.amplitude), sc.t_final, implementation=quiet), sc.params
+        )
         values = np.tile(sc.params.to_vector(), (idx.size, 1))
         out = run_sweep(spec, values, kp[idx], kd[idx], executor=executor)
         over = np.nan_to_num(out["overshoot_pct"], nan=np.inf)

@@ -33,7 +33,7 @@ from ehopt.model.references import step
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.shooting import simulate_fixed_step
-from ehopt.sim.sweep import SweepSpec, run_sweep
+from ehopt.sim.sweep import SweepSpec, family_spec, run_sweep
 from ehopt.tuning.certification import Certification, certify
 from ehopt.tuning.deployable_study import run_deployable
 from ehopt.tuning.gains import (
@@ -325,7 +325,9 @@ def _batch_worst(study: Study, kp: np.ndarray, kd: np.ndarray) -> tuple[np.ndarr
     ok, rose = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
     for sc in study.scenarios:
         values = np.tile(sc.params.to_vector(), (n, 1))
-        out = run_sweep(SweepSpec(step(sc.amplitude), sc.t_final), values, kp, kd)
+        out = run_sweep(
+            family_spec(SweepSpec(step(sc.amplitude), sc.t_final), sc.params), values, kp, kd
+        )
         ok &= out["success"]
         rose &= out["rose"]
         rise = np.maximum(rise, np.where(out["rose"], out["rise_time_s"], np.inf))
