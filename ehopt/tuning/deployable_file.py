@@ -48,10 +48,11 @@ from ehopt.model.implementation import (
     DEPLOYABLE,
     Implementation,
     ImplementationError,
+    default_implementation,
     implementation_from_mapping,
 )
 from ehopt.model.presets import family_of
-from ehopt.model.uncertainty import UncertaintyError, load_uncertainty
+from ehopt.model.uncertainty import UncertaintyError, load_uncertainty, uncertainty_preset
 from ehopt.tuning.deployable import DeployableSpec
 
 __all__ = ["DEPLOYABLE_KEYS", "DeployableFileError", "MIN_SAMPLES_PER_RISE", "parse_deployable"]
@@ -137,14 +138,20 @@ def parse_deployable(
             )
         return None, None
     try:
-        imp = implementation_from_mapping(dict(implementation), "implementation")
+        # unset hardware figures: the family's stated deployable loop (the rotary servo's
+        # DEPLOYABLE, the cylinder's without a speed sensor); a family with none has them
+        # all from the table
+        try:
+            defaults = default_implementation(nominal)
+        except ImplementationError:
+            defaults = None
+        imp = implementation_from_mapping(dict(implementation), "implementation", defaults)
     except ImplementationError as err:
         raise DeployableFileError(str(err)) from None
     assumed = ()
     if imp.sampled:
-        assumed = tuple(
-            k for k in DEPLOYABLE.to_dict() if k not in implementation and k != "controller"
-        )
+        keys = (DEPLOYABLE if defaults is None else defaults).to_dict()
+        assumed = tuple(k for k in keys if k not in implementation and k != "controller")
         check_sample_time("implementation.sample_time_s", imp.sample_time_s, scenarios)
     if deployable is None:
         return imp, None
@@ -155,7 +162,7 @@ def parse_deployable(
             f"allowed: {sorted(DEPLOYABLE_KEYS)}"
         )
     d = dict(deployable)
-    unc_name = d.get("uncertainty", "uncertainty")
+    unc_name = d.get("uncertainty", uncertainty_preset(nominal))
     if not isinstance(unc_name, str) or not unc_name.strip():
         raise DeployableFileError(f"deployable.uncertainty = {unc_name!r} must be a name or path")
     uncertainty = None

@@ -13,7 +13,7 @@ import dataclasses
 import time
 from dataclasses import dataclass
 
-from ehopt.model.implementation import ASSUMPTIONS
+from ehopt.model.implementation import ASSUMPTIONS, default_assumptions
 from ehopt.progress import Progress
 from ehopt.tuning.deployable import (
     DeployableDesign,
@@ -69,6 +69,14 @@ def _spec(study: Study, quick: bool) -> DeployableSpec:
 def _ratio(value, limit) -> float | None:
     ok = value is not None and limit is not None and limit.success
     return value / limit.rise_time_s if ok else None
+
+
+def _assumptions(study) -> dict[str, str]:
+    """Where each assumed hardware figure comes from: the family's stated sources."""
+    try:
+        return default_assumptions(study.base)
+    except ValueError:  # a family without a stated deployable loop: the rotary's words
+        return dict(ASSUMPTIONS)
 
 
 def run_deployable(
@@ -133,7 +141,7 @@ def run_deployable(
         "implementation": imp.to_dict(),
         "implementation_description": imp.describe(),
         "equivalent_delay_s": delay_time(imp) if imp.sampled else 0.0,
-        "assumptions": {k: ASSUMPTIONS.get(k, "") for k in spec.assumed},
+        "assumptions": {k: _assumptions(study).get(k, "") for k in spec.assumed},
         "scenarios": rows,
         "monte_carlo": None if cert is None else cert.to_dict(),
         "certified": design.certified,
