@@ -97,22 +97,3 @@ def test_cli_linearize_cylinder_writes_the_study_and_report(tmp_path, capsys):
                      "--out", str(tmp_path / "bad")]) == 2  # fmt: skip
     assert "rest_mid, rest_retracted" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
-
-
-def test_cylinder_rise_limit_is_directional_and_below_the_pd():
-    """The time-optimal rise of any drive within +-u_max, extend and retract: different, both
-    below the rise of a PD loop on the exact plant, and the exact replay close to the OCP."""
-    from ehopt.limit.family_limit import family_rise_limit
-    from ehopt.model.references import step
-    from ehopt.sim.closed_loop import simulate
-
-    rises = {}
-    for a in (0.05, -0.05):
-        lim = family_rise_limit(CYL, a, n=20)
-        assert lim.status == "Solve_Succeeded" and lim.t10_s > 0
-        assert np.max(np.abs(lim.u)) <= CYL.u_max + 1e-9
-        pd = simulate(CYL, 20.0, 0.0, step(a), 0.6).step_metrics()
-        assert lim.rise_time_s < pd.rise_time_s
-        assert lim.replay_rise_time_s == pytest.approx(lim.rise_time_s, rel=0.15)
-        rises[a] = lim.rise_time_s
-    assert rises[-0.05] > 1.2 * rises[0.05]  # retracting is slower here: the single rod

@@ -1,201 +1,497 @@
-"""The physical limit of any family: the minimum 10-90 % rise time of any drive within +-u_max.
+"""The physical limit of any servo family: minimum rise time and minimum arrival time.
 
-With the amplifier voltage u(t) free within ``+-u_max`` (no controller), the
-family's smooth twin (`Family.model` with its `Family.default_smoothing`) starts at
-rest at the reference origin and must cross 10 % and then 90 % of the step; the
-crossing times are decision variables (two free-time phases ``[0, t10]`` and
-``[t10, t90]``, the position pinned to 10 % / 90 % of the step at their ends and
-below those levels at every node before them: first crossings) and ``t90 - t10``
-is minimised; the position never moves behind its start. This is the ``rise`` limit of the rotary servo's
-`ehopt.limit.time_optimal` without its braking phase: a lower bound for any
-controller's rise time, which is what a design's ratio is measured against.
+The rotary servo's time-optimal problems (`ehopt.limit.time_optimal`) asked of any
+`Family` through its interface only. With the amplifier voltage u(t) free within
+``+-u_max`` (no controller structure), the family's smooth twin (`Family.model` with
+its `Family.default_smoothing`) starts at rest at the reference origin
+(`Family.reference_origin`, `Family.rest_state`) and steps by ``amplitude``:
 
-Transcription: direct multiple shooting, ``n`` intervals per phase, each
-integrated by RK4 in ``substeps`` steps on scaled states ``z = x / scale``; u
-piecewise constant; IPOPT with exact derivatives. Warm start: full drive in the
-step's direction, simulated on the same discretisation. A solve that does not
-converge raises `FamilyLimitError` with IPOPT's status.
+``objective="rise"``
+    minimise the 10-90 % rise time ``t90 - t10``; the crossing times are decision
+    variables (three free-time phases ``[0, t10]``, ``[t10, t90]``, ``[t90, t_end]``,
+    the position pinned to 10 % / 90 % at the phase ends and below those levels
+    before them: first crossings); a weight ``REG_END_TIME`` on ``t_end`` picks the
+    quickest of equally fast rises;
+``objective="arrival"``
+    minimise ``t_end``, the time to arrive at rest at the target.
 
-The optimal drive is replayed open loop on the exact plant (`ehopt.sim.openloop`:
-stick/slip friction, hard nonlinearities) and the replay's rise time reported
-beside the OCP's: the gap is the smoothing's, stated, not hidden.
+In both, no overshoot (the position stays between start and target at every node and
+collocation point), ``monotone``: the load never moves away from the target, and at
+``t_end`` the load is at rest within ``final_error_tol`` of the target, its friction
+drive within half the Coulomb level (stiction holds it on the exact plant) and every
+other state steady under a hold drive ``u_hold``. The amplifier saturation is the
+input bound; the model's own smooth saturation corner (width ``smoothing.voltage``)
+stays in place (the cylinder's spool is normalised by ``u_max``, so the rotary's trick
+of lifting it is not generic) and shaves at most ``smoothing.voltage / 2`` off the
+bound.
+
+Transcription: three-phase Radau collocation with free interval lengths
+(`ehopt.limit.family_ocp`), IPOPT with exact Hessians on the family's scaled states.
+Warm start: bang-bang (full drive, full reverse from the switching time that comes to
+rest at the target). The full solve runs on half the grid first and refines it; the
+better of the two local optima is kept. ``quick`` solves the coarse grid only.
+
+A solve that fails raises `OptimalControlError` (with the result: ``success=False``,
+IPOPT's status, the last iterate) or, with ``raise_on_failure=False``, returns that
+result; it is never reported as a limit. The optimal u is replayed open loop on the
+exact plant (`ehopt.sim.openloop`: stick/slip friction, hard nonlinearities) and the
+replay reported beside the OCP's (`ExactCheck`): the gap is the smoothing's.
+
+``slew_bound_s`` is ``0.8*|amplitude| / Family.speed_bound(params, direction)``, the
+rise at the largest speed the family states any drive can reach (the rotary servo's
+slew-rate bound); None when the family states no speed bound.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
-import casadi as ca
 import numpy as np
 
+from ehopt.limit import family_ocp as ocp
+from ehopt.limit.time_optimal import OBJECTIVES, ExactCheck, OptimalControlError
+from ehopt.model.family import Family, Smoothing
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
-from ehopt.sim.metrics import step_metrics
+from ehopt.sim.hybrid import SimulationError
+from ehopt.sim.metrics import StepMetrics, step_metrics
 from ehopt.sim.openloop import replay_open_loop
 
-__all__ = ["FamilyLimit", "FamilyLimitError", "family_rise_limit"]
+__all__ = [
+    "FamilyLimitResult",
+    "OptimalControlError",
+    "check_step",
+    "family_arrival_limit",
+    "family_rise_limit",
+    "family_slew_bound",
+    "family_time_optimal",
+]
 
-
-class FamilyLimitError(RuntimeError):
-    """The time-optimal OCP did not converge; the message holds IPOPT's status."""
+N_INTERVALS = {False: (16, 32, 32), True: (8, 16, 16)}  # (phase 1, 2, 3), by quick
+MAX_ITER = 1000
+REG_END_TIME = 1e-3  # weight of t_end in the rise objective (trades 1 s for 1 ms of rise)
+REG_GRID = 10.0  # 1/s, weight of |H - phase mean|^2 (selects among equivalent grids)
+RESOLUTION = 2.0  # rad of the fastest oscillation per interval at most (~3 per period)
+GRID_MARGIN = 1.5  # capped intervals per phase: this many times the warm start's phase
 
 
 @dataclass(frozen=True)
-class FamilyLimit:
-    """The minimum rise time of a step of ``amplitude`` and the drive that achieves it.
+class FamilyLimitResult:
+    """Solution of one minimum-time OCP of a family (see the module docstring).
 
     Attributes
     ----------
-    amplitude : step [the family's position unit], from the reference origin
-    rise_time_s, t10_s, t90_s : of the OCP (smooth twin) [s]
-    t : (2n+1,) node times [s]; u : (2n,) drive on each interval [V]
-    x : (2n+1, n_states) states at the nodes [SI]
-    replay_rise_time_s : the exact plant's rise time under the same u(t) [s] (NaN if it
-        does not rise)
-    status : IPOPT's return status; iterations; wall_time_s
+    family : the family's name
+    amplitude : signed step [the family's position unit], relative to the origin
+    origin : absolute position of reference 0 [position unit]
+    objective : ``"rise"`` or ``"arrival"``
+    rise_time_s, t10_s, t90_s : the crossing-time decision variables [s]
+    arrival_time_s : t_end, at rest at the target from then on [s]
+    t : (N+1,) node times [s]; x : (N+1, nx) states at the nodes [SI]
+    position : (N+1,) absolute load position at the nodes [position unit]
+    u : (N,) amplifier voltage on ``[t_k, t_k+1)`` [V], ``|u| <= u_max``
+    u_hold : drive holding the final state [V]
+    phase : (N,) phase index 0, 1, 2 of each interval
+    n_intervals : intervals per phase of the returned grid
+    smoothing : widths of the smooth model used
+    final_error_tol : allowed ``(A - progress(t_end)) / A``
+    t_final : upper bound on t_end [s] or None
+    monotone : whether ``s*speed >= 0`` was imposed
+    slew_bound_s : 80 % of the step at the family's speed bound [s], None if it has none
+    ocp_metrics : `step_metrics` of the node trajectory (cross-check of t10/t90); None for
+        a failed iterate whose grid is not increasing
+    exact : open-loop replay on the exact plant, or None if not run / not solved
+    success : an IPOPT solve succeeded and its solution is returned
+    status : IPOPT return status of the returned stage, or of the stage that failed
+    iterations : IPOPT iterations summed over the stages
+    wall_time_s : total (build, warm start, all stages, replay) [s]
+    solve_time_s : time inside IPOPT over all stages [s]
+    stages : per stage: grid, status, iterations, objective, kept, interval cap
+        ``h_max_s`` [s] (None: none), setup and solve times
     """
 
+    family: str
     amplitude: float
+    origin: float
+    objective: str
     rise_time_s: float
     t10_s: float
     t90_s: float
+    arrival_time_s: float
     t: np.ndarray
-    u: np.ndarray
     x: np.ndarray
-    replay_rise_time_s: float
+    position: np.ndarray
+    u: np.ndarray
+    u_hold: float
+    phase: np.ndarray
+    n_intervals: tuple[int, int, int]
+    smoothing: Smoothing
+    final_error_tol: float
+    t_final: float | None
+    monotone: bool
+    slew_bound_s: float | None
+    ocp_metrics: StepMetrics | None
+    exact: ExactCheck | None
+    success: bool
     status: str
     iterations: int
     wall_time_s: float
+    solve_time_s: float
+    stages: tuple[dict, ...] = field(default=())
 
-    def to_dict(self) -> dict:
-        return {
+    @property
+    def theta_load(self) -> np.ndarray:
+        """The load position at the nodes (the rotary result's name for it, read by plots)."""
+        return self.position
+
+    @property
+    def ratio_to_slew_bound(self) -> float | None:
+        """Rise time over the slew bound (>= 1), None without a bound."""
+        return None if self.slew_bound_s is None else self.rise_time_s / self.slew_bound_s
+
+    def to_dict(self, arrays: bool = False) -> dict:
+        """Summary for JSON; the node trajectory too if ``arrays``."""
+        d = {
+            "family": self.family,
             "amplitude": self.amplitude,
+            "origin": self.origin,
+            "objective": self.objective,
             "rise_time_s": self.rise_time_s,
             "t10_s": self.t10_s,
             "t90_s": self.t90_s,
-            "replay_rise_time_s": self.replay_rise_time_s,
-            "status": self.status,
-            "iterations": self.iterations,
-            "wall_time_s": self.wall_time_s,
+            "arrival_time_s": self.arrival_time_s,
+            "slew_bound_s": self.slew_bound_s,
+            "ratio_to_slew_bound": self.ratio_to_slew_bound,
+            "u_hold": self.u_hold,
+            "n_intervals": list(self.n_intervals),
+            "smoothing": vars(self.smoothing),
+            "final_error_tol": self.final_error_tol,
+            "t_final": self.t_final,
+            "monotone": self.monotone,
+            "ocp_metrics": None if self.ocp_metrics is None else self.ocp_metrics.to_dict(),
+            "exact_open_loop": None if self.exact is None else self.exact.to_dict(),
+            "solver": {
+                "success": self.success,
+                "status": self.status,
+                "iterations": self.iterations,
+                "wall_time_s": self.wall_time_s,
+                "solve_time_s": self.solve_time_s,
+                "stages": list(self.stages),
+            },
         }
+        if arrays:
+            d["trajectory"] = {"t": self.t, "position": self.position, "u": self.u}
+        return d
 
 
-def _step_function(family, substeps: int) -> ca.Function:
-    """``F(z, u, h, p) -> z+``: RK4 over ``h`` [s] in ``substeps`` steps, scaled states."""
-    model = family.model(family.default_smoothing)
-    xdot = model.xdot
-    if model.disturbance is not None:
-        xdot = ca.substitute(xdot, model.disturbance, ca.SX(0))
-    scale = family.state_scale
-    z, u, h, p = ca.SX.sym("z", len(scale)), model.u, ca.SX.sym("h"), model.p
-    f = ca.Function("f", [model.x, u, model.mode, p], [xdot])
+def family_slew_bound(params: ParamSet, amplitude: float) -> float | None:
+    """``0.8*|amplitude| / Family.speed_bound(params, sign(amplitude))`` [s], or None.
 
-    def zdot(zz):
-        return f(zz * scale, u, 1.0, p) / scale  # the smooth model ignores the mode
-
-    dt, zk = h / substeps, z
-    for _ in range(substeps):
-        k1 = zdot(zk)
-        k2 = zdot(zk + dt / 2 * k1)
-        k3 = zdot(zk + dt / 2 * k2)
-        k4 = zdot(zk + dt * k3)
-        zk = zk + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("rk4_step", [z, u, h, p], [zk])
-
-
-def family_rise_limit(
-    params: ParamSet, amplitude: float, *, n: int = 30, substeps: int = 4, max_iter: int = 500
-) -> FamilyLimit:
-    """Minimum 10-90 % rise time of a step of ``amplitude`` (see the module docstring)."""
-    if not (math.isfinite(amplitude) and amplitude != 0):
-        raise ValueError(f"amplitude = {amplitude!r} must be a finite non-zero step")
-    if n < 4 or substeps < 1:
-        raise ValueError(f"n = {n}, substeps = {substeps}: need n >= 4 and substeps >= 1")
-    wall = time.perf_counter()
+    A lower bound of any 10-90 % rise time when the family's speed bound holds (see
+    its documentation for what it neglects); None when the family states none.
+    """
     family = family_of(params)
-    origin = float(family.reference_origin(params))
-    scale = family.state_scale
-    x0 = family.rest_state(params, origin)
-    u_max = float(getattr(params, family.saturation))
-    sign = 1.0 if amplitude > 0 else -1.0
-    pos_row = np.asarray(family.position_of(np.eye(len(scale)), params), float) * scale  # dy/dz
-    step_fn = _step_function(family, substeps)
-    p = params.to_vector()
-    levels = (origin + 0.1 * amplitude, origin + 0.9 * amplitude)
+    if family.speed_bound is None:
+        return None
+    v = float(family.speed_bound(params, 1 if amplitude > 0 else -1))
+    return math.inf if v <= 0 else 0.8 * abs(amplitude) / v
 
-    # warm start: full drive towards the target (the sign of u that moves the load that way
-    # is the family's: the rotary servo's Ka and Kx are negative), each phase's length from
-    # the same discretisation
-    h_probe = 5e-4
-    drive = sign * u_max
-    probe = x0 / scale
-    for _ in range(20):
-        probe = np.asarray(step_fn(probe, drive, h_probe, p)).ravel()
-    if sign * (float(pos_row @ probe) - origin) < 0:
-        drive = -drive
-    t_guess, z = [], x0 / scale
-    path_t, path_z, t_now = [0.0], [z], 0.0
-    for target in levels:
-        while sign * (float(pos_row @ z) - target) < 0:
-            z = np.asarray(step_fn(z, drive, h_probe, p)).ravel()
-            t_now += h_probe
-            path_t.append(t_now)
-            path_z.append(z)
-            if t_now > 10.0:
-                raise FamilyLimitError("full drive does not reach 90 % of the step within 10 s")
-        t_guess.append(t_now)
-    t1, t2 = t_guess[0], t_guess[1] - t_guess[0]
-    node_t = np.concatenate([np.linspace(0, t1, n + 1), t1 + np.linspace(0, t2, n + 1)[1:]])
-    path_z = np.array(path_z)
-    guess = np.column_stack([np.interp(node_t, path_t, path_z[:, i]) for i in range(len(scale))])
 
-    opti = ca.Opti()
-    T = opti.variable(2)
-    U = opti.variable(2 * n)
-    Z = opti.variable(len(scale), 2 * n + 1)
-    opti.subject_to(Z[:, 0] == x0 / scale)
-    for k in range(2 * n):
-        h = T[0] / n if k < n else T[1] / n
-        opti.subject_to(Z[:, k + 1] == step_fn(Z[:, k], U[k], h, p))
-    y = ca.mtimes(ca.DM(pos_row).T, Z)  # (1, 2n+1) positions
-    opti.subject_to(y[n] == levels[0])
-    opti.subject_to(y[2 * n] == levels[1])
-    # first crossings: before t10 the position stays below 10 %, before t90 below 90 %
-    # (in the step's direction), and never behind the start
-    g = sign * (y - origin)  # progress towards the target [position unit]
-    opti.subject_to(g >= -1e-9)
-    opti.subject_to(g[:n] <= 0.1 * abs(amplitude))
-    opti.subject_to(g[n : 2 * n] <= 0.9 * abs(amplitude))
-    opti.subject_to(opti.bounded(-u_max, U, u_max))
-    opti.subject_to(opti.bounded(1e-4, T, 10.0))
-    opti.minimize(T[1] + 1e-3 * T[0])  # the rise; a little weight on t10 picks the quickest
-    opti.set_initial(T, [t1, t2])
-    opti.set_initial(U, drive * np.ones(2 * n))
-    opti.set_initial(Z, guess.T)
-    opti.solver("ipopt", {"print_time": False},
-                {"print_level": 0, "max_iter": max_iter, "tol": 1e-9})  # fmt: skip
+def check_step(params: ParamSet, amplitude) -> Family:
+    """The family of ``params``; ValueError naming the field for a step it cannot take."""
+    family = family_of(params)
+    ok = isinstance(amplitude, (int, float, np.floating)) and not isinstance(amplitude, bool)
+    unit = family.position.quantity.unit
+    if not (ok and math.isfinite(amplitude) and amplitude != 0):
+        raise ValueError(f"amplitude = {amplitude!r} {unit} must be a finite non-zero number")
+    span = family.limits(params).position
+    if span is not None:
+        origin = float(family.reference_origin(params))
+        target = origin + float(amplitude)
+        lo, hi = span
+        if not lo < target < hi:
+            raise ValueError(
+                f"amplitude = {amplitude!r} {unit}: the target {target:g} {unit} (origin "
+                f"{origin:g} + amplitude) leaves the {family.name} family's position range "
+                f"Family.limits(params).position = ({lo:g}, {hi:g}) {unit}"
+            )
+    return family
+
+
+def _check_options(objective, final_error_tol, t_final, n_intervals, quick):
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective = {objective!r} must be one of {OBJECTIVES}")
+    if not (math.isfinite(final_error_tol) and 0 < final_error_tol < 0.1):
+        raise ValueError(f"final_error_tol = {final_error_tol} must lie in (0, 0.1)")
+    if t_final is not None and not (math.isfinite(t_final) and t_final > 0):
+        raise ValueError(f"t_final = {t_final} s must be positive and finite (or None)")
+    if n_intervals is None:
+        return N_INTERVALS[bool(quick)]
     try:
-        sol = opti.solve()
-    except RuntimeError:
-        stats = opti.stats()
-        raise FamilyLimitError(
-            f"time-optimal OCP of a {amplitude:g} step did not converge: IPOPT "
-            f"{stats.get('return_status')} after {stats.get('iter_count')} iterations"
-        ) from None
-    stats = sol.stats()
-    t10, rise = (float(v) for v in sol.value(T))
-    u = np.asarray(sol.value(U), float).ravel()
-    x = (np.asarray(sol.value(Z), float) * scale[:, None]).T
-    t_nodes = np.concatenate([np.linspace(0, t10, n + 1), t10 + np.linspace(0, rise, n + 1)[1:]])
-    # the exact plant under the same drive, held on for half a rise past t90 so a replay
-    # that lags the smooth twin still shows its 90 % crossing
-    replay = replay_open_loop(params, np.append(t_nodes, t_nodes[-1] + 0.5 * rise),
-                              np.append(u, u[-1]), samples_per_interval=4)  # fmt: skip
-    m = step_metrics(replay.t, replay.theta_load, origin + amplitude, y_start=origin)
-    return FamilyLimit(
-        amplitude=float(amplitude), rise_time_s=rise, t10_s=t10, t90_s=t10 + rise, t=t_nodes,
-        u=u, x=x, replay_rise_time_s=float(m.rise_time_s), status=str(stats["return_status"]),
-        iterations=int(stats["iter_count"]), wall_time_s=time.perf_counter() - wall,
-    )  # fmt: skip
+        n = tuple(int(k) for k in n_intervals)
+    except (TypeError, ValueError):
+        raise ValueError(f"n_intervals = {n_intervals!r} must be 3 ints") from None
+    if len(n) != 3 or min(n) < 2:
+        raise ValueError(f"n_intervals = {n_intervals!r} must give >= 2 intervals to each phase")
+    return n
+
+
+def _guess(family: Family, params: ParamSet, amplitude: float, smoothing: Smoothing):
+    """``(t, x, u, T)`` of the bang-bang warm start, a rest node appended after the stop."""
+    bb = ocp.bang_bang(family, params, amplitude, smoothing)
+    origin = float(family.reference_origin(params))
+    prog = (np.asarray(family.position_of(bb.x, params), float) - origin) / amplitude
+    k = int(np.argmax(prog)) + 1  # rising part only
+    t10, t90 = (float(np.interp(level, prog[:k], bb.t[:k])) for level in (0.1, 0.9))
+    t_end = bb.t_stop + max(5e-3, 0.1 * bb.t_stop)  # then settle the pressures and valve
+    t = np.append(bb.t, t_end)
+    x = np.vstack([bb.x, family.rest_state(params, origin + amplitude)[None, :]])
+    return t, x, np.append(bb.u, 0.0), (t10, t90 - t10, t_end - t90)
+
+
+def _grid(family, params, t_s, x_s, u_s, T, n, quick: bool, grow: bool):
+    """``(h_max, n)``: the interval cap [s] and the final grid.
+
+    The cap resolves the fastest oscillation of the smooth model along the warm start
+    with `RESOLUTION` rad per interval (without it the free intervals stretch over a
+    hydraulic period and the optimiser exploits the integration error). A full solve
+    with the default grid grows it so that every phase of the warm start (phase 3 at
+    least half a rise long) fits `GRID_MARGIN` times over in capped intervals, on its
+    coarse grid too. ``quick`` or a grid of the caller's keeps its size; the cap is then
+    relaxed to what the (coarse) grid holds. None: nothing oscillates, no cap.
+    """
+    k = np.linspace(0, len(t_s) - 1, 25).astype(int)
+    w = ocp.oscillation_frequency(family, params, np.asarray(x_s)[k], np.asarray(u_s)[k])
+    if w <= 0:
+        return None, n
+    h_max = RESOLUTION / w
+    span = (T[0], T[1], max(T[2], 0.5 * T[1]))
+    if grow and not quick:
+        need = [2 * math.ceil(GRID_MARGIN * t / h_max) for t in span]
+        return h_max, tuple(max(a, b) for a, b in zip(n, need, strict=True))
+    coarse = n if quick else tuple(max(2, k // 2) for k in n)
+    held = max(GRID_MARGIN * t / k for t, k in zip(span, coarse, strict=True))
+    return max(h_max, held), n
+
+
+def _from_result(r: FamilyLimitResult, A: float):
+    """``(t, x, u, T)`` of a warm start from a solved result of the same step."""
+    if not (isinstance(r, FamilyLimitResult) and r.success and r.amplitude == A):
+        raise ValueError(f"warm_start must be a solved FamilyLimitResult of the step {A:g}")
+    T = (r.t10_s, r.rise_time_s, r.arrival_time_s - r.t90_s)
+    return r.t, r.x, np.append(r.u, r.u_hold), T
+
+
+def _metrics(t, position, origin: float, A: float) -> StepMetrics | None:
+    """`step_metrics` of the nodes; None for a failed iterate whose grid folds back."""
+    if not np.all(np.diff(t) > 0):
+        return None
+    return step_metrics(t, position, origin + A, y_start=origin)
+
+
+def _exact_check(params, family, origin, A, t, u, u_hold) -> ExactCheck:
+    """Replay u on the exact plant over the horizon, then hold ``u_hold``."""
+    hold = max(0.1, 0.5 * float(t[-1]))
+    t_nodes = np.concatenate([t, t[-1] + hold * np.arange(1, 5) / 4])
+    try:
+        run = replay_open_loop(params, t_nodes, np.concatenate([u, np.full(4, u_hold)]))
+    except SimulationError as err:
+        nan, empty = math.nan, np.zeros(0)
+        return ExactCheck(
+            empty, np.zeros((0, family.n_states)), empty, empty, None, nan, nan, nan, nan,
+            hold, 0, False, str(err), {},
+        )  # fmt: skip
+    m = step_metrics(run.t, run.theta_load, origin + A, y_start=origin)
+    i_end = int(np.searchsorted(run.t, t[-1] - 1e-12))
+    return ExactCheck(
+        t=run.t,
+        x=run.x,
+        theta_load=run.theta_load,
+        u=run.u,
+        metrics=m,
+        rise_time_s=m.rise_time_s,
+        overshoot_pct=m.overshoot_pct,
+        error_at_t_end_pct=float(100 * (origin + A - run.theta_load[i_end]) / A),
+        final_error_pct=m.final_error_pct,
+        hold_s=hold,
+        friction_events=len(run.events),
+        success=True,
+        message="integration successful",
+        stats=run.stats,
+    )
+
+
+def family_time_optimal(
+    params: ParamSet,
+    amplitude: float,
+    *,
+    objective: str = "rise",
+    quick: bool = False,
+    n_intervals: tuple[int, int, int] | None = None,
+    final_error_tol: float = 1e-3,
+    t_final: float | None = None,
+    monotone: bool = True,
+    exact_check: bool = True,
+    raise_on_failure: bool = True,
+    warm_start: FamilyLimitResult | None = None,
+    max_iter: int = MAX_ITER,
+) -> FamilyLimitResult:
+    """Solve the minimum-time OCP of a step of any family (see the module docstring).
+
+    Parameters
+    ----------
+    params : a parameter table of a family (`ehopt.model.presets.family_of`), SI
+    amplitude : signed step of the load position [the family's position unit], relative
+        to `Family.reference_origin`; the target must lie inside `Family.limits` position
+    objective : ``"rise"`` (min t90 - t10) or ``"arrival"`` (min t_end at rest)
+    quick : one solve on the coarse grid (8, 16, 16) instead of it then (16, 32, 32)
+    n_intervals : intervals per phase of the final grid (the full solve runs on half first)
+    final_error_tol : allowed shortfall at arrival, as a fraction of the step
+    t_final : upper bound on t_end [s] (None: free)
+    monotone : the load never moves away from the target
+    exact_check : replay the optimal u open loop on the exact plant
+    raise_on_failure : raise `OptimalControlError` (carrying the result) if IPOPT fails;
+        False: return the result with ``success=False`` and IPOPT's status
+    warm_start : a solved result of the same step (e.g. the other objective's) to start
+        from instead of the bang-bang trajectory
+    max_iter : IPOPT iteration limit per stage
+
+    Raises
+    ------
+    ValueError for bad arguments, naming the field (before any solver runs);
+    `ehopt.model.paramset.ParameterError` if ``params`` belongs to no family;
+    OptimalControlError if IPOPT fails (or no warm start exists) and ``raise_on_failure``.
+    """
+    family = check_step(params, amplitude)
+    n = _check_options(objective, final_error_tol, t_final, n_intervals, quick)
+    A = float(amplitude)
+    wall = time.perf_counter()
+    sm = family.default_smoothing
+    scale = family.state_scale
+    origin = float(family.reference_origin(params))
+    u_max = float(getattr(params, family.saturation))
+    weights = [1.0, REG_END_TIME] if objective == "rise" else [0.0, 1.0]
+    v = lam_x = lam_g = lay = None
+    stages: list[dict] = []
+    best = None  # (objective, layout, solution, stage index)
+    if not (isinstance(max_iter, int) and max_iter >= 1):
+        raise ValueError(f"max_iter = {max_iter!r} must be a positive int")
+    try:
+        if warm_start is not None:
+            t_s, x_s, u_s, T = _from_result(warm_start, A)
+        else:
+            t_s, x_s, u_s, T = _guess(family, params, A, sm)
+    except (ValueError, RuntimeError) as err:  # no IPOPT status to report: always raised
+        raise OptimalControlError(f"no warm start for a {A:g} step: {err}", None) from err
+    h_max, n = _grid(family, params, t_s, x_s, u_s, T, n, quick, n_intervals is None)
+    coarse = n if quick else tuple(max(2, k // 2) for k in n)
+    plan = [coarse] if quick else [coarse, n]
+    t_unit = float(sum(T)) / sum(coarse)  # the warm start's mean interval [s]
+    par = np.concatenate([params.to_vector(), weights, [REG_GRID, t_unit]])
+    for grid in plan:
+        t0 = time.perf_counter()
+        solver = ocp.build_solver(family, grid, sm, max_iter, v is not None)
+        new = ocp.Layout(grid, family.n_states)
+        lbx, ubx, lbg, ubg = ocp.bounds(
+            new, family, params, A, final_error_tol, t_final, monotone, t_unit, h_max
+        )
+        if v is None:
+            v = ocp.from_trajectory(new, scale, t_s, x_s, u_s, T, u_max, t_unit)
+        elif new != lay:
+            v, lam_x, lam_g = ocp.refine(lay, v, new), None, None
+        lay = new
+        kw = {"x0": np.clip(v, lbx, ubx), "p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
+        if lam_x is not None:
+            kw.update(lam_x0=lam_x, lam_g0=lam_g)
+        t1 = time.perf_counter()
+        sol = solver(**kw)
+        t2 = time.perf_counter()
+        stats = solver.stats()
+        v = np.asarray(sol["x"]).ravel()
+        lam_x, lam_g = np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel()
+        Tv = lay.split(v)["T"] * t_unit
+        phys = float(weights[0] * Tv[1] + weights[1] * Tv.sum())
+        stages.append(
+            {
+                "n_intervals": list(grid),
+                "status": stats["return_status"],
+                "success": bool(stats["success"]),
+                "iterations": int(stats["iter_count"]),
+                "objective": phys,
+                "kept": False,
+                "h_max_s": h_max,
+                "setup_s": t1 - t0,
+                "solve_time_s": t2 - t1,
+            }
+        )
+        if not stats["success"]:
+            break
+        if best is None or phys < best[0]:
+            best = (phys, lay, v, len(stages) - 1)
+    success = best is not None
+    if success:
+        _, lay, v, kept = best
+        stages[kept]["kept"] = True
+        status = stages[kept]["status"]
+    else:
+        status = stages[-1]["status"]
+    parts = lay.split(v)
+    # IPOPT may leave a bound by its relaxation (1e-8 relative): the drive is clipped to it
+    T, U = parts["T"] * t_unit, np.clip(parts["U"], -u_max, u_max)
+    u_hold = float(np.clip(parts["hold"][0], -u_max, u_max))
+    t = np.concatenate([[0.0], np.cumsum(parts["H"] * t_unit)])
+    x = parts["X"] * scale
+    position = np.asarray(family.position_of(x, params), float)
+    exact = None
+    if exact_check and success:
+        exact = _exact_check(params, family, origin, A, t, U, u_hold)
+    result = FamilyLimitResult(
+        family=family.name,
+        amplitude=A,
+        origin=origin,
+        objective=objective,
+        rise_time_s=float(T[1]),
+        t10_s=float(T[0]),
+        t90_s=float(T[0] + T[1]),
+        arrival_time_s=float(T.sum()),
+        t=t,
+        x=x,
+        position=position,
+        u=U,
+        u_hold=u_hold,
+        phase=lay.phase_of_interval(),
+        n_intervals=lay.n,
+        smoothing=sm,
+        final_error_tol=final_error_tol,
+        t_final=t_final,
+        monotone=monotone,
+        slew_bound_s=family_slew_bound(params, A),
+        ocp_metrics=_metrics(t, position, origin, A),
+        exact=exact,
+        success=success,
+        status=status,
+        iterations=sum(s["iterations"] for s in stages),
+        wall_time_s=time.perf_counter() - wall,
+        solve_time_s=sum(s["solve_time_s"] for s in stages),
+        stages=tuple(stages),
+    )
+    if not success and raise_on_failure:
+        raise OptimalControlError(
+            f"time-optimal OCP ({objective}, {family.name} family, amplitude = {A:g}) failed: "
+            f"IPOPT status {status!r} after {result.iterations} iterations (last iterate in "
+            ".result)",
+            result,
+        )
+    return result
+
+
+def family_rise_limit(params: ParamSet, amplitude: float, **kwargs) -> FamilyLimitResult:
+    """Minimum 10-90 % rise time of a step of ``amplitude``: `family_time_optimal`, rise."""
+    return family_time_optimal(params, amplitude, objective="rise", **kwargs)
+
+
+def family_arrival_limit(params: ParamSet, amplitude: float, **kwargs) -> FamilyLimitResult:
+    """Minimum time to arrive at rest at the target: `family_time_optimal`, arrival."""
+    return family_time_optimal(params, amplitude, objective="arrival", **kwargs)

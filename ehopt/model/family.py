@@ -270,6 +270,14 @@ class Family:
         sampled controller computes from the position reading ``y`` and speed ``v``
         (the operations in the order the exported C performs them); None: the symbolic
         ``controller`` evaluated on ``x = (y, v)``
+    speed_bound : ``(params, direction) -> v`` [position unit/s], the largest load speed
+        any drive within ``+-u_max`` reaches in ``direction`` (+1 or -1) (the family's
+        no-load flow bound; the time-optimal limit's ``slew_bound_s`` is 80 % of a step
+        at it); None: the family states none
+    time_optimal : the family's own time-optimal solvers ``(rise, arrival)``, each a
+        callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
+        quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
+        OCP of `ehopt.limit.family_limit`
     """
 
     name: str
@@ -294,6 +302,8 @@ class Family:
     operating_points: Callable[[ParamSet], dict[str, OperatingPointSpec]] = lambda params: {}
     rest_frequency: Callable[[ParamSet, float], float] | None = None
     sampled_law: Callable[..., float] | None = None
+    speed_bound: Callable[[ParamSet, int], float] | None = None
+    time_optimal: tuple[Any, Any] | None = None
 
     def __post_init__(self) -> None:
         linked = self.params_type.__dict__.get("family")

@@ -298,6 +298,19 @@ def _operating_points(p: CylinderParams) -> dict[str, OperatingPointSpec]:
     }
 
 
+def speed_bound(params: CylinderParams, direction: int) -> float:
+    """Largest piston speed [m/s] extending (``direction`` +1) or retracting (-1): the
+    full spool opening ``1 - beta/u_max`` with the whole supply pressure over the inlet
+    land (the inlet chamber at zero absolute pressure) filling the inlet side,
+    ``Cv (1 - beta/u_max) sqrt(Ps) / A`` with ``A = A_A`` out, ``A_B`` in. It neglects
+    the compressibility release of the chambers, as the rotary servo's no-load flow bound
+    does, and is loose retracting (the outlet land on the cap side, not the inlet, limits
+    that direction: the time-optimal retraction is slower than the extension)."""
+    cv = params.Qn / math.sqrt(params.dpn / 2)
+    area = params.A_A if direction > 0 else params.A_B
+    return cv * (1 - params.beta / params.u_max) * math.sqrt(params.Ps) / area
+
+
 def _limits(params: CylinderParams) -> Limits:
     return Limits(position=(0.0, params.stroke), pressure=(0.0, params.Ps), pressure_states=(2, 3))
 
@@ -338,4 +351,5 @@ CYLINDER = Family(
     derived=_derived,
     operating_points=_operating_points,
     rest_frequency=hydraulic_frequency,
+    speed_bound=speed_bound,
 )

@@ -95,4 +95,11 @@ ROTARY = Family(
     derived=lambda p: {
         "breakaway_voltage_V": (p.breakaway_voltage, "V", "breakaway valve voltage Tc*Le/(Vm*|Kx|)")
     },
+    # the largest no-load flow |Kx| u_max over Vm, as a load speed [rad/s]
+    speed_bound=lambda p, direction: abs(p.Kx) * p.u_max / (p.Vm * p.n),
+    # its own limit (the committed time-optimal results): no generic OCP
+    time_optimal=(
+        "ehopt.limit.time_optimal:time_optimal_step",
+        "ehopt.limit.time_optimal:time_optimal_arrival",
+    ),
 )
