@@ -137,3 +137,48 @@ def test_rotary_dispatch_returns_its_own_solvers_result_exactly():
         np.testing.assert_array_equal(getattr(new, name), getattr(old, name))
     # the rotary family's speed bound is its slew-rate bound
     assert family_slew_bound(PAPER, 1.0) == pytest.approx(old.slew_bound_s, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "amplitude, factor", [(STEP, 0.7), (-STEP, 1.3)], ids=["extend-30%", "retract+30%"]
+)
+def test_perturbed_cylinder_converges_quick(amplitude, factor):
+    """m, Fc, Kh and Ci all 30 % off: the quick limit still converges, near the nominal one
+    (the single rod's asymmetry dominates; mass and stiffness move it by ~1 %)."""
+    p = CYL.with_(**{n: factor * getattr(CYL, n) for n in ("m", "Fc", "Kh", "Ci")})
+    r = rise_limit(p, amplitude, quick=True, exact_check=False)
+    assert r.success and r.exact is None
+    nominal = 0.0626 if amplitude > 0 else 0.0913
+    assert r.rise_time_s == pytest.approx(nominal, rel=0.03)
+
+
+def test_the_generic_ocp_agrees_with_the_rotary_servos_own_solver():
+    """Two transcriptions of the same problem (the rotary's own, and the generic one asked
+    through the Family interface only) land on the same minimum rise time within 0.2 %."""
+    kw = {"quick": True, "exact_check": False}
+    own = time_optimal_step(PAPER, 1.0, **kw)
+    generic = family_rise_limit(PAPER, 1.0, **kw)
+    assert generic.success and generic.family == "rotary"
+    assert generic.rise_time_s == pytest.approx(own.rise_time_s, rel=2e-3)
+    assert generic.slew_bound_s == pytest.approx(own.slew_bound_s, rel=1e-12)
+
+
+def test_a_users_family_gets_its_limit(monkeypatch):
+    """The electric linear drive of ``studies/custom_servo.py`` (a family outside the
+    package, no speed bound stated): symmetric limits, ``slew_bound_s`` None."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "studies" / "custom_servo.py"
+    spec = importlib.util.spec_from_file_location("custom_servo_limit", path)
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, module)
+    spec.loader.exec_module(module)
+    params = module.DriveParams(**module.VALUES, provenance={n: module.NOTE for n in module.VALUES})
+    out, back = (rise_limit(params, a, quick=True) for a in (STEP, -STEP))
+    for r in (out, back):
+        assert r.success and r.family == "linear_drive" and r.slew_bound_s is None
+        assert r.to_dict()["ratio_to_slew_bound"] is None
+        assert r.rise_time_s <= r.exact.rise_time_s * (1 + 1e-4)
+    assert back.rise_time_s == pytest.approx(out.rise_time_s, rel=1e-3)
