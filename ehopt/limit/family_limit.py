@@ -26,10 +26,20 @@ of lifting it is not generic) and shaves at most ``smoothing.voltage / 2`` off t
 bound.
 
 Transcription: three-phase Radau collocation with free interval lengths
-(`ehopt.limit.family_ocp`), IPOPT with exact Hessians on the family's scaled states.
-Warm start: bang-bang (full drive, full reverse from the switching time that comes to
-rest at the target). The full solve runs on half the grid first and refines it; the
-better of the two local optima is kept. ``quick`` solves the coarse grid only.
+(`ehopt.limit.family_ocp`), IPOPT with exact Hessians on the family's scaled states,
+times in units of the warm start's mean interval (so that they are of order one like
+the states: in seconds the KKT matrix is badly conditioned and IPOPT wanders). Warm
+start: bang-bang (full drive, full reverse from the switching time that comes to rest
+at the target). Every interval is capped so that it spans at most `RESOLUTION` rad of
+the fastest oscillation of the smooth model along the warm start (the cylinder's
+hydraulic mode, ~840 rad/s in motion): free intervals stretched over a hydraulic period
+let the optimiser exploit the integration error (an uncapped fine grid gave a rise 7 %
+below its own exact replay). The full solve runs on half the grid first, then on a grid
+grown until the cap holds, and keeps the better local optimum, a resolved one first;
+``quick`` solves the coarse grid only, its cap relaxed to what it can hold (check its
+exact replay). IPOPT finds local optima: the limit is the best found, an upper estimate
+of the infimum (different starts land within ~1 % on the cylinder), that the exact
+replay certifies achievable.
 
 A solve that fails raises `OptimalControlError` (with the result: ``success=False``,
 IPOPT's status, the last iterate) or, with ``raise_on_failure=False``, returns that
@@ -74,7 +84,7 @@ MAX_ITER = 1000
 REG_END_TIME = 1e-3  # weight of t_end in the rise objective (trades 1 s for 1 ms of rise)
 REG_GRID = 10.0  # 1/s, weight of |H - phase mean|^2 (selects among equivalent grids)
 RESOLUTION = 2.0  # rad of the fastest oscillation per interval at most (~3 per period)
-GRID_MARGIN = 1.5  # capped intervals per phase: this many times the warm start's phase
+GRID_MARGIN = 1.25  # capped intervals per phase: this many times the warm start's phase
 
 
 @dataclass(frozen=True)
@@ -109,7 +119,8 @@ class FamilyLimitResult:
     wall_time_s : total (build, warm start, all stages, replay) [s]
     solve_time_s : time inside IPOPT over all stages [s]
     stages : per stage: grid, status, iterations, objective, kept, interval cap
-        ``h_max_s`` [s] (None: none), setup and solve times
+        ``h_max_s`` [s] (None: none), ``resolved`` (the cap resolves the fastest
+        oscillation: preferred when kept), setup and solve times
     """
 
     family: str
@@ -252,28 +263,34 @@ def _guess(family: Family, params: ParamSet, amplitude: float, smoothing: Smooth
 
 
 def _grid(family, params, t_s, x_s, u_s, T, n, quick: bool, grow: bool):
-    """``(h_max, n)``: the interval cap [s] and the final grid.
+    """``(cap, n)``: ``cap(grid)``, the interval cap [s] of a stage on ``grid``, and the
+    final grid.
 
     The cap resolves the fastest oscillation of the smooth model along the warm start
     with `RESOLUTION` rad per interval (without it the free intervals stretch over a
     hydraulic period and the optimiser exploits the integration error). A full solve
-    with the default grid grows it so that every phase of the warm start (phase 3 at
-    least half a rise long) fits `GRID_MARGIN` times over in capped intervals, on its
-    coarse grid too. ``quick`` or a grid of the caller's keeps its size; the cap is then
-    relaxed to what the (coarse) grid holds. None: nothing oscillates, no cap.
+    with the default grid grows its final grid so that every phase of the warm start
+    (phase 3 at least half a rise long) fits `GRID_MARGIN` times over in capped
+    intervals. A grid that cannot hold that (``quick``, a full solve's coarse stage, a
+    grid of the caller's) gets the cap relaxed to what it holds. No oscillation: no cap.
     """
     k = np.linspace(0, len(t_s) - 1, 25).astype(int)
     w = ocp.oscillation_frequency(family, params, np.asarray(x_s)[k], np.asarray(u_s)[k])
-    if w <= 0:
-        return None, n
-    h_max = RESOLUTION / w
     span = (T[0], T[1], max(T[2], 0.5 * T[1]))
+    if w <= 0:
+        return (lambda grid: None), n
+    h_res = RESOLUTION / w
+
+    def cap(grid) -> float:
+        """The cap on ``grid`` [s]; ``grid`` None: the resolving cap itself."""
+        if grid is None:
+            return h_res
+        return max(h_res, *(GRID_MARGIN * t / g for t, g in zip(span, grid, strict=True)))
+
     if grow and not quick:
-        need = [2 * math.ceil(GRID_MARGIN * t / h_max) for t in span]
-        return h_max, tuple(max(a, b) for a, b in zip(n, need, strict=True))
-    coarse = n if quick else tuple(max(2, k // 2) for k in n)
-    held = max(GRID_MARGIN * t / k for t, k in zip(span, coarse, strict=True))
-    return max(h_max, held), n
+        need = [math.ceil(GRID_MARGIN * t / h_res) for t in span]
+        n = tuple(max(a, b) for a, b in zip(n, need, strict=True))
+    return cap, n
 
 
 def _from_result(r: FamilyLimitResult, A: float):
@@ -385,13 +402,19 @@ def family_time_optimal(
             t_s, x_s, u_s, T = _guess(family, params, A, sm)
     except (ValueError, RuntimeError) as err:  # no IPOPT status to report: always raised
         raise OptimalControlError(f"no warm start for a {A:g} step: {err}", None) from err
-    h_max, n = _grid(family, params, t_s, x_s, u_s, T, n, quick, n_intervals is None)
+    cap, n = _grid(family, params, t_s, x_s, u_s, T, n, quick, n_intervals is None)
+    h_res = cap(None)
+
+    def resolved(grid) -> bool:
+        return h_res is None or cap(grid) <= h_res
+
     coarse = n if quick else tuple(max(2, k // 2) for k in n)
     plan = [coarse] if quick else [coarse, n]
     t_unit = float(sum(T)) / sum(coarse)  # the warm start's mean interval [s]
     par = np.concatenate([params.to_vector(), weights, [REG_GRID, t_unit]])
     for grid in plan:
         t0 = time.perf_counter()
+        h_max = cap(grid)
         solver = ocp.build_solver(family, grid, sm, max_iter, v is not None)
         new = ocp.Layout(grid, family.n_states)
         lbx, ubx, lbg, ubg = ocp.bounds(
@@ -422,14 +445,17 @@ def family_time_optimal(
                 "objective": phys,
                 "kept": False,
                 "h_max_s": h_max,
+                "resolved": resolved(grid),
                 "setup_s": t1 - t0,
                 "solve_time_s": t2 - t1,
             }
         )
         if not stats["success"]:
             break
-        if best is None or phys < best[0]:
-            best = (phys, lay, v, len(stages) - 1)
+        # the better local optimum, a stage on a grid that resolves the oscillation first
+        rank = (not resolved(grid), phys)
+        if best is None or rank < best[0]:
+            best = (rank, lay, v, len(stages) - 1)
     success = best is not None
     if success:
         _, lay, v, kept = best
