@@ -379,7 +379,9 @@ def family_time_optimal(
     ------
     ValueError for bad arguments, naming the field (before any solver runs);
     `ehopt.model.paramset.ParameterError` if ``params`` belongs to no family;
-    OptimalControlError if IPOPT fails (or no warm start exists) and ``raise_on_failure``.
+    OptimalControlError if IPOPT fails and ``raise_on_failure`` (``.result`` the failed
+    result), and whatever ``raise_on_failure`` if no warm start exists (``.result`` None:
+    full drive never covers the step, or no switching time stops the load at the target).
     """
     family = check_step(params, amplitude)
     n = _check_options(objective, final_error_tol, t_final, n_intervals, quick)
