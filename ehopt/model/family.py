@@ -293,6 +293,10 @@ class Family:
         the ``{name: SX}`` parameters, ``h`` the step [s], ``trapezoidal`` the position by
         the trapezoidal rule (the sampled batch asks for it); None: the batch simulators'
         generic scheme from ``build`` and ``friction`` (`ehopt.sim.batch.generic_step_expr`)
+    time_optimal : the family's own time-optimal solvers ``(rise, arrival)``, each a
+        callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
+        quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
+        OCP of `ehopt.limit.family_limit`
     """
 
     name: str
@@ -322,6 +326,8 @@ class Family:
     moving_part: str = "load"
     exact_integrator: str = "cvodes"
     fixed_step: Callable[..., Any] | None = None
+
+    time_optimal: tuple[Any, Any] | None = None
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""

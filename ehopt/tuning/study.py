@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
+from ehopt.limit.dispatch import arrival_limit, rise_limit
+from ehopt.limit.time_optimal import OptimalControlError
 from ehopt.linear.loop import rest_delayed_phase_margins, rest_margins
 from ehopt.model.presets import family_of
 from ehopt.model.references import step
@@ -227,7 +228,7 @@ def _limits(study: Study, quick: bool):
     for sc in study.scenarios:
         out = {"name": sc.name, "amplitude": sc.amplitude}
         res = {}
-        for key, fn in (("rise", time_optimal_step), ("arrival", time_optimal_arrival)):
+        for key, fn in (("rise", rise_limit), ("arrival", arrival_limit)):
             try:
                 res[key] = fn(sc.params, sc.amplitude, quick=quick, raise_on_failure=False)
             except (OptimalControlError, ValueError, RuntimeError) as err:

@@ -269,15 +269,6 @@ def rest_state(params: CylinderParams, position: float) -> np.ndarray:
     return np.array([float(position), 0.0, p_a, p_b, 0.0])
 
 
-def slew_speed(params: CylinderParams, direction: int) -> float:
-    """Largest piston speed [m/s] at full spool: the whole supply pressure over the inlet
-    land, ``Cv sqrt(Ps - Pt) / A_A`` extending, ``/ A_B`` retracting (no compressibility
-    release, no assisting external force)."""
-    cv = params.Qn / math.sqrt(params.dpn / 2)
-    area = params.A_A if direction > 0 else params.A_B
-    return cv * math.sqrt(params.Ps - params.Pt) / area
-
-
 def hydraulic_frequency(params: CylinderParams, position: float) -> float:
     """Hydraulic natural frequency [rad/s] at rest at ``position`` [m] (null pressures):
     ``sqrt((Kh_e(p_A) A_A^2/V_A + Kh_e(p_B) A_B^2/V_B) / m)``."""
@@ -312,6 +303,19 @@ def _operating_points(p: CylinderParams) -> dict[str, OperatingPointSpec]:
         "slew_out": OperatingPointSpec(f"extending at u = {half:g} V, at x0", p.x0, half, 1),
         "slew_in": OperatingPointSpec(f"retracting at u = {-half:g} V, at x0", p.x0, -half, -1),
     }
+
+
+def slew_speed(params: CylinderParams, direction: int) -> float:
+    """Largest piston speed [m/s] extending (``direction`` +1) or retracting (-1): the
+    full spool opening ``1 - beta/u_max`` with the whole supply pressure over the inlet
+    land (the inlet chamber at zero absolute pressure) filling the inlet side,
+    ``Cv (1 - beta/u_max) sqrt(Ps) / A`` with ``A = A_A`` out, ``A_B`` in. It neglects
+    the compressibility release of the chambers, as the rotary servo's no-load flow bound
+    does, and is loose retracting (the outlet land on the cap side, not the inlet, limits
+    that direction: the time-optimal retraction is slower than the extension)."""
+    cv = params.Qn / math.sqrt(params.dpn / 2)
+    area = params.A_A if direction > 0 else params.A_B
+    return cv * (1 - params.beta / params.u_max) * math.sqrt(params.Ps) / area
 
 
 def _limits(params: CylinderParams) -> Limits:

@@ -122,4 +122,9 @@ ROTARY = Family(
         "breakaway_voltage_V": (p.breakaway_voltage, "V", "breakaway valve voltage Tc*Le/(Vm*|Kx|)")
     },
     fixed_step=plant_step_expr,  # the batch scheme its committed results were computed with
+    # its own limit (the committed time-optimal results): no generic OCP
+    time_optimal=(
+        "ehopt.limit.time_optimal:time_optimal_step",
+        "ehopt.limit.time_optimal:time_optimal_arrival",
+    ),
 )
