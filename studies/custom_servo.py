@@ -42,6 +42,9 @@ from ehopt.model.references import step
 from ehopt.report.builders import build_report
 from ehopt.report.document import write_report
 from ehopt.sim.closed_loop import simulate
+from ehopt.tuning.gains import TuneOptions
+from ehopt.tuning.study import tune
+from ehopt.tuning.study_file import ScenarioSpec, Study
 
 
 @dataclass(frozen=True)
@@ -139,11 +142,21 @@ VALUES = {"m": 5.0, "B": 20.0, "Fc": 15.0, "Kf": 30.0, "R": 2.0, "L": 5e-3, "Kam
 NOTE = Source("assumption", "illustrative values of a small ball-screw axis")
 
 
+def _study(params: DriveParams) -> Study:
+    """The drive's tuning study, built in code (a study file names a shipped preset)."""
+    specs = tuple(ScenarioSpec(f"step_{d}_50mm", a, 0.5) for d, a in (("out", 0.05), ("in", -0.05)))
+    options = TuneOptions(kp_initial=20.0, kd_initial=1.0, kp_max=100.0, kd_max=10.0)
+    return Study("custom_servo_tune", "linear drive: Kp, Kd for minimum rise time", "in code",
+                 params, specs, options, p_only=False, time_optimal=True, landscape=False,
+                 source="studies/custom_servo.py")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("custom_servo"), help="output folder")
     parser.add_argument("--kp", type=float, default=20.0, help="position gain Kp [1]")
     parser.add_argument("--kd", type=float, default=0.5, help="velocity gain Kd [1]")
+    parser.add_argument("--quick", action="store_true", help="coarse tuning grids (a smoke test)")
     args = parser.parse_args(argv)
     params = DriveParams(**VALUES, provenance={n: NOTE for n in VALUES})
     study = run_family_study(params, "rest", args.kp, args.kd)
@@ -165,6 +178,12 @@ def main(argv: list[str] | None = None) -> int:
     for name, m in steps.items():
         print(f"custom_servo: step {name}: rise {1e3 * m['rise_time_s']:.1f} ms, "
               f"overshoot {m['overshoot_pct']:.2f} %")  # fmt: skip
+    # the tuning study of the drive: min-max rise of a 50 mm step out and back, no
+    # overshoot, the drive's time-optimal limit, certified on its exact plant
+    tuned = tune(_study(params), quick=args.quick)
+    tune_path = write_results(args.out / "tune", tuned.summary, tuned.figures, study="tune_pd")
+    write_report(build_report(tune_path), tune_path)
+    print(f"custom_servo: tune: {tuned.message}; wrote {tune_path}")
     rest = next(p for p in summary["points"] if p["name"] == "rest")["margins"]
     gm = (
         "inf" if rest["gain_margin_db"] in (None, float("inf")) else f"{rest['gain_margin_db']:.3g}"

@@ -32,14 +32,27 @@ def family_of(params: ParamSet) -> Family:
 
 
 def family_of_table(names) -> Family:
-    """The shipped family whose parameter table has exactly these names (a saved summary's
-    ``params`` keys); the rotary servo when none matches (summaries written before
-    families, whose tables were always the rotary servo's)."""
+    """The family whose parameter table has exactly these names (a saved summary's
+    ``params`` keys): a shipped one or one built in this process (a user's); the rotary
+    servo when none matches (summaries written before families were the rotary servo's)."""
     names = set(names)
-    for family in FAMILIES.values():
+    for family in _known_families():
         if set(family.params_type.names()) == names:
             return family
     return FAMILIES[DEFAULT_FAMILY]
+
+
+def _known_families() -> list[Family]:
+    """The shipped families, then any built in this process (a table knows its family)."""
+    found = list(FAMILIES.values())
+    stack = list(ParamSet.__subclasses__())
+    while stack:
+        cls = stack.pop()
+        stack.extend(cls.__subclasses__())
+        family = cls.__dict__.get("family")
+        if family is not None and all(family is not f for f in found):
+            found.append(family)
+    return found
 
 
 def params_from_preset(data: dict, origin: str, family: Family | None = None) -> ParamSet:

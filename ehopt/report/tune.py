@@ -110,10 +110,14 @@ def _p_finding(s: Mapping) -> str | None:
 def _margins_text(m: Mapping | None) -> str:
     if not m or "error" in m:
         return "not available" + (f" ({m['error']})" if m else "")
+
+    def g(key: str, digits: int) -> str:  # None: an infinite margin or no crossover
+        return "inf" if m.get(key) is None else f"{m[key]:.{digits}g}"
+
     return (
-        f"phase margin {m['phase_margin_deg']:.4g} deg at {m['gain_crossover_rad_s']:.4g} rad/s, "
-        f"gain margin {m['gain_margin_db']:.3g} dB, stability margin min|1+L| = "
-        f"{m['stability_margin']:.3g}, closed loop {'stable' if m['stable'] else 'UNSTABLE'}"
+        f"phase margin {g('phase_margin_deg', 4)} deg at {g('gain_crossover_rad_s', 4)} rad/s, "
+        f"gain margin {g('gain_margin_db', 3)} dB, stability margin min|1+L| = "
+        f"{g('stability_margin', 3)}, closed loop {'stable' if m['stable'] else 'UNSTABLE'}"
     )
 
 

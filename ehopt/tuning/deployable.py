@@ -101,6 +101,8 @@ class DeployableSpec:
     pool, critical, rounds : scenario generation: pool size, draws added per round, rounds
     tradeoff_sample_times_s : sample times of the trade-off curve [s] (empty: none)
     tradeoff_draws : Monte-Carlo draws per point of the curve
+    max_iter : IPOPT iterations per solve of a round's NLP (each solve resumes twice
+        after the limit; a servo whose rise is nearly flat in the gains needs more)
     """
 
     implementation: Implementation
@@ -116,9 +118,12 @@ class DeployableSpec:
     rounds: int = 6
     tradeoff_sample_times_s: tuple[float, ...] = ()
     tradeoff_draws: int = 500
+    max_iter: int = MAX_ITER
 
     def to_dict(self) -> dict:
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        if self.max_iter == MAX_ITER:  # the default: the summaries' settings as before it
+            del d["max_iter"]
         d["implementation"] = self.implementation.to_dict()
         d["uncertainty"] = None if self.uncertainty is None else self.uncertainty.origin
         return d
@@ -401,14 +406,18 @@ def design_deployable(
                 break
             kp, kd = found
             progress.say(f"round {r + 1}: start at the best grid point, Kp {kp:.4g}, Kd {kd:.4g}")
+        # the noise margin tightens the study's own bound (0 for a no-overshoot study;
+        # negative where the study allows a creep past the target)
         margin = _noise_margin(base, kp, kd, imp) + extra
+        if options.overshoot_margin_pct:
+            margin += options.overshoot_margin_pct
         opts = dataclasses.replace(
             options,
             overshoot_margin_pct=margin,
             kp_initial=kp,
             kd_initial=kd,
             width_factors=(WIDTH_FACTOR,),
-            max_iter=MAX_ITER,
+            max_iter=spec.max_iter,
         )
         progress.say(
             f"round {r + 1}: NLP over {len(scenarios)} scenarios, overshoot margin {margin:.3f} %"

@@ -53,7 +53,7 @@ from ehopt.model.implementation import (
 )
 from ehopt.model.presets import family_of
 from ehopt.model.uncertainty import UncertaintyError, load_uncertainty, uncertainty_preset
-from ehopt.tuning.deployable import DeployableSpec
+from ehopt.tuning.deployable import MAX_ITER, DeployableSpec
 
 __all__ = ["DEPLOYABLE_KEYS", "DeployableFileError", "MIN_SAMPLES_PER_RISE", "parse_deployable"]
 
@@ -68,6 +68,7 @@ DEPLOYABLE_KEYS = {
     "rounds",
     "tradeoff_sample_times_s",
     "tradeoff_draws",
+    "max_iter",
 }
 MIN_SAMPLES_PER_RISE = 4
 MIN_DRAWS = 100
@@ -205,6 +206,7 @@ def parse_deployable(
         seed=_integer("deployable.seed", d.get("seed", 0), 0),
         pool=_integer("deployable.pool", d.get("pool", 256), 0),
         critical=_integer("deployable.critical", d.get("critical", 3), 1),
+        max_iter=_integer("deployable.max_iter", d.get("max_iter", MAX_ITER), 10),
         rounds=_integer("deployable.rounds", d.get("rounds", 6), 1),
         tradeoff_sample_times_s=tuple(sorted(checked)),
         tradeoff_draws=_integer(

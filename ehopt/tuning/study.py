@@ -55,8 +55,8 @@ TIGHTEN_ROUNDS = 2
 TIGHTEN_MAX_PCT = 1.0  # larger exact overshoot is a real model gap, not discretisation
 LANDSCAPE_N = {False: 15, True: 4}
 LANDSCAPE_CHECKS = 10  # batch-feasible grid points checked on the exact model, fastest first
-LANDSCAPE_KP = (1.0, 100.0)
-LANDSCAPE_KD = (0.5, 100.0)
+LANDSCAPE_KP = (1.0, 100.0)  # per 100 of kp_max (the grid's ends over the bound)
+LANDSCAPE_KD = (0.5, 100.0)  # per 100 of kd_max
 
 
 @dataclass(frozen=True)
@@ -281,8 +281,9 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
     """
     progress = progress or Progress.off()
     n = LANDSCAPE_N[quick]
-    kp = np.geomspace(*LANDSCAPE_KP, n)
-    kd = np.geomspace(*LANDSCAPE_KD, n)
+    # the grid spans the study's gain bounds (the rotary servo's 1-100 and 0.5-100)
+    kp = np.geomspace(LANDSCAPE_KP[0] * opts.kp_max / 100, opts.kp_max, n)
+    kd = np.geomspace(LANDSCAPE_KD[0] * opts.kd_max / 100, opts.kd_max, n)
     KP, KD = np.meshgrid(kp, kd)  # rows Kd, columns Kp
     wall = time.perf_counter()
     rise, over, fe, _ = (a.reshape(n, n) for a in _batch_worst(study, KP.ravel(), KD.ravel()))
@@ -557,8 +558,16 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
     return StudyOutput(summary, figures, passed, 0 if passed else 1, message)
 
 
+# options newer than the rotary servo's committed summaries, written only when set
+_OPTIONAL = {"modulus_margin": None, "gain_weight": 0.0}
+
+
 def _options_dict(o) -> dict:
-    d = {k: getattr(o, k) for k in o.__dataclass_fields__ if k != "mesh"}
+    d = {
+        k: getattr(o, k)
+        for k in o.__dataclass_fields__
+        if k != "mesh" and not (k in _OPTIONAL and getattr(o, k) == _OPTIONAL[k])
+    }
     d["mesh"] = vars(o.mesh)
     d["width_factors"] = list(o.width_factors)
     return d
