@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_custom_servo_study_simulates_linearises_and_reports(tmp_path):
     out = tmp_path / "drive"
     done = subprocess.run(
-        [sys.executable, str(ROOT / "studies" / "custom_servo.py"), "--out", str(out)],
+        [sys.executable, str(ROOT / "studies" / "custom_servo.py"), "--out", str(out), "--quick"],
         capture_output=True, text=True, timeout=600, env={**os.environ, "MPLBACKEND": "Agg"},
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-2000:]
@@ -26,3 +26,12 @@ def test_custom_servo_study_simulates_linearises_and_reports(tmp_path):
     assert "electric linear drive" in (out / "report.md").read_text()
     assert {"steps.png", "bode_open_loop.png"} <= {p.name for p in out.glob("*.png")}
     assert "custom_servo: step +0.05 m: rise" in done.stdout
+    # its own tuning study: certified on its exact plant, never faster than its limit
+    t = json.loads((out / "tune" / "summary.json").read_text())
+    assert t["verdict"]["passed"] and t["pd"]["certified"], t["verdict"]["message"]
+    limits = {r["name"]: r["rise_time_s"] for r in t["time_optimal"]}
+    for row in t["pd"]["scenarios"]:
+        assert row["overshoot_pct"] <= 0.01
+        assert row["rise_time_s"] >= limits[row["name"]] * (1 - 1e-3)
+    md = (out / "tune" / "report.md").read_text()
+    assert "step [mm]" in md and "θ_load" not in md

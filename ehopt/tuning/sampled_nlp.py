@@ -498,6 +498,7 @@ def solve_sampled_gains(
             iters += n_it
             solve_time += t_solved - t_built
             x = np.asarray(sol["x"]).ravel()
+            x[:2] = np.maximum(x[:2], 0.0)  # IPOPT's ~1e-8 bound relaxation: a gain is >= 0
             lam_g, lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
             vals = problem.unpack(x)
             # the brackets of the main grid's crossings at this point are the next active
