@@ -430,12 +430,15 @@ def loop_phase_margins(
     kd: np.ndarray,
     delay_s: float = 0.0,
     w: np.ndarray | None = None,
+    first_only: bool = False,
 ) -> np.ndarray:
     """Phase margins [deg] of the loop ``(kp ka + kd kb) (jwI - A)^-1 b`` delayed by ``delay_s``.
 
     The computation of `delayed_phase_margins` on a given linear loop: ``A`` (n, n),
     ``b`` (n, 1) from the valve input, ``ka``, ``kb`` (n,) the feedback rows of unit Kp
-    and unit Kd (any family's, on its scaled states).
+    and unit Kd (any family's, on its scaled states). ``first_only``: the margin at the
+    lowest gain crossover only (the crossings a resonance adds above it are a modulus
+    margin's to bound: there the unwrapped phase has turned by more than a revolution).
     """
     w = np.geomspace(1e-2, 1e5, 4000) if w is None else np.asarray(w, dtype=float)
     n = A.shape[0]
@@ -448,7 +451,11 @@ def loop_phase_margins(
     phase = np.degrees(np.unwrap(np.angle(L), axis=1) - w[None, :] * delay_s)
     out = np.full(len(kp), np.inf)
     cross = np.signbit(mag[:, :-1]) != np.signbit(mag[:, 1:])
-    for i, k in zip(*np.nonzero(cross), strict=True):
+    seen = np.zeros(len(kp), dtype=bool)
+    for i, k in zip(*np.nonzero(cross), strict=True):  # row-major: each row's lowest first
+        if first_only and seen[i]:
+            continue
+        seen[i] = True
         f = mag[i, k] / (mag[i, k] - mag[i, k + 1])  # where log|L0| = 0 between k and k+1
         out[i] = min(out[i], 180.0 + phase[i, k] + f * (phase[i, k + 1] - phase[i, k]))
     return out

@@ -80,10 +80,14 @@ def rest_delayed_phase_margins(
     kd: np.ndarray,
     delay_s: float = 0.0,
     w: np.ndarray | None = None,
+    first_only: bool = False,
 ) -> np.ndarray:
     """Phase margins [deg] of many gains at once, the loop at rest delayed by ``delay_s``
-    (`ehopt.linear.linearization.loop_phase_margins`); (m,) for (m,) gains."""
-    if family_of(params).name in _OWN:
+    (`ehopt.linear.linearization.loop_phase_margins`; ``first_only``: at the lowest gain
+    crossover); (m,) for (m,) gains."""
+    if family_of(params).name in _OWN and not first_only:
         return lin.delayed_phase_margins(params, kp, kd, delay_s, w)
     loop = rest_loop(params)
-    return lin.loop_phase_margins(loop.A, loop.b, loop.ka, loop.kb, kp, kd, delay_s, w)
+    return lin.loop_phase_margins(
+        loop.A, loop.b, loop.ka, loop.kb, kp, kd, delay_s, w, first_only=first_only
+    )

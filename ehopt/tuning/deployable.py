@@ -268,7 +268,9 @@ def _best_gains(base, scenarios, imp, options, extra, executor, gains):
     base_ok = kp >= kp_lower_bound(base, options.final_error_pct)
     if options.phase_margin_deg is not None:
         tau = delay_time(imp) if imp.sampled else 0.0
-        pm = rest_delayed_phase_margins(base[0].params, kp, kd, tau)
+        pm = rest_delayed_phase_margins(
+            base[0].params, kp, kd, tau, first_only=options.modulus_margin is not None
+        )
         base_ok &= pm >= options.phase_margin_deg
     margin = np.full(len(gains), np.inf)
     for i in np.flatnonzero(base_ok):
@@ -309,7 +311,11 @@ def _requirements(base, kp, kd, imp: Implementation, options: TuneOptions) -> li
     unmet = []
     if options.phase_margin_deg is not None:
         tau = delay_time(imp) if imp.sampled else 0.0
-        pm = float(rest_delayed_phase_margins(base[0].params, [kp], [kd], tau)[0])
+        pm = float(
+            rest_delayed_phase_margins(
+                base[0].params, [kp], [kd], tau, first_only=options.modulus_margin is not None
+            )[0]
+        )
         if pm < options.phase_margin_deg - PM_TOL_DEG:
             unmet.append(f"phase margin {pm:.4g} deg < {options.phase_margin_deg:g} deg")
     rows, _ = _nominal_rows(base, kp, kd, imp)

@@ -288,7 +288,11 @@ def landscape(study: Study, quick: bool, opts, progress: Progress | None = None)
     wall = time.perf_counter()
     rise, over, fe, _ = (a.reshape(n, n) for a in _batch_worst(study, KP.ravel(), KD.ravel()))
     rise[~np.isfinite(rise)] = np.nan
-    pm = rest_delayed_phase_margins(study.base, KP.ravel(), KD.ravel()).reshape(n, n)
+    # with a modulus margin the resonance's crossings are its to bound: the phase margin
+    # at the lowest crossover, as the NLP's rows (the rotary servo: every crossing)
+    first = opts.modulus_margin is not None
+    pm = rest_delayed_phase_margins(study.base, KP.ravel(), KD.ravel(), first_only=first)
+    pm = pm.reshape(n, n)
     land = {
         "p_line": _p_line(study, quick),
         "kp": kp,
