@@ -26,7 +26,14 @@ from ehopt.linear.operating_points import OperatingSpec
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 
-__all__ = ["RestLoop", "rest_delayed_phase_margins", "rest_loop", "rest_margins", "rest_point"]
+__all__ = [
+    "RestLoop",
+    "rest_delayed_phase_margins",
+    "rest_loop",
+    "rest_margins",
+    "rest_modulus_margins",
+    "rest_point",
+]
 
 # families with a linearisation of their own (the seed servo's, with its scaling)
 _OWN = ("rotary",)
@@ -91,3 +98,29 @@ def rest_delayed_phase_margins(
     return lin.loop_phase_margins(
         loop.A, loop.b, loop.ka, loop.kb, kp, kd, delay_s, w, first_only=first_only
     )
+
+
+def rest_modulus_margins(
+    params: ParamSet,
+    kp: np.ndarray,
+    kd: np.ndarray,
+    w: np.ndarray,
+    delay_s: float = 0.0,
+    speed_path: tuple[np.ndarray, np.ndarray] | None = None,
+) -> np.ndarray:
+    """Least ``|1 + L(jw)|`` over the grid ``w`` [rad/s] of many gains at once, (m,).
+
+    ``L = (kp La + kd H Lb) e^{-jw delay}`` on the loop at rest (`rest_loop`), with ``H``
+    the speed reading's response ``speed_path = (Re, Im)`` on ``w`` (a filter, a
+    position difference; None: the speed itself): the rows the tuning NLPs impose.
+    """
+    loop = rest_loop(params)
+    w = np.asarray(w, dtype=float)
+    n = loop.A.shape[0]
+    g = np.stack([np.linalg.solve(1j * wk * np.eye(n) - loop.A, loop.b)[:, 0] for wk in w])
+    la, lb = g @ loop.ka, g @ loop.kb
+    if speed_path is not None:
+        lb = lb * (np.asarray(speed_path[0]) + 1j * np.asarray(speed_path[1]))
+    kp, kd = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kd, float))
+    L = (kp[:, None] * la[None, :] + kd[:, None] * lb[None, :]) * np.exp(-1j * w * delay_s)
+    return np.min(np.abs(1 + L), axis=1)

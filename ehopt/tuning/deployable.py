@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.linear.loop import rest_delayed_phase_margins
+from ehopt.linear.loop import rest_delayed_phase_margins, rest_modulus_margins
 from ehopt.model.implementation import Implementation
 from ehopt.model.references import step
 from ehopt.model.uncertainty import Uncertainty
@@ -64,13 +64,16 @@ from ehopt.tuning.monte_carlo import (
     certify_by_monte_carlo,
     noise_margin_pct,
 )
+from ehopt.tuning.nlp import MODULUS_GRID
+from ehopt.tuning.sampled_loop import differentiates, filter_coefficient, speed_path
 from ehopt.tuning.sampled_nlp import delay_time, solve_sampled_gains
 
-__all__ = ["DeployableDesign", "DeployableSpec", "design_deployable", "sample_time_tradeoff"]
+__all__ = ["DeployableDesign", "DeployableSpec", "design_deployable"]
 
 MARGIN_STEP_PCT = 0.02  # least growth of the margin after a failed certification
 POOL_DRAWS = 10**6  # noise draws of the pool start here (the certification's start at 0)
-GRID_KP, GRID_KD, GRID_N = (1.0, 60.0), (0.5, 60.0), 8  # start grid of the NLP (log-spaced)
+# start grid of the NLP (log-spaced), per 100 of the study's kp_max and kd_max
+GRID_KP, GRID_KD, GRID_N = (1.0, 60.0), (0.5, 60.0), 8
 # the NLP's smoothing (`ehopt.model.servo.Smoothing().scaled`): the exact Monte Carlo
 # certifies, and narrower widths move the gains by < 0.1 % while IPOPT cycles on them at
 # short sample times
@@ -79,9 +82,7 @@ WIDTH_FACTOR = 1.0
 # brackets is resumed with the brackets moved (`ehopt.tuning.sampled_nlp`)
 MAX_ITER = 40
 PM_TOL_DEG = 0.01  # the NLP holds its phase-margin row to IPOPT's tolerance
-# a point of the trade-off curve: no pool search (the main design's critical draws are its
-# scenarios, the certification's failing draws join them), at most this many rounds
-TRADEOFF_ROUNDS = 3
+MM_TOL = 1e-3  # and its modulus-margin rows (grid points: a hair below between them)
 
 
 @dataclass(frozen=True)
@@ -246,7 +247,10 @@ def _grid_start(
     overshoot excess: the NLP then decides. None when no point meets those two (the
     sample time is too long for the phase margin and the final error together).
     """
-    kps, kds = np.geomspace(*GRID_KP, GRID_N), np.geomspace(*GRID_KD, GRID_N)
+    # the grid spans the study's gain bounds as the rotary servo's spans 100
+    kp_s, kd_s = options.kp_max / 100, options.kd_max / 100
+    kps = np.geomspace(GRID_KP[0] * kp_s, GRID_KP[1] * kp_s, GRID_N)
+    kds = np.geomspace(GRID_KD[0] * kd_s, GRID_KD[1] * kd_s, GRID_N)
     gains = [current, *((a, b) for a in kps for b in kds)]
     best = _best_gains(base, scenarios, imp, options, extra, executor, gains)
     if best is None:
@@ -272,6 +276,8 @@ def _best_gains(base, scenarios, imp, options, extra, executor, gains):
             base[0].params, kp, kd, tau, first_only=options.modulus_margin is not None
         )
         base_ok &= pm >= options.phase_margin_deg
+    if options.modulus_margin is not None:
+        base_ok &= _modulus(base, kp, kd, imp) >= options.modulus_margin
     margin = np.full(len(gains), np.inf)
     for i in np.flatnonzero(base_ok):
         margin[i] = _noise_margin(base, kp[i], kd[i], imp) + extra
@@ -302,6 +308,15 @@ def _best_gains(base, scenarios, imp, options, extra, executor, gains):
     return (float(kp[idx[j]]), float(kd[idx[j]]))
 
 
+def _modulus(base, kp, kd, imp: Implementation) -> np.ndarray:
+    """Modulus margins of the delayed nominal loop as the sampled NLP's rows see it."""
+    if not imp.sampled:
+        return rest_modulus_margins(base[0].params, kp, kd, MODULUS_GRID)
+    filtered = differentiates(imp) or filter_coefficient(imp) < 1.0
+    path = speed_path(imp, MODULUS_GRID) if filtered else None
+    return rest_modulus_margins(base[0].params, kp, kd, MODULUS_GRID, delay_time(imp), path)
+
+
 def _requirements(base, kp, kd, imp: Implementation, options: TuneOptions) -> list[str]:
     """The design requirements besides overshoot that ``(kp, kd)`` misses (empty: none).
 
@@ -318,6 +333,10 @@ def _requirements(base, kp, kd, imp: Implementation, options: TuneOptions) -> li
         )
         if pm < options.phase_margin_deg - PM_TOL_DEG:
             unmet.append(f"phase margin {pm:.4g} deg < {options.phase_margin_deg:g} deg")
+    if options.modulus_margin is not None:
+        mm = float(_modulus(base, [kp], [kd], imp)[0])
+        if mm < options.modulus_margin - MM_TOL:
+            unmet.append(f"modulus margin {mm:.4g} < {options.modulus_margin:g}")
     rows, _ = _nominal_rows(base, kp, kd, imp)
     for row in rows:
         fe = abs(row["final_error_pct"])
@@ -537,90 +556,3 @@ def design_deployable(
         wall_time_s=time.perf_counter() - wall,
         runs=tuple(runs),
     )
-
-
-def sample_time_tradeoff(
-    design: DeployableDesign,
-    base_scenarios,
-    spec: DeployableSpec,
-    options: TuneOptions,
-    *,
-    executor=None,
-    progress: Progress | None = None,
-    exact_checks: int = EXACT_CHECKS,
-) -> list[dict]:
-    """Certified rise time against sample time: the design redone at each Ts (module doc).
-
-    ``exact_checks``: as for `design_deployable`.
-    """
-    progress = progress or Progress.off()
-    base = tuple(base_scenarios)
-    ts0 = design.implementation.sample_time_s
-    times = spec.tradeoff_sample_times_s
-    # outwards from the design's own Ts, each point starting from its neighbour's gains
-    shorter = sorted((t for t in times if t < ts0 * (1 - 1e-12)), reverse=True)
-    longer = sorted(t for t in times if t > ts0 * (1 + 1e-12))
-    rows = {}
-    if len(shorter) + len(longer) < len(times):
-        rows[ts0] = _tradeoff_row(design.implementation, design, design.certificate, 0.0)
-    for chain in (shorter, longer):
-        prev = design
-        for ts in chain:
-            wall = time.perf_counter()
-            imp = design.implementation.with_(sample_time_s=ts)
-            sub = dataclasses.replace(
-                spec,
-                implementation=imp,
-                draws=spec.tradeoff_draws,
-                pool=0,
-                rounds=min(spec.rounds, TRADEOFF_ROUNDS),
-            )
-            progress.say(
-                f"trade-off: Ts = {1e3 * ts:g} ms, from Kp {prev.kp:.4g}, Kd {prev.kd:.4g}"
-            )
-            d = _redesign(
-                design, prev, base, sub, options, executor, progress.child(f"{1e3 * ts:g}ms"),
-                exact_checks,
-            )  # fmt: skip
-            rows[ts] = _tradeoff_row(imp, d, d.certificate, time.perf_counter() - wall)
-            if d.certified:
-                prev = d
-    return [rows[ts] for ts in sorted(rows)]
-
-
-def _redesign(
-    design, prev, base, spec, options, executor, progress, exact_checks=EXACT_CHECKS
-) -> DeployableDesign:
-    """The deployable design at another sample time, with the design's critical draws;
-    the neighbouring design's gains are a candidate of the grid start."""
-    critical = tuple(sc for sc in design.scenarios if sc not in base)
-    return design_deployable(
-        base,
-        spec,
-        options,
-        (prev.kp, prev.kd),
-        critical_scenarios=critical,
-        executor=executor,
-        progress=progress,
-        exact_checks=exact_checks,
-    )
-
-
-def _tradeoff_row(imp, d: DeployableDesign, cert, wall) -> dict:
-    """A point of the curve; without a certified design, no rise time (and no gains if
-    no NLP ran)."""
-    solved = d.nlp is not None
-    return {
-        "sample_time_s": imp.sample_time_s,
-        "delay_samples": imp.delay_samples,
-        "equivalent_delay_s": delay_time(imp),
-        "kp": d.kp if solved else None,
-        "kd": d.kd if solved else None,
-        "rise_time_s": d.rise_time_s if d.certified else None,
-        "certified": d.certified,
-        "message": d.message,
-        "probability_of_overshoot": None if cert is None else cert.probability_of_overshoot,
-        "upper_95": None if cert is None else cert.upper_95,
-        "draws": None if cert is None else cert.draws,
-        "wall_time_s": wall,
-    }

@@ -19,8 +19,8 @@ from ehopt.tuning.deployable import (
     DeployableDesign,
     DeployableSpec,
     design_deployable,
-    sample_time_tradeoff,
 )
+from ehopt.tuning.deployable_tradeoff import sample_time_tradeoff
 from ehopt.tuning.gains import TuneOptions
 from ehopt.tuning.sampled_nlp import delay_time
 from ehopt.tuning.study_file import Study
