@@ -32,36 +32,109 @@ def make_study():
     return make
 
 
-# The files that take longest (measured, seconds on the 2-core machine), run first: with
-# ``--dist loadfile`` each file goes whole to the next free worker in collection order, so
-# starting the long ones first keeps both cores busy to the end (longest-first scheduling).
-# The order decides only which worker runs a file, never a result.
-SLOW_FILES = (
-    "test_mpc.py",
-    "test_identify.py",
-    "test_tune.py",
-    "test_fresh_clone.py",
-    "test_robust.py",
-    "test_export_mpc.py",
-    "test_design_browser.py",
-    "test_export_mpc_default.py",
-    "test_benchmark.py",
-    "test_reproduce_paper.py",
-    "test_tune_region.py",
-    "test_design.py",
+# Work units of the parallel run (``--dist loadgroup``, see pyproject.toml): a test file goes
+# whole to one worker (its module fixtures and in-process caches are built once), except the
+# tests named in SOLO, each a unit of its own, so that one file's slow tests do not queue
+# behind each other on one core. A SOLO test uses no module fixture of its file.
+SOLO = frozenset(
+    {
+        "test_identify.py::test_identify_study_quick",
+        "test_identify.py::test_recovers_parameters_from_a_slow_sine",
+        "test_identify.py::test_warns_when_friction_is_not_separable_from_a_fast_step",
+        "test_identify.py::test_no_warning_escapes_when_disabled",
+        "test_identify.py::test_cli_identify_on_a_csv",
+        "test_mpc.py::test_mpc_compare_study_quick",
+        "test_frequency.py::test_study_quick",
+        "test_robust.py::test_robustness_study_quick",
+        "test_tune.py::test_quick_study_smoke",
+        "test_export_mpc.py::test_c_step_with_delay_compensation_matches_python",
+        "test_export_mpc.py::test_measured_step_matches_the_python_estimator_and_rti_under_mismatch",
+        "test_cli_linearize.py::test_linearize_writes_linearization_json",
+        "test_tune_region.py::test_quick_robust_tuning_over_the_identified_region",
+        "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events",
+    }
 )
+
+# Measured seconds of the longest units (SOLO tests by node name, other files whole) on the
+# shared 2-core machine: the units start longest first (longest-processing-time-first), so
+# both cores stay busy to the end; xdist's own order (by test count) is off in pyproject.toml
+# (``--no-loadscope-reorder``). Units not listed follow in collection order. The order
+# decides only which worker runs a unit, never a result.
+UNIT_SECONDS = {
+    "test_fresh_clone.py": 192,
+    "test_design_browser.py": 140,
+    "test_identify.py::test_identify_study_quick": 110,
+    "test_mpc.py::test_mpc_compare_study_quick": 47,
+    "test_export_mpc_default.py": 45,
+    "test_benchmark.py": 44,
+    "test_frequency.py::test_study_quick": 43,
+    "test_design_server.py": 40,
+    "test_export_mpc.py": 38,
+    "test_robust.py::test_robustness_study_quick": 35,
+    "test_mpc_measured.py": 34,
+    "test_tune.py::test_quick_study_smoke": 34,
+    "test_identify.py": 32,
+    "test_reproduce_paper.py": 32,
+    "test_export_fmu.py": 31,
+    "test_export_mpc.py::test_measured_step_matches_the_python_estimator_and_rti_under_mismatch": 25,  # noqa: E501
+    "test_identify.py::test_warns_when_friction_is_not_separable_from_a_fast_step": 24,
+    "test_export_mpc.py::test_c_step_with_delay_compensation_matches_python": 24,
+    "test_identify.py::test_recovers_parameters_from_a_slow_sine": 20,
+    "test_export_fmu_api.py": 20,
+    "test_deployable.py": 20,
+    "test_report_builders.py": 18,
+    "test_design.py": 18,
+    "test_cli_linearize.py::test_linearize_writes_linearization_json": 18,
+    "test_tune_region.py::test_quick_robust_tuning_over_the_identified_region": 17,
+    "test_identify.py::test_no_warning_escapes_when_disabled": 16,
+    "test_identify.py::test_cli_identify_on_a_csv": 16,
+    "test_optimal.py": 16,
+    "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[5.0-0.5-0.05]": 15,
+    "test_family_linear.py": 13,
+    "test_design_security.py": 13,
+    "test_robust.py": 11,
+    "test_readme.py": 11,
+    "test_cli.py": 10,
+    "test_mpc.py": 10,
+    "test_custom_servo.py": 10,
+    "test_tune.py": 9,
+    "test_time_optimal_study.py": 9,
+    "test_frequency.py": 9,
+    "test_hybrid.py": 8,
+    "test_layout.py": 8,
+    "test_simulate.py": 6,
+    "test_tune_baseline.py": 6,
+    "test_report.py": 5,
+    "test_cylinder.py": 4,
+    "test_metrics.py": 4,
+    "test_qp.py": 4,
+    "test_export_pd.py": 4,
+    "test_hybrid_fast.py": 4,
+    "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[8.0-0.3--0.05]": 4,
+}
+
+
+def _unit(item) -> str:
+    """The work unit of a test: its SOLO name (node name, parameters included) or its file."""
+    file = item.path.name
+    if f"{file}::{item.originalname}" in SOLO:
+        return f"{file}::{item.name}"
+    return file
 
 
 def pytest_collection_modifyitems(config, items):
-    """Mark tests that read ``results/``; put the slowest files first (see `SLOW_FILES`).
+    """Mark tests that read ``results/``; group the tests into work units, longest first.
 
-    A test that copies the committed tuning study (``make_study``) reads ``results/``.
+    A test that copies the committed tuning study (``make_study``) reads ``results/``. A
+    test outside SOLO gets its file as its ``xdist_group`` (see `SOLO`, `UNIT_SECONDS`).
     """
     for item in items:
         if "make_study" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.committed)
-    rank = {name: i for i, name in enumerate(SLOW_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable
+        unit = _unit(item)
+        if unit == item.path.name:
+            item.add_marker(pytest.mark.xdist_group(unit))
+    items.sort(key=lambda item: -UNIT_SECONDS.get(_unit(item), 0))  # stable
 
 
 def _null_is_the_device() -> bool:

@@ -123,8 +123,11 @@ def test_slider_move_shows_what_ehopt_simulate_prints(page, simulate_json):
 
 
 def test_sample_time_and_delay_show_the_sampled_loop(page, simulate_json):
+    # TS_CHOICES: End jumps from 0 to 10 ms, three steps down are 5, 2, 1 ms (the way up
+    # from 0 would simulate the 0.1 to 0.5 ms loops on the way: ten times the samples)
     drawn = page.evaluate("window.ehoptDesign.drawn()")
-    move_slider(page, "impl.ts", 5)  # 0 -> 1 ms (TS_CHOICES)
+    move_slider(page, "impl.ts", 1, "End")
+    move_slider(page, "impl.ts", 3, "ArrowLeft")
     move_slider(page, "impl.delay", 1)
     assert page.locator("#in-impl\\.ts").input_value() == "0.001"
     assert page.locator("#in-impl\\.delay").input_value() == "1"
@@ -137,7 +140,7 @@ def test_sample_time_and_delay_show_the_sampled_loop(page, simulate_json):
     page.wait_for_function("document.getElementById('msg-impl.ts').textContent.length > 0")
     assert "choose one of" in page.locator("#msg-impl\\.ts").inner_text()
     move_slider(page, "impl.delay", 1, "ArrowLeft")
-    move_slider(page, "impl.ts", 5, "ArrowLeft")  # back to the analog loop
+    move_slider(page, "impl.ts", 1, "Home")  # back to the analog loop
     assert page.locator("#in-impl\\.ts").input_value() == "0"
     check_metrics_equal_simulate(page, simulate_json)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -39,8 +40,19 @@ def _clone_worktree(dest: Path) -> None:
             dst.unlink()
 
 
+def _files_with_committed_tests(session: pytest.Session) -> list[str]:
+    """The test files (relative paths) that hold this session's ``committed`` tests; all of
+    ``tests`` when the session collected none (this file run alone, say)."""
+    files = {
+        item.path.relative_to(ROOT).as_posix()
+        for item in session.items
+        if item.get_closest_marker("committed") is not None
+    }
+    return sorted(files) or ["tests"]
+
+
 @pytest.mark.slow
-def test_main_job_then_the_committed_result_tests_pass(tmp_path):
+def test_main_job_then_the_committed_result_tests_pass(tmp_path, request):
     if shutil.which("git") is None or not (ROOT / ".git").exists():
         pytest.skip("needs the repository's git metadata to list its files")
     clone = tmp_path / "clone"
@@ -54,11 +66,17 @@ def test_main_job_then_the_committed_result_tests_pass(tmp_path):
     assert job.returncode == 0, job.stdout + job.stderr
     after = json.loads((clone / "results" / "tune_pd" / "summary.json").read_text())
     assert after["provenance"]["date_utc"] != before["provenance"]["date_utc"]  # it did rewrite
+    # the committed tests only, so only the files that hold them are collected
+    files = _files_with_committed_tests(request.session)
     suite = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-m", "committed", "-n", "0", "-p",
-         "no:cacheprovider", "tests"],
+         "no:cacheprovider", *files],
         cwd=clone, env=env, capture_output=True, text=True, timeout=1800,
     )  # fmt: skip
     tail = suite.stdout[-3000:]
     assert suite.returncode == 0, tail + suite.stderr[-2000:]
     assert " passed" in tail and " failed" not in tail, tail
+    committed = sum(item.get_closest_marker("committed") is not None
+                    for item in request.session.items)  # fmt: skip
+    passed = re.search(r"(\d+) passed", tail)
+    assert passed and int(passed.group(1)) >= committed, tail  # this session's, at least

@@ -4,6 +4,7 @@ smooth-model fit, identifiability warnings."""
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import numpy as np
@@ -162,8 +163,15 @@ def check_recovered(res, names=FIT, z_max=3.0):
         assert lo < hi
 
 
+@functools.cache
+def fast_step_fit():
+    """The fit of `FIT` to the noisy fast step from 30 % off: one solve for the tests that
+    read it (the result is frozen; warnings, if any, are raised by the solve itself)."""
+    return identify(synthetic(*RISE), P, FIT, initial=start_off(FIT))
+
+
 def test_recovers_friction_and_leakage_from_a_fast_step():
-    res = identify(synthetic(*RISE), P, FIT, initial=start_off(FIT))
+    res = fast_step_fit()
     check_recovered(res)
     assert res.all_identifiable and not res.issues
     # the noise level is re-estimated from the residuals
@@ -175,7 +183,9 @@ def test_recovers_friction_and_leakage_from_a_fast_step():
 
 @pytest.mark.slow
 def test_recovers_parameters_from_a_slow_sine():
-    e = synthetic(references.sine(0.2, 1.0), 1.0, seed=1)
+    # one period of the study's quick slow sine (0.2 rad at 4 Hz, 251 samples): no
+    # saturation, two speed reversals through stick/slip, as a slower sine has
+    e = synthetic(references.sine(0.2, 4.0), 0.25, seed=1)
     res = identify(e, P, FIT, initial=start_off(FIT))
     check_recovered(res)
     assert res.all_identifiable
@@ -183,9 +193,12 @@ def test_recovers_parameters_from_a_slow_sine():
 
 @pytest.mark.slow
 def test_smooth_model_bias_is_below_the_confidence_interval():
-    # Fit noise-free exact data: what remains is the smooth-vs-exact model bias.
-    clean = identify(synthetic(*RISE, noise=False), P, FIT, initial=start_off(FIT), warn=False)
-    noisy = identify(synthetic(*RISE), P, FIT, initial=start_off(FIT))
+    # Fit noise-free exact data: what remains is the smooth-vs-exact model bias. The clean
+    # fit starts at the noisy fit's estimates (the same optimum in fewer iterations, as in
+    # the study's quick run), the noisy fit 30 % off the truth.
+    noisy = fast_step_fit()
+    start = {name: noisy.value(name) for name in FIT}
+    clean = identify(synthetic(*RISE, noise=False), P, FIT, initial=start, warn=False)
     assert clean.success and noisy.success
     for name in FIT:
         i = clean.names.index(name)
