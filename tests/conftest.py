@@ -55,8 +55,10 @@ SOLO = frozenset(
     }
 )
 
-# Measured seconds of the longest units (SOLO tests by node name, other files whole) on the
-# shared 2-core machine: the units start longest first (longest-processing-time-first), so
+# Seconds of the longest units (SOLO tests by node name, other files whole) from the suite's
+# durations on the shared 2-core machine under a load of about 5 (relative figures: only
+# their order is used; the test_identify and test_design_browser entries are those files'
+# own runs after their tests were made cheaper). The units start longest first, so
 # both cores stay busy to the end; xdist's own order (by test count) is off in pyproject.toml
 # (``--no-loadscope-reorder``). Units not listed follow in collection order. The order
 # decides only which worker runs a unit, never a result.
