@@ -52,6 +52,8 @@ SOLO = frozenset(
         "test_cli_linearize.py::test_linearize_writes_linearization_json",
         "test_tune_region.py::test_quick_robust_tuning_over_the_identified_region",
         "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events",
+        "test_tune_family.py::test_cylinder_nlp_is_solved_certified_and_stable",
+        "test_custom_servo.py::test_custom_servo_study_simulates_linearises_and_reports",
     }
 )
 
@@ -91,6 +93,14 @@ UNIT_SECONDS = {
     "test_identify.py::test_no_warning_escapes_when_disabled": 16,
     "test_identify.py::test_cli_identify_on_a_csv": 16,
     "test_optimal.py": 16,
+    # the family work's files (single-file runs on the same machine, load ~4)
+    "test_tune_family.py::test_cylinder_nlp_is_solved_certified_and_stable": 45,
+    "test_custom_servo.py::test_custom_servo_study_simulates_linearises_and_reports": 40,
+    "test_family_limit.py": 20,
+    "test_tune_family.py": 15,
+    "test_batch_families.py": 13,
+    "test_tune_cylinder_results.py": 10,
+    "test_compiled_hybrid.py": 4,
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[5.0-0.5-0.05]": 15,
     "test_family_linear.py": 13,
     "test_design_security.py": 13,
@@ -98,7 +108,6 @@ UNIT_SECONDS = {
     "test_readme.py": 11,
     "test_cli.py": 10,
     "test_mpc.py": 10,
-    "test_custom_servo.py": 10,
     "test_tune.py": 9,
     "test_time_optimal_study.py": 9,
     "test_frequency.py": 9,
