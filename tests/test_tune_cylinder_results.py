@@ -1,0 +1,87 @@
+"""The committed cylinder tuning study (``results/tune_pd_cylinder``) against the code.
+
+The summary's designs re-simulated on the exact plant give the metrics it reports
+(rel 1e-6: the event-driven integrator's tolerance, not the 15th digit); both designs
+are certified; the limits show the directional asymmetry (retracting is slower than
+extending, by the annulus's smaller area) and no certified rise beats its limit;
+the report speaks of the cylinder in its units.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from ehopt.model.implementation import Implementation
+from ehopt.model.presets import load_preset
+from ehopt.model.references import step
+from ehopt.sim.closed_loop import simulate
+from ehopt.tuning.study_file import load_study
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDER = ROOT / "results" / "tune_pd_cylinder"
+
+pytestmark = pytest.mark.committed
+
+
+@pytest.fixture(scope="module")
+def summary() -> dict:
+    return json.loads((FOLDER / "summary.json").read_text())
+
+
+def test_the_committed_study_is_the_study_file(summary):
+    study = load_study(ROOT / "studies" / "tune_pd_cylinder.toml")
+    assert summary["study"]["name"] == "tune_pd_cylinder" and not summary["study"]["quick"]
+    assert summary["params"] == study.base.to_dict()
+    assert [s["amplitude"] for s in summary["scenarios"]] == [0.05, -0.05]
+
+
+def test_the_analog_design_is_certified_and_reproduces(summary):
+    pd = summary["pd"]
+    assert pd["certified"] and pd["is_design"] and summary["verdict"]["passed"]
+    params = load_preset("cylinder")
+    for row in pd["scenarios"]:
+        m = simulate(params, pd["kp"], pd["kd"], step(row["amplitude"]), row["t_final"],
+                     dt=5e-4).step_metrics()  # fmt: skip
+        assert m.rise_time_s == pytest.approx(row["rise_time_s"], rel=1e-6)
+        assert m.overshoot_pct <= summary["options"]["certify_overshoot_pct"]
+    assert pd["margins"]["stable"]
+    assert pd["margins"]["stability_margin"] >= summary["options"]["modulus_margin"] - 0.02
+
+
+def test_the_deployable_design_is_certified_on_the_loop_as_built(summary):
+    dep = summary["deployable"]
+    assert dep["certified"]
+    imp = Implementation(**dep["implementation"])
+    assert imp.speed_source == "position_difference"  # no velocity sensor
+    mc = dep["monte_carlo"]
+    assert mc["draws"] >= 500 and mc["upper_95"] <= 0.01
+    params = load_preset("cylinder")
+    quiet = imp.with_(position_noise_rms_rad=0.0, speed_noise_rms_rad_s=0.0)
+    for row in dep["scenarios"]:
+        res = simulate(params, dep["kp"], dep["kd"], step(row["amplitude"]), 1.0, dt=1e-3,
+                       implementation=quiet)  # fmt: skip
+        assert res.step_metrics().rise_time_s == pytest.approx(row["rise_time_s"], rel=1e-6)
+
+
+def test_the_limits_show_the_directional_asymmetry(summary):
+    limits = {r["name"]: r for r in summary["time_optimal"]}
+    out, back = limits["extend_50mm"]["rise_time_s"], limits["retract_50mm"]["rise_time_s"]
+    assert back > 1.3 * out
+    for row in summary["pd"]["scenarios"]:
+        assert row["rise_time_s"] >= limits[row["name"]]["rise_time_s"] * (1 - 1e-3)
+        assert row["ratio_to_time_optimal"] == pytest.approx(
+            row["rise_time_s"] / limits[row["name"]]["rise_time_s"]
+        )
+    rises = {r["name"]: r["rise_time_s"] for r in summary["pd"]["scenarios"]}
+    assert rises["retract_50mm"] > rises["extend_50mm"]
+
+
+def test_the_report_speaks_of_the_cylinder(summary):
+    md = (FOLDER / "report.md").read_text()
+    assert "step [mm]" in md and "piston" in md
+    assert "θ_load" not in md and "motor speed" not in md
+    for name in ("step_responses.png", "control_signals.png", "landscape.png"):
+        assert (FOLDER / name).is_file(), name
