@@ -199,6 +199,8 @@ class Implementation:
         ``family``: a servo family whose position and speed units the noise is shown in
         (e.g. the cylinder's um and mm/s); None: the rotary servo's mrad and rad/s.
         """
+        if family is not None and family.position.quantity.unit == "rad":
+            family = None  # the default text's units (mrad, rad/s) are its own
         if not self.sampled:
             return "analog controller (continuous, ideal sensors, no noise)"
         parts = [

@@ -51,6 +51,7 @@ import numpy as np
 
 from ehopt.linear.loop import rest_delayed_phase_margins, rest_modulus_margins
 from ehopt.model.implementation import Implementation
+from ehopt.model.presets import family_of
 from ehopt.model.references import step
 from ehopt.model.uncertainty import Uncertainty
 from ehopt.progress import Progress
@@ -396,6 +397,7 @@ def design_deployable(
     imp = spec.implementation
     base = tuple(base_scenarios)
     nominal = base[0].params
+    shown = imp.describe(family_of(nominal))  # in the family's units
     pool = None
     if spec.uncertainty is not None and spec.pool > 0:
         pool = spec.uncertainty.sample(nominal, spec.pool, seed=spec.seed + 1000)
@@ -426,7 +428,8 @@ def design_deployable(
                 message = (
                     "no gains of the start grid keep a stable sampled loop with the phase margin"
                     f" (delay {1e3 * delay_time(imp):.3g} ms included) and Kp above the final "
-                    "error's stall bound together: no design for " + imp.describe()
+                    "error's stall bound together: no design for "
+                    + imp.describe(family_of(nominal))
                 )
                 break
             kp, kd = found
@@ -528,7 +531,7 @@ def design_deployable(
         message = "Monte Carlo passed, but " + "; ".join(unmet)
     if certified:
         message = (
-            f"certified for {imp.describe()}: kp = {kp:.6g}, kd = {kd:.6g}; P(overshoot > "
+            f"certified for {shown}: kp = {kp:.6g}, kd = {kd:.6g}; P(overshoot > "
             f"{spec.threshold_pct:g} %) = {100 * cert.probability_of_overshoot:.2f} % "
             f"(95 % bound {100 * cert.upper_95:.2f} % <= {100 * spec.max_probability:g} %) over "
             f"{cert.draws} draws"

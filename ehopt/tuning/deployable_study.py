@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 
 from ehopt.model.implementation import ASSUMPTIONS, default_assumptions
+from ehopt.model.presets import family_of
 from ehopt.progress import Progress
 from ehopt.tuning.deployable import (
     DeployableDesign,
@@ -103,7 +104,7 @@ def run_deployable(
     checks = {"exact_checks": QUICK_EXACT_CHECKS} if quick else {}
     imp = spec.implementation
     wall = time.perf_counter()
-    progress.say(f"deployable design for {imp.describe()}")
+    progress.say(f"deployable design for {imp.describe(family_of(study.base))}")
     design = design_deployable(
         study.scenarios,
         spec,
@@ -139,7 +140,7 @@ def run_deployable(
         "kp": design.kp if nlp is not None else None,
         "kd": design.kd if nlp is not None else None,
         "implementation": imp.to_dict(),
-        "implementation_description": imp.describe(),
+        "implementation_description": imp.describe(family_of(study.base)),
         "equivalent_delay_s": delay_time(imp) if imp.sampled else 0.0,
         "assumptions": {k: _assumptions(study).get(k, "") for k in spec.assumed},
         "scenarios": rows,
