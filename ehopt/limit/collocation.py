@@ -62,9 +62,11 @@ def radau() -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.poly1d]]:
 
 @dataclass(frozen=True)
 class Layout:
-    """Index map of the decision vector for ``n = (n1, n2, n3)`` intervals per phase."""
+    """Index map of the decision vector: ``n = (n1, n2, n3)`` intervals per phase, ``nx``
+    states (the rotary servo's 4; a family's OCP, `ehopt.limit.family_ocp`, its own)."""
 
     n: tuple[int, int, int]
+    nx: int = 4
 
     @property
     def N(self) -> int:
@@ -72,8 +74,8 @@ class Layout:
 
     @property
     def sizes(self) -> dict[str, int]:
-        N = self.N
-        return {"T": 3, "H": N, "U": N, "X": 4 * (N + 1), "Z": 4 * DEGREE * N, "hold": 1}
+        N, nx = self.N, self.nx
+        return {"T": 3, "H": N, "U": N, "X": nx * (N + 1), "Z": nx * DEGREE * N, "hold": 1}
 
     @property
     def size(self) -> int:
@@ -87,14 +89,14 @@ class Layout:
         return out
 
     def split(self, v: np.ndarray) -> dict[str, np.ndarray]:
-        """Views: T (3,), H (N,), U (N,), X (N+1, 4), Z (N, d, 4) scaled, hold (1,)."""
+        """Views: T (3,), H (N,), U (N,), X (N+1, nx), Z (N, d, nx) scaled, hold (1,)."""
         sl = self.slices()
         return {
             "T": v[sl["T"]],
             "H": v[sl["H"]],
             "U": v[sl["U"]],
-            "X": v[sl["X"]].reshape(self.N + 1, 4),
-            "Z": v[sl["Z"]].reshape(self.N, DEGREE, 4),
+            "X": v[sl["X"]].reshape(self.N + 1, self.nx),
+            "Z": v[sl["Z"]].reshape(self.N, DEGREE, self.nx),
             "hold": v[sl["hold"]],
         }
 
@@ -219,13 +221,13 @@ def from_trajectory(lay: Layout, t_s, x_s, u_s, T, u_max: float) -> np.ndarray:
 
 
 def evaluate(lay: Layout, v: np.ndarray, t_query: np.ndarray) -> np.ndarray:
-    """Scaled states (M, 4) of the collocation polynomials of solution ``v`` at ``t_query``."""
+    """Scaled states (M, nx) of the collocation polynomials of solution ``v`` at ``t_query``."""
     tau, _, _, basis = radau()
     parts = lay.split(v)
     t_nodes = np.concatenate([[0.0], np.cumsum(parts["H"])])
     k = np.clip(np.searchsorted(t_nodes, t_query, side="right") - 1, 0, lay.N - 1)
     s = (t_query - t_nodes[k]) / parts["H"][k]
-    pts = np.concatenate([parts["X"][:-1, None, :], parts["Z"]], axis=1)  # (N, d+1, 4)
+    pts = np.concatenate([parts["X"][:-1, None, :], parts["Z"]], axis=1)  # (N, d+1, nx)
     weights = np.stack([b(s) for b in basis], axis=-1)  # (M, d+1)
     return np.einsum("mj,mji->mi", weights, pts[k])
 

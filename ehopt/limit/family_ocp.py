@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from ehopt.limit.collocation import DEGREE, radau
+from ehopt.limit.collocation import DEGREE, Layout, radau
 from ehopt.model.family import Family, Smoothing
 from ehopt.model.paramset import ParamSet
 
@@ -51,52 +51,6 @@ HOLD_MARGIN = 0.5  # final friction drive within this fraction of the Coulomb le
 T_MIN, T_MAX = 1e-5, 60.0  # s, phase duration bounds
 N_WEIGHTS = 4  # NLP parameters after the family's p: w_rise, w_end, w_grid, t_unit
 _SAMPLES = 400  # output samples per bang-bang arc
-
-
-@dataclass(frozen=True)
-class Layout:
-    """Index map of the decision vector: ``n = (n1, n2, n3)`` intervals, ``nx`` states."""
-
-    n: tuple[int, int, int]
-    nx: int
-
-    @property
-    def N(self) -> int:
-        return sum(self.n)
-
-    @property
-    def sizes(self) -> dict[str, int]:
-        N, nx = self.N, self.nx
-        return {"T": 3, "H": N, "U": N, "X": nx * (N + 1), "Z": nx * DEGREE * N, "hold": 1}
-
-    @property
-    def size(self) -> int:
-        return sum(self.sizes.values())
-
-    def slices(self) -> dict[str, slice]:
-        out, i = {}, 0
-        for name, k in self.sizes.items():
-            out[name] = slice(i, i + k)
-            i += k
-        return out
-
-    def split(self, v: np.ndarray) -> dict[str, np.ndarray]:
-        """Views: T (3,), H (N,), U (N,), X (N+1, nx), Z (N, d, nx) scaled, hold (1,)."""
-        sl = self.slices()
-        return {
-            "T": v[sl["T"]],
-            "H": v[sl["H"]],
-            "U": v[sl["U"]],
-            "X": v[sl["X"]].reshape(self.N + 1, self.nx),
-            "Z": v[sl["Z"]].reshape(self.N, DEGREE, self.nx),
-            "hold": v[sl["hold"]],
-        }
-
-    def join(self, parts: dict[str, np.ndarray]) -> np.ndarray:
-        return np.concatenate([np.ravel(parts[k]) for k in self.sizes])
-
-    def phase_of_interval(self) -> np.ndarray:
-        return np.repeat([0, 1, 2], self.n)
 
 
 def smooth_rhs(family: Family, smoothing: Smoothing) -> ca.Function:
@@ -283,45 +237,6 @@ def from_trajectory(
     Z = np.stack([np.interp(t_col, t_s, x_s[:, i]) for i in range(lay.nx)], axis=-1) / scale
     U = np.clip(np.interp(t_nodes[:-1] + H / 2, t_s, u_s), -u_max, u_max)
     return lay.join({"T": T, "H": H, "U": U, "X": X, "Z": Z, "hold": [0.0]})
-
-
-def evaluate(lay: Layout, v: np.ndarray, t_query: np.ndarray) -> np.ndarray:
-    """Scaled states (M, nx) of the collocation polynomials of solution ``v`` at ``t_query``."""
-    _, _, _, basis = radau()
-    parts = lay.split(v)
-    t_nodes = np.concatenate([[0.0], np.cumsum(parts["H"])])
-    k = np.clip(np.searchsorted(t_nodes, t_query, side="right") - 1, 0, lay.N - 1)
-    s = (t_query - t_nodes[k]) / parts["H"][k]
-    pts = np.concatenate([parts["X"][:-1, None, :], parts["Z"]], axis=1)  # (N, d+1, nx)
-    weights = np.stack([b(s) for b in basis], axis=-1)  # (M, d+1)
-    return np.einsum("mj,mji->mi", weights, pts[k])
-
-
-def refine(coarse: Layout, v: np.ndarray, fine: Layout) -> np.ndarray:
-    """Interpolate a solution onto a finer layout, keeping its non-uniform node pattern."""
-    tau = radau()[0]
-    c = coarse.split(v)
-    t_c = np.concatenate([[0.0], np.cumsum(c["H"])])
-    first_c = np.concatenate([[0], np.cumsum(coarse.n)])
-    t_f = [0.0]
-    for i in range(3):
-        nodes = t_c[first_c[i] : first_c[i + 1] + 1]
-        pos = np.arange(1, fine.n[i] + 1) * coarse.n[i] / fine.n[i]
-        t_f.extend(np.interp(pos, np.arange(coarse.n[i] + 1), nodes))
-    t_f = np.asarray(t_f)
-    H = np.diff(t_f)
-    t_col = (t_f[:-1, None] + H[:, None] * tau[None, 1:]).ravel()
-    k = np.clip(np.searchsorted(t_c, t_f[:-1] + H / 2, side="right") - 1, 0, coarse.N - 1)
-    return fine.join(
-        {
-            "T": c["T"],
-            "H": H,
-            "U": c["U"][k],
-            "X": evaluate(coarse, v, t_f),
-            "Z": evaluate(coarse, v, t_col),
-            "hold": c["hold"],
-        }
-    )
 
 
 def oscillation_frequency(family: Family, params: ParamSet, x: np.ndarray, u: np.ndarray) -> float:
