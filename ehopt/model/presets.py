@@ -18,7 +18,14 @@ from ehopt.model.families import FAMILIES
 from ehopt.model.family import Family
 from ehopt.model.paramset import ParameterError, ParamSet, params_from_mapping
 
-__all__ = ["family_of", "family_of_table", "list_presets", "load_preset", "params_from_preset"]
+__all__ = [
+    "family_of",
+    "family_of_table",
+    "list_presets",
+    "load_preset",
+    "params_from_preset",
+    "resolve_family",
+]
 
 DEFAULT_FAMILY = "rotary"
 
@@ -55,22 +62,32 @@ def _known_families() -> list[Family]:
     return found
 
 
+def resolve_family(
+    name, family: Family | None, origin: str, error: type[Exception] = ParameterError,
+    key: str = "family",
+) -> Family:  # fmt: skip
+    """The family a file names (``name``, its ``key``; None: the rotary servo), or
+    ``family`` when one is given (then a named one must match it); ``error`` names the
+    file (``origin``) and the value."""
+    if name is not None and not isinstance(name, str):
+        raise error(f"{origin}: {key} = {name!r} must be a string")
+    if family is None:
+        wanted = DEFAULT_FAMILY if name is None else name
+        if wanted not in FAMILIES:
+            raise error(
+                f"{origin}: family = {wanted!r} is not a known servo family; "
+                f"known: {', '.join(FAMILIES)} (or pass your own Family)"
+            )
+        return FAMILIES[wanted]
+    if name is not None and name != family.name:
+        raise error(f"{origin}: family = {name!r} but the family given is {family.name!r}")
+    return family
+
+
 def params_from_preset(data: dict, origin: str, family: Family | None = None) -> ParamSet:
     """Parameters of a parsed preset (``family`` overrides and must match its key)."""
     data = dict(data)
-    name = data.pop("family", None)
-    if name is not None and not isinstance(name, str):
-        raise ParameterError(f"{origin}: family = {name!r} must be a string")
-    if family is None:
-        key = DEFAULT_FAMILY if name is None else name
-        if key not in FAMILIES:
-            raise ParameterError(
-                f"{origin}: family = {key!r} is not a known servo family; "
-                f"known: {', '.join(FAMILIES)} (or pass your own Family)"
-            )
-        family = FAMILIES[key]
-    elif name is not None and name != family.name:
-        raise ParameterError(f"{origin}: family = {name!r} but the family given is {family.name!r}")
+    family = resolve_family(data.pop("family", None), family, origin)
     return params_from_mapping(family.params_type, data, origin)
 
 

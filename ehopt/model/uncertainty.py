@@ -30,10 +30,10 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-from ehopt.model.families import FAMILIES
 from ehopt.model.family import Family
 from ehopt.model.params import ParameterError, Params
 from ehopt.model.paramset import ParamSet, unchecked
+from ehopt.model.presets import resolve_family
 
 __all__ = [
     "Distribution",
@@ -435,22 +435,9 @@ def _spread(
 
 def _family(settings: Mapping, origin: str, family: Family | None) -> Family:
     """The family of a parsed file: its ``[settings] family`` (default rotary), or ``family``."""
-    name = settings.get("family")
-    if name is not None and not isinstance(name, str):
-        raise UncertaintyError(f"{origin}: [settings] family = {name!r} must be a string")
-    if family is None:
-        key = DEFAULT_FAMILY if name is None else name
-        if key not in FAMILIES:
-            raise UncertaintyError(
-                f"{origin}: family = {key!r} is not a known servo family; known: "
-                f"{', '.join(FAMILIES)} (or pass your own Family)"
-            )
-        return FAMILIES[key]
-    if name is not None and name != family.name:
-        raise UncertaintyError(
-            f"{origin}: family = {name!r} but the family given is {family.name!r}"
-        )
-    return family
+    return resolve_family(
+        settings.get("family"), family, origin, UncertaintyError, key="[settings] family"
+    )
 
 
 def uncertainty_from_mapping(
