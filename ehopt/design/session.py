@@ -42,13 +42,8 @@ from ehopt.linear.operating_points import TrimError, load_operating_points
 from ehopt.model.params import Params
 from ehopt.progress import Progress
 from ehopt.tuning.gains import Scenario
-from ehopt.tuning.study import (
-    LANDSCAPE_KD,
-    LANDSCAPE_KP,
-    LANDSCAPE_N,
-    tune_and_certify,
-    tune_options,
-)
+from ehopt.tuning.landscape import LANDSCAPE_KD, LANDSCAPE_KP, LANDSCAPE_N
+from ehopt.tuning.study import tune_and_certify, tune_options
 from ehopt.tuning.study_file import DEFAULT_STUDY_TOML, ScenarioSpec, Study
 
 __all__ = ["DesignSession", "TuneJob", "Worker"]
