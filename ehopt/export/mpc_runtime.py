@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ehopt.cache import build_lock
 from ehopt.export.mpc import ExportError, build, source_digest, write_sources
 from ehopt.model.params import Params
 from ehopt.model.references import Reference
@@ -116,12 +117,15 @@ def build_cached(
         library = final / "libehopt_mpc.so"
         if library.is_file():
             return library
-        build(tmp, timing=True)
-        try:
-            os.replace(tmp, final)  # atomic: a concurrent build of the same digest wins
-        except OSError:
-            if not library.is_file():
-                raise
+        with build_lock(final):  # a concurrent build of the same digest: wait for it
+            if library.is_file():
+                return library
+            build(tmp, timing=True)
+            try:
+                os.replace(tmp, final)  # atomic: a reader never sees a partial folder
+            except OSError:
+                if not library.is_file():
+                    raise
         return library
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

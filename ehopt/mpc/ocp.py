@@ -62,6 +62,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ehopt.cache import build_lock
 from ehopt.model.params import Params
 from ehopt.mpc.ccall import CompiledFunction
 from ehopt.mpc.config import OCPConfig
@@ -380,13 +381,16 @@ def compile_function(fn: ca.Function) -> CompiledFunction:
         os.makedirs(cache, exist_ok=True)
         so_file = os.path.join(cache, f"{name}_{digest}.so")
         if not os.path.isfile(so_file):
-            part = so_file + f".{os.getpid()}.part"
-            cmd = ["gcc", "-O2", "-fPIC", "-shared", "-o", part, os.path.join(tmp, f"{name}.c")]
-            try:
-                subprocess.run(cmd, check=True, capture_output=True, timeout=600)
-            except (OSError, subprocess.SubprocessError) as err:
-                raise RuntimeError(f"compiling {name}.c with gcc failed: {err}") from None
-            os.replace(part, so_file)  # atomic: concurrent runs never load a partial file
+            with build_lock(so_file):  # a concurrent run compiling it: wait for its build
+                if not os.path.isfile(so_file):
+                    part = so_file + f".{os.getpid()}.part"
+                    src = os.path.join(tmp, f"{name}.c")
+                    cmd = ["gcc", "-O2", "-fPIC", "-shared", "-o", part, src]
+                    try:
+                        subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+                    except (OSError, subprocess.SubprocessError) as err:
+                        raise RuntimeError(f"compiling {name}.c with gcc failed: {err}") from None
+                    os.replace(part, so_file)  # atomic: a reader never loads a partial file
     return CompiledFunction(ca.external(name, so_file), so_file)
 
 

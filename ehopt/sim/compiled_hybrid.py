@@ -37,6 +37,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ehopt.cache import build_lock, jit_cache_dir
 from ehopt.model.family import Family
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.references import Reference
@@ -80,8 +81,6 @@ def symbolic_reference(key, t: ca.SX, q: ca.SX) -> ca.SX:
 
 def _library(fn: ca.Function, n_x: int) -> Path | None:
     """Shared library of ``fn`` (the scaled right-hand side) and the driver, or None."""
-    from ehopt.sim.shooting import _cache_dir
-
     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
     if compiler is None:
         return None
@@ -96,23 +95,26 @@ def _library(fn: ca.Function, n_x: int) -> Path | None:
         )
         source = (Path(tmp) / "ehopt_f.c").read_text() + "\n" + sizes + _DRIVER.read_text()
         key = hashlib.sha256((source + " ".join(_FLAGS) + ca.__version__).encode())
-        folder = _cache_dir()
+        folder = jit_cache_dir()
         lib = folder / f"ehopt_hybrid_{key.hexdigest()[:16]}.so"
         if lib.is_file():
             return lib
         folder.mkdir(parents=True, exist_ok=True)
-        src = Path(tmp) / "hybrid.c"
-        src.write_text(source)
-        part = Path(tmp) / lib.name
-        try:
-            subprocess.run([compiler, *_FLAGS, str(src), "-o", str(part), "-lm"],
-                           check=True, capture_output=True, timeout=600)  # fmt: skip
-        except (OSError, subprocess.SubprocessError):
-            return None
-        fd, staged = tempfile.mkstemp(dir=folder, suffix=".so.part")  # atomic publish
-        os.close(fd)
-        shutil.copyfile(part, staged)
-        os.replace(staged, lib)
+        with build_lock(lib):  # a concurrent run compiling it: wait, then load its build
+            if lib.is_file():
+                return lib
+            src = Path(tmp) / "hybrid.c"
+            src.write_text(source)
+            part = Path(tmp) / lib.name
+            try:
+                subprocess.run([compiler, *_FLAGS, str(src), "-o", str(part), "-lm"],
+                               check=True, capture_output=True, timeout=600)  # fmt: skip
+            except (OSError, subprocess.SubprocessError):
+                return None
+            fd, staged = tempfile.mkstemp(dir=folder, suffix=".so.part")  # atomic publish
+            os.close(fd)
+            shutil.copyfile(part, staged)
+            os.replace(staged, lib)
     return lib
 
 

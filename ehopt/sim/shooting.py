@@ -52,6 +52,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ehopt.cache import build_lock, jit_cache_dir
 from ehopt.model import nonlinear as nl
 from ehopt.model.families import ROTARY
 from ehopt.model.family import Family, Smoothing
@@ -245,9 +246,7 @@ def _build_functions(family: Family, scheme: str) -> dict[str, ca.Function]:
 
 
 def _cache_dir() -> Path:
-    root = os.environ.get("EHOPT_CACHE") or os.environ.get("XDG_CACHE_HOME")
-    base = Path(root) if root else Path.home() / ".cache"
-    return (base if os.environ.get("EHOPT_CACHE") else base / "ehopt") / "jit"
+    return jit_cache_dir()
 
 
 # GCC's -O1 takes minutes on one function of ~1e5 instructions (the cylinder's second-
@@ -287,22 +286,27 @@ def _compile(fn: ca.Function, flags: tuple[str, ...]) -> tuple[ca.Function, dict
         key = hashlib.sha256(source + " ".join(flags).encode() + ca.__version__.encode())
         folder = _cache_dir()
         lib = folder / f"{fn.name()}_{key.hexdigest()[:16]}.so"
-        if not lib.is_file():
-            folder.mkdir(parents=True, exist_ok=True)
-            part = Path(tmp) / lib.name
-            cmd = [compiler, *flags, "-fPIC", "-shared", str(Path(tmp) / cname), "-o", str(part)]
-            try:
-                subprocess.run(cmd, check=True, capture_output=True, timeout=600)
-            except (OSError, subprocess.SubprocessError) as err:
-                info["reason"] = f"compiler failed: {err}"
-                return fn, info
-            # atomic publish: concurrent runs may compile the same library
-            fd, staged = tempfile.mkstemp(dir=folder, suffix=".so.part")
-            os.close(fd)
-            shutil.copyfile(part, staged)
-            os.replace(staged, lib)
-        else:
+        if lib.is_file():
             info["cached"] = True
+        else:
+            folder.mkdir(parents=True, exist_ok=True)
+            with build_lock(lib):  # a concurrent run compiling it: wait, then load its build
+                if lib.is_file():
+                    info["cached"] = True
+                else:
+                    part = Path(tmp) / lib.name
+                    src = str(Path(tmp) / cname)
+                    cmd = [compiler, *flags, "-fPIC", "-shared", src, "-o", str(part)]
+                    try:
+                        subprocess.run(cmd, check=True, capture_output=True, timeout=600)
+                    except (OSError, subprocess.SubprocessError) as err:
+                        info["reason"] = f"compiler failed: {err}"
+                        return fn, info
+                    # atomic publish: a reader never loads a partial library
+                    fd, staged = tempfile.mkstemp(dir=folder, suffix=".so.part")
+                    os.close(fd)
+                    shutil.copyfile(part, staged)
+                    os.replace(staged, lib)
     info.update(compiled=True, library=str(lib), compile_time_s=time.perf_counter() - wall)
     return ca.external(fn.name(), str(lib)), info
 
