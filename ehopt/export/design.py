@@ -1,6 +1,6 @@
 """The design an artefact is built from: gains, plant parameters, controller as built, provenance.
 
-A saved tuning study (``results/tune_pd/summary.json``) holds the designs
+A saved tuning study (``results/tune_pd/summary.json``, ``results/tune_pd_cylinder``) holds the designs
 `DESIGNS`: ``pd`` (the analog design: ``kp``, ``kd``) and ``deployable``
 (the same keys plus ``implementation``, the sampled controller as
 `Implementation.to_dict` writes it). `load_design` reads one of them with the
@@ -20,9 +20,11 @@ from pathlib import Path
 from ehopt.model.implementation import (
     Implementation,
     ImplementationError,
+    default_implementation,
     implementation_from_mapping,
 )
-from ehopt.model.params import ParameterError, Params, Source
+from ehopt.model.paramset import ParameterError, ParamSet, Source
+from ehopt.model.presets import family_of_table
 
 __all__ = ["DESIGNS", "Design", "DesignError", "design_from_gains", "load_design"]
 
@@ -41,7 +43,8 @@ class Design:
     ----------
     name : ``"pd"``, ``"deployable"`` (from a study) or ``"gains"`` (given directly)
     kp, kd : the paper's gains Kp, Kd [1]
-    params : plant and controller parameters (SI) the design was made for
+    params : plant and controller parameters (SI) the design was made for (its family's
+        table: the summary's ``params`` keys name the family)
     implementation : the controller as built; None for the analog loop
     study_dir : the results folder it was read from (None for given gains)
     provenance : the study's provenance block (commit, date, versions); {} for given gains
@@ -52,7 +55,7 @@ class Design:
     name: str
     kp: float
     kd: float
-    params: Params
+    params: ParamSet
     implementation: Implementation | None = None
     study_dir: Path | None = None
     provenance: Mapping = field(default_factory=dict)
@@ -95,7 +98,7 @@ def _gain(where: str, value: object) -> float:
     return float(value)
 
 
-def _params(summary: Mapping, origin: str) -> Params:
+def _params(summary: Mapping, origin: str) -> ParamSet:
     values = summary.get("params")
     if not isinstance(values, Mapping):
         raise DesignError(f"{origin}: no 'params' table (the plant the design was made for)")
@@ -104,9 +107,17 @@ def _params(summary: Mapping, origin: str) -> Params:
         if isinstance(row, Mapping) and row.get("name") in values:
             sources[row["name"]] = Source(str(row.get("source", "user")), str(row.get("note", "")))
     try:
-        return Params(**values, provenance=sources)
+        return family_of_table(values).params_type(**values, provenance=sources)
     except (TypeError, ParameterError) as err:
         raise DesignError(f"{origin}: params: {err}") from None
+
+
+def _defaults(params: ParamSet) -> Implementation | None:
+    """The family's deployable loop: the hardware figures a saved table leaves unset."""
+    try:
+        return default_implementation(params)
+    except ImplementationError:
+        return None  # a family of the user's own: its table states every figure
 
 
 def load_design(study_dir: str | Path, name: str) -> Design:
@@ -146,13 +157,16 @@ def load_design(study_dir: str | Path, name: str) -> Design:
         )
     kp = _gain(f"{path}: {name}.kp", entry["kp"])
     kd = _gain(f"{path}: {name}.kd", entry["kd"])
+    params = _params(summary, str(path))
     implementation = None
     if "implementation" in entry:
         table = entry["implementation"]
         if not isinstance(table, Mapping):
             raise DesignError(f"{path}: {name}.implementation must be a table, got {table!r}")
         try:
-            implementation = implementation_from_mapping(table, f"{name}.implementation")
+            implementation = implementation_from_mapping(
+                table, f"{name}.implementation", _defaults(params)
+            )
         except ImplementationError as err:
             raise DesignError(f"{path}: {err}") from None
         if not implementation.sampled:
@@ -165,7 +179,7 @@ def load_design(study_dir: str | Path, name: str) -> Design:
         name=name,
         kp=kp,
         kd=kd,
-        params=_params(summary, str(path)),
+        params=params,
         implementation=implementation,
         study_dir=folder,
         provenance=dict(prov) if isinstance(prov, Mapping) else {},
@@ -174,7 +188,7 @@ def load_design(study_dir: str | Path, name: str) -> Design:
 
 
 def design_from_gains(
-    kp: float, kd: float, params: Params, implementation: Implementation | None = None
+    kp: float, kd: float, params: ParamSet, implementation: Implementation | None = None
 ) -> Design:
     """A design from gains given directly (command-line ``--kp``, ``--kd``)."""
     if implementation is not None and not implementation.sampled:

@@ -28,6 +28,8 @@ from ehopt.model.paramset import ParamSet
 
 __all__ = [
     "EXACT_INTEGRATORS",
+    "CLaw",
+    "ExportText",
     "Family",
     "FamilyModel",
     "FrictionElement",
@@ -238,6 +240,61 @@ class FamilyModel(Protocol):
 
 
 @dataclass(frozen=True)
+class CLaw:
+    """A family's sampled law (`Family.sampled_law`) written as C99 for the exported
+    controllers (`ehopt.export.pd`, the sampled FMU): the same operations in the same
+    order, so that the C (compiled without contraction) returns the Python law's bits.
+
+    Attributes
+    ----------
+    statements : C99 statements that compute ``u`` [V] before saturation; placeholders
+        ``{ref}`` (the absolute position reference), ``{pos}`` (the position reading),
+        ``{speed}`` (the speed the law uses, after the filter), ``{kp}``, ``{kd}`` and
+        ``{<name>}`` for each parameter of ``constants``
+    temporaries : the local doubles the statements assign besides ``u``
+    constants : the parameters the statements read, in the order a header lists them
+    shown : the same law for a header, a line each, placeholders as in ``statements``
+        (a generated header appends the saturation to the last line)
+    """
+
+    statements: tuple[str, ...]
+    temporaries: tuple[str, ...] = ()
+    constants: tuple[str, ...] = ()
+    shown: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ExportText:
+    """How a family's generated artefacts (C headers, FMU descriptions) speak of it.
+
+    Attributes
+    ----------
+    about : the first lines of a generated controller header: the law, for which servo
+    units : the units paragraph of that header (arguments and return value), for a loop
+        with a speed sensor
+    units_from_position : the same for a loop whose speed is the position's difference
+        (no speed argument); empty: generic wording
+    formula : the controller law in one line (an FMU's description)
+    plant : the plant in one line (an FMU's description)
+    position_noun, speed_noun : what the position and speed readings are called
+    rest : the rest state in words, after "the servo starts at rest" in parentheses
+        (an FMU's start-position parameter)
+    state_notes : ``{state name: description}`` where an FMU variable's text differs
+        from the state quantity's description
+    """
+
+    about: tuple[str, ...] = ()
+    units: tuple[str, ...] = ()
+    units_from_position: tuple[str, ...] = ()
+    formula: str = "the family's controller law"
+    plant: str = ""
+    position_noun: str = ""
+    speed_noun: str = ""
+    rest: str = "at rest"
+    state_notes: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class Family:
     """A servo family: everything the pipeline asks of a servo (see the module docstring).
 
@@ -293,6 +350,13 @@ class Family:
         the ``{name: SX}`` parameters, ``h`` the step [s], ``trapezoidal`` the position by
         the trapezoidal rule (the sampled batch asks for it); None: the batch simulators'
         generic scheme from ``build`` and ``friction`` (`ehopt.sim.batch.generic_step_expr`)
+    rest_state_expr : ``(P, position) -> x`` (SX, n), `rest_state` as a CasADi expression
+        of the ``{name: SX}`` parameters and an SX position (an FMU starts at rest under
+        its tunable parameters); None: no FMU of the family
+    c_law : the sampled law as C99 (`CLaw`; `ehopt.export.pd`, sampled FMUs); None: no
+        C controller of the family
+    export_text : how generated artefacts speak of the family (`ExportText`); None:
+        generic wording from ``title`` and the quantities' descriptions
     time_optimal : the family's own time-optimal solvers ``(rise, arrival)``, each a
         callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
         quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
@@ -326,6 +390,9 @@ class Family:
     moving_part: str = "load"
     exact_integrator: str = "cvodes"
     fixed_step: Callable[..., Any] | None = None
+    rest_state_expr: Callable[[Mapping[str, Any], Any], Any] | None = None
+    c_law: CLaw | None = None
+    export_text: ExportText | None = None
 
     time_optimal: tuple[Any, Any] | None = None
 
@@ -379,6 +446,17 @@ class Family:
         pos = self.position.quantity
         rest = [(q.name, q.unit) for i, q in enumerate(self.states) if i != self._position_index]
         return (("t", "s"), ("ref", pos.unit), (pos.name, pos.unit), *rest, ("u", "V"))
+
+    def wording(self) -> ExportText:
+        """`export_text`, or generic wording from the title and the quantities."""
+        if self.export_text is not None:
+            return self.export_text
+        return ExportText(
+            about=(f"ehopt_pd: the PD law of the {self.title}.",),
+            plant=self.title,
+            position_noun=self.position.quantity.description or self.position.quantity.name,
+            speed_noun=self.speed.quantity.description or self.speed.quantity.name,
+        )
 
     @property
     def _position_index(self) -> int:

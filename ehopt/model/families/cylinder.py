@@ -43,6 +43,8 @@ import numpy as np
 
 from ehopt.model import nonlinear as nl
 from ehopt.model.family import (
+    CLaw,
+    ExportText,
     Family,
     FrictionElement,
     Limits,
@@ -144,11 +146,16 @@ def null_pressures(params: CylinderParams) -> tuple[float, float]:
 
     Solves ``A_A p_A = A_B p_B + F_ext`` with ``(Ps - p_A) = (A_A/A_B)^2 (p_B - Pt)``.
     """
-    r2 = (params.A_A / params.A_B) ** 2
-    alpha = params.A_B / params.A_A
-    p_b = (params.Ps - params.F_ext / params.A_A + r2 * params.Pt) / (r2 + alpha)
-    p_a = alpha * p_b + params.F_ext / params.A_A
+    p_a, p_b = _null(params.A_A, params.A_B, params.Ps, params.Pt, params.F_ext)
     return float(p_a), float(p_b)
+
+
+def _null(A_A, A_B, Ps, Pt, F_ext):  # noqa: N803 (the table's names)
+    """`null_pressures` of numbers or CasADi expressions."""
+    r2 = (A_A / A_B) ** 2
+    alpha = A_B / A_A
+    p_b = (Ps - F_ext / A_A + r2 * Pt) / (r2 + alpha)
+    return alpha * p_b + F_ext / A_A, p_b
 
 
 def effective_bulk_modulus(p, Kh, air_fraction, p_atm):
@@ -269,6 +276,47 @@ def rest_state(params: CylinderParams, position: float) -> np.ndarray:
     return np.array([float(position), 0.0, p_a, p_b, 0.0])
 
 
+def rest_state_expr(P, position):
+    """`rest_state` as a CasADi expression of the ``{name: SX}`` parameters ``P``."""
+    p_a, p_b = _null(*(P[n] for n in ("A_A", "A_B", "Ps", "Pt", "F_ext")))
+    return ca.vertcat(position, 0, p_a, p_b, 0)
+
+
+# the law of `sampled_law` as the exported C computes it (ehopt.export.pd, the sampled FMU)
+C_LAW = CLaw(
+    statements=("u = {Ka} * ({kp} * {Ks} * ({ref} - {pos}) - {kd} * {Kt} * {speed});",),
+    constants=("Ks", "Kt", "Ka"),
+    shown=("u  = {Ka}*({kp}*{Ks}*({ref} - {pos}) - {kd}*{Kt}*{speed})",),
+)
+
+EXPORT_TEXT = ExportText(
+    about=(
+        "ehopt_pd: the paper's PD law (A. A. Aly, Velocity Feedback Control of a Mechatronics",
+        "System) in the units of a valve-controlled differential cylinder; positive u extends.",
+    ),
+    units=(
+        "Units: x_ref, x [m] (absolute piston positions, 0 at the retracted end; x_ref is not",
+        "relative to x0); v [m/s] (piston velocity, + extends, as the velocity sensor measures",
+        "it); return value u [V] (the amplifier voltage, Ka included, saturated at +-u_max).",
+    ),
+    units_from_position=(
+        "Units: x_ref, x [m] (absolute piston positions, 0 at the retracted end; x_ref is not",
+        "relative to x0); no velocity sensor: the speed [m/s] is the difference of two",
+        "position readings over Ts, filtered, inside the step; return value u [V] (the",
+        "amplifier voltage, Ka included, saturated at +-u_max).",
+    ),
+    formula="u = Ka*(Kp*Ks*(x_ref - x) - Kd*Kt*v)",
+    plant=(
+        "Valve-controlled differential cylinder (critical-centre servovalve with a first-order "
+        "spool, single-rod double-acting cylinder with entrained air in the oil, moving mass, "
+        "Coulomb friction with stiction), ehopt's exact model"
+    ),
+    position_noun="piston position",
+    speed_noun="piston velocity",
+    rest="v = 0, valve at null, p_A and p_B at the null pressures in force balance",
+)
+
+
 def hydraulic_frequency(params: CylinderParams, position: float) -> float:
     """Hydraulic natural frequency [rad/s] at rest at ``position`` [m] (null pressures):
     ``sqrt((Kh_e(p_A) A_A^2/V_A + Kh_e(p_B) A_B^2/V_B) / m)``."""
@@ -351,6 +399,9 @@ CYLINDER = Family(
     sampled_law=sampled_law,
     reference_origin=lambda P: P["x0"] if isinstance(P, Mapping) else P.x0,
     rest_state=rest_state,
+    rest_state_expr=rest_state_expr,
+    c_law=C_LAW,
+    export_text=EXPORT_TEXT,
     limits=_limits,
     # speed width in m/s (1 mm/s), sign of the spool within 1e-3 of its travel
     default_smoothing=Smoothing(voltage=1e-3, flow=1e-3, pressure_ratio=1e-3, speed=1e-3),

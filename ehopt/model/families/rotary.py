@@ -17,7 +17,11 @@ from collections.abc import Mapping
 import numpy as np
 
 from ehopt.model.families.rotary_step import plant_step_expr
+import casadi as ca
+
 from ehopt.model.family import (
+    CLaw,
+    ExportText,
     Family,
     FrictionElement,
     Limits,
@@ -54,6 +58,45 @@ def _sampled_law(p: Params, kp: float, kd: float, r: float, y: float, v: float) 
 def _rest(params: Params, position: float) -> np.ndarray:
     """At rest at load angle ``position`` [rad]: no speed, no load pressure, no flow."""
     return np.array([position * params.n, 0.0, 0.0, 0.0])
+
+
+def _rest_expr(P, position):
+    """`_rest` as a CasADi expression (``P`` the ``{name: SX}`` parameters)."""
+    return ca.vertcat(P["n"] * position, 0, 0, 0)
+
+
+# the paper's law as the exported C computes it (ehopt.export.pd, the sampled FMU)
+C_LAW = CLaw(
+    statements=(
+        "e1 = {Ks} * {ref} - {Ks} * {pos};",
+        "e2 = -{Kt} * {speed};",
+        "u = {Ka} * ({kp} * e1 + {kd} * e2);",
+    ),
+    temporaries=("e1", "e2"),
+    constants=("Ks", "Kt", "Ka"),
+    shown=("e1 = {Ks}*{ref} - {Ks}*{pos}", "e2 = -{Kt}*{speed}", "u  = {Ka}*({kp}*e1 + {kd}*e2)"),
+)
+
+EXPORT_TEXT = ExportText(
+    about=(
+        "ehopt_pd: the paper's PD law with velocity feedback for the electro-hydraulic",
+        "rotary servo (A. A. Aly, Velocity Feedback Control of a Mechatronics System).",
+    ),
+    units=(
+        "Units: theta_load_ref, theta_load [rad] (load side, theta_load = theta_motor/n);",
+        "omega [rad/s] (motor speed, as the tachogenerator measures it); return value u [V]",
+        "(the amplifier voltage, Ka included, saturated at +-u_max).",
+    ),
+    formula="u = Ka*(Kp*e1 + Kd*e2)",
+    plant=(
+        "Electro-hydraulic rotary servo of Aly's paper (Moog servovalve, axial-piston motor, "
+        "inertia, Coulomb friction with stiction), ehopt's exact model"
+    ),
+    position_noun="load angle",
+    speed_noun="motor speed",
+    rest="omega, p_load, q = 0",
+    state_notes={"q": "valve no-load flow, lagged"},
+)
 
 
 def stall_voltage(params: Params) -> float:
@@ -121,6 +164,9 @@ ROTARY = Family(
     derived=lambda p: {
         "breakaway_voltage_V": (p.breakaway_voltage, "V", "breakaway valve voltage Tc*Le/(Vm*|Kx|)")
     },
+    rest_state_expr=_rest_expr,
+    c_law=C_LAW,
+    export_text=EXPORT_TEXT,
     fixed_step=plant_step_expr,  # the batch scheme its committed results were computed with
     # its own limit (the committed time-optimal results): no generic OCP
     time_optimal=(
