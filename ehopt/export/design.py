@@ -1,8 +1,9 @@
 """The design an artefact is built from: gains, plant parameters, controller as built, provenance.
 
-A saved tuning study (``results/tune_pd/summary.json``, ``results/tune_pd_cylinder``) holds the designs
-`DESIGNS`: ``pd`` (the analog design: ``kp``, ``kd``) and ``deployable``
-(the same keys plus ``implementation``, the sampled controller as
+A saved tuning study (``results/tune_pd/summary.json``; any family's, whose
+``params`` keys name it, e.g. ``results/tune_pd_cylinder``) holds the designs
+`DESIGNS`: ``pd`` (the analog design: ``kp``, ``kd``) and ``deployable`` (the
+same keys plus ``implementation``, the sampled controller as
 `Implementation.to_dict` writes it). `load_design` reads one of them with the
 study's plant parameters and provenance block, and checks every value before
 anything is generated; `design_from_gains` builds the same record from

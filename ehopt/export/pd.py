@@ -161,9 +161,8 @@ def pd_sources(design: Design, command: str = "ehopt export pd") -> dict[str, st
         f"  d  = ({pos} - {pos}_prev)/TS   (speed from the position difference; {pos}_prev = "
         f"{pos} at the first call)"
     ] if diff else []  # fmt: skip
-    speed_lines.append(
-        f"  y  = y + ALPHA*({source_of} - y)   (speed filter)" if filtered else f"  y  = {source_of}"
-    )
+    filter_line = f"  y  = y + ALPHA*({source_of} - y)   (speed filter)"
+    speed_lines.append(filter_line if filtered else f"  y  = {source_of}")
     gains = ", ".join(
         f"{cnames[n]} = {c_double(getattr(p, n))}"
         + ("" if type(p).unit(n) == "1" else f" {type(p).unit(n)}")

@@ -279,7 +279,7 @@ class ExportText:
     position_noun, speed_noun : what the position and speed readings are called
     rest : the rest state in words, after "the servo starts at rest" in parentheses
         (an FMU's start-position parameter)
-    state_notes : ``{state name: description}`` where an FMU variable's text differs
+    state_notes : ``(state name, description)`` pairs where an FMU variable's text differs
         from the state quantity's description
     """
 
@@ -291,7 +291,7 @@ class ExportText:
     position_noun: str = ""
     speed_noun: str = ""
     rest: str = "at rest"
-    state_notes: Mapping[str, str] = field(default_factory=dict)
+    state_notes: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)

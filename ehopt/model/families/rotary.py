@@ -14,11 +14,10 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
+import casadi as ca
 import numpy as np
 
 from ehopt.model.families.rotary_step import plant_step_expr
-import casadi as ca
-
 from ehopt.model.family import (
     CLaw,
     ExportText,
@@ -95,7 +94,7 @@ EXPORT_TEXT = ExportText(
     position_noun="load angle",
     speed_noun="motor speed",
     rest="omega, p_load, q = 0",
-    state_notes={"q": "valve no-load flow, lagged"},
+    state_notes=(("q", "valve no-load flow, lagged"),),
 )
 
 
