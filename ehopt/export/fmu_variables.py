@@ -1,10 +1,14 @@
 """The FMU's variables, their C layout and its ``modelDescription.xml`` (FMI 2.0).
 
 One table, `fmu_variables`, says everything about a variable: name, type,
-causality, variability, start value, unit, description and validity rule.
-The XML and the C configuration header (`config_header`) are both written
-from it, so the value references the importer uses and the indices the C
-core reads agree by construction. Units are written in Modelica's unit syntax
+causality, variability, start value, unit, description and validity rule; the
+names, units and descriptions come from the servo family (its parameter table,
+states, position and speed outputs and `ExportText`), `roles` says which
+variables the C core reads as the reference, the readings and the converter
+figures. The XML and the C configuration header
+(`ehopt.export.fmu_config.config_header`) are both written from it, so the value
+references the importer uses and the indices the C core reads agree by
+construction. Units are written in Modelica's unit syntax
 (``m3/s``, ``N.m.s/rad``), which Simulink, OpenModelica and Dymola read, each
 defined by its SI base-unit exponents.
 """
@@ -17,11 +21,19 @@ import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
-from ehopt.export.cwrite import c_double
 from ehopt.model.implementation import MAX_BITS, MAX_DELAY_SAMPLES, Implementation
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 
-__all__ = ["FMI_UNITS", "FmuVariable", "config_header", "fmu_variables", "model_description"]
+__all__ = [
+    "FMI_UNITS",
+    "FmuVariable",
+    "Roles",
+    "fmu_variables",
+    "model_description",
+    "rate_unit",
+    "roles",
+]
 
 # ehopt unit -> (Modelica unit string, SI base-unit exponents); "1": dimensionless, no unit
 FMI_UNITS: dict[str, tuple[str, dict[str, int]] | None] = {
@@ -41,14 +53,23 @@ FMI_UNITS: dict[str, tuple[str, dict[str, int]] | None] = {
     "kg m^2": ("kg.m2", {"kg": 1, "m": 2}),
     "V s/rad": ("V.s/rad", {"kg": 1, "m": 2, "s": -2, "A": -1, "rad": -1}),
     "V/rad": ("V/rad", {"kg": 1, "m": 2, "s": -3, "A": -1, "rad": -1}),
+    "m": ("m", {"m": 1}),
+    "m/s": ("m/s", {"m": 1, "s": -1}),
+    "m^2": ("m2", {"m": 2}),
+    "kg": ("kg", {"kg": 1}),
+    "N": ("N", {"kg": 1, "m": 1, "s": -2}),
+    "N s/m": ("N.s/m", {"kg": 1, "s": -1}),
+    "V/m": ("V/m", {"kg": 1, "m": 1, "s": -3, "A": -1}),
+    "V s/m": ("V.s/m", {"kg": 1, "m": 1, "s": -2, "A": -1}),
     # rates of the states (der(...) variables)
     "rad/s^2": ("rad/s2", {"rad": 1, "s": -2}),
+    "m/s^2": ("m/s2", {"m": 1, "s": -2}),
+    "1/s": ("1/s", {"s": -1}),
     "Pa/s": ("Pa/s", {"kg": 1, "m": -1, "s": -3}),
     "m^3/s^2": ("m3/s2", {"m": 3, "s": -2}),
 }
 
 RULES = ("any", "positive", "nonnegative", "nonzero")
-STATES = ("theta", "omega", "p_load", "q")
 
 
 @dataclass(frozen=True)
@@ -67,6 +88,7 @@ class FmuVariable:
     rule : validity of a settable value: one of `RULES`, within [lo, hi]
     lo, hi : closed bounds of a settable value
     derivative : for ``der(x)`` variables, the name of the state x
+    depends : for outputs, the knowns (states, inputs) it depends on at the same instant
     """
 
     name: str
@@ -80,6 +102,7 @@ class FmuVariable:
     lo: float = -math.inf
     hi: float = math.inf
     derivative: str | None = None
+    depends: tuple[str, ...] | None = None
 
     @property
     def macro(self) -> str:
@@ -98,71 +121,165 @@ def _real(name, causality, variability, start, unit, description, **kw) -> FmuVa
     return FmuVariable(name, "Real", causality, variability, start, unit, description, **kw)
 
 
+def rate_unit(unit: str) -> str:
+    """Unit of a state's time derivative: ``rad`` -> ``rad/s``, ``m^3/s`` -> ``m^3/s^2``."""
+    if unit == "1":
+        return "1/s"
+    return unit[:-2] + "/s^2" if unit.endswith("/s") else unit + "/s"
+
+
+def unit_tag(unit: str) -> str:
+    """A unit as part of a variable name: ``rad`` -> ``rad``, ``m/s`` -> ``m_s``."""
+    return re.sub(r"\W+", "_", unit).strip("_")
+
+
+@dataclass(frozen=True)
+class Roles:
+    """Which FMU variables play the roles the C core reads (the family's names).
+
+    Attributes
+    ----------
+    ref : the closed loop's position reference (input); None for the plant
+    position, speed : the family's position and speed outputs
+    start : the start position (fixed parameter)
+    states, derivatives : the variables of the states and of their derivatives, in order
+    measured_position, measured_speed : the sampled controller's readings (or None)
+    position_range, position_noise, speed_range, speed_noise : converter figures (or None)
+    """
+
+    ref: str | None
+    position: str
+    speed: str
+    start: str
+    states: tuple[str, ...]
+    derivatives: tuple[str, ...]
+    measured_position: str | None = None
+    measured_speed: str | None = None
+    position_range: str | None = None
+    position_noise: str | None = None
+    speed_range: str | None = None
+    speed_noise: str | None = None
+
+
+def roles(family, kind: str, implementation: Implementation | None) -> Roles:
+    """The role variables' names for a ``kind`` FMU of ``family``."""
+    pos, speed = family.position.quantity, family.speed.quantity
+    states = family.state_names
+    sampled = {}
+    if implementation is not None:
+        pt, st = unit_tag(pos.unit), unit_tag(speed.unit)
+        diff = implementation.differentiates_position
+        sampled = {
+            "measured_position": f"{pos.name}_measured",
+            "measured_speed": f"{speed.name}_measured",
+            "position_range": f"position_range_{pt}",
+            "position_noise": f"position_noise_rms_{pt}",
+            "speed_range": None if diff else f"speed_range_{st}",
+            "speed_noise": None if diff else f"speed_noise_rms_{st}",
+        }
+    return Roles(
+        ref=f"{pos.name}_ref" if kind == "closed-loop" else None,
+        position=pos.name,
+        speed=speed.name,
+        start=f"{pos.name}_start",
+        states=states,
+        derivatives=tuple(f"der({n})" for n in states),
+        **sampled,
+    )
+
+
+def _hyphen(noun: str) -> str:
+    return noun.replace(" ", "-")
+
+
 def fmu_variables(
-    kind: str, params: Params, kp: float, kd: float, implementation: Implementation | None
+    kind: str, params: ParamSet, kp: float, kd: float, implementation: Implementation | None
 ) -> tuple[list[FmuVariable], list[FmuVariable]]:
     """Real and Integer variables of a ``plant`` or ``closed-loop`` FMU, in value-reference order.
 
-    The 16 parameters come first, in `Params.names()` order, so the C core hands
-    ``r[0..15]`` to the CasADi model as its parameter vector ``p``.
+    The parameters come first, in the family's table order (``type(params).names()``), so
+    the C core hands ``r[0..n_p-1]`` to the CasADi model as its parameter vector ``p``.
+    Then the input (``u`` [V], or the position reference ``<position>_ref``), the outputs
+    (the family's position output if it is not a state, its speed output if it is not a
+    state, the states but the position state it replaces, and ``u`` of the closed loop),
+    the position state if hidden, the derivatives, the start position and the internal step.
     """
+    family = family_of(params)
+    table = type(params)
+    words = family.wording()
+    role = roles(family, kind, implementation)
+    pos_q, speed_q = family.position.quantity, family.speed.quantity
+    i_pos, i_speed = family.friction.position_state, family.friction.speed_state
+    states, names = family.states, family.state_names
     reals = [
         _real(
             name,
             "parameter",
             "tunable",
             float(getattr(params, name)),
-            Params.unit(name),
-            f"{Params.description(name)} [{Params.unit(name)}]",
-            rule=_field_rule(name),
+            table.unit(name),
+            f"{table.description(name)} [{table.unit(name)}]",
+            rule=_field_rule(table, name),
         )
-        for name in Params.names()
+        for name in table.names()
     ]
     closed = kind == "closed-loop"
+    origin = float(family.reference_origin(params))
     if closed:
         reals += [
-            _real("theta_load_ref", "input", "continuous", 0.0, "rad", "load-angle reference"),
+            _real(role.ref, "input", "continuous", origin, pos_q.unit,
+                  f"{_hyphen(words.position_noun)} reference"),
             _real("Kp", "parameter", "tunable", kp, "1", "position gain", rule="nonnegative"),
             _real(
                 "Kd", "parameter", "tunable", kd, "1", "velocity-feedback gain", rule="nonnegative"
-            ),  # fmt: skip
-        ]
+            ),
+        ]  # fmt: skip
     else:
         reals.append(
             _real("u", "input", "continuous", 0.0, "V", "amplifier voltage before saturation")
         )
-    reals += [
-        _real("theta_load", "output", "continuous", None, "rad", "load angle theta/n"),
-        _real("omega", "output", "continuous", None, "rad/s", "motor speed (state)"),
-        _real("p_load", "output", "continuous", None, "Pa", "load pressure (state)"),
-        _real("q", "output", "continuous", None, "m^3/s", "valve no-load flow, lagged (state)"),
-    ]
+    hidden = pos_q.name not in names  # the position output replaces its state as an output
+    if hidden:
+        reals.append(_real(pos_q.name, "output", "continuous", None, pos_q.unit,
+                           pos_q.description, depends=(names[i_pos],)))  # fmt: skip
+    if speed_q.name not in names:
+        reals.append(_real(speed_q.name, "output", "continuous", None, speed_q.unit,
+                           speed_q.description, depends=(names[i_speed],)))  # fmt: skip
+    notes = dict(words.state_notes)
+    for i, q in enumerate(states):
+        if not (hidden and i == i_pos):
+            text = f"{notes.get(q.name, q.description)} (state)"
+            reals.append(_real(q.name, "output", "continuous", None, q.unit, text,
+                               depends=(q.name,)))  # fmt: skip
     if closed:
         what = "held at the valve" if implementation else "after saturation"
-        reals.append(_real("u", "output", "continuous", None, "V", f"amplifier voltage {what}"))
-    units = {"theta": "rad", "omega": "rad/s", "p_load": "Pa", "q": "m^3/s"}
-    rates = {"rad": "rad/s", "rad/s": "rad/s^2", "Pa": "Pa/s", "m^3/s": "m^3/s^2"}
-    reals.append(_real("theta", "local", "continuous", None, "rad", "motor shaft angle (state)"))
-    for state in STATES:
+        # analog: u = sat(the law of the position, the speed and the reference); sampled: held
+        deps = () if implementation else (names[i_pos], names[i_speed], role.ref)
+        reals.append(_real("u", "output", "continuous", None, "V", f"amplifier voltage {what}",
+                           depends=deps))  # fmt: skip
+    if hidden:
+        q = states[i_pos]
+        reals.append(_real(q.name, "local", "continuous", None, q.unit, f"{q.description} (state)"))
+    for q in states:
         reals.append(
             _real(
-                f"der({state})",
+                f"der({q.name})",
                 "local",
                 "continuous",
                 None,
-                rates[units[state]],
-                f"time derivative of {state}",
-                derivative=state,
+                rate_unit(q.unit),
+                f"time derivative of {q.name}",
+                derivative=q.name,
             )
         )
     reals += [
         _real(
-            "theta_load_start",
+            role.start,
             "parameter",
             "fixed",
-            0.0,
-            "rad",
-            "initial load angle; the servo starts at rest (omega, p_load, q = 0)",
+            origin,
+            pos_q.unit,
+            f"initial {words.position_noun}; the servo starts at rest ({words.rest})",
         ),
         _real(
             "h_internal",
@@ -186,47 +303,75 @@ def fmu_variables(
         )
     ]
     if implementation is not None:
-        imp = implementation
-        reals += [
-            _real("sample_time_s", "parameter", "fixed", imp.sample_time_s, "s",
-                  "controller sample time Ts", rule="positive", lo=1e-5, hi=0.1),
-            _real("position_range_rad", "parameter", "fixed", imp.position_range_rad, "rad",
-                  "position converter range +-", rule="positive"),
-            _real("speed_range_rad_s", "parameter", "fixed", imp.speed_range_rad_s, "rad/s",
-                  "speed converter range +-", rule="positive"),
-            _real("position_noise_rms_rad", "parameter", "fixed", imp.position_noise_rms_rad,
-                  "rad", "load-angle sensor noise, rms per sample (FMU's own realisation)",
-                  rule="nonnegative"),
-            _real("speed_noise_rms_rad_s", "parameter", "fixed", imp.speed_noise_rms_rad_s,
-                  "rad/s", "motor-speed sensor noise, rms per sample (FMU's own realisation)",
-                  rule="nonnegative"),
-            _real("speed_filter_s", "parameter", "fixed", imp.speed_filter_s, "s",
-                  "speed filter time constant (0: none)", rule="nonnegative"),
-            _real("theta_load_measured", "local", "discrete", None, "rad",
-                  "load angle as the controller read it at the last sample"),
-            _real("omega_measured", "local", "discrete", None, "rad/s",
-                  "motor speed as the controller read it at the last sample"),
-        ]  # fmt: skip
-        bits = f"converter resolution [bits], 0 = ideal, up to {MAX_BITS}"
-        integers += [
-            FmuVariable("delay_samples", "Integer", "parameter", "fixed", imp.delay_samples,
-                        description="computation delay [samples]", lo=0, hi=MAX_DELAY_SAMPLES),
-            FmuVariable("position_bits", "Integer", "parameter", "fixed", imp.position_bits,
-                        description=f"position {bits}", lo=0, hi=MAX_BITS),
-            FmuVariable("speed_bits", "Integer", "parameter", "fixed", imp.speed_bits,
-                        description=f"speed {bits}", lo=0, hi=MAX_BITS),
-            FmuVariable("output_bits", "Integer", "parameter", "fixed", imp.output_bits,
-                        description=f"output {bits} over +-u_max", lo=0, hi=MAX_BITS),
-            FmuVariable("noise_seed", "Integer", "parameter", "fixed", imp.noise_seed,
-                        description="seed of the FMU's sensor noise", lo=0, hi=2**31 - 1),
-        ]  # fmt: skip
-    names = [v.name for v in reals + integers]
-    assert len(set(names)) == len(names) and [v.name for v in reals[:16]] == list(Params.names())
+        more_reals, more_ints = _sampled_variables(family, role, implementation)
+        reals += more_reals
+        integers += more_ints
+    names_all = [v.name for v in reals + integers]
+    assert len(set(names_all)) == len(names_all)
+    assert [v.name for v in reals[: len(table.names())]] == list(table.names())
     return reals, integers
 
 
-def _field_rule(name: str) -> str:
-    field = next(f for f in dataclasses.fields(Params) if f.name == name)
+def _sampled_variables(family, role: Roles, imp: Implementation):
+    """The sampled controller's parameters and readings (speed ones only with a sensor)."""
+    words = family.wording()
+    pos_q, speed_q = family.position.quantity, family.speed.quantity
+    diff = imp.differentiates_position
+    reals = [
+        _real("sample_time_s", "parameter", "fixed", imp.sample_time_s, "s",
+              "controller sample time Ts", rule="positive", lo=1e-5, hi=0.1),
+        _real(role.position_range, "parameter", "fixed", imp.position_range_rad, pos_q.unit,
+              "position converter range +-", rule="positive"),
+    ]  # fmt: skip
+    if not diff:
+        reals.append(_real(role.speed_range, "parameter", "fixed", imp.speed_range_rad_s,
+                           speed_q.unit, "speed converter range +-", rule="positive"))  # fmt: skip
+    reals.append(
+        _real(role.position_noise, "parameter", "fixed", imp.position_noise_rms_rad, pos_q.unit,
+              f"{_hyphen(words.position_noun)} sensor noise, rms per sample (FMU's own "
+              "realisation)", rule="nonnegative")
+    )  # fmt: skip
+    if not diff:
+        reals.append(
+            _real(role.speed_noise, "parameter", "fixed", imp.speed_noise_rms_rad_s, speed_q.unit,
+                  f"{_hyphen(words.speed_noun)} sensor noise, rms per sample (FMU's own "
+                  "realisation)", rule="nonnegative")
+        )  # fmt: skip
+    read = (
+        "computed it at the last sample: the difference of two position readings over Ts, "
+        "before the filter"
+        if diff
+        else "read it at the last sample"
+    )
+    reals += [
+        _real("speed_filter_s", "parameter", "fixed", imp.speed_filter_s, "s",
+              "speed filter time constant (0: none)", rule="nonnegative"),
+        _real(role.measured_position, "local", "discrete", None, pos_q.unit,
+              f"{words.position_noun} as the controller read it at the last sample"),
+        _real(role.measured_speed, "local", "discrete", None, speed_q.unit,
+              f"{words.speed_noun} as the controller {read}"),
+    ]  # fmt: skip
+    bits = f"converter resolution [bits], 0 = ideal, up to {MAX_BITS}"
+    integers = [
+        FmuVariable("delay_samples", "Integer", "parameter", "fixed", imp.delay_samples,
+                    description="computation delay [samples]", lo=0, hi=MAX_DELAY_SAMPLES),
+        FmuVariable("position_bits", "Integer", "parameter", "fixed", imp.position_bits,
+                    description=f"position {bits}", lo=0, hi=MAX_BITS),
+    ]  # fmt: skip
+    if not diff:
+        integers.append(FmuVariable("speed_bits", "Integer", "parameter", "fixed", imp.speed_bits,
+                                    description=f"speed {bits}", lo=0, hi=MAX_BITS))  # fmt: skip
+    integers += [
+        FmuVariable("output_bits", "Integer", "parameter", "fixed", imp.output_bits,
+                    description=f"output {bits} over +-u_max", lo=0, hi=MAX_BITS),
+        FmuVariable("noise_seed", "Integer", "parameter", "fixed", imp.noise_seed,
+                    description="seed of the FMU's sensor noise", lo=0, hi=2**31 - 1),
+    ]  # fmt: skip
+    return reals, integers
+
+
+def _field_rule(table: type[ParamSet], name: str) -> str:
+    field = next(f for f in dataclasses.fields(table) if f.name == name)
     return field.metadata["rule"]
 
 
@@ -342,17 +487,7 @@ def model_description(
 
 def output_dependencies(reals: list[FmuVariable]) -> dict[str, tuple[str, ...]]:
     """Output -> the knowns (states, inputs) it depends on at the same instant."""
-    names = {v.name for v in reals}
-    deps: dict[str, tuple[str, ...]] = {
-        "theta_load": ("theta",),
-        "omega": ("omega",),  # the output is the state itself
-        "p_load": ("p_load",),
-        "q": ("q",),
-    }
-    if "u" in names and "theta_load_ref" in names:  # closed loop
-        # analog: u = sat(Ka*(Kp*(Ks*ref - Ks*theta/n) - Kd*Kt*omega)); sampled: a held value
-        deps["u"] = () if "sample_time_s" in names else ("theta", "omega", "theta_load_ref")
-    return deps
+    return {v.name: v.depends or () for v in reals if v.causality == "output"}
 
 
 def _fmi_unit(unit: str) -> str | None:
@@ -364,73 +499,3 @@ def _source_files(parent: ET.Element, sources: list[str]) -> None:
     files = ET.SubElement(parent, "SourceFiles")
     for name in sources:
         ET.SubElement(files, "File", {"name": name})
-
-
-# ----------------------------------------------------------------------------- C layout
-
-_KIND = {"always": "EHOPT_SET_ALWAYS", "init": "EHOPT_SET_INIT", None: "EHOPT_SET_NEVER"}
-
-
-def _c_bound(value: float) -> str:
-    if math.isinf(value):
-        return "HUGE_VAL" if value > 0 else "-HUGE_VAL"
-    return c_double(value)
-
-
-def config_header(
-    *,
-    model_identifier: str,
-    guid: str,
-    kind: str,
-    sampled: bool,
-    model_exchange: bool,
-    reals: list[FmuVariable],
-    integers: list[FmuVariable],
-    work: dict[str, int],
-    state_nominal: tuple[float, ...],
-) -> str:
-    """``ehopt_fmu_config.h``: value references, start values, rules and names for the C core.
-
-    ``work``: sizes of the CasADi work arrays (``ARG``, ``RES``, ``IW``, ``W``);
-    ``state_nominal``: magnitudes of the four states (model exchange).
-    """
-
-    def table(ctype: str, name: str, items: list[str]) -> str:
-        return f"static const {ctype} {name}[] = {{\n    " + ",\n    ".join(items) + "\n};\n"
-
-    lines = [
-        "/* ehopt_fmu_config.h: generated by ehopt from the FMU's variable table. */",
-        "#ifndef EHOPT_FMU_CONFIG_H",
-        "#define EHOPT_FMU_CONFIG_H",
-        "#include <math.h>",
-        f'#define EHOPT_MODEL_IDENTIFIER "{model_identifier}"',
-        f'#define EHOPT_GUID "{guid}"',
-        f"#define EHOPT_CLOSED_LOOP {int(kind == 'closed-loop')}",
-        f"#define EHOPT_SAMPLED {int(sampled)}",
-        f"#define EHOPT_MODEL_EXCHANGE {int(model_exchange)}",
-        f"#define EHOPT_N_PARAMS {len(Params.names())}",
-        f"#define EHOPT_N_REAL {len(reals)}",
-        f"#define EHOPT_N_INTEGER {len(integers)}",
-        f"#define EHOPT_MAX_DELAY {MAX_DELAY_SAMPLES}",
-        *(f"#define EHOPT_SZ_{name} {size}" for name, size in work.items()),
-    ]
-    lines += [f"#define {v.macro} {i}" for i, v in enumerate(reals)]
-    lines += [f"#define VRI_{v.macro[3:]} {i}" for i, v in enumerate(integers)]
-    lines.append("enum { EHOPT_SET_NEVER, EHOPT_SET_INIT, EHOPT_SET_ALWAYS };")
-    lines.append(
-        "enum { EHOPT_RULE_ANY, EHOPT_RULE_POSITIVE, EHOPT_RULE_NONNEGATIVE, EHOPT_RULE_NONZERO };"
-    )
-    body = "\n".join(lines) + "\n"
-    body += table("double", "ehopt_real_start", [c_double(v.start or 0.0) for v in reals])
-    body += table("int", "ehopt_real_set", [_KIND[v.settable] for v in reals])
-    body += table("int", "ehopt_real_rule", [f"EHOPT_RULE_{v.rule.upper()}" for v in reals])
-    body += table("double", "ehopt_real_lo", [_c_bound(v.lo) for v in reals])
-    body += table("double", "ehopt_real_hi", [_c_bound(v.hi) for v in reals])
-    body += table("char *const", "ehopt_real_name", [f'"{v.name}"' for v in reals])
-    body += table("double", "ehopt_state_nominal", [c_double(v) for v in state_nominal])
-    body += table("int", "ehopt_int_start", [str(int(v.start or 0)) for v in integers])
-    body += table("int", "ehopt_int_set", [_KIND[v.settable] for v in integers])
-    body += table("int", "ehopt_int_lo", [str(int(max(v.lo, -(2**31 - 1)))) for v in integers])
-    body += table("int", "ehopt_int_hi", [str(int(min(v.hi, 2**31 - 1))) for v in integers])
-    body += table("char *const", "ehopt_int_name", [f'"{v.name}"' for v in integers])
-    return body + "#endif\n"

@@ -279,6 +279,8 @@ class ExportText:
     position_noun, speed_noun : what the position and speed readings are called
     rest : the rest state in words, after "the servo starts at rest" in parentheses
         (an FMU's start-position parameter)
+    model_name : the stem of an FMU's model identifier (``<model_name>_plant``); empty:
+        ``ehopt_<family name>``
     state_notes : ``(state name, description)`` pairs where an FMU variable's text differs
         from the state quantity's description
     """
@@ -291,6 +293,7 @@ class ExportText:
     position_noun: str = ""
     speed_noun: str = ""
     rest: str = "at rest"
+    model_name: str = ""
     state_notes: tuple[tuple[str, str], ...] = ()
 
 

@@ -3,15 +3,17 @@
  * EHOPT_MODEL_EXCHANGE is 1). Shipped with ehopt; compiled with ehopt_servo.c (the servo core)
  * and two generated files:
  *
- *   ehopt_model.c/.h      CasADi-generated C of the library's own model (ehopt.model.servo):
+ *   ehopt_model.c/.h      CasADi-generated C of the library's own model of the servo family:
  *                         ehopt_rhs(x, u, mode, p) -> xdot (exact nonlinearities: saturation,
- *                         deadband, sqrt flow law; friction by the mode) and
- *                         ehopt_law(x, ref, Kp, Kd, p) -> (u_cmd, u_sat) (the paper's law)
- *   ehopt_fmu_config.h    value references, start values and validity rules of the variables
+ *                         deadband, the flow law; friction by the mode),
+ *                         ehopt_law(x, ref, Kp, Kd, p) -> (u_cmd, u_sat) (the paper's law),
+ *                         ehopt_friction, ehopt_output, ehopt_rest (and ehopt_range)
+ *   ehopt_fmu_config.h    value references, start values and validity rules of the variables,
+ *                         the family's roles and its sampled law
  *
  * Co-Simulation: fmi2DoStep integrates with the core's fixed-step RK4 (see ehopt_servo.c).
- * Model Exchange: the importer integrates the four states; two event indicators carry the
- * friction switches (slipping: mode*omega and 1; stuck: Tc - Vm*p_load and Tc + Vm*p_load) and
+ * Model Exchange: the importer integrates the states; two event indicators carry the
+ * friction switches (slipping: mode*speed and 1; stuck: level - drive and level + drive) and
  * fmi2NewDiscreteStates applies the same rules; a sampled controller is a time event at
  * t0 + k*Ts.
  *
@@ -541,7 +543,7 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component comp, fmi2EventInfo *info)
         int before = c->mode;
         c->mode = ehopt_next_mode(c, c->mode, c->x);
         if (before != 0) {
-            c->x[1] = 0.0;
+            c->x[EHOPT_SPEED_STATE] = 0.0;
             info->valuesOfContinuousStatesChanged = fmi2True;
         }
         if (c->mode != before) {
@@ -572,10 +574,14 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component comp,
                                        fmi2Boolean *enterEventMode,
                                        fmi2Boolean *terminateSimulation)
 {
-    (void) comp;
+    Instance *c = (Instance *) comp;
     (void) noSetFMUStatePriorToCurrentPoint;
     *enterEventMode = fmi2False;
     *terminateSimulation = fmi2False;
+    if (ehopt_check_range(c) != 0) {   /* the position left its range (the stroke) */
+        *terminateSimulation = fmi2True;
+        return ehopt_fail(c);
+    }
     return fmi2OK;
 }
 
@@ -596,7 +602,7 @@ fmi2Status fmi2SetContinuousStates(fmi2Component comp, const fmi2Real x[], size_
     }
     memcpy(c->x, x, sizeof c->x);
     if (c->mode == 0) {
-        c->x[1] = 0.0;       /* stuck: omega' = 0, the speed stays exactly at rest */
+        c->x[EHOPT_SPEED_STATE] = 0.0;   /* stuck: the sliding speed stays exactly at rest */
     }
     return fmi2OK;
 }
@@ -619,17 +625,18 @@ fmi2Status fmi2GetDerivatives(fmi2Component comp, fmi2Real dx[], size_t nx)
 fmi2Status fmi2GetEventIndicators(fmi2Component comp, fmi2Real z[], size_t ni)
 {
     Instance *c = (Instance *) comp;
-    double drive = c->r[VR_VM] * c->x[2], tc = c->r[VR_TC];
+    double drive = 0.0, tc = 0.0;
     if (ni != N_EVENT_INDICATORS) {
         snprintf(c->message, MESSAGE_SIZE, "fmi2GetEventIndicators: %u indicators, expected %d",
                  (unsigned) ni, N_EVENT_INDICATORS);
         return ehopt_refuse(c);
     }
+    ehopt_friction_drive(c, c->x, &drive, &tc);
     if (c->mode == 0) {
         z[0] = tc - drive;   /* < 0: breaks away forward */
         z[1] = tc + drive;   /* < 0: breaks away backward */
     } else {
-        z[0] = c->mode * c->x[1];   /* < 0: the speed reversed */
+        z[0] = c->mode * c->x[EHOPT_SPEED_STATE];   /* < 0: the speed reversed */
         z[1] = 1.0;
     }
     return fmi2OK;

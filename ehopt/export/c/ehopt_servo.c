@@ -1,18 +1,22 @@
 /*
  * ehopt_servo.c: the servo inside ehopt's FMUs: model evaluation, integration, friction modes,
- * the sampled controller, outputs and checks. The FMI functions are in ehopt_fmu.c.
+ * the sampled controller, outputs and checks. The FMI functions are in ehopt_fmu.c. The same
+ * for every servo family: the family's model, friction element, outputs, rest state and law
+ * come from the generated ehopt_model.c and ehopt_fmu_config.h.
  *
  * Friction with stiction is hybrid, as in ehopt's event-driven simulator: the friction mode
- * (+1, -1 slipping with friction torque Tc*mode, 0 stuck with omega' = 0) is discrete state.
- * A slipping mode ends when mode*omega turns negative: at omega = 0 the motor sticks if
- * |Vm*p_load| <= Tc, else it reverses. The stuck mode ends when |Vm*p_load| > Tc.
+ * (+1, -1 slipping with the Coulomb level times the mode, 0 stuck with a zero sliding
+ * acceleration) is discrete state. A slipping mode ends when mode*speed turns negative (speed:
+ * the sliding speed state, EHOPT_SPEED_STATE): at zero speed the contact sticks if |drive| <=
+ * level, else it reverses (drive: the friction element's driving force or torque, e.g. the
+ * rotary servo's Vm*p_load against Tc). The stuck mode ends when |drive| > level.
  *
  * Co-Simulation integration: classical fourth-order Runge-Kutta at a fixed internal step
  * (parameter h_internal; the communication interval is cut into equal steps no longer than
  * it). After each step the mode's exit condition is checked; if it holds, the switching
  * instant is located inside the step (Illinois regula falsi on the mode's margin, to 1e-13 of
- * the step), the state there is taken with omega = 0, the new mode is chosen as above, and the
- * rest of the step is integrated in it. A sampled controller is updated at t0 + k*Ts
+ * the step), the state there is taken with zero sliding speed, the new mode is chosen as
+ * above, and the rest of the step is integrated in it. A sampled controller is updated at t0 + k*Ts
  * (integration stops there): the converters read the sensors (own Gaussian noise, clipping,
  * rounding), the PD law as in ehopt.sim.sampled.PDLaw, the output converter, then the delay
  * line and the zero-order hold.
@@ -21,6 +25,7 @@
 #include <stdio.h>
 #include <string.h>
 
+#define EHOPT_WITH_LAW 1   /* ehopt_fmu_config.h: define the family's sampled law here */
 #include "ehopt_servo.h"
 
 /* ------------------------------------------------------------------------------- logging */
@@ -56,7 +61,7 @@ static int eval_rhs(Instance *c, const double *x, double u, int mode, double *xd
     c->arg[0] = x;
     c->arg[1] = &u;
     c->arg[2] = &m;
-    c->arg[3] = c->r;        /* r[0..15]: the parameters in canonical order */
+    c->arg[3] = c->r;        /* r[0..EHOPT_N_PARAMS-1]: the parameters in the table's order */
     c->res[0] = xdot;
     return ehopt_rhs(c->arg, c->res, c->iw, c->w, 0);
 }
@@ -65,7 +70,7 @@ static int eval_rhs(Instance *c, const double *x, double u, int mode, double *xd
 static int eval_law(Instance *c, const double *x, double *u_cmd, double *u_sat)
 {
     c->arg[0] = x;
-    c->arg[1] = &c->r[VR_THETA_LOAD_REF];
+    c->arg[1] = &c->r[VRR_REF];
     c->arg[2] = &c->r[VR_KP];
     c->arg[3] = &c->r[VR_KD];
     c->arg[4] = c->r;
@@ -74,6 +79,26 @@ static int eval_law(Instance *c, const double *x, double *u_cmd, double *u_sat)
     return ehopt_law(c->arg, c->res, c->iw, c->w, 0);
 }
 #endif
+
+/* the measured position and speed outputs of the family at x */
+static int eval_output(Instance *c, const double *x, double *position, double *speed)
+{
+    c->arg[0] = x;
+    c->arg[1] = c->r;
+    c->res[0] = position;
+    c->res[1] = speed;
+    return ehopt_output(c->arg, c->res, c->iw, c->w, 0);
+}
+
+/* the friction element's driving force or torque and its Coulomb level at x */
+int ehopt_friction_drive(Instance *c, const double *x, double *drive, double *level)
+{
+    c->arg[0] = x;
+    c->arg[1] = c->r;
+    c->res[0] = drive;
+    c->res[1] = level;
+    return ehopt_friction(c->arg, c->res, c->iw, c->w, 0);
+}
 
 /* state derivative under the drive of the current kind: plant input, held sample or analog law */
 int ehopt_derivatives(Instance *c, const double *x, int mode, double *xdot)
@@ -126,23 +151,49 @@ static int rk4(Instance *c, const double *x, int mode, double h, double *out)
     return 0;
 }
 
-/* > 0: the friction mode has ended (stuck: drive beyond Tc; slipping: speed reversed) */
-double ehopt_margin(const Instance *c, const double *x, int mode)
+/* > 0: the friction mode has ended (stuck: drive beyond the level; slipping: speed reversed) */
+double ehopt_margin(Instance *c, const double *x, int mode)
 {
     if (mode == 0) {
-        return fabs(c->r[VR_VM] * x[2]) - c->r[VR_TC];
+        double drive = 0.0, level = 0.0;
+        ehopt_friction_drive(c, x, &drive, &level);
+        return fabs(drive) - level;
     }
-    return -mode * x[1];
+    return -mode * x[EHOPT_SPEED_STATE];
 }
 
-/* the mode after a switch at omega = 0 (ehopt.sim.hybrid.HybridIntegrator._next_mode) */
-int ehopt_next_mode(const Instance *c, int mode, const double *x)
+/* the mode after a switch at zero speed (ehopt.sim.hybrid.HybridIntegrator._next_mode) */
+int ehopt_next_mode(Instance *c, int mode, const double *x)
 {
-    double drive = c->r[VR_VM] * x[2];
-    if (mode != 0 && fabs(drive) <= c->r[VR_TC]) {
+    double drive = 0.0, level = 0.0;
+    ehopt_friction_drive(c, x, &drive, &level);
+    if (mode != 0 && fabs(drive) <= level) {
         return 0;
     }
     return (drive > 0.0) - (drive < 0.0);
+}
+
+/* 1 (message set) if the position has left the family's range (its stroke), else 0 */
+int ehopt_check_range(Instance *c)
+{
+#if EHOPT_HAS_RANGE
+    double position = 0.0, speed = 0.0, lo = 0.0, hi = 0.0;
+    eval_output(c, c->x, &position, &speed);
+    c->arg[0] = c->r;
+    c->res[0] = &lo;
+    c->res[1] = &hi;
+    ehopt_range(c->arg, c->res, c->iw, c->w, 0);
+    if (position < lo || position > hi) {
+        snprintf(c->message, MESSAGE_SIZE,
+                 "the position %s = %.9g %s leaves its range [%g, %g] %s at t = %.9g s: the "
+                 "reference or the gains drive the load past its end stop", EHOPT_POSITION_NAME,
+                 position, EHOPT_POSITION_UNIT, lo, hi, EHOPT_POSITION_UNIT, c->t);
+        return 1;
+    }
+#else
+    (void) c;
+#endif
+    return 0;
 }
 
 /* one internal step of length h, through every friction switch inside it */
@@ -200,7 +251,7 @@ static int substep(Instance *c, double h)
             }
         }
         c->mode = ehopt_next_mode(c, c->mode, xs);
-        xs[1] = 0.0;         /* every switch happens at omega = 0 */
+        xs[EHOPT_SPEED_STATE] = 0.0;   /* every switch happens at zero sliding speed */
         memcpy(c->x, xs, sizeof xs);
         rem -= hi;
         c->events += 1;
@@ -233,6 +284,9 @@ int ehopt_integrate(Instance *c, double t_stop)
             return 1;
         }
         c->t = (i + 1 == n) ? t_stop : c->t + h;
+        if (ehopt_check_range(c) != 0) {
+            return 1;
+        }
     }
     return 0;
 }
@@ -309,39 +363,60 @@ double ehopt_sample_time(const Instance *c, long long k)
 void ehopt_controller_sample(Instance *c)
 {
     const double *r = c->r;
-    double n_theta = 0.0, n_omega = 0.0, y_theta, y_omega, alpha, e1, e2, u;
+    double n_pos = 0.0, n_speed = 0.0, position = 0.0, speed = 0.0, y_pos, y_speed, alpha, u;
     int d = c->iv[VRI_DELAY_SAMPLES];
-    if (r[VR_POSITION_NOISE_RMS_RAD] > 0.0 || r[VR_SPEED_NOISE_RMS_RAD_S] > 0.0) {
+#if EHOPT_SPEED_FROM_POSITION
+    if (r[VRR_POSITION_NOISE] > 0.0) {
         double a, b;
         normal_pair(c, &a, &b);
-        n_theta = a * r[VR_POSITION_NOISE_RMS_RAD];
-        n_omega = b * r[VR_SPEED_NOISE_RMS_RAD_S];
+        n_pos = a * r[VRR_POSITION_NOISE];
     }
-    y_theta = quantize(c->x[0] / r[VR_N] + n_theta,
-                       converter_step(r[VR_POSITION_RANGE_RAD], c->iv[VRI_POSITION_BITS]),
-                       r[VR_POSITION_RANGE_RAD]);
-    y_omega = quantize(c->x[1] + n_omega,
-                       converter_step(r[VR_SPEED_RANGE_RAD_S], c->iv[VRI_SPEED_BITS]),
-                       r[VR_SPEED_RANGE_RAD_S]);
+#else
+    if (r[VRR_POSITION_NOISE] > 0.0 || r[VRR_SPEED_NOISE] > 0.0) {
+        double a, b;
+        normal_pair(c, &a, &b);
+        n_pos = a * r[VRR_POSITION_NOISE];
+        n_speed = b * r[VRR_SPEED_NOISE];
+    }
+#endif
+    eval_output(c, c->x, &position, &speed);
+    y_pos = quantize(position + n_pos,
+                     converter_step(r[VRR_POSITION_RANGE], c->iv[VRI_POSITION_BITS]),
+                     r[VRR_POSITION_RANGE]);
+#if EHOPT_SPEED_FROM_POSITION
+    /* PDLaw.step: the difference of two readings over Ts, the first against itself */
+    (void) n_speed;
+    (void) speed;
+    if (!c->has_previous) {
+        c->previous = y_pos;
+        c->has_previous = 1;
+    }
+    y_speed = (y_pos - c->previous) / r[VR_SAMPLE_TIME_S];
+    c->previous = y_pos;
+#else
+    y_speed = quantize(speed + n_speed,
+                       converter_step(r[VRR_SPEED_RANGE], c->iv[VRI_SPEED_BITS]),
+                       r[VRR_SPEED_RANGE]);
+#endif
     /* PDLaw.step: filter, law, saturation, in its order */
     alpha = r[VR_SPEED_FILTER_S] > 0.0 ? 1.0 - exp(-r[VR_SAMPLE_TIME_S] / r[VR_SPEED_FILTER_S])
                                        : 1.0;
     if (alpha == 1.0) {
-        c->filtered = y_omega;
+        c->filtered = y_speed;
     } else {
-        c->filtered = c->filtered + alpha * (y_omega - c->filtered);
+        c->filtered = c->filtered + alpha * (y_speed - c->filtered);
     }
-    e1 = r[VR_KS] * r[VR_THETA_LOAD_REF] - r[VR_KS] * y_theta;
-    e2 = -r[VR_KT] * c->filtered;
-    u = r[VR_KA] * (r[VR_KP] * e1 + r[VR_KD] * e2);
-    u = u < -r[VR_U_MAX] ? -r[VR_U_MAX] : (u > r[VR_U_MAX] ? r[VR_U_MAX] : u);
-    u = quantize(u, converter_step(r[VR_U_MAX], c->iv[VRI_OUTPUT_BITS]), r[VR_U_MAX]);
+    u = ehopt_sampled_law(r, r[VRR_REF], y_pos, c->filtered);
+    u = u < -r[VRR_SATURATION] ? -r[VRR_SATURATION]
+                               : (u > r[VRR_SATURATION] ? r[VRR_SATURATION] : u);
+    u = quantize(u, converter_step(r[VRR_SATURATION], c->iv[VRI_OUTPUT_BITS]),
+                 r[VRR_SATURATION]);
     /* delay line of d samples: the value computed now reaches the valve at t_(k+d) */
     c->line[(c->head + d) % (d + 1)] = u;
     c->held = c->line[c->head];
     c->head = (c->head + 1) % (d + 1);
-    c->r[VR_THETA_LOAD_MEASURED] = y_theta;
-    c->r[VR_OMEGA_MEASURED] = y_omega;
+    c->r[VRR_POSITION_MEASURED] = y_pos;
+    c->r[VRR_SPEED_MEASURED] = y_speed;
     c->k += 1;
 }
 #endif
@@ -350,17 +425,19 @@ void ehopt_controller_sample(Instance *c)
 
 void ehopt_update_outputs(Instance *c)
 {
-    double xdot[N_STATES];
-    c->r[VR_THETA] = c->x[0];
-    c->r[VR_THETA_LOAD] = c->x[0] / c->r[VR_N];
-    c->r[VR_OMEGA] = c->x[1];
-    c->r[VR_P_LOAD] = c->x[2];
-    c->r[VR_Q] = c->x[3];
+    double xdot[N_STATES], position = 0.0, speed = 0.0;
+    int i;
+    for (i = 0; i < N_STATES; ++i) {
+        c->r[ehopt_state_vr[i]] = c->x[i];
+    }
+    if (eval_output(c, c->x, &position, &speed) == 0) {
+        c->r[VRR_POSITION] = position;
+        c->r[VRR_SPEED] = speed;
+    }
     if (ehopt_derivatives(c, c->x, c->mode, xdot) == 0) {
-        c->r[VR_DER_THETA] = xdot[0];
-        c->r[VR_DER_OMEGA] = xdot[1];
-        c->r[VR_DER_P_LOAD] = xdot[2];
-        c->r[VR_DER_Q] = xdot[3];
+        for (i = 0; i < N_STATES; ++i) {
+            c->r[ehopt_der_vr[i]] = xdot[i];
+        }
     }
 #if EHOPT_CLOSED_LOOP && EHOPT_SAMPLED
     c->r[VR_U] = c->held;
@@ -375,17 +452,32 @@ void ehopt_update_outputs(Instance *c)
     c->iv[VRI_FRICTION_MODE] = c->mode;
 }
 
-/* the servo at rest at theta_load_start; controller memory cleared */
+/* the servo at rest at the start position (the family's rest state); controller memory
+   cleared; the friction mode as ehopt.sim.events.initial_mode chooses it */
 void ehopt_reset_state(Instance *c)
 {
+    double drive = 0.0, level = 0.0, start = c->r[VRR_START];
     int i;
     c->t = c->t0;
-    c->x[0] = c->r[VR_N] * c->r[VR_THETA_LOAD_START];
-    c->x[1] = c->x[2] = c->x[3] = 0.0;
-    c->mode = 0;             /* at rest with p_load = 0: |Vm*p_load| <= Tc */
+    c->arg[0] = &start;
+    c->arg[1] = c->r;
+    c->res[0] = c->x;
+    if (ehopt_rest(c->arg, c->res, c->iw, c->w, 0) != 0) {
+        for (i = 0; i < N_STATES; ++i) {
+            c->x[i] = 0.0;
+        }
+    }
+    if (c->x[EHOPT_SPEED_STATE] != 0.0) {
+        c->mode = (c->x[EHOPT_SPEED_STATE] > 0.0) - (c->x[EHOPT_SPEED_STATE] < 0.0);
+    } else {
+        ehopt_friction_drive(c, c->x, &drive, &level);
+        c->mode = fabs(drive) <= level ? 0 : (drive > 0.0) - (drive < 0.0);
+    }
     c->events = 0;
     c->k = 0;
     c->filtered = 0.0;
+    c->previous = 0.0;
+    c->has_previous = 0;
     c->head = 0;
     c->held = 0.0;
     for (i = 0; i <= EHOPT_MAX_DELAY; ++i) {
@@ -393,8 +485,8 @@ void ehopt_reset_state(Instance *c)
     }
 #if EHOPT_SAMPLED
     seed_random(c, c->iv[VRI_NOISE_SEED]);
-    c->r[VR_THETA_LOAD_MEASURED] = 0.0;
-    c->r[VR_OMEGA_MEASURED] = 0.0;
+    c->r[VRR_POSITION_MEASURED] = 0.0;
+    c->r[VRR_SPEED_MEASURED] = 0.0;
 #endif
     ehopt_update_outputs(c);
 }
@@ -402,12 +494,17 @@ void ehopt_reset_state(Instance *c)
 /* checks that involve more than one variable (each value was checked when set) */
 int ehopt_check_combined(Instance *c)
 {
-    if (!(c->r[VR_BETA] < c->r[VR_U_MAX])) {
+#if EHOPT_HAS_DEADBAND
+    if (!(c->r[VRR_DEADBAND] < c->r[VRR_SATURATION])) {
         snprintf(c->message, MESSAGE_SIZE,
-                 "beta = %.17g V must be below u_max = %.17g V, otherwise the saturated drive "
-                 "can never open the valve", c->r[VR_BETA], c->r[VR_U_MAX]);
+                 "%s = %.17g V must be below %s = %.17g V, otherwise the saturated drive "
+                 "can never open the valve", EHOPT_DEADBAND_NAME, c->r[VRR_DEADBAND],
+                 EHOPT_SATURATION_NAME, c->r[VRR_SATURATION]);
         return 1;
     }
+#else
+    (void) c;
+#endif
     return 0;
 }
 

@@ -1,6 +1,7 @@
 /*
  * ehopt_servo.h: the servo core shared by the FMI functions (ehopt_fmu.c) and the model
  * (ehopt_servo.c): one instance's memory and the operations on it. See ehopt_servo.c.
+ * The same for every servo family: its sizes, names and roles are in ehopt_fmu_config.h.
  */
 #ifndef EHOPT_SERVO_H
 #define EHOPT_SERVO_H
@@ -9,7 +10,7 @@
 #include "ehopt_fmu_config.h"
 #include "ehopt_model.h"
 
-#define N_STATES 4
+#define N_STATES EHOPT_N_STATES
 #define N_EVENT_INDICATORS 2
 #define MAX_EVENTS_PER_STEP 50
 #define MESSAGE_SIZE 512
@@ -31,12 +32,14 @@ typedef struct {
     double r[EHOPT_N_REAL];
     int iv[EHOPT_N_INTEGER];
     double t0, t;            /* start time, current time [s] */
-    double x[N_STATES];      /* theta [rad], omega [rad/s], p_load [Pa], q [m^3/s] */
+    double x[N_STATES];      /* the family's states (SI), as ehopt_state_vr names them */
     int mode;                /* friction mode: -1, 0 (stuck), +1 */
     long events;             /* friction switches so far */
     /* sampled controller */
     long long k;             /* index of the next controller sample */
-    double filtered;         /* speed filter state [rad/s] */
+    double filtered;         /* speed filter state [speed unit] */
+    double previous;         /* last position reading (speed from the position difference) */
+    int has_previous;        /* 1 once there is a previous reading */
     double line[EHOPT_MAX_DELAY + 1];
     int head;
     double held;             /* voltage held at the valve [V] */
@@ -53,8 +56,10 @@ void ehopt_log_message(Instance *c, fmi2Status status, const char *category);
 fmi2Status ehopt_refuse(Instance *c);
 fmi2Status ehopt_fail(Instance *c);
 int ehopt_derivatives(Instance *c, const double *x, int mode, double *xdot);
-double ehopt_margin(const Instance *c, const double *x, int mode);
-int ehopt_next_mode(const Instance *c, int mode, const double *x);
+int ehopt_friction_drive(Instance *c, const double *x, double *drive, double *level);
+double ehopt_margin(Instance *c, const double *x, int mode);
+int ehopt_next_mode(Instance *c, int mode, const double *x);
+int ehopt_check_range(Instance *c);
 int ehopt_integrate(Instance *c, double t_stop);
 void ehopt_update_outputs(Instance *c);
 void ehopt_reset_state(Instance *c);

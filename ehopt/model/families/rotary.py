@@ -94,6 +94,7 @@ EXPORT_TEXT = ExportText(
     position_noun="load angle",
     speed_noun="motor speed",
     rest="omega, p_load, q = 0",
+    model_name="ehopt_servo",  # the FMUs' identifiers since before families
     state_notes=(("q", "valve no-load flow, lagged"),),
 )
 
