@@ -19,10 +19,31 @@ from ehopt.cli.common import (
 )
 from ehopt.cli.export_pd import warn_uncertified
 from ehopt.io import output_file_problem
-from ehopt.model.params import ParameterError, Params, list_presets, parse_assignment
+from ehopt.model.params import ParameterError, list_presets, parse_assignment
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 
 KIND = "fmu"
 SUMMARY = "the plant or the closed loop as an FMI 2.0 FMU (Co-Simulation and Model Exchange)"
+
+
+def _family_outputs() -> str:
+    """Each shipped family's FMU input reference and outputs, for the help text."""
+    from ehopt.model.families import FAMILIES
+
+    parts = []
+    for family in FAMILIES.values():
+        pos, speed = family.position.quantity, family.speed.quantity
+        names = [pos.name] + [n for n in family.state_names if n != family.state_names[0]]
+        if pos.name in family.state_names:
+            names = list(family.state_names)
+        if speed.name not in names:
+            names.insert(1, speed.name)
+        parts.append(
+            f"{family.name}: input {pos.name}_ref [{pos.unit}] (closed loop), outputs "
+            + ", ".join(names)
+        )
+    return "; ".join(parts)
 
 
 def register(subparsers) -> None:
@@ -37,11 +58,12 @@ def register(subparsers) -> None:
             "Dymola, Hopsan or SimulationX: Co-Simulation (internal RK4 at a fixed step "
             f"h_internal = {DEFAULT_H_INTERNAL:g} s, a parameter, with every stick/slip switch "
             "located inside its step) and Model Exchange (event indicators for the stick/slip "
-            "switches). 'plant': input u [V] (amplifier voltage before saturation); outputs "
-            "theta_load [rad], omega [rad/s], p_load [Pa], q [m^3/s]. 'closed-loop': input "
-            "theta_load_ref [rad], the paper's PD law inside (analog, or sampled as the "
+            "switches). 'plant': input u [V] (amplifier voltage before saturation); outputs the "
+            "servo family's position and speed and its states. 'closed-loop': input the "
+            "absolute position reference, the paper's PD law inside (analog, or sampled as the "
             "deployable design is built), outputs as the plant's plus u [V]. Every parameter of "
-            "the model is a tunable FMU parameter with its unit and description."
+            "the family's model is a tunable FMU parameter with its unit and description. "
+            f"The family is the preset's or the study's ({_family_outputs()})."
         ),
         epilog=(
             "Gains: --study DIR --design NAME, or --kp/--kd (closed-loop only). Parameters: the "
@@ -77,7 +99,8 @@ def register(subparsers) -> None:
         p,
         default=None,
         preset_help="parameter start values: a shipped preset or a TOML file (shipped: "
-        f"{', '.join(list_presets())}; default: the study's plant with --study, else paper)",
+        f"{', '.join(list_presets())}; default: the study's plant with --study, "
+        "else paper)",
         set_help="override one parameter's start value in SI units (repeatable); names: "
         + param_names_help(),
     )
@@ -109,10 +132,17 @@ def _check_out(path: Path) -> Path:
     return path
 
 
-def _params(args: argparse.Namespace, base: Params | None) -> Params:
+def _params(args: argparse.Namespace, base: ParamSet | None) -> ParamSet:
     """Start values: --preset (default paper) or the study's plant ``base``, then --set."""
     if base is None or args.preset is not None:
-        return params_from_args(argparse.Namespace(preset=args.preset or "paper", sets=args.sets))
+        params = params_from_args(argparse.Namespace(preset=args.preset or "paper", sets=args.sets))
+        if base is not None and family_of(params) is not family_of(base):
+            raise UsageError(
+                f"--preset {args.preset}: a {family_of(params).name} preset, but the study's "
+                f"design is for the {family_of(base).name} family (leave --preset out to take "
+                "the study's plant)"
+            )
+        return params
     changes = {}
     for text in args.sets:
         try:
@@ -132,15 +162,22 @@ def _design(args: argparse.Namespace):
 
     implementation = implementation_from_args(args)
     if args.kind == "plant":
-        for option, value in (
-            ("--study", args.study),
-            ("--design", args.design),
-            ("--kp", args.kp),
-            ("--kd", args.kd),
-            ("--sample-time", args.sample_time),
-        ):
-            if value is not None:
-                raise UsageError(f"{option} {value}: not used with --kind plant (no controller)")
+        given = [
+            f"{option} {value}"
+            for option, value in (
+                ("--study", args.study),
+                ("--design", args.design),
+                ("--kp", args.kp),
+                ("--kd", args.kd),
+                ("--sample-time", args.sample_time),
+            )
+            if value is not None
+        ]
+        if given:
+            raise UsageError(
+                f"{', '.join(given)}: not used with --kind plant (no controller: the plant's "
+                "input is u [V]; give the parameters by --preset, --set)"
+            )
         return None
     if args.study is not None:
         for option, value in (("--kp", args.kp), ("--kd", args.kd)):
@@ -199,6 +236,9 @@ def run(args: argparse.Namespace) -> int:
         "variables"
     )
     if design is not None:
-        controller = design.implementation.describe() if design.sampled else "analog controller"
+        family = family_of(design.params)
+        controller = (
+            design.implementation.describe(family) if design.sampled else "analog controller"
+        )
         print(f"Kp = {design.kp:.6g}, Kd = {design.kd:.6g}; {controller}")
     return 0

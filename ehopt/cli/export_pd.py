@@ -21,13 +21,18 @@ def register(subparsers) -> None:
         KIND,
         help=SUMMARY,
         description=(
-            "Write ehopt_pd.h and ehopt_pd.c into DIR: the paper's PD law u = Ka*(Kp*e1 + "
-            "Kd*e2) [V] (e1 = Ks*ref - Ks*theta_load, e2 = -Kt*omega, speed filter of the "
-            "design if any, saturation at +-u_max) as one C99 step per sample, with the "
-            "design's gains and limits baked in and its sample time and provenance in the "
-            "header. No allocation, no library calls. The C computes the same bits as ehopt's "
-            "sampled simulation (ehopt.sim.sampled.PDLaw); converter rounding and the delay are "
-            "the target's hardware and scheduler."
+            "Write ehopt_pd.h and ehopt_pd.c into DIR: the paper's PD law of the study's servo "
+            "family in its own units (rotary: u = Ka*(Kp*e1 + Kd*e2), e1 = Ks*ref - "
+            "Ks*theta_load, e2 = -Kt*omega; the cylinder: u = Ka*(Kp*Ks*(x_ref - x) - "
+            "Kd*Kt*v)), the speed filter of the design if any, saturation at +-u_max, as one C99 "
+            "step per sample, with the design's gains and limits baked in and its sample time, "
+            "units and provenance in the header. With a speed sensor the step is "
+            "ehopt_pd_step(c, ref, position, speed); a design whose speed is the difference of "
+            "the sampled position (speed_source = position_difference, e.g. the cylinder's "
+            "deployable design) gets ehopt_pd_step(c, ref, position), the difference and its "
+            "filter inside. No allocation, no library calls. The C computes the same bits as "
+            "ehopt's sampled simulation (ehopt.sim.sampled.PDLaw); converter rounding and the "
+            "delay are the target's hardware and scheduler."
         ),
         epilog="Exit codes: 0 ok, 2 bad input (nothing is written).",
     )
@@ -138,5 +143,6 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"design '{design.name}': Kp = {design.kp:.6g}, Kd = {design.kd:.6g}, "
         f"Ts = {imp.sample_time_s:g} s, u_max = {design.params.u_max:g} V"
+        + ("; speed from the position difference" if imp.differentiates_position else "")
     )
     return 0

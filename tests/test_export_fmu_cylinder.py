@@ -1,0 +1,256 @@
+"""``ehopt export fmu --preset cylinder``: the cylinder's FMUs, validated and run by FMPy.
+
+The same C core as the rotary servo's FMUs, with the cylinder's model, names and units
+from its family: input ``u`` [V] (plant) or ``x_ref`` [m, absolute] (closed loop), outputs
+``x``, ``v``, ``p_A``, ``p_B``, ``s`` (and ``u``), its 24 parameters tunable.
+
+Tolerances. The closed-loop steps (+-50 mm from mid-stroke) must match ``ehopt simulate
+--preset cylinder`` as the rotary servo's do (rise time within 1 %, overshoot and final
+error within 0.1 percentage points) and, far inside that, as trajectories: Co-Simulation
+(RK4 at 1e-5 s with every stick/slip switch located) to 1e-7 m, i.e. the CSV's 10
+significant digits and the simulators' tolerances (observed ~1e-9 m); Model Exchange
+(FMPy's CVODE at rtol 1e-8, the switches located by its root finder) to 2e-5 m, 0.04 %
+of the step: the analog loop with Kd = 0 sticks and slips some 30 times while it settles,
+and the point where it stops for good follows each switch's location (observed 5e-6 m);
+in the sampled loop an integration error of ~1e-8 m can move one 16-bit position reading
+(9.2 um) at some sample (observed 2e-5 m; 5e-5 m allowed). The deployable FMU's held
+voltage is the Python law (`PDLaw`, the position difference, its filter, the converters,
+the delay) applied to the FMU's own samples, to the bit.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fmpy import read_model_description, simulate_fmu
+from fmpy.validation import validate_fmu
+
+from ehopt.cli import main
+from ehopt.export.cbuild import c_compiler
+from ehopt.export.design import load_design
+from ehopt.export.fmu_variables import FMI_UNITS
+from ehopt.model.families.cylinder import CylinderParams
+from ehopt.model.implementation import quantize
+from ehopt.model.params import load_preset
+from ehopt.model.references import step
+from ehopt.sim.closed_loop import simulate
+from ehopt.sim.metrics import step_metrics
+from ehopt.sim.sampled import PDLaw, measure
+
+pytestmark = pytest.mark.skipif(
+    c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the FMU cannot be built here"
+)
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = ROOT / "results" / "tune_pd_cylinder"
+T_FINAL, DT, X0 = 0.4, 1e-3, 0.15
+OUTPUTS = ["x", "v", "p_A", "p_B", "s", "u"]
+DEPLOYABLE_CLI = [  # the cylinder's deployable loop as `ehopt simulate` options, noise off
+    "--sample-time", "1e-3", "--delay-samples", "1", "--position-bits", "16",
+    "--output-bits", "16", "--position-range", "0.3", "--speed-filter", "1e-3",
+    "--speed-source", "position_difference",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory):
+    """Plant, analog closed loop (pd) and deployable loop, built through the CLI."""
+    tmp = tmp_path_factory.mktemp("fmu_cylinder")
+    paths = {name: tmp / f"{name}.fmu" for name in ("plant", "pd", "deployable")}
+    plant = ["export", "fmu", "--kind", "plant", "--preset", "cylinder"]
+    assert main([*plant, "--out", str(paths["plant"])]) == 0
+    for design in ("pd", "deployable"):
+        args = ["--kind", "closed-loop", "--study", str(STUDY), "--design", design]
+        assert main(["export", "fmu", *args, "--out", str(paths[design])]) == 0
+    summary = json.loads((STUDY / "summary.json").read_text())
+    return paths, summary, tmp
+
+
+def run(path, fmi_type, *, ref=None, u=None, start_values=None, stop=T_FINAL):
+    """FMPy on the 1 ms grid; ``ref`` an absolute position [m], ``u`` an input table."""
+    if ref is not None:
+        u = np.array([(0.0, ref)], dtype=[("time", float), ("x_ref", float)])
+    return simulate_fmu(
+        str(path),
+        stop_time=stop,
+        output_interval=DT,
+        fmi_type=fmi_type,
+        input=u,
+        start_values=start_values or {},
+        record_events=False,
+        relative_tolerance=1e-8,
+        output=OUTPUTS if ref is not None else OUTPUTS[:-1],
+    )
+
+
+def cli_simulate(tmp: Path, kp: float, kd: float, amplitude: float, extra=()) -> np.ndarray:
+    csv = tmp / f"sim_{kp}_{amplitude}_{len(extra)}.csv"
+    args = ["simulate", "--preset", "cylinder", "--kp", repr(kp), "--kd", repr(kd)]
+    args += ["--amplitude", repr(amplitude), "--t-final", repr(T_FINAL), *extra]
+    assert main([*args, "--out", str(csv)]) == 0
+    return np.genfromtxt(csv, delimiter=",", names=True)
+
+
+def assert_metrics_match(t, x, amplitude, expected):
+    m = step_metrics(t, x - X0, amplitude)
+    assert m.rose and expected.rose
+    assert abs(m.rise_time_s / expected.rise_time_s - 1) <= 0.01
+    assert abs(m.overshoot_pct - expected.overshoot_pct) <= 0.1
+    assert abs(m.final_error_pct - expected.final_error_pct) <= 0.1
+
+
+def test_fmus_validate_and_describe_the_cylinder(fmus):
+    paths, summary, _ = fmus
+    preset = load_preset("cylinder")
+    for name, path in paths.items():
+        assert validate_fmu(str(path)) == [], name
+        md = read_model_description(str(path))
+        assert md.fmiVersion == "2.0" and md.coSimulation and md.modelExchange
+        assert md.coSimulation.modelIdentifier == "ehopt_cylinder_" + (
+            "plant" if name == "plant" else "closed_loop"
+        )
+        variables = {v.name: v for v in md.modelVariables}
+        for p in CylinderParams.names():
+            v = variables[p]
+            assert (v.causality, v.variability) == ("parameter", "tunable"), p
+            assert float(v.start) == getattr(preset, p), p
+            assert CylinderParams.description(p) in v.description, p
+            assert v.unit == (FMI_UNITS[CylinderParams.unit(p)] or (None,))[0], p
+        units = {"x": "m", "v": "m/s", "p_A": "Pa", "p_B": "Pa", "s": None}
+        if name != "plant":
+            units["u"] = "V"
+        outputs = {v.name: v.unit for v in md.modelVariables if v.causality == "output"}
+        assert outputs == units, name
+        inputs = [(v.name, v.unit) for v in md.modelVariables if v.causality == "input"]
+        assert inputs == ([("u", "V")] if name == "plant" else [("x_ref", "m")])
+        assert len(md.derivatives) == 5 and md.numberOfEventIndicators == 2
+        assert float(variables["x_start"].start) == preset.x0
+        assert not any(w in v.name for v in md.modelVariables for w in ("theta", "omega"))
+        assert "cylinder" in md.description
+    dep = {v.name: v for v in read_model_description(str(paths["deployable"])).modelVariables}
+    assert float(dep["Kp"].start) == summary["deployable"]["kp"]
+    assert float(dep["x_ref"].start) == X0  # at rest where it starts: no step unless asked
+    for present in ("position_range_m", "position_noise_rms_m", "x_measured", "v_measured"):
+        assert present in dep, present
+    for absent in ("speed_range_m_s", "speed_noise_rms_m_s", "speed_bits"):
+        assert absent not in dep, absent  # no velocity sensor: the speed is differenced
+
+
+@pytest.mark.parametrize("fmi_type", ["CoSimulation", "ModelExchange"])
+@pytest.mark.parametrize("amplitude", [0.05, -0.05])
+def test_closed_loop_steps_match_ehopt_simulate(fmus, amplitude, fmi_type):
+    paths, summary, tmp = fmus
+    pd = summary["pd"]
+    sim = cli_simulate(tmp, pd["kp"], pd["kd"], amplitude)
+    res = run(paths["pd"], fmi_type, ref=X0 + amplitude)
+    np.testing.assert_allclose(res["time"], sim["t"], atol=1e-12)
+    assert_metrics_match(res["time"], res["x"], amplitude, step_metrics(sim["t"], sim["x"] - X0,
+                                                                       amplitude))  # fmt: skip
+    tol = 1e-7 if fmi_type == "CoSimulation" else 2e-5
+    assert np.max(np.abs(res["x"] - sim["x"])) < tol
+    for name in ("p_A", "p_B"):  # the directional asymmetry in the chambers, as simulated
+        assert np.max(np.abs(res[name] - sim[name])) < 1e-4 * np.max(sim[name])
+
+
+@pytest.mark.parametrize(
+    ("amplitude", "fmi_type"),
+    [(0.05, "CoSimulation"), (-0.05, "CoSimulation"), (0.05, "ModelExchange")],
+)
+def test_deployable_loop_matches_the_sampled_simulation(fmus, amplitude, fmi_type):
+    """The controller as built, noise off on both sides (the FMU has its own realisation)."""
+    paths, summary, tmp = fmus
+    dep = summary["deployable"]
+    sim = cli_simulate(tmp, dep["kp"], dep["kd"], amplitude, DEPLOYABLE_CLI)
+    res = run(paths["deployable"], fmi_type, ref=X0 + amplitude,
+              start_values={"position_noise_rms_m": 0.0})  # fmt: skip
+    assert_metrics_match(res["time"], res["x"], amplitude, step_metrics(sim["t"], sim["x"] - X0,
+                                                                       amplitude))  # fmt: skip
+    tol = 1e-7 if fmi_type == "CoSimulation" else 5e-5
+    assert np.max(np.abs(res["x"] - sim["x"])) < tol
+    # the held voltage: the Python law on the FMU's own samples (the position difference,
+    # its filter, the 16-bit converters, one sample of delay), to the bit
+    design = load_design(STUDY, "deployable")
+    imp, params = design.implementation.with_(position_noise_rms_rad=0.0), design.params
+    law = PDLaw(params, design.kp, design.kd, imp)
+    line = collections.deque([0.0] * imp.delay_samples)
+    held = []
+    for x_k, v_k in zip(res["x"][:-1], res["v"][:-1], strict=True):
+        u_k = law.step(X0 + amplitude, *measure(imp, x_k, v_k, np.zeros(2)))[0]
+        line.append(quantize(u_k, imp.output_step_V(params.u_max), params.u_max))
+        held.append(line.popleft())
+    u_fmu = res["u"][1:] if fmi_type == "CoSimulation" else res["u"][:-1]
+    assert np.array_equal(u_fmu, np.array(held))
+    assert np.any(np.abs(u_fmu) == params.u_max)
+
+
+def held_input(t: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """FMPy input table holding u[k] on [t_k, t_k+1): each change as an event at t_k."""
+    times = np.repeat(t, 2)[1:]
+    values = np.repeat(u, 2)[:-1]
+    return np.array(list(zip(times, values, strict=True)), dtype=[("time", float), ("u", float)])
+
+
+@pytest.mark.parametrize("fmi_type", ["CoSimulation", "ModelExchange"])
+def test_plant_reproduces_a_saved_sampled_simulation(fmus, fmi_type):
+    """The plant FMU driven by the held u(t) of a sampled `ehopt simulate` run, retracting."""
+    paths, summary, tmp = fmus
+    dep = summary["deployable"]
+    d = cli_simulate(tmp, dep["kp"], dep["kd"], -0.05, DEPLOYABLE_CLI)
+    res = run(paths["plant"], fmi_type, u=held_input(d["t"], d["u"]), stop=float(d["t"][-1]))
+    assert len(res) == len(d) and np.ptp(d["x"]) > 0.04
+    for name in ("x", "v", "p_A", "p_B", "s"):
+        error = np.max(np.abs(res[name] - d[name])) / np.max(np.abs(d[name]))
+        assert error < 1e-5, (name, error)
+
+
+def test_parameters_and_start_position_through_fmpy_change_the_response_as_predicted(fmus):
+    """F_ext = 3 kN against extension and m = 40 kg, from rest at 100 mm: the library's run."""
+    paths, summary, _ = fmus
+    pd = summary["pd"]
+    params = load_preset("cylinder").with_(F_ext=3000.0, m=40.0)
+    start = {"F_ext": 3000.0, "m": 40.0, "x_start": 0.1}
+    rest = params.family.rest_state(params, 0.1)
+    held = run(paths["pd"], "CoSimulation", ref=0.1, start_values=start, stop=0.05)
+    assert np.all(held["x"] == 0.1) and np.all(held["u"] == 0.0)  # at rest: stuck, no error
+    for i, name in ((2, "p_A"), (3, "p_B")):  # the null pressures, in force balance with F_ext
+        assert held[name][0] == pytest.approx(rest[i], rel=1e-12), name
+    ref = step(0.08, initial=-0.05)  # 0.1 m -> 0.18 m, against the load
+    sim = simulate(params, pd["kp"], pd["kd"], ref, T_FINAL, x0=params.family.rest_state(
+        params, 0.1))  # fmt: skip
+    res = run(paths["pd"], "CoSimulation", ref=0.18, start_values=start)
+    assert np.max(np.abs(res["x"] - sim.theta_load)) < 1e-7
+    nominal = run(paths["pd"], "CoSimulation", ref=0.18, start_values={"x_start": 0.1})
+    assert np.max(np.abs(nominal["x"] - res["x"])) > 1e-3  # the load and mass show
+
+
+def test_leaving_the_stroke_stops_the_fmu_naming_the_time(fmus, capsys):
+    """Full drive out for a second: the piston reaches the end of the 300 mm stroke."""
+    paths, _, _ = fmus
+    u = np.array([(0.0, 10.0)], dtype=[("time", float), ("u", float)])
+    with pytest.raises(Exception, match="fmi2DoStep"):
+        simulate_fmu(str(paths["plant"]), stop_time=1.0, output_interval=DT, input=u,
+                     debug_logging=False)  # fmt: skip
+    out = capsys.readouterr().out
+    assert "leaves its range [0, 0.3] m at t =" in out and "x = " in out
+
+
+def test_cli_refuses_what_does_not_apply_naming_the_option(tmp_path, capsys):
+    out = tmp_path / "c.fmu"
+    cl = ["--kind", "closed-loop"]
+    cases = [
+        (["--kind", "plant", "--preset", "cylinder", "--study", str(STUDY), "--design",
+          "deployable"], "--design deployable: not used with --kind plant"),
+        (["--kind", "plant", "--preset", "nosuch"], "--preset nosuch"),
+        ([*cl, "--study", str(STUDY), "--design", "pd", "--preset", "paper"],
+         "--preset paper: a rotary preset, but the study's design is for the cylinder family"),
+        ([*cl, "--preset", "cylinder", "--kp", "-1"], "--kp -1.0: must be a finite number >= 0"),
+        (["--kind", "plant", "--preset", "cylinder", "--set", "A_B=0.003"], "A_B"),
+        (["--kind", "plant", "--preset", "cylinder", "--set", "Tc=1"], "unknown parameter"),
+    ]  # fmt: skip
+    for extra, message in cases:
+        assert main(["export", "fmu", *extra, "--out", str(out)]) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    assert not out.exists()
