@@ -41,9 +41,12 @@ from ehopt.sim.closed_loop import simulate
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.sampled import PDLaw, measure
 
-pytestmark = pytest.mark.skipif(
-    c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the FMU cannot be built here"
-)
+pytestmark = [
+    pytest.mark.skipif(
+        c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the FMU cannot be built here"
+    ),
+    pytest.mark.committed,  # the designs of results/tune_pd_cylinder
+]
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "results" / "tune_pd_cylinder"
 T_FINAL, DT, X0 = 0.4, 1e-3, 0.15
@@ -86,12 +89,21 @@ def run(path, fmi_type, *, ref=None, u=None, start_values=None, stop=T_FINAL):
     )
 
 
+_SIMULATED: dict[tuple, np.ndarray] = {}
+
+
 def cli_simulate(tmp: Path, kp: float, kd: float, amplitude: float, extra=()) -> np.ndarray:
+    """``ehopt simulate --preset cylinder`` of a step ``amplitude`` [m] from x0, its CSV read
+    back (each run once per session)."""
+    key = (str(tmp), kp, kd, amplitude, tuple(extra))
+    if key in _SIMULATED:
+        return _SIMULATED[key]
     csv = tmp / f"sim_{kp}_{amplitude}_{len(extra)}.csv"
     args = ["simulate", "--preset", "cylinder", "--kp", repr(kp), "--kd", repr(kd)]
     args += ["--amplitude", repr(amplitude), "--t-final", repr(T_FINAL), *extra]
     assert main([*args, "--out", str(csv)]) == 0
-    return np.genfromtxt(csv, delimiter=",", names=True)
+    _SIMULATED[key] = np.genfromtxt(csv, delimiter=",", names=True)
+    return _SIMULATED[key]
 
 
 def assert_metrics_match(t, x, amplitude, expected):

@@ -30,6 +30,7 @@ from ehopt.sim.sampled import PDLaw, measure, noise_realisation
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY = ROOT / "results" / "tune_pd_cylinder"
+pytestmark = pytest.mark.committed  # the deployable design of results/tune_pd_cylinder
 needs_cc = pytest.mark.skipif(
     c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the generated C cannot be built"
 )
