@@ -229,6 +229,9 @@ def run(args: argparse.Namespace) -> int:
     except CompileError as err:
         print(f"ehopt export fmu: building the FMU failed: {err}", file=sys.stderr)
         return 1
+    except ValueError as err:  # a family that cannot be exported (no rest state, no C law)
+        source = f"--study {args.study}" if args.study is not None else f"--preset {args.preset}"
+        raise UsageError(f"{source}: {err}") from None
     print(f"wrote {result.path} ({result.stats['bytes']} bytes)")
     print(
         f"{result.model_identifier}: {' and '.join(result.interfaces)}, FMI 2.0, linux64; "

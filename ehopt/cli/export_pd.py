@@ -135,6 +135,12 @@ def run(args: argparse.Namespace) -> int:
     out = check_out_dir(args.out)
     design = design_from_args(args)
     warn_uncertified(design)
+    from ehopt.export.pd import pd_sources
+
+    try:
+        pd_sources(design)  # a family without a C law (Family.c_law) fails here, not half-way
+    except ValueError as err:
+        raise UsageError(f"--study {args.study} --design {args.design}: {err}") from None
     out.mkdir(exist_ok=True)
     result = write_pd(design, out, command="ehopt export pd")
     for path in result.files:
