@@ -80,7 +80,7 @@ UNIT_SECONDS = {
     "test_identify.py": 32,
     "test_reproduce_paper.py": 32,
     "test_export_fmu.py": 31,
-    "test_export_fmu_cylinder.py": 25,  # its three FMUs built once (module fixture): 11 s
+    "test_export_fmu_cylinder.py": 28,  # its three FMUs built once (module fixture): 11 s
     "test_export_mpc.py::test_measured_step_matches_the_python_estimator_and_rti_under_mismatch": 25,  # noqa: E501
     "test_identify.py::test_warns_when_friction_is_not_separable_from_a_fast_step": 24,
     "test_export_mpc.py::test_c_step_with_delay_compensation_matches_python": 24,

@@ -266,3 +266,85 @@ def test_cli_refuses_what_does_not_apply_naming_the_option(tmp_path, capsys):
         assert main(["export", "fmu", *extra, "--out", str(out)]) == 2, extra
         assert message in capsys.readouterr().err, extra
     assert not out.exists()
+
+
+HARNESS = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include "fmi2Functions.h"
+#include "ehopt_fmu_config.h"
+
+static void logger(fmi2ComponentEnvironment env, fmi2String name, fmi2Status status,
+                   fmi2String category, fmi2String message, ...)
+{
+    (void) env; (void) name; (void) status; (void) category; (void) message;
+}
+
+/* a whole life cycle through the role macros: steps out and in, a reset, the stroke's end */
+int main(void)
+{
+    fmi2CallbackFunctions cb = {logger, calloc, free, NULL, NULL};
+    fmi2ValueReference ref = VRR_REF, out = VRR_POSITION, kp = VR_KP;
+    fmi2Real value, x = 0.0;
+    int run, k;
+    fmi2Component c;
+    for (run = 0; run < 2; ++run) {
+        c = fmi2Instantiate("asan", fmi2CoSimulation, EHOPT_GUID, "", &cb, 0, 1);
+        if (c == NULL) return 2;
+        if (fmi2SetupExperiment(c, 0, 0.0, 0.0, 0, 0.0) != fmi2OK) return 3;
+        if (fmi2EnterInitializationMode(c) != fmi2OK) return 4;
+        if (fmi2ExitInitializationMode(c) != fmi2OK) return 5;
+        for (k = 0; k < 300; ++k) {
+            value = (k / 100) % 2 ? 0.10 : 0.20;
+            fmi2SetReal(c, &ref, 1, &value);
+            if (fmi2DoStep(c, k * 1e-3, 1e-3, 1) != fmi2OK) return 6;
+            fmi2GetReal(c, &out, 1, &x);
+        }
+        value = 1e3;                      /* a gain that drives the piston into its end */
+        fmi2SetReal(c, &kp, 1, &value);
+        value = 0.35;
+        fmi2SetReal(c, &ref, 1, &value);
+        for (k = 300; k < 2000; ++k) {
+            if (fmi2DoStep(c, k * 1e-3, 1e-3, 1) != fmi2OK) break;
+        }
+        if (k == 2000) return 7;          /* it must stop at the end of the stroke */
+        fmi2Terminate(c);
+        fmi2Reset(c);
+        fmi2FreeInstance(c);
+    }
+    printf("ok %.17g\n", x);
+    return 0;
+}
+"""
+
+
+def test_no_invalid_memory_access_under_sanitizers(fmus, tmp_path):
+    """AddressSanitizer and UBSan on the deployable FMU's sources (the position difference,
+    the range check): a life cycle through the role macros ``VRR_*``."""
+    import subprocess
+    import zipfile
+
+    cc = c_compiler()
+    probe = tmp_path / "probe.c"
+    probe.write_text("int main(void) { return 0; }\n")
+    flags = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
+    if subprocess.run([cc, *flags, str(probe), "-o", str(tmp_path / "probe")]).returncode:
+        pytest.skip("the C compiler has no AddressSanitizer/UBSan runtime")
+    paths, _, _ = fmus
+    src = tmp_path / "src"
+    with zipfile.ZipFile(paths["deployable"]) as zf:
+        for name in zf.namelist():
+            if name.startswith("sources/"):
+                zf.extract(name, src)
+    src = src / "sources"
+    (src / "harness.c").write_text(HARNESS)
+    headers = ROOT / "ehopt" / "export" / "fmi2"
+    exe = tmp_path / "harness"
+    sources = [str(p) for p in sorted(src.glob("*.c"))]
+    cmd = [cc, "-std=c99", "-g", *flags, f"-I{src}", f"-I{headers}", *sources, "-o", str(exe)]
+    subprocess.run([*cmd, "-lm"], check=True, capture_output=True)
+    done = subprocess.run([str(exe)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-3000:])
+    assert done.stdout.startswith("ok") and "ERROR" not in done.stderr
+    x = float(done.stdout.split()[1])
+    assert abs(x - 0.20) < 5e-4  # the last of the steps (out to 200 mm) arrived
