@@ -1,7 +1,11 @@
 """The design leaves the tool: C for the target (the sampled PD law) and FMUs for system simulators.
 
 ``pd``       ``ehopt_pd.h`` / ``ehopt_pd.c``: the sampled PD law, bit-identical to the Python law
-``fmu``      FMI 2.0 FMUs of the plant and of the closed loop (CasADi-generated model equations)
+``fmu``      FMI 2.0 FMUs of the plant and of the closed loop (CasADi-generated model equations);
+             ``fmu_variables`` their variable table and model description, ``fmu_config``
+             the C header the one C core reads
+             (both artefacts of any servo family, its names and units: `Family.c_law`,
+             `Family.rest_state_expr`, `Family.export_text`)
 ``mpc``      the NMPC as a self-contained C folder (one real-time iteration per call);
              ``mpc_settings`` which NMPC (measured-output or full-state) and its settings,
              from a saved study or the defaults; ``mpc_runtime`` builds the folder and

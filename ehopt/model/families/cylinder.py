@@ -309,7 +309,8 @@ EXPORT_TEXT = ExportText(
     plant=(
         "Valve-controlled differential cylinder (critical-centre servovalve with a first-order "
         "spool, single-rod double-acting cylinder with entrained air in the oil, moving mass, "
-        "Coulomb friction with stiction), ehopt's exact model"
+        "Coulomb friction with stiction), ehopt's exact model; positions absolute, 0 at the "
+        "retracted end"
     ),
     position_noun="piston position",
     speed_noun="piston velocity",
