@@ -348,3 +348,21 @@ def test_no_invalid_memory_access_under_sanitizers(fmus, tmp_path):
     assert done.stdout.startswith("ok") and "ERROR" not in done.stderr
     x = float(done.stdout.split()[1])
     assert abs(x - 0.20) < 5e-4  # the last of the steps (out to 200 mm) arrived
+
+
+def test_a_cylinder_with_a_velocity_sensor_gets_its_speed_converter_variables():
+    """The variable table alone (no build): a sampled cylinder loop reading a velocity sensor."""
+    from ehopt.export.fmu_variables import fmu_variables
+    from ehopt.model.implementation import CYLINDER_DEPLOYABLE
+
+    imp = CYLINDER_DEPLOYABLE.with_(
+        speed_source="sensor", speed_bits=12, speed_noise_rms_rad_s=1e-3
+    )
+    reals, integers = fmu_variables("closed-loop", load_preset("cylinder"), 30.0, 0.1, imp)
+    by_name = {v.name: v for v in reals + integers}
+    assert (by_name["speed_range_m_s"].unit, by_name["speed_range_m_s"].start) == ("m/s", 1.0)
+    assert by_name["speed_noise_rms_m_s"].start == 1e-3 and by_name["speed_bits"].start == 12
+    assert by_name["v_measured"].description == (
+        "piston velocity as the controller read it at the last sample"
+    )
+    assert by_name["u"].depends == () and by_name["x"].depends == ("x",)
