@@ -11,7 +11,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "ehopt"
-BASE = {"io", "progress"}  # utilities every layer may use
+BASE = {"io", "progress", "cache"}  # utilities every layer may use
 # subpackage -> the subpackages (and base modules) it may import, down the pipeline
 ALLOWED = {
     "model": {"io"},
