@@ -9,14 +9,17 @@ from ehopt.cli.common import UsageError
 
 NAME = "design"
 DEFAULT_PORT = 8765
-DEFAULT_TUNE_RESULTS = Path("results") / "tune_pd"
+RESULTS = Path("results")  # saved tune results: RESULTS/<study name> by default
 
 DESCRIPTION = (
     "Serve the interactive design page on http://127.0.0.1:PORT/ (this machine only) and open "
-    "it in the browser: sliders and fields for Kp and Kd (log scale), the study's step "
-    "amplitudes [rad] and overrides of Tc [N m], Le [m^3/s/Pa], Kh [Pa], B [N m s/rad] and "
-    "u_max [V]; the exact step responses and u(t) with rise time, overshoot, final error and "
-    "settling time, the zero-overshoot bound and the time-optimal trajectory; the (Kp, Kd) "
+    "it in the browser, for the study's servo family (its preset's): sliders and fields for "
+    "Kp and Kd (log scale), the study's step amplitudes (in the family's display unit: rad "
+    "for the seed's rotary servo, mm for the cylinder) and overrides of the parameters the "
+    "family offers (the rotary servo's Tc, Le, Kh, B, u_max; SI units); the exact step "
+    "responses (and the family's chosen states, such as chamber pressures) and u(t) with "
+    "rise time, overshoot, final error and settling time, the zero-overshoot bound and the "
+    "time-optimal trajectory; the (Kp, Kd) "
     "landscape (click it to move the gains); the root locus and the open-loop Bode with the "
     "margins at a named operating point; 'tune from here' (the tuning NLP warm-started at the "
     "current gains, certified on the exact plant) and 'save' (a study file and the report of "
@@ -37,8 +40,9 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(NAME, help="the interactive design page (local web server)",
                               description=DESCRIPTION, epilog=EPILOG)  # fmt: skip
     p.add_argument("--study", type=Path, default=None, metavar="FILE.toml",
-                   help="tuning study file (default: the built-in study, steps up 1 rad and "
-                        "down 0.65 rad; schema in ehopt.tuning.study_file)")  # fmt: skip
+                   help="tuning study file, any family's (default: the built-in study of the "
+                        "rotary servo, steps up 1 rad and down 0.65 rad; schema in "
+                        "ehopt.tuning.study_file)")  # fmt: skip
     p.add_argument("--port", type=int, default=DEFAULT_PORT, metavar="N",
                    help="TCP port on 127.0.0.1, 0: any free one (default %(default)s)")  # fmt: skip
     p.add_argument("--no-browser", action="store_true",
@@ -50,10 +54,11 @@ def register(subparsers) -> None:
                    help="at start, simulate an N x N log grid of gains twice to build the "
                         "integrators before the first slider move (0: none: a faster start, "
                         "slower first moves; default %(default)s)")  # fmt: skip
-    p.add_argument("--tune-results", type=Path, default=DEFAULT_TUNE_RESULTS, metavar="DIR",
+    p.add_argument("--tune-results", type=Path, default=None, metavar="DIR",
                    help="saved tune_pd results of the same study, for its landscape and NLP "
                         "optimum (used only if its scenarios equal the study's; default "
-                        "%(default)s in the current directory)")  # fmt: skip
+                        f"{RESULTS}/<the study's name> in the current directory, e.g. "
+                        f"{RESULTS / 'tune_pd'})")  # fmt: skip
     p.add_argument("--save-root", type=Path, default=None, metavar="DIR",
                    help="an existing folder: the page's save writes only inside it, into "
                         "the folder named relative to it (default: the current "
@@ -66,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--warm-up {args.warm_up}: must be in 0..20")
     if not 0 <= args.port <= 65535:
         raise UsageError(f"--port {args.port}: must be in 0..65535 (0: any free port)")
-    if args.tune_results.exists() and not args.tune_results.is_dir():
+    given = args.tune_results
+    if given is not None and given.exists() and not given.is_dir():
         raise UsageError(f"--tune-results {args.tune_results}: is not a folder")
     save_root = Path.cwd() if args.save_root is None else args.save_root
     if not save_root.is_dir():
@@ -100,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as err:
         raise UsageError(f"--port {args.port}: cannot listen on 127.0.0.1:{args.port} "
                          f"({err.strerror or err})") from None  # fmt: skip
-    tune_results = args.tune_results if args.tune_results.is_dir() else None
+    tune_results = RESULTS / study.name if args.tune_results is None else args.tune_results
+    tune_results = tune_results if tune_results.is_dir() else None
     session = DesignSession(study, quick=args.quick, tune_results=tune_results)
     print(f"ehopt design: study {study.name} ({study.source}); "
           + (f"saved results {session.saved_source}" if session.saved_source

@@ -7,51 +7,45 @@ raises `FieldError` naming the field, the value as sent and the reason; the page
 shows that message beside the field and keeps its last good state.
 
 Fields (keys as the page sends them): ``kp``, ``kd`` (log sliders), ``amp.<i>``
-(signed step of scenario i [rad]), ``param.<name>`` for the parameters users doubt
-most (`OVERRIDES`: Tc, Le, Kh, B, u_max, SI units), ``op`` (a named operating point)
-and the implementation of the controller (`ehopt.model.implementation`): ``impl.ts``
-(sample time [s], 0 for the analog loop, else one of `TS_CHOICES`, which divide or are
-multiples of the page's 1 ms output step) and ``impl.delay`` (delay [samples]).
+(signed step of scenario i in the family's display unit of its position: rad for the
+rotary servo, mm for the cylinder; `FieldSpec.factor` converts from SI),
+``param.<name>`` for the parameters the family offers (`Family.page_overrides`: the
+rotary servo's Tc, Le, Kh, B, u_max; the cylinder's m, Fc, Kh, Ci, B, air_fraction; SI
+units), ``op`` (one of the family's named operating points) and the implementation of
+the controller (`ehopt.model.implementation`): ``impl.ts`` (sample time [s], 0 for the
+analog loop, else one of `TS_CHOICES`, which divide or are multiples of the page's 1 ms
+output step) and ``impl.delay`` (delay [samples]).
 """
 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+from ehopt.model.family import Family, PageOverride
 from ehopt.model.implementation import MAX_DELAY_SAMPLES, Implementation
-from ehopt.model.params import PHYSICAL_BOUNDS, ParameterError, Params
+from ehopt.model.paramset import ParameterError, ParamSet
+from ehopt.model.presets import family_of
 
 __all__ = [
-    "AMPLITUDE_RANGE",
-    "OVERRIDES",
     "DesignState",
     "FieldError",
     "FieldSpec",
     "TS_CHOICES",
+    "amplitude_field",
     "gain_fields",
     "implementation_fields",
+    "override_field",
     "parse_number",
     "parse_state",
 ]
 
-OVERRIDES = ("Tc", "Le", "Kh", "B", "u_max")
 KP_MIN = 0.05  # below it no loop of Table 1 breaks away from friction within seconds
 KD_SLIDER_MIN = 0.05  # log slider's left end; the number field also takes Kd = 0 (P-control)
-AMPLITUDE_RANGE = (0.01, 3.0)  # |step| [rad, load angle]; 3 rad is ~170 deg at the load
-# u_max has no physical bound in ehopt.model.params: 0.05 V barely opens the valve past the
-# breakaway drive, 10 V is the operational amplifier's output range.
-U_MAX_RANGE = (0.05, 10.0)
 # sample times [s]: each divides the 1 ms output step or is a whole multiple of it
 TS_CHOICES = (0.0, 1e-4, 2e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2)
-_SLIDER = {  # parameter -> (slider min, slider max, scale); the number field takes the full range
-    "Tc": (0.0, 1.0, "lin"),
-    "Le": (1e-12, 1e-9, "log"),
-    "Kh": (1e8, 3e9, "log"),
-    "B": (0.0, 0.05, "lin"),
-    "u_max": (0.1, 5.0, "lin"),
-}
 
 
 class FieldError(ValueError):
@@ -85,6 +79,8 @@ class FieldSpec:
     value : initial value
     help : one line shown on hover
     choices : the only values allowed (the slider steps through them), or empty
+    factor : shown = SI * factor (the numbers above are shown values: a cylinder's step
+        in mm, factor 1e3)
     """
 
     key: str
@@ -98,6 +94,7 @@ class FieldSpec:
     value: float
     help: str = ""
     choices: tuple[float, ...] = ()
+    factor: float = 1.0
 
     def to_dict(self) -> dict:
         d = {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -112,8 +109,9 @@ class DesignState:
     Attributes
     ----------
     kp, kd : gains [1]
-    amplitudes : signed step per scenario [rad], in the study's order
-    overrides : ``{name: value}`` of `OVERRIDES` that differ from the study [SI]
+    amplitudes : signed step per scenario [the family's position unit, SI], in the study's
+        order
+    overrides : ``{name: value}`` of the page's overrides that differ from the study [SI]
     op : name of the operating point of the linear analysis
     ts : sample time of the controller [s], 0 for the analog loop
     delay : computation delay [samples] (sampled only)
@@ -167,33 +165,62 @@ def parse_number(field: str, label: str, raw: object, lo: float, hi: float) -> f
     return value
 
 
-def gain_fields(kp: float, kd: float, kp_max: float, kd_max: float) -> tuple[FieldSpec, ...]:
-    """The Kp and Kd fields (log sliders) starting at ``kp``, ``kd``."""
+def gain_fields(
+    kp: float, kd: float, kp_max: float, kd_max: float, family: Family
+) -> tuple[FieldSpec, ...]:
+    """The Kp and Kd fields (log sliders) starting at ``kp``, ``kd``; help in the family's names."""
+    pos, speed = family.position, family.speed
+    law = (f"u = Ka*(Kp*{pos.gain}*(ref - {pos.quantity.name}) - "
+           f"Kd*{speed.gain}*{speed.quantity.name})")  # fmt: skip
     return (
         FieldSpec("kp", "Kp", "1", KP_MIN, kp_max, KP_MIN, kp_max, "log", kp,
-                  "position gain: u = Ka*(Kp*e1 + Kd*e2), e1 = Ks*(ref - theta/n)"),
+                  f"position gain: {law}"),
         FieldSpec("kd", "Kd", "1", 0.0, kd_max, KD_SLIDER_MIN, kd_max, "log", kd,
-                  "velocity-feedback gain (e2 = -Kt*omega); 0 is P-control"),
+                  f"velocity-feedback gain ({law}); 0 is P-control"),
     )  # fmt: skip
 
 
-def amplitude_field(i: int, name: str, amplitude: float) -> FieldSpec:
-    lo, hi = AMPLITUDE_RANGE
+def amplitude_range(params: ParamSet) -> tuple[float, float, float]:
+    """``(least |A|, lowest A, highest A)`` of a step the page accepts [position unit, SI]:
+    `Family.page_amplitude`, and inside the family's position range from its origin."""
+    family = family_of(params)
+    least, largest = family.page_amplitude
+    low, high = -largest, largest
+    span = family.limits(params).position
+    if span is not None:
+        origin = float(family.reference_origin(params))
+        low, high = max(low, span[0] - origin), min(high, span[1] - origin)
+    return least, low, high
+
+
+def amplitude_field(i: int, name: str, amplitude: float, params: ParamSet) -> FieldSpec:
+    """The signed step of scenario ``i``, in the display unit of the family's position."""
+    q = family_of(params).position.quantity
+    f = q.display_factor
+    least, low, high = amplitude_range(params)
     return FieldSpec(
-        f"amp.{i}", f"step {name}", "rad", -hi, hi, -hi, hi, "lin", amplitude,
-        f"signed load-angle step of scenario {name!r} from rest, {lo:g} <= |A| <= {hi:g} rad",
+        f"amp.{i}", f"step {name}", q.shown_unit, f * low, f * high, f * low, f * high, "lin",
+        f * amplitude,
+        f"signed step of the {q.description} of scenario {name!r} from rest, "
+        f"{f * least:g} <= |A| <= {f * max(-low, high):g} {q.shown_unit}",
+        factor=f,
     )  # fmt: skip
 
 
-def override_field(name: str, value: float, params: Params) -> FieldSpec:
-    lo, hi = U_MAX_RANGE if name == "u_max" else PHYSICAL_BOUNDS[name]
-    if name == "Tc":
-        hi = min(hi, params.Vm * params.Ps)  # the motor cannot exceed its largest torque
-    s_lo, s_hi, scale = _SLIDER[name]
+def override_field(ov: PageOverride, value: float, params: ParamSet) -> FieldSpec:
+    """The field of a parameter override (`PageOverride`) starting at ``value`` [SI]."""
+    table = type(params)
+    lo, hi = ov.bounds if ov.bounds is not None else table.PHYSICAL_BOUNDS[ov.name]
+    if ov.cap is not None:
+        hi = min(hi, ov.cap(params))
+    s_lo, s_hi = ov.slider if ov.slider is not None else (lo, hi)
     s_lo, s_hi = max(s_lo, lo), min(max(s_hi, value), hi)
+    if ov.scale == "log" and s_lo <= 0:
+        raise ValueError(f"override {ov.name!r}: a log slider needs a positive left end, "
+                         f"got {s_lo:g}")  # fmt: skip
     return FieldSpec(
-        f"param.{name}", name, Params.unit(name), lo, hi, s_lo, s_hi, scale, value,
-        Params.description(name),
+        f"param.{ov.name}", ov.name, table.unit(ov.name), lo, hi, s_lo, s_hi, ov.scale, value,
+        table.description(ov.name),
     )  # fmt: skip
 
 
@@ -239,7 +266,7 @@ def parse_state(
     raw: object,
     fields: Mapping[str, FieldSpec],
     n_scenarios: int,
-    base: Params,
+    base: ParamSet,
     op_names: tuple[str, ...],
 ) -> DesignState:
     """Validate the page's state.
@@ -247,15 +274,17 @@ def parse_state(
     Parameters
     ----------
     raw : the request body: ``{"kp", "kd", "amplitudes": [...], "params": {...}, "op",
-        "impl": {"ts", "delay"}}`` (``impl`` optional: the analog loop)
-    fields : the page's `FieldSpec` by key (ranges)
+        "impl": {"ts", "delay"}}`` (``impl`` optional: the analog loop); the amplitudes
+        as the fields show them (their `FieldSpec.factor` times SI)
+    fields : the page's `FieldSpec` by key (ranges; the ``param.<name>`` keys are the
+        overrides the page offers)
     n_scenarios : number of step scenarios of the study
-    base : the study's parameters (the overrides apply on top, checked by `Params`)
+    base : the study's parameters (the overrides apply on top, checked by its table)
     op_names : the named operating points
 
     Returns
     -------
-    DesignState
+    DesignState (amplitudes in SI)
 
     Raises
     ------
@@ -276,25 +305,26 @@ def parse_state(
             "amplitudes", amps_raw, f"amplitudes must be a list of {n_scenarios} numbers"
         )
     amps = []
+    least = family_of(base).page_amplitude[0]
     for i, a in enumerate(amps_raw):
         f = fields[f"amp.{i}"]
         value = parse_number(f.key, f.label, a, f.lo, f.hi)
-        if abs(value) < AMPLITUDE_RANGE[0]:
-            raise FieldError(
-                f.key, a, f"{f.label} = {value:g} rad: |A| must be >= {AMPLITUDE_RANGE[0]:g} rad"
-            )
-        amps.append(value)
+        if abs(value) < least * f.factor:
+            raise FieldError(f.key, a, f"{f.label} = {value:g} {f.unit}: |A| must be >= "
+                             f"{least * f.factor:g} {f.unit}")  # fmt: skip
+        amps.append(value if f.factor == 1.0 else value / f.factor)
     params_raw = _pick(raw, "params")
     if not isinstance(params_raw, Mapping):
         raise FieldError("params", params_raw, "params must be an object {name: value}")
-    extra = sorted(set(params_raw) - set(OVERRIDES))
+    names = tuple(k.removeprefix("param.") for k in fields if k.startswith("param."))
+    extra = sorted(set(params_raw) - set(names))
     if extra:
         raise FieldError(
             f"param.{extra[0]}", params_raw[extra[0]],
-            f"parameter {extra[0]!r} cannot be set here; the page overrides {', '.join(OVERRIDES)}",
+            f"parameter {extra[0]!r} cannot be set here; the page overrides {', '.join(names)}",
         )  # fmt: skip
     overrides = {}
-    for name in OVERRIDES:
+    for name in names:
         f = fields[f"param.{name}"]
         value = parse_number(f.key, name, _pick(params_raw, name) if name in params_raw else
                              getattr(base, name), f.lo, f.hi)  # fmt: skip
@@ -304,9 +334,10 @@ def parse_state(
         try:
             base.with_(**overrides)
         except ParameterError as err:
-            name = next(iter(overrides))
-            if "u_max" in overrides and "beta" in str(err):
-                name = "u_max"
+            # the override the table's message names (u_max in "beta ... below u_max"), else
+            # the first one
+            named = [n for n in overrides if re.search(rf"\b{re.escape(n)}\b", str(err))]
+            name = named[0] if named else next(iter(overrides))
             raise FieldError(f"param.{name}", overrides[name], str(err)) from None
     op = _pick(raw, "op")
     if op not in op_names:

@@ -27,20 +27,23 @@ import threading
 import tomllib
 from pathlib import Path
 
+import control as ct
 import numpy as np
+from matplotlib.figure import Figure
 
 from ehopt.design import views
 from ehopt.design.inputs import DesignState, FieldError
 from ehopt.io import write_results
-from ehopt.linear.analysis import gain_locus
-from ehopt.linear.linearization import margins_of
+from ehopt.linear.linearization import LinearPlant
+from ehopt.linear.loop import OperatingLoop, operating_margins
 from ehopt.linear.plots import open_loop_bode_figure, root_locus_figure
 from ehopt.report.builders import build_report
 from ehopt.report.document import write_report
+from ehopt.sim.plots import new_figure, styled
 from ehopt.tuning.plots import control_figure, response_figure
 from ehopt.tuning.study_file import StudyError, parse_study
 
-__all__ = ["check_folder", "save_design", "study_toml", "toml_text"]
+__all__ = ["check_folder", "loop_bode_figure", "save_design", "study_toml", "toml_text"]
 
 LIMIT_WAIT_S = 120.0  # a save waits this long for a time-optimal solve still running
 _BARE = re.compile(r"[A-Za-z0-9_-]+")
@@ -211,10 +214,10 @@ def save_design(session, state: DesignState, folder: object, *, root: Path) -> d
     limits = [session.limit(sc, wait=LIMIT_WAIT_S) if study.time_optimal else None
               for sc in scenarios]  # fmt: skip
     params = session.params(state)
-    plant = session.plant(params, state.op)
-    margins = margins_of(plant, state.kp, state.kd)
-    locus = gain_locus(plant, "kp", state.kd,
-                       np.unique(np.r_[np.geomspace(0.01, 1000.0, 240), state.kp]))  # fmt: skip
+    plant = session.plant(params, state.op)  # FieldError "op" if it does not trim
+    margins = operating_margins(params, state.kp, state.kd, state.op)
+    gains = np.unique(np.r_[np.geomspace(0.01, 1000.0, 240), state.kp])
+    locus = views.loop_locus(plant, state.kd, gains)
     o = study.options
     tol = {
         "overshoot_pct": o.certify_overshoot_pct,
@@ -265,8 +268,8 @@ def save_design(session, state: DesignState, folder: object, *, root: Path) -> d
         "overrides": dict(state.overrides),
         "operating_point": {
             "name": state.op,
-            "description": plant.describe(),
-            "notes": list(plant.kinks),
+            "description": f"{plant.description}; {plant.regime}",
+            "notes": list(plant.notes),
         },
         "params": params.to_dict(),
         "params_table": params.table(),
@@ -280,13 +283,20 @@ def save_design(session, state: DesignState, folder: object, *, root: Path) -> d
     design = {"label": "design", "kp": state.kp, "kd": state.kd, "success": True, "runs": runs}
     sc_rows = [{"name": sc.name, "amplitude": sc.amplitude} for sc in scenarios]
     lim_res = [lim["result"] if lim and lim["status"] == "ready" else None for lim in limits]
+    family = session.family
     figures = {
-        "step_responses": response_figure(sc_rows, [design], lim_res),
+        "step_responses": response_figure(
+            sc_rows, [design], lim_res, family, float(family.reference_origin(params))
+        ),  # fmt: skip
         "control_signals": control_figure(sc_rows, [design], lim_res),
         "root_locus": root_locus_figure(locus, state.kp),
     }
-    if not (plant.valve_slope == 0 or plant.friction == "stuck"):
-        figures["bode_open_loop"] = open_loop_bode_figure(plant, margins, views.BODE_W)
+    if not plant.loop_open:
+        figures["bode_open_loop"] = (
+            open_loop_bode_figure(plant.plant, margins, views.BODE_W)  # the rotary servo's own
+            if isinstance(plant.plant, LinearPlant)
+            else loop_bode_figure(plant, margins, views.BODE_W, family)
+        )
     with _lock:
         out = write_results(path, summary, figures, files={"study.toml": text}, study="design")
         write_report(build_report(out), out)
@@ -295,3 +305,50 @@ def save_design(session, state: DesignState, folder: object, *, root: Path) -> d
         "files": sorted(p.name for p in out.iterdir()),
         "verdict": verdict,
     }
+
+
+def loop_bode_figure(loop: OperatingLoop, margins, w: np.ndarray, family) -> Figure:
+    """Bode of the plant u -> position [display unit/V] and of the loop L at the valve input
+    at a family's operating point, the margins marked (`open_loop_bode_figure`'s layout).
+
+    Parameters
+    ----------
+    loop : the loop at the operating point; margins : its `operating_margins` (``kp``,
+        ``kd``, crossovers and margins); w : (m,) frequencies [rad/s]; family : the servo
+        family (the position's name and display unit)
+    """
+    q = family.position.quantity
+    fig, axes = new_figure(2, 1, size=(7.2, 6.0))
+    ax_m, ax_p = axes[0, 0], axes[1, 0]
+    kp, kd = margins.kp, margins.kd
+    curves = (
+        (ct.ss(loop.A, loop.b, q.display_factor * loop.C, 0.0),
+         f"plant u → {q.name} [{q.shown_unit}/V]"),
+        (ct.ss(loop.A, loop.b, loop.feedback(kp, kd), 0.0),
+         f"loop L at valve input (Kp = {kp:g}, Kd = {kd:g})"),
+    )  # fmt: skip
+    with styled():
+        for sys, label in curves:
+            h = np.asarray(ct.frequency_response(sys, w).complex).ravel()
+            ax_m.semilogx(w, 20 * np.log10(np.abs(h)), label=label)
+            ax_p.semilogx(w, np.degrees(np.unwrap(np.angle(h))), label=label)
+        ax_m.axhline(0, color="grey", lw=0.8)
+        ax_p.axhline(-180, color="grey", lw=0.8)
+        if np.isfinite(margins.gain_crossover_rad_s):
+            ax_p.axvline(margins.gain_crossover_rad_s, color="C1", ls=":", lw=1)
+            ax_p.annotate(f"PM = {margins.phase_margin_deg:.1f}°\n@ "
+                          f"{margins.gain_crossover_rad_s:.3g} rad/s",
+                          (margins.gain_crossover_rad_s, -180 + margins.phase_margin_deg),
+                          fontsize=8, xytext=(5, 5), textcoords="offset points")  # fmt: skip
+        if np.isfinite(margins.phase_crossover_rad_s):
+            ax_m.axvline(margins.phase_crossover_rad_s, color="C1", ls=":", lw=1)
+            ax_m.annotate(f"GM = {margins.gain_margin_db:.1f} dB\n@ "
+                          f"{margins.phase_crossover_rad_s:.3g} rad/s",
+                          (margins.phase_crossover_rad_s, -margins.gain_margin_db),
+                          fontsize=8, xytext=(5, -25), textcoords="offset points")  # fmt: skip
+        ax_m.set_ylabel("magnitude [dB]")
+        ax_p.set_ylabel("phase [deg]")
+        ax_p.set_xlabel("frequency ω [rad/s]")
+        ax_m.legend(loc="lower left")
+        fig.suptitle(f"Open loop at {loop.description};\n{loop.regime}", fontsize=10)
+    return fig

@@ -26,7 +26,6 @@ from pathlib import Path
 
 from ehopt.design import views
 from ehopt.design.inputs import (
-    OVERRIDES,
     DesignState,
     FieldError,
     FieldSpec,
@@ -36,11 +35,14 @@ from ehopt.design.inputs import (
     override_field,
     parse_state,
 )
-from ehopt.limit.time_optimal import OptimalControlError, time_optimal_step
-from ehopt.linear.linearization import LinearPlant, linearize
-from ehopt.linear.operating_points import TrimError, load_operating_points
-from ehopt.model.params import Params
+from ehopt.limit.dispatch import rise_limit
+from ehopt.limit.time_optimal import OptimalControlError
+from ehopt.linear.loop import OperatingLoop, operating_loop, operating_points
+from ehopt.linear.operating_points import TrimError
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.progress import Progress
+from ehopt.sim.hybrid import SimulationError
 from ehopt.tuning.gains import Scenario
 from ehopt.tuning.landscape import LANDSCAPE_KD, LANDSCAPE_KP, LANDSCAPE_N
 from ehopt.tuning.study import tune_and_certify, tune_options
@@ -229,8 +231,9 @@ class DesignSession:
         # the linear analysis runs on the study's nominal parameters (region: its centre)
         region_names = () if study.region is None else study.region.names
         centre = {n: self.specs[0].changes[n] for n in region_names}
-        self.nominal: Params = base.with_(**centre) if centre else base
-        self.ops = load_operating_points()
+        self.nominal: ParamSet = base.with_(**centre) if centre else base
+        self.family = family_of(self.nominal)
+        self.ops = operating_points(self.nominal)  # {name: description}, the first: default
         self.op_names = tuple(self.ops)
         o = study.options
         kp0 = min(max(o.kp_initial, 0.05), o.kp_max)
@@ -240,13 +243,15 @@ class DesignSession:
             kp0, kd0 = (float(f"{self.saved['pd'][k]:.6g}") for k in ("kp", "kd"))
         else:
             kd0 = o.kd_initial
-        fields: list[FieldSpec] = list(gain_fields(kp0, kd0, o.kp_max, o.kd_max))
-        fields += [amplitude_field(i, s.name, s.amplitude) for i, s in enumerate(self.specs)]
-        fields += [override_field(n, getattr(self.nominal, n), self.nominal) for n in OVERRIDES]
+        fields: list[FieldSpec] = list(gain_fields(kp0, kd0, o.kp_max, o.kd_max, self.family))
+        fields += [amplitude_field(i, s.name, s.amplitude, self.nominal)
+                   for i, s in enumerate(self.specs)]  # fmt: skip
+        fields += [override_field(ov, getattr(self.nominal, ov.name), self.nominal)
+                   for ov in self.family.overrides()]  # fmt: skip
         fields += implementation_fields()
         self.fields = {f.key: f for f in fields}
         self.worker = Worker()
-        self._plants: OrderedDict[tuple, LinearPlant | str] = OrderedDict()
+        self._plants: OrderedDict[tuple, OperatingLoop | str] = OrderedDict()
         self._plants_lock = threading.Lock()
         self._tune_lock = threading.Lock()
         self._jobs: dict[int, TuneJob] = {}
@@ -263,9 +268,9 @@ class DesignSession:
         return DesignState(
             f["kp"].value,
             f["kd"].value,
-            tuple(f[f"amp.{i}"].value for i in range(len(self.specs))),
+            tuple(s.amplitude for s in self.specs),  # SI (the fields show them scaled)
             (),
-            "rest",
+            self.op_names[0],
         )
 
     def scenarios(self, state: DesignState) -> tuple[Scenario, ...]:
@@ -276,7 +281,7 @@ class DesignSession:
             for s, a, p in zip(self.specs, state.amplitudes, self.scenario_params, strict=True)
         )
 
-    def params(self, state: DesignState) -> Params:
+    def params(self, state: DesignState) -> ParamSet:
         """The nominal parameters with the page's overrides (linear analysis)."""
         ov = dict(state.overrides)
         return self.nominal.with_(**ov) if ov else self.nominal
@@ -316,6 +321,23 @@ class DesignSession:
             }
         return out
 
+    def family_view(self) -> dict:
+        """The family as the page shows it: names, display units and factors (SI -> shown)."""
+        f = self.family
+
+        def quantity(q) -> dict:
+            return {"name": q.name, "unit": q.shown_unit, "factor": q.display_factor,
+                    "description": q.description}  # fmt: skip
+
+        return {
+            "name": f.name,
+            "title": f.title,
+            "origin": float(f.reference_origin(self.nominal)),
+            "position": quantity(f.position.quantity),
+            "speed": quantity(f.speed.quantity),
+            "states": [quantity(f.states[i]) for i in f.page_states],
+        }
+
     def config(self) -> dict:
         """What the page needs to build itself."""
         o = self.study.options
@@ -330,9 +352,8 @@ class DesignSession:
                 {"name": s.name, "amplitude": s.amplitude, "t_final": s.t_final} for s in self.specs
             ],
             "fields": [f.to_dict() for f in self.fields.values()],
-            "operating_points": [
-                {"name": n, "description": s.description} for n, s in self.ops.items()
-            ],
+            "family": self.family_view(),
+            "operating_points": [{"name": n, "description": d} for n, d in self.ops.items()],
             "state": self.initial_state().to_dict(),
             "markers": self.markers(),
             "tolerances": {
@@ -344,11 +365,10 @@ class DesignSession:
         }
 
     # ------------------------------------------------------------------ step responses
-    def _limit_job(self, params: Params, amplitude: float) -> Callable[[], dict]:
+    def _limit_job(self, params: ParamSet, amplitude: float) -> Callable[[], dict]:
         def job() -> dict:
             try:
-                res = time_optimal_step(params, amplitude, quick=self.quick,
-                                        raise_on_failure=False)  # fmt: skip
+                res = rise_limit(params, amplitude, quick=self.quick, raise_on_failure=False)
             except (OptimalControlError, ValueError, RuntimeError) as err:
                 return {"status": "failed", "message": str(err)}
             if not res.success:
@@ -388,14 +408,14 @@ class DesignSession:
         }
 
     # ------------------------------------------------------------------ linear analysis
-    def plant(self, params: Params, op: str) -> LinearPlant:
-        """The plant linearised at a named operating point (cached); FieldError if untrimmable."""
+    def plant(self, params: ParamSet, op: str) -> OperatingLoop:
+        """The loop linearised at a named operating point (cached); FieldError if untrimmable."""
         key = (params, op)
         with self._plants_lock:
             got = self._plants.get(key)
         if got is None:
             try:
-                got = linearize(params, self.ops[op])
+                got = operating_loop(params, op)
             except (TrimError, ValueError) as err:
                 got = str(err)
             with self._plants_lock:
@@ -450,9 +470,10 @@ class DesignSession:
 
         n = LANDSCAPE_N[self.quick]
         t0 = time.perf_counter()
-        out = views.landscape_grid(
-            scenarios, np.geomspace(*LANDSCAPE_KP, n), np.geomspace(*LANDSCAPE_KD, n), tol
-        )
+        o = self.study.options  # the tuning study's own grid (`ehopt.tuning.landscape`)
+        kp = np.geomspace(LANDSCAPE_KP[0] * o.kp_max / 100, o.kp_max, n)
+        kd = np.geomspace(LANDSCAPE_KD[0] * o.kd_max / 100, o.kd_max, n)
+        out = views.landscape_grid(scenarios, kp, kd, tol)
         wall = time.perf_counter() - t0
         return {"status": "ready", "source": f"computed here ({n} x {n}, {wall:.1f} s)", **out}
 
@@ -534,8 +555,14 @@ class DesignSession:
         kp_f, kd_f = self.fields["kp"], self.fields["kd"]
         if sweep < 1:
             return time.perf_counter() - t0
-        for kp in np.geomspace(max(kp_f.slider_lo, 1.0), kp_f.slider_hi, sweep):
-            for kd in np.geomspace(max(kd_f.slider_lo, 0.5), kd_f.slider_hi, sweep):
+        # over the landscape's part of the sliders (Kp >= 1, Kd >= 0.5 at bounds of 100)
+        kp_lo = max(kp_f.slider_lo, LANDSCAPE_KP[0] * kp_f.hi / 100)
+        kd_lo = max(kd_f.slider_lo, LANDSCAPE_KD[0] * kd_f.hi / 100)
+        for kp in np.geomspace(kp_lo, kp_f.slider_hi, sweep):
+            for kd in np.geomspace(kd_lo, kd_f.slider_hi, sweep):
                 for _ in range(2):
-                    views.step_runs(self.scenarios(state), float(kp), float(kd))
+                    try:
+                        views.step_runs(self.scenarios(state), float(kp), float(kd))
+                    except SimulationError:  # an unstable loop leaving the stroke: built anyway
+                        break
         return time.perf_counter() - t0

@@ -5,17 +5,23 @@ JSON-able dict of arrays and numbers; nothing here holds state or caches (see
 `ehopt.design.session`). Methods:
 
 - step responses: `ehopt.sim.closed_loop.simulate` on the exact plant (stick/slip
-  friction, hard saturation, deadband), one per scenario, metrics by
-  `SimResult.step_metrics` (10-90 % rise, overshoot and final error in % of the step,
-  2 % settling), exactly what ``ehopt simulate`` prints;
-- the zero-overshoot bound is the target ``A`` itself (no overshoot: the load angle stays
-  on the start side of it); the time-optimal trajectory is the minimum-rise-time OCP of
-  `ehopt.limit.time_optimal` resampled on the response grid (held after its arrival);
-- root locus over Kp at the current Kd (`ehopt.linear.analysis.gain_locus`) with the
-  current closed-loop poles, and the open-loop Bode of the loop broken at the valve input
-  (`ehopt.linear.linearization.loop_transfer`) with its gain and phase margins;
+  friction, hard saturation, deadband; the family's own exact integrator: CVODES with
+  events for the rotary servo, the compiled event-driven run for the cylinder), one per
+  scenario, metrics by `SimResult.step_metrics` (10-90 % rise, overshoot and final error
+  in % of the step, 2 % settling), exactly what ``ehopt simulate`` prints. The series
+  are in the family's display units (`Quantity.display_factor`: rad for the rotary
+  servo's load angle, mm and bar for the cylinder), the position under its own name
+  (``theta_load``, ``x``), the states `Family.page_states` beside it;
+- the zero-overshoot bound is the target ``origin + A`` itself (no overshoot: the
+  position stays on the start side of it); the time-optimal trajectory is the
+  minimum-rise-time OCP of `ehopt.limit.dispatch.rise_limit` (the family's own solver or
+  the generic one) resampled on the response grid (held after its arrival);
+- root locus over Kp at the current Kd with the current closed-loop poles, and the
+  open-loop Bode of the loop broken at the valve input with its gain and phase margins,
+  on `ehopt.linear.loop.OperatingLoop` (the family's named operating point);
 - the landscape: the worst exact rise time over the scenarios on a log (Kp, Kd) grid,
-  blank where any scenario overshoots beyond the tolerance or never rises.
+  blank where any scenario overshoots beyond the tolerance, never rises or leaves the
+  family's position range.
 """
 
 from __future__ import annotations
@@ -27,16 +33,18 @@ from collections.abc import Sequence
 import control as ct
 import numpy as np
 
-from ehopt.linear.analysis import Locus, gain_locus
-from ehopt.linear.linearization import LinearPlant, closed_loop, loop_transfer
+from ehopt.linear.analysis import Locus
+from ehopt.linear.loop import OperatingLoop
+from ehopt.model.presets import family_of
 from ehopt.model.references import step
-from ehopt.sim.closed_loop import SimResult, simulate
+from ehopt.sim.closed_loop import SimResult, SimulationError, simulate
 from ehopt.tuning.gains import Scenario
 
 __all__ = [
     "DT",
     "kp_locus",
     "landscape_grid",
+    "loop_locus",
     "limit_on_grid",
     "packed",
     "unpacked",
@@ -92,16 +100,17 @@ def step_runs(
     ]
 
 
-def limit_on_grid(limit, t: np.ndarray) -> dict:
-    """A `TimeOptimalResult` on the grid ``t``: load angle interpolated, drive held.
+def limit_on_grid(limit, t: np.ndarray, name: str = "theta_load", factor: float = 1.0) -> dict:
+    """A time-optimal result on the grid ``t``: position interpolated, drive held.
 
-    After its arrival time the trajectory holds the final angle at the hold drive.
+    After its arrival time the trajectory holds the final position at the hold drive.
+    ``name`` is the key of the position series, ``factor`` its display factor.
     """
     theta = np.interp(t, limit.t, limit.theta_load)  # held at the last node after t_end
     k = np.searchsorted(limit.t, t, side="right") - 1
     u = np.where(k < len(limit.u), limit.u[np.clip(k, 0, len(limit.u) - 1)], limit.u_hold)
     return {
-        "theta_load": packed(theta),
+        name: packed(theta if factor == 1.0 else factor * theta),
         "u": packed(u),
         "rise_time_s": _num(limit.rise_time_s),
         "arrival_time_s": _num(limit.arrival_time_s),
@@ -111,15 +120,20 @@ def limit_on_grid(limit, t: np.ndarray) -> dict:
 def step_view(
     scenarios: Sequence[Scenario], runs: Sequence[SimResult], limits: Sequence[dict | None]
 ) -> list[dict]:
-    """Per scenario: time grid, exact load angle and drive, metrics, bound and the limit.
+    """Per scenario: time grid, exact position, drive and page states, metrics, bound, limit.
 
-    The series (``t``, ``theta_load``, ``u`` and the limit's) are `packed` float32.
+    The series (``t``, the position under the family's name, ``u``, ``states`` and the
+    limit's) are `packed` float32, in the family's display units; ``bound`` too.
 
-    ``limits`` holds per scenario ``{"status": "ready", "result": TimeOptimalResult}``,
+    ``limits`` holds per scenario ``{"status": "ready", "result": <time-optimal result>}``,
     ``{"status": "failed", "message": ...}``, ``{"status": "pending"}`` or None (off).
     """
     out = []
     for sc, r, lim in zip(scenarios, runs, limits, strict=True):
+        family = family_of(sc.params)
+        q = family.position.quantity
+        f = q.display_factor
+        origin = float(family.reference_origin(sc.params))
         m = r.step_metrics().to_dict()
         block = {
             "name": sc.name,
@@ -127,19 +141,24 @@ def step_view(
             "t_final": sc.t_final,
             "n": len(r.t),
             "t": packed(r.t),
-            "theta_load": packed(r.theta_load),
+            q.name: packed(r.theta_load if f == 1.0 else f * r.theta_load),
             "u": packed(r.u),
-            "u_max": sc.params.u_max,
-            "bound": sc.amplitude,
+            "u_max": getattr(sc.params, family.saturation),
+            "bound": f * (origin + sc.amplitude) if origin or f != 1.0 else sc.amplitude,
             "metrics": m,
             "friction_events": len(r.events),
             "limit": {"status": "off"},
         }
+        if family.page_states:
+            block["states"] = {
+                family.states[i].name: packed(family.states[i].display_factor * r.x[:, i])
+                for i in family.page_states
+            }
         if lim is not None:
             block["limit"] = {"status": lim["status"], "message": lim.get("message")}
             if lim["status"] == "ready":
                 res = lim["result"]
-                block["limit"] |= limit_on_grid(res, r.t)
+                block["limit"] |= limit_on_grid(res, r.t, q.name, f)
                 rise = m["rise_time_s"]
                 block["ratio_to_limit"] = None if rise is None else rise / res.rise_time_s
         out.append(block)
@@ -162,13 +181,25 @@ def _complex(values) -> list[list[float | None]]:
     return [_arr(values.real), _arr(values.imag)]
 
 
-def kp_locus(plant: LinearPlant, kd: float, kp_range: tuple[float, float]) -> Locus:
+def kp_locus(loop: OperatingLoop, kd: float, kp_range: tuple[float, float]) -> Locus:
     """Closed-loop poles over Kp on ``kp_range`` (240 log-spaced gains) at a fixed Kd."""
-    return gain_locus(plant, "kp", kd, np.geomspace(*kp_range, 240))
+    return loop_locus(loop, kd, np.geomspace(*kp_range, 240))
+
+
+def loop_locus(loop: OperatingLoop, kd: float, gains: np.ndarray) -> Locus:
+    """Root locus over Kp (Kd fixed) of the loop: ``1 + kp L0(s) = 0`` with the velocity
+    loop closed inside ``L0`` (`ehopt.linear.analysis.locus_system`, on any family's loop)."""
+    gains = np.asarray(gains, dtype=float)
+    if gains.ndim != 1 or gains.size == 0 or np.any(gains < 0) or not np.all(np.isfinite(gains)):
+        raise ValueError(f"gains must be a non-empty 1-D array of numbers >= 0, got {gains}")
+    L0 = ct.ss(loop.A - loop.b @ loop.feedback(0.0, kd), loop.b, loop.feedback(1.0, 0.0), 0.0,
+               name="L0_kp")  # fmt: skip
+    data = ct.root_locus_map(L0, gains)
+    return Locus("kp", float(kd), gains, np.asarray(data.loci), L0.poles(), L0.zeros())
 
 
 def linear_view(
-    plant: LinearPlant,
+    loop: OperatingLoop,
     kp: float,
     kd: float,
     kp_range: tuple[float, float],
@@ -178,22 +209,22 @@ def linear_view(
 
     Parameters
     ----------
-    plant : the plant linearised at the chosen operating point
+    loop : the loop linearised at the chosen operating point
     kp, kd : current gains
     kp_range : (lo, hi) of the locus gains
-    locus : `kp_locus` of this plant and Kd, if cached (it does not depend on Kp)
+    locus : `kp_locus` of this loop and Kd, if cached (it does not depend on Kp)
     """
     if locus is None:
-        locus = kp_locus(plant, kd, kp_range)
+        locus = kp_locus(loop, kd, kp_range)
     branches = [_complex(locus.loci[:, j]) for j in range(locus.loci.shape[1])]
-    L = loop_transfer(plant, kp, kd)
+    K = loop.feedback(kp, kd)
+    L = ct.ss(loop.A, loop.b, K, 0.0, name="L")
     # the margins as `ehopt.linear.linearization.margins_of` has them (same python-control
     # call), without its closed-loop bandwidth, which costs more than all the rest here
     gm, pm, _, wpc, wgc, _ = ct.stability_margins(L)
-    poles = np.linalg.eigvals(closed_loop(plant, kp, kd).A)
-    loop_open = plant.valve_slope == 0 or plant.friction == "stuck"
+    poles = np.linalg.eigvals(loop.A - loop.b @ K)
     bode = None
-    if not loop_open:
+    if not loop.loop_open:
         h = np.asarray(ct.frequency_response(L, BODE_W).complex).ravel()
         bode = {
             "w": _arr(BODE_W),
@@ -202,10 +233,10 @@ def linear_view(
         }
     pts = np.concatenate([locus.loci.ravel(), locus.open_loop_poles, poles])
     return {
-        "operating_point": plant.op.spec.describe(),
-        "regime": plant.op.regime.describe(),
-        "notes": list(plant.kinks),
-        "loop_open": loop_open,
+        "operating_point": loop.description,
+        "regime": loop.regime,
+        "notes": list(loop.notes),
+        "loop_open": loop.loop_open,
         "margins": {
             "gain_margin_db": _num(20 * math.log10(gm)) if gm > 0 else None,
             "phase_margin_deg": _num(pm),
@@ -240,7 +271,11 @@ def landscape_grid(
         for j, p in enumerate(kp):
             worst_r, worst_o = 0.0, 0.0
             for sc in scenarios:
-                m = simulate(sc.params, p, d, step(sc.amplitude), sc.t_final).step_metrics()
+                try:
+                    m = simulate(sc.params, p, d, step(sc.amplitude), sc.t_final).step_metrics()
+                except SimulationError:  # an unstable loop leaving the stroke: no design
+                    worst_r, worst_o = math.inf, math.inf
+                    break
                 worst_r = max(worst_r, m.rise_time_s if m.rose else math.inf)
                 worst_o = max(worst_o, m.overshoot_pct)
             rise[i, j], over[i, j] = worst_r, worst_o

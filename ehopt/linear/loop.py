@@ -11,23 +11,35 @@ CasADi AD of the family's exact model on its scaled states).
 
 The loop is ``L(s) = K (sI - A)^-1 b`` with ``K = kp ka + kd kb``: the paper's law is
 linear in the gains, so ``ka``, ``kb`` are the feedback rows of unit Kp and unit Kd.
+
+The design page asks for the loop at any of a family's named operating points
+(`operating_points`, `operating_loop`): the rotary servo's are the shipped
+``operating_points.toml`` linearised by its own `ehopt.linear.linearization`, every
+other family's are `Family.operating_points` trimmed and linearised by
+`ehopt.linear.family_linear`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
+from typing import Any
 
 import numpy as np
 
 from ehopt.linear import family_linear as fl
 from ehopt.linear import linearization as lin
-from ehopt.linear.operating_points import OperatingSpec
+from ehopt.linear.operating_points import OperatingSpec, load_operating_points
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 
 __all__ = [
+    "OperatingLoop",
     "RestLoop",
+    "operating_loop",
+    "operating_margins",
+    "operating_points",
     "rest_delayed_phase_margins",
     "rest_loop",
     "rest_margins",
@@ -124,3 +136,81 @@ def rest_modulus_margins(
     kp, kd = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kd, float))
     L = (kp[:, None] * la[None, :] + kd[:, None] * lb[None, :]) * np.exp(-1j * w * delay_s)
     return np.min(np.abs(1 + L), axis=1)
+
+
+@dataclass(frozen=True)
+class OperatingLoop:
+    """The PD loop at a named operating point, broken at the valve input.
+
+    Attributes
+    ----------
+    name : the operating point's name
+    A : (n, n), b : (n, 1) from the valve input [V], C : (1, n) to the load position, on
+        the linearisation's (scaled) states
+    feedback : ``(kp, kd) -> K`` (1, n), the paper's law ``u = -K z`` (plus the reference)
+    description : one line, ``"name: ..."``; regime : one line on the nonlinearities' sides
+    notes : the one-sided linearisations used at kinks
+    loop_open : no small-signal path at the point (valve inside its deadband or
+        saturation, or the friction stuck): margins and Bode mean nothing there
+    plant : the underlying plant (`ehopt.linear.linearization.LinearPlant` of the rotary
+        servo, else `ehopt.linear.family_linear.FamilyPlant`)
+    """
+
+    name: str
+    A: np.ndarray
+    b: np.ndarray
+    C: np.ndarray
+    feedback: Callable[[float, float], np.ndarray]
+    description: str
+    regime: str
+    notes: tuple[str, ...]
+    loop_open: bool
+    plant: Any
+
+
+def operating_points(params: ParamSet) -> dict[str, str]:
+    """``{name: description}`` of the family's named operating points (the first: default)."""
+    if family_of(params).name in _OWN:
+        return {name: spec.description for name, spec in load_operating_points().items()}
+    return {n: s.description for n, s in family_of(params).operating_points(params).items()}
+
+
+def _family_feedback(plant: fl.FamilyPlant, kp: float, kd: float) -> np.ndarray:
+    return fl.feedback(plant, kp, kd)[0]
+
+
+def operating_loop(params: ParamSet, name: str) -> OperatingLoop:
+    """The loop of ``params`` at its family's operating point ``name`` (see the module
+    docstring); ValueError (a `TrimError` or `FamilyTrimError`) if it does not trim."""
+    if family_of(params).name in _OWN:
+        ops = load_operating_points()
+        if name not in ops:
+            raise ValueError(f"operating point {name!r} is not one of {', '.join(ops)}")
+        plant = lin.linearize(params, ops[name])
+        return OperatingLoop(
+            name, plant.A, plant.B[:, :1], plant.C[:1], partial(lin.feedback_gain, plant),
+            plant.op.spec.describe(), plant.op.regime.describe(), plant.kinks,
+            plant.valve_slope == 0 or plant.friction == "stuck", plant,
+        )  # fmt: skip
+    plant = fl.linearize_family(params, name)
+    op = plant.op
+    regime = (f"valve drive u = {op.u:g} V, friction "
+              + ("slipping" if op.mode else "stuck"))  # fmt: skip
+    notes = (
+        "linearised by CasADi AD of the exact model, the Coulomb friction a constant "
+        "force or torque (slip side)",
+    ) if op.u == 0.0 else ()  # fmt: skip
+    return OperatingLoop(
+        name, plant.A, plant.B[:, :1], plant.C, partial(_family_feedback, plant),
+        f"{name}: {op.description}", regime, notes, op.mode == 0, plant,
+    )  # fmt: skip
+
+
+def operating_margins(params: ParamSet, kp: float, kd: float, name: str):
+    """Margins, bandwidth and closed-loop poles at the operating point ``name``:
+    `ehopt.linear.linearization.Margins` (rotary) or `~ehopt.linear.family_linear.FamilyMargins`,
+    both with ``to_dict()``."""
+    loop = operating_loop(params, name)
+    if family_of(params).name in _OWN:
+        return lin.margins_of(loop.plant, kp, kd)
+    return fl.family_margins(params, kp, kd, loop.plant.op)

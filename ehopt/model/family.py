@@ -36,8 +36,10 @@ __all__ = [
     "Limits",
     "OperatingPointSpec",
     "Output",
+    "PageOverride",
     "Quantity",
     "Smoothing",
+    "default_page_overrides",
     "state_output",
 ]
 
@@ -211,6 +213,45 @@ class OperatingPointSpec:
     direction: int = 1
 
 
+@dataclass(frozen=True)
+class PageOverride:
+    """A parameter the design page (`ehopt.design`) offers to override, with its ranges.
+
+    Attributes
+    ----------
+    name : the parameter's name in the family's table
+    bounds : (lo, hi) the page accepts [SI]; None: the table's ``PHYSICAL_BOUNDS[name]``
+    slider : (lo, hi) of the slider [SI], within ``bounds`` (the number field takes all of
+        ``bounds``); None: ``bounds``
+    scale : the slider's mapping, ``"lin"`` or ``"log"``
+    cap : ``params -> hi`` [SI], an upper bound from the other parameters (applied below
+        ``bounds``' own), or None
+    """
+
+    name: str
+    bounds: tuple[float, float] | None = None
+    slider: tuple[float, float] | None = None
+    scale: str = "lin"
+    cap: Callable[[ParamSet], float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.scale not in ("lin", "log"):
+            raise ValueError(f"PageOverride {self.name!r}: scale = {self.scale!r}, 'lin' or 'log'")
+
+
+def default_page_overrides(params_type: type[ParamSet]) -> tuple[PageOverride, ...]:
+    """What the page offers when a family declares nothing: every parameter with physical
+    bounds, in the table's order, on a log slider where they span two decades and more."""
+    out = []
+    for name in params_type.names():
+        bounds = params_type.PHYSICAL_BOUNDS.get(name)
+        if bounds is None:
+            continue
+        lo, hi = bounds
+        out.append(PageOverride(name, scale="log" if lo > 0 and hi >= 100 * lo else "lin"))
+    return tuple(out)
+
+
 class FamilyModel(Protocol):
     """The symbolic model a family builds (a frozen container of CasADi symbols).
 
@@ -364,6 +405,12 @@ class Family:
         callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
         quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
         OCP of `ehopt.limit.family_limit`
+    page_overrides : the parameters the design page offers to override (`PageOverride`);
+        None: `default_page_overrides` of the table
+    page_states : indices of the states the design page plots beside the position, in
+        their display units (the cylinder's chamber pressures); () none
+    page_amplitude : (least, largest) ``|step|`` the design page accepts [position unit];
+        a step must also stay inside ``limits(params).position``
     """
 
     name: str
@@ -398,6 +445,15 @@ class Family:
     export_text: ExportText | None = None
 
     time_optimal: tuple[Any, Any] | None = None
+    page_overrides: tuple[PageOverride, ...] | None = None
+    page_states: tuple[int, ...] = ()
+    page_amplitude: tuple[float, float] = (0.01, 3.0)
+
+    def overrides(self) -> tuple[PageOverride, ...]:
+        """The design page's parameter overrides (`page_overrides` or the default)."""
+        if self.page_overrides is None:
+            return default_page_overrides(self.params_type)
+        return self.page_overrides
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""

@@ -20,6 +20,7 @@ from ehopt.report.sections import (
     provenance_section,
     saved_figures,
 )
+from ehopt.report.tune_details import step_unit
 
 _CAPTIONS = {
     "step_responses": "Exact step responses at the saved gains and the time-optimal limit",
@@ -35,15 +36,16 @@ def _ms(value) -> str:
 
 def _findings(s: Mapping) -> list[str]:
     g, items = s["gains"], []
+    unit, factor = step_unit(s)
     items.append(
         f"Saved design: Kp = {g['kp']:.6g}, Kd = {g['kd']:.6g}; {s['verdict']['message']}."
     )
     for row in s["scenarios"]:
         m = row["metrics"]
         text = (
-            f"{row['name']} ({row['amplitude']:+g} rad): rise {_ms(m['rise_time_s'])}, overshoot "
-            f"{m['overshoot_pct']:.4g} %, final error {m['final_error_pct']:.4g} %, settling "
-            f"{_ms(m['settling_time_s'])}"
+            f"{row['name']} ({factor * row['amplitude']:+g} {unit}): rise "
+            f"{_ms(m['rise_time_s'])}, overshoot {m['overshoot_pct']:.4g} %, final error "
+            f"{m['final_error_pct']:.4g} %, settling {_ms(m['settling_time_s'])}"
         )
         ratio = row.get("ratio_to_time_optimal")
         if ratio is not None:
@@ -70,6 +72,7 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
     s = summary
     tol = s["tolerances"]
     overrides = s["overrides"]
+    unit, factor = step_unit(s)
     design = Section(
         "design",
         "Design",
@@ -103,7 +106,7 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
             Table(
                 (
                     "scenario",
-                    "step [rad]",
+                    f"step [{unit}]",
                     "rise [s]",
                     "overshoot [%]",
                     "final error [%]",
@@ -115,7 +118,7 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
                 tuple(
                     (
                         r["name"],
-                        r["amplitude"],
+                        r["amplitude"] if factor == 1.0 else factor * r["amplitude"],
                         r["metrics"]["rise_time_s"],
                         r["metrics"]["overshoot_pct"],
                         r["metrics"]["final_error_pct"],

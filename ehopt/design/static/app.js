@@ -7,6 +7,10 @@
  * One request per kind is in flight; newer changes wait and only the newest is sent.
  * window.ehoptDesign exposes the latencies (input event -> redrawn step response)
  * and a few helpers for the browser tests.
+ *
+ * The servo family (cfg.family) names what is drawn: its position under its own name
+ * (theta_load, x) in its display unit (rad, mm), the states it shows beside it (a
+ * cylinder's chamber pressures, in bar); the step fields are in the position's unit.
  */
 "use strict";
 
@@ -226,12 +230,14 @@ function lineChart(el, title, xLabel, yLabel, series, {logx = false, height = 22
 
 function buildCharts(cfg) {
   const box = $("step-charts");
+  const pos = cfg.family.position;
   cfg.scenarios.forEach((sc, i) => {
     const el = document.createElement("div");
     el.className = "chart";
     el.id = `step-chart-${i}`;
     box.appendChild(el);
-    S.charts[`step${i}`] = lineChart(el, `${sc.name}: load angle`, "t [s]", "θ_load [rad]", [
+    S.charts[`step${i}`] = lineChart(el, `${sc.name}: ${pos.description}`, "t [s]",
+                                     `${pos.name} [${pos.unit}]`, [
       {label: "exact", stroke: COLORS[i], width: 2},
       {label: "zero-overshoot bound", stroke: "#000", dash: [6, 4], width: 1},
       {label: "time-optimal", stroke: "#2ca02c", width: 1.5},
@@ -245,6 +251,20 @@ function buildCharts(cfg) {
   const tmax = Math.max(...cfg.scenarios.map((s) => s.t_final));
   S.charts.u = lineChart($("u-chart"), "amplifier output u(t) (after saturation)", "t [s]", "u [V]",
                          uSeries, {xRange: [0, tmax], height: 200});
+  const states = cfg.family.states;  // the family's states shown beside the position
+  if (states.length) {
+    const el = document.createElement("div");
+    el.className = "chart";
+    el.id = "states-chart";
+    $("u-chart").after(el);
+    const series = [];
+    cfg.scenarios.forEach((sc, i) => states.forEach((q, k) => series.push(
+      {label: `${q.name} ${sc.name}`, stroke: COLORS[i], width: 1.4, dash: k ? [5, 3] : undefined})));
+    const units = [...new Set(states.map((q) => q.unit))].join(", ");
+    S.charts.states = lineChart(el, states.map((q) => `${q.name}: ${q.description}`).join("; "),
+                                "t [s]", `${states.map((q) => q.name).join(", ")} [${units}]`,
+                                series, {xRange: [0, tmax], height: 200});
+  }
   S.charts.mag = lineChart($("bode-mag"), "|L(jω)|", "ω [rad/s]", "[dB]",
                            [{label: "|L|", stroke: "#1f77b4", width: 1.6}], {logx: true, height: 200});
   S.charts.phase = lineChart($("bode-phase"), "arg L(jω)", "ω [rad/s]", "[deg]",
@@ -337,15 +357,18 @@ function drawStep(data, meta) {
     return out;
   };
   const uData = [unpack(longest.t)];
+  const stateData = [unpack(longest.t)];
+  const pos = S.cfg.family.position;
   data.scenarios.forEach((sc, i) => {
     const n = sc.n;
     const lim = sc.limit || {status: "off"};
     if (lim.status === "pending") pendingLimit = true;
     const nulls = new Array(n).fill(null);
-    const limTheta = lim.status === "ready" ? unpack(lim.theta_load) : nulls;
-    S.charts[`step${i}`].setData([unpack(sc.t), unpack(sc.theta_load),
+    const limTheta = lim.status === "ready" ? unpack(lim[pos.name]) : nulls;
+    S.charts[`step${i}`].setData([unpack(sc.t), unpack(sc[pos.name]),
                                   new Float32Array(n).fill(sc.bound), limTheta]);
     uData.push(pad(unpack(sc.u)), pad(lim.status === "ready" ? unpack(lim.u) : nulls));
+    for (const q of S.cfg.family.states) stateData.push(pad(unpack(sc.states[q.name])));
     const m = sc.metrics, tol = S.cfg.tolerances;
     const limText = lim.status === "ready" ? ms(lim.rise_time_s)
       : lim.status === "pending" ? "computing…" : lim.status === "failed" ? "failed" : "–";
@@ -353,7 +376,7 @@ function drawStep(data, meta) {
     row.id = `metrics-${i}`;
     const cells = [
       ["name", sc.name, null],
-      ["amp", fmt(sc.amplitude) + " rad", sc.amplitude],
+      ["amp", `${fmt(pos.factor * sc.amplitude)} ${pos.unit}`, sc.amplitude],
       ["rise", m.rose ? ms(m.rise_time_s) : "no rise", m.rise_time_s],
       ["overshoot", pct(m.overshoot_pct), m.overshoot_pct, m.overshoot_pct > tol.overshoot_pct],
       ["final_error", pct(m.final_error_pct), m.final_error_pct,
@@ -374,6 +397,7 @@ function drawStep(data, meta) {
     body.appendChild(row);
   });
   S.charts.u.setData(uData);
+  if (S.charts.states) S.charts.states.setData(stateData);
   const st = data.state;
   const table = $("metrics");
   table.dataset.kp = String(st.kp);
@@ -595,6 +619,7 @@ async function start() {
   S.cfg = cfg;
   $("study-name").textContent = `study ${cfg.study.name} (${cfg.study.source})`
     + (cfg.quick ? " — quick mode" : "");
+  $("study-name").title = cfg.family.title;
   $("save-root").textContent = `relative to ${cfg.save_root}`;
   $("folder").title = `a folder relative to the save root ${cfg.save_root} (no absolute paths)`;
   for (const f of cfg.fields) {
@@ -610,7 +635,9 @@ async function start() {
     sel.appendChild(o);
   }
   const init = cfg.state;
-  S.good = {kp: String(init.kp), kd: String(init.kd), amplitudes: init.amplitudes.map(String),
+  // the steps as their fields show them (the position's display unit; the state is SI)
+  const amps = cfg.fields.filter((f) => f.key.startsWith("amp.")).map((f) => String(f.value));
+  S.good = {kp: String(init.kp), kd: String(init.kd), amplitudes: amps,
             params: Object.fromEntries(cfg.fields.filter((f) => f.key.startsWith("param."))
               .map((f) => [f.key.slice(6), String(f.value)])), op: init.op,
             impl: {ts: String(init.impl.ts), delay: String(init.impl.delay)}};

@@ -50,6 +50,7 @@ from ehopt.model.family import (
     Limits,
     OperatingPointSpec,
     Output,
+    PageOverride,
     Quantity,
     Smoothing,
     state_output,
@@ -419,4 +420,17 @@ CYLINDER = Family(
     # not stiff at a servo's operating points (fastest: the hydraulic mode, ~900 rad/s);
     # the compiled explicit run takes a 1 s step in a few ms (issue 20's speed goal)
     exact_integrator="dopri5",
+    # the design page: what the mismatch studies vary (mass, friction, oil stiffness,
+    # leakage, damping, air), the chamber pressures beside the position, and steps of
+    # 1 mm up to 140 mm (inside the stroke from x0, which the page checks as well)
+    page_overrides=(
+        PageOverride("m", slider=(2.0, 200.0), scale="log"),
+        PageOverride("Fc", slider=(0.0, 1000.0)),
+        PageOverride("Kh", slider=(1e8, 3e9), scale="log"),
+        PageOverride("Ci", slider=(1e-15, 1e-11), scale="log"),
+        PageOverride("B", slider=(0.0, 5000.0)),
+        PageOverride("air_fraction", slider=(0.0, 0.05)),
+    ),
+    page_states=(2, 3),
+    page_amplitude=(1e-3, 0.14),
 )

@@ -26,6 +26,7 @@ from ehopt.model.family import (
     Limits,
     OperatingPointSpec,
     Output,
+    PageOverride,
     Quantity,
     Smoothing,
     state_output,
@@ -172,5 +173,15 @@ ROTARY = Family(
     time_optimal=(
         "ehopt.limit.time_optimal:time_optimal_step",
         "ehopt.limit.time_optimal:time_optimal_arrival",
+    ),
+    # the design page's overrides: the parameters users doubt most. u_max has no physical
+    # bound in Params: 0.05 V barely opens the valve past the breakaway drive, 10 V is the
+    # operational amplifier's output range; Tc stays below the largest motor torque Vm*Ps
+    page_overrides=(
+        PageOverride("Tc", slider=(0.0, 1.0), cap=lambda p: p.Vm * p.Ps),
+        PageOverride("Le", slider=(1e-12, 1e-9), scale="log"),
+        PageOverride("Kh", slider=(1e8, 3e9), scale="log"),
+        PageOverride("B", slider=(0.0, 0.05)),
+        PageOverride("u_max", bounds=(0.05, 10.0), slider=(0.1, 5.0)),
     ),
 )
