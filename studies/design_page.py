@@ -1,7 +1,8 @@
 """Latency of the design page in a real browser, and a screenshot of it.
 
-Starts ``ehopt design --port 0 --no-browser`` (the built-in study; the saved
-``results/tune_pd`` landscape and optimum), drives the page in headless Chromium
+Starts ``ehopt design --port 0 --no-browser`` (the built-in study and the saved
+``results/tune_pd`` landscape and optimum, or ``--study FILE``, any family's, with its
+own ``results/<study name>``), drives the page in headless Chromium
 with Playwright, waits until every view is drawn, moves the Kp slider ``--moves``
 times (one step each, the next after the previous redraw) and records the page's
 own latency from the input event to the redrawn step responses
@@ -11,6 +12,8 @@ target, the machine's load) and ``DIR/screenshot.png``.
 Usage::
 
     python studies/design_page.py [--moves N] [--out DIR]   # default results/design
+    python studies/design_page.py --study studies/tune_pd_cylinder.toml \
+        --out results/design_cylinder                        # the cylinder's page
 """
 
 from __future__ import annotations
@@ -33,13 +36,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--moves", type=int, default=20, help="slider moves (default 20)")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="output folder")
+    parser.add_argument("--study", type=Path, default=None,
+                        help="tuning study file (default: the built-in study)")  # fmt: skip
     args = parser.parse_args(argv)
     if args.moves < 5:
         parser.error(f"--moves {args.moves}: at least 5 for a 95th percentile")
     from playwright.sync_api import sync_playwright
 
     args.out.mkdir(parents=True, exist_ok=True)
-    proc, url = start_server(cwd=ROOT)
+    study = () if args.study is None else ("--study", str(args.study.resolve()))
+    proc, url = start_server(*study, cwd=ROOT)
     try:
         with sync_playwright() as pw:
             browser = launch(pw)
@@ -70,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
         "browser": f"Chromium {version} (headless, Playwright)",
         "load_average_1_5_15_min": list(load),
         "cpus": os.cpu_count(),
+        "study": "built-in (tune_pd)" if args.study is None else str(args.study),
         "provenance": provenance("design_page"),
     }
     write_file(args.out / "screenshot.png", shot)  # atomic, the umask's mode

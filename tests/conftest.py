@@ -54,6 +54,7 @@ SOLO = frozenset(
         "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events",
         "test_tune_family.py::test_cylinder_nlp_is_solved_certified_and_stable",
         "test_custom_servo.py::test_custom_servo_study_simulates_linearises_and_reports",
+        "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified",
     }
 )
 
@@ -66,7 +67,7 @@ SOLO = frozenset(
 # decides only which worker runs a unit, never a result.
 UNIT_SECONDS = {
     "test_fresh_clone.py": 192,
-    "test_design_browser.py": 140,
+    "test_design_browser.py": 160,  # 140 before the cylinder page (+ ~20 s)
     "test_identify.py::test_identify_study_quick": 110,
     "test_mpc.py::test_mpc_compare_study_quick": 47,
     "test_export_mpc_default.py": 45,
@@ -102,6 +103,9 @@ UNIT_SECONDS = {
     "test_batch_families.py": 13,
     "test_tune_cylinder_results.py": 10,
     "test_compiled_hybrid.py": 4,
+    # the cylinder's design page (single-file run, load ~2; the tune job alone ~12-20 s)
+    "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified": 20,
+    "test_design_cylinder.py": 12,
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[5.0-0.5-0.05]": 15,
     "test_family_linear.py": 13,
     "test_design_security.py": 13,

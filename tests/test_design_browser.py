@@ -293,3 +293,91 @@ def test_committed_latency_record_is_from_the_page():
     assert rec["p95_ms"] == pytest.approx(np.percentile(rec["latency_ms"], 95), abs=0.01)
     assert rec["meets_target"] == (rec["p95_ms"] <= rec["target_p95_ms"] == 150)
     assert (ROOT / "results" / "design" / "screenshot.png").stat().st_size > 50_000
+
+
+# ---------------------------------------------------------------------------- the cylinder
+# The same browser, a second server on the cylinder's study (``ehopt design --study
+# studies/tune_pd_cylinder.toml``): positions in mm, chamber pressures, its overrides.
+
+CYLINDER_STUDY = ROOT / "studies" / "tune_pd_cylinder.toml"
+
+
+@pytest.fixture(scope="module")
+def cylinder_server(save_root):
+    proc, url = start_server("--quick", "--study", str(CYLINDER_STUDY), "--save-root",
+                             str(save_root), cwd=ROOT)  # fmt: skip
+    yield url
+    code, out = stop_server(proc, "SIGINT")
+    assert code == 0 and "Traceback" not in out, out
+
+
+@pytest.fixture(scope="module")
+def cylinder_page(browser, cylinder_server):
+    p = browser.new_page(viewport={"width": 1500, "height": 1400})
+    errors = []
+    p.on("pageerror", lambda e: errors.append(str(e)))
+    p.goto(cylinder_server)
+    wait_ready(p)
+    yield p
+    assert not errors, errors
+    p.close()
+
+
+def check_cylinder_metrics(page, capsys, tmp_path) -> None:
+    """The page's metrics are what ``ehopt simulate --preset cylinder`` prints."""
+    kp, kd = page.locator("#in-kp").input_value(), page.locator("#in-kd").input_value()
+    assert page.locator("#metrics").get_attribute("data-kp") == kp
+    for i, amp in enumerate((0.05, -0.05)):
+        code = cli.main(["simulate", "--preset", "cylinder", "--kp", kp, "--kd", kd,
+                         "--amplitude", str(amp), "--t-final", "1", "--json",
+                         "--out", str(tmp_path / "simulate.csv")])  # fmt: skip
+        assert code == 0
+        want = json.loads(capsys.readouterr().out)["metrics"]
+        for key, name in (("rise", "rise_time_s"), ("overshoot", "overshoot_pct"),
+                          ("final_error", "final_error_pct")):  # fmt: skip
+            assert shown(page, i, key)[1] == pytest.approx(want[name], rel=1e-12, abs=1e-15)
+
+
+def test_cylinder_page_shows_mm_pressures_and_its_own_overrides(cylinder_page, capsys, tmp_path):
+    page = cylinder_page
+    assert page.locator("#m-0-amp").inner_text() == "50 mm"
+    assert page.locator("#m-1-amp").inner_text() == "-50 mm"
+    assert page.locator("#in-amp\\.0").input_value() == "50"
+    label = "window.ehoptDesign.S.charts[{!r}].axes[1].label"  # drawn on the canvas
+    assert page.evaluate(label.format("step0")) == "x [mm]"
+    assert page.evaluate(label.format("states")) == "p_A, p_B [bar]"
+    assert "piston position" in page.locator("#step-chart-0").inner_text()
+    for name in ("m", "Fc", "Kh"):
+        assert page.locator(f"#in-param\\.{name}").count() == 1
+    assert page.locator("#in-param\\.Tc").count() == 0
+    options = page.locator("#op option").all_inner_texts()
+    assert options[0] == "rest_mid" and "slew_in" in options
+    assert "saved" in page.locator("#land-status").inner_text()
+    # the pressures drawn are in bar: p_A at rest between tank and supply (1 .. 140 bar)
+    p_a0 = page.evaluate("window.ehoptDesign.S.charts.states.data[1][0]")
+    assert 1.0 < p_a0 < 140.0
+    move_slider(page, "kp", 3, "ArrowLeft")
+    check_cylinder_metrics(page, capsys, tmp_path)
+    kh = page.locator("#in-param\\.Kh")
+    kh.fill("1e3")
+    kh.press("Enter")
+    page.wait_for_function("document.getElementById('msg-param.Kh').textContent.length > 0")
+    assert "Kh = 1000 is out of range" in page.locator("#msg-param\\.Kh").inner_text()
+    kh.fill("1.4e9")
+    kh.press("Enter")
+    page.wait_for_function("document.getElementById('msg-param.Kh').textContent === ''")
+    page.locator("#op").select_option("slew_out")
+    page.wait_for_function("window.ehoptDesign.S.linear && "
+                           "window.ehoptDesign.S.linear.operating_point.startsWith('slew_out:')",
+                           timeout=30_000)  # fmt: skip
+    assert "PM" in page.locator("#margins").inner_text()
+
+
+def test_cylinder_latency_of_slider_moves(cylinder_page, tmp_path):
+    lat = measure_latency(cylinder_page, moves=20)
+    assert len(lat["latency_ms"]) == 20
+    # not the 150 ms target (a shared machine): a bound that only a broken page misses
+    assert lat["p95_ms"] < 3000, lat
+    (tmp_path / "latency_cylinder.json").write_text(json.dumps(lat, indent=2))
+    print(f"cylinder page: p50 {lat['p50_ms']:.1f} ms, p95 {lat['p95_ms']:.1f} ms, "
+          f"max {lat['max_ms']:.1f} ms over {lat['moves']} Kp moves")  # fmt: skip

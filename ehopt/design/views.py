@@ -100,17 +100,18 @@ def step_runs(
     ]
 
 
-def limit_on_grid(limit, t: np.ndarray, name: str = "theta_load", factor: float = 1.0) -> dict:
+def limit_on_grid(limit, t: np.ndarray, name: str, factor: float = 1.0) -> dict:
     """A time-optimal result on the grid ``t``: position interpolated, drive held.
 
     After its arrival time the trajectory holds the final position at the hold drive.
-    ``name`` is the key of the position series, ``factor`` its display factor.
+    ``name`` is the key of the position series (the family's position name), ``factor``
+    its display factor. (``theta_load`` is the results' attribute of the load position.)
     """
-    theta = np.interp(t, limit.t, limit.theta_load)  # held at the last node after t_end
+    pos = np.interp(t, limit.t, limit.theta_load)  # held at the last node after t_end
     k = np.searchsorted(limit.t, t, side="right") - 1
     u = np.where(k < len(limit.u), limit.u[np.clip(k, 0, len(limit.u) - 1)], limit.u_hold)
     return {
-        name: packed(theta if factor == 1.0 else factor * theta),
+        name: packed(pos if factor == 1.0 else factor * pos),
         "u": packed(u),
         "rise_time_s": _num(limit.rise_time_s),
         "arrival_time_s": _num(limit.arrival_time_s),

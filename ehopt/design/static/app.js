@@ -556,7 +556,9 @@ function drawLandscapeCells(u, ctx) {
   }
   if (!$("land-legend").dataset.done && vals.length) { landscapeLegend(lo, hi); $("land-legend").dataset.done = 1; }
   const mk = S.cfg.markers;
-  const at = (p, shape, fill) => p && marker(ctx, px(u, p.kp, "x"), px(u, Math.max(p.kd, 1e-9), "y"), shape, 7, fill);
+  // Kd = 0 (P-control) sits on the lower edge of the log axis
+  const at = (p, shape, fill) => p && marker(ctx, px(u, p.kp, "x"),
+                                             px(u, Math.max(p.kd, S.lims.land.y[0]), "y"), shape, 7, fill);
   at(mk.nlp, "star", "#e53935");
   at(mk.deployable, "diamond", "#d81b60");
   at(S.tunedHere, "triangle", "#ff9800");
