@@ -55,6 +55,7 @@ SOLO = frozenset(
         "test_tune_family.py::test_cylinder_nlp_is_solved_certified_and_stable",
         "test_custom_servo.py::test_custom_servo_study_simulates_linearises_and_reports",
         "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified",
+        "test_design_cylinder.py::test_the_pages_limit_without_quick_is_the_committed_studys",
     }
 )
 
@@ -105,6 +106,7 @@ UNIT_SECONDS = {
     "test_compiled_hybrid.py": 4,
     # the cylinder's design page (single-file run, load ~2; the tune job alone ~12-20 s)
     "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified": 20,
+    "test_design_cylinder.py::test_the_pages_limit_without_quick_is_the_committed_studys": 12,
     "test_design_cylinder.py": 12,
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[5.0-0.5-0.05]": 15,
     "test_family_linear.py": 13,

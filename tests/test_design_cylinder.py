@@ -320,3 +320,21 @@ def test_parse_rejects_what_the_session_cannot_simulate(session):
     with pytest.raises(FieldError, match="list of 2 numbers") as err:
         session.parse(body(session, amplitudes=["50"]))
     assert err.value.field == "amplitudes"
+
+
+@pytest.mark.committed
+def test_the_pages_limit_without_quick_is_the_committed_studys():
+    """``ehopt design`` without --quick solves the full limit (coarse grid, then refined:
+    `ehopt.limit.collocation.refine`), as ``studies/tune_pd.py`` did for the committed
+    results (a SOLO unit, tests/conftest.py: ~10 s)."""
+    s = DesignSession(load_study(STUDY))
+    try:
+        sc = s.scenarios(s.initial_state())[0]
+        lim = s.limit(sc, wait=300)
+        assert lim["status"] == "ready", lim
+        saved = read_summary(TUNE)["time_optimal"][0]
+        assert saved["name"] == sc.name
+        # the same solver on the same grid: floating-point noise between machines only
+        assert lim["result"].rise_time_s == pytest.approx(saved["rise_time_s"], rel=1e-6)
+    finally:
+        s.close()
