@@ -286,13 +286,14 @@ def test_latency_of_slider_moves_and_a_screenshot(page, tmp_path):
 
 
 @pytest.mark.committed
-def test_committed_latency_record_is_from_the_page():
-    path = ROOT / "results" / "design" / "latency.json"
+@pytest.mark.parametrize("folder", ["design", "design_cylinder"])
+def test_committed_latency_record_is_from_the_page(folder):
+    path = ROOT / "results" / folder / "latency.json"
     rec = json.loads(path.read_text())
     assert rec["moves"] == len(rec["latency_ms"]) >= 20
     assert rec["p95_ms"] == pytest.approx(np.percentile(rec["latency_ms"], 95), abs=0.01)
     assert rec["meets_target"] == (rec["p95_ms"] <= rec["target_p95_ms"] == 150)
-    assert (ROOT / "results" / "design" / "screenshot.png").stat().st_size > 50_000
+    assert (ROOT / "results" / folder / "screenshot.png").stat().st_size > 50_000
 
 
 # ---------------------------------------------------------------------------- the cylinder
