@@ -1,14 +1,18 @@
 """The design page's server-side session: the study, caches and background work.
 
 One `DesignSession` serves every tab. It keeps no per-tab state: each request
-carries the whole `DesignState`. It caches what is slow and shared (compiled
-integrators live in `ehopt.sim`; here: linearised plants, time-optimal
-trajectories and landscapes) and computes the slow things off the request path on
-one background thread (`Worker`, newest request first), so a slider move only
-costs the exact step simulations. The saved tuning results of the same study
-(``results/tune_pd/summary.json`` by default) provide the landscape and the NLP
-optimum (and the deployable design, when the summary has one) without re-solving,
-when their scenarios equal the study's. "Tune from here" runs
+carries the whole `DesignState`. The study's servo family (its preset's:
+`ehopt.model.family.Family`) decides what the page shows and offers: its position
+and states in their display units, its parameter overrides, its operating points
+(`ehopt.linear.loop.operating_loop`), its time-optimal solver
+(`ehopt.limit.dispatch.rise_limit`) and its exact simulator. It caches what is slow
+and shared (compiled integrators live in `ehopt.sim`; here: linearised loops,
+time-optimal trajectories and landscapes) and computes the slow things off the
+request path on one background thread (`Worker`, newest request first), so a slider
+move only costs the exact step simulations. The saved tuning results of the same
+study (``results/<study name>/summary.json`` from ``ehopt design``) provide the
+landscape and the NLP optimum (and the deployable design, when the summary has one)
+without re-solving, when their scenarios equal the study's. "Tune from here" runs
 `ehopt.tuning.study.tune_and_certify` warm-started at the current gains on its
 own thread, one run at a time, with its progress lines kept for the page.
 """
