@@ -159,6 +159,17 @@ def test_step_returns_mm_and_both_chamber_pressures(app, session, capsys, tmp_pa
     assert code == 0 and printed["metrics"] == out["scenarios"][1]["metrics"]
 
 
+def test_sampled_delayed_controller_is_the_sampled_simulation(session):
+    st = session.parse(body(session, kp="30", kd="0.01", impl={"ts": "0.002", "delay": "1"}))
+    out = session.step(st)
+    assert "sampled at 500 Hz" in out["implementation"]
+    block = out["scenarios"][1]  # the retract step
+    ref = simulate(session.nominal, 30.0, 0.01, step(-0.05), 1.0, dt=views.DT,
+                   implementation=st.implementation)  # fmt: skip
+    assert block["metrics"] == ref.step_metrics().to_dict()
+    np.testing.assert_allclose(views.unpacked(block["x"]), 1e3 * ref.theta_load, rtol=1e-6)
+
+
 @pytest.mark.parametrize(
     ("changes", "field", "words"),
     [
