@@ -7,7 +7,8 @@ overrides are the family's own (`Family.page_overrides`) and a bad one answers 4
 naming the field; the linear view, the limit of each direction, the landscape and the
 save are the library's. The requests go through the page's ASGI app in this process
 (no server process: ``test_design_server.py`` and the browser test run those); the
-cylinder page in a browser and its latency are in ``test_design_browser.py``.
+cylinder page in a browser and its latency are in ``test_design_browser.py``. The last
+test puts ``studies/custom_servo.py``'s drive, which declares nothing for the page, on it.
 """
 
 from __future__ import annotations
@@ -347,5 +348,37 @@ def test_the_pages_limit_without_quick_is_the_committed_studys():
         assert saved["name"] == sc.name
         # the same solver on the same grid: floating-point noise between machines only
         assert lim["result"].rise_time_s == pytest.approx(saved["rise_time_s"], rel=1e-6)
+    finally:
+        s.close()
+
+
+def test_a_family_that_declares_nothing_for_the_page_gets_the_defaults(monkeypatch):
+    """``studies/custom_servo.py``'s drive (written outside the package) on the page: no
+    page fields of its own, so the defaults (`default_page_overrides`: its table has no
+    physical bounds, so no overrides; `Family.page_amplitude` inside its travel)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("custom_servo_page",
+                                                  ROOT / "studies" / "custom_servo.py")  # fmt: skip
+    mod = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, mod)  # its dataclasses look themselves up
+    spec.loader.exec_module(mod)
+    params = mod.DriveParams(**mod.VALUES, provenance={n: mod.NOTE for n in mod.VALUES})
+    s = DesignSession(mod._study(params), quick=True, study_text='[study]\nname = "drive"\n')
+    try:
+        cfg = s.config()
+        assert cfg["family"]["name"] == "linear_drive" and cfg["family"]["states"] == []
+        assert cfg["family"]["position"]["unit"] == "mm"
+        keys = [f["key"] for f in cfg["fields"]]
+        assert not [k for k in keys if k.startswith("param.")]
+        amp = next(f for f in cfg["fields"] if f["key"] == "amp.0")
+        assert (amp["lo"], amp["hi"]) == (-250.0, 250.0)  # x0 = 250 mm of a 500 mm travel
+        st = s.initial_state()
+        for block, sc in zip(s.step(st)["scenarios"], s.scenarios(st), strict=True):
+            ref = simulate(params, st.kp, st.kd, step(sc.amplitude), sc.t_final, dt=views.DT)
+            assert block["metrics"] == ref.step_metrics().to_dict()
+        out = s.linear(st)
+        assert out["operating_point"].startswith(s.op_names[0] + ":") and out["margins"]["stable"]
     finally:
         s.close()
