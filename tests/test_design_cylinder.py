@@ -293,6 +293,7 @@ def test_save_writes_the_cylinders_study_file_and_report(session, tmp_path):
     assert s["margins"]["phase_margin_deg"] == pytest.approx(want.phase_margin_deg, rel=1e-9)
     md = (folder / "report.md").read_text()
     assert "extend_50mm (+40 mm)" in md and "step [mm]" in md
+    assert s["family"]["name"] == "cylinder" and CYLINDER.title in md
     assert cli.main(["report", str(folder)]) == 0
 
 

@@ -260,6 +260,7 @@ def save_design(session, state: DesignState, folder: object, *, root: Path) -> d
             "source": study.source,
             "description": study.description,
         },
+        "family": {"name": session.family.name, "title": session.family.title},
         "gains": {"kp": state.kp, "kd": state.kd},
         "implementation": None if state.implementation is None else state.implementation.to_dict(),
         "implementation_text": "analog loop (the paper's)"

@@ -20,7 +20,7 @@ from ehopt.report.sections import (
     provenance_section,
     saved_figures,
 )
-from ehopt.report.tune_details import step_unit
+from ehopt.report.tune_details import family_of_summary, step_unit
 
 _CAPTIONS = {
     "step_responses": "Exact step responses at the saved gains and the time-optimal limit",
@@ -84,6 +84,7 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
                     ("Kd", s["gains"]["kd"]),
                     ("controller", s.get("implementation_text", "analog loop")),
                     ("study", f"{s['study']['from_study']} ({s['study']['source']})"),
+                    ("servo family", family_of_summary(s).title),
                     (
                         "parameter overrides",
                         ", ".join(f"{k} = {v:g}" for k, v in overrides.items()) or "none",
