@@ -14,8 +14,10 @@ test puts ``studies/custom_servo.py``'s drive, which declares nothing for the pa
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from ehopt.linear.family_linear import family_margins
 from ehopt.linear.loop import rest_margins
 from ehopt.model.families import CYLINDER
 from ehopt.model.families.cylinder import CylinderParams
+from ehopt.model.family import PageOverride
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.tuning.study_file import load_study
@@ -383,3 +386,22 @@ def test_a_family_that_declares_nothing_for_the_page_gets_the_defaults(monkeypat
         assert out["operating_point"].startswith(s.op_names[0] + ":") and out["margins"]["stable"]
     finally:
         s.close()
+
+
+@pytest.mark.parametrize(
+    ("changes", "words"),
+    [
+        ({"page_states": (5,)}, "page_states: 5 is no state index of 'cylinder' (0..4)"),
+        ({"page_amplitude": (0.1, 0.01)}, "page_amplitude = (0.1, 0.01): needs 0 < least"),
+        ({"page_overrides": (PageOverride("Tc"),)}, "'Tc' is not a parameter of CylinderParams"),
+        ({"page_overrides": (PageOverride("u_max"),)}, "'u_max' has no bounds"),
+    ],
+)
+def test_a_familys_page_fields_are_checked_when_it_is_built(changes, words):
+    try:
+        with pytest.raises(ValueError, match=re.escape(words)):
+            dataclasses.replace(CYLINDER, **changes)
+    finally:
+        assert CylinderParams.family is CYLINDER  # refused before the table is linked
+    with pytest.raises(ValueError, match="scale = 'cubic'"):
+        PageOverride("m", scale="cubic")

@@ -466,12 +466,32 @@ class Family:
             raise ValueError(
                 f"exact_integrator = {self.exact_integrator!r}: one of {EXACT_INTEGRATORS}"
             )
+        self._check_page()
         linked = self.params_type.__dict__.get("family")
         if linked is not None and linked.name != self.name:
             raise ValueError(
                 f"{self.params_type.__name__} already belongs to family {linked.name!r}"
             )
         self.params_type.family = self  # a table belongs to its one family
+
+    def _check_page(self) -> None:
+        """The design page's fields name states and parameters the family has."""
+        for i in self.page_states:
+            if not (isinstance(i, int) and 0 <= i < len(self.states)):
+                raise ValueError(f"page_states: {i!r} is no state index of {self.name!r} "
+                                 f"(0..{len(self.states) - 1})")  # fmt: skip
+        least, largest = self.page_amplitude
+        if not 0 < least < largest:
+            raise ValueError(f"page_amplitude = {self.page_amplitude!r}: needs 0 < least < largest")
+        names = self.params_type.names()
+        for ov in self.page_overrides or ():
+            if ov.name not in names:
+                raise ValueError(f"page_overrides: {ov.name!r} is not a parameter of "
+                                 f"{self.params_type.__name__}")  # fmt: skip
+            if ov.bounds is None and ov.name not in self.params_type.PHYSICAL_BOUNDS:
+                raise ValueError(f"page_overrides: {ov.name!r} has no bounds and "
+                                 f"{self.params_type.__name__} states no physical bounds "
+                                 "for it")  # fmt: skip
 
     def model(self, smoothing: Smoothing | None = None, form: str | None = None):
         """The symbolic model (`FamilyModel`) in ``form`` (default: the first of ``forms``)."""
