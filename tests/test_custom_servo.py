@@ -35,3 +35,7 @@ def test_custom_servo_study_simulates_linearises_and_reports(tmp_path):
         assert row["rise_time_s"] >= limits[row["name"]] * (1 - 1e-3)
     md = (out / "tune" / "report.md").read_text()
     assert "step [mm]" in md and "θ_load" not in md
+    # a family that states no equations: the model section lists its own states
+    model = md.split("## Model equations", 1)[1].split("\n## ", 1)[0]
+    assert "electric linear drive: DC motor on a ball screw, states [x, v, i]" in model
+    assert "theta" not in model and "p_L" not in model and "Table 1 of the paper" not in md

@@ -85,3 +85,16 @@ def test_the_report_speaks_of_the_cylinder(summary):
     assert "θ_load" not in md and "motor speed" not in md
     for name in ("step_responses.png", "control_signals.png", "landscape.png"):
         assert (FOLDER / name).is_file(), name
+
+
+def test_the_report_states_the_cylinders_equations():
+    """The model section is the cylinder's own: its states and parameters, none of the
+    rotary servo's; the parameter table and the assumptions speak of no paper."""
+    md = (FOLDER / "report.md").read_text()
+    model = md.split("## Model equations", 1)[1].split("\n## ", 1)[0]
+    assert "states [x, v, p_A, p_B, s]" in model
+    for word in ("p_A", "p_B", "Q_{Bo}", "V_{0A}", "C_v = Q_n", "K_{he}", "F_c", "x_0 + r"):
+        assert word in model, word
+    for word in ("theta", "omega", "p_load", "p_L", "Vm", "V_m", "Table 1", "motor"):
+        assert word not in model, word
+    assert "Table 1 of the paper" not in md and "the paper leaves open" not in md

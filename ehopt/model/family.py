@@ -34,6 +34,7 @@ __all__ = [
     "FamilyModel",
     "FrictionElement",
     "Limits",
+    "ModelText",
     "OperatingPointSpec",
     "Output",
     "PageOverride",
@@ -339,6 +340,28 @@ class ExportText:
 
 
 @dataclass(frozen=True)
+class ModelText:
+    """How a report describes a family's model and its parameter table (`ehopt.report`).
+
+    Attributes
+    ----------
+    equations : the equations as implemented, one mathtext line each (``$...$``)
+    caption : the equations' caption, naming the states
+    notes : bullets after the equations: the conventions, what the symbols are
+    params_caption : the parameter table's caption (units, what each source means)
+    assumptions_title : title of the section listing the values no source fixes
+    """
+
+    equations: tuple[str, ...] = ()
+    caption: str = ""
+    notes: tuple[str, ...] = ()
+    params_caption: str = (
+        "SI units; source: assumption = not given by a source, user = set for this run"
+    )
+    assumptions_title: str = "Assumptions"
+
+
+@dataclass(frozen=True)
 class Family:
     """A servo family: everything the pipeline asks of a servo (see the module docstring).
 
@@ -401,6 +424,8 @@ class Family:
         C controller of the family
     export_text : how generated artefacts speak of the family (`ExportText`); None:
         generic wording from ``title`` and the quantities' descriptions
+    model_text : how reports describe its equations and parameters (`ModelText`); None:
+        its states from the quantities (`report_text`)
     time_optimal : the family's own time-optimal solvers ``(rise, arrival)``, each a
         callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
         quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
@@ -443,6 +468,7 @@ class Family:
     rest_state_expr: Callable[[Mapping[str, Any], Any], Any] | None = None
     c_law: CLaw | None = None
     export_text: ExportText | None = None
+    model_text: ModelText | None = None
 
     time_optimal: tuple[Any, Any] | None = None
     page_overrides: tuple[PageOverride, ...] | None = None
@@ -535,6 +561,17 @@ class Family:
             plant=self.title,
             position_noun=self.position.quantity.description or self.position.quantity.name,
             speed_noun=self.speed.quantity.description or self.speed.quantity.name,
+        )
+
+    def report_text(self) -> ModelText:
+        """`model_text`, or the states from the quantities when the family states none."""
+        if self.model_text is not None:
+            return self.model_text
+        states = ", ".join(q.name for q in self.states)
+        return ModelText(
+            caption=f"{self.title}, states [{states}]",
+            notes=tuple(f"{q.name} [{q.unit}]: {q.description or q.name}" for q in self.states)
+            + ("Friction with stiction is simulated exactly by stick/slip events.",),
         )
 
     @property

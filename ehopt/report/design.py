@@ -19,6 +19,7 @@ from ehopt.report.sections import (
     parameters_section,
     provenance_section,
     saved_figures,
+    summary_family,
 )
 from ehopt.report.tune_details import family_of_summary, step_unit
 
@@ -180,7 +181,7 @@ def build(results_dir: str | Path, summary: Mapping) -> Report:
             responses,
             linear,
             figures,
-            model_section(),
+            model_section(summary_family(s)),
             parameters_section(s),
             assumptions_section(s),
             provenance_section(s),

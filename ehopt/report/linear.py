@@ -18,6 +18,7 @@ from ehopt.report.sections import (
     model_section,
     parameters_section,
     provenance_section,
+    summary_family,
 )
 
 _UNDEFINED = (
@@ -567,7 +568,7 @@ def build(results_dir: Path, s: Mapping) -> Report:
     mode = "--quick run (small sweep, short simulations)" if s["quick"] else "full run"
     sections = [
         _findings(s),
-        model_section(),
+        model_section(summary_family(s)),
         parameters_section(s),
         _assumptions(s, lin),
         _operating_point(s),

@@ -9,44 +9,25 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+from ehopt.model.families import ROTARY
+from ehopt.model.family import Family
 from ehopt.model.params import Params, load_preset
+from ehopt.model.presets import family_of_table
 from ehopt.report.document import Bullets, Equations, Figure, Section, Table, Text
 
-MODEL_EQUATIONS = (
-    r"$V_x = \mathrm{db}_\beta(\mathrm{sat}_{u_{max}}(u)),\quad"
-    r" u = K_a\,(K_p e_1 + K_d e_2),\quad e_1 = K_s\theta_{ref} - K_s\theta/n,"
-    r"\quad e_2 = -K_t\,\omega$",
-    r"$\tau\,\dot q + q = K_x V_x\qquad$ (valve lag, eq. 2)",
-    r"$Q = q\;\mathrm{sgn}(1 - \mathrm{sgn}(q)\,p_L/P_s)\,"
-    r"\sqrt{|1 - \mathrm{sgn}(q)\,p_L/P_s|}\qquad$ (flow law, eq. 1)",
-    r"$\frac{V_c}{4K_h}\,\dot p_L = Q - V_m\,\omega - L_e\,p_L\qquad$ (continuity, eq. 4)",
-    r"$J\,\dot\omega = V_m\,p_L - B\,\omega - T_f,\quad \dot\theta = \omega\qquad$ (eq. 5)",
-    r"$T_f = T_c\,\mathrm{sgn}(\omega)$ if $\omega \neq 0$;"
-    r"  stuck ($\dot\omega = 0$) while $|V_m\,p_L| \leq T_c$",
-)
+
+def summary_family(summary: Mapping) -> Family:
+    """The servo family of a saved summary, from its parameter table's names (the rotary
+    servo for summaries without ``params``: those written before families)."""
+    return family_of_table(summary.get("params") or Params.names())
 
 
-def model_section() -> Section:
-    """The servo equations as implemented (flow form), with the conventions."""
-    return Section(
-        "model",
-        "Model equations",
-        (
-            Equations(MODEL_EQUATIONS, "Closed-loop servo model, states [theta, omega, p_L, q]"),
-            Bullets(
-                (
-                    "theta is the motor shaft angle; the load angle is theta/n.",
-                    "q is the valve no-load flow lagged by tau; the paper's eq. (8) form lags "
-                    "the loaded flow instead and drops the derivative of the sqrt factor.",
-                    "Table 1 has Kx < 0 and Ka < 0, so the pressure-drop factor uses the sign "
-                    "of the flow direction (the printed eq. (1) with sgn(Vx) would let flow "
-                    "grow against the load).",
-                    "Friction with stiction is simulated exactly by stick/slip events; smooth "
-                    "forms of every nonlinearity are used only inside optimisers.",
-                )
-            ),
-        ),
-    )
+def model_section(family: Family | None = None) -> Section:
+    """The family's equations as implemented, with its conventions (`Family.report_text`);
+    None: the rotary servo's (the seed's, in flow form)."""
+    text = (family or ROTARY).report_text()
+    shown = Equations(text.equations, text.caption) if text.equations else Text(text.caption)
+    return Section("model", "Model equations", (shown, Bullets(text.notes)))
 
 
 def params_rows(values: Mapping[str, float], table: list[Mapping] | None = None) -> list[dict]:
@@ -95,8 +76,7 @@ def parameters_section(summary: Mapping) -> Section:
                     (r["name"], r["value"], r["unit"], r["description"], r["source"], _note(r))
                     for r in rows
                 ),
-                "SI units; source: table1 = Table 1 of the paper, text = stated in the paper's "
-                "text, assumption = not given by the paper, user = set for this run",
+                summary_family(summary).report_text().params_caption,
             ),
         ),
     )
@@ -124,7 +104,8 @@ def assumptions_section(
     if effects:
         blocks.append(Text("Effect, from runs of this study:"))
         blocks.append(Bullets(tuple(effects)))
-    return Section("assumptions", "Assumptions the paper leaves open", tuple(blocks))
+    title = summary_family(summary).report_text().assumptions_title
+    return Section("assumptions", title, tuple(blocks))
 
 
 def provenance_section(summary: Mapping) -> Section:

@@ -17,6 +17,7 @@ from ehopt.report.sections import (
     model_section,
     parameters_section,
     provenance_section,
+    summary_family,
 )
 
 _AT_BOUND = 1e-6  # |u| >= u_max*(1 - this) counts as on the saturation bound
@@ -379,7 +380,7 @@ def build(results_dir: Path, s: Mapping) -> Report:
         f"Study time_optimal, {mode}. Every number below is read from the saved summary.json.",
         (
             _findings(s),
-            model_section(),
+            model_section(summary_family(s)),
             parameters_section(s),
             _assumptions(s),
             _limit(s),

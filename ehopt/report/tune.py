@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from ehopt.report.document import Bullets, Report, Section, Table, Text
-from ehopt.report.sections import model_section, saved_figures
+from ehopt.report.sections import model_section, saved_figures, summary_family
 from ehopt.report.tune_deployable import (
     deployable_findings,
     deployable_section,
@@ -411,7 +411,7 @@ def build(results_dir: Path, summary: Mapping) -> Report:
                 landscape_section(s, figs),
                 Section("figures", "Figures", rest),
                 solver_section(s),
-                model_section(),
+                model_section(summary_family(s)),
                 parameters_of(s),
                 assumptions_of(s),
                 method_section(s),

@@ -48,6 +48,7 @@ from ehopt.model.family import (
     Family,
     FrictionElement,
     Limits,
+    ModelText,
     OperatingPointSpec,
     Output,
     PageOverride,
@@ -61,6 +62,7 @@ __all__ = [
     "CYLINDER",
     "CylinderModel",
     "CylinderParams",
+    "MODEL_TEXT",
     "cylinder_model",
     "null_pressures",
     "slew_speed",
@@ -318,6 +320,54 @@ EXPORT_TEXT = ExportText(
     rest="v = 0, valve at null, p_A and p_B at the null pressures in force balance",
 )
 
+# the reports' model section (ehopt.report.sections): the equations of `cylinder_model`,
+# `controller_voltage` and the friction element, in the table's symbols
+MODEL_TEXT = ModelText(
+    equations=(
+        r"$V_x = \mathrm{db}_\beta(\mathrm{sat}_{u_{max}}(u)),\quad"
+        r" u = K_a\,(K_p K_s\,(x_{ref} - x) - K_d K_t\,v),\quad x_{ref} = x_0 + r$",
+        r"$\tau\,\dot s + s = V_x/u_{max}\qquad$ (spool lag)",
+        r"$C_v = Q_n/\sqrt{\Delta p_n/2},\quad \mathrm{sqr}(z) = \mathrm{sgn}(z)\sqrt{|z|}$",
+        r"$s \geq 0$: $Q_A = C_v\,s\,\mathrm{sqr}(P_s - p_A),\quad"
+        r" Q_{Bo} = C_v\,s\,\mathrm{sqr}(p_B - P_t)\qquad$ (critical-centre valve)",
+        r"$s < 0$: $Q_A = C_v\,s\,\mathrm{sqr}(p_A - P_t),\quad"
+        r" Q_{Bo} = C_v\,s\,\mathrm{sqr}(P_s - p_B)$",
+        r"$(V_{0A} + A_A x)\,\dot p_A = K_{he}(p_A)\,(Q_A - A_A v - C_i\,(p_A - p_B))\qquad$"
+        r" (chamber A)",
+        r"$(V_{0B} + A_B\,(\mathrm{stroke} - x))\,\dot p_B = K_{he}(p_B)\,"
+        r"(-Q_{Bo} + A_B v + C_i\,(p_A - p_B))\qquad$ (chamber B)",
+        r"$K_{he}(p) = K_h\,\frac{p^2 + a\,p_{atm}|p|}{p^2 + a\,p_{atm}K_h}\qquad$"
+        r" (entrained air, isothermal)",
+        r"$m\,\dot v = A_A p_A - A_B p_B - B\,v - F_{ext} - F_f,\quad \dot x = v$",
+        r"$F_f = F_c\,\mathrm{sgn}(v)$ if $v \neq 0$;"
+        r"  stuck ($\dot v = 0$) while $|A_A p_A - A_B p_B - F_{ext}| \leq F_c$",
+    ),
+    caption="Closed-loop cylinder servo model, states [x, v, p_A, p_B, s]",
+    notes=(
+        "x is the piston position (0 at the retracted end, at most the stroke), v its "
+        "velocity (+ extends); p_A and p_B are the absolute pressures of the cap side A and "
+        "the rod side B; s is the spool position normalised to its travel at u_max.",
+        "References r are relative to the initial position x0; positive u extends.",
+        "Symbols are the parameter table's: V_0A = V0_A, V_0B = V0_B, K_h = Kh, "
+        "a = air_fraction, C_i = Ci, F_c = Fc, Q_n = Qn, dp_n = dpn (the "
+        "rated drop over both lands), P_s = Ps, P_t = Pt; K_he is the effective bulk modulus "
+        "of the oil with its air, Q_Bo the flow out of B.",
+        "For p > 0 the entrained-air modulus equals Kh (1 + a p_atm/p) / (1 + a p_atm Kh/p^2); "
+        "it tends to 0 with the pressure, so no chamber pressure crosses zero and braking "
+        "cannot pull on a vacuum.",
+        "At rest the valve is at null and the chamber pressures balance the force, "
+        "A_A p_A = A_B p_B + F_ext, at the null pressures of matched lands: "
+        "(Ps - p_A)/(p_B - Pt) = (A_A/A_B)^2.",
+        "Friction with stiction is simulated exactly by stick/slip events; smooth "
+        "forms of every nonlinearity are used only inside optimisers.",
+    ),
+    params_caption=(
+        "SI units; source: assumption = a typical catalogue value (no paper gives this "
+        "servo), user = set for this run"
+    ),
+    assumptions_title="Assumptions: the values no source gives",
+)
+
 
 def hydraulic_frequency(params: CylinderParams, position: float) -> float:
     """Hydraulic natural frequency [rad/s] at rest at ``position`` [m] (null pressures):
@@ -404,6 +454,7 @@ CYLINDER = Family(
     rest_state_expr=rest_state_expr,
     c_law=C_LAW,
     export_text=EXPORT_TEXT,
+    model_text=MODEL_TEXT,
     limits=_limits,
     # speed width in m/s (1 mm/s), sign of the spool within 1e-3 of its travel
     default_smoothing=Smoothing(voltage=1e-3, flow=1e-3, pressure_ratio=1e-3, speed=1e-3),

@@ -24,6 +24,7 @@ from ehopt.model.family import (
     Family,
     FrictionElement,
     Limits,
+    ModelText,
     OperatingPointSpec,
     Output,
     PageOverride,
@@ -34,7 +35,7 @@ from ehopt.model.family import (
 from ehopt.model.params import Params
 from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, servo_model
 
-__all__ = ["ROTARY", "stall_voltage"]
+__all__ = ["MODEL_TEXT", "ROTARY", "stall_voltage"]
 
 
 def _build(smoothing: Smoothing | None, form: str):
@@ -97,6 +98,39 @@ EXPORT_TEXT = ExportText(
     rest="omega, p_load, q = 0",
     model_name="ehopt_servo",  # the FMUs' identifiers since before families
     state_notes=(("q", "valve no-load flow, lagged"),),
+)
+
+# the reports' model section and parameter table (ehopt.report.sections), as every
+# rotary report has printed them since before families
+MODEL_TEXT = ModelText(
+    equations=(
+        r"$V_x = \mathrm{db}_\beta(\mathrm{sat}_{u_{max}}(u)),\quad"
+        r" u = K_a\,(K_p e_1 + K_d e_2),\quad e_1 = K_s\theta_{ref} - K_s\theta/n,"
+        r"\quad e_2 = -K_t\,\omega$",
+        r"$\tau\,\dot q + q = K_x V_x\qquad$ (valve lag, eq. 2)",
+        r"$Q = q\;\mathrm{sgn}(1 - \mathrm{sgn}(q)\,p_L/P_s)\,"
+        r"\sqrt{|1 - \mathrm{sgn}(q)\,p_L/P_s|}\qquad$ (flow law, eq. 1)",
+        r"$\frac{V_c}{4K_h}\,\dot p_L = Q - V_m\,\omega - L_e\,p_L\qquad$ (continuity, eq. 4)",
+        r"$J\,\dot\omega = V_m\,p_L - B\,\omega - T_f,\quad \dot\theta = \omega\qquad$ (eq. 5)",
+        r"$T_f = T_c\,\mathrm{sgn}(\omega)$ if $\omega \neq 0$;"
+        r"  stuck ($\dot\omega = 0$) while $|V_m\,p_L| \leq T_c$",
+    ),
+    caption="Closed-loop servo model, states [theta, omega, p_L, q]",
+    notes=(
+        "theta is the motor shaft angle; the load angle is theta/n.",
+        "q is the valve no-load flow lagged by tau; the paper's eq. (8) form lags "
+        "the loaded flow instead and drops the derivative of the sqrt factor.",
+        "Table 1 has Kx < 0 and Ka < 0, so the pressure-drop factor uses the sign "
+        "of the flow direction (the printed eq. (1) with sgn(Vx) would let flow "
+        "grow against the load).",
+        "Friction with stiction is simulated exactly by stick/slip events; smooth "
+        "forms of every nonlinearity are used only inside optimisers.",
+    ),
+    params_caption=(
+        "SI units; source: table1 = Table 1 of the paper, text = stated in the paper's "
+        "text, assumption = not given by the paper, user = set for this run"
+    ),
+    assumptions_title="Assumptions the paper leaves open",
 )
 
 
@@ -168,6 +202,7 @@ ROTARY = Family(
     rest_state_expr=_rest_expr,
     c_law=C_LAW,
     export_text=EXPORT_TEXT,
+    model_text=MODEL_TEXT,
     fixed_step=plant_step_expr,  # the batch scheme its committed results were computed with
     # its own limit (the committed time-optimal results): no generic OCP
     time_optimal=(
