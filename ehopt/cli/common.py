@@ -22,8 +22,10 @@ from typing import TextIO
 
 from ehopt.io import open_output, output_file_problem
 from ehopt.model import references
+from ehopt.model.families import FAMILIES
 from ehopt.model.implementation import Implementation, ImplementationError
-from ehopt.model.params import ParameterError, Params, list_presets, load_preset
+from ehopt.model.params import ParameterError, list_presets, load_preset
+from ehopt.model.paramset import ParamSet
 from ehopt.model.references import Reference, ReferenceError
 from ehopt.progress import Progress
 
@@ -47,8 +49,12 @@ class Parser(argparse.ArgumentParser):
 
 
 def param_names_help() -> str:
-    """``name [unit], ...`` of the paper preset's parameters, for ``--set`` help texts."""
-    return ", ".join(f"{n} [{Params.unit(n)}]" for n in Params.names())
+    """``family: name [unit], ...; ...`` of each shipped family's parameter table, for
+    ``--set`` help texts."""
+    return "; ".join(
+        f"{f.name}: " + ", ".join(f"{n} [{f.params_type.unit(n)}]" for n in f.params_type.names())
+        for f in FAMILIES.values()
+    )
 
 
 def add_param_options(
@@ -84,14 +90,14 @@ def add_param_options(
         help=set_help
         or (
             "override one parameter in SI units (repeatable), e.g. --set u_max=1.0 --set Tc=0; "
-            "names of the paper preset: "
+            "names of each family's table: "
             + param_names_help()
             + " (ehopt params --preset NAME lists each preset's)"
         ),
     )
 
 
-def params_from_args(args: argparse.Namespace) -> Params:
+def params_from_args(args: argparse.Namespace) -> ParamSet:
     """Preset plus ``--set`` overrides; every error names the option and value."""
     try:
         params = load_preset(args.preset)
@@ -123,11 +129,11 @@ def params_from_args(args: argparse.Namespace) -> Params:
     return params
 
 
-def param_rows(params: Params) -> dict[str, dict]:
+def param_rows(params: ParamSet) -> dict[str, dict]:
     return {row["name"]: {k: v for k, v in row.items() if k != "name"} for row in params.table()}
 
 
-def format_param(params: Params, name: str) -> str:
+def format_param(params: ParamSet, name: str) -> str:
     src = params.provenance[name]
     note = f": {src.note}" if src.note else ""
     return f"{name} = {getattr(params, name):g} {params.unit(name)} ({src.kind}{note})"
@@ -179,12 +185,15 @@ def check_finite(option: str, value: float | None) -> None:
 
 
 def add_reference_options(p: argparse.ArgumentParser) -> None:
-    """Declare the load-angle reference options read by `reference_from_args`."""
+    """Declare the position reference options read by `reference_from_args`.
+
+    Positions are the family's load position in its unit (rotary: the load angle [rad];
+    cylinder: the piston position [m], relative to x0)."""
     p.add_argument(
         "--reference",
         choices=REFERENCE_KINDS,
         default="step",
-        help="load-angle reference shape (default: %(default)s)",
+        help="position reference shape (default: %(default)s)",
     )
     p.add_argument(
         "--amplitude",
@@ -192,8 +201,9 @@ def add_reference_options(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="VALUE",
         help=(
-            "step: signed step size [rad]; sine: amplitude [rad]; ramp: slope [rad/s] "
-            "(default 1.0; not used with csv)"
+            "step: signed step size; sine: amplitude; ramp: slope [per s], in the family's "
+            "position unit (rotary: load angle [rad]; cylinder: piston position [m], "
+            "relative to x0) (default 1.0; not used with csv)"
         ),
     )
     p.add_argument(
@@ -214,10 +224,10 @@ def add_reference_options(p: argparse.ArgumentParser) -> None:
         "--initial",
         type=float,
         default=None,
-        metavar="RAD",
+        metavar="VALUE",
         help=(
-            "value before the step or ramp, offset of the sine [rad]; also the plant's "
-            "initial load angle (step, sine, ramp; default 0)"
+            "value before the step or ramp, offset of the sine [position unit]; also the "
+            "plant's initial position (step, sine, ramp; default 0)"
         ),
     )
     p.add_argument(
@@ -225,12 +235,14 @@ def add_reference_options(p: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         metavar="FILE",
-        help="CSV with header columns t [s] and ref [rad] (required with --reference csv)",
+        help=(
+            "CSV with header columns t [s] and ref [position unit] (required with --reference csv)"
+        ),
     )
 
 
 def reference_from_args(args: argparse.Namespace) -> tuple[Reference, float]:
-    """Build the reference; returns it and the plant's initial load angle [rad]."""
+    """Build the reference; returns it and the plant's initial position [position unit]."""
     kind = args.reference
     unused = {
         "step": ("--frequency", "--reference-csv"),
@@ -266,7 +278,7 @@ def reference_from_args(args: argparse.Namespace) -> tuple[Reference, float]:
     if t_step >= args.t_final:
         raise UsageError(f"--t-step {t_step}: must be before --t-final {args.t_final} s")
     if kind == "step" and amplitude == 0:
-        raise UsageError("--amplitude 0: a step needs a non-zero size [rad]")
+        raise UsageError("--amplitude 0: a step needs a non-zero size")
     if kind == "sine" and frequency <= 0:
         raise UsageError(f"--frequency {frequency}: must be > 0 Hz")
     try:
@@ -349,16 +361,35 @@ _IMPLEMENTATION_OPTIONS = (
     ("--position-bits", "position_bits", int, "BITS", "position converter bits (default 0: ideal)"),
     ("--speed-bits", "speed_bits", int, "BITS", "speed converter bits (default 0: ideal)"),
     ("--output-bits", "output_bits", int, "BITS", "output converter bits over +-u_max (default 0)"),
+    # positions and speeds in the family's units (the fields' names say the rotary's)
     (
         "--position-range",
         "position_range_rad",
         float,
-        "RAD",
-        "position converter +-range [rad] (pi)",
+        "VALUE",
+        "position converter +-range [position unit: rad, m] (pi)",
     ),
-    ("--speed-range", "speed_range_rad_s", float, "RAD/S", "speed converter +-range [rad/s] (200)"),
-    ("--position-noise", "position_noise_rms_rad", float, "RAD", "load-angle noise rms [rad] (0)"),
-    ("--speed-noise", "speed_noise_rms_rad_s", float, "RAD/S", "motor-speed noise rms [rad/s] (0)"),
+    (
+        "--speed-range",
+        "speed_range_rad_s",
+        float,
+        "VALUE",
+        "speed converter +-range [speed unit: rad/s, m/s] (200)",
+    ),
+    (
+        "--position-noise",
+        "position_noise_rms_rad",
+        float,
+        "VALUE",
+        "position sensor noise rms [position unit] (0)",
+    ),
+    (
+        "--speed-noise",
+        "speed_noise_rms_rad_s",
+        float,
+        "VALUE",
+        "speed sensor noise rms [speed unit] (0)",
+    ),
     ("--speed-filter", "speed_filter_s", float, "SECONDS", "speed filter time constant [s] (0)"),
     ("--seed", "noise_seed", int, "N", "seed of the sensor noise (default 0)"),
     (

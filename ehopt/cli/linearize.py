@@ -15,6 +15,10 @@ from ehopt.cli.common import (
 )
 
 NAME = "linearize"
+DEFAULT = "MPa_Lmin"  # --scaling of a family's own study
+# options only a family's own study (`Family.linear_study`) reads: (dest, option)
+_OWN_STUDY = (("ops_file", "--ops-file"), ("scaling", "--scaling"), ("amplitudes", "--amplitudes"),
+              ("frequencies", "--frequencies"), ("quick", "--quick"))  # fmt: skip
 
 
 def register(subparsers) -> None:
@@ -42,29 +46,39 @@ def register(subparsers) -> None:
         default=[],
         metavar="NAME|KEY=VALUE",
         help=(
-            "operating point (repeatable): a named point "
+            "operating point. A family with its own linearisation study (the rotary servo; "
+            "repeatable): a named point "
             f"({', '.join(load_operating_points())}) and/or conditions in SI units, at most two "
             f"of {', '.join(CONDITIONS)} (u [V], omega [rad/s], p_load [Pa], t_load [N m]) plus "
-            f"theta [rad], and kink sides {sides}; default: rest"
+            f"theta [rad], and kink sides {sides}; default: rest. Any other family: one of its "
+            "named points (cylinder: rest_mid, rest_retracted, rest_extended, slew_out, "
+            "slew_in; default: its first)"
         ),
     )
     p.add_argument("--ops-file", type=Path, default=None, metavar="FILE.toml",
-                   help="TOML file of named operating points (default: shipped)")  # fmt: skip
+                   help="TOML file of named operating points (default: shipped; a family "
+                        "with its own study only)")  # fmt: skip
     p.add_argument("--kp", type=float, default=3.0, help="position gain Kp [1] (default 3)")
     p.add_argument("--kd", type=float, default=3.0, help="velocity gain Kd [1] (default 3)")
     p.add_argument(
         "--scaling",
         choices=sorted(SCALINGS),
-        default="MPa_Lmin",
-        help="units of the linear states (default %(default)s: rad, rad/s, MPa, L/min)",
+        default=None,
+        help=(
+            f"units of the linear states (a family with its own study; default {DEFAULT}: "
+            "rad, rad/s, MPa, L/min)"
+        ),
     )
-    p.add_argument("--quick", action="store_true", help="small sine sweep, short simulations")
+    own = " (a family with its own study)"
+    p.add_argument("--quick", action="store_true",
+                   help="small sine sweep, short simulations" + own)  # fmt: skip
     p.add_argument("--no-sweep", dest="sweep", action="store_false",
-                   help="skip the nonlinear sine sweep")  # fmt: skip
+                   help="skip the nonlinear sine sweep" + own)  # fmt: skip
     p.add_argument("--amplitudes", default=None, metavar="A1,A2,...",
-                   help="sweep amplitudes [rad, load angle], e.g. 0.01,0.1,1")  # fmt: skip
+                   help="sweep amplitudes [position unit: rad of load angle], e.g. "
+                        "0.01,0.1,1" + own)  # fmt: skip
     p.add_argument("--frequencies", default=None, metavar="F1,F2,...",
-                   help="sweep frequencies [Hz], e.g. 0.5,3,20")  # fmt: skip
+                   help="sweep frequencies [Hz], e.g. 0.5,3,20" + own)  # fmt: skip
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="results folder (replaced as a whole)")  # fmt: skip
     p.set_defaults(handler=run)
@@ -74,8 +88,6 @@ def run(args: argparse.Namespace) -> int:
     from ehopt.io import write_results
     from ehopt.linear.linearization import SCALINGS
     from ehopt.linear.operating_points import TrimError, parse_op
-    from ehopt.linear.study import run
-    from ehopt.model.params import Params
 
     params = params_from_args(args)
     for option, value in (("--kp", args.kp), ("--kd", args.kd)):
@@ -93,11 +105,13 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--out {out}: exists and is not a folder")
     if not out.resolve().parent.is_dir():
         raise UsageError(f"--out {out}: parent folder {str(out.resolve().parent)!r} does not exist")
-    if not isinstance(params, Params):  # another family: its own operating points
+    family = type(params).family
+    if family.linear_study is None:  # the generic study of the family's named points
         return _run_family(args, params, out)
+    study = _callable(family.linear_study)
     try:
         spec = parse_op(args.op or ["rest"], args.ops_file)
-        result = run(
+        result = study(
             params,
             spec,
             args.kp,
@@ -106,7 +120,7 @@ def run(args: argparse.Namespace) -> int:
             sweep=args.sweep,
             amplitudes=amplitudes,
             frequencies=frequencies,
-            scaling=SCALINGS[args.scaling],
+            scaling=SCALINGS[args.scaling or DEFAULT],
         )
     except TrimError as err:
         raise UsageError(f"--op {' '.join(args.op) or 'rest'}: {err}") from None
@@ -131,6 +145,16 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _callable(target):
+    """A callable, or the one a ``"module:function"`` path names."""
+    if callable(target):
+        return target
+    import importlib
+
+    module, _, name = str(target).partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def _run_family(args: argparse.Namespace, params, out: Path) -> int:
     """``ehopt linearize`` of a family other than the seed's: `ehopt.linear.family_study`."""
     from ehopt.io import write_results
@@ -146,10 +170,12 @@ def _run_family(args: argparse.Namespace, params, out: Path) -> int:
             f"--op {' '.join(args.op)}: the {family.name} family has the named points "
             f"{', '.join(names)} (one at a time)"
         )
-    for option in ("ops_file",):
-        if getattr(args, option, None):
+    for dest, option in (*_OWN_STUDY, ("sweep", "--no-sweep")):
+        value = getattr(args, dest, None)
+        if (not value) if dest == "sweep" else value:
             raise UsageError(
-                f"--{option.replace('_', '-')}: not used with the {family.name} family"
+                f"{option}: not used with the {family.name} family (its study linearises "
+                "its named points, no sine sweep)"
             )
     try:
         result = run_family_study(params, args.op[0] if args.op else None, args.kp, args.kd)

@@ -28,14 +28,10 @@ from ehopt.cli.common import (
     write_output,
 )
 from ehopt.io import dumps
+from ehopt.model.families import FAMILIES
+from ehopt.model.family import Quantity
 from ehopt.model.references import Reference
-from ehopt.sim.closed_loop import (
-    CSV_COLUMNS,
-    CSV_UNITS,
-    SimResult,
-    SimulationError,
-    simulate,
-)
+from ehopt.sim.closed_loop import SimResult, SimulationError, simulate
 
 NAME = "simulate"
 
@@ -55,12 +51,14 @@ def register(subparsers) -> None:
             "prints step metrics (step reference) or tracking metrics (sine, ramp, csv)."
         ),
         epilog=(
-            "CSV columns (rotary): "
-            + ", ".join(f"{c} [{u}]" for c, u in zip(CSV_COLUMNS, CSV_UNITS, strict=True))
-            + "; cylinder: t [s], ref [m], x [m], v [m/s], p_A [Pa], p_B [Pa], s [1], u [V] "
-            "(absolute positions and pressures); ref is the position reference, u the "
-            "amplifier voltage after saturation. "
-            "Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing is written)."
+            "CSV columns: "
+            + "; ".join(
+                f"{f.name}: " + ", ".join(f"{c} [{u}]" for c, u in f.csv_columns())
+                for f in FAMILIES.values()
+            )
+            + " (absolute positions; ref is the position reference, u the amplifier voltage "
+            "after saturation). Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing "
+            "is written)."
         ),
     )
     p.add_argument("--kp", type=float, required=True, help="position gain Kp [1], >= 0")
@@ -84,12 +82,13 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--form",
-        choices=("flow", "eq8"),
         default=None,
+        metavar="FORM",
         help=(
-            "rotary model state form: flow = [theta, omega, p_load, q] (eqs. 1-5), eq8 = the "
-            "paper's eq. (8) [theta, omega, p_load, dp_load/dt]; the CSV q column is then "
-            "recovered from eq. (4) (default: flow; other families have one form)"
+            "state form of the family's model (default: its first; "
+            + "; ".join(f"{f.name}: {', '.join(f.forms)}" for f in FAMILIES.values())
+            + "); a record of another form writes the first form's CSV columns, its states "
+            "recovered (rotary eq8, the paper's eq. (8) states: q from eq. (4))"
         ),
     )
     add_param_options(p)
@@ -112,64 +111,62 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run)
 
 
-def _eq8_flow_column(res: SimResult) -> np.ndarray:
-    """No-load valve flow q [m^3/s] of an eq8-form result, from eq. (4) and eq. (1).
-
-    eq. (4) gives the loaded flow Q = Vc/(4 Kh) p_load' + Vm omega + Le p_load;
-    eq. (1) gives Q = q * ssqrt(1 - sign(q) p_load/Ps) with sign(q) = sign(Q).
-    """
-    p = res.params
-    _, omega, p_load, dp = res.x.T
-    flow = p.Vc / (4 * p.Kh) * dp + p.Vm * omega + p.Le * p_load
-    arg = 1 - np.sign(flow) * p_load / p.Ps
-    factor = np.sign(arg) * np.sqrt(np.abs(arg))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = np.where(flow == 0, 0.0, flow / factor)
-    if not np.all(np.isfinite(q)):
-        k = int(np.flatnonzero(~np.isfinite(q))[0])
-        raise SimulationError(
-            f"cannot recover the valve flow q from the eq8 states at t = {res.t[k]:g} s "
-            f"(p_load = {p_load[k]:g} Pa reaches Ps)",
-            float(res.t[k]),
-        )
-    return q
-
-
 def _write_csv(res: SimResult, path: Path) -> int:
-    """Write the result's CSV to ``path`` (``-``: standard output); returns the data rows."""
-    if res.form == type(res.params).family.forms[0]:
+    """Write the result's CSV to ``path`` (``-``: standard output); returns the data rows.
+
+    A run in another state form than the family's first writes the first form's columns,
+    its states recovered by the family (`Family.form_states`: the rotary's eq8 -> q).
+    """
+    family = type(res.params).family
+    if res.form == family.forms[0]:
         write_output(path, res.write_csv)
         return len(res.t)
-    table = np.column_stack(
-        [res.t, res.ref, res.theta_load, res.x[:, 1], res.x[:, 2], _eq8_flow_column(res), res.u]
-    )
+    x = family.form_states(res.form, res.x, res.params)
+    lost = np.flatnonzero(~np.all(np.isfinite(x), axis=-1))
+    if lost.size:
+        k = int(lost[0])
+        raise SimulationError(
+            f"cannot recover the {family.forms[0]} states from the {res.form} states at "
+            f"t = {res.t[k]:g} s (x = {np.array2string(res.x[k], precision=4)})",
+            float(res.t[k]),
+        )
+    position = family.friction.position_state
+    rest = [x[:, i] for i in range(family.n_states) if i != position]
+    table = np.column_stack([res.t, res.ref, res.theta_load, *rest, res.u])
+    header = ",".join(name for name, _ in family.csv_columns())
 
     def write(fh: TextIO) -> None:
-        fh.write(",".join(CSV_COLUMNS) + "\n")
+        fh.write(header + "\n")
         fh.writelines(",".join(f"{v:.10g}" for v in row) + "\n" for row in table)
 
     write_output(path, write)
     return len(res.t)
 
 
-def _reference_info(ref: Reference) -> dict:
-    info: dict = {"kind": ref.kind, "description": ref.describe()}
+def _reference_info(ref: Reference, position: Quantity, origin: float) -> dict:
+    """The reference as JSON, values in the unit of the family's ``position`` (their keys
+    name it: ``amplitude_rad``, ``amplitude_m``); ``origin``: the position of reference 0
+    (``origin_<unit>``, given where it is not 0: the cylinder's x0)."""
+    unit = position.unit
+    info: dict = {"kind": ref.kind, "description": ref.describe(unit) + _relative(position, origin)}
+    if origin != 0.0:
+        info[f"origin_{unit}"] = origin
     if ref.kind == "step":
         info |= {
-            "amplitude_rad": ref.amplitude,
-            "initial_rad": ref.initial,
+            f"amplitude_{unit}": ref.amplitude,
+            f"initial_{unit}": ref.initial,
             "t_step_s": ref.t_start,
         }
     elif ref.kind == "sine":
         info |= {
-            "amplitude_rad": ref.amplitude,
+            f"amplitude_{unit}": ref.amplitude,
             "frequency_hz": ref.frequency_hz,
-            "offset_rad": ref.initial,
+            f"offset_{unit}": ref.initial,
         }
     elif ref.kind == "ramp":
         info |= {
-            "slope_rad_per_s": ref.amplitude,
-            "initial_rad": ref.initial,
+            f"slope_{unit}_per_s": ref.amplitude,
+            f"initial_{unit}": ref.initial,
             "t_start_s": ref.t_start,
         }
     else:
@@ -177,6 +174,12 @@ def _reference_info(ref: Reference) -> dict:
     return info
 
 
+def _relative(position: Quantity, origin: float) -> str:
+    """`` from x0 = 0.15 m`` for references relative to a non-zero origin, else ``""``."""
+    return "" if origin == 0.0 else f" from {position.name}0 = {origin:g} {position.unit}"
+
+
+# (key, label, unit: "{y}" stands for the family's position unit)
 _STEP_ROWS = (
     ("rise_time_s", "rise time (10-90 %)", "s"),
     ("t10_s", "t10", "s"),
@@ -185,24 +188,24 @@ _STEP_ROWS = (
     ("peak_time_s", "peak time", "s"),
     ("settling_time_s", "settling time (2 %)", "s"),
     ("final_error_pct", "final error (of step)", "%"),
-    ("iae", "IAE", "rad s"),
-    ("itae", "ITAE", "rad s^2"),
+    ("iae", "IAE", "{y} s"),
+    ("itae", "ITAE", "{y} s^2"),
 )
 _TRACK_ROWS = (
-    ("iae", "IAE", "rad s"),
-    ("ise", "ISE", "rad^2 s"),
-    ("rms_error", "RMS error", "rad"),
-    ("max_abs_error", "max |error|", "rad"),
-    ("final_abs_error", "final |error|", "rad"),
+    ("iae", "IAE", "{y} s"),
+    ("ise", "ISE", "{y}^2 s"),
+    ("rms_error", "RMS error", "{y}"),
+    ("max_abs_error", "max |error|", "{y}"),
+    ("final_abs_error", "final |error|", "{y}"),
 )
 
 
-def _metric_lines(kind: str, metrics: dict) -> list[str]:
+def _metric_lines(kind: str, metrics: dict, position_unit: str) -> list[str]:
     rows = _STEP_ROWS if kind == "step" else _TRACK_ROWS
     lines = [f"{kind} metrics:"]
     for key, label, unit in rows:
         value = metrics[key]
-        shown = "n/a" if value is None else f"{value:.4g} {unit}"
+        shown = "n/a" if value is None else f"{value:.4g} {unit.format(y=position_unit)}"
         lines.append(f"  {label:<24} {shown}")
     if kind == "step":
         if not metrics["rose"]:
@@ -275,11 +278,11 @@ def run(args: argparse.Namespace) -> int:
                     "success": res.success,
                     "message": res.message,
                     "gains": {"kp": res.kp, "kd": res.kd},
-                    "reference": _reference_info(ref),
+                    "reference": _reference_info(ref, pos, origin),
                     "form": res.form,
                     "model": "exact (stick/slip friction, hard saturation, deadband)",
                     "controller": (
-                        "analog" if implementation is None else implementation.describe()
+                        "analog" if implementation is None else implementation.describe(family)
                     ),
                     "implementation": None if implementation is None else implementation.to_dict(),
                     "t_final_s": args.t_final,
@@ -302,15 +305,14 @@ def run(args: argparse.Namespace) -> int:
         )
         return 0
     info = info_stream(out)
-    relative = "" if origin == 0.0 else f" from {pos.name}0 = {origin:g} {pos.unit}"
     print(
-        f"{ref.describe(pos.unit)}{relative}; kp = {res.kp:g}, kd = {res.kd:g}; exact model, "
-        f"{res.form} form; "
+        f"{ref.describe(pos.unit)}{_relative(pos, origin)}; kp = {res.kp:g}, kd = {res.kd:g}; "
+        f"exact model, {res.form} form; "
         f"t = 0..{args.t_final:g} s, dt = {args.dt:g} s",
         file=info,
     )
     if implementation is not None:
-        print(f"controller: {implementation.describe()}", file=info)
+        print(f"controller: {implementation.describe(family)}", file=info)
     shown_out = "standard output" if is_stdout(out) else out
     print(f"wrote {shown_out} ({rows} rows; columns {', '.join(columns)})", file=info)
     print("parameters (assumed or set here):", file=info)
@@ -319,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
     for value, unit, text in derived.values():
         print(f"{text} = {value:.4g} {unit}", file=info)
     print(f"friction stick/slip events: {len(res.events)}", file=info)
-    print("\n".join(_metric_lines(kind, metrics)), file=info)
+    print("\n".join(_metric_lines(kind, metrics, pos.unit)), file=info)
     return 0
 
 

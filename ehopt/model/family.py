@@ -350,6 +350,7 @@ class ModelText:
     notes : bullets after the equations: the conventions, what the symbols are
     params_caption : the parameter table's caption (units, what each source means)
     assumptions_title : title of the section listing the values no source fixes
+    speed_sensor : what measures the speed (the sampled loop's speed converter reads it)
     """
 
     equations: tuple[str, ...] = ()
@@ -359,6 +360,7 @@ class ModelText:
         "SI units; source: assumption = not given by a source, user = set for this run"
     )
     assumptions_title: str = "Assumptions"
+    speed_sensor: str = "speed sensor"
 
 
 @dataclass(frozen=True)
@@ -387,6 +389,9 @@ class Family:
     saturation : parameter name of the amplifier saturation [V]
     deadband : parameter name of the valve deadband half-width [V] (None: no deadband)
     forms : names of the state forms ``build`` accepts; the first is the default
+    form_states : ``(form, x, params) -> x`` the states (N, n) of another of ``forms`` as
+        the first form's (NaN where they cannot be recovered), what a simulation record
+        of that form writes; None: no other form has a record
     derived : ``params -> {name: (value, unit, description)}``, figures derived from the
         table that ``ehopt params`` shows
     operating_points : ``params -> {name: OperatingPointSpec}``, where linear analysis
@@ -430,6 +435,11 @@ class Family:
         callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
         quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
         OCP of `ehopt.limit.family_limit`
+    linear_study : the family's own linearisation study for ``ehopt linearize`` (a callable
+        or a ``"module:function"`` path, called as ``f(params, spec, kp, kd, *, quick, sweep,
+        amplitudes, frequencies, scaling)`` with ``spec`` a point of
+        `ehopt.linear.operating_points` written as conditions); None: the generic study of
+        the family's named ``operating_points`` (`ehopt.linear.family_study`)
     page_overrides : the parameters the design page offers to override (`PageOverride`);
         None: `default_page_overrides` of the table
     page_states : indices of the states the design page plots beside the position, in
@@ -456,6 +466,7 @@ class Family:
     saturation: str = "u_max"
     deadband: str | None = "beta"
     forms: tuple[str, ...] = ("default",)
+    form_states: Callable[[str, np.ndarray, ParamSet], np.ndarray] | None = None
     derived: Callable[[ParamSet], dict[str, tuple[float, str, str]]] = lambda params: {}
     operating_points: Callable[[ParamSet], dict[str, OperatingPointSpec]] = lambda params: {}
     rest_frequency: Callable[[ParamSet, float], float] | None = None
@@ -471,6 +482,7 @@ class Family:
     model_text: ModelText | None = None
 
     time_optimal: tuple[Any, Any] | None = None
+    linear_study: Any | None = None
     page_overrides: tuple[PageOverride, ...] | None = None
     page_states: tuple[int, ...] = ()
     page_amplitude: tuple[float, float] = (0.01, 3.0)

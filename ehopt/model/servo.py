@@ -190,3 +190,21 @@ def flow_to_eq8(x: np.ndarray, params: Params) -> np.ndarray:
     )
     dp = 4 * params.Kh / params.Vc * (q * factor - params.Vm * omega - params.Le * p_load)
     return np.stack([theta, omega, p_load, dp], axis=-1)
+
+
+def eq8_to_flow(x: np.ndarray, params: Params) -> np.ndarray:
+    """Map eq8-form states (..., 4) to flow-form states: p_load' -> q by eqs. 4 and 1.
+
+    eq. (4) gives the loaded flow ``Q = Vc/(4 Kh) p_load' + Vm omega + Le p_load``;
+    eq. (1) gives ``Q = q ssqrt(1 - sign(q) p_load/Ps)`` with ``sign(q) = sign(Q)``.
+    ``q`` is NaN where it cannot be recovered (``p_load`` reaches ``Ps``).
+    """
+    x = np.asarray(x, dtype=float)
+    theta, omega, p_load, dp = np.moveaxis(x, -1, 0)
+    flow = params.Vc / (4 * params.Kh) * dp + params.Vm * omega + params.Le * p_load
+    arg = 1 - np.sign(flow) * p_load / params.Ps
+    factor = np.sign(arg) * np.sqrt(np.abs(arg))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = np.where(flow == 0, 0.0, flow / factor)
+    q = np.where(np.isfinite(q), q, np.nan)
+    return np.stack([theta, omega, p_load, q], axis=-1)

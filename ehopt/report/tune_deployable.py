@@ -14,17 +14,19 @@ from ehopt.report.tune_details import family_of_summary, limits_by_name, num, pc
 
 __all__ = ["deployable_findings", "deployable_section", "overview_section", "tradeoff_section"]
 
+# (key, label, unit): {y} and {v} the family's position and speed units (the keys name
+# the rotary servo's), {sensor} what measures its speed
 _KEYS = (
     ("controller", "controller", ""),
     ("sample_time_s", "sample time Ts", "s"),
     ("delay_samples", "computation delay", "samples"),
     ("position_bits", "position converter", "bits"),
-    ("position_range_rad", "  over +-", "rad"),
+    ("position_range_rad", "  over +-", "{y}"),
     ("speed_bits", "speed converter", "bits"),
-    ("speed_range_rad_s", "  over +-", "rad/s"),
+    ("speed_range_rad_s", "  over +-", "{v}"),
     ("output_bits", "output converter (over +-u_max)", "bits"),
-    ("position_noise_rms_rad", "position noise", "rad rms"),
-    ("speed_noise_rms_rad_s", "speed (tachogenerator) noise", "rad/s rms"),
+    ("position_noise_rms_rad", "position noise", "{y} rms"),
+    ("speed_noise_rms_rad_s", "speed ({sensor}) noise", "{v} rms"),
     ("noise_seed", "noise seed", ""),
     ("speed_filter_s", "speed filter time constant", "s"),
 )
@@ -148,11 +150,17 @@ def deployable_section(s: Mapping) -> Section | None:
         return None
     imp = d["implementation"]
     assumed = d.get("assumptions", {})
+    fam = family_of_summary(s)
+    words = {
+        "y": fam.position.quantity.unit,
+        "v": fam.speed.quantity.unit,
+        "sensor": fam.report_text().speed_sensor,
+    }
     imp_rows = tuple(
         (
-            label,
+            label.format(**words),
             imp[key],
-            unit,
+            unit.format(**words),
             "assumption: " + assumed[key] if key in assumed else "study file",
         )
         for key, label, unit in _KEYS
@@ -173,7 +181,6 @@ def deployable_section(s: Mapping) -> Section | None:
         )
         for r in d["scenarios"]
     )
-    fam = family_of_summary(s)
     read = f"{fam.position.quantity.description} and the {fam.speed.quantity.description}"
     if imp.get("speed_source") == "position_difference":
         read = f"{fam.position.quantity.description} (the speed is its difference over Ts)"
@@ -294,8 +301,8 @@ def deployable_section(s: Mapping) -> Section | None:
                 "metric's interpolation; phase margin of the loop with the hold and delay as "
                 "a pure delay (d + 1/2) Ts) over the study's steps and the critical draws, "
                 "the no-overshoot bound tightened by the noise margin: 3 standard deviations "
-                "of the load angle that noise and converter rounding cause in the linearised "
-                "sampled loop (a margin for noise, not noise in the NLP).",
+                f"of the {fam.wording().position_noun} that noise and converter rounding cause "
+                "in the linearised sampled loop (a margin for noise, not noise in the NLP).",
                 "Each NLP starts from the fastest point of a two-level (Kp, Kd) grid that is "
                 "feasible on the batched exact plant under the loop as built (phase margin, "
                 "stall bound on Kp and stability first, then overshoot within the margin and "

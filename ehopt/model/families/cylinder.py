@@ -366,6 +366,7 @@ MODEL_TEXT = ModelText(
         "servo), user = set for this run"
     ),
     assumptions_title="Assumptions: the values no source gives",
+    speed_sensor="velocity sensor",
 )
 
 

@@ -33,7 +33,7 @@ from ehopt.model.family import (
     state_output,
 )
 from ehopt.model.params import Params
-from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, servo_model
+from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, eq8_to_flow, servo_model
 
 __all__ = ["MODEL_TEXT", "ROTARY", "stall_voltage"]
 
@@ -131,6 +131,7 @@ MODEL_TEXT = ModelText(
         "text, assumption = not given by the paper, user = set for this run"
     ),
     assumptions_title="Assumptions the paper leaves open",
+    speed_sensor="tachogenerator",
 )
 
 
@@ -189,6 +190,7 @@ ROTARY = Family(
     limits=_limits,
     default_smoothing=Smoothing(),
     forms=FORMS,
+    form_states=lambda form, x, params: eq8_to_flow(x, params),  # eq8 -> flow (its q)
     sampled_law=_sampled_law,
     stall_voltage=stall_voltage,
     slew_speed=slew_speed,
@@ -212,6 +214,9 @@ ROTARY = Family(
     # the design page's overrides: the parameters users doubt most. u_max has no physical
     # bound in Params: 0.05 V barely opens the valve past the breakaway drive, 10 V is the
     # operational amplifier's output range; Tc stays below the largest motor torque Vm*Ps
+    # its own linearisation (operating points as conditions, sine sweeps, scalings: the
+    # committed results/linearize), not the generic study of named points
+    linear_study="ehopt.linear.study:run",
     page_overrides=(
         PageOverride("Tc", slider=(0.0, 1.0), cap=lambda p: p.Vm * p.Ps),
         PageOverride("Le", slider=(1e-12, 1e-9), scale="log"),
