@@ -304,3 +304,23 @@ def test_closed_output_pipe_ends_quietly(monkeypatch):
     monkeypatch.setattr("builtins.print", closed_pipe)
     monkeypatch.setattr(sys, "stderr", io.StringIO())  # main closes it
     assert cli.main(["params"]) == 0
+
+
+def test_cylinder_runs_speak_in_its_units(tmp_path, capsys):
+    """``ehopt simulate --preset cylinder``: the reference, the metrics and the sampled
+    controller in metres (relative to x0), no rotary unit or name."""
+    cyl = ["simulate", "--preset", "cylinder", "--kp", "20", "--t-final", "0.1"]
+    code, stdout, _ = run_cli(capsys, [*cyl, "--amplitude", "0.01", "--json",
+                                       "--out", tmp_path / "a.csv"])  # fmt: skip
+    assert code == 0
+    ref = json.loads(stdout)["reference"]
+    assert ref.pop("description") == "step 0 -> 0.01 m at t = 0 s from x0 = 0.15 m"
+    assert ref == {"kind": "step", "origin_m": 0.15, "amplitude_m": 0.01, "initial_m": 0.0,
+                   "t_step_s": 0.0}  # fmt: skip
+    sampled = ["--sample-time", "0.001", "--speed-source", "position_difference",
+               "--position-noise", "5e-6"]  # fmt: skip
+    code, stdout, _ = run_cli(capsys, [*cyl, "--reference", "ramp", "--amplitude", "0.1",
+                                       *sampled, "--out", tmp_path / "b.csv"])  # fmt: skip
+    assert code == 0 and "ramp 0.1 m/s from t = 0 s from x0 = 0.15 m" in stdout
+    assert "IAE" in stdout and " m s\n" in stdout and " m^2 s\n" in stdout and "um" in stdout
+    assert "rad" not in stdout.replace("rad/s", "").replace("omega_h", "")

@@ -97,3 +97,14 @@ def test_cli_linearize_cylinder_writes_the_study_and_report(tmp_path, capsys):
                      "--out", str(tmp_path / "bad")]) == 2  # fmt: skip
     assert "rest_mid, rest_retracted" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_cli_linearize_cylinder_refuses_the_rotary_study_options(tmp_path, capsys):
+    """--quick, --no-sweep, --scaling, --amplitudes belong to the rotary's own study
+    (`Family.linear_study`): the cylinder's refuses them before anything runs."""
+    out = tmp_path / "x"
+    for extra in (["--quick"], ["--no-sweep"], ["--scaling", "bar_1e-4"], ["--amplitudes", "0.01"]):
+        assert cli.main(["linearize", "--preset", "cylinder", "--out", str(out), *extra]) == 2
+        assert f"{extra[0]}: not used with the cylinder family" in capsys.readouterr().err
+    assert not out.exists()
+    assert ROTARY.linear_study == "ehopt.linear.study:run" and CYLINDER.linear_study is None
