@@ -297,6 +297,8 @@ def test_save_writes_the_cylinders_study_file_and_report(session, tmp_path):
     md = (folder / "report.md").read_text()
     assert "extend_50mm (+40 mm)" in md and "step [mm]" in md
     assert s["family"]["name"] == "cylinder" and CYLINDER.title in md
+    model = md.split("## Model equations", 1)[1].split("\n## ", 1)[0]
+    assert "states [x, v, p_A, p_B, s]" in model and "theta" not in model
     assert cli.main(["report", str(folder)]) == 0
 
 
