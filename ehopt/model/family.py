@@ -85,6 +85,7 @@ class Quantity:
     scale : nominal magnitude [unit]; solvers work on value / scale
     description : one line for tables and reports
     display_unit, display_factor : how reports and the page show it (value * factor)
+    symbol : how figures label it (empty: ``name``)
     """
 
     name: str
@@ -93,6 +94,7 @@ class Quantity:
     description: str = ""
     display_unit: str = ""
     display_factor: float = 1.0
+    symbol: str = ""
 
     @property
     def shown_unit(self) -> str:

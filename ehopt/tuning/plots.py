@@ -11,6 +11,7 @@ from collections.abc import Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
+from ehopt.model.families import ROTARY
 from ehopt.sim.plots import new_figure, styled
 
 __all__ = ["control_figure", "landscape_figure", "response_figure"]
@@ -43,13 +44,11 @@ def response_figure(
     designs : dicts with ``label``, ``kp``, ``kd``, ``success`` and ``runs`` (a
         `SimResult` per scenario, exact plant) and optionally ``smooth`` (per scenario)
     limits : per scenario a `TimeOptimalResult` or None
-    family : the servo family (axis names and display units; default the rotary servo's
-        load angle in rad); origin : its reference origin [position unit]
+    family : the servo family (axis names and display units; default the rotary servo);
+        origin : its reference origin [position unit]
     """
-    q = None if family is None else family.position.quantity
-    factor = 1.0 if q is None else q.display_factor
-    unit = "rad" if q is None else q.shown_unit
-    name = "θ_load" if q is None or q.name == "theta_load" else q.name
+    q = (family or ROTARY).position.quantity
+    factor, unit, name = q.display_factor, q.shown_unit, q.symbol or q.name
     if origin:
         name = f"{name} - {name}_0"
     n = len(scenarios)

@@ -171,7 +171,9 @@ ROTARY = Family(
         Quantity("p_load", "Pa", _scale[2], "load pressure", "bar", 1e-5),
         Quantity("q", "m^3/s", _scale[3], "valve no-load flow", "L/min", 6e4),
     ),
-    position=Output(Quantity("theta_load", "rad", 1.0, "load angle theta/n"), "Ks"),
+    position=Output(
+        Quantity("theta_load", "rad", 1.0, "load angle theta/n", symbol="θ_load"), "Ks"
+    ),
     speed=Output(Quantity("omega", "rad/s", 100.0, "motor speed"), "Kt"),
     friction=FrictionElement(
         speed_state=1,
