@@ -10,10 +10,11 @@ not ``level`` (it is ``level**k`` for independent estimates, more for correlated
 ones). The scenarios are its centre (the estimates) and its ``2**k`` corners.
 
 Corners outside the physically possible range are clipped to it: the ranges
-are those the identification NLP itself keeps to (`ehopt.model.params.PHYSICAL_BOUNDS`,
-within a factor 10 of the nominal value for the other parameters, Tc below the
-largest motor torque Vm*Ps, beta below 0.9*u_max), and every point is then
-validated by `ehopt.model.params.Params`. Errors name ``confidence_region.<key>`` and
+are those the identification NLP itself keeps to (the family's table's
+``PHYSICAL_BOUNDS``, within a factor 10 of the nominal value for the other parameters,
+the Coulomb level below the largest drive the pressure limits allow (the rotary servo's
+Tc below the motor torque Vm*Ps), the deadband below 0.9 of the saturation), and every
+point is then validated by the family's parameter table. Errors name ``confidence_region.<key>`` and
 the bad value (`RegionError`); this module only reads and computes, it never solves.
 """
 
@@ -27,7 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from statistics import NormalDist
 
-from ehopt.model.params import PHYSICAL_BOUNDS, ParameterError, Params
+from ehopt.model.paramset import ParameterError, ParamSet
+from ehopt.model.presets import family_of
 
 __all__ = [
     "CENTRE",
@@ -91,6 +93,7 @@ class ConfidenceRegion:
     centre, std, half_width : per parameter [SI] (half_width = z*std)
     valid : physical range per parameter [SI]; identifiable : the fit's flag (None: unknown)
     points : the centre and the 2**k corners
+    units : SI unit per parameter (the family's table's)
     """
 
     file: str
@@ -106,6 +109,7 @@ class ConfidenceRegion:
     valid: dict[str, tuple[float, float]]
     identifiable: dict[str, bool | None]
     points: tuple[RegionPoint, ...]
+    units: Mapping[str, str]
 
     def to_dict(self) -> dict:
         """JSON-able record for the study summary (points[0] is the centre)."""
@@ -117,7 +121,7 @@ class ConfidenceRegion:
             "level": self.level,
             "z": self.z,
             "parameters": list(self.names),
-            "units": {n: Params.unit(n) for n in self.names},
+            "units": {n: self.units[n] for n in self.names},
             "centre": dict(self.centre),
             "std": dict(self.std),
             "half_width": dict(self.half_width),
@@ -133,18 +137,37 @@ class ConfidenceRegion:
         }
 
 
-def valid_range(name: str, base: Params) -> tuple[float, float]:
+def valid_range(name: str, base: ParamSet) -> tuple[float, float]:
     """Physically possible range [SI] of parameter ``name`` (the identification NLP's bounds)."""
-    if name in PHYSICAL_BOUNDS:
-        lo, hi = PHYSICAL_BOUNDS[name]
+    bounds = type(base).PHYSICAL_BOUNDS
+    if name in bounds:
+        lo, hi = bounds[name]
     else:  # geometry, valve and electronics constants: within a factor 10, sign kept
         value = getattr(base, name)
         lo, hi = sorted((value / 10, value * 10))
-    if name == "Tc":
-        hi = min(hi, base.Vm * base.Ps)  # the motor cannot break away from more
-    if name == "beta":
-        hi = min(hi, 0.9 * base.u_max)  # a deadband at u_max never opens the valve
+    family = family_of(base)
+    if name == family.friction.coulomb:
+        hi = min(hi, _largest_drive(base))  # the moving part cannot break away from more
+    if name == family.deadband:
+        hi = min(hi, 0.9 * getattr(base, family.saturation))  # at u_max: never opens
     return float(lo), float(hi)
+
+
+def _largest_drive(base: ParamSet) -> float:
+    """Upper bound [N or N m] of the friction element's drive with every pressure at the
+    limit's largest magnitude (the rotary servo: Vm*Ps); inf where a drive term is not a
+    pressure or the family states no pressure limit."""
+    family = family_of(base)
+    limits = family.limits(base)
+    if limits.pressure is None:
+        return math.inf
+    p_max = max(abs(limits.pressure[0]), abs(limits.pressure[1]))
+    total = 0.0
+    for state, name, _ in family.friction.drive_terms:
+        if state not in limits.pressure_states:
+            return math.inf
+        total += abs(getattr(base, name)) * p_max
+    return total + sum(abs(getattr(base, name)) for name, _ in family.friction.drive_offset)
 
 
 # ----------------------------------------------------------------------------- the file
@@ -222,7 +245,7 @@ def _finite(value) -> bool:
 # ----------------------------------------------------------------------------- the region
 
 
-def parse_region(table: Mapping, base: Params, base_dir: Path | None = None) -> ConfidenceRegion:
+def parse_region(table: Mapping, base: ParamSet, base_dir: Path | None = None) -> ConfidenceRegion:
     """Validate a ``[confidence_region]`` table and build the box, its centre and corners.
 
     Parameters
@@ -306,7 +329,7 @@ def parse_region(table: Mapping, base: Params, base_dir: Path | None = None) -> 
         lo, hi = valid_range(n, base)
         if not lo <= est <= hi:
             raise RegionError(
-                f"{_W}.experiment = {exp!r}: the estimate {n} = {est:g} {Params.unit(n)} lies "
+                f"{_W}.experiment = {exp!r}: the estimate {n} = {est:g} {type(base).unit(n)} lies "
                 f"outside its physical range [{lo:g}, {hi:g}]"
             )
         centre[n], std[n], valid[n] = float(est), float(s), (lo, hi)
@@ -342,4 +365,5 @@ def parse_region(table: Mapping, base: Params, base_dir: Path | None = None) -> 
         valid=valid,
         identifiable={n: rows[n].get("identifiable") for n in names},
         points=tuple(points),
+        units={n: type(base).unit(n) for n in names},
     )
