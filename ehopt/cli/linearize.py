@@ -50,9 +50,9 @@ def register(subparsers) -> None:
             "repeatable): a named point "
             f"({', '.join(load_operating_points())}) and/or conditions in SI units, at most two "
             f"of {', '.join(CONDITIONS)} (u [V], omega [rad/s], p_load [Pa], t_load [N m]) plus "
-            f"theta [rad], and kink sides {sides}; default: rest. Any other family: one of its "
-            "named points (cylinder: rest_mid, rest_retracted, rest_extended, slew_out, "
-            "slew_in; default: its first)"
+            f"theta [rad], and kink sides {sides}; default: rest. Any other family (the "
+            "cylinder): one of its named points (Family.operating_points; a name it lacks is "
+            "an error that lists them; default: its first)"
         ),
     )
     p.add_argument("--ops-file", type=Path, default=None, metavar="FILE.toml",
@@ -108,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     family = type(params).family
     if family.linear_study is None:  # the generic study of the family's named points
         return _run_family(args, params, out)
-    study = _callable(family.linear_study)
+    study = _callable(family)
     try:
         spec = parse_op(args.op or ["rest"], args.ops_file)
         result = study(
@@ -145,14 +145,24 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _callable(target):
-    """A callable, or the one a ``"module:function"`` path names."""
-    if callable(target):
-        return target
+def _callable(family):
+    """`Family.linear_study` of ``family`` as a callable (it or its ``"module:function"``)."""
     import importlib
 
-    module, _, name = str(target).partition(":")
-    return getattr(importlib.import_module(module), name)
+    target = family.linear_study
+    if callable(target):
+        return target
+    if isinstance(target, str) and target.count(":") == 1:
+        module, name = target.split(":")
+        try:
+            fn = getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError) as err:
+            raise UsageError(f"Family.linear_study of {family.name!r}: {target!r} cannot be "
+                             f"imported ({err})") from None  # fmt: skip
+        if callable(fn):
+            return fn
+    raise UsageError(f"Family.linear_study of {family.name!r} = {target!r}: a callable or a "
+                     "'module:function' path")  # fmt: skip
 
 
 def _run_family(args: argparse.Namespace, params, out: Path) -> int:
