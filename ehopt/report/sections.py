@@ -19,7 +19,7 @@ from ehopt.report.document import Bullets, Equations, Figure, Section, Table, Te
 def summary_family(summary: Mapping) -> Family:
     """The servo family of a saved summary, from its parameter table's names (the rotary
     servo for summaries without ``params``: those written before families)."""
-    return family_of_table(summary.get("params") or Params.names())
+    return family_of_table(summary.get("params") or ())
 
 
 def model_section(family: Family | None = None) -> Section:
