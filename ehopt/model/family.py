@@ -32,6 +32,7 @@ __all__ = [
     "FamilyModel",
     "FrictionElement",
     "Limits",
+    "MPCSpec",
     "OperatingPointSpec",
     "Output",
     "Quantity",
@@ -191,6 +192,62 @@ class Limits:
     pressure_states: tuple[int, ...] = ()
 
 
+def _identity(params: ParamSet, value):
+    return value
+
+
+@dataclass(frozen=True)
+class MPCSpec:
+    """What the NMPC (`ehopt.mpc`) asks of a family beyond its model.
+
+    The NMPC predicts with the family's smooth model on the scaled states, constrains
+    the load position (no overshoot), tracks a quasi-steady state at the reference's
+    speed, brakes its terminal tail at full reverse drive and, on measured outputs,
+    estimates the state and one slowly varying model parameter from the sensors.
+
+    Attributes
+    ----------
+    trim : ``(params, speed, dist) -> (states, u)``: the quasi-steady state at the load
+        speed ``speed`` [position unit/s] (CasADi SX or DM), a tuple of the n state
+        expressions in SI with the position entry 0 (the preview sets it), and the
+        amplifier voltage [V]; ``dist`` the estimated deviation (see ``disturbance``);
+        it is only the cost's target, so it need not be the smooth model's equilibrium
+    brake_voltage : ``(params, side) -> u`` [V] that brakes a motion in direction
+        ``side`` (+1, -1; a number or SX) at full drive
+    disturbance : ``(name, kind, scale)``: the model parameter an estimator tracks as a
+        slowly varying deviation ``d`` [1]: ``kind = "relative"``: ``p (1 + d)``;
+        ``"additive"``: ``p + scale d`` (``scale`` in the parameter's unit)
+    sensors : state indices the measured-output NMPC reads, in the order of its
+        measurement vector ``y``; the position state reads as the load position
+        (``to_load``), every other in SI
+    to_load, from_load : ``(params, value)`` state units of the position state (and
+        of its speed) to the load position's units and back (rotary: ``theta/n`` and
+        ``n theta_load``; a number or SX)
+    form : state form of the prediction model (None: the family's first)
+    disturbed_ode : the family's own ``(params, smoothing) -> f(z, u, delta)`` on the
+        scaled states (None: the generic one from ``disturbance``; the rotary servo keeps
+        the form its committed results and C exports were generated with)
+    """
+
+    trim: Callable[..., Any]
+    brake_voltage: Callable[[ParamSet, Any], Any]
+    disturbance: tuple[str, str, float]
+    sensors: tuple[int, ...]
+    to_load: Callable[[ParamSet, Any], Any] = _identity
+    from_load: Callable[[ParamSet, Any], Any] = _identity
+    form: str | None = None
+    disturbed_ode: Callable[..., Any] | None = None
+
+    def __post_init__(self) -> None:
+        name, kind, scale = self.disturbance
+        if kind not in ("relative", "additive"):
+            raise ValueError(f"MPCSpec.disturbance kind = {kind!r}: 'relative' or 'additive'")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"MPCSpec.disturbance scale = {scale}: must be positive")
+        if not self.sensors or len(set(self.sensors)) != len(self.sensors):
+            raise ValueError(f"MPCSpec.sensors = {self.sensors!r}: distinct state indices")
+
+
 @dataclass(frozen=True)
 class OperatingPointSpec:
     """A named operating point of a family: at rest (``u = 0``) or slewing at drive ``u``.
@@ -297,6 +354,7 @@ class Family:
         callable or a ``"module:function"`` path, called as ``f(params, amplitude, *,
         quick, raise_on_failure)`` by `ehopt.limit.dispatch`; None: the generic family
         OCP of `ehopt.limit.family_limit`
+    mpc : what the NMPC asks of the family (`MPCSpec`); None: no NMPC for it
     """
 
     name: str
@@ -328,6 +386,7 @@ class Family:
     fixed_step: Callable[..., Any] | None = None
 
     time_optimal: tuple[Any, Any] | None = None
+    mpc: MPCSpec | None = None
 
     def rise_time_bound(self, params: ParamSet, amplitude: float) -> float:
         """Lower bound [s] of any 10-90 % rise time of a step ``amplitude`` (0: none stated)."""

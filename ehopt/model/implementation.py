@@ -50,6 +50,7 @@ __all__ = [
 ]
 
 CONTROLLERS = ("analog", "sampled")
+PRESSURE_FIELDS = ("pressure_bits", "pressure_range_pa", "pressure_noise_rms_pa")
 SPEED_SOURCES = ("sensor", "position_difference")
 MAX_BITS = 24
 MAX_DELAY_SAMPLES = 7  # the exported C controller keeps no delay line; 7 is already 7 Ts late
@@ -77,6 +78,12 @@ class Implementation:
     speed_source : ``"sensor"`` (a tachogenerator or velocity transducer) or
         ``"position_difference"`` (the sampled position differenced over Ts: no speed
         converter, its noise that of the position transducer)
+    pressure_bits, pressure_range_pa, pressure_noise_rms_pa : the pressure transducers'
+        converter [bits over +-range, as the others; 0 = ideal], range [Pa] and white noise rms
+        [Pa], the same for each pressure a controller reads (the measured-output NMPC
+        of a family whose sensors include pressures, `ehopt.mpc.measured`); range 0:
+        no pressure transducers (the rotary servo's rig, the default); a P/PD loop
+        reads none
 
     Positions and speeds are in the servo family's units (the names say rad for the
     rotary servo, which came first; a cylinder's are metres and m/s).
@@ -95,6 +102,9 @@ class Implementation:
     noise_seed: int = 0
     speed_filter_s: float = 0.0
     speed_source: str = "sensor"
+    pressure_bits: int = 0
+    pressure_range_pa: float = 0.0
+    pressure_noise_rms_pa: float = 0.0
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -107,6 +117,7 @@ class Implementation:
             )
         for name in ("delay_samples", "position_bits", "speed_bits", "output_bits", "noise_seed"):
             _integer(name, getattr(self, name))
+        self._check_pressure()
         for name in ("sample_time_s", "position_range_rad", "speed_range_rad_s"):
             _finite(name, getattr(self, name))
         for name in ("position_noise_rms_rad", "speed_noise_rms_rad_s", "speed_filter_s"):
@@ -131,7 +142,7 @@ class Implementation:
                 f.name
                 for f in fields(self)
                 if f.name not in ("controller", "position_range_rad", "speed_range_rad_s")
-                and f.name not in ("noise_seed", "speed_source")
+                and f.name not in ("noise_seed", "speed_source", *PRESSURE_FIELDS)
                 and getattr(self, f.name) != 0
             ]
             if self.speed_source != "sensor":
@@ -146,6 +157,31 @@ class Implementation:
                 f"sample_time_s = {self.sample_time_s}: must lie in [1e-05, 0.1] s for a "
                 "sampled controller"
             )
+
+    def _check_pressure(self) -> None:
+        _integer("pressure_bits", self.pressure_bits)
+        for name in ("pressure_range_pa", "pressure_noise_rms_pa"):
+            if _finite(name, getattr(self, name)) < 0:
+                raise ImplementationError(f"{name} = {getattr(self, name)}: must be >= 0")
+        if not 0 <= self.pressure_bits <= MAX_BITS:
+            raise ImplementationError(
+                f"pressure_bits = {self.pressure_bits}: must lie in 0..{MAX_BITS} (0: ideal)"
+            )
+        if self.pressure_range_pa == 0 and (self.pressure_bits or self.pressure_noise_rms_pa):
+            raise ImplementationError(
+                f"pressure_range_pa = 0 (no pressure transducers) but pressure_bits = "
+                f"{self.pressure_bits}, pressure_noise_rms_pa = {self.pressure_noise_rms_pa}"
+            )
+
+    @property
+    def has_pressure_sensors(self) -> bool:
+        """Pressure transducers are stated (``pressure_range_pa > 0``)."""
+        return self.pressure_range_pa > 0
+
+    @property
+    def pressure_step_pa(self) -> float:
+        """Resolution of the pressure converter [Pa] over +-range (0: ideal)."""
+        return _step(self.pressure_range_pa, self.pressure_bits)
 
     @property
     def sampled(self) -> bool:
@@ -180,12 +216,16 @@ class Implementation:
     def to_dict(self) -> dict:
         """The fields as plain values (what a study file's ``[implementation]`` table holds).
 
-        ``speed_source`` is written only when it is not the sensor, so the tables of
-        results saved before it existed read back equal.
+        ``speed_source`` is written only when it is not the sensor, and the pressure
+        transducers' fields only when there are some, so the tables of results saved
+        before they existed read back equal.
         """
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         if out["speed_source"] == "sensor":
             del out["speed_source"]
+        if not self.has_pressure_sensors:  # none stated: the tables saved before them
+            for name in PRESSURE_FIELDS:
+                del out[name]
         return out
 
     @property
@@ -351,6 +391,9 @@ CYLINDER_DEPLOYABLE = Implementation(
     noise_seed=0,
     speed_filter_s=1e-3,
     speed_source="position_difference",
+    pressure_bits=16,
+    pressure_range_pa=250e5,
+    pressure_noise_rms_pa=1e4,
 )
 
 CYLINDER_ASSUMPTIONS: dict[str, str] = {
@@ -387,6 +430,19 @@ CYLINDER_ASSUMPTIONS: dict[str, str] = {
     "speed_range_rad_s": "unused: no speed converter (1 m/s, above the preset's speeds)",
     "speed_noise_rms_rad_s": "no speed sensor: its noise is the position's, differenced",
     "output_bits": "16-bit +-10 V output converter (a common PLC analog output) over +-u_max",
+    "pressure_range_pa": (
+        "0-250 bar absolute: a common industrial pressure transducer range above the "
+        "140 bar supply (0-10 V output; only the measured-output NMPC reads it, a P/PD "
+        "loop does not)"
+    ),
+    "pressure_bits": (
+        "16-bit +-10 V input converter (as the position's) reading the 0-10 V transducer: "
+        "+-250 bar full scale, 763 Pa (7.6 mbar) steps"
+    ),
+    "pressure_noise_rms_pa": (
+        "0.1 bar rms (0.04 % of 250 bar): noise of a strain-gauge transducer with analog "
+        "output and a shielded cable, below its typical 0.25-0.5 % full-scale accuracy"
+    ),
 }
 
 _DEFAULTS = {

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.presets import FAMILIES
 from ehopt.model.servo import Smoothing
 
 __all__ = ["INTEGRATORS", "OCPConfig", "Weights"]
@@ -25,8 +25,9 @@ class Weights:
 
     Attributes
     ----------
-    theta : on the load-angle error theta_load - r [1/rad^2]
-    omega : on the scaled motor-speed error (omega - n dr/dt)/100 rad/s [1]
+    theta : on the load-position error (rotary: theta_load - r) [1/position unit^2]
+    omega : on the scaled speed error of the moving part (rotary: (omega - n dr/dt) /
+        100 rad/s; the family's speed state over its scale) [1]
     u : on the input deviation from its steady-state value [1/V^2]
     du : on the input increment u_k - u_{k-1} [1/V^2]
     rho : exact-penalty weight on the overshoot slack (soft constraints) [1/rad]
@@ -65,7 +66,8 @@ class OCPConfig:
     tail_steps : number of tail points (geometric grid from Ts)
     tail_model : ``((name, factor), ...)`` parameter changes of the model used for the
         brake tail only: a robust terminal set that assumes weaker braking than the
-        nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``); empty = nominal
+        nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``, names of a family's
+        table); empty = nominal
     lead_time : the no-overshoot rows constrain ``theta_load + lead_time*omega_load``
         [s] (default 2 Ts): a back-off proportional to the speed towards the
         reference, zero at rest (so no final error), that absorbs the one-sample
@@ -115,7 +117,7 @@ class OCPConfig:
             if not (
                 isinstance(item, tuple)
                 and len(item) == 2
-                and item[0] in Params.names()
+                and any(item[0] in f.params_type.names() for f in FAMILIES.values())
                 and isinstance(item[1], (int, float))
                 and math.isfinite(item[1])
                 and item[1] > 0

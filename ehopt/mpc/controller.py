@@ -45,11 +45,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.ocp import NLPProblem, RTIProblem, compile_function
-from ehopt.mpc.prediction import SCALE, trim
+from ehopt.mpc.prediction import load_rows, mpc_spec, scale_of, trim
 from ehopt.mpc.preview import preview_function
 from ehopt.sim.metrics import step_metrics, tracking_metrics
 from ehopt.sim.plant import SampledPlant
@@ -179,12 +180,28 @@ def reference_rate(reference: Reference, t: np.ndarray, dt: float) -> np.ndarray
     return (reference(t + h) - reference(t - h)) / (2 * h)
 
 
-def pd_voltage(params: Params, kp: float, kd: float, ref: float, x: np.ndarray) -> float:
-    """Paper's PD law ``u = Ka (Kp e1 + Kd e2)`` [V], saturated at ±u_max."""
-    e1 = params.Ks * ref - params.Ks * x[0] / params.n
-    e2 = -params.Kt * x[1]
-    u = params.Ka * (kp * e1 + kd * e2)
-    return float(np.clip(u, -params.u_max, params.u_max))
+def pd_voltage(
+    params: Params, kp: float, kd: float, ref: float, x: np.ndarray, values: dict | None = None
+) -> float:
+    """Paper's PD law in the family's units (`Family.controller`, rotary ``u = Ka (Kp e1 +
+    Kd e2)``) [V] on the full state ``x`` and the absolute position reference ``ref``,
+    saturated at ±u_max; ``values``: ``{name: value}`` of ``params`` (built if None)."""
+    family = family_of(params)
+    if values is None:
+        values = {name: getattr(params, name) for name in type(params).names()}
+    u = family.controller(x, ref, kp, kd, values)
+    u_max = values[family.saturation]
+    return float(np.clip(u, -u_max, u_max))
+
+
+def reference_origin(params: Params) -> float:
+    """Absolute load position of reference 0 (rotary: 0; cylinder: x0)."""
+    return float(family_of(params).reference_origin(params))
+
+
+def absolute(reference_value, origin: float):
+    """A reference value made absolute (untouched when the origin is 0)."""
+    return reference_value if origin == 0.0 else reference_value + origin
 
 
 class SampledPD:
@@ -192,8 +209,8 @@ class SampledPD:
 
     Parameters
     ----------
-    params : controller's parameter values (Ka, Ks, Kt, n, u_max)
-    reference : load-angle reference
+    params : controller's parameter values (its family's controller law)
+    reference : load-position reference (relative to the family's reference origin)
     kp, kd : gains
     dt : sample time [s]
     """
@@ -202,13 +219,16 @@ class SampledPD:
 
     def __init__(self, params: Params, reference: Reference, kp: float, kd: float, dt: float):
         self.params, self.reference, self.kp, self.kd, self.dt = params, reference, kp, kd, dt
+        self._values = {name: getattr(params, name) for name in type(params).names()}
+        self._origin = reference_origin(params)
 
     def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
         """Nothing to reset (static law)."""
 
     def step(self, t: float, x: np.ndarray) -> ControlMove:
         start, cpu = time.perf_counter(), time.thread_time()
-        u = pd_voltage(self.params, self.kp, self.kd, float(self.reference(t)), x)
+        ref = absolute(float(self.reference(t)), self._origin)
+        u = pd_voltage(self.params, self.kp, self.kd, ref, x, self._values)
         return ControlMove(u, time.perf_counter() - start, time.thread_time() - cpu)
 
 
@@ -255,13 +275,18 @@ class NMPC:
         self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
         self.delay = cfg.delay_samples
+        family = family_of(params)
+        self._spec, self._scale = mpc_spec(params)[1], scale_of(params)
+        self._ip = load_rows(params)[0]
+        self._u_max = float(getattr(params, family.saturation))
+        self._origin = reference_origin(params)
         self._preview = preview_function(params, self.dt, self.N, leak_input=True)
         if cfg.jit and cfg.solver == "rti":
             # one call per sample: compiled, called through ctypes (ehopt.mpc.ccall); without
             # a compiler the same function, interpreted
             with contextlib.suppress(RuntimeError):
                 self._preview = compile_function(self._preview)
-        self.reset(np.zeros(4))
+        self.reset(family.rest_state(params, self._origin))
 
     def _shared(self, key: tuple, build, *args, **kwargs):
         """``build(*args, **kwargs)``, or the one in ``problems`` under ``key`` (stored there)."""
@@ -273,11 +298,12 @@ class NMPC:
 
     # --- horizon data ---------------------------------------------------------------
     def reference_samples(self, t: float) -> np.ndarray:
-        """The caller's preview at ``t``: ``r(t + k Ts)`` [rad], k = 0..N (what the C step gets)."""
-        return self.reference(t + self.dt * np.arange(self.N + 1))
+        """The caller's preview at ``t``: ``r(t + k Ts)``, k = 0..N, absolute load positions
+        [rad or m] (what the C step gets)."""
+        return absolute(self.reference(t + self.dt * np.arange(self.N + 1)), self._origin)
 
     def horizon_data(self, t: float, theta_load0: float | None = None):
-        """Scaled state reference (4, N+1), input reference (N,), sides (N+1,) at time ``t``.
+        """Scaled state reference (n, N+1), input reference (N,), sides (N+1,) at time ``t``.
 
         From the reference samples by `ehopt.mpc.preview`, with the memory of the
         previous sample (not updated here); ``theta_load0`` [rad] is the load angle
@@ -301,7 +327,7 @@ class NMPC:
 
     def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
         """Cold start at state ``x0`` (SI): the first sample's guess is its state held, inputs 0."""
-        z0 = np.asarray(x0, dtype=float) / SCALE
+        z0 = np.asarray(x0, dtype=float) / self._scale
         self.zbar = np.tile(z0[:, None], (1, self.N + 1))
         self.ubar = np.zeros(self.N)
         self.plan: np.ndarray | None = None  # last successful input plan
@@ -324,14 +350,16 @@ class NMPC:
         cfg = self.config
         start, cpu = time.perf_counter(), time.thread_time()
         self._dist = float(dist)
-        zmeas = np.asarray(x, dtype=float) / SCALE
+        zmeas = np.asarray(x, dtype=float) / self._scale
         for u_sent in self._pending:  # delay compensation: where the state will be
             zmeas = self._phi(zmeas, u_sent)
         if self._cold:  # cold start from the (predicted) state, as the C step does
             self.zbar = np.tile(zmeas[:, None], (1, self.N + 1))
             self.ubar = np.zeros(self.N)
             self._cold = False
-        zref, uref, side, self._memory = self._horizon(t, zmeas[0] * SCALE[0] / self.params.n)
+        ip = self._ip
+        at = self._spec.to_load(self.params, zmeas[ip] * self._scale[ip])
+        zref, uref, side, self._memory = self._horizon(t, at)
         try:
             ok, status, iters = self._solve(zmeas, zref, uref, side)
         except Exception as err:  # noqa: BLE001 - a controller bug must not crash the loop
@@ -372,7 +400,7 @@ class NMPC:
             if not ok:
                 return False, status, it
             self.zbar = self.zbar + dz
-            self.ubar = np.clip(self.ubar + du, -self.params.u_max, self.params.u_max)
+            self.ubar = np.clip(self.ubar + du, -self._u_max, self._u_max)
             if cfg.solver == "sqp" and np.max(np.abs(du)) < cfg.sqp_tol:
                 return True, f"converged in {it} iterations", it
         if cfg.solver == "sqp":
@@ -433,9 +461,9 @@ class ClosedLoopResult:
     Attributes
     ----------
     t : (K+1,) sample times [s]
-    x : (K+1, 4) plant states, SI units
-    theta_load : (K+1,) load angle [rad]
-    ref : (K+1,) reference [rad]
+    x : (K+1, n) plant states, SI units
+    theta_load : (K+1,) load position [rad or m, absolute]
+    ref : (K+1,) reference [rad or m, absolute]
     u : (K,) command held over ``[t_k, t_k+1)`` [V]
     solve_times_s : (K,) controller wall time per sample [s]
     cpu_times_s : (K,) controller thread CPU time per sample [s]
@@ -504,7 +532,8 @@ def run_closed_loop(
     if isinstance(delay_samples, bool) or not isinstance(delay_samples, int) or delay_samples < 0:
         raise ValueError(f"delay_samples = {delay_samples!r} must be an integer >= 0")
     in_flight = [0.0] * delay_samples
-    xs = np.empty((K + 1, 4))
+    family = family_of(plant.params)
+    xs = np.empty((K + 1, family.n_states))
     ts = plant.t0 + dt * np.arange(K + 1)
     xs[0] = plant.x
     us, times, cpus = np.empty(K), np.empty(K), np.empty(K)
@@ -521,8 +550,8 @@ def run_closed_loop(
         fallbacks += move.fallback
         statuses[move.status] = statuses.get(move.status, 0) + 1
         xs[k + 1] = plant.step(us[k]).x
-    theta_load = xs[:, 0] / plant.params.n
-    ref = reference(ts)
+    theta_load = family.position_of(xs, plant.params)
+    ref = absolute(reference(ts), reference_origin(plant.params))
     metrics = _metrics(ts, theta_load, ref, us, times, cpus, reference, plant.params)
     name = getattr(controller, "name", type(controller).__name__)
     return ClosedLoopResult(
@@ -557,11 +586,17 @@ def _percentiles_ms(seconds) -> dict:
 
 def _metrics(t, y, ref, u, solve_times, cpu_times, reference: Reference, params: Params) -> dict:
     dt = t[1] - t[0]
-    u_sat = np.clip(u, -params.u_max, params.u_max)
+    u_max = getattr(params, family_of(params).saturation)
+    u_sat = np.clip(u, -u_max, u_max)
     out: dict = {"tracking": tracking_metrics(t, ref, y).to_dict()}
     if reference.kind == "step":
+        origin = reference_origin(params)
         out["step"] = step_metrics(
-            t, y, reference.target, y_start=reference.initial, t_step=reference.t_start
+            t,
+            y,
+            absolute(reference.target, origin),
+            y_start=absolute(reference.initial, origin),
+            t_step=reference.t_start,
         ).to_dict()
     out["effort_v2s"] = float(np.sum(u_sat**2) * dt)  # integral of u^2 (ZOH) [V^2 s]
     out["mean_abs_u_v"] = float(np.mean(np.abs(u_sat)))
@@ -581,8 +616,9 @@ def closed_loop_cost(result: ClosedLoopResult, params: Params, config: OCPConfig
     dt = float(result.t[1] - result.t[0])
     r_dot = reference_rate(result.reference, t, dt)
     zref, uref = trim(params, r_dot)
+    iv = load_rows(params)[1]
     e_th = result.theta_load[:-1] - result.ref[:-1]
-    e_w = result.x[:-1, 1] / SCALE[1] - zref[1]
+    e_w = result.x[:-1, iv] / scale_of(params)[iv] - zref[iv]
     u = result.u
     du = np.diff(np.concatenate([[0.0], u]))
     return float(

@@ -53,14 +53,15 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.ocp import compile_function
-from ehopt.mpc.prediction import SCALE, scaled_ode, step_function
+from ehopt.mpc.prediction import load_rows, mpc_spec, rest_scaled, scale_of, scaled_ode, step_function
 
 __all__ = ["EKF", "EstimatorConfig", "ekf_functions", "initial_estimate", "measurement_sigma"]
 
-NX = 5  # scaled state (4) + input disturbance
+NX = 5  # the rotary servo's: scaled state (4) + the leakage deviation (a family: n + 1)
 
 
 @dataclass(frozen=True)
@@ -73,9 +74,15 @@ class EstimatorConfig:
         [rad] and the motor speed [rad/s] the filter assumes (sensor noise and
         converter rounding; `measurement_sigma` forms them from an `Implementation`)
     pressure_sigma_pa : rms of a load-pressure sensor [Pa]; None: no pressure sensor
-    process_sigma : (5,) process-noise rms per sample of ``[theta/1 rad, omega/100 rad/s,
-        p_load/1 MPa, q/1e-4 m^3/s, d]`` (scaled units; d the leakage deviation [1])
-    initial_sigma : (5,) initial uncertainty rms, same units
+    process_sigma : (n + 1,) process-noise rms per sample of the scaled states and d
+        (rotary: ``[theta/1 rad, omega/100 rad/s, p_load/1 MPa, q/1e-4 m^3/s, d]``, d the
+        leakage deviation [1]; a family: its states over their scales, then the
+        deviation of its `MPCSpec.disturbance`)
+    initial_sigma : (n + 1,) initial uncertainty rms, same units
+    output_sigma : rms [SI; the position in its load unit] of each sensor of the family's
+        `MPCSpec.sensors`, in that order (None: ``position_sigma_rad``,
+        ``speed_sigma_rad_s`` and ``pressure_sigma_pa``, the rotary rig's); with it the
+        three are unused
     leak_range : the leakage factor ``1 + d`` the NMPC predicts with is clipped to this
         range (the estimate itself is not): the prediction model stays a servo with a
         positive leakage while the filter is still converging
@@ -87,6 +94,7 @@ class EstimatorConfig:
     process_sigma: tuple[float, ...] = (1e-5, 2e-3, 0.05, 0.02, 0.02)
     initial_sigma: tuple[float, ...] = (1e-3, 0.01, 2.0, 1.0, 0.5)
     leak_range: tuple[float, float] = (0.2, 5.0)
+    output_sigma: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         for name in ("position_sigma_rad", "speed_sigma_rad_s"):
@@ -96,18 +104,52 @@ class EstimatorConfig:
         p = self.pressure_sigma_pa
         if p is not None and not (math.isfinite(p) and p > 0):
             raise ValueError(f"pressure_sigma_pa = {p} must be finite and > 0 (or None)")
+        n = len(tuple(self.initial_sigma))
         for name in ("process_sigma", "initial_sigma"):
             value = tuple(getattr(self, name))
-            if len(value) != NX or not all(math.isfinite(v) and v > 0 for v in value):
-                raise ValueError(f"{name} = {value!r} must be {NX} finite numbers > 0")
+            if len(value) != n or n < 3 or not all(math.isfinite(v) and v > 0 for v in value):
+                raise ValueError(
+                    f"{name} = {value!r} must be n + 1 finite numbers > 0 (states and the "
+                    f"deviation; initial_sigma has {n})"
+                )
+        o = self.output_sigma
+        if o is not None and not (
+            len(o) >= 1 and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in o)
+        ):
+            raise ValueError(f"output_sigma = {o!r} must be finite numbers > 0 (or None)")
         lo, hi = self.leak_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1 <= hi):
             raise ValueError(f"leak_range = {self.leak_range!r} must satisfy 0 < low <= 1 <= high")
 
     @property
     def n_outputs(self) -> int:
-        """Measured outputs: load angle, motor speed (and load pressure)."""
+        """Measured outputs: the family's sensors (rotary: load angle, motor speed and
+        with ``pressure_sigma_pa`` the load pressure)."""
+        if self.output_sigma is not None:
+            return len(self.output_sigma)
         return 2 if self.pressure_sigma_pa is None else 3
+
+    def sigmas(self) -> list[float]:
+        """Measurement rms of each output, in the order of ``y``."""
+        if self.output_sigma is not None:
+            return [float(v) for v in self.output_sigma]
+        sig = [self.position_sigma_rad, self.speed_sigma_rad_s]
+        return sig if self.pressure_sigma_pa is None else [*sig, self.pressure_sigma_pa]
+
+
+def sensor_states(params: Params, config: EstimatorConfig) -> tuple[int, ...]:
+    """State indices the outputs ``y`` read: the family's `MPCSpec.sensors` (rotary with a
+    load-pressure sensor: and its first pressure state)."""
+    family, spec = mpc_spec(params)
+    states = tuple(spec.sensors)
+    if config.output_sigma is None and config.pressure_sigma_pa is not None:
+        states = (*states, family.limits(params).pressure_states[0])
+    if len(states) != config.n_outputs:
+        raise ValueError(
+            f"output_sigma has {config.n_outputs} entries but the {family.name} family's "
+            f"sensors read {len(states)} states {states}"
+        )
+    return states
 
 
 def measurement_sigma(implementation: Implementation) -> tuple[float, float]:
@@ -123,11 +165,11 @@ def measurement_sigma(implementation: Implementation) -> tuple[float, float]:
     return max(pos, 1e-6), max(spd, 1e-3)
 
 
-def _output(params: Params, xi, n_outputs: int):
-    """Measured outputs of the augmented state: load angle [rad], motor speed [rad/s], (p [Pa])."""
-    y = [xi[0] * SCALE[0] / params.n, xi[1] * SCALE[1]]
-    if n_outputs == 3:
-        y.append(xi[2] * SCALE[2])
+def _output(params: Params, xi, states: tuple[int, ...]):
+    """Measured outputs of the augmented state: the sensors' states in SI, the position
+    state as the load position (rotary: load angle [rad], motor speed [rad/s], (p [Pa]))."""
+    spec, scale, ip = mpc_spec(params)[1], scale_of(params), load_rows(params)[0]
+    y = [spec.to_load(params, xi[i] * scale[i]) if i == ip else xi[i] * scale[i] for i in states]
     return ca.vertcat(*y)
 
 
@@ -143,19 +185,23 @@ def ekf_functions(
     (column-major in C).
     """
     ny = config.n_outputs
-    xi, P = ca.SX.sym("xi", NX), ca.SX.sym("P", NX, NX)
+    n = family_of(params).n_states
+    nxi = n + 1
+    if len(config.process_sigma) != nxi:
+        raise ValueError(
+            f"process_sigma has {len(config.process_sigma)} entries: the "
+            f"{family_of(params).name} family's EKF has {nxi} (its {n} states and d)"
+        )
+    xi, P = ca.SX.sym("xi", nxi, 1), ca.SX.sym("P", nxi, nxi)
     y, u = ca.SX.sym("y", ny), ca.SX.sym("u")
     # correction: K = P H' (H P H' + R)^-1, Joseph form (I-KH) P (I-KH)' + K R K'
-    sig = [config.position_sigma_rad, config.speed_sigma_rad_s]
-    if ny == 3:
-        sig.append(config.pressure_sigma_pa)
-    R = ca.DM(np.diag(np.square(sig)))
-    h = _output(params, xi, ny)
+    R = ca.DM(np.diag(np.square(config.sigmas())))
+    h = _output(params, xi, sensor_states(params, config))
     H = ca.jacobian(h, xi)  # constant: outputs are linear in the scaled state
     S = H @ P @ H.T + R
     K = P @ H.T @ ca.inv(S)
     xi_c = xi + K @ (y - h)
-    IKH = ca.SX.eye(NX) - K @ H
+    IKH = ca.SX.eye(nxi) - K @ H
     P_c = IKH @ P @ IKH.T + K @ R @ K.T
     P_c = 0.5 * (P_c + P_c.T)
     correct = ca.Function(
@@ -169,7 +215,7 @@ def ekf_functions(
     # prediction: z+ = Phi(z, u, d) (leakage Le (1 + d)), d+ = d
     f_d = scaled_ode(params, ocp.smoothing, leak_input=True)
     phi = step_function(f_d, ocp.integrator, ocp.dt, ocp.n_substeps)
-    xi_p = ca.vertcat(phi(xi[:4], u, xi[4]), xi[4])
+    xi_p = ca.vertcat(phi(xi[:n], u, xi[n]), xi[n])
     F = ca.jacobian(xi_p, xi)
     Q = ca.DM(np.diag(np.square(config.process_sigma)))
     P_p = F @ P @ F.T + Q
@@ -185,13 +231,21 @@ def ekf_functions(
     return correct, predict
 
 
-def initial_estimate(params: Params, y: np.ndarray) -> np.ndarray:
-    """Augmented state (5,) from a first measurement: angle and speed read, p = q = d = 0."""
-    xi = np.zeros(NX)
-    xi[0] = float(y[0]) * params.n / SCALE[0]
-    xi[1] = float(y[1]) / SCALE[1]
-    if len(y) > 2:
-        xi[2] = float(y[2]) / SCALE[2]
+def initial_estimate(params: Params, y: np.ndarray, states: tuple[int, ...] | None = None):
+    """Augmented state (n + 1,) from a first measurement: the family's rest state at the
+    measured position, the measured states read, d = 0 (rotary: angle and speed read,
+    p = q = d = 0). ``states``: what ``y`` reads (default the family's sensors, with a
+    third output the rotary servo's load pressure)."""
+    spec, scale, ip = mpc_spec(params)[1], scale_of(params), load_rows(params)[0]
+    if states is None:
+        states = tuple(spec.sensors)
+        if len(y) > len(states):
+            states = (*states, family_of(params).limits(params).pressure_states[0])
+    position = float(y[states.index(ip)])
+    xi = np.zeros(len(scale) + 1)
+    xi[: len(scale)] = rest_scaled(params, position)
+    for value, i in zip(y, states, strict=True):
+        xi[i] = (spec.from_load(params, float(value)) if i == ip else float(value)) / scale[i]
     return xi
 
 
@@ -220,7 +274,12 @@ class EKF:
         self.correct_fn, self.predict_fn = ekf_functions(params, ocp, self.config)
         # the prediction of the last sample and this sample's correction in one call (one
         # Python -> CasADi crossing less per sample; the same arithmetic as the two)
-        xi, P = ca.MX.sym("xi", NX), ca.MX.sym("P", NX, NX)
+        self.n = family_of(params).n_states
+        self._states = sensor_states(params, self.config)
+        self._scale, self._ip = scale_of(params), load_rows(params)[0]
+        self._spec = mpc_spec(params)[1]
+        nxi = self.n + 1
+        xi, P = ca.MX.sym("xi", nxi), ca.MX.sym("P", nxi, nxi)
         u, y = ca.MX.sym("u"), ca.MX.sym("y", self.config.n_outputs)
         self.step_fn = ca.Function(
             "ehopt_mpc_ekf_step", [xi, P, u, y], self.correct_fn(*self.predict_fn(xi, P, u), y)
@@ -238,18 +297,20 @@ class EKF:
         self._u_held: float | None = None  # command held since the last correction
 
     def reset(self, xi0: np.ndarray | None = None) -> None:
-        """Forget the estimate; ``xi0`` (5,) starts the filter (default: the first measurement)."""
+        """Forget the estimate; ``xi0`` (n + 1,) starts the filter (default: the first
+        measurement)."""
         self.xi = None if xi0 is None else np.array(xi0, dtype=float)
         self.P = self.P0.copy()
         self._u_held = None
 
     def correct(self, y: np.ndarray) -> np.ndarray:
-        """Measurement update with ``y`` [rad, rad/s(, Pa)]; returns ``xi_(k|k)`` (5,)."""
+        """Measurement update with ``y`` (the sensors, SI; rotary [rad, rad/s(, Pa)]);
+        returns ``xi_(k|k)`` (n + 1,)."""
         y = np.asarray(y, dtype=float)
         if y.shape != (self.config.n_outputs,) or not np.all(np.isfinite(y)):
             raise ValueError(f"y = {y!r} must be {self.config.n_outputs} finite numbers")
         if self.xi is None:
-            self.xi = initial_estimate(self.params, y)
+            self.xi = initial_estimate(self.params, y, self._states)
         if self._u_held is None:
             xi, P = self.correct_fn(self.xi, self.P, y)
         else:  # the pending time update first, then the correction
@@ -274,22 +335,24 @@ class EKF:
         self._u_held = None
 
     def predicted(self) -> np.ndarray:
-        """The estimate after the pending time update (5,), without consuming it."""
+        """The estimate after the pending time update (n + 1,), without consuming it."""
         if self._u_held is None:
             return self.xi.copy()
         return np.asarray(self.predict_fn(self.xi, self.P, self._u_held)[0]).ravel()
 
     @property
     def state(self) -> np.ndarray:
-        """Estimated plant state (4,), SI."""
-        return self.xi[:4] * SCALE
+        """Estimated plant state (n,), SI."""
+        return self.xi[: self.n] * self._scale
 
     @property
     def disturbance(self) -> float:
-        """Estimated leakage deviation d [1], the factor ``1 + d`` clipped to ``leak_range``."""
+        """Estimated deviation d [1] (rotary: of the leakage), the factor ``1 + d`` clipped
+        to ``leak_range``."""
         lo, hi = self.config.leak_range
-        return float(np.clip(1.0 + self.xi[4], lo, hi) - 1.0)
+        return float(np.clip(1.0 + self.xi[self.n], lo, hi) - 1.0)
 
     def position_sigma(self) -> float:
-        """Standard deviation of the estimated load angle [rad] (from P)."""
-        return math.sqrt(max(self.P[0, 0], 0.0)) * SCALE[0] / self.params.n
+        """Standard deviation of the estimated load position [rad or m] (from P)."""
+        ip = self._ip
+        return self._spec.to_load(self.params, math.sqrt(max(self.P[ip, ip], 0.0)) * self._scale[ip])

@@ -18,16 +18,19 @@ sampled PD gets for that draw).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 
 import numpy as np
 
 from ehopt.model.implementation import Implementation, quantize
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
 from ehopt.mpc.controller import NMPC, ControlMove, MPCConfig
 from ehopt.mpc.estimator import EKF, EstimatorConfig, measurement_sigma
+from ehopt.mpc.prediction import load_rows, mpc_spec
 from ehopt.sim.sampled import measure, noise_realisation
 
 __all__ = [
@@ -46,10 +49,54 @@ def rig_implementation(implementation: Implementation, dt: float, delay_samples:
     )
 
 
-def estimator_config(implementation: Implementation, **changes) -> EstimatorConfig:
-    """`EstimatorConfig` whose measurement noise is ``implementation``'s (noise + rounding)."""
+def estimator_config(
+    implementation: Implementation, params: Params | None = None, **changes
+) -> EstimatorConfig:
+    """`EstimatorConfig` whose measurement noise is ``implementation``'s (noise + rounding).
+
+    ``params``: the servo whose family's sensors (`MPCSpec.sensors`) the filter reads;
+    None or a family reading the position and the speed: the rotary rig's two sigmas;
+    else ``output_sigma`` per sensor (`sensor_sigmas`).
+    """
     pos, spd = measurement_sigma(implementation)
+    if params is not None and tuple(mpc_spec(params)[1].sensors) != load_rows(params):
+        sig = sensor_sigmas(implementation, params)
+        return EstimatorConfig(**{"position_sigma_rad": pos, "output_sigma": sig, **changes})
     return EstimatorConfig(**{"position_sigma_rad": pos, "speed_sigma_rad_s": spd, **changes})
+
+
+def sensor_sigmas(implementation: Implementation, params: Params) -> tuple[float, ...]:
+    """Measurement rms of each of the family's sensors (`MPCSpec.sensors`) [SI]: noise and
+    converter rounding (step^2 / 12) in variance, with a floor (1e-6 of the position
+    unit, 1e-3 of the speed's, 1 Pa) that keeps the innovation covariance invertible."""
+    family, spec = mpc_spec(params)
+    ip, iv = load_rows(params)
+    pos, spd = measurement_sigma(implementation)
+    p_states = family.limits(params).pressure_states
+    imp, out = implementation, []
+    for i in spec.sensors:
+        if i == ip:
+            out.append(pos)
+        elif i == iv:
+            out.append(spd)
+        elif i in p_states:
+            _require_pressure(imp, family.name)
+            p = math.hypot(imp.pressure_noise_rms_pa, imp.pressure_step_pa / math.sqrt(12))
+            out.append(max(p, 1.0))
+        else:
+            raise ValueError(
+                f"the {family.name} family's sensor of state {family.state_names[i]!r} has "
+                "no converter in Implementation (position, speed and pressures have)"
+            )
+    return tuple(out)
+
+
+def _require_pressure(implementation: Implementation, family: str) -> None:
+    if not implementation.has_pressure_sensors:
+        raise ValueError(
+            f"the {family} family's NMPC reads pressures but the implementation states no "
+            "pressure transducers (pressure_range_pa = 0)"
+        )
 
 
 def rig_sensor(
@@ -60,23 +107,49 @@ def rig_sensor(
     *,
     pressure_sigma_pa: float | None = None,
 ) -> Callable[[int, np.ndarray], np.ndarray]:
-    """``sensor(k, x) -> y``: load angle [rad] and motor speed [rad/s] as the converters read them.
+    """``sensor(k, x) -> y``: the family's sensors (`MPCSpec.sensors`) as the converters
+    read them (rotary: load angle [rad] and motor speed [rad/s]; cylinder: piston
+    position [m] and the chamber pressures [Pa]).
 
-    The noise is ``noise_realisation(implementation, n_samples, draw)``; with
-    ``pressure_sigma_pa`` a load-pressure reading [Pa] with that white noise (seeded
-    apart from the angle and speed noise) is appended.
+    The position and speed noise is ``noise_realisation(implementation, n_samples,
+    draw)`` (the sampled PD's of that draw); the pressures get the implementation's
+    pressure noise (seeded apart) and converter. With ``pressure_sigma_pa`` (the rotary
+    rig's optional load-pressure sensor) a reading [Pa] of the family's first pressure
+    state with that white noise is appended.
     """
+    family, spec = mpc_spec(params)
+    ip, iv = load_rows(params)
     noise = noise_realisation(implementation, n_samples, draw)
-    p_noise = None
+    p_states = [i for i in spec.sensors if i in family.limits(params).pressure_states]
+    seed = [implementation.noise_seed, 1 if draw is None else draw, 7]
+    p_noise = pn = None
     if pressure_sigma_pa is not None:
-        seed = [implementation.noise_seed, 1 if draw is None else draw, 7]
         p_noise = np.random.default_rng(seed).standard_normal(n_samples) * pressure_sigma_pa
+        p_extra = family.limits(params).pressure_states[0]
+    if p_states:
+        _require_pressure(implementation, family.name)
+        sigma = implementation.pressure_noise_rms_pa
+        pn = np.random.default_rng(seed).standard_normal((n_samples, len(p_states))) * sigma
+        p_step, p_range = implementation.pressure_step_pa, implementation.pressure_range_pa
+    other = [i for i in spec.sensors if i not in (ip, iv, *p_states)]
+    if other:
+        raise ValueError(f"no converter for the {family.name} family's sensor states {other}")
 
     def sensor(k: int, x: np.ndarray) -> np.ndarray:
-        y_theta, y_omega = measure(implementation, x[0] / params.n, float(x[1]), noise[k])
-        if p_noise is None:
-            return np.array([y_theta, y_omega])
-        return np.array([y_theta, y_omega, x[2] + p_noise[k]])
+        position = family.position_of(x, params)
+        y_theta, y_omega = measure(implementation, position, float(x[iv]), noise[k])
+        y = []
+        for i in spec.sensors:
+            if i == ip:
+                y.append(y_theta)
+            elif i == iv:
+                y.append(y_omega)
+            else:
+                j = p_states.index(i)
+                y.append(quantize(float(x[i]) + pn[k, j], p_step, p_range))
+        if p_noise is not None:
+            y.append(x[p_extra] + p_noise[k])
+        return np.array(y)
 
     return sensor
 
@@ -125,14 +198,18 @@ class MeasuredNMPC:
         self.reset()
 
     def reset(self, x0: np.ndarray | None = None, t0: float = 0.0, xi0=None) -> None:
-        """Cold start; the filter starts from its first measurement (or ``xi0`` (5,), scaled)."""
-        self.nmpc.reset(np.zeros(4) if x0 is None else x0, t0)
+        """Cold start; the filter starts from its first measurement (or ``xi0`` (n + 1,),
+        scaled)."""
+        if x0 is None:
+            family = family_of(self.params)
+            x0 = family.rest_state(self.params, family.reference_origin(self.params))
+        self.nmpc.reset(x0, t0)
         self.ekf.reset(xi0)
         self._line = [0.0] * self.delay  # commands computed, not yet at the valve
         self.estimates = []
 
     def step(self, t: float, y: np.ndarray) -> ControlMove:
-        """Measurement ``y`` [rad, rad/s(, Pa)] at ``t`` [s] -> the command [V] for the valve."""
+        """Measurement ``y`` (the family's sensors, SI) at ``t`` [s] -> the command [V]."""
         start, cpu = time.perf_counter(), time.thread_time()
         xi = self.ekf.correct(y)
         self.estimates.append(xi)

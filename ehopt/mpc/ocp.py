@@ -62,10 +62,10 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
 from ehopt.mpc.ccall import CompiledFunction
 from ehopt.mpc.config import OCPConfig
-from ehopt.mpc.prediction import SCALE, setup_model
+from ehopt.mpc.prediction import setup_model
 
 
 # --- the real-time-iteration QP ---------------------------------------------------------------
@@ -131,7 +131,8 @@ class RTIProblem:
         self.step_fn = self._build_step()
         N = config.horizon
         with _quiet_stdout():  # the first evaluation creates the QP solver's memory (banner)
-            zeros = [np.zeros((4, N + 1)), np.zeros(N), np.zeros(4), np.zeros((4, N + 1))]
+            nx = self.nx
+            zeros = [np.zeros((nx, N + 1)), np.zeros(N), np.zeros(nx), np.zeros((nx, N + 1))]
             self.step_fn(*zeros, np.zeros(N), np.zeros(N + 1), 0.0, 0.0)
 
     # inputs of the condensing, in order; ``prepare_fn`` and ``step_fn`` take ``dist`` after them
@@ -139,7 +140,8 @@ class RTIProblem:
 
     def _symbols(self):
         N = self.config.horizon
-        shapes = [(4, N + 1), (N, 1), (4, 1), (4, N + 1), (N, 1), (N + 1, 1), (1, 1)]
+        nx = self.nx
+        shapes = [(nx, N + 1), (N, 1), (nx, 1), (nx, N + 1), (N, 1), (N + 1, 1), (1, 1)]
         return [ca.MX.sym(n, *sh) for n, sh in zip(self.ARGS, shapes, strict=True)]
 
     # outputs of the linearisation, inputs of the condensing (before the ARGS)
@@ -157,9 +159,10 @@ class RTIProblem:
         N = self.config.horizon
         # MX around SX pieces: the node function is generated once and looped (map),
         # not inlined N times
-        zbar, ubar = ca.MX.sym("zbar", 4, N + 1), ca.MX.sym("ubar", N)
+        nx = self.nx
+        zbar, ubar = ca.MX.sym("zbar", nx, N + 1), ca.MX.sym("ubar", N)
         side_n, dist = ca.MX.sym("side_N"), ca.MX.sym("dist")
-        zs, us, ds = ca.SX.sym("z", 4), ca.SX.sym("u"), ca.SX.sym("dist")
+        zs, us, ds = ca.SX.sym("z", nx), ca.SX.sym("u"), ca.SX.sym("dist")
         zn = self.phi_d(zs, us, ds)
         node = ca.Function(
             "rti_node",
@@ -177,33 +180,34 @@ class RTIProblem:
     def _build_condense(self) -> ca.Function:
         """``condense(LIN..., ARGS...) -> (H, g, A, uba, lbx, ubx, G, c)``: the dense QP."""
         cfg, w, p = self.config, self.config.weights, self.params
-        N, nt = cfg.horizon, self.n_tail
-        gaps, Acat = ca.MX.sym("gaps", 4, N), ca.MX.sym("Acat", 4, 4 * N)
-        Bcat = ca.MX.sym("Bcat", 4, N)
-        th_t, Jt = ca.MX.sym("th_tail", nt), ca.MX.sym("J_tail", nt, 4)
+        N, nt, nx, ip, iv = cfg.horizon, self.n_tail, self.nx, self.ip, self.iv
+        gaps, Acat = ca.MX.sym("gaps", nx, N), ca.MX.sym("Acat", nx, nx * N)
+        Bcat = ca.MX.sym("Bcat", nx, N)
+        th_t, Jt = ca.MX.sym("th_tail", nt), ca.MX.sym("J_tail", nt, nx)
         zbar, ubar, zmeas, zref, uref, side, uprev = args = self._symbols()
         # condensing: dz_k = G_k du + c_k
-        Gk, ck = ca.MX.zeros(4, N), zmeas - zbar[:, 0]
+        Gk, ck = ca.MX.zeros(nx, N), zmeas - zbar[:, 0]
         Gs, cs = [Gk], [ck]
         for k in range(N):
-            Ak = Acat[:, 4 * k : 4 * k + 4]
+            Ak = Acat[:, nx * k : nx * k + nx]
             Gk = Ak @ Gk + Bcat[:, k] @ ca.DM(np.eye(N)[k : k + 1, :])
             ck = Ak @ ck + gaps[:, k]
             Gs.append(Gk)
             cs.append(ck)
-        e = zbar + ca.horzcat(*cs) - zref  # (4, N+1) error of the rolled-out guess
-        lz = np.sqrt(np.diag(self.Wz)[:2])
-        Lp = np.linalg.cholesky(self.P + 1e-12 * np.eye(4)).T
+        e = zbar + ca.horzcat(*cs) - zref  # (nx, N+1) error of the rolled-out guess
+        rows = slice(0, 2) if (ip, iv) == (0, 1) else [ip, iv]  # weighted: position, speed
+        lz = np.sqrt(np.diag(self.Wz)[rows])
+        Lp = np.linalg.cholesky(self.P + 1e-12 * np.eye(nx)).T
         eye, diff = np.eye(N), np.eye(N) - np.eye(N, k=-1)
         J = ca.vertcat(
-            *[ca.DM(np.diag(lz)) @ Gs[k][0:2, :] for k in range(N)],
+            *[ca.DM(np.diag(lz)) @ Gs[k][rows, :] for k in range(N)],
             ca.DM(math.sqrt(w.u) * eye),
             ca.DM(math.sqrt(w.du) * diff),
             ca.DM(Lp) @ Gs[N],
         )
         u_before = ca.vertcat(uprev, ubar[: N - 1])
         r0 = ca.vertcat(
-            ca.vec(ca.DM(np.diag(lz)) @ e[0:2, :N]),
+            ca.vec(ca.DM(np.diag(lz)) @ e[rows, :N]),
             math.sqrt(w.u) * (ubar - uref),
             math.sqrt(w.du) * (ubar - u_before),
             ca.DM(Lp) @ e[:, N],
@@ -211,21 +215,20 @@ class RTIProblem:
         Huu = J.T @ J
         H = ca.blockcat([[Huu, ca.MX.zeros(N, 1)], [ca.MX.zeros(1, N), ca.DM(1e-8)]])
         g = ca.vertcat(J.T @ r0, ca.DM(w.rho))  # the slack enters the cost linearly
-        # constraints side*(theta_load - r) - sigma <= 0 on the horizon and the tail
-        ls, ll = SCALE[0] / p.n, cfg.lead * SCALE[1] / p.n
-        G_theta = ca.vertcat(*[ls * Gs[k][0, :] + ll * Gs[k][1, :] for k in range(1, N + 1)])
+        # constraints side*(position - r) - sigma <= 0 on the horizon and the tail
+        ls, ll, lt = bound_factors(self)
+        G_theta = ca.vertcat(*[ls * Gs[k][ip, :] + ll * Gs[k][iv, :] for k in range(1, N + 1)])
         A_rows = [ca.diag(side[1:]) @ G_theta]
-        omega_lin = e[1, 1:] + zref[1, 1:]
+        omega_lin = e[iv, 1:] + zref[iv, 1:]
         b = cfg.backoff_rad  # constant back-off on the bound: rows where a side is set
-        uba = [-side[1:] * (ls * e[0, 1:] + ll * omega_lin).T - b * side[1:] ** 2]
+        uba = [-side[1:] * (ls * e[ip, 1:] + ll * omega_lin).T - b * side[1:] ** 2]
         if nt:
-            # the tail's stopping points keep tail_lead * omega_load(z_N) from the bound
-            lt = cfg.tail_lead_time * SCALE[1] / p.n
-            A_rows.append(side[N] * (Jt @ Gs[N] + lt * ca.repmat(Gs[N][1, :], nt, 1)))
-            th_lead = th_t + Jt @ cs[N] + lt * (zbar[1, N] + cs[N][1])
-            uba.append(-side[N] * (th_lead - zref[0, N] * ls) - b * side[N] ** 2)
+            # the tail's stopping points keep tail_lead * load speed(z_N) from the bound
+            A_rows.append(side[N] * (Jt @ Gs[N] + lt * ca.repmat(Gs[N][iv, :], nt, 1)))
+            th_lead = th_t + Jt @ cs[N] + lt * (zbar[iv, N] + cs[N][iv])
+            uba.append(-side[N] * (th_lead - zref[ip, N] * ls) - b * side[N] ** 2)
         A = ca.horzcat(ca.vertcat(*A_rows), -ca.MX.ones(self.nc, 1))
-        u_max = p.u_max
+        u_max = self.u_max
         s_hi = 0.0 if cfg.constraints == "hard" else np.inf
         lbx = ca.vertcat(-u_max - ubar, 0.0)
         ubx = ca.vertcat(u_max - ubar, s_hi)
@@ -257,7 +260,7 @@ class RTIProblem:
         sol = self.qp(h=H, g=g, a=A, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         v = sol["x"]
         N = self.config.horizon
-        dz = ca.reshape(G @ v[:N] + c, 4, N + 1)
+        dz = ca.reshape(G @ v[:N] + c, self.nx, N + 1)
         # primal infeasibility of the returned point: the QP's own success flag is not
         # reachable through an MX call, and this check does not trust the solver anyway
         viol = ca.mmax(ca.vertcat(A @ v - uba, lbx - v, v - ubx, 0))
@@ -279,7 +282,7 @@ class RTIProblem:
         H, g, A, uba, lbx, ubx, G, c = (
             np.asarray(o) for o in self.prepare_fn(zbar, ubar, zmeas, zref, uref, side, uprev, dist)
         )
-        G = G.reshape(N + 1, 4, N)
+        G = G.reshape(N + 1, self.nx, N)
         return QPData(
             H,
             g.ravel(),
@@ -289,7 +292,7 @@ class RTIProblem:
             lbx.ravel(),
             ubx.ravel(),
             G,
-            c.reshape(N + 1, 4),
+            c.reshape(N + 1, self.nx),
         )
 
     def solve_qp(self, qp: QPData) -> tuple[np.ndarray, bool, str]:
@@ -321,6 +324,16 @@ class RTIProblem:
             return None, 0.0, None, False, f"QP infeasible (violation {viol:.3g})"
         N = self.config.horizon
         return v[:N], float(v[N]), dz, True, "ok"
+
+
+def bound_factors(problem) -> tuple[float, float, float]:
+    """``(ls, ll, lt)``: the no-overshoot rows' factors on the scaled position and speed
+    states, ``ls z_x + ll z_v`` = load position + lead time * load speed [load unit],
+    ``lt`` the tail's lead factor (`MPCSpec.to_load` of the scales; rotary: ``/ n``)."""
+    cfg, p, spec = problem.config, problem.params, problem.spec
+    sx, sv = problem.scale[problem.ip], problem.scale[problem.iv]
+    ls, ll = spec.to_load(p, sx), spec.to_load(p, cfg.lead * sv)
+    return ls, ll, spec.to_load(p, cfg.tail_lead_time * sv)
 
 
 def _named(fn: ca.Function, name: str) -> ca.Function:
@@ -408,10 +421,11 @@ class NLPProblem:
         setup_model(self, params, config)
         w = config.weights
         N = config.horizon
-        Z = ca.MX.sym("Z", 4, N + 1)
+        nx, ip, iv = self.nx, self.ip, self.iv
+        Z = ca.MX.sym("Z", nx, N + 1)
         U = ca.MX.sym("U", N, 1)
         sigma = ca.MX.sym("sigma")
-        zmeas, zref = ca.MX.sym("zmeas", 4), ca.MX.sym("zref", 4, N + 1)
+        zmeas, zref = ca.MX.sym("zmeas", nx), ca.MX.sym("zref", nx, N + 1)
         uref, side, uprev = ca.MX.sym("uref", N), ca.MX.sym("side", N + 1), ca.MX.sym("uprev")
         E = Z - zref
         cost = ca.sum2(ca.sum1(ca.DM(np.diag(self.Wz)) * E[:, :N] ** 2))
@@ -419,18 +433,17 @@ class NLPProblem:
         cost += w.du * ca.sumsqr(U - ca.vertcat(uprev, U[: N - 1]))
         cost += ca.bilin(ca.DM(self.P), E[:, N], E[:, N])
         cost += w.rho * sigma + 0.5e-8 * sigma**2
-        ls, ll = SCALE[0] / params.n, config.lead * SCALE[1] / params.n
+        ls, ll, lt = bound_factors(self)
         dyn = self.phi.map(N)(Z[:, :N], U.T) - Z[:, 1:]
         b = config.backoff_rad
-        over = side[1:] * (E[0, 1:].T * ls + Z[1, 1:].T * ll) + b * side[1:] ** 2 - sigma
+        over = side[1:] * (E[ip, 1:].T * ls + Z[iv, 1:].T * ll) + b * side[1:] ** 2 - sigma
         g = [Z[:, 0] - zmeas, ca.vec(dyn), over]
         if self.n_tail:
             th_tail = self.tail(Z[:, N], side[N])
-            lt = config.tail_lead_time * SCALE[1] / params.n
-            th_tail = th_tail + lt * Z[1, N]
-            g.append(side[N] * (th_tail - zref[0, N] * ls) + b * side[N] ** 2 - sigma)
+            th_tail = th_tail + lt * Z[iv, N]
+            g.append(side[N] * (th_tail - zref[ip, N] * ls) + b * side[N] ** 2 - sigma)
         g = ca.vertcat(*g)
-        n_eq = 4 * (N + 1)
+        n_eq = nx * (N + 1)
         self.lbg = np.concatenate([np.zeros(n_eq), np.full(g.numel() - n_eq, -np.inf)])
         self.ubg = np.zeros(g.numel())
         x = ca.vertcat(ca.vec(Z), U, sigma)
@@ -447,10 +460,10 @@ class NLPProblem:
             "expand": True,  # SX evaluation: ~10x faster than the MX graph here
         }
         self.solver = ca.nlpsol("nmpc_ipopt", "ipopt", {"x": x, "p": p, "f": cost, "g": g}, opts)
-        u_max = params.u_max
+        u_max = self.u_max
         s_hi = 0.0 if config.constraints == "hard" else np.inf
-        self.lbx = np.concatenate([np.full(4 * (N + 1), -np.inf), np.full(N, -u_max), [0.0]])
-        self.ubx = np.concatenate([np.full(4 * (N + 1), np.inf), np.full(N, u_max), [s_hi]])
+        self.lbx = np.concatenate([np.full(nx * (N + 1), -np.inf), np.full(N, -u_max), [0.0]])
+        self.ubx = np.concatenate([np.full(nx * (N + 1), np.inf), np.full(N, u_max), [s_hi]])
         self._lam_g = None
         self._lam_x = None
 
@@ -482,5 +495,6 @@ class NLPProblem:
             return None, None, 0.0, False, "IPOPT returned non-finite values", iters
         if ok:
             self._lam_g, self._lam_x = np.asarray(sol["lam_g"]), np.asarray(sol["lam_x"])
-        Z = x[: 4 * (N + 1)].reshape(N + 1, 4).T
-        return Z, x[4 * (N + 1) : 4 * (N + 1) + N], float(x[-1]), ok, status, iters
+        nx = self.nx
+        Z = x[: nx * (N + 1)].reshape(N + 1, nx).T
+        return Z, x[nx * (N + 1) : nx * (N + 1) + N], float(x[-1]), ok, status, iters

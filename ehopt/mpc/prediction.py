@@ -1,15 +1,19 @@
 """The NMPC's prediction model and its discretisation, brake tail and terminal cost.
 
-Prediction model: the smooth servo model (`ehopt.model.servo.servo_model` with
-`Smoothing`, flow form) on the scaled states ``z = x / STATE_SCALE``, with the
-parameters folded in as constants. It is stiff (pressure mode near -7650
-rad/s at rest and -11000 rad/s at full flow, valve lag -435 rad/s, and the
-smoothed Coulomb friction adds ``-Tc/(w J)`` near omega = 0), so explicit RK4
-needs about 16 substeps per 2 ms to be accurate (8 are at its stability
-limit). The default discretisation is therefore the L-stable, linearly
-implicit Rosenbrock method ROS2 (Verwer et al. 1999, gamma = 1 + 1/sqrt(2)):
-explicit CasADi expressions (one 4x4 solve per stage), no Newton iterations.
+Prediction model: the family's smooth model (`ehopt.model.family.Family.model` with
+`Smoothing`, in the form `MPCSpec.form` names) on the scaled states ``z = x / scale``
+(the family's state scales), with the parameters folded in as constants. The rotary
+servo's is stiff (pressure mode near -7650 rad/s at rest and -11000 rad/s at full
+flow, valve lag -435 rad/s, and the smoothed Coulomb friction adds ``-Tc/(w J)`` near
+omega = 0), so explicit RK4 needs about 16 substeps per 2 ms to be accurate (8 are
+at its stability limit). The default discretisation is therefore the L-stable,
+linearly implicit Rosenbrock method ROS2 (Verwer et al. 1999, gamma = 1 + 1/sqrt(2)):
+explicit CasADi expressions (one n x n solve per stage), no Newton iterations.
 RK4 is kept as the cross-check.
+
+What the family declares for the NMPC (`ehopt.model.family.MPCSpec`): the trim at a
+load speed, the brake voltage of the terminal tail, the parameter an estimator
+tracks, the sensors, and the map from its position state to the load position.
 """
 
 from __future__ import annotations
@@ -20,14 +24,20 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ehopt.model.params import Params
-from ehopt.model.servo import STATE_SCALE, Smoothing, servo_model
+from ehopt.model.family import Family, MPCSpec
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
+from ehopt.model.servo import STATE_SCALE, Smoothing
 from ehopt.mpc.config import INTEGRATORS, OCPConfig, Weights
 
 __all__ = [
     "SCALE",
     "brake_voltage",
     "linearised_step",
+    "load_rows",
+    "mpc_spec",
+    "rest_scaled",
+    "scale_of",
     "scaled_ode",
     "setup_model",
     "state_weight",
@@ -39,40 +49,80 @@ __all__ = [
 ]
 
 GAMMA_ROS2 = 1.0 + 1.0 / math.sqrt(2.0)
-SCALE = STATE_SCALE["flow"]
+SCALE = STATE_SCALE["flow"]  # the rotary servo's state scales (its family's)
+
+
+def mpc_spec(params: ParamSet) -> tuple[Family, MPCSpec]:
+    """The family of ``params`` and what it declares for the NMPC (ValueError if nothing)."""
+    family = family_of(params)
+    if family.mpc is None:
+        raise ValueError(f"the {family.name} family declares no MPCSpec (Family.mpc): no NMPC")
+    return family, family.mpc
+
+
+def scale_of(params: ParamSet) -> np.ndarray:
+    """State scales (n,) of the family of ``params`` [SI]: z = x / scale."""
+    return family_of(params).state_scale
+
+
+def load_rows(params: ParamSet) -> tuple[int, int]:
+    """State indices of the position and of its speed (the friction element's)."""
+    fr = family_of(params).friction
+    return fr.position_state, fr.speed_state
+
+
+def rest_scaled(params: ParamSet, position: float) -> np.ndarray:
+    """Scaled rest state (n,) at load position ``position``."""
+    family = family_of(params)
+    return family.rest_state(params, position) / family.state_scale
 
 
 # --- prediction model and integrators -----------------------------------------------
-def scaled_ode(params: Params, smoothing: Smoothing, *, leak_input: bool = False) -> ca.Function:
+def scaled_ode(params: ParamSet, smoothing: Smoothing, *, leak_input: bool = False) -> ca.Function:
     """``f(z, u) -> dz/dt`` of the smooth model on scaled states, parameters folded in.
 
     The amplifier saturation is the NMPC's hard input bound ``|u| <= u_max``, so
     the model's smooth saturation corner is moved out to ``10*u_max``: left at
     ``u_max`` it would put a kink of width ``smoothing.voltage`` exactly on the
     bound, where the optimal inputs sit, and Gauss-Newton SQP cycles across it.
+    A load input of the model (the rotary servo's load torque) is 0.
 
-    With ``leak_input``: ``f(z, u, delta)``, the leakage ``Le (1 + delta)`` (the
-    leakage deviation an estimator tracks, `ehopt.mpc.estimator`).
+    With ``leak_input``: ``f(z, u, delta)``, the family's estimated parameter with its
+    deviation ``delta`` [1] (`MPCSpec.disturbance`; the rotary servo's leakage
+    ``Le (1 + delta)``, the deviation an estimator tracks, `ehopt.mpc.estimator`).
     """
-    model = servo_model("flow", smoothing)
-    xdot = ca.substitute(model.xdot, model.t_load, ca.SX(0))
-    values = params.with_(u_max=10 * params.u_max).to_vector()
-    xdot = ca.substitute(xdot, model.p, ca.DM(values))
-    z = ca.SX.sym("z", 4)
-    zdot = ca.substitute(xdot, model.x, z * SCALE) / SCALE
+    family, spec = mpc_spec(params)
+    scale = family.state_scale
+    model = family.model(smoothing, spec.form)
+    xdot = model.xdot
+    if model.disturbance is not None:
+        xdot = ca.substitute(xdot, model.disturbance, ca.SX(0))
+    sat = family.saturation
+    values = params.with_(**{sat: 10 * getattr(params, sat)}).to_vector()
+    n = family.n_states
+    z = ca.SX.sym("z", n)
+    delta = ca.SX.sym("delta")
+    if leak_input and spec.disturbed_ode is None:
+        name, kind, dscale = spec.disturbance
+        i = type(params).names().index(name)
+        folded = [ca.SX(float(v)) for v in values]
+        folded[i] = values[i] * (1 + delta) if kind == "relative" else values[i] + dscale * delta
+        xdot = ca.substitute(xdot, model.p, ca.vertcat(*folded))
+    else:
+        xdot = ca.substitute(xdot, model.p, ca.DM(values))
+    zdot = ca.substitute(xdot, model.x, z * scale) / scale
     if not leak_input:
         return ca.Function("f_scaled", [z, model.u], [zdot], ["z", "u"], ["zdot"])
-    delta = ca.SX.sym("delta")
-    c_h = 4 * params.Kh / params.Vc
-    extra = ca.vertcat(0, 0, -c_h * params.Le * delta * z[2], 0)  # scaled: p = z2 * 1 MPa
+    if spec.disturbed_ode is not None:
+        zdot = spec.disturbed_ode(params, zdot, z, delta)
     return ca.Function(
-        "f_scaled_leak", [z, model.u, delta], [zdot + extra], ["z", "u", "delta"], ["zdot"]
+        "f_scaled_leak", [z, model.u, delta], [zdot], ["z", "u", "delta"], ["zdot"]
     )
 
 
 def _ros2(f: ca.Function, jac: ca.Function, z, u, h: float, steps: int, *extra):
     for _ in range(steps):
-        W = ca.SX.eye(4) - GAMMA_ROS2 * h * jac(z, u, *extra)
+        W = ca.SX.eye(z.numel()) - GAMMA_ROS2 * h * jac(z, u, *extra)
         Wi = ca.inv(W)
         k1 = Wi @ f(z, u, *extra)
         k2 = Wi @ (f(z + h * k1, u, *extra) - 2 * k1)
@@ -95,7 +145,7 @@ def step_function(f: ca.Function, method: str, h_total: float, steps: int) -> ca
 
     For ``f(z, u, delta)`` (`scaled_ode` with ``leak_input``): ``Phi(z, u, delta)``.
     """
-    z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
+    z, u = ca.SX.sym("z", f.size1_in(0)), ca.SX.sym("u")
     extra = [ca.SX.sym("delta")] if f.n_in() == 3 else []
     h = h_total / steps
     if method == "ros2":
@@ -109,97 +159,107 @@ def step_function(f: ca.Function, method: str, h_total: float, steps: int) -> ca
     return ca.Function("Phi", [z, u, *extra], [z_next], names, ["z_next"])
 
 
-def brake_voltage(params: Params, side) -> object:
-    """Input [V] that drives the valve flow against direction ``side`` at full opening."""
-    return -side * math.copysign(1.0, params.Kx) * params.u_max
+def brake_voltage(params: ParamSet, side) -> object:
+    """Input [V] that brakes a motion in direction ``side`` at full drive (the family's)."""
+    return mpc_spec(params)[1].brake_voltage(params, side)
 
 
-def tail_function(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Function:
-    """``tail(z, side) -> theta_load`` [rad] bounds along a full-braking prediction.
+def tail_function(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca.Function:
+    """``tail(z, side) -> position`` bounds [load unit] along a full-braking prediction.
 
-    Point j gives ``(theta_j + side*omega_j*h_{j+1}) / n``: an upper bound (in the
-    direction ``side``) of theta_load on ``[t_j, t_{j+1}]`` while the motor brakes.
+    Point j gives ``to_load(x_j + side*v_j*h_{j+1})`` (rotary: ``(theta_j +
+    side*omega_j*h_{j+1}) / n``): an upper bound (in the direction ``side``) of the load
+    position on ``[t_j, t_{j+1}]`` while the servo brakes.
     """
-    z, side = ca.SX.sym("z", 4), ca.SX.sym("side")
+    spec, scale, (ip, iv) = mpc_spec(params)[1], scale_of(params), load_rows(params)
+    n = f.size1_in(0)
+    z, side = ca.SX.sym("z", n), ca.SX.sym("side")
     jac = _jac(f)
     u_b = brake_voltage(params, side)
     zt, out = z, []
     for j, h in enumerate(grid):
         zt = _ros2(f, jac, zt, u_b, float(h), 1)
-        # while braking, omega falls, so theta + omega*h bounds theta up to the next
+        # while braking, the speed falls, so x + v*h bounds x up to the next
         # point: the stopping position between two points is not missed
         h_next = float(grid[j + 1]) if j + 1 < len(grid) else float(h)
-        out.append((zt[0] * SCALE[0] + side * zt[1] * SCALE[1] * h_next) / params.n)
+        out.append(spec.to_load(params, zt[ip] * scale[ip] + side * zt[iv] * scale[iv] * h_next))
     theta = ca.vertcat(*out) if out else ca.SX(0, 1)
     return ca.Function("tail", [z, side], [theta], ["z", "side"], ["theta_load"])
 
 
-def tail_linearisation(f: ca.Function, params: Params, grid: np.ndarray) -> ca.Function:
-    """``tail_lin(z, side, dist) -> (theta_load (M,), d theta_load/dz (M, 4))`` of `tail_function`.
+def tail_linearisation(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca.Function:
+    """``tail_lin(z, side, dist) -> (position (M,), d position/dz (M, n))`` of `tail_function`.
 
     The same points, built as an MX chain of one SX brake step ``(z, side, h) ->
     (z+, dz+/dz)`` and its Jacobians multiplied along the grid, so that generated
     code holds the step once instead of M unrolled steps and their derivatives.
     ``f`` is ``f(z, u, delta)`` (`scaled_ode` with ``leak_input``); ``dist`` is the
-    leakage deviation delta an estimator supplies (0 for the full-state NMPC).
+    deviation delta an estimator supplies (0 for the full-state NMPC).
     """
-    z, side, h, d = ca.SX.sym("z", 4), ca.SX.sym("side"), ca.SX.sym("h"), ca.SX.sym("dist")
-    zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
+    spec, scale, (ip, iv) = mpc_spec(params)[1], scale_of(params), load_rows(params)
+    n = f.size1_in(0)
+    z, side, h, d = ca.SX.sym("z", n), ca.SX.sym("side"), ca.SX.sym("h"), ca.SX.sym("dist")
+    zs, us = ca.SX.sym("z", n), ca.SX.sym("u")
     jac = ca.Function("jac_f", [zs, us, d], [ca.jacobian(f(zs, us, d), zs)])
     z_next = _ros2(f, jac, z, brake_voltage(params, side), h, 1, d)
     brake = ca.Function(
         "rti_brake", [z, side, h, d], [z_next, ca.jacobian(z_next, z)], {"cse": True}
     )
-    zm, sm, dm = ca.MX.sym("z", 4), ca.MX.sym("side"), ca.MX.sym("dist")
-    zt, Jz, out, jac = zm, ca.MX.eye(4), [], []
+    zm, sm, dm = ca.MX.sym("z", n), ca.MX.sym("side"), ca.MX.sym("dist")
+    zt, Jz, out, jac = zm, ca.MX.eye(n), [], []
     for j, hj in enumerate(grid):
         zt, A = brake(zt, sm, float(hj), dm)
         Jz = A @ Jz
         h_next = float(grid[j + 1]) if j + 1 < len(grid) else float(hj)
-        row = ca.horzcat(SCALE[0], sm * SCALE[1] * h_next, 0, 0) / params.n
+        entries = [0] * n
+        entries[ip], entries[iv] = scale[ip], sm * scale[iv] * h_next
+        row = spec.to_load(params, ca.horzcat(*entries))
         out.append(row @ zt)
         jac.append(row @ Jz)
     theta = ca.vertcat(*out) if out else ca.MX(0, 1)
-    J = ca.vertcat(*jac) if jac else ca.MX(0, 4)
+    J = ca.vertcat(*jac) if jac else ca.MX(0, n)
     return ca.Function(
         "tail_lin", [zm, sm, dm], [theta, J], ["z", "side", "dist"], ["theta_load", "J"]
     )
 
 
 def _jac(f: ca.Function) -> ca.Function:
-    z, u = ca.SX.sym("z", 4), ca.SX.sym("u")
+    z, u = ca.SX.sym("z", f.size1_in(0)), ca.SX.sym("u")
     return ca.Function("jac_f", [z, u], [ca.jacobian(f(z, u), z)])
 
 
 # --- steady states and the terminal cost ---------------------------------------------------
-def trim(params: Params, omega_load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Quasi-steady scaled states (4, M) and inputs (M,) for load speeds ``omega_load`` [rad/s].
+def trim(params: ParamSet, omega_load: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Quasi-steady scaled states (n, M) and inputs (M,) at load speeds ``omega_load``
+    [load unit/s] (`MPCSpec.trim`; the position entry 0).
 
-    At constant motor speed w: ``Vm p = B w + Tc sign(w)``, ``Q = Vm w + Le p``,
-    ``q = Q / sqrt(1 - sign(Q) p / Ps)``, ``u = q / Kx`` (+ deadband). Exact
-    signs: used only as the cost's reference, so it need not be the smooth
-    model's exact equilibrium (for w = 0 it is: all zero).
+    Used only as the cost's reference, so it need not be the smooth model's exact
+    equilibrium (the rotary servo's is at rest: all zero).
     """
-    P = params
-    w = P.n * np.asarray(omega_load, dtype=float)
-    p = (P.B * w + P.Tc * np.sign(w)) / P.Vm
-    Q = P.Vm * w + P.Le * p
-    q = Q / np.sqrt(np.clip(1 - np.sign(Q) * p / P.Ps, 1e-6, None))
-    vx = q / P.Kx
-    u = vx + P.beta * np.sign(vx)
-    z = np.vstack([np.zeros_like(w), w, p, q]) / SCALE[:, None]
-    return z, u
+    spec, scale = mpc_spec(params)[1], scale_of(params)
+    speed = np.asarray(omega_load, dtype=float)
+    states, u = spec.trim(params, speed)
+    if isinstance(u, (ca.SX, ca.MX, ca.DM)):  # a family with a symbolic trim only
+        states = [np.broadcast_to(np.asarray(ca.DM(s)).ravel(), speed.shape) for s in states]
+        u = np.asarray(ca.DM(u)).ravel().reshape(speed.shape)
+    z = np.vstack([np.broadcast_to(np.asarray(s, float), speed.shape) for s in states])
+    return z / scale[:, None], u
 
 
-def state_weight(params: Params, weights: Weights) -> np.ndarray:
-    """Diagonal stage weight (4, 4) on the scaled states: theta_load and omega terms."""
-    return np.diag([weights.theta * (SCALE[0] / params.n) ** 2, weights.omega, 0.0, 0.0])
+def state_weight(params: ParamSet, weights: Weights) -> np.ndarray:
+    """Diagonal stage weight (n, n) on the scaled states: load position and speed terms."""
+    spec, scale, (ip, iv) = mpc_spec(params)[1], scale_of(params), load_rows(params)
+    diag = [0.0] * len(scale)
+    diag[ip] = weights.theta * spec.to_load(params, scale[ip]) ** 2
+    diag[iv] = weights.omega
+    return np.diag(diag)
 
 
 def linearised_step(phi: ca.Function, z=None, u: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Jacobians (A (4,4), B (4,1)) of the discrete map at ``(z, u)`` (default rest)."""
-    z = np.zeros(4) if z is None else np.asarray(z, float)
-    zs, us = ca.SX.sym("z", 4), ca.SX.sym("u")
+    """Jacobians (A (n,n), B (n,1)) of the discrete map at ``(z, u)`` (default z = 0)."""
+    n = phi.size1_in(0)
+    z = np.zeros(n) if z is None else np.asarray(z, float)
+    zs, us = ca.SX.sym("z", n), ca.SX.sym("u")
     zn = phi(zs, us)
     jac = ca.Function("AB", [zs, us], [ca.jacobian(zn, zs), ca.jacobian(zn, us)])
     A, B = jac(z, u)
@@ -207,17 +267,26 @@ def linearised_step(phi: ca.Function, z=None, u: float = 0.0) -> tuple[np.ndarra
 
 
 def terminal_weight(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: float) -> np.ndarray:
-    """LQR cost-to-go P (4, 4) of ``sum z'Qz + R u^2`` on ``z+ = A z + B u`` (DARE)."""
+    """LQR cost-to-go P (n, n) of ``sum z'Qz + R u^2`` on ``z+ = A z + B u`` (DARE)."""
     P = scipy.linalg.solve_discrete_are(A, B, Q, np.array([[R]]))
     return 0.5 * (P + P.T)
 
 
-def setup_model(obj, params: Params, config: OCPConfig) -> None:
+def setup_model(obj, params: ParamSet, config: OCPConfig) -> None:
     """Attach the pieces both transcriptions share: f, Phi, tail, stage and terminal weights.
 
-    ``phi_d(z, u, delta)`` is Phi with the leakage ``Le (1 + delta)`` (the RTI's and the
-    estimator's model); ``phi(z, u)`` the same at delta = 0.
+    ``phi_d(z, u, delta)`` is Phi with the estimated parameter's deviation delta (the
+    rotary servo's leakage ``Le (1 + delta)``; the RTI's and the estimator's model);
+    ``phi(z, u)`` the same at delta = 0. Also ``nx`` (states), ``scale`` (n,), ``ip``,
+    ``iv`` (position and speed rows), ``u_max`` [V] and ``z_rest`` (scaled rest state at the family's
+    reference origin, where the terminal cost is linearised).
     """
+    family = family_of(params)
+    obj.nx, obj.scale = family.n_states, family.state_scale
+    obj.ip, obj.iv = load_rows(params)
+    obj.spec = mpc_spec(params)[1]
+    obj.u_max = float(getattr(params, family.saturation))
+    obj.z_rest = rest_scaled(params, family.reference_origin(params))
     obj.f = scaled_ode(params, config.smoothing)
     obj.phi = step_function(obj.f, config.integrator, config.dt, config.n_substeps)
     f_d = scaled_ode(params, config.smoothing, leak_input=True)
@@ -230,5 +299,5 @@ def setup_model(obj, params: Params, config: OCPConfig) -> None:
     obj.n_tail = len(config.tail_grid)
     w = config.weights
     obj.Wz = state_weight(params, w)
-    A, B = linearised_step(obj.phi)
+    A, B = linearised_step(obj.phi, obj.z_rest)
     obj.P = terminal_weight(A, B, obj.Wz, w.u if w.u > 0 else w.du)

@@ -1,4 +1,4 @@
-"""The NMPC's view of the reference: N+1 sampled load angles -> state and input references, sides.
+"""The NMPC's view of the reference: N+1 sampled load positions -> state and input references, sides.
 
 A deployed controller receives the reference as samples over its horizon,
 ``r_k = theta_load_ref(t + k Ts)``, k = 0..N, not as a formula. This module
@@ -11,15 +11,17 @@ generated C step (one CasADi function, evaluated by both):
   the previous sample's ``r_0`` (on the first call, the slopes extrapolated
   backwards). Exact for ramps; O(Ts^2) for smooth references.
 - jumps: a change of more than ``omega_max Ts`` between two samples, with
-  ``omega_max = |Kx| u_max / (Vm n)`` the load's no-load speed at full valve
-  opening, is a step: no reference can be followed faster.
+  ``omega_max`` the family's bound of the load speed at full drive
+  (`Family.slew_speed`, the larger of the two directions; rotary: ``|Kx| u_max /
+  (Vm n)``, the load's no-load speed at full valve opening), is a step: no
+  reference can be followed faster.
 - sides (the no-overshoot rows of `ehopt.mpc.ocp`): ``sign(jump)`` from a jump
   on, carried while the reference is held (changes <= 1e-12 rad), 0 while it
   moves. The side before node 0 is the previous call's; on the first call the
   jump is measured from the load angle at node 0 (a new set point relative to
   where the load is).
-- state and input references: the quasi-steady trim (`ehopt.mpc.prediction.trim`)
-  at the node rates, with the angle set to the reference.
+- state and input references: the family's quasi-steady trim (`MPCSpec.trim`) at
+  the node rates, with the position set to the reference.
 
 For steps (also previewed ones, ``t_step > 0``), ramps and sines this gives
 the same sides as the reference's own kind, and rates equal to its derivative
@@ -30,8 +32,8 @@ from __future__ import annotations
 
 import casadi as ca
 
-from ehopt.model.params import Params
-from ehopt.mpc.prediction import SCALE
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.mpc.prediction import load_rows, mpc_spec, scale_of
 
 __all__ = ["HELD_TOL_RAD", "jump_threshold", "preview_function", "trim_expr"]
 
@@ -39,24 +41,26 @@ HELD_TOL_RAD = 1e-12
 
 
 def jump_threshold(params: Params, dt: float) -> float:
-    """Largest reference change per sample [rad] still read as motion, not a jump."""
-    return abs(params.Kx) * params.u_max / (params.Vm * params.n) * dt
+    """Largest reference change per sample [load unit] still read as motion, not a jump."""
+    family = mpc_spec(params)[0]
+    if family.slew_speed is None:
+        raise ValueError(f"the {family.name} family states no slew_speed: no jump threshold")
+    speed = family.slew_speed(params, 1)
+    down = family.slew_speed(params, -1)
+    return (speed if down == speed else max(speed, down)) * dt
 
 
 def trim_expr(params: Params, omega_load, dist=0.0):
-    """Symbolic `ehopt.mpc.prediction.trim`: scaled (omega, p, q) and u at load speed [rad/s].
+    """Symbolic trim (`MPCSpec.trim`): the scaled non-position states and u at load speed.
 
-    ``dist``: the estimated leakage deviation (leakage ``Le (1 + dist)``): the target the
-    NMPC tracks is the steady state of the model it predicts with (offset-free tracking).
+    ``dist``: the estimated deviation of the family's parameter (rotary: the leakage
+    ``Le (1 + dist)``): the target the NMPC tracks is the steady state of the model it
+    predicts with (offset-free tracking). Returns the scaled states other than the
+    position, in state order, then u [V].
     """
-    P = params
-    w = P.n * omega_load
-    p = (P.B * w + P.Tc * ca.sign(w)) / P.Vm
-    Q = P.Vm * w + P.Le * (1 + dist) * p
-    q = Q / ca.sqrt(ca.fmax(1 - ca.sign(Q) * p / P.Ps, 1e-6))
-    vx = q / P.Kx
-    u = vx + P.beta * ca.sign(vx)
-    return w / SCALE[1], p / SCALE[2], q / SCALE[3], u
+    states, u = mpc_spec(params)[1].trim(params, omega_load, dist)
+    scale, ip = scale_of(params), load_rows(params)[0]
+    return (*(x / scale[i] for i, x in enumerate(states) if i != ip), u)
 
 
 def preview_function(
@@ -75,8 +79,8 @@ def preview_function(
 
     Notes
     -----
-    Inputs: ``r`` the load-angle references at the nodes [rad]; ``r_prev`` the
-    previous call's ``r_0`` [rad] (on the first call: the load angle at node 0);
+    Inputs: ``r`` the load-position references at the nodes [rad or m, absolute];
+    ``r_prev`` the previous call's ``r_0`` (on the first call: the position at node 0);
     ``side_prev`` the previous call's side at node 0; ``first`` 1 on the first
     call after a reset, else 0.
     """
@@ -102,8 +106,10 @@ def preview_function(
         sides.append(previous)
     rate = ca.vertcat(*rates)
     dist = ca.SX.sym("dist")
-    w, p, q, u = trim_expr(params, rate, dist if leak_input else 0.0)
-    zref = ca.horzcat(params.n * r / SCALE[0], w, p, q).T
+    *rest, u = trim_expr(params, rate, dist if leak_input else 0.0)
+    spec, scale, ip = mpc_spec(params)[1], scale_of(params), load_rows(params)[0]
+    rest.insert(ip, spec.from_load(params, r) / scale[ip])
+    zref = ca.horzcat(*rest).T
     ins, names = [r, r_prev, side_prev, first], ["r", "r_prev", "side_prev", "first"]
     if leak_input:
         ins, names = [*ins, dist], [*names, "dist"]

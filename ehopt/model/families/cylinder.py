@@ -46,6 +46,7 @@ from ehopt.model.family import (
     Family,
     FrictionElement,
     Limits,
+    MPCSpec,
     OperatingPointSpec,
     Output,
     Quantity,
@@ -318,6 +319,49 @@ def slew_speed(params: CylinderParams, direction: int) -> float:
     return cv * (1 - params.beta / params.u_max) * math.sqrt(params.Ps) / area
 
 
+def _ops(value):
+    """(sign, sqrt, fmax, where) of CasADi for an SX/MX/DM ``value``, else of numpy."""
+    if isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        return ca.sign, ca.sqrt, ca.fmax, ca.if_else
+    return np.sign, np.sqrt, np.maximum, np.where
+
+
+def mpc_trim(params: CylinderParams, speed, dist=0.0):
+    """Quasi-steady states ``(x, v, p_A, p_B, s)`` [SI] and drive ``u`` [V] at piston speed
+    ``speed`` [m/s] (SX or numpy), the NMPC's cost target (`MPCSpec.trim`).
+
+    At constant speed the piston force balances ``B v + Fc sign(v) + F``, ``F = F_ext +
+    F_SCALE dist`` (the estimated external force), and each land passes its side's flow,
+    ``Q_A = A_A v``, ``Q_Bo = A_B v`` (the internal leakage, ~1e-7 m^3/s at the chamber
+    pressure differences, is left out): extending, ``(Ps - p_A) = (A_A/A_B)^2 (p_B -
+    Pt)``; retracting, ``(p_A - Pt) = (A_A/A_B)^2 (Ps - p_B)``. Then ``s = A_A v / (Cv
+    sqrt(dp))`` over the inlet land and ``u = u_max s`` (+ deadband). At rest: the null
+    pressures of `rest_state`. The position entry is 0 (the caller sets it).
+    """
+    sign, sqrt, fmax, where = _ops(speed)
+    P = params
+    r2 = (P.A_A / P.A_B) ** 2
+    force = P.B * speed + P.Fc * sign(speed) + P.F_ext + MPC_FORCE_SCALE * dist
+    den = P.A_A * r2 + P.A_B
+    pb_out = (P.A_A * (P.Ps + r2 * P.Pt) - force) / den
+    pb_in = (P.A_A * (P.Pt + r2 * P.Ps) - force) / den
+    p_b = where(speed >= 0, pb_out, pb_in)
+    p_a = where(speed >= 0, P.Ps - r2 * (pb_out - P.Pt), P.Pt + r2 * (P.Ps - pb_in))
+    cv = P.Qn / math.sqrt(P.dpn / 2)
+    drop = where(speed >= 0, P.Ps - p_a, p_a - P.Pt)
+    spool = P.A_A * speed / (cv * sqrt(fmax(drop, 1e-6 * P.Ps)))
+    u = P.u_max * spool + P.beta * sign(spool)
+    return (0 * speed, speed, p_a, p_b, spool), u
+
+
+MPC_FORCE_SCALE = 1000.0  # N: scale of the estimated external force (MPCSpec.disturbance)
+
+
+def _brake_voltage(params: CylinderParams, side):
+    """Full reverse drive [V] against a motion in direction ``side`` (positive u extends)."""
+    return -side * params.u_max
+
+
 def _limits(params: CylinderParams) -> Limits:
     return Limits(position=(0.0, params.stroke), pressure=(0.0, params.Ps), pressure_states=(2, 3))
 
@@ -367,4 +411,13 @@ CYLINDER = Family(
     # not stiff at a servo's operating points (fastest: the hydraulic mode, ~900 rad/s);
     # the compiled explicit run takes a 1 s step in a few ms (issue 20's speed goal)
     exact_integrator="dopri5",
+    # NMPC on the cylinder's usual sensors: the piston position and both chamber
+    # pressures (no velocity sensor); the estimator tracks an external force (F_ext +
+    # 1 kN d), which absorbs a mass, friction or load error as the force it acts as
+    mpc=MPCSpec(
+        trim=mpc_trim,
+        brake_voltage=_brake_voltage,
+        disturbance=("F_ext", "additive", MPC_FORCE_SCALE),
+        sensors=(0, 2, 3),
+    ),
 )

@@ -16,6 +16,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ehopt.model.families.rotary_mpc import ROTARY_MPC
 from ehopt.model.families.rotary_step import plant_step_expr
 from ehopt.model.family import (
     Family,
@@ -127,4 +128,5 @@ ROTARY = Family(
         "ehopt.limit.time_optimal:time_optimal_step",
         "ehopt.limit.time_optimal:time_optimal_arrival",
     ),
+    mpc=ROTARY_MPC,  # the NMPC's trim, brake, estimated leakage and the rig's sensors
 )
