@@ -80,6 +80,10 @@ class OCPConfig:
         predicted stopping point proportional to the speed at the end of the horizon,
         zero at rest (so no final error), sized for the estimation error and model
         mismatch of the measured-output NMPC (0: none)
+    terminal_scale : the terminal cost: None (default) the discrete-time LQR cost-to-go of
+        the model linearised at rest; a number c > 0: ``c`` times the stage weight (for
+        a servo whose LQR cost-to-go is ill-conditioned at rest, such as the cylinder's,
+        whose pressure level is uncontrollable at null and couples into it)
     """
 
     dt: float = 2e-3
@@ -95,6 +99,7 @@ class OCPConfig:
     lead_time: float | None = None
     backoff_rad: float = 0.0
     tail_lead_time: float = 0.0
+    terminal_scale: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and 1e-4 <= self.dt <= 0.05):
@@ -133,6 +138,9 @@ class OCPConfig:
             raise ValueError(f"backoff_rad = {self.backoff_rad} rad must lie in [0, 0.05] rad")
         if not (math.isfinite(self.tail_lead_time) and 0 <= self.tail_lead_time <= 1):
             raise ValueError(f"tail_lead_time = {self.tail_lead_time} s must lie in [0, 1] s")
+        c = self.terminal_scale
+        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+            raise ValueError(f"terminal_scale = {c!r} must be None or a positive number")
         if not (isinstance(self.tail_steps, int) and 1 <= self.tail_steps <= 100):
             raise ValueError(f"tail_steps = {self.tail_steps!r} must be an integer in 1..100")
 

@@ -119,6 +119,8 @@ class MPCConfig:
         where it does not converge is finished by IPOPT on the same NLP
     delay_samples : computation delay d [samples] the controller compensates (0: none):
         it predicts the state d samples ahead with the commands already sent
+    qp_violation_tol : relative primal violation above which an RTI's QP solution counts
+        as failed (`RTIProblem.iterate`'s ``tol``)
     """
 
     ocp: OCPConfig = field(default_factory=OCPConfig)
@@ -133,6 +135,7 @@ class MPCConfig:
     sqp_max_iter: int = 30
     sqp_tol: float = 1e-6
     delay_samples: int = 0
+    qp_violation_tol: float = 1e-6
 
     def __post_init__(self) -> None:
         d = self.delay_samples
@@ -151,6 +154,8 @@ class MPCConfig:
             math.isfinite(self.deadline_s) and self.deadline_s > 0
         ):
             raise ValueError(f"deadline_s = {self.deadline_s} s must be positive")
+        if not (math.isfinite(self.qp_violation_tol) and self.qp_violation_tol > 0):
+            raise ValueError(f"qp_violation_tol = {self.qp_violation_tol} must be positive")
         for name in ("fallback_kp", "fallback_kd"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -395,8 +400,9 @@ class NMPC:
         max_iter = 1 if cfg.solver == "rti" else cfg.sqp_max_iter
         for it in range(1, max_iter + 1):
             du, _, dz, ok, status = self.problem.iterate(
-                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist
-            )
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist,
+                tol=cfg.qp_violation_tol,
+            )  # fmt: skip
             if not ok:
                 return False, status, it
             self.zbar = self.zbar + dz

@@ -299,5 +299,8 @@ def setup_model(obj, params: ParamSet, config: OCPConfig) -> None:
     obj.n_tail = len(config.tail_grid)
     w = config.weights
     obj.Wz = state_weight(params, w)
-    A, B = linearised_step(obj.phi, obj.z_rest)
-    obj.P = terminal_weight(A, B, obj.Wz, w.u if w.u > 0 else w.du)
+    if config.terminal_scale is None:
+        A, B = linearised_step(obj.phi, obj.z_rest)
+        obj.P = terminal_weight(A, B, obj.Wz, w.u if w.u > 0 else w.du)
+    else:  # a multiple of the stage weight (positive definite: the Cholesky of condensing)
+        obj.P = config.terminal_scale * obj.Wz
