@@ -224,6 +224,11 @@ class MPCSpec:
         of its speed) to the load position's units and back (rotary: ``theta/n`` and
         ``n theta_load``; a number or SX)
     form : state form of the prediction model (None: the family's first)
+    saturation_factor : the prediction model's smooth saturation corner is moved out to
+        this multiple of the saturation parameter (the input bound ``|u| <= u_max`` is
+        hard; a corner on it makes Gauss-Newton cycle); 1: kept (a family whose
+        equations use the saturation parameter elsewhere, such as the cylinder's spool
+        normalisation ``Vx/u_max``)
     disturbed_ode : the family's own ``(params, smoothing) -> f(z, u, delta)`` on the
         scaled states (None: the generic one from ``disturbance``; the rotary servo keeps
         the form its committed results and C exports were generated with)
@@ -236,6 +241,7 @@ class MPCSpec:
     to_load: Callable[[ParamSet, Any], Any] = _identity
     from_load: Callable[[ParamSet, Any], Any] = _identity
     form: str | None = None
+    saturation_factor: float = 10.0
     disturbed_ode: Callable[..., Any] | None = None
 
     def __post_init__(self) -> None:

@@ -84,6 +84,9 @@ class OCPConfig:
         the model linearised at rest; a number c > 0: ``c`` times the stage weight (for
         a servo whose LQR cost-to-go is ill-conditioned at rest, such as the cylinder's,
         whose pressure level is uncontrollable at null and couples into it)
+    bound_unit : the no-overshoot rows and their slack are in this unit [load position
+        unit] (1: rad or m as the family's; the cylinder's mm rows, 1e-3 m, keep the QP's
+        constraint rows near 1 per V); ``rho`` is per bound unit
     """
 
     dt: float = 2e-3
@@ -100,6 +103,7 @@ class OCPConfig:
     backoff_rad: float = 0.0
     tail_lead_time: float = 0.0
     terminal_scale: float | None = None
+    bound_unit: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and 1e-4 <= self.dt <= 0.05):
@@ -138,6 +142,8 @@ class OCPConfig:
             raise ValueError(f"backoff_rad = {self.backoff_rad} rad must lie in [0, 0.05] rad")
         if not (math.isfinite(self.tail_lead_time) and 0 <= self.tail_lead_time <= 1):
             raise ValueError(f"tail_lead_time = {self.tail_lead_time} s must lie in [0, 1] s")
+        if not (math.isfinite(self.bound_unit) and 0 < self.bound_unit <= 1e3):
+            raise ValueError(f"bound_unit = {self.bound_unit} must lie in (0, 1e3]")
         c = self.terminal_scale
         if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
             raise ValueError(f"terminal_scale = {c!r} must be None or a positive number")

@@ -217,15 +217,21 @@ class RTIProblem:
         g = ca.vertcat(J.T @ r0, ca.DM(w.rho))  # the slack enters the cost linearly
         # constraints side*(position - r) - sigma <= 0 on the horizon and the tail
         ls, ll, lt = bound_factors(self)
+        unit = cfg.bound_unit  # the rows (and the slack) in this unit of the load position
+        if unit != 1.0:
+            ls, ll, lt = ls / unit, ll / unit, lt / unit
+            th_u, Jt_u = th_t / unit, Jt / unit
+        else:
+            th_u, Jt_u = th_t, Jt
         G_theta = ca.vertcat(*[ls * Gs[k][ip, :] + ll * Gs[k][iv, :] for k in range(1, N + 1)])
         A_rows = [ca.diag(side[1:]) @ G_theta]
         omega_lin = e[iv, 1:] + zref[iv, 1:]
-        b = cfg.backoff_rad  # constant back-off on the bound: rows where a side is set
+        b = cfg.backoff_rad if unit == 1.0 else cfg.backoff_rad / unit  # rows with a side
         uba = [-side[1:] * (ls * e[ip, 1:] + ll * omega_lin).T - b * side[1:] ** 2]
         if nt:
             # the tail's stopping points keep tail_lead * load speed(z_N) from the bound
-            A_rows.append(side[N] * (Jt @ Gs[N] + lt * ca.repmat(Gs[N][iv, :], nt, 1)))
-            th_lead = th_t + Jt @ cs[N] + lt * (zbar[iv, N] + cs[N][iv])
+            A_rows.append(side[N] * (Jt_u @ Gs[N] + lt * ca.repmat(Gs[N][iv, :], nt, 1)))
+            th_lead = th_u + Jt_u @ cs[N] + lt * (zbar[iv, N] + cs[N][iv])
             uba.append(-side[N] * (th_lead - zref[ip, N] * ls) - b * side[N] ** 2)
         A = ca.horzcat(ca.vertcat(*A_rows), -ca.MX.ones(self.nc, 1))
         u_max = self.u_max
@@ -434,13 +440,16 @@ class NLPProblem:
         cost += ca.bilin(ca.DM(self.P), E[:, N], E[:, N])
         cost += w.rho * sigma + 0.5e-8 * sigma**2
         ls, ll, lt = bound_factors(self)
+        unit = config.bound_unit
         dyn = self.phi.map(N)(Z[:, :N], U.T) - Z[:, 1:]
-        b = config.backoff_rad
+        b = config.backoff_rad if unit == 1.0 else config.backoff_rad / unit
+        if unit != 1.0:
+            ls, ll, lt = ls / unit, ll / unit, lt / unit
         over = side[1:] * (E[ip, 1:].T * ls + Z[iv, 1:].T * ll) + b * side[1:] ** 2 - sigma
         g = [Z[:, 0] - zmeas, ca.vec(dyn), over]
         if self.n_tail:
             th_tail = self.tail(Z[:, N], side[N])
-            th_tail = th_tail + lt * Z[iv, N]
+            th_tail = (th_tail if unit == 1.0 else th_tail / unit) + lt * Z[iv, N]
             g.append(side[N] * (th_tail - zref[ip, N] * ls) + b * side[N] ** 2 - sigma)
         g = ca.vertcat(*g)
         n_eq = nx * (N + 1)

@@ -82,7 +82,8 @@ def scaled_ode(params: ParamSet, smoothing: Smoothing, *, leak_input: bool = Fal
     """``f(z, u) -> dz/dt`` of the smooth model on scaled states, parameters folded in.
 
     The amplifier saturation is the NMPC's hard input bound ``|u| <= u_max``, so
-    the model's smooth saturation corner is moved out to ``10*u_max``: left at
+    the model's smooth saturation corner is moved out to ``10*u_max``
+    (`MPCSpec.saturation_factor`; the cylinder keeps it, its spool is ``Vx/u_max``): left at
     ``u_max`` it would put a kink of width ``smoothing.voltage`` exactly on the
     bound, where the optimal inputs sit, and Gauss-Newton SQP cycles across it.
     A load input of the model (the rotary servo's load torque) is 0.
@@ -97,8 +98,9 @@ def scaled_ode(params: ParamSet, smoothing: Smoothing, *, leak_input: bool = Fal
     xdot = model.xdot
     if model.disturbance is not None:
         xdot = ca.substitute(xdot, model.disturbance, ca.SX(0))
-    sat = family.saturation
-    values = params.with_(**{sat: 10 * getattr(params, sat)}).to_vector()
+    sat, factor = family.saturation, spec.saturation_factor
+    moved = params if factor == 1.0 else params.with_(**{sat: factor * getattr(params, sat)})
+    values = moved.to_vector()
     n = family.n_states
     z = ca.SX.sym("z", n)
     delta = ca.SX.sym("delta")

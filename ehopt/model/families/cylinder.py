@@ -419,5 +419,6 @@ CYLINDER = Family(
         brake_voltage=_brake_voltage,
         disturbance=("F_ext", "additive", MPC_FORCE_SCALE),
         sensors=(0, 2, 3),
+        saturation_factor=1.0,  # u_max also normalises the spool drive (Vx/u_max)
     ),
 )
