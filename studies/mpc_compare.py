@@ -14,6 +14,13 @@ Usage::
 
     python studies/mpc_compare.py [--quick] [--out DIR] [--no-jit] [--dt 0.002] [--horizon 20]
                                   [--kp KP --kd KD] [--python-rti] [--draws N] [--workers W]
+    python studies/mpc_compare.py --study studies/mpc_compare_cylinder.toml [--quick]
+                                  [--out DIR] [--draws N] [--workers W]
+
+With ``--study FILE`` the comparison of another servo family's steps
+(`ehopt.mpc.family_study`: full-state and measured-output NMPC, the deployable PD
+and the time-optimal limit, mismatch cases, Monte Carlo), written to
+``results/<the study's name>`` by default.
 
 The real-time NMPC runs as the compiled C step of ``ehopt export mpc`` when gcc
 and make are present (the Python RTI beside it as the reference), else (or with
@@ -33,13 +40,17 @@ from pathlib import Path
 from ehopt.export.design import DesignError, load_design
 from ehopt.export.mpc_runtime import compiled_rti_builder
 from ehopt.io import write_results
+from ehopt.model.families import FAMILIES
 from ehopt.model.implementation import DEPLOYABLE
 from ehopt.model.params import load_preset
+from ehopt.mpc.family_figures import figures as family_figures
+from ehopt.mpc.family_study import load_study, run_study
 from ehopt.mpc.measured_study import SampledPDDesign
 from ehopt.mpc.study import pd_gains, run
 from ehopt.progress import Progress
 from ehopt.report.document import write_report
 from ehopt.report.mpc import build
+from ehopt.report.mpc_family import build as build_family
 
 STUDY = "mpc_compare"
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--workers", type=int, default=1, help="processes for the Monte Carlo (default 1)"
     )
+    parser.add_argument(
+        "--study", type=Path, help="a family study file (e.g. studies/mpc_compare_cylinder.toml)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     parser.add_argument("--progress", action="store_true", help="progress even if not a tty")
     args = parser.parse_args(argv)
@@ -112,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--draws {args.draws}: must lie in 1..100000")
     if not 1 <= args.workers <= 64:
         parser.error(f"--workers {args.workers}: must lie in 1..64")
+    if args.study is not None:
+        return run_family_study(args)
     params = load_preset("paper")
     if args.kp is not None:
         kp, kd, source = args.kp, args.kd, "given on the command line"
@@ -142,6 +158,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"measured-output NMPC: {out.summary['measured']['implementation']}")
     print(f"deployable PD: {pd_design.source}")
     for line in out.summary["findings"]:
+        print(f"- {line}")
+    print(f"wrote {path}")
+    return 0
+
+
+def run_family_study(args) -> int:
+    """``--study FILE``: the family study of `ehopt.mpc.family_study` and its report."""
+    study = load_study(args.study)
+    out_dir = args.out if args.out != DEFAULT_OUT else ROOT / "results" / study.name
+    progress = Progress.from_flags(study.name, args.quiet, args.progress)
+    summary, traces = run_study(
+        study, ROOT, quick=args.quick, workers=args.workers, progress=progress, draws=args.draws
+    )
+    family = FAMILIES[summary["family"]]
+    figs = family_figures(family, study.steps, traces, summary["time_optimal"])
+    path = write_results(out_dir, summary, figs, study=study.name, study_file=str(args.study.name))
+    write_report(build_family(path), path)
+    for line in summary["findings"]:
         print(f"- {line}")
     print(f"wrote {path}")
     return 0

@@ -121,6 +121,8 @@ class MPCConfig:
         it predicts the state d samples ahead with the commands already sent
     qp_violation_tol : relative primal violation above which an RTI's QP solution counts
         as failed (`RTIProblem.iterate`'s ``tol``)
+    qp_restart : build the QP solver anew after a QP error (qpOASES fails every hot
+        start after a failed one; default False, as the committed rotary results ran)
     """
 
     ocp: OCPConfig = field(default_factory=OCPConfig)
@@ -136,6 +138,7 @@ class MPCConfig:
     sqp_tol: float = 1e-6
     delay_samples: int = 0
     qp_violation_tol: float = 1e-6
+    qp_restart: bool = False
 
     def __post_init__(self) -> None:
         d = self.delay_samples
@@ -401,7 +404,7 @@ class NMPC:
         for it in range(1, max_iter + 1):
             du, _, dz, ok, status = self.problem.iterate(
                 self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist,
-                tol=cfg.qp_violation_tol,
+                tol=cfg.qp_violation_tol, restart=cfg.qp_restart,
             )  # fmt: skip
             if not ok:
                 return False, status, it

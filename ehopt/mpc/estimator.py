@@ -57,7 +57,14 @@ from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.presets import family_of
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.ocp import compile_function
-from ehopt.mpc.prediction import load_rows, mpc_spec, rest_scaled, scale_of, scaled_ode, step_function
+from ehopt.mpc.prediction import (
+    load_rows,
+    mpc_spec,
+    rest_scaled,
+    scale_of,
+    scaled_ode,
+    step_function,
+)
 
 __all__ = ["EKF", "EstimatorConfig", "ekf_functions", "initial_estimate", "measurement_sigma"]
 
@@ -113,9 +120,10 @@ class EstimatorConfig:
                     f"deviation; initial_sigma has {n})"
                 )
         o = self.output_sigma
-        if o is not None and not (
-            len(o) >= 1 and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in o)
-        ):
+        finite = o is None or all(
+            isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in o
+        )
+        if o is not None and not (len(o) >= 1 and finite):
             raise ValueError(f"output_sigma = {o!r} must be finite numbers > 0 (or None)")
         lo, hi = self.leak_range
         if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= 1 <= hi):
@@ -355,4 +363,5 @@ class EKF:
     def position_sigma(self) -> float:
         """Standard deviation of the estimated load position [rad or m] (from P)."""
         ip = self._ip
-        return self._spec.to_load(self.params, math.sqrt(max(self.P[ip, ip], 0.0)) * self._scale[ip])
+        sigma = math.sqrt(max(self.P[ip, ip], 0.0)) * self._scale[ip]
+        return self._spec.to_load(self.params, sigma)

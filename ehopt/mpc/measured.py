@@ -207,11 +207,16 @@ class MeasuredNMPC:
         self.ekf.reset(xi0)
         self._line = [0.0] * self.delay  # commands computed, not yet at the valve
         self.estimates = []
+        self.resets = 0  # filter restarts after a non-finite estimate
 
     def step(self, t: float, y: np.ndarray) -> ControlMove:
         """Measurement ``y`` (the family's sensors, SI) at ``t`` [s] -> the command [V]."""
         start, cpu = time.perf_counter(), time.thread_time()
         xi = self.ekf.correct(y)
+        if not np.all(np.isfinite(xi)):  # a diverged filter restarts from this measurement
+            self.ekf.reset()
+            xi = self.ekf.correct(y)
+            self.resets += 1
         self.estimates.append(xi)
         move = self.nmpc.step(t, self.ekf.state, self.ekf.disturbance)
         # the valve holds, over [t_k, t_(k+1)), the command computed `delay` samples ago

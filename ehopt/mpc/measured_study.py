@@ -47,7 +47,9 @@ from scipy import stats
 
 from ehopt.model import references
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params
+from ehopt.model.params import Params as RotaryParams
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.uncertainty import Uncertainty
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import MPCConfig, run_closed_loop
@@ -92,21 +94,24 @@ class SampledPDDesign:
     source: str
 
 
-def mismatch_plants(params: Params, uncertainty: Uncertainty) -> dict[str, tuple[Params, str]]:
-    """Plants off the model: Le, Tc, Kh at +-30 % and the hot- and cold-oil ends.
+def mismatch_plants(
+    params: Params, uncertainty: Uncertainty, cases: dict | None = None
+) -> dict[str, tuple[Params, str]]:
+    """Plants off the model: ``cases`` (``{case: (parameter, factor)}``; default the rotary
+    servo's Le, Tc, Kh at +-30 %) and the hot- and cold-oil ends.
 
     The oil ends are the uncertainty preset's temperature laws at the ends of its
     temperature range, every other spread at its nominal value
     (`Uncertainty.at_temperature`). Returns ``{case: (plant params, description)}``.
     """
     out = {}
-    for case, (name, factor) in PCT_MISMATCH.items():
+    for case, (name, factor) in (PCT_MISMATCH if cases is None else cases).items():
         out[case] = (params.with_(**{name: factor * getattr(params, name)}), f"{name} x{factor}")
     for case, temp in uncertainty.temperature_ends().items():
         plant = uncertainty.at_temperature(params, temp)
         moved = ", ".join(
             f"{n} x{getattr(plant, n) / getattr(params, n):.3g}"
-            for n in Params.names()
+            for n in type(params).names()
             if getattr(plant, n) != getattr(params, n)
         )
         out[case] = (plant, f"oil at {temp:g} degC: {moved}")
@@ -139,7 +144,9 @@ def run_measured(
         t_final,
         delay_samples=implementation.delay_samples,
         sensor=rig_sensor(implementation, plant_params, n, draw),
-        output=output_converter(implementation, plant_params.u_max),
+        output=output_converter(
+            implementation, getattr(plant_params, family_of(plant_params).saturation)
+        ),
     )
 
 
@@ -188,18 +195,25 @@ def _python_measured(params, config, estimator, reference, problems=None):
 
 def _mc_chunk(args) -> list[dict]:
     """Worker: draws ``ids`` of ``values`` (rows of plant parameters) for both controllers."""
-    ids, values, factory, imp, pd, t_final = args
-    ctrls = {sc: factory(references.step(a)) for sc, a in STEPS.items()}
-    return _mc_rows(ids, values, ctrls, imp, pd, t_final)
+    ids, values, factory, imp, pd, t_final, *rest = args
+    steps, cls = rest if rest else (STEPS, None)
+    ctrls = {sc: factory(references.step(a)) for sc, a in steps.items()}
+    return _mc_rows(ids, values, ctrls, imp, pd, t_final, steps, cls)
 
 
-def _mc_rows(ids, values, ctrls: dict, imp: Implementation, pd, t_final: float) -> list[dict]:
-    """Draws ``ids`` with the measured-output NMPCs ``ctrls`` (one per step) and the PD."""
+def _mc_rows(
+    ids, values, ctrls: dict, imp: Implementation, pd, t_final: float, steps=None, cls=None
+) -> list[dict]:
+    """Draws ``ids`` with the measured-output NMPCs ``ctrls`` (one per step) and the PD;
+    ``steps`` ``{name: amplitude}`` (default the rotary `STEPS`), ``cls`` the parameter
+    table (default the rotary servo's)."""
+    steps = STEPS if steps is None else steps
+    cls = RotaryParams if cls is None else cls
     rows = []
     for i, row in zip(ids, values, strict=True):
-        plant = Params(**dict(zip(Params.names(), row.tolist(), strict=True)))
+        plant = cls(**dict(zip(cls.names(), row.tolist(), strict=True)))
         out = {"draw": int(i)}
-        for sc, amp in STEPS.items():
+        for sc, amp in steps.items():
             ref = references.step(amp)
             res = run_measured(ctrls[sc], plant, ref, t_final, imp, draw=int(i))
             out[f"nmpc_{sc}"] = _step_row(res.metrics["step"])
@@ -223,6 +237,7 @@ def monte_carlo(
     t_final: float = 0.4,
     workers: int = 1,
     progress=None,
+    steps: dict | None = None,
 ) -> dict:
     """The Monte Carlo of the module docstring: ``n`` draws, both steps, both controllers.
 
@@ -233,6 +248,9 @@ def monte_carlo(
     percentiles, the worst draws) and the per-draw rows.
     """
     start = time.perf_counter()
+    full_steps = steps is not None
+    steps = STEPS if steps is None else steps
+    cls = type(params)
     samples = uncertainty.sample(params, n, seed)
     # several chunks per worker balance the load (each worker builds its controllers per
     # chunk); serially the controllers are built once and the chunks only pace the progress
@@ -246,14 +264,18 @@ def monte_carlo(
             progress.say(f"Monte Carlo: {len(rows)} of {n} draws")
 
     if workers > 1:
-        jobs = [(ids, samples.values[ids], factory, implementation, pd, t_final) for ids in chunks]
+        extra = (steps, cls) if full_steps else ()
+        jobs = [
+            (ids, samples.values[ids], factory, implementation, pd, t_final, *extra)
+            for ids in chunks
+        ]
         with concurrent.futures.ProcessPoolExecutor(workers) as pool:
             for part in pool.map(_mc_chunk, jobs):
                 done(part)
     else:
-        ctrls = {sc: factory(references.step(a)) for sc, a in STEPS.items()}
+        ctrls = {sc: factory(references.step(a)) for sc, a in steps.items()}
         for ids in chunks:
-            done(_mc_rows(ids, samples.values[ids], ctrls, implementation, pd, t_final))
+            done(_mc_rows(ids, samples.values[ids], ctrls, implementation, pd, t_final, steps, cls))
     rows.sort(key=lambda r: r["draw"])
     block = {
         "draws": n,
@@ -268,10 +290,10 @@ def monte_carlo(
     }
     for ctrl in ("nmpc", "pd"):
         per = {}
-        for sc in STEPS:
+        for sc in steps:
             per[sc] = _stats([r[f"{ctrl}_{sc}"] for r in rows], [r["draw"] for r in rows])
         either = [
-            any((r[f"{ctrl}_{sc}"]["overshoot_pct"] or 0) > OVERSHOOT_LIMIT_PCT for sc in STEPS)
+            any((r[f"{ctrl}_{sc}"]["overshoot_pct"] or 0) > OVERSHOOT_LIMIT_PCT for sc in steps)
             for r in rows
         ]
         k = int(sum(either))

@@ -179,7 +179,7 @@ class RTIProblem:
 
     def _build_condense(self) -> ca.Function:
         """``condense(LIN..., ARGS...) -> (H, g, A, uba, lbx, ubx, G, c)``: the dense QP."""
-        cfg, w, p = self.config, self.config.weights, self.params
+        cfg, w = self.config, self.config.weights
         N, nt, nx, ip, iv = cfg.horizon, self.n_tail, self.nx, self.ip, self.iv
         gaps, Acat = ca.MX.sym("gaps", nx, N), ca.MX.sym("Acat", nx, nx * N)
         Bcat = ca.MX.sym("Bcat", nx, N)
@@ -258,6 +258,15 @@ class RTIProblem:
         names = ["H", "g", "A", "uba", "lbx", "ubx", "G", "c"]
         return ca.Function("rti_prepare", [*args, dist], outs, [*self.ARGS, "dist"], names)
 
+    def _restart_qp(self) -> None:
+        """A fresh QP solver and step function (no memory of the failed QP)."""
+        sp_h, sp_a = ca.Sparsity.dense(self.nv, self.nv), ca.Sparsity.dense(self.nc, self.nv)
+        with _quiet_stdout():
+            self.qp = ca.conic(
+                "rti_qp", self.qp_solver, {"h": sp_h, "a": sp_a}, _qp_options(self.qp_solver)
+            )
+        self.step_fn = self._build_step()
+
     def _build_step(self) -> ca.Function:
         args = self._symbols()
         dist = ca.MX.sym("dist")
@@ -314,14 +323,21 @@ class RTIProblem:
             return np.zeros(self.nv), False, "QP returned non-finite values"
         return v, ok, str(stats.get("return_status", "success" if ok else "failed"))
 
-    def iterate(self, zbar, ubar, zmeas, zref, uref, side, uprev, dist=0.0, tol: float = 1e-6):
-        """One real-time iteration: ``(du (N,), sigma, dz (4, N+1), ok, status)``; never raises.
+    def iterate(
+        self, zbar, ubar, zmeas, zref, uref, side, uprev, dist=0.0, tol: float = 1e-6,
+        restart: bool = False,
+    ):  # fmt: skip
+        """One real-time iteration: ``(du (N,), sigma, dz (n, N+1), ok, status)``; never raises.
 
-        ``dist`` [1]: estimated leakage deviation (the model's leakage is Le (1 + dist)).
+        ``dist`` [1]: estimated deviation of the family's parameter (rotary: the model's
+        leakage is Le (1 + dist)). ``restart``: after a QP error, build the QP solver anew
+        (qpOASES keeps a failed homotopy in its memory and fails every later hot start).
         """
         try:
             v, dz, viol = self.step_fn(zbar, ubar, zmeas, zref, uref, side, uprev, dist)
         except RuntimeError as err:
+            if restart:
+                self._restart_qp()
             return None, 0.0, None, False, f"QP error: {str(err).strip().splitlines()[-1]}"
         v, dz, viol = np.asarray(v).ravel(), np.asarray(dz), float(viol)
         if not (np.all(np.isfinite(v)) and np.all(np.isfinite(dz))):

@@ -117,9 +117,7 @@ def scaled_ode(params: ParamSet, smoothing: Smoothing, *, leak_input: bool = Fal
         return ca.Function("f_scaled", [z, model.u], [zdot], ["z", "u"], ["zdot"])
     if spec.disturbed_ode is not None:
         zdot = spec.disturbed_ode(params, zdot, z, delta)
-    return ca.Function(
-        "f_scaled_leak", [z, model.u, delta], [zdot], ["z", "u", "delta"], ["zdot"]
-    )
+    return ca.Function("f_scaled_leak", [z, model.u, delta], [zdot], ["z", "u", "delta"], ["zdot"])
 
 
 def _ros2(f: ca.Function, jac: ca.Function, z, u, h: float, steps: int, *extra):
@@ -280,8 +278,8 @@ def setup_model(obj, params: ParamSet, config: OCPConfig) -> None:
     ``phi_d(z, u, delta)`` is Phi with the estimated parameter's deviation delta (the
     rotary servo's leakage ``Le (1 + delta)``; the RTI's and the estimator's model);
     ``phi(z, u)`` the same at delta = 0. Also ``nx`` (states), ``scale`` (n,), ``ip``,
-    ``iv`` (position and speed rows), ``u_max`` [V] and ``z_rest`` (scaled rest state at the family's
-    reference origin, where the terminal cost is linearised).
+    ``iv`` (position and speed rows), ``u_max`` [V] and ``z_rest`` (scaled rest state at
+    the family's reference origin, where the terminal cost is linearised).
     """
     family = family_of(params)
     obj.nx, obj.scale = family.n_states, family.state_scale

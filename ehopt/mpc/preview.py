@@ -1,4 +1,4 @@
-"""The NMPC's view of the reference: N+1 sampled load positions -> state and input references, sides.
+"""The NMPC's view of the reference: N+1 sampled positions -> state and input references, sides.
 
 A deployed controller receives the reference as samples over its horizon,
 ``r_k = theta_load_ref(t + k Ts)``, k = 0..N, not as a formula. This module

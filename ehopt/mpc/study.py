@@ -534,7 +534,11 @@ def _measured_block(m: MeasuredSetup, pd: SampledPDDesign, unc, mc: dict) -> dic
             "d absorbs any steady flow error (offset-free tracking while p_load != 0); one "
             "5-state EKF correction and prediction cost microseconds, where a moving-horizon "
             "estimator would solve a second optimisation problem every sample",
-            **{k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(m.estimator).items()},
+            **{
+                k: (list(v) if isinstance(v, tuple) else v)
+                for k, v in vars(m.estimator).items()
+                if not (k == "output_sigma" and v is None)  # a family's sensors: not the rig's
+            },
         },
         "tightening": {
             "lead_time_s": ocp.lead,
