@@ -61,6 +61,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ehopt.limit import family_ocp as ocp
+from ehopt.limit.collocation import refine
 from ehopt.limit.time_optimal import OBJECTIVES, ExactCheck, OptimalControlError
 from ehopt.model.family import Family, Smoothing
 from ehopt.model.paramset import ParamSet
@@ -425,7 +426,7 @@ def family_time_optimal(
         if v is None:
             v = ocp.from_trajectory(new, scale, t_s, x_s, u_s, T, u_max, t_unit)
         elif new != lay:
-            v, lam_x, lam_g = ocp.refine(lay, v, new), None, None
+            v, lam_x, lam_g = refine(lay, v, new), None, None
         lay = new
         kw = {"x0": np.clip(v, lbx, ubx), "p": par, "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
         if lam_x is not None:
