@@ -1,0 +1,170 @@
+"""The NMPC of `ehopt.mpc` on the differential cylinder (a family other than the rotary servo).
+
+The full-state NMPC of the study file in closed loop on the exact plant (no overshoot,
+rise near the time-optimal limit), the estimator from the cylinder's sensors (piston
+position and both chamber pressures: the unmeasured speed and spool are recovered),
+the sensors' converters and the pressure-transducer fields of `Implementation`, the
+quick mode of the study, and the committed ``results/mpc_compare_cylinder`` against
+the code (a case re-simulated, the goals recomputed from its tables).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ehopt.model.families.cylinder import CYLINDER
+from ehopt.model.implementation import (
+    CYLINDER_DEPLOYABLE,
+    DEPLOYABLE,
+    Implementation,
+    ImplementationError,
+)
+from ehopt.model.presets import load_preset
+from ehopt.model.references import step
+from ehopt.mpc.controller import NMPC, run_closed_loop
+from ehopt.mpc.estimator import EKF, sensor_states
+from ehopt.mpc.family_study import load_study, mpc_config, ocp_config
+from ehopt.mpc.measured import estimator_config, rig_implementation, rig_sensor
+from ehopt.mpc.measured_study import SampledPDDesign, run_pd_sampled
+from ehopt.sim.plant import SampledPlant
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = ROOT / "studies" / "mpc_compare_cylinder.toml"
+FOLDER = ROOT / "results" / "mpc_compare_cylinder"
+CYL = load_preset("cylinder")
+
+
+@pytest.fixture(scope="module")
+def study():
+    return load_study(STUDY)
+
+
+def _pd(kp=39.2, kd=0.076):
+    return SampledPDDesign(kp, kd, CYLINDER_DEPLOYABLE, "test gains")
+
+
+def test_pressure_fields_leave_the_rotary_loop_as_it_was():
+    assert not DEPLOYABLE.has_pressure_sensors
+    assert "pressure_bits" not in DEPLOYABLE.to_dict()  # the rotary tables read back equal
+    assert Implementation(**DEPLOYABLE.to_dict()) == DEPLOYABLE
+    cyl = CYLINDER_DEPLOYABLE.to_dict()
+    assert cyl["pressure_range_pa"] == 250e5 and Implementation(**cyl) == CYLINDER_DEPLOYABLE
+    assert CYLINDER_DEPLOYABLE.pressure_step_pa == pytest.approx(2 * 250e5 / 2**16)
+    with pytest.raises(ImplementationError, match="pressure_noise_rms_pa"):
+        DEPLOYABLE.with_(pressure_noise_rms_pa=-1.0)
+    with pytest.raises(ImplementationError, match="pressure_range_pa = 0"):
+        DEPLOYABLE.with_(pressure_bits=12)
+
+
+def test_full_state_nmpc_steps_the_exact_cylinder_without_overshoot(study):
+    """The study's full-state NMPC, extend 50 mm: no overshoot, within 0.5 % at 250 ms, rise
+    within 1.3x the time-optimal limit the tuning study reports (62.6 ms; the study's
+    input weights, chosen for the measured-output NMPC, give about 1.2x here)."""
+    cfg = mpc_config(study, ocp_config(study, CYL, measured=False), _pd(), 0)
+    ref = step(0.05)
+    ctrl = NMPC(CYL, ref, cfg)
+    res = run_closed_loop(ctrl, SampledPlant(CYL, cfg.dt), ref, 0.25)
+    m = res.metrics["step"]
+    limit = json.loads((ROOT / "results/tune_pd_cylinder/summary.json").read_text())
+    limit = limit["time_optimal"][0]["rise_time_s"]
+    assert m["overshoot_pct"] <= 0.1
+    assert limit <= m["rise_time_s"] <= 1.3 * limit
+    assert abs(m["final_error_pct"]) <= 0.5
+    assert res.x.shape == (251, 5) and res.theta_load[0] == pytest.approx(CYL.x0)
+
+
+def test_estimator_recovers_speed_and_spool_from_position_and_pressures(study):
+    """EKF on (x, p_A, p_B) through the rig's converters and noise, valve driven open
+    loop: the unmeasured speed and spool follow the plant's, the pressures within 0.5 bar."""
+    imp = rig_implementation(CYLINDER_DEPLOYABLE, 1e-3, 1)
+    ocp = ocp_config(study, CYL, measured=True)
+    est = estimator_config(imp, CYL, **{k: tuple(v) for k, v in study.raw["estimator"].items()})
+    assert est.n_outputs == 3 and sensor_states(CYL, est) == (0, 2, 3)
+    ekf = EKF(CYL, ocp, est)
+    plant = SampledPlant(CYL, 1e-3)
+    sensor = rig_sensor(imp, CYL, 120, draw=3)
+    u_seq = np.concatenate([np.full(30, 6.0), np.full(10, -6.0), np.zeros(40), np.full(40, -4.0)])
+    err_v, err_p, err_s = [], [], []
+    for k, u in enumerate(u_seq):
+        y = sensor(k, plant.x)
+        assert y[1] == pytest.approx(plant.x[2], abs=5e4)  # a pressure reading [Pa]
+        ekf.correct(y)
+        if k >= 10:
+            e = ekf.state - plant.x
+            err_v.append(abs(e[1]))
+            err_p.append(max(abs(e[2]), abs(e[3])))
+            err_s.append(abs(e[4]))
+        ekf.predict(u)
+        plant.step(u)
+    assert np.median(err_v) < 0.02  # m/s (the slew speed is ~0.4 m/s at 6 V)
+    assert max(err_p) < 0.5e5  # Pa
+    assert np.median(err_s) < 0.05
+
+
+def test_rig_sensor_quantises_the_pressures_and_needs_transducers():
+    imp = rig_implementation(CYLINDER_DEPLOYABLE, 1e-3, 1)
+    y = rig_sensor(imp.with_(pressure_noise_rms_pa=0.0), CYL, 3)(0, CYLINDER.rest_state(CYL, CYL.x0))
+    step_pa = imp.pressure_step_pa
+    assert y[1] / step_pa == pytest.approx(round(y[1] / step_pa), abs=1e-9)
+    with pytest.raises(ValueError, match="pressure transducers"):
+        rig_sensor(imp.with_(pressure_bits=0, pressure_range_pa=0.0, pressure_noise_rms_pa=0.0),
+                   CYL, 3)  # fmt: skip
+
+
+def test_cylinder_study_quick(tmp_path):
+    """The quick mode of the cylinder study end to end: summary, figures, report in mm."""
+    out = tmp_path / "cyl"
+    env = {**os.environ, "MPLBACKEND": "Agg", "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, str(ROOT / "studies" / "mpc_compare.py"), "--study", str(STUDY),
+           "--quick", "--out", str(out), "--quiet"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["family"] == "cylinder" and summary["quick"]
+    assert summary["measured"]["sensors"] == ["x", "p_A", "p_B"]
+    assert set(summary["results"]["nominal"]) == {"extend_50mm", "retract_50mm"}
+    report = (out / "report.md").read_text()
+    assert "cylinder" in report and "[mm]" in report and "bar" in report
+    for stem in ("response_extend_50mm", "mismatch_retract_50mm", "monte_carlo"):
+        assert (out / f"{stem}.png").is_file()
+
+
+@pytest.mark.committed
+def test_committed_cylinder_study_against_the_code(study):
+    """The committed study: the study file's steps and size, goals recomputed from its own
+    tables, the deployable PD's nominal extend re-simulated (rel 1e-6 on rise, 1e-3 %
+    abs on overshoot: the event-driven integrator's tolerance)."""
+    summary = json.loads((FOLDER / "summary.json").read_text())
+    assert summary["family"] == "cylinder" and not summary["quick"]
+    assert summary["steps"] == study.steps and summary["params"] == CYL.to_dict()
+    assert summary["monte_carlo"]["draws"] >= 500
+    assert len(summary["mismatch_cases"]) == 2 * 4 + 2  # m, Fc, Kh, Ci +-30 %, warm, cold oil
+    worst = max(
+        [summary["results"]["nominal"][sc]["nmpc_measured"]["overshoot_pct"] or 0.0
+         for sc in study.steps]
+        + [b["results"][sc]["nmpc_measured"]["overshoot_pct"] or 0.0
+           for b in summary["mismatch_cases"].values() for sc in study.steps]
+    )  # fmt: skip
+    goals = summary["goals"]
+    assert goals["overshoot_met"] == (worst <= goals["overshoot_pct"])
+    ratios = summary["rise_time_over_time_optimal"]
+    assert goals["rise_met"] == all(
+        r["nmpc_measured"] is not None and r["nmpc_measured"] <= goals["rise_ratio"]
+        for r in ratios.values()
+    )
+    pd = summary["pd"]
+    design = SampledPDDesign(pd["kp"], pd["kd"], Implementation(**pd["implementation"]), "")
+    sim = run_pd_sampled(design, CYL, step(0.05), summary["t_final_s"])
+    m = sim.step_metrics().to_dict()
+    row = summary["results"]["nominal"]["extend_50mm"]["pd_deployable"]
+    assert m["rise_time_s"] == pytest.approx(row["rise_time_s"], rel=1e-6)
+    assert m["overshoot_pct"] == pytest.approx(row["overshoot_pct"], abs=1e-3)
+    report = (FOLDER / "report.md").read_text()
+    assert "cylinder" in report and "mm" in report
