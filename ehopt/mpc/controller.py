@@ -382,10 +382,13 @@ class NMPC:
             return ok, status, iters
         max_iter = 1 if cfg.solver == "rti" else cfg.sqp_max_iter
         for it in range(1, max_iter + 1):
+            # the options only when set: the call stays the one wrappers of iterate know
+            extra = {}
+            if cfg.qp_violation_tol != 1e-6 or cfg.qp_restart:
+                extra = {"tol": cfg.qp_violation_tol, "restart": cfg.qp_restart}
             du, _, dz, ok, status = self.problem.iterate(
-                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist,
-                tol=cfg.qp_violation_tol, restart=cfg.qp_restart,
-            )  # fmt: skip
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist, **extra
+            )
             if not ok:
                 return False, status, it
             self.zbar = self.zbar + dz

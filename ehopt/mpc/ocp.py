@@ -266,6 +266,10 @@ class RTIProblem:
                 "rti_qp", self.qp_solver, {"h": sp_h, "a": sp_a}, _qp_options(self.qp_solver)
             )
         self.step_fn = self._build_step()
+        N, nx = self.config.horizon, self.nx
+        with _quiet_stdout():  # the first evaluation creates the solver's memory (banner)
+            zeros = [np.zeros((nx, N + 1)), np.zeros(N), np.zeros(nx), np.zeros((nx, N + 1))]
+            self.step_fn(*zeros, np.zeros(N), np.zeros(N + 1), 0.0, 0.0)
 
     def _build_step(self) -> ca.Function:
         args = self._symbols()
