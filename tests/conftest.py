@@ -102,9 +102,9 @@ UNIT_SECONDS = {
     "test_batch_families.py": 13,
     "test_tune_cylinder_results.py": 10,
     "test_compiled_hybrid.py": 4,
-    # the cylinder NMPC (single-file run, load ~8: about half of it unloaded)
-    "test_mpc_cylinder.py::test_cylinder_study_quick": 60,
-    "test_mpc_cylinder.py": 12,
+    # the cylinder NMPC (single-file run at a load of about 6)
+    "test_mpc_cylinder.py::test_cylinder_study_quick": 42,
+    "test_mpc_cylinder.py": 8,
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[5.0-0.5-0.05]": 15,
     "test_family_linear.py": 13,
     "test_design_security.py": 13,
