@@ -110,7 +110,8 @@ def test_estimator_recovers_speed_and_spool_from_position_and_pressures(study):
 
 def test_rig_sensor_quantises_the_pressures_and_needs_transducers():
     imp = rig_implementation(CYLINDER_DEPLOYABLE, 1e-3, 1)
-    y = rig_sensor(imp.with_(pressure_noise_rms_pa=0.0), CYL, 3)(0, CYLINDER.rest_state(CYL, CYL.x0))
+    sensor = rig_sensor(imp.with_(pressure_noise_rms_pa=0.0), CYL, 3)
+    y = sensor(0, CYLINDER.rest_state(CYL, CYL.x0))
     step_pa = imp.pressure_step_pa
     assert y[1] / step_pa == pytest.approx(round(y[1] / step_pa), abs=1e-9)
     with pytest.raises(ValueError, match="pressure transducers"):
