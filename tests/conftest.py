@@ -56,6 +56,7 @@ SOLO = frozenset(
         "test_custom_servo.py::test_custom_servo_study_simulates_linearises_and_reports",
         "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified",
         "test_design_cylinder.py::test_the_pages_limit_without_quick_is_the_committed_studys",
+        "test_mpc_cylinder.py::test_cylinder_study_quick",
     }
 )
 
@@ -108,6 +109,9 @@ UNIT_SECONDS = {
     "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified": 20,
     "test_design_cylinder.py::test_the_pages_limit_without_quick_is_the_committed_studys": 12,
     "test_design_cylinder.py": 12,
+    # the cylinder NMPC (single-file run at a load of about 6)
+    "test_mpc_cylinder.py::test_cylinder_study_quick": 42,
+    "test_mpc_cylinder.py": 8,
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[5.0-0.5-0.05]": 15,
     "test_family_linear.py": 13,
     "test_design_security.py": 13,

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.presets import FAMILIES
 from ehopt.model.servo import Smoothing
 
 __all__ = ["INTEGRATORS", "OCPConfig", "Weights"]
@@ -25,8 +25,9 @@ class Weights:
 
     Attributes
     ----------
-    theta : on the load-angle error theta_load - r [1/rad^2]
-    omega : on the scaled motor-speed error (omega - n dr/dt)/100 rad/s [1]
+    theta : on the load-position error (rotary: theta_load - r) [1/position unit^2]
+    omega : on the scaled speed error of the moving part (rotary: (omega - n dr/dt) /
+        100 rad/s; the family's speed state over its scale) [1]
     u : on the input deviation from its steady-state value [1/V^2]
     du : on the input increment u_k - u_{k-1} [1/V^2]
     rho : exact-penalty weight on the overshoot slack (soft constraints) [1/rad]
@@ -65,7 +66,8 @@ class OCPConfig:
     tail_steps : number of tail points (geometric grid from Ts)
     tail_model : ``((name, factor), ...)`` parameter changes of the model used for the
         brake tail only: a robust terminal set that assumes weaker braking than the
-        nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``); empty = nominal
+        nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``, names of a family's
+        table); empty = nominal
     lead_time : the no-overshoot rows constrain ``theta_load + lead_time*omega_load``
         [s] (default 2 Ts): a back-off proportional to the speed towards the
         reference, zero at rest (so no final error), that absorbs the one-sample
@@ -78,6 +80,13 @@ class OCPConfig:
         predicted stopping point proportional to the speed at the end of the horizon,
         zero at rest (so no final error), sized for the estimation error and model
         mismatch of the measured-output NMPC (0: none)
+    terminal_scale : the terminal cost: None (default) the discrete-time LQR cost-to-go of
+        the model linearised at rest; a number c > 0: ``c`` times the stage weight (for
+        a servo whose LQR cost-to-go is ill-conditioned at rest, such as the cylinder's,
+        whose pressure level is uncontrollable at null and couples into it)
+    bound_unit : the no-overshoot rows and their slack are in this unit [load position
+        unit] (1: rad or m as the family's; the cylinder's mm rows, 1e-3 m, keep the QP's
+        constraint rows near 1 per V); ``rho`` is per bound unit
     """
 
     dt: float = 2e-3
@@ -93,6 +102,8 @@ class OCPConfig:
     lead_time: float | None = None
     backoff_rad: float = 0.0
     tail_lead_time: float = 0.0
+    terminal_scale: float | None = None
+    bound_unit: float = 1.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt) and 1e-4 <= self.dt <= 0.05):
@@ -115,7 +126,7 @@ class OCPConfig:
             if not (
                 isinstance(item, tuple)
                 and len(item) == 2
-                and item[0] in Params.names()
+                and any(item[0] in f.params_type.names() for f in FAMILIES.values())
                 and isinstance(item[1], (int, float))
                 and math.isfinite(item[1])
                 and item[1] > 0
@@ -131,6 +142,11 @@ class OCPConfig:
             raise ValueError(f"backoff_rad = {self.backoff_rad} rad must lie in [0, 0.05] rad")
         if not (math.isfinite(self.tail_lead_time) and 0 <= self.tail_lead_time <= 1):
             raise ValueError(f"tail_lead_time = {self.tail_lead_time} s must lie in [0, 1] s")
+        if not (math.isfinite(self.bound_unit) and 0 < self.bound_unit <= 1e3):
+            raise ValueError(f"bound_unit = {self.bound_unit} must lie in (0, 1e3]")
+        c = self.terminal_scale
+        if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+            raise ValueError(f"terminal_scale = {c!r} must be None or a positive number")
         if not (isinstance(self.tail_steps, int) and 1 <= self.tail_steps <= 100):
             raise ValueError(f"tail_steps = {self.tail_steps!r} must be an integer in 1..100")
 

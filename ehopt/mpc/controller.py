@@ -40,19 +40,25 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
+from ehopt.mpc.closed_loop import (
+    ClosedLoopResult,
+    absolute,
+    closed_loop_cost,
+    reference_origin,
+    reference_rate,
+    run_closed_loop,
+)
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.ocp import NLPProblem, RTIProblem, compile_function
-from ehopt.mpc.prediction import SCALE, trim
+from ehopt.mpc.prediction import load_rows, mpc_spec, scale_of
 from ehopt.mpc.preview import preview_function
-from ehopt.sim.metrics import step_metrics, tracking_metrics
-from ehopt.sim.plant import SampledPlant
 
 __all__ = [
     "ClosedLoopResult",
@@ -118,6 +124,10 @@ class MPCConfig:
         where it does not converge is finished by IPOPT on the same NLP
     delay_samples : computation delay d [samples] the controller compensates (0: none):
         it predicts the state d samples ahead with the commands already sent
+    qp_violation_tol : relative primal violation above which an RTI's QP solution counts
+        as failed (`RTIProblem.iterate`'s ``tol``)
+    qp_restart : build the QP solver anew after a QP error (qpOASES fails every hot
+        start after a failed one; default False, as the committed rotary results ran)
     """
 
     ocp: OCPConfig = field(default_factory=OCPConfig)
@@ -132,6 +142,8 @@ class MPCConfig:
     sqp_max_iter: int = 30
     sqp_tol: float = 1e-6
     delay_samples: int = 0
+    qp_violation_tol: float = 1e-6
+    qp_restart: bool = False
 
     def __post_init__(self) -> None:
         d = self.delay_samples
@@ -150,6 +162,8 @@ class MPCConfig:
             math.isfinite(self.deadline_s) and self.deadline_s > 0
         ):
             raise ValueError(f"deadline_s = {self.deadline_s} s must be positive")
+        if not (math.isfinite(self.qp_violation_tol) and self.qp_violation_tol > 0):
+            raise ValueError(f"qp_violation_tol = {self.qp_violation_tol} must be positive")
         for name in ("fallback_kp", "fallback_kd"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -164,27 +178,18 @@ class MPCConfig:
         return self.ocp.dt if self.deadline_s is None else self.deadline_s
 
 
-def reference_rate(reference: Reference, t: np.ndarray, dt: float) -> np.ndarray:
-    """d/dt of the load-angle reference [rad/s] at times ``t`` (0 across a step's jump)."""
-    t = np.asarray(t, dtype=float)
-    kind = reference.kind
-    if kind == "step":
-        return np.zeros_like(t)
-    if kind == "sine":
-        w = 2 * np.pi * reference.frequency_hz
-        return reference.amplitude * w * np.cos(w * t)
-    if kind == "ramp":
-        return np.where(t >= reference.t_start, reference.amplitude, 0.0)
-    h = 0.5 * dt
-    return (reference(t + h) - reference(t - h)) / (2 * h)
-
-
-def pd_voltage(params: Params, kp: float, kd: float, ref: float, x: np.ndarray) -> float:
-    """Paper's PD law ``u = Ka (Kp e1 + Kd e2)`` [V], saturated at ±u_max."""
-    e1 = params.Ks * ref - params.Ks * x[0] / params.n
-    e2 = -params.Kt * x[1]
-    u = params.Ka * (kp * e1 + kd * e2)
-    return float(np.clip(u, -params.u_max, params.u_max))
+def pd_voltage(
+    params: Params, kp: float, kd: float, ref: float, x: np.ndarray, values: dict | None = None
+) -> float:
+    """Paper's PD law in the family's units (`Family.controller`, rotary ``u = Ka (Kp e1 +
+    Kd e2)``) [V] on the full state ``x`` and the absolute position reference ``ref``,
+    saturated at ±u_max; ``values``: ``{name: value}`` of ``params`` (built if None)."""
+    family = family_of(params)
+    if values is None:
+        values = {name: getattr(params, name) for name in type(params).names()}
+    u = family.controller(x, ref, kp, kd, values)
+    u_max = values[family.saturation]
+    return float(np.clip(u, -u_max, u_max))
 
 
 class SampledPD:
@@ -192,8 +197,8 @@ class SampledPD:
 
     Parameters
     ----------
-    params : controller's parameter values (Ka, Ks, Kt, n, u_max)
-    reference : load-angle reference
+    params : controller's parameter values (its family's controller law)
+    reference : load-position reference (relative to the family's reference origin)
     kp, kd : gains
     dt : sample time [s]
     """
@@ -202,13 +207,16 @@ class SampledPD:
 
     def __init__(self, params: Params, reference: Reference, kp: float, kd: float, dt: float):
         self.params, self.reference, self.kp, self.kd, self.dt = params, reference, kp, kd, dt
+        self._values = {name: getattr(params, name) for name in type(params).names()}
+        self._origin = reference_origin(params)
 
     def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
         """Nothing to reset (static law)."""
 
     def step(self, t: float, x: np.ndarray) -> ControlMove:
         start, cpu = time.perf_counter(), time.thread_time()
-        u = pd_voltage(self.params, self.kp, self.kd, float(self.reference(t)), x)
+        ref = absolute(float(self.reference(t)), self._origin)
+        u = pd_voltage(self.params, self.kp, self.kd, ref, x, self._values)
         return ControlMove(u, time.perf_counter() - start, time.thread_time() - cpu)
 
 
@@ -255,13 +263,18 @@ class NMPC:
         self._ipopt: NLPProblem | None = None  # backup of the "sqp" solver, built on demand
         self._pd = SampledPD(params, reference, cfg.fallback_kp, cfg.fallback_kd, self.dt)
         self.delay = cfg.delay_samples
+        family = family_of(params)
+        self._spec, self._scale = mpc_spec(params)[1], scale_of(params)
+        self._ip = load_rows(params)[0]
+        self._u_max = float(getattr(params, family.saturation))
+        self._origin = reference_origin(params)
         self._preview = preview_function(params, self.dt, self.N, leak_input=True)
         if cfg.jit and cfg.solver == "rti":
             # one call per sample: compiled, called through ctypes (ehopt.mpc.ccall); without
             # a compiler the same function, interpreted
             with contextlib.suppress(RuntimeError):
                 self._preview = compile_function(self._preview)
-        self.reset(np.zeros(4))
+        self.reset(family.rest_state(params, self._origin))
 
     def _shared(self, key: tuple, build, *args, **kwargs):
         """``build(*args, **kwargs)``, or the one in ``problems`` under ``key`` (stored there)."""
@@ -273,11 +286,12 @@ class NMPC:
 
     # --- horizon data ---------------------------------------------------------------
     def reference_samples(self, t: float) -> np.ndarray:
-        """The caller's preview at ``t``: ``r(t + k Ts)`` [rad], k = 0..N (what the C step gets)."""
-        return self.reference(t + self.dt * np.arange(self.N + 1))
+        """The caller's preview at ``t``: ``r(t + k Ts)``, k = 0..N, absolute load positions
+        [rad or m] (what the C step gets)."""
+        return absolute(self.reference(t + self.dt * np.arange(self.N + 1)), self._origin)
 
     def horizon_data(self, t: float, theta_load0: float | None = None):
-        """Scaled state reference (4, N+1), input reference (N,), sides (N+1,) at time ``t``.
+        """Scaled state reference (n, N+1), input reference (N,), sides (N+1,) at time ``t``.
 
         From the reference samples by `ehopt.mpc.preview`, with the memory of the
         previous sample (not updated here); ``theta_load0`` [rad] is the load angle
@@ -301,7 +315,7 @@ class NMPC:
 
     def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
         """Cold start at state ``x0`` (SI): the first sample's guess is its state held, inputs 0."""
-        z0 = np.asarray(x0, dtype=float) / SCALE
+        z0 = np.asarray(x0, dtype=float) / self._scale
         self.zbar = np.tile(z0[:, None], (1, self.N + 1))
         self.ubar = np.zeros(self.N)
         self.plan: np.ndarray | None = None  # last successful input plan
@@ -324,14 +338,16 @@ class NMPC:
         cfg = self.config
         start, cpu = time.perf_counter(), time.thread_time()
         self._dist = float(dist)
-        zmeas = np.asarray(x, dtype=float) / SCALE
+        zmeas = np.asarray(x, dtype=float) / self._scale
         for u_sent in self._pending:  # delay compensation: where the state will be
             zmeas = self._phi(zmeas, u_sent)
         if self._cold:  # cold start from the (predicted) state, as the C step does
             self.zbar = np.tile(zmeas[:, None], (1, self.N + 1))
             self.ubar = np.zeros(self.N)
             self._cold = False
-        zref, uref, side, self._memory = self._horizon(t, zmeas[0] * SCALE[0] / self.params.n)
+        ip = self._ip
+        at = self._spec.to_load(self.params, zmeas[ip] * self._scale[ip])
+        zref, uref, side, self._memory = self._horizon(t, at)
         try:
             ok, status, iters = self._solve(zmeas, zref, uref, side)
         except Exception as err:  # noqa: BLE001 - a controller bug must not crash the loop
@@ -366,13 +382,17 @@ class NMPC:
             return ok, status, iters
         max_iter = 1 if cfg.solver == "rti" else cfg.sqp_max_iter
         for it in range(1, max_iter + 1):
+            # the options only when set: the call stays the one wrappers of iterate know
+            extra = {}
+            if cfg.qp_violation_tol != 1e-6 or cfg.qp_restart:
+                extra = {"tol": cfg.qp_violation_tol, "restart": cfg.qp_restart}
             du, _, dz, ok, status = self.problem.iterate(
-                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist
+                self.zbar, self.ubar, zmeas, zref, uref, side, self.u_prev, self._dist, **extra
             )
             if not ok:
                 return False, status, it
             self.zbar = self.zbar + dz
-            self.ubar = np.clip(self.ubar + du, -self.params.u_max, self.params.u_max)
+            self.ubar = np.clip(self.ubar + du, -self._u_max, self._u_max)
             if cfg.solver == "sqp" and np.max(np.abs(du)) < cfg.sqp_tol:
                 return True, f"converged in {it} iterations", it
         if cfg.solver == "sqp":
@@ -423,168 +443,3 @@ class NMPC:
         k = min(self.plan_age, len(self.plan) - 1)
         rest = self.plan[k:]
         return np.concatenate([rest, np.full(self.N - len(rest), rest[-1])])
-
-
-# --- closed loop -----------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ClosedLoopResult:
-    """A sampled-data closed loop on the exact plant.
-
-    Attributes
-    ----------
-    t : (K+1,) sample times [s]
-    x : (K+1, 4) plant states, SI units
-    theta_load : (K+1,) load angle [rad]
-    ref : (K+1,) reference [rad]
-    u : (K,) command held over ``[t_k, t_k+1)`` [V]
-    solve_times_s : (K,) controller wall time per sample [s]
-    cpu_times_s : (K,) controller thread CPU time per sample [s]
-    deadline_misses, failures, fallbacks : counts over the K samples
-    statuses : distinct solver statuses with their counts
-    metrics : step (if a step reference) and tracking metrics, effort, solve-time percentiles
-    controller : controller name; reference: the reference tracked
-    success : the loop ran to t_final
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    theta_load: np.ndarray
-    ref: np.ndarray
-    u: np.ndarray
-    solve_times_s: np.ndarray
-    cpu_times_s: np.ndarray
-    deadline_misses: int
-    failures: int
-    fallbacks: int
-    statuses: dict
-    metrics: dict
-    controller: str
-    reference: Reference
-    success: bool
-    message: str
-
-
-def run_closed_loop(
-    controller,
-    plant: SampledPlant,
-    reference: Reference,
-    t_final: float,
-    *,
-    delay_samples: int = 0,
-    sensor: Callable[[int, np.ndarray], np.ndarray] | None = None,
-    output: Callable[[float], float] | None = None,
-) -> ClosedLoopResult:
-    """Run ``controller`` against the exact ``plant`` from its current state to ``t_final``.
-
-    Parameters
-    ----------
-    controller : `NMPC`, `SampledPD` or anything with ``reset(x0, t0)`` and ``step(t, x)``
-    plant : exact sampled plant; its ``dt`` must equal the controller's
-    reference : the reference the controller tracks (used for the metrics here)
-    t_final : end time [s], a multiple of the sample time
-    delay_samples : computation delay d [samples]: the command computed at t_k is held
-        over [t_(k+d), t_(k+d+1)); the valve gets 0 V until the first one arrives
-    sensor : ``sensor(k, x) -> y``, what the controller reads at sample k from the true
-        state x (default: x itself, the full state; `ehopt.mpc.measured.rig_sensor`:
-        the rig's converters and noise)
-    output : ``output(u) -> u``, the output converter between the controller and the
-        delay line (default: none)
-
-    Raises
-    ------
-    ValueError for mismatched sample times; `SimulationError` if the plant fails.
-    """
-    dt = plant.dt
-    ctrl_dt = getattr(controller, "dt", dt)
-    if abs(ctrl_dt - dt) > 1e-12 * dt:
-        raise ValueError(f"controller dt = {ctrl_dt} s differs from plant dt = {dt} s")
-    K = round(t_final / dt)
-    if K < 1 or abs(K * dt - t_final) > 1e-9 * max(t_final, 1.0):
-        raise ValueError(f"t_final = {t_final} s must be a positive multiple of dt = {dt} s")
-    if isinstance(delay_samples, bool) or not isinstance(delay_samples, int) or delay_samples < 0:
-        raise ValueError(f"delay_samples = {delay_samples!r} must be an integer >= 0")
-    in_flight = [0.0] * delay_samples
-    xs = np.empty((K + 1, 4))
-    ts = plant.t0 + dt * np.arange(K + 1)
-    xs[0] = plant.x
-    us, times, cpus = np.empty(K), np.empty(K), np.empty(K)
-    misses = failures = fallbacks = 0
-    statuses: dict[str, int] = {}
-    controller.reset(plant.x.copy(), plant.t)
-    for k in range(K):
-        y = xs[k].copy() if sensor is None else sensor(k, xs[k].copy())
-        move = controller.step(float(ts[k]), y)
-        in_flight.append(move.u if output is None else output(move.u))
-        us[k], times[k], cpus[k] = in_flight.pop(0), move.solve_time_s, move.cpu_time_s
-        misses += move.deadline_miss
-        failures += move.failed
-        fallbacks += move.fallback
-        statuses[move.status] = statuses.get(move.status, 0) + 1
-        xs[k + 1] = plant.step(us[k]).x
-    theta_load = xs[:, 0] / plant.params.n
-    ref = reference(ts)
-    metrics = _metrics(ts, theta_load, ref, us, times, cpus, reference, plant.params)
-    name = getattr(controller, "name", type(controller).__name__)
-    return ClosedLoopResult(
-        ts,
-        xs,
-        theta_load,
-        ref,
-        us,
-        times,
-        cpus,
-        int(misses),
-        int(failures),
-        int(fallbacks),
-        statuses,
-        metrics,
-        name,
-        reference,
-        True,
-        "ran to t_final",
-    )
-
-
-def _percentiles_ms(seconds) -> dict:
-    ms = 1e3 * np.asarray(seconds)
-    return {
-        "p50": float(np.percentile(ms, 50)),
-        "p99": float(np.percentile(ms, 99)),
-        "max": float(np.max(ms)),
-        "mean": float(np.mean(ms)),
-    }
-
-
-def _metrics(t, y, ref, u, solve_times, cpu_times, reference: Reference, params: Params) -> dict:
-    dt = t[1] - t[0]
-    u_sat = np.clip(u, -params.u_max, params.u_max)
-    out: dict = {"tracking": tracking_metrics(t, ref, y).to_dict()}
-    if reference.kind == "step":
-        out["step"] = step_metrics(
-            t, y, reference.target, y_start=reference.initial, t_step=reference.t_start
-        ).to_dict()
-    out["effort_v2s"] = float(np.sum(u_sat**2) * dt)  # integral of u^2 (ZOH) [V^2 s]
-    out["mean_abs_u_v"] = float(np.mean(np.abs(u_sat)))
-    out["solve_time_ms"] = _percentiles_ms(solve_times)  # wall clock
-    out["cpu_time_ms"] = _percentiles_ms(cpu_times)  # computing thread's CPU time
-    return out
-
-
-def closed_loop_cost(result: ClosedLoopResult, params: Params, config: OCPConfig) -> float:
-    """The NMPC stage cost summed along a closed-loop run (one scale to compare controllers).
-
-    ``sum_k w_theta e_theta^2 + w_omega e_omega^2 + w_u (u - u_ss)^2 + w_du du^2`` over
-    the K samples, with the same weights, references and steady inputs as the NMPC.
-    """
-    w = config.weights
-    t = result.t[:-1]
-    dt = float(result.t[1] - result.t[0])
-    r_dot = reference_rate(result.reference, t, dt)
-    zref, uref = trim(params, r_dot)
-    e_th = result.theta_load[:-1] - result.ref[:-1]
-    e_w = result.x[:-1, 1] / SCALE[1] - zref[1]
-    u = result.u
-    du = np.diff(np.concatenate([[0.0], u]))
-    return float(
-        np.sum(w.theta * e_th**2 + w.omega * e_w**2 + w.u * (u - uref) ** 2 + w.du * du**2)
-    )

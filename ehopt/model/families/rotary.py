@@ -17,6 +17,7 @@ from collections.abc import Mapping
 import casadi as ca
 import numpy as np
 
+from ehopt.model.families.rotary_mpc import ROTARY_MPC
 from ehopt.model.families.rotary_step import plant_step_expr
 from ehopt.model.family import (
     CLaw,
@@ -213,12 +214,12 @@ ROTARY = Family(
         "ehopt.limit.time_optimal:time_optimal_step",
         "ehopt.limit.time_optimal:time_optimal_arrival",
     ),
-    # the design page's overrides: the parameters users doubt most. u_max has no physical
-    # bound in Params: 0.05 V barely opens the valve past the breakaway drive, 10 V is the
-    # operational amplifier's output range; Tc stays below the largest motor torque Vm*Ps
     # its own linearisation (operating points as conditions, sine sweeps, scalings: the
     # committed results/linearize), not the generic study of named points
     linear_study="ehopt.linear.study:run",
+    # the design page's overrides: the parameters users doubt most. u_max has no physical
+    # bound in Params: 0.05 V barely opens the valve past the breakaway drive, 10 V is the
+    # operational amplifier's output range; Tc stays below the largest motor torque Vm*Ps
     page_overrides=(
         PageOverride("Tc", slider=(0.0, 1.0), cap=lambda p: p.Vm * p.Ps),
         PageOverride("Le", slider=(1e-12, 1e-9), scale="log"),
@@ -226,4 +227,5 @@ ROTARY = Family(
         PageOverride("B", slider=(0.0, 0.05)),
         PageOverride("u_max", bounds=(0.05, 10.0), slider=(0.1, 5.0)),
     ),
+    mpc=ROTARY_MPC,  # the NMPC's trim, brake, estimated leakage and the rig's sensors
 )
