@@ -20,6 +20,11 @@ iteration of `ehopt.mpc.controller.NMPC` on the same model:
 `study_settings` reads them from a study's ``summary.json`` (`config_from_study`,
 `measured_from_study`), `default_settings` forms them from model parameters;
 both take the same overrides and raise ValueError naming the key or field.
+
+Any servo family with an NMPC (`ehopt.model.family.MPCSpec`): a summary's
+parameters name its family (`study_family`), and the defaults without a study are
+the family's `ehopt.model.mpc_code.MPCDefaults` (the rotary servo's: 2 ms, N = 20,
+`ROBUST`, the deployable loop's sensors; the cylinder's: its own).
 """
 
 from __future__ import annotations
@@ -27,8 +32,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import Params, load_preset
+from ehopt.model import implementation as implementations
+from ehopt.model.family import Family
+from ehopt.model.mpc_code import MPCDefaults
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import FAMILIES, family_of
 from ehopt.model.servo import Smoothing
 from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import MPCConfig
@@ -45,12 +53,12 @@ __all__ = [
     "default_settings",
     "measured_from_study",
     "nmpc_name",
+    "study_family",
     "study_settings",
 ]
 
 NMPC_KINDS = ("measured", "full-state")
 DEFAULT_DELAY_SAMPLES = {"measured": 1, "full-state": 0}
-DEFAULT_DT, DEFAULT_HORIZON, DEFAULT_GAIN = 2e-3, 20, 3.0
 
 
 @dataclass(frozen=True)
@@ -83,9 +91,39 @@ def nmpc_name(estimator: EstimatorConfig | None) -> str:
     return "full-state" if estimator is None else "measured-output"
 
 
-def default_estimator(config: MPCConfig) -> EstimatorConfig:
-    """The EKF of the defaults: the deployable loop's sensors (noise, converters) at Ts."""
-    return estimator_config(rig_implementation(DEPLOYABLE, config.ocp.dt, config.delay_samples))
+def _defaults(params: Params | None) -> MPCDefaults:
+    if params is None:
+        return MPCDefaults()
+    family = family_of(params)
+    if family.mpc is None:
+        raise ValueError(f"the {family.name} family declares no MPCSpec (Family.mpc): no NMPC")
+    return family.mpc.code.defaults
+
+
+def default_estimator(config: MPCConfig, params: Params | None = None) -> EstimatorConfig:
+    """The EKF of the defaults: the family's deployable loop's sensors (noise, converters)
+    at Ts (`MPCDefaults.implementation`, ``estimator``); ``params`` None: the rotary servo's."""
+    d = _defaults(params)
+    imp = getattr(implementations, d.implementation, None)
+    if not isinstance(imp, implementations.Implementation):
+        raise ValueError(
+            f"MPCDefaults.implementation = {d.implementation!r}: no such loop in "
+            "ehopt.model.implementation"
+        )
+    rig = rig_implementation(imp, config.ocp.dt, config.delay_samples)
+    return estimator_config(rig, params, **dict(d.estimator))
+
+
+def study_family(summary: dict) -> Family:
+    """The servo family of a saved summary: the one whose parameter table its ``params``
+    fill (ValueError naming ``params`` otherwise)."""
+    values = summary.get("params")
+    if isinstance(values, dict):
+        for family in FAMILIES.values():
+            if set(values) == set(family.params_type.names()):
+                return family
+    names = "; ".join(f"{f.name}: {', '.join(f.params_type.names())}" for f in FAMILIES.values())
+    raise ValueError(f"params: expected every parameter of one servo family ({names})")
 
 
 def _check_kind(nmpc: str) -> None:
@@ -109,7 +147,7 @@ def _finish(
         ocp = dataclasses.replace(ocp, **tightening)
     config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay)
     if nmpc == "measured" and estimator is None:
-        estimator = default_estimator(config)
+        estimator = default_estimator(config, params)
     return ExportSettings(params, config, estimator if nmpc == "measured" else None, source)
 
 
@@ -125,18 +163,31 @@ def default_settings(
 ) -> ExportSettings:
     """The NMPC ``nmpc`` of the default configuration for ``params``.
 
-    Ts ``dt`` [s] (default 2 ms), ``horizon`` [intervals] (default 20), the compensated
-    delay [samples] (default `DEFAULT_DELAY_SAMPLES`), the PD fallback's ``kp``, ``kd``
-    [1] (default 3); the measured-output NMPC adds `ROBUST` and `default_estimator`.
-    Raises ValueError naming the field (e.g. a delay not below the horizon).
+    The family's `MPCDefaults` (rotary: Ts ``dt`` 2 ms, ``horizon`` 20 intervals, the PD
+    fallback's ``kp``, ``kd`` 3, the tightening `ROBUST`), the compensated delay
+    [samples] (default `DEFAULT_DELAY_SAMPLES`); the measured-output NMPC adds its
+    tightening and `default_estimator`. Raises ValueError naming the field (e.g. a delay
+    not below the horizon).
     """
     _check_kind(nmpc)
-    ocp = OCPConfig(
-        dt=DEFAULT_DT if dt is None else dt,
-        horizon=DEFAULT_HORIZON if horizon is None else horizon,
-    )
+    d = _defaults(params)
+    try:
+        ocp = OCPConfig(
+            dt=d.dt if dt is None else dt,
+            horizon=d.horizon if horizon is None else horizon,
+            **({"weights": Weights(**dict(d.weights))} if d.weights else {}),
+            **dict(d.ocp),
+        )
+    except TypeError as err:
+        raise ValueError(f"MPCDefaults.ocp/weights: {err}") from None
+    rotary = d.tightening is None
     what = (
-        "tightened bound ehopt.mpc.measured_study.ROBUST, the deployable loop's sensors"
+        (
+            "tightened bound ehopt.mpc.measured_study.ROBUST, the deployable loop's sensors"
+            if rotary
+            else f"the {family_of(params).name} family's tightened bound (MPCDefaults), "
+            f"the sensors of {d.implementation}"
+        )
         if nmpc == "measured"
         else "nominal bound"
     )
@@ -144,11 +195,11 @@ def default_settings(
         params,
         ocp,
         nmpc,
-        tightening=ROBUST,
+        tightening=ROBUST if rotary else dict(d.tightening),
         estimator=None,
         delay=DEFAULT_DELAY_SAMPLES[nmpc] if delay_samples is None else delay_samples,
-        kp=DEFAULT_GAIN if kp is None else kp,
-        kd=DEFAULT_GAIN if kd is None else kd,
+        kp=d.fallback_kp if kp is None else kp,
+        kd=d.fallback_kd if kd is None else kd,
         source=f"ehopt's default configuration ({what}; no study)",
     )
 
@@ -207,10 +258,9 @@ def config_from_study(
         cfg, values, gains = summary["mpc_config"], summary["params"], summary["pd_gains"]
     except KeyError as err:
         raise ValueError(f"summary.json has no {err.args[0]!r}") from None
-    if not isinstance(values, dict) or set(values) != set(Params.names()):
-        raise ValueError(f"params: expected every parameter of {', '.join(Params.names())}")
+    family = study_family(summary)
     try:
-        params = load_preset("paper").with_(**values)
+        params = family.params_type(**values)
     except (TypeError, ValueError) as err:
         raise ValueError(f"params: {err}") from None
     same_dt = dt is None or dt == cfg.get("dt_s")
@@ -229,6 +279,11 @@ def config_from_study(
             lead_time=float(cfg["lead_time_s"]) if same_dt else None,
             tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
             backoff_rad=float(cfg.get("backoff_rad", 0.0)),
+            **(
+                {"terminal_scale": float(cfg["terminal_scale"])}
+                if cfg.get("terminal_scale") is not None
+                else {}
+            ),
         )
     except KeyError as err:
         raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
@@ -261,10 +316,12 @@ def measured_from_study(summary: dict) -> tuple[dict, EstimatorConfig, int]:
             "tail_model": tuple((str(n), float(f)) for n, f in t["tail_model"]),
             "backoff_rad": float(t["backoff_rad"]),
         }
+        out = e.get("output_sigma")
         estimator = EstimatorConfig(
             position_sigma_rad=float(e["position_sigma_rad"]),
             speed_sigma_rad_s=float(e["speed_sigma_rad_s"]),
             pressure_sigma_pa=None,
+            output_sigma=None if out is None else tuple(float(v) for v in out),
             process_sigma=tuple(float(v) for v in e["process_sigma"]),
             initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
             leak_range=tuple(float(v) for v in e["leak_range"]),

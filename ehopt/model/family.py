@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import casadi as ca
 import numpy as np
 
+from ehopt.model.mpc_code import MPCCode
 from ehopt.model.paramset import ParamSet
 
 __all__ = [
@@ -232,6 +233,9 @@ class MPCSpec:
     disturbed_ode : the family's own ``(params, smoothing) -> f(z, u, delta)`` on the
         scaled states (None: the generic one from ``disturbance``; the rotary servo keeps
         the form its committed results and C exports were generated with)
+    code : what the exported C NMPC needs of the family (`ehopt.model.mpc_code.MPCCode`:
+        its fallback law and position map as C, its header's words); default the rotary
+        servo's
     """
 
     trim: Callable[..., Any]
@@ -243,6 +247,7 @@ class MPCSpec:
     form: str | None = None
     saturation_factor: float = 10.0
     disturbed_ode: Callable[..., Any] | None = None
+    code: MPCCode = MPCCode()
 
     def __post_init__(self) -> None:
         name, kind, scale = self.disturbance

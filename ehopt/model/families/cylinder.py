@@ -42,6 +42,7 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model import nonlinear as nl
+from ehopt.model.families.cylinder_code import CYLINDER_CODE
 from ehopt.model.family import (
     Family,
     FrictionElement,
@@ -420,5 +421,6 @@ CYLINDER = Family(
         disturbance=("F_ext", "additive", MPC_FORCE_SCALE),
         sensors=(0, 2, 3),
         saturation_factor=1.0,  # u_max also normalises the spool drive (Vx/u_max)
+        code=CYLINDER_CODE,  # the C export's law and words (ehopt.model.families.cylinder_code)
     ),
 )
