@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.export.mpc import ExportError, build, source_digest, write_sources
-from ehopt.model.params import Params
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
 from ehopt.mpc.controller import ControlMove, MPCConfig
 from ehopt.mpc.estimator import EstimatorConfig
@@ -41,6 +42,7 @@ __all__ = [
     "compiled_nmpc",
     "compiled_rti_builder",
     "has_measured_step",
+    "layout",
     "load_library",
 ]
 
@@ -56,7 +58,7 @@ QP_STATUS = {
 _DP = ctypes.POINTER(ctypes.c_double)
 
 
-MEASURED_FUNCTIONS = ("ehopt_mpc_step_measured", "ehopt_mpc_estimate")
+MEASURED_FUNCTIONS = ("ehopt_mpc_step_measured", "ehopt_mpc_estimate", "ehopt_mpc_outputs")
 
 
 def load_library(path: Path) -> ctypes.CDLL:
@@ -80,6 +82,7 @@ def load_library(path: Path) -> ctypes.CDLL:
         ("ehopt_mpc_feedback", ctypes.c_int, [_DP, _DP]),
         ("ehopt_mpc_step_measured", ctypes.c_int, [_DP, _DP, _DP]),
         ("ehopt_mpc_estimate", None, [_DP]),
+        ("ehopt_mpc_outputs", ctypes.c_int, []),
     ):
         if name in MEASURED_FUNCTIONS and not hasattr(lib, name):
             continue  # a full-state export
@@ -139,9 +142,14 @@ class CompiledNMPC:
         counted, not replaced
     split : call ``ehopt_mpc_prepare`` (not timed as the solve) then ``ehopt_mpc_feedback``
         (timed: the latency from measurement to u) instead of ``ehopt_mpc_step``
-    measured : call ``ehopt_mpc_step_measured`` with the measured load angle and motor
-        speed (``step(t, y)``, y (2,)): the estimator + RTI (name ``nmpc_measured_c``);
-        the library must be a measured-output export (ValueError otherwise)
+    measured : call ``ehopt_mpc_step_measured`` with the family's measurements
+        (``step(t, y)``, y (``ehopt_mpc_outputs()``,), rotary: load angle and motor speed;
+        cylinder: piston position and chamber pressures): the estimator + RTI (name
+        ``nmpc_measured_c``); the library must be a measured-output export (ValueError
+        otherwise)
+    n_states : the family's state count n (the estimate has n + 1 entries)
+    origin : the family's reference origin [position unit]: the C step takes absolute
+        positions, ``reference`` is relative to it (rotary 0, cylinder x0)
     """
 
     name = "nmpc_rti_c"
@@ -154,6 +162,8 @@ class CompiledNMPC:
         deadline_s: float | None = None,
         split: bool = False,
         measured: bool = False,
+        n_states: int = 4,
+        origin: float = 0.0,
     ):
         if split and measured:
             raise ValueError("split and measured: the measured step has no prepare/feedback split")
@@ -162,7 +172,8 @@ class CompiledNMPC:
         self.measured = measured
         if measured:
             self.name = "nmpc_measured_c"
-        self._xhat = (ctypes.c_double * 5)()
+        self.n_states, self.origin = int(n_states), float(origin)
+        self._xhat = (ctypes.c_double * (self.n_states + 1))()
         self.estimates: list[np.ndarray] = []
         self.lib = load_library(self.library)
         self.has_measured = has_measured_step(self.lib)
@@ -180,7 +191,8 @@ class CompiledNMPC:
         self._u = ctypes.c_double()
         self._times = (ctypes.c_double * 3)()
         self.phase_times: list[tuple[float, float, float]] = []
-        self.reset(np.zeros(4))
+        self.n_outputs = int(self.lib.ehopt_mpc_outputs()) if self.has_measured else 0
+        self.reset(np.zeros(self.n_states))
 
     def reset(self, x0: np.ndarray, t0: float = 0.0) -> None:
         """Re-initialise the C controller (cold start at the next step)."""
@@ -188,13 +200,17 @@ class CompiledNMPC:
             raise RuntimeError(f"ehopt_mpc_init of {self.library} failed")
         self.phase_times = []
         self.prepare_times: list[float] = []  # wall time of ehopt_mpc_prepare [s] (split)
-        self.estimates = []  # measured: corrected estimates (5,), SI and d
+        self.estimates = []  # measured: corrected estimates (n + 1,), SI and d
 
     def step(self, t: float, x: np.ndarray) -> ControlMove:
         """One C real-time iteration at ``t`` [s] with the measured state ``x`` (SI), or with the
-        measured outputs ``x`` = y (2,) [rad, rad/s] for ``measured``."""
+        measured outputs ``x`` = y (``n_outputs``,) [SI] for ``measured``."""
         x = np.ascontiguousarray(x, dtype=float)
-        ref = np.ascontiguousarray(self.reference(t + self._offsets), dtype=float)
+        want = self.n_outputs if self.measured else self.n_states
+        if x.shape != (want,):
+            raise ValueError(f"x has shape {x.shape}: the C step reads {want} values")
+        r = self.reference(t + self._offsets)
+        ref = np.ascontiguousarray(r if self.origin == 0.0 else r + self.origin, dtype=float)
         xp, rp = x.ctypes.data_as(_DP), ref.ctypes.data_as(_DP)
         if self.split:  # preparation first (off the latency path), then the timed feedback
             prep_start = time.perf_counter()
@@ -238,7 +254,16 @@ def compiled_nmpc(
     library = build_cached(params, config, cache_dir)
     if not library.is_file():
         raise ExportError(f"{library} was not built")
-    return CompiledNMPC(library, reference, deadline_s=config.deadline_s)
+    return CompiledNMPC(library, reference, deadline_s=config.deadline_s, **layout(params))
+
+
+def layout(params: Params) -> dict:
+    """``{"n_states", "origin"}`` of `CompiledNMPC` for the family of ``params``."""
+    family = family_of(params)
+    return {
+        "n_states": family.n_states,
+        "origin": float(family.reference_origin(params)),
+    }
 
 
 @dataclass(frozen=True)
@@ -250,12 +275,20 @@ class CompiledFactory:
 
     library: Path
     deadline_s: float | None = None
+    n_states: int = 4
+    origin: float = 0.0
 
     def __call__(
         self, reference: Reference, split: bool = False, measured: bool = False
     ) -> CompiledNMPC:
         return CompiledNMPC(
-            self.library, reference, deadline_s=self.deadline_s, split=split, measured=measured
+            self.library,
+            reference,
+            deadline_s=self.deadline_s,
+            split=split,
+            measured=measured,
+            n_states=self.n_states,
+            origin=self.origin,
         )
 
 
@@ -279,7 +312,7 @@ def compiled_rti_builder(
     except (ExportError, ValueError) as err:
         return None, f"Python RTI (the C step could not be built: {err})"
 
-    make = CompiledFactory(library, config.deadline_s)
+    make = CompiledFactory(library, config.deadline_s, **layout(params))
 
     form = (
         "scalar condensing code"

@@ -11,7 +11,7 @@ absolute piston positions [m] (0 at the retracted end; a study's steps are relat
 
 from __future__ import annotations
 
-from ehopt.model.mpc_code import MPCCode
+from ehopt.model.mpc_code import MPCCode, MPCDefaults
 
 __all__ = ["CYLINDER_CODE"]
 
@@ -89,6 +89,25 @@ _TEXT = (
     ("EXAMPLE_FINAL", "# final x %.6f m"),
 )
 
+# without a study: Ts 2 ms, N = 20 (40 ms, a third of the 50 mm step's time-optimal rise),
+# the position error weighted as a 1 mm error against 1 mrad's of the rotary servo's
+# (theta 2e6 / m^2), a terminal cost of 10 stage weights (the LQR cost-to-go of the
+# cylinder's fast hydraulic mode brakes too late), both no-overshoot leads 20 ms; the
+# deployable loop's converters with the pressure transducers
+DEFAULTS = MPCDefaults(
+    dt=2e-3,
+    horizon=20,
+    tightening=(("lead_time", 0.02), ("tail_lead_time", 0.02)),
+    ocp=(("terminal_scale", 10.0),),
+    weights=(("theta", 2e6),),
+    implementation="CYLINDER_DEPLOYABLE",
+    estimator=(
+        ("process_sigma", (1e-5, 2e-3, 0.05, 0.05, 0.02, 0.05)),
+        ("initial_sigma", (1e-3, 0.01, 0.5, 0.5, 0.1, 0.5)),
+    ),
+    study="mpc_compare_cylinder",
+)
+
 CYLINDER_CODE = MPCCode(
     text=_TEXT,
     fallback=(
@@ -125,4 +144,5 @@ CYLINDER_CODE = MPCCode(
     clip_doc="factor 1 + d clipped as the Python estimator clips it (F_ext + 1 kN d)",
     readme_servo="the valve-controlled differential cylinder",
     readme_y="piston position x [m], cap-side and rod-side pressures p_A, p_B [Pa] (absolute)",
+    defaults=DEFAULTS,
 )
