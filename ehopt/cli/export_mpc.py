@@ -131,9 +131,10 @@ def register(subparsers) -> None:
     add_param_options(
         p,
         default=None,
-        preset_help="model parameters without a study: a shipped preset or a TOML file "
-        f"(shipped: {', '.join(list_presets())}; default paper); not with --study, and given, "
-        f"it keeps {DEFAULT_STUDY} from being read",
+        preset_help="model parameters without a study (with --study: the family the study "
+        "must be of): a shipped preset or a TOML file "
+        f"(shipped: {', '.join(list_presets())}; default paper); given without --study, "
+        f"it keeps {DEFAULT_STUDY} from being read (the preset family's defaults are used)",
         set_help="override one parameter in SI units (repeatable; as --preset, not with a "
         "study); names: " + param_names_help(),
     )
@@ -148,7 +149,7 @@ def _study_folder(args: argparse.Namespace) -> tuple[Path | None, str]:
     """The study folder to read (None: the defaults) and the option it stands for."""
     params_given = args.preset is not None or bool(args.sets)
     if args.study is not None:
-        if params_given:
+        if args.sets:
             raise UsageError(
                 f"--study {args.study}: the model parameters come from the study; "
                 "drop --preset/--set (or drop --study)"
@@ -180,10 +181,10 @@ def _settings(args: argparse.Namespace) -> tuple[ExportSettings, str]:
     from ehopt.export.mpc_settings import default_settings, study_settings
 
     folder, option = _study_folder(args)
+    params = params_from_args(argparse.Namespace(preset=args.preset or "paper", sets=args.sets))
     summary = None if folder is None else _summary(folder, option)
-    params = None
-    if summary is None:
-        params = params_from_args(argparse.Namespace(preset=args.preset or "paper", sets=args.sets))
+    if summary is not None and args.preset is not None:
+        _check_family(summary, params, args, option)
     common = {"dt": args.sample_time, "horizon": args.horizon, "kp": args.kp, "kd": args.kd}
 
     def make(delay: int | None) -> ExportSettings:
@@ -204,6 +205,25 @@ def _settings(args: argparse.Namespace) -> tuple[ExportSettings, str]:
             raise UsageError(f"--delay-samples {args.delay_samples}: must lie in 0..{n - 1}")
         settings = make(args.delay_samples)
     return settings, option
+
+
+def _check_family(summary: dict, params, args: argparse.Namespace, option: str) -> None:
+    """With ``--study`` and ``--preset``: the preset names the study's family (its
+    parameters are the study's); a UsageError naming both otherwise."""
+    from ehopt.export.mpc_settings import study_family
+    from ehopt.model.presets import family_of
+
+    want = family_of(params).name
+    try:
+        name = summary["family"] if isinstance(summary.get("study"), dict) else None
+        have = name if name is not None else study_family(summary).name
+    except (KeyError, ValueError) as err:
+        raise UsageError(f"{option}: {err}") from None
+    if have != want:
+        raise UsageError(
+            f"--preset {args.preset}: a {want} preset, but {option} is an NMPC study of the "
+            f"{have} family (give --preset of the {have} family or another --study)"
+        )
 
 
 def _provenance(args: argparse.Namespace, settings: ExportSettings, option: str) -> str:
@@ -228,6 +248,13 @@ def _provenance(args: argparse.Namespace, settings: ExportSettings, option: str)
     changed += [f"--preset {args.preset}"] if args.preset is not None else []
     changed += [f"--set {text}" for text in args.sets]
     return text + (f"; options: {' '.join(changed)}" if changed else "")
+
+
+def _y_words(params) -> str:
+    """The measurement vector in words (`MPCCode.sensors`)."""
+    from ehopt.model.presets import family_of
+
+    return ", ".join(desc for desc, _, _ in family_of(params).mpc.code.sensors)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -281,7 +308,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     measured = settings.estimator is not None
     step = (
-        "ehopt_mpc_step_measured(y, ref, &u), y = load angle [rad], motor speed [rad/s]"
+        f"ehopt_mpc_step_measured(y, ref, &u), y = {_y_words(settings.params)}"
         if measured
         else "ehopt_mpc_step(x, ref, &u), x = the full state (no measured step in this folder)"
     )

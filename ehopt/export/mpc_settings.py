@@ -142,10 +142,11 @@ def _finish(
     kp: float,
     kd: float,
     source: str,
+    qp: dict | None = None,
 ) -> ExportSettings:
     if nmpc == "measured":
         ocp = dataclasses.replace(ocp, **tightening)
-    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay)
+    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay, **(qp or {}))
     if nmpc == "measured" and estimator is None:
         estimator = default_estimator(config, params)
     return ExportSettings(params, config, estimator if nmpc == "measured" else None, source)
@@ -175,6 +176,7 @@ def default_settings(
         ocp = OCPConfig(
             dt=d.dt if dt is None else dt,
             horizon=d.horizon if horizon is None else horizon,
+            smoothing=family_of(params).default_smoothing,
             **({"weights": Weights(**dict(d.weights))} if d.weights else {}),
             **dict(d.ocp),
         )
@@ -201,6 +203,7 @@ def default_settings(
         kp=d.fallback_kp if kp is None else kp,
         kd=d.fallback_kd if kd is None else kd,
         source=f"ehopt's default configuration ({what}; no study)",
+        qp={"qp_violation_tol": d.qp_violation_tol},
     )
 
 
@@ -223,6 +226,8 @@ def study_settings(
     ValueError naming the summary key.
     """
     _check_kind(nmpc)
+    if isinstance(summary.get("study"), dict):  # a family study (ehopt.mpc.family_study)
+        return _family_study_settings(summary, nmpc, label, dt, horizon, delay_samples, kp, kd)
     params, ocp, kp0, kd0 = config_from_study(summary, dt=dt, horizon=horizon)
     tightening, estimator, delay = {}, None, DEFAULT_DELAY_SAMPLES[nmpc]
     if nmpc == "measured":
@@ -241,6 +246,65 @@ def study_settings(
         kd=kd0 if kd is None else kd,
         source=source,
     )
+
+
+def _family_study_settings(summary, nmpc, label, dt, horizon, delay, kp, kd) -> ExportSettings:
+    """`study_settings` of a family study's summary (`ehopt.mpc.family_study`: ``family``,
+    ``params``, ``mpc_config``, ``measured.config``, ``measured.estimator``)."""
+    name = summary.get("family")
+    if name not in FAMILIES:
+        raise ValueError(f"family = {name!r}: one of {', '.join(FAMILIES)}")
+    family = FAMILIES[name]
+    study = str(summary["study"].get("name", ""))
+    if not study.startswith("mpc_compare"):
+        raise ValueError(f"study.name = {study!r}: expected an mpc_compare study")
+    key = "params"
+    try:
+        params = family.params_type(**summary["params"])
+        key = "mpc_config" if nmpc == "full-state" else "measured"
+        cfg = summary[key] if nmpc == "full-state" else summary[key]["config"]
+        same_dt = dt is None or dt == cfg["dt_s"]
+        ocp = OCPConfig(
+            dt=float(cfg["dt_s"]) if dt is None else dt,
+            horizon=int(cfg["horizon"]) if horizon is None else horizon,
+            integrator=cfg["integrator"],
+            substeps=int(cfg["substeps"]) if same_dt else None,
+            smoothing=Smoothing(**cfg["smoothing"]),
+            weights=Weights(**cfg["weights"]),
+            tail_time=float(cfg["tail_time_s"]),
+            tail_steps=int(cfg["tail_steps"]),
+            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
+            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
+            tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
+            terminal_scale=cfg.get("terminal_scale"),
+            bound_unit=float(cfg.get("bound_unit", 1.0)),
+        )
+        config = MPCConfig(
+            ocp=ocp,
+            qp_solver=str(cfg.get("qp_solver", "qpoases")),
+            qp_violation_tol=float(cfg.get("qp_violation_tol", 1e-6)),
+            fallback_kp=float(cfg["fallback_kp"]) if kp is None else kp,
+            fallback_kd=float(cfg["fallback_kd"]) if kd is None else kd,
+            delay_samples=int(cfg["delay_samples"]) if delay is None else delay,
+        )
+        estimator = None
+        if nmpc == "measured":
+            e = summary["measured"]["estimator"]
+            out = tuple(float(v) for v in e["output_sigma"])
+            estimator = EstimatorConfig(
+                position_sigma_rad=out[0],
+                output_sigma=out,
+                process_sigma=tuple(float(v) for v in e["process_sigma"]),
+                initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
+                leak_range=tuple(float(v) for v in e["leak_range"]),
+            )
+    except KeyError as err:
+        raise ValueError(f"summary.json has no {err.args[0]!r} ({key})") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"summary.json {key}: {err}") from None
+    what = "measured.config, measured.estimator" if nmpc == "measured" else "mpc_config"
+    source = f"the {nmpc_name(estimator)} NMPC of {label} (summary.json: {what})"
+    return ExportSettings(params, config, estimator, source)
 
 
 def config_from_study(

@@ -283,6 +283,9 @@ def header(
         "HORIZON_MS": f"{1e3 * ocp.dt * ocp.horizon:g}",
         "U_MAX": f"{getattr(params, family.saturation):g}",
         "DELAY": str(config.delay_samples),
+        "TERMINAL": "LQR terminal cost"
+        if ocp.terminal_scale is None
+        else f"terminal cost {ocp.terminal_scale:g} x the stage weight",
         "NX": str(nx),
         "NY": str(len(spec.sensors)),
         **_position_values(params, code),

@@ -41,6 +41,7 @@ class MPCDefaults:
     implementation : name of the loop in `ehopt.model.implementation` whose converters and
         noise the estimator assumes (at Ts, the compensated delay)
     estimator : ``(EstimatorConfig field, value)`` changes (its process noise per state)
+    qp_violation_tol : relative primal violation accepted from the QP (`MPCConfig`)
     fallback_kp, fallback_kd : the PD fallback's gains [1]
     study : the ``results/<study>`` folder of the family's ``mpc_compare`` study
     """
@@ -52,6 +53,7 @@ class MPCDefaults:
     weights: tuple[tuple[str, float], ...] = ()
     implementation: str = "DEPLOYABLE"
     estimator: tuple[tuple[str, Any], ...] = ()
+    qp_violation_tol: float = 1e-6
     fallback_kp: float = 3.0
     fallback_kd: float = 3.0
     study: str = "mpc_compare"

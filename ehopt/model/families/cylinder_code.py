@@ -89,22 +89,32 @@ _TEXT = (
     ("EXAMPLE_FINAL", "# final x %.6f m"),
 )
 
-# without a study: Ts 2 ms, N = 20 (40 ms, a third of the 50 mm step's time-optimal rise),
-# the position error weighted as a 1 mm error against 1 mrad's of the rotary servo's
-# (theta 2e6 / m^2), a terminal cost of 10 stage weights (the LQR cost-to-go of the
-# cylinder's fast hydraulic mode brakes too late), both no-overshoot leads 20 ms; the
-# deployable loop's converters with the pressure transducers
+# without a study: the settings of studies/mpc_compare_cylinder.toml (ehopt.mpc.family_study):
+# Ts 1 ms (the deployable loop's 1 kHz), N = 20 (20 ms, past the ~5 ms full-drive stop),
+# position weight 2e5 / m^2, inputs 1e-2 / V^2, terminal cost 10 stage weights (the LQR
+# cost-to-go at null is ill-conditioned), the rows and slack in mm, a 15 ms brake tail;
+# the tightening: leads 3 ms, the tail braking with m x1.3, Fc x0.7, Kh x0.7; the
+# deployable loop's converters with the pressure transducers; the PD fallback the
+# deployable design of results/tune_pd_cylinder (Kp 39.23, Kd 0.0760, rounded)
 DEFAULTS = MPCDefaults(
-    dt=2e-3,
+    dt=1e-3,
     horizon=20,
-    tightening=(("lead_time", 0.02), ("tail_lead_time", 0.02)),
-    ocp=(("terminal_scale", 10.0),),
-    weights=(("theta", 2e6),),
+    tightening=(
+        ("lead_time", 0.003),
+        ("tail_lead_time", 0.003),
+        ("tail_model", (("m", 1.3), ("Fc", 0.7), ("Kh", 0.7))),
+    ),
+    ocp=(("terminal_scale", 10.0), ("bound_unit", 1e-3), ("tail_time", 0.015), ("tail_steps", 10)),
+    weights=(("theta", 2e5), ("omega", 1.0), ("u", 1e-2), ("du", 1e-2), ("rho", 1e3)),
     implementation="CYLINDER_DEPLOYABLE",
     estimator=(
-        ("process_sigma", (1e-5, 2e-3, 0.05, 0.05, 0.02, 0.05)),
-        ("initial_sigma", (1e-3, 0.01, 0.5, 0.5, 0.1, 0.5)),
+        ("process_sigma", (1e-5, 5e-3, 0.05, 0.05, 0.02, 1e-3)),
+        ("initial_sigma", (1e-3, 0.01, 0.5, 0.5, 0.05, 0.05)),
+        ("leak_range", (0.01, 1.99)),
     ),
+    qp_violation_tol=1e-4,
+    fallback_kp=39.23,
+    fallback_kd=0.0760,
     study="mpc_compare_cylinder",
 )
 
