@@ -8,7 +8,9 @@ Topics (each merged into the JSON file under its own key, others kept):
 - ``robustness``: closed-loop simulations per second of the batched Monte
   Carlo (`ehopt.sim.bench.benchmark_sweep`);
 - ``mpc``: NMPC solve time per sample, Python RTI and the compiled C step, against
-  do-mpc (`ehopt.mpc.bench`);
+  do-mpc (`ehopt.mpc.bench`); beside the rotary servo's, the cylinder's compiled
+  measured-output step (``mpc.measured_cylinder``: the settings of
+  ``results/mpc_compare_cylinder`` when it is there, else the cylinder's defaults);
 - ``tune``: the tuning NLP against Nelder-Mead (`ehopt.tuning.bench`);
 - ``families``: a 1 s exact step of each servo family, rotary and cylinder
   (`ehopt.sim.bench_families`).
@@ -64,7 +66,47 @@ def _mpc(quick: bool) -> tuple[dict, str]:
 
     # the compiled C step beside the Python RTI (skipped, and said so, without gcc/make)
     block = benchmark_mpc(quick=quick, compiled_builder=compiled_rti_builder)
-    return block, f"mpc: {block['verdict']}"
+    block["measured_cylinder"] = cyl = _cylinder(quick)
+    line = f"mpc: {block['verdict']}"
+    if "c" in cyl:
+        c, g = cyl["c"], cyl["goal"]
+        line += (
+            f"\ncylinder measured-output C step (N = {cyl['horizon']}, Ts = "
+            f"{1e3 * cyl['dt_s']:g} ms): wall p50 {c['p50_ms']:.3g} ms, p99 {c['p99_ms']:.3g} ms; "
+            f"CPU p50 {c['cpu']['p50_ms']:.3g} ms ({'met' if g['p50_met_cpu'] else 'NOT met'}), "
+            f"p99 {c['cpu']['p99_ms']:.3g} ms ({'met' if g['p99_met_cpu'] else 'NOT met'}); "
+            f"repeats CPU p99 {', '.join(f'{v:.3g}' for v in c['repeats']['cpu_p99_ms'])} ms "
+            f"over {c['samples']} samples"
+        )
+    return block, line
+
+
+def _cylinder(quick: bool) -> dict:
+    """The cylinder's C ehopt_mpc_step_measured at its study's N and Ts (or its defaults)."""
+    import json
+
+    from ehopt.export.mpc_runtime import compiled_rti_builder
+    from ehopt.export.mpc_settings import default_settings, study_settings
+    from ehopt.model.implementation import CYLINDER_DEPLOYABLE
+    from ehopt.model.params import load_preset
+    from ehopt.mpc.bench import benchmark_measured_family
+
+    folder = DEFAULT_OUT.parent / "mpc_compare_cylinder"
+    if (folder / "summary.json").is_file():
+        summary = json.loads((folder / "summary.json").read_text())
+        settings = study_settings(summary, "measured", label="results/mpc_compare_cylinder")
+        steps = summary.get("steps", {"extend_50mm": 0.05, "retract_50mm": -0.05})
+    else:
+        settings = default_settings(load_preset("cylinder"), "measured")
+        steps = {"extend_50mm": 0.05, "retract_50mm": -0.05}
+    return benchmark_measured_family(
+        settings,
+        CYLINDER_DEPLOYABLE,
+        steps,
+        compiled_rti_builder,
+        t_final=0.1 if quick else 0.3,
+        repeats=1 if quick else 2,
+    )
 
 
 def _tune(quick: bool) -> tuple[dict, str]:

@@ -249,7 +249,7 @@ def test_measured_step_matches_the_python_estimator_and_rti_under_mismatch(tmp_p
         (["--set", "Le=-1"], "Le"),
         (["--study", "no/such/folder"], "no summary.json"),
         (["--study", "results/mpc_compare", "--set", "Tc=0"], "drop --preset/--set"),
-        (["--study", "results/mpc_compare", "--preset", "paper"], "drop --preset/--set"),
+        (["--study", "results/mpc_compare", "--preset", "cylinder"], "--preset cylinder"),
         (["--study", "results/mpc_compare", "--no-study"], "not allowed with argument"),
         (["--nmpc", "observer"], "--nmpc"),
     ],

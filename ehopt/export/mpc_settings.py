@@ -203,7 +203,7 @@ def default_settings(
         kp=d.fallback_kp if kp is None else kp,
         kd=d.fallback_kd if kd is None else kd,
         source=f"ehopt's default configuration ({what}; no study)",
-        qp={"qp_violation_tol": d.qp_violation_tol},
+        qp={"qp_violation_tol": d.qp_violation_tol, "qp_solver": d.qp_solver},
     )
 
 

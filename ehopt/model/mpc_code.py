@@ -42,6 +42,7 @@ class MPCDefaults:
         noise the estimator assumes (at Ts, the compensated delay)
     estimator : ``(EstimatorConfig field, value)`` changes (its process noise per state)
     qp_violation_tol : relative primal violation accepted from the QP (`MPCConfig`)
+    qp_solver : the Python twin's dense QP solver (`MPCConfig`; the C step has its own)
     fallback_kp, fallback_kd : the PD fallback's gains [1]
     study : the ``results/<study>`` folder of the family's ``mpc_compare`` study
     """
@@ -54,6 +55,7 @@ class MPCDefaults:
     implementation: str = "DEPLOYABLE"
     estimator: tuple[tuple[str, Any], ...] = ()
     qp_violation_tol: float = 1e-6
+    qp_solver: str = "qpoases"
     fallback_kp: float = 3.0
     fallback_kd: float = 3.0
     study: str = "mpc_compare"

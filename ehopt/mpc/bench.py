@@ -21,6 +21,11 @@ N = 20, wall clock (``time.perf_counter`` around the controller call):
   configuration and beside the Python EKF + RTI, the same closed loop repeated
   (p50 and p99 of each repeat: the spread), against the same goals (C: p50 <=
   0.3 ms, p99 <= 0.5 ms; Python: p99 <= Ts = 2 ms).
+- ``measured_cylinder`` (`benchmark_measured_family`, given settings): the
+  cylinder's ``ehopt_mpc_step_measured`` (EKF on x, p_A, p_B + RTI) at its study's
+  horizon and sample time, extend and retract steps on the exact plant with the
+  deployable loop's converters and noise, repeated; the same goals (C: p50 <= 0.3 ms,
+  p99 <= 0.5 ms over >= 1000 samples), beside the rotary servo's ``measured``.
 - ``same_problem_as_do_mpc``: a problem do-mpc can state (no terminal set:
   do-mpc has no terminal nonlinear constraints), i.e. the same model (smooth
   servo, scaled states), horizon, sample time, input bounds, cost (stage,
@@ -267,6 +272,56 @@ def _measured(params, jit: bool, builder, t_final: float, repeats: int) -> dict:
         "p50_met": out["c"]["p50_ms"] <= GOAL_C["p50_ms"],
         "p99_met": out["c"]["p99_ms"] <= GOAL_C["p99_ms"],
         "python_p99_within_ts_cpu": out["python"]["p99_within_sample_time_cpu"],
+    }
+    return out
+
+
+def benchmark_measured_family(
+    settings, implementation, steps: dict, builder, *, t_final: float, repeats: int
+) -> dict:
+    """The C ``ehopt_mpc_step_measured`` of a family's measured-output NMPC, timed.
+
+    ``settings``: an export's settings (``params``, ``config``, ``estimator``, ``source``;
+    `ehopt.export.mpc_settings.ExportSettings`), ``implementation`` the loop whose
+    sensors it reads (at the NMPC's Ts, one sample of delay), ``steps`` ``{name:
+    amplitude}`` [position unit, relative], each run ``repeats`` times for ``t_final`` [s].
+    Returns the timing block (wall and CPU percentiles, each repeat's p50/p99, the goal).
+    """
+    params, cfg = settings.params, settings.config
+    family = type(params).family
+    out: dict = {
+        "family": family.name,
+        "settings": settings.source,
+        "horizon": cfg.ocp.horizon,
+        "dt_s": cfg.ocp.dt,
+        "delay_samples": cfg.delay_samples,
+    }
+    make, impl = builder(params, cfg, settings.estimator)
+    if make is None:
+        return {**out, "skipped": impl}
+    imp = rig_implementation(implementation, cfg.ocp.dt, cfg.delay_samples)
+    runs, per_step = [], {}
+    for name, amp in steps.items():
+        ref = references.step(amp)
+        c = make(ref, measured=True)
+        mine = [run_measured(c, params, ref, t_final, imp, draw=i) for i in range(repeats)]
+        per_step[name] = {
+            "overshoot_pct": mine[-1].metrics["step"]["overshoot_pct"],
+            "fallbacks": sum(r.fallbacks for r in mine),
+        }
+        runs += mine
+    stats = _repeat_stats(runs)
+    del stats["overshoot_pct"], stats["rise_time_s"]
+    out["c"] = {"implementation": impl + ", ehopt_mpc_step_measured", **stats, "steps": per_step}
+    c_cpu = stats["cpu"]
+    out["goal"] = {
+        **GOAL_C,
+        "samples": stats["samples"],
+        "samples_met": stats["samples"] >= GOAL_C["min_samples"],
+        "p50_met_cpu": c_cpu["p50_ms"] <= GOAL_C["p50_ms"],
+        "p99_met_cpu": c_cpu["p99_ms"] <= GOAL_C["p99_ms"],
+        "p50_met": stats["p50_ms"] <= GOAL_C["p50_ms"],
+        "p99_met": stats["p99_ms"] <= GOAL_C["p99_ms"],
     }
     return out
 

@@ -113,6 +113,7 @@ DEFAULTS = MPCDefaults(
         ("leak_range", (0.01, 1.99)),
     ),
     qp_violation_tol=1e-4,
+    qp_solver="daqp",
     fallback_kp=39.23,
     fallback_kd=0.0760,
     study="mpc_compare_cylinder",

@@ -1,0 +1,185 @@
+"""The cylinder's NMPC as C: its folder, its measurement vector, its step against the Python twin.
+
+One C build for the module (`build_cached`, the cylinder's default export settings,
+which are those of ``studies/mpc_compare_cylinder.toml``): the measured-output NMPC on
+``y = {x [m], p_A [Pa], p_B [Pa]}``, run through ctypes in closed loop on the exact
+sampled plant (stick/slip friction, hard saturation) with the deployable loop's
+converters and noise, one sample of delay, beside `MeasuredNMPC` (the same EKF and
+RTI in Python, DAQP for its QP).
+
+Tolerances. The C step and the Python RTI build the same QP with the same generated
+functions; where it is well conditioned both active-set solvers stop at its unique
+minimiser and the commands agree to rounding (measured: ~1e-14 V over the retraction's
+first 150 samples, the estimates to ~1e-13 scaled); 1e-6 V leaves room for the growth
+of those differences through the plant's stick/slip events (as tests/test_export_mpc.py).
+After 150 samples the piston creeps onto its target at ~mm/s, where the QP's condition
+grows, the two solvers accept points within the study's 1e-4 relative violation
+tolerance and the commands part by up to ~0.2 V: there the test compares the outcome
+(overshoot and final position). On the extension the first samples at full drive pass
+states where the condensed QP's Hessian has a condition number ~1e15 (the smooth
+prediction model's chamber pressures run away over one ROS2 step there), so the two
+solvers return different points from the first switching sample on; there too the
+test compares the outcome, not the samples.
+"""
+
+import ctypes
+import dataclasses
+import re
+import subprocess
+
+import numpy as np
+import pytest
+
+from ehopt.cli import main
+from ehopt.export.mpc import c_compiler
+from ehopt.export.mpc_runtime import CompiledNMPC, build_cached, layout
+from ehopt.export.mpc_settings import default_settings
+from ehopt.model import references as refs
+from ehopt.model.implementation import CYLINDER_DEPLOYABLE
+from ehopt.model.params import load_preset
+from ehopt.mpc.controller import run_closed_loop
+from ehopt.mpc.measured import MeasuredNMPC, rig_implementation, rig_sensor
+from ehopt.sim.plant import SampledPlant
+
+CYL = load_preset("cylinder")
+U_TOL_V = 1e-6
+T_FINAL = 0.3
+needs_cc = pytest.mark.skipif(c_compiler() is None, reason="no gcc/make: cannot build the C folder")
+
+
+@pytest.fixture(scope="module")
+def settings():
+    s = default_settings(CYL, "measured")
+    return dataclasses.replace(s, config=dataclasses.replace(s.config, on_deadline="count"))
+
+
+@pytest.fixture(scope="module")
+def library(settings, tmp_path_factory):
+    """The measured-output NMPC of the cylinder, built once (make, timers compiled in)."""
+    if c_compiler() is None:
+        pytest.skip("no gcc/make: cannot build the C folder")
+    root = tmp_path_factory.mktemp("cmpc")
+    return build_cached(CYL, settings.config, root, settings.estimator)
+
+
+def _loop(ctrl, amplitude: float, draw: int = 2):
+    dt = ctrl.dt
+    imp = rig_implementation(CYLINDER_DEPLOYABLE, dt, 1)
+    n = int(round(T_FINAL / dt)) + 1
+    sensor = rig_sensor(imp, CYL, n, draw=draw)
+    plant = SampledPlant(CYL, dt)
+    return run_closed_loop(
+        ctrl, plant, refs.step(amplitude), T_FINAL, delay_samples=1, sensor=sensor
+    )
+
+
+def _pair(library, settings, amplitude):
+    ref = refs.step(amplitude)
+    c = CompiledNMPC(library, ref, measured=True, **layout(CYL))
+    py = MeasuredNMPC(CYL, ref, dataclasses.replace(settings.config, jit=False), settings.estimator)
+    return c, py, _loop(c, amplitude), _loop(py, amplitude)
+
+
+def test_export_names_the_cylinder_s_measurement_vector(tmp_path):
+    """``ehopt export mpc --preset cylinder``: y[3] = {x, p_A, p_B} with units, the outputs
+    function, the family's words; no rotary word in the header."""
+    out = tmp_path / "c"
+    assert main(["export", "mpc", "--preset", "cylinder", "--out", str(out), "--no-build"]) == 0
+    header = (out / "ehopt_mpc.h").read_text()
+    assert (
+        "int  ehopt_mpc_step_measured(const double y[3], const double *ref, double *u);" in header
+    )
+    assert "int  ehopt_mpc_outputs(void);" in header
+    assert "int  ehopt_mpc_step(const double x[5], const double *ref, double *u);" in header
+    flat = " ".join(header.replace("\n *", " ").split())
+    for words in (
+        "y[3] = piston position x [m], cap-side pressure p_A [Pa], rod-side pressure p_B [Pa]",
+        "1 sample(s) of computation delay compensated (Ts = 1 ms)",
+        "NMPC: measured-output",
+        "References in [m], absolute piston positions",
+    ):
+        assert words in flat, words
+    for rotary in ("theta", "load angle", "motor speed", "gear", "Le (1 + d)"):
+        assert rotary not in header, rotary
+    config = (out / "ehopt_mpc_config.h").read_text()
+    assert "EHOPT_MPC_GEAR" not in config and "[V/m]" in config
+    assert "#define EHOPT_MPC_TS 0.001" in config
+    driver = (out / "ehopt_mpc.c").read_text()
+    assert "int ehopt_mpc_outputs(void) { return 3; }" in driver
+    assert not re.search(r"@[A-Z_0-9]+@", driver + header + (out / "example.c").read_text())
+
+
+@needs_cc
+def test_folder_builds_c99_with_libm_only_and_static_memory(library):
+    folder = library.parent
+    own = {p.name for p in folder.glob("*.h")}
+    for src in folder.glob("*.[ch]"):
+        text = src.read_text()
+        for header in re.findall(r'#include\s+[<"]([^>"]+)[>"]', text):
+            assert header in own | {"math.h", "string.h", "stdio.h", "time.h"}, (src, header)
+        assert not re.search(r"\b(malloc|calloc|realloc|free)\s*\(", text), src
+    deps = subprocess.run(["ldd", str(library)], capture_output=True, text=True).stdout
+    assert "libm" in deps and "libstdc++" not in deps
+    run = subprocess.run([str(folder / "example")], capture_output=True, text=True, check=True)
+    assert run.stdout.splitlines()[-1].startswith("# final x ")
+    lib = ctypes.CDLL(str(library))
+    assert lib.ehopt_mpc_outputs() == 3 and lib.ehopt_mpc_horizon() == 20
+
+
+@needs_cc
+def test_retraction_matches_the_python_twin_sample_by_sample(library, settings):
+    c, py, res_c, res_py = _pair(library, settings, -0.05)
+    assert (c.N, c.dt, c.delay, c.n_outputs) == (20, 1e-3, 1, 3)
+    k = 150  # the piston's approach at speed (see the module docstring)
+    np.testing.assert_allclose(res_c.u[:k], res_py.u[:k], rtol=0, atol=U_TOL_V)
+    xi_c, xi_py = np.array(c.estimates), np.array(py.estimates)
+    scale = np.r_[CYL.family.state_scale, 1.0]
+    np.testing.assert_allclose(xi_c[:k] / scale, xi_py[:k], rtol=0, atol=1e-9)
+    for res in (res_c, res_py):
+        assert res.metrics["step"]["overshoot_pct"] <= 0.1 and res.metrics["step"]["rose"]
+    # the outcome: both settle on the same position (0.5 % of the step)
+    assert abs(res_c.x[-1, 0] - res_py.x[-1, 0]) <= 0.005 * 0.05
+    assert np.max(np.abs(res_c.u)) <= CYL.u_max
+
+
+@needs_cc
+def test_extension_holds_the_bound_like_the_python_twin(library, settings):
+    _, _, res_c, res_py = _pair(library, settings, 0.05)
+    for res in (res_c, res_py):
+        step = res.metrics["step"]
+        assert step["overshoot_pct"] <= 0.1 and step["rose"], step
+    # both end within 1 % of the step of the reference, within 1 % of each other
+    target = CYL.x0 + 0.05
+    assert abs(res_c.x[-1, 0] - target) <= 0.01 * 0.05
+    assert abs(res_c.x[-1, 0] - res_py.x[-1, 0]) <= 0.01 * 0.05
+
+
+@needs_cc
+def test_bad_measurements_are_refused(library):
+    c = CompiledNMPC(library, refs.step(0.05), measured=True, **layout(CYL))
+    dp = ctypes.POINTER(ctypes.c_double)
+    u = ctypes.c_double()
+    r = np.full(21, CYL.x0)
+    for bad in ([np.nan, 2e6, 2e6], [0.15, np.inf, 2e6], [0.15, 2e6, np.nan]):
+        y = np.array(bad)
+        rc = c.lib.ehopt_mpc_step_measured(
+            y.ctypes.data_as(dp), r.ctypes.data_as(dp), ctypes.byref(u)
+        )
+        assert rc == -3, bad
+    with pytest.raises(ValueError, match="reads 3 values"):
+        c.step(0.0, np.zeros(2))
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--preset", "cylinder", "--study", "results/mpc_compare"], "--preset cylinder"),
+        (["--preset", "nosuch"], "--preset nosuch"),
+        (["--preset", "cylinder", "--set", "Fc=-1"], "Fc"),
+    ],
+)
+def test_bad_cylinder_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, match):
+    out = tmp_path / "c"
+    assert main(["export", "mpc", "--out", str(out), "--no-build", *extra]) == 2
+    assert match in capsys.readouterr().err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
