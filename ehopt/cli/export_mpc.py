@@ -53,7 +53,12 @@ DESCRIPTION = (
     "the --preset/--set parameters. CasADi-generated model step, reference preview, "
     "linearisation and condensing (and filter), a dense active-set QP solver and a driver, "
     "C99, static memory, libm only. 'make' in the folder builds libehopt_mpc.so and an "
-    "example program; the export builds it once to check."
+    "example program; the export builds it once to check. Another servo family (--preset "
+    "cylinder, or --study of its mpc_compare study with or without --preset naming the "
+    "family): the same folder for that family, ehopt_mpc_step_measured reading its sensors "
+    "(the cylinder's y[3] = piston position x [m], chamber pressures p_A, p_B [Pa]; "
+    "ehopt_mpc_outputs() returns the length), references as absolute positions; without "
+    "a study the family's own default settings."
 )
 EPILOG = (
     "Interface and units: ehopt_mpc.h in the folder (it states the NMPC, the delay, the "

@@ -132,6 +132,29 @@ def _start_lines(params: ParamSet, family: Family, spec: MPCSpec, code: MPCCode)
     return "\n".join(lines)
 
 
+def _restart_lines(params: ParamSet, family: Family, spec: MPCSpec, code: MPCCode) -> str:
+    """With `MPCCode.filter_restart`: C lines after the correction that restart a diverged
+    filter (a non-finite estimate) from this measurement, as `MeasuredNMPC` does."""
+    if not code.filter_restart:
+        return ""
+    start = _start_lines(params, family, spec, code)
+    return (
+        "    int finite = 1;\n"
+        "    for (int i = 0; i < NXI; ++i)\n"
+        "        finite = finite && isfinite(xi[i]);\n"
+        "    if (!finite) { /* a diverged filter restarts from this measurement */\n"
+        "        memset(xi, 0, sizeof xi);\n"
+        "        memset(Pxi, 0, sizeof Pxi);\n"
+        f"{start}\n"
+        "        for (int i = 0; i < NXI; ++i)\n"
+        "            Pxi[i * (NXI + 1)] = ekf_p0[i];\n"
+        "        memcpy(xi_in, xi, sizeof xi);\n"
+        "        memcpy(P_in, Pxi, sizeof Pxi);\n"
+        "        ehopt_mpc_ekf_correct(cg_arg, cg_res, cg_iw, cg_w, 0);\n"
+        "    }\n"
+    )
+
+
 def render_template(
     name: str, params: ParamSet, config: MPCConfig, estimator: EstimatorConfig | None
 ) -> str:
@@ -151,6 +174,7 @@ def render_template(
         "C_POSITION_OF_ZMEAS": code.to_load.format(f"zmeas[{ip}] * scale[{ip}]"),
         "C_Y_NONFINITE": " || ".join(f"!isfinite(y[{j}])" for j in range(ny)),
         "C_EKF_START": _start_lines(params, family, spec, code),
+        "C_EKF_RESTART": _restart_lines(params, family, spec, code),
         "EXAMPLE_X0": "{" + ", ".join(_num(v) for v in x0) + "}",
         "EXAMPLE_REF": _num(origin + code.example_step),
         "EXAMPLE_Y": "{"

@@ -173,6 +173,9 @@ class MPCCode:
     example_words : the example's step in words (README)
     clip_doc : the config header's comment on the clip range of ``1 + d``
     readme_servo, readme_y : the README's servo and its measurement vector in words
+    filter_restart : the C step restarts a diverged filter (a non-finite estimate) from
+        the measurement, as `ehopt.mpc.measured.MeasuredNMPC` does (False: the rotary
+        servo's C step, as its exports have been generated, has no such branch)
     defaults : the export's settings without a study (`MPCDefaults`)
     """
 
@@ -217,6 +220,7 @@ class MPCCode:
     clip_doc: str = "leakage factor 1 + d used by the NMPC"
     readme_servo: str = "the electro-hydraulic servo"
     readme_y: str = "load angle [rad] and motor speed [rad/s]"
+    filter_restart: bool = False
     defaults: MPCDefaults = field(default_factory=MPCDefaults)
 
     def __post_init__(self) -> None:

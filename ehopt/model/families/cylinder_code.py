@@ -155,5 +155,6 @@ CYLINDER_CODE = MPCCode(
     clip_doc="factor 1 + d clipped as the Python estimator clips it (F_ext + 1 kN d)",
     readme_servo="the valve-controlled differential cylinder",
     readme_y="piston position x [m], cap-side and rod-side pressures p_A, p_B [Pa] (absolute)",
+    filter_restart=True,
     defaults=DEFAULTS,
 )
