@@ -69,6 +69,7 @@ UNIT_SECONDS = {
     "test_fresh_clone.py": 192,
     "test_design_browser.py": 140,
     "test_identify.py::test_identify_study_quick": 110,
+    "test_export_mpc_cylinder.py": 80,  # one C build (module fixture) and four closed loops
     "test_mpc.py::test_mpc_compare_study_quick": 47,
     "test_export_mpc_default.py": 45,
     "test_benchmark.py": 44,

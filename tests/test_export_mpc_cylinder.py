@@ -54,12 +54,12 @@ def settings():
 
 
 @pytest.fixture(scope="module")
-def library(settings, tmp_path_factory):
+def library(settings):
     """The measured-output NMPC of the cylinder, built once (make, timers compiled in)."""
     if c_compiler() is None:
         pytest.skip("no gcc/make: cannot build the C folder")
-    root = tmp_path_factory.mktemp("cmpc")
-    return build_cached(CYL, settings.config, root, settings.estimator)
+    # the per-user cache (by source digest): the benchmark's cylinder timing builds the same
+    return build_cached(CYL, settings.config, None, settings.estimator)
 
 
 def _loop(ctrl, amplitude: float, draw: int = 2):
