@@ -26,6 +26,7 @@ import ctypes
 import dataclasses
 import re
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,3 +184,22 @@ def test_bad_cylinder_input_exits_2_and_writes_nothing(tmp_path, capsys, extra, 
     assert main(["export", "mpc", "--out", str(out), "--no-build", *extra]) == 2
     assert match in capsys.readouterr().err
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+STUDY = Path(__file__).resolve().parents[1] / "results" / "mpc_compare_cylinder"
+
+
+@pytest.mark.committed
+@pytest.mark.skipif(not (STUDY / "summary.json").is_file(), reason="no committed cylinder study")
+def test_study_export_is_the_tested_nmpc(tmp_path):
+    """``--preset cylinder --study results/mpc_compare_cylinder``: the study's measured-output
+    NMPC, whose generated functions are those of the defaults this module builds and runs
+    (the defaults are the study file's settings; the fallback gains differ in rounding)."""
+    out, ref = tmp_path / "study", tmp_path / "defaults"
+    args = ["export", "mpc", "--preset", "cylinder", "--no-build", "--out"]
+    assert main([*args, str(out), "--study", str(STUDY)]) == 0
+    assert main([*args, str(ref)]) == 0
+    for name in ("ehopt_mpc_gen.c", "ehopt_mpc.c", "ehopt_qp_config.h"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes(), name
+    header = (out / "ehopt_mpc.h").read_text()
+    assert "Settings: the measured-output NMPC of" in header and "mpc_compare_cylinder" in header
