@@ -203,3 +203,15 @@ def test_study_export_is_the_tested_nmpc(tmp_path):
         assert (out / name).read_bytes() == (ref / name).read_bytes(), name
     header = (out / "ehopt_mpc.h").read_text()
     assert "Settings: the measured-output NMPC of" in header and "mpc_compare_cylinder" in header
+
+
+def test_a_family_s_words_must_be_complete():
+    from ehopt.model.mpc_code import ROTARY_TEXT, MPCCode
+
+    with pytest.raises(ValueError, match="MPCCode.text: needs each of .*missing: SERVO"):
+        MPCCode(text=tuple(p for p in ROTARY_TEXT if p[0] != "SERVO"))
+    with pytest.raises(ValueError, match="MPCCode.to_load"):
+        MPCCode(to_load="x")
+    with pytest.raises(ValueError, match="MPCCode.fallback"):
+        MPCCode(fallback=("    const double v = 0.0;",))
+    assert len(CYL.family.mpc.code.sensors) == len(CYL.family.mpc.sensors) == 3
