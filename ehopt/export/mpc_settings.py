@@ -20,6 +20,11 @@ iteration of `ehopt.mpc.controller.NMPC` on the same model:
 `study_settings` reads them from a study's ``summary.json`` (`config_from_study`,
 `measured_from_study`), `default_settings` forms them from model parameters;
 both take the same overrides and raise ValueError naming the key or field.
+
+Any servo family with an NMPC (`ehopt.model.family.MPCSpec`): a summary's
+parameters name its family (`study_family`), and the defaults without a study are
+the family's `ehopt.model.mpc_code.MPCDefaults` (the rotary servo's: 2 ms, N = 20,
+`ROBUST`, the deployable loop's sensors; the cylinder's: its own).
 """
 
 from __future__ import annotations
@@ -27,8 +32,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import Params, load_preset
+from ehopt.model import implementation as implementations
+from ehopt.model.family import Family
+from ehopt.model.mpc_code import MPCDefaults
+from ehopt.model.paramset import ParamSet as Params
+from ehopt.model.presets import FAMILIES, family_of
 from ehopt.model.servo import Smoothing
 from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import MPCConfig
@@ -45,12 +53,12 @@ __all__ = [
     "default_settings",
     "measured_from_study",
     "nmpc_name",
+    "study_family",
     "study_settings",
 ]
 
 NMPC_KINDS = ("measured", "full-state")
 DEFAULT_DELAY_SAMPLES = {"measured": 1, "full-state": 0}
-DEFAULT_DT, DEFAULT_HORIZON, DEFAULT_GAIN = 2e-3, 20, 3.0
 
 
 @dataclass(frozen=True)
@@ -83,9 +91,39 @@ def nmpc_name(estimator: EstimatorConfig | None) -> str:
     return "full-state" if estimator is None else "measured-output"
 
 
-def default_estimator(config: MPCConfig) -> EstimatorConfig:
-    """The EKF of the defaults: the deployable loop's sensors (noise, converters) at Ts."""
-    return estimator_config(rig_implementation(DEPLOYABLE, config.ocp.dt, config.delay_samples))
+def _defaults(params: Params | None) -> MPCDefaults:
+    if params is None:
+        return MPCDefaults()
+    family = family_of(params)
+    if family.mpc is None:
+        raise ValueError(f"the {family.name} family declares no MPCSpec (Family.mpc): no NMPC")
+    return family.mpc.code.defaults
+
+
+def default_estimator(config: MPCConfig, params: Params | None = None) -> EstimatorConfig:
+    """The EKF of the defaults: the family's deployable loop's sensors (noise, converters)
+    at Ts (`MPCDefaults.implementation`, ``estimator``); ``params`` None: the rotary servo's."""
+    d = _defaults(params)
+    imp = getattr(implementations, d.implementation, None)
+    if not isinstance(imp, implementations.Implementation):
+        raise ValueError(
+            f"MPCDefaults.implementation = {d.implementation!r}: no such loop in "
+            "ehopt.model.implementation"
+        )
+    rig = rig_implementation(imp, config.ocp.dt, config.delay_samples)
+    return estimator_config(rig, params, **dict(d.estimator))
+
+
+def study_family(summary: dict) -> Family:
+    """The servo family of a saved summary: the one whose parameter table its ``params``
+    fill (ValueError naming ``params`` otherwise)."""
+    values = summary.get("params")
+    if isinstance(values, dict):
+        for family in FAMILIES.values():
+            if set(values) == set(family.params_type.names()):
+                return family
+    names = "; ".join(f"{f.name}: {', '.join(f.params_type.names())}" for f in FAMILIES.values())
+    raise ValueError(f"params: expected every parameter of one servo family ({names})")
 
 
 def _check_kind(nmpc: str) -> None:
@@ -104,12 +142,13 @@ def _finish(
     kp: float,
     kd: float,
     source: str,
+    qp: dict | None = None,
 ) -> ExportSettings:
     if nmpc == "measured":
         ocp = dataclasses.replace(ocp, **tightening)
-    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay)
+    config = MPCConfig(ocp=ocp, fallback_kp=kp, fallback_kd=kd, delay_samples=delay, **(qp or {}))
     if nmpc == "measured" and estimator is None:
-        estimator = default_estimator(config)
+        estimator = default_estimator(config, params)
     return ExportSettings(params, config, estimator if nmpc == "measured" else None, source)
 
 
@@ -125,18 +164,32 @@ def default_settings(
 ) -> ExportSettings:
     """The NMPC ``nmpc`` of the default configuration for ``params``.
 
-    Ts ``dt`` [s] (default 2 ms), ``horizon`` [intervals] (default 20), the compensated
-    delay [samples] (default `DEFAULT_DELAY_SAMPLES`), the PD fallback's ``kp``, ``kd``
-    [1] (default 3); the measured-output NMPC adds `ROBUST` and `default_estimator`.
-    Raises ValueError naming the field (e.g. a delay not below the horizon).
+    The family's `MPCDefaults` (rotary: Ts ``dt`` 2 ms, ``horizon`` 20 intervals, the PD
+    fallback's ``kp``, ``kd`` 3, the tightening `ROBUST`), the compensated delay
+    [samples] (default `DEFAULT_DELAY_SAMPLES`); the measured-output NMPC adds its
+    tightening and `default_estimator`. Raises ValueError naming the field (e.g. a delay
+    not below the horizon).
     """
     _check_kind(nmpc)
-    ocp = OCPConfig(
-        dt=DEFAULT_DT if dt is None else dt,
-        horizon=DEFAULT_HORIZON if horizon is None else horizon,
-    )
+    d = _defaults(params)
+    try:
+        ocp = OCPConfig(
+            dt=d.dt if dt is None else dt,
+            horizon=d.horizon if horizon is None else horizon,
+            smoothing=family_of(params).default_smoothing,
+            **({"weights": Weights(**dict(d.weights))} if d.weights else {}),
+            **dict(d.ocp),
+        )
+    except TypeError as err:
+        raise ValueError(f"MPCDefaults.ocp/weights: {err}") from None
+    rotary = d.tightening is None
     what = (
-        "tightened bound ehopt.mpc.measured_study.ROBUST, the deployable loop's sensors"
+        (
+            "tightened bound ehopt.mpc.measured_study.ROBUST, the deployable loop's sensors"
+            if rotary
+            else f"the {family_of(params).name} family's tightened bound (MPCDefaults), "
+            f"the sensors of {d.implementation}"
+        )
         if nmpc == "measured"
         else "nominal bound"
     )
@@ -144,12 +197,13 @@ def default_settings(
         params,
         ocp,
         nmpc,
-        tightening=ROBUST,
+        tightening=ROBUST if rotary else dict(d.tightening),
         estimator=None,
         delay=DEFAULT_DELAY_SAMPLES[nmpc] if delay_samples is None else delay_samples,
-        kp=DEFAULT_GAIN if kp is None else kp,
-        kd=DEFAULT_GAIN if kd is None else kd,
+        kp=d.fallback_kp if kp is None else kp,
+        kd=d.fallback_kd if kd is None else kd,
         source=f"ehopt's default configuration ({what}; no study)",
+        qp={"qp_violation_tol": d.qp_violation_tol, "qp_solver": d.qp_solver},
     )
 
 
@@ -172,6 +226,8 @@ def study_settings(
     ValueError naming the summary key.
     """
     _check_kind(nmpc)
+    if isinstance(summary.get("study"), dict):  # a family study (ehopt.mpc.family_study)
+        return _family_study_settings(summary, nmpc, label, dt, horizon, delay_samples, kp, kd)
     params, ocp, kp0, kd0 = config_from_study(summary, dt=dt, horizon=horizon)
     tightening, estimator, delay = {}, None, DEFAULT_DELAY_SAMPLES[nmpc]
     if nmpc == "measured":
@@ -192,6 +248,65 @@ def study_settings(
     )
 
 
+def _family_study_settings(summary, nmpc, label, dt, horizon, delay, kp, kd) -> ExportSettings:
+    """`study_settings` of a family study's summary (`ehopt.mpc.family_study`: ``family``,
+    ``params``, ``mpc_config``, ``measured.config``, ``measured.estimator``)."""
+    name = summary.get("family")
+    if name not in FAMILIES:
+        raise ValueError(f"family = {name!r}: one of {', '.join(FAMILIES)}")
+    family = FAMILIES[name]
+    study = str(summary["study"].get("name", ""))
+    if not study.startswith("mpc_compare"):
+        raise ValueError(f"study.name = {study!r}: expected an mpc_compare study")
+    key = "params"
+    try:
+        params = family.params_type(**summary["params"])
+        key = "mpc_config" if nmpc == "full-state" else "measured"
+        cfg = summary[key] if nmpc == "full-state" else summary[key]["config"]
+        same_dt = dt is None or dt == cfg["dt_s"]
+        ocp = OCPConfig(
+            dt=float(cfg["dt_s"]) if dt is None else dt,
+            horizon=int(cfg["horizon"]) if horizon is None else horizon,
+            integrator=cfg["integrator"],
+            substeps=int(cfg["substeps"]) if same_dt else None,
+            smoothing=Smoothing(**cfg["smoothing"]),
+            weights=Weights(**cfg["weights"]),
+            tail_time=float(cfg["tail_time_s"]),
+            tail_steps=int(cfg["tail_steps"]),
+            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
+            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
+            tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
+            terminal_scale=cfg.get("terminal_scale"),
+            bound_unit=float(cfg.get("bound_unit", 1.0)),
+        )
+        config = MPCConfig(
+            ocp=ocp,
+            qp_solver=str(cfg.get("qp_solver", "qpoases")),
+            qp_violation_tol=float(cfg.get("qp_violation_tol", 1e-6)),
+            fallback_kp=float(cfg["fallback_kp"]) if kp is None else kp,
+            fallback_kd=float(cfg["fallback_kd"]) if kd is None else kd,
+            delay_samples=int(cfg["delay_samples"]) if delay is None else delay,
+        )
+        estimator = None
+        if nmpc == "measured":
+            e = summary["measured"]["estimator"]
+            out = tuple(float(v) for v in e["output_sigma"])
+            estimator = EstimatorConfig(
+                position_sigma_rad=out[0],
+                output_sigma=out,
+                process_sigma=tuple(float(v) for v in e["process_sigma"]),
+                initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
+                leak_range=tuple(float(v) for v in e["leak_range"]),
+            )
+    except KeyError as err:
+        raise ValueError(f"summary.json has no {err.args[0]!r} ({key})") from None
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"summary.json {key}: {err}") from None
+    what = "measured.config, measured.estimator" if nmpc == "measured" else "mpc_config"
+    source = f"the {nmpc_name(estimator)} NMPC of {label} (summary.json: {what})"
+    return ExportSettings(params, config, estimator, source)
+
+
 def config_from_study(
     summary: dict, *, dt: float | None = None, horizon: int | None = None
 ) -> tuple[Params, OCPConfig, float, float]:
@@ -207,10 +322,9 @@ def config_from_study(
         cfg, values, gains = summary["mpc_config"], summary["params"], summary["pd_gains"]
     except KeyError as err:
         raise ValueError(f"summary.json has no {err.args[0]!r}") from None
-    if not isinstance(values, dict) or set(values) != set(Params.names()):
-        raise ValueError(f"params: expected every parameter of {', '.join(Params.names())}")
+    family = study_family(summary)
     try:
-        params = load_preset("paper").with_(**values)
+        params = family.params_type(**values)
     except (TypeError, ValueError) as err:
         raise ValueError(f"params: {err}") from None
     same_dt = dt is None or dt == cfg.get("dt_s")
@@ -229,6 +343,11 @@ def config_from_study(
             lead_time=float(cfg["lead_time_s"]) if same_dt else None,
             tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
             backoff_rad=float(cfg.get("backoff_rad", 0.0)),
+            **(
+                {"terminal_scale": float(cfg["terminal_scale"])}
+                if cfg.get("terminal_scale") is not None
+                else {}
+            ),
         )
     except KeyError as err:
         raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
@@ -261,10 +380,12 @@ def measured_from_study(summary: dict) -> tuple[dict, EstimatorConfig, int]:
             "tail_model": tuple((str(n), float(f)) for n, f in t["tail_model"]),
             "backoff_rad": float(t["backoff_rad"]),
         }
+        out = e.get("output_sigma")
         estimator = EstimatorConfig(
             position_sigma_rad=float(e["position_sigma_rad"]),
             speed_sigma_rad_s=float(e["speed_sigma_rad_s"]),
             pressure_sigma_pa=None,
+            output_sigma=None if out is None else tuple(float(v) for v in out),
             process_sigma=tuple(float(v) for v in e["process_sigma"]),
             initial_sigma=tuple(float(v) for v in e["initial_sigma"]),
             leak_range=tuple(float(v) for v in e["leak_range"]),
