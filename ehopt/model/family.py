@@ -10,9 +10,11 @@ outputs with the transducer gains, the paper's controller law in its own units,
 the rest state at a position, and the limits a design must respect.
 
 Simulation, linearisation, tuning and reports read these fields instead of a
-servo's own names. A user's family is the same object built in their own file
-(`studies/custom_servo.py`); ``load_preset(path, family=...)`` or the preset's
-``family`` key picks it.
+servo's own names; what a stage needs of a family beyond its physics (the NMPC's
+spec, the design page's overrides, the exported C's law and words, the reports'
+model text) is declared in `ehopt.model.family_stages`. A user's family is the same
+object built in their own file (`studies/custom_servo.py`); ``load_preset(path,
+family=...)`` or the preset's ``family`` key picks it.
 """
 
 from __future__ import annotations
@@ -24,7 +26,14 @@ from typing import Any, Protocol
 import casadi as ca
 import numpy as np
 
-from ehopt.model.mpc_code import MPCCode
+from ehopt.model.family_stages import (
+    CLaw,
+    ExportText,
+    ModelText,
+    MPCSpec,
+    PageOverride,
+    default_page_overrides,
+)
 from ehopt.model.paramset import ParamSet
 
 __all__ = [
@@ -200,72 +209,6 @@ class Limits:
     pressure_states: tuple[int, ...] = ()
 
 
-def _identity(params: ParamSet, value):
-    return value
-
-
-@dataclass(frozen=True)
-class MPCSpec:
-    """What the NMPC (`ehopt.mpc`) asks of a family beyond its model.
-
-    The NMPC predicts with the family's smooth model on the scaled states, constrains
-    the load position (no overshoot), tracks a quasi-steady state at the reference's
-    speed, brakes its terminal tail at full reverse drive and, on measured outputs,
-    estimates the state and one slowly varying model parameter from the sensors.
-
-    Attributes
-    ----------
-    trim : ``(params, speed, dist) -> (states, u)``: the quasi-steady state at the load
-        speed ``speed`` [position unit/s] (CasADi SX or DM), a tuple of the n state
-        expressions in SI with the position entry 0 (the preview sets it), and the
-        amplifier voltage [V]; ``dist`` the estimated deviation (see ``disturbance``);
-        it is only the cost's target, so it need not be the smooth model's equilibrium
-    brake_voltage : ``(params, side) -> u`` [V] that brakes a motion in direction
-        ``side`` (+1, -1; a number or SX) at full drive
-    disturbance : ``(name, kind, scale)``: the model parameter an estimator tracks as a
-        slowly varying deviation ``d`` [1]: ``kind = "relative"``: ``p (1 + d)``;
-        ``"additive"``: ``p + scale d`` (``scale`` in the parameter's unit)
-    sensors : state indices the measured-output NMPC reads, in the order of its
-        measurement vector ``y``; the position state reads as the load position
-        (``to_load``), every other in SI
-    to_load, from_load : ``(params, value)`` state units of the position state (and
-        of its speed) to the load position's units and back (rotary: ``theta/n`` and
-        ``n theta_load``; a number or SX)
-    form : state form of the prediction model (None: the family's first)
-    saturation_factor : the prediction model's smooth saturation corner is moved out to
-        this multiple of the saturation parameter (the input bound ``|u| <= u_max`` is
-        hard; a corner on it makes Gauss-Newton cycle); 1: kept (a family whose
-        equations use the saturation parameter elsewhere, such as the cylinder's spool
-        normalisation ``Vx/u_max``)
-    disturbed_ode : the family's own ``(params, smoothing) -> f(z, u, delta)`` on the
-        scaled states (None: the generic one from ``disturbance``; the rotary servo keeps
-        the form its committed results and C exports were generated with)
-    code : what the exported C NMPC needs of the family (`ehopt.model.mpc_code.MPCCode`:
-        its fallback law and position map as C, its header's words); default the rotary
-        servo's
-    """
-
-    trim: Callable[..., Any]
-    brake_voltage: Callable[[ParamSet, Any], Any]
-    disturbance: tuple[str, str, float]
-    sensors: tuple[int, ...]
-    to_load: Callable[[ParamSet, Any], Any] = _identity
-    from_load: Callable[[ParamSet, Any], Any] = _identity
-    form: str | None = None
-    saturation_factor: float = 10.0
-    disturbed_ode: Callable[..., Any] | None = None
-    code: MPCCode = MPCCode()
-
-    def __post_init__(self) -> None:
-        name, kind, scale = self.disturbance
-        if kind not in ("relative", "additive"):
-            raise ValueError(f"MPCSpec.disturbance kind = {kind!r}: 'relative' or 'additive'")
-        if not (np.isfinite(scale) and scale > 0):
-            raise ValueError(f"MPCSpec.disturbance scale = {scale}: must be positive")
-        if not self.sensors or len(set(self.sensors)) != len(self.sensors):
-            raise ValueError(f"MPCSpec.sensors = {self.sensors!r}: distinct state indices")
-
-
 @dataclass(frozen=True)
 class OperatingPointSpec:
     """A named operating point of a family: at rest (``u = 0``) or slewing at drive ``u``.
@@ -282,45 +225,6 @@ class OperatingPointSpec:
     position: float
     u: float = 0.0
     direction: int = 1
-
-
-@dataclass(frozen=True)
-class PageOverride:
-    """A parameter the design page (`ehopt.design`) offers to override, with its ranges.
-
-    Attributes
-    ----------
-    name : the parameter's name in the family's table
-    bounds : (lo, hi) the page accepts [SI]; None: the table's ``PHYSICAL_BOUNDS[name]``
-    slider : (lo, hi) of the slider [SI], within ``bounds`` (the number field takes all of
-        ``bounds``); None: ``bounds``
-    scale : the slider's mapping, ``"lin"`` or ``"log"``
-    cap : ``params -> hi`` [SI], an upper bound from the other parameters (applied below
-        ``bounds``' own), or None
-    """
-
-    name: str
-    bounds: tuple[float, float] | None = None
-    slider: tuple[float, float] | None = None
-    scale: str = "lin"
-    cap: Callable[[ParamSet], float] | None = None
-
-    def __post_init__(self) -> None:
-        if self.scale not in ("lin", "log"):
-            raise ValueError(f"PageOverride {self.name!r}: scale = {self.scale!r}, 'lin' or 'log'")
-
-
-def default_page_overrides(params_type: type[ParamSet]) -> tuple[PageOverride, ...]:
-    """What the page offers when a family declares nothing: every parameter with physical
-    bounds, in the table's order, on a log slider where they span two decades and more."""
-    out = []
-    for name in params_type.names():
-        bounds = params_type.PHYSICAL_BOUNDS.get(name)
-        if bounds is None:
-            continue
-        lo, hi = bounds
-        out.append(PageOverride(name, scale="log" if lo > 0 and hi >= 100 * lo else "lin"))
-    return tuple(out)
 
 
 class FamilyModel(Protocol):
@@ -349,88 +253,6 @@ class FamilyModel(Protocol):
 
     @property
     def disturbance(self) -> ca.SX | None: ...
-
-
-@dataclass(frozen=True)
-class CLaw:
-    """A family's sampled law (`Family.sampled_law`) written as C99 for the exported
-    controllers (`ehopt.export.pd`, the sampled FMU): the same operations in the same
-    order, so that the C (compiled without contraction) returns the Python law's bits.
-
-    Attributes
-    ----------
-    statements : C99 statements that compute ``u`` [V] before saturation; placeholders
-        ``{ref}`` (the absolute position reference), ``{pos}`` (the position reading),
-        ``{speed}`` (the speed the law uses, after the filter), ``{kp}``, ``{kd}`` and
-        ``{<name>}`` for each parameter of ``constants``
-    temporaries : the local doubles the statements assign besides ``u``
-    constants : the parameters the statements read, in the order a header lists them
-    shown : the same law for a header, a line each, placeholders as in ``statements``
-        (a generated header appends the saturation to the last line)
-    """
-
-    statements: tuple[str, ...]
-    temporaries: tuple[str, ...] = ()
-    constants: tuple[str, ...] = ()
-    shown: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True)
-class ExportText:
-    """How a family's generated artefacts (C headers, FMU descriptions) speak of it.
-
-    Attributes
-    ----------
-    about : the first lines of a generated controller header: the law, for which servo
-    units : the units paragraph of that header (arguments and return value), for a loop
-        with a speed sensor
-    units_from_position : the same for a loop whose speed is the position's difference
-        (no speed argument); empty: generic wording
-    formula : the controller law in one line (an FMU's description)
-    plant : the plant in one line (an FMU's description)
-    position_noun, speed_noun : what the position and speed readings are called
-    rest : the rest state in words, after "the servo starts at rest" in parentheses
-        (an FMU's start-position parameter)
-    model_name : the stem of an FMU's model identifier (``<model_name>_plant``); empty:
-        ``ehopt_<family name>``
-    state_notes : ``(state name, description)`` pairs where an FMU variable's text differs
-        from the state quantity's description
-    """
-
-    about: tuple[str, ...] = ()
-    units: tuple[str, ...] = ()
-    units_from_position: tuple[str, ...] = ()
-    formula: str = "the family's controller law"
-    plant: str = ""
-    position_noun: str = ""
-    speed_noun: str = ""
-    rest: str = "at rest"
-    model_name: str = ""
-    state_notes: tuple[tuple[str, str], ...] = ()
-
-
-@dataclass(frozen=True)
-class ModelText:
-    """How a report describes a family's model and its parameter table (`ehopt.report`).
-
-    Attributes
-    ----------
-    equations : the equations as implemented, one mathtext line each (``$...$``)
-    caption : the equations' caption, naming the states
-    notes : bullets after the equations: the conventions, what the symbols are
-    params_caption : the parameter table's caption (units, what each source means)
-    assumptions_title : title of the section listing the values no source fixes
-    speed_sensor : what measures the speed (the sampled loop's speed converter reads it)
-    """
-
-    equations: tuple[str, ...] = ()
-    caption: str = ""
-    notes: tuple[str, ...] = ()
-    params_caption: str = (
-        "SI units; source: assumption = not given by a source, user = set for this run"
-    )
-    assumptions_title: str = "Assumptions"
-    speed_sensor: str = "speed sensor"
 
 
 @dataclass(frozen=True)
