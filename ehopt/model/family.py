@@ -43,6 +43,7 @@ __all__ = [
     "Family",
     "FamilyModel",
     "FrictionElement",
+    "IdentificationSpec",
     "Limits",
     "ModelText",
     "MPCSpec",
@@ -227,6 +228,39 @@ class OperatingPointSpec:
     direction: int = 1
 
 
+@dataclass(frozen=True)
+class IdentificationSpec:
+    """What closed-loop identification (`ehopt.uq.identification`) asks of a family.
+
+    Attributes
+    ----------
+    measured : names of states measured besides the load position and the amplifier
+        voltage ``u``, fitted when a record has their columns (a cylinder's chamber
+        pressures); () : the position and ``u`` only
+    estimate : the parameters an identification estimates when none are named
+    known : parameters of the loop's electronics and geometry, known from the set-up and
+        not identifiable from closed-loop data (`identify` refuses to estimate them)
+    smoothing : widths of the smooth model the fit uses (None: ``default_smoothing``)
+    inertia : parameter name of the mass or inertia the friction force or torque
+        accelerates: the fit then takes the Coulomb sign as ``erf(speed/smoothing.speed)``
+        (less creep while stuck than the algebraic sign); None: the model's own sign
+    typical : ``((name, scale), ...)``: scale [SI] of parameters whose nominal may be 0
+    upper : ``params -> {name: cap}``, caps [SI] below the table's ``PHYSICAL_BOUNDS``
+        (the largest friction the supply can overcome, ...)
+    state_box : ``params -> (n,)`` bounds of ``|x_i / scale_i|`` on the shooting nodes
+        (generous, never active at a fit); None: 1e3 on every scaled state
+    """
+
+    measured: tuple[str, ...] = ()
+    estimate: tuple[str, ...] = ()
+    known: tuple[str, ...] = ("Ka", "Ks", "Kt", "u_max")
+    smoothing: Smoothing | None = None
+    inertia: str | None = None
+    typical: tuple[tuple[str, float], ...] = ()
+    upper: Callable[[ParamSet], dict[str, float]] = lambda params: {}
+    state_box: Callable[[ParamSet], np.ndarray] | None = None
+
+
 class FamilyModel(Protocol):
     """The symbolic model a family builds (a frozen container of CasADi symbols).
 
@@ -339,6 +373,8 @@ class Family:
     page_amplitude : (least, largest) ``|step|`` the design page accepts [position unit];
         a step must also stay inside ``limits(params).position``
     mpc : what the NMPC asks of the family (`MPCSpec`); None: no NMPC for it
+    identification : what closed-loop identification needs (`IdentificationSpec`: the
+        measured channels it fits, the constants it refuses, its smoothing, bounds)
     """
 
     name: str
@@ -385,6 +421,7 @@ class Family:
         if self.page_overrides is None:
             return default_page_overrides(self.params_type)
         return self.page_overrides
+    identification: IdentificationSpec = field(default_factory=IdentificationSpec)
 
     mpc: MPCSpec | None = None
 

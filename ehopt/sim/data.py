@@ -1,31 +1,57 @@
 """Measured closed-loop data: CSV loading and validation.
 
-A measurement is a closed-loop record of the servo under the paper's P/PD
-controller: columns ``t`` [s], ``ref`` [rad] (load-angle reference),
-``theta_load`` [rad] (measured load angle) and optionally ``u`` [V]
-(amplifier voltage after saturation). Other columns (e.g. the ``omega``,
-``p_load``, ``q`` columns of `SimResult.to_csv`) are ignored. Every problem is
-reported with the file, the line (1 = header) or the column it concerns,
-before any solver runs.
+A measurement is a closed-loop record of a servo family under the paper's P/PD
+controller: columns ``t`` [s], ``ref`` (the absolute position reference), the
+family's measured load position (``theta_load`` [rad] for the rotary servo, ``x`` [m]
+for the cylinder: `Family.position`), optionally ``u`` [V] (amplifier voltage after
+saturation) and the states the family's identification fits when measured
+(`IdentificationSpec.measured`: the cylinder's ``p_A``, ``p_B`` [Pa]). Other columns
+(the rest of `SimResult.to_csv`'s) are ignored. Every problem is reported with the
+file, the line (1 = header) or the column it concerns, before any solver runs.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ehopt.io import open_output
+from ehopt.model.families import ROTARY
+from ehopt.model.family import Family
 
-__all__ = ["DataError", "Measurement", "load_measurement", "measurement", "REQUIRED", "OPTIONAL"]
+__all__ = [
+    "DataError",
+    "Measurement",
+    "OPTIONAL",
+    "REQUIRED",
+    "columns",
+    "load_measurement",
+    "measurement",
+]
 
-REQUIRED = ("t", "ref", "theta_load")
+REQUIRED = ("t", "ref", "theta_load")  # the rotary servo's (`columns` for any family)
 OPTIONAL = ("u",)
-UNITS = {"t": "s", "ref": "rad", "theta_load": "rad", "u": "V"}
 MIN_SAMPLES = 20
+
+
+def columns(family: Family = ROTARY) -> tuple[tuple[str, ...], tuple[str, ...], dict[str, str]]:
+    """``(required, optional, units)`` of a record of ``family``: ``t``, ``ref`` and its
+    position are required; ``u`` and its identification's measured states optional."""
+    units = dict(family.csv_columns())
+    pos = family.position.quantity.name
+    optional = ("u", *family.identification.measured)
+    for name in optional:
+        if name not in units:
+            raise ValueError(
+                f"{family.name} family: measured channel {name!r} is not a column of its "
+                f"records {list(units)}"
+            )
+    return ("t", "ref", pos), optional, units
 
 
 class DataError(ValueError):
@@ -39,17 +65,34 @@ class Measurement:
     Attributes
     ----------
     t : (N,) strictly increasing sample times [s]
-    ref : (N,) load-angle reference [rad]
-    theta_load : (N,) measured load angle [rad]
+    ref : (N,) absolute position reference [the family's position unit]
+    position : (N,) measured load position [the family's position unit]
     u : (N,) measured amplifier voltage after saturation [V], or None
     origin : file name or description, for messages and reports
+    position_name : the family's name of the position column (``theta_load``, ``x``)
+    channels : other measured states by name, (N,) each [SI] (the cylinder's pressures)
     """
 
     t: np.ndarray
     ref: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray | None
     origin: str = "measurement"
+    position_name: str = "theta_load"
+    channels: Mapping[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def theta_load(self) -> np.ndarray:
+        """The position column (the rotary servo's name of it, kept for its callers)."""
+        return self.position
+
+    def column(self, name: str) -> np.ndarray | None:
+        """The column ``name`` (t, ref, the position, u or a channel), None if not measured."""
+        if name == self.position_name:
+            return self.position
+        if name in ("t", "ref", "u"):
+            return getattr(self, name)
+        return self.channels.get(name)
 
     @property
     def n(self) -> int:
@@ -61,14 +104,15 @@ class Measurement:
         """Record length [s]."""
         return float(self.t[-1] - self.t[0])
 
-    def noise_estimate(self, column: str = "theta_load") -> float:
+    def noise_estimate(self, column: str | None = None) -> float:
         """Model-free noise standard deviation of a column (units of the column).
 
         Third differences cancel any signal smooth on the sample scale; for
         white noise of variance s^2 they have variance 20 s^2. A median-based
         scale (MAD) keeps steps and stick/slip corners from inflating it.
         """
-        y = getattr(self, column)
+        column = self.position_name if column is None else column
+        y = self.column(column)
         if y is None:
             raise DataError(f"{self.origin}: no column {column!r}")
         d3 = np.diff(y, 3)
@@ -76,9 +120,11 @@ class Measurement:
         return float(1.4826 * mad / math.sqrt(20.0))
 
     def to_csv(self, path: str | Path) -> None:
-        """Write the record as CSV with the columns t, ref, theta_load[, u]."""
-        cols = [self.t, self.ref, self.theta_load] + ([self.u] if self.u is not None else [])
-        names = list(REQUIRED) + (["u"] if self.u is not None else [])
+        """Write the record as CSV: t, ref, the position, the channels[, u]."""
+        names = ["t", "ref", self.position_name, *self.channels]
+        cols = [self.t, self.ref, self.position, *self.channels.values()]
+        if self.u is not None:
+            names, cols = [*names, "u"], [*cols, self.u]
         with open_output(path, "w", newline="") as fh:  # atomic; a FIFO or device in place
             writer = csv.writer(fh)
             writer.writerow(names)
@@ -87,19 +133,39 @@ class Measurement:
 
 
 def measurement(
-    t, ref, theta_load, u=None, origin: str = "measurement", min_samples: int = MIN_SAMPLES
+    t,
+    ref,
+    position,
+    u=None,
+    origin: str = "measurement",
+    min_samples: int = MIN_SAMPLES,
+    *,
+    family: Family = ROTARY,
+    channels: Mapping[str, object] | None = None,
 ) -> Measurement:
-    """Validate arrays into a `Measurement` (same checks as `load_measurement`).
+    """Validate arrays into a `Measurement` of ``family`` (same checks as `load_measurement`).
 
-    Rows are numbered from 0 here (array index); `load_measurement` reports
-    file line numbers instead.
+    ``position`` is the family's measured position, ``channels`` its other measured states
+    by name (only those of `IdentificationSpec.measured`). Rows are numbered from 0 here
+    (array index); `load_measurement` reports file line numbers instead.
     """
-    return _validated(t, ref, theta_load, u, origin, min_samples, lambda i: f"row {i}")
+    _, optional, _ = columns(family)
+    extra = dict(channels or {})
+    unknown = sorted(set(extra) - set(optional[1:]))
+    if unknown:
+        raise DataError(
+            f"{origin}: channel(s) {unknown} are not measured states of the {family.name} "
+            f"family's identification (those are {list(optional[1:])})"
+        )
+    return _validated(
+        family, t, ref, position, u, extra, origin, min_samples, lambda i: f"row {i}"
+    )
 
 
-def _validated(t, ref, theta_load, u, origin, min_samples, where) -> Measurement:
+def _validated(family, t, ref, position, u, channels, origin, min_samples, where) -> Measurement:
     """Checks shared by arrays and files; ``where(i)`` names data row ``i`` in messages."""
-    cols = {"t": t, "ref": ref, "theta_load": theta_load}
+    pos = family.position.quantity.name
+    cols = {"t": t, "ref": ref, pos: position, **channels}
     if u is not None:
         cols["u"] = u
     arrays = {}
@@ -142,20 +208,26 @@ def _validated(t, ref, theta_load, u, origin, min_samples, where) -> Measurement
     return Measurement(
         t=t_arr,
         ref=arrays["ref"],
-        theta_load=arrays["theta_load"],
+        position=arrays[pos],
         u=arrays.get("u"),
         origin=origin,
+        position_name=pos,
+        channels={name: arrays[name] for name in channels},
     )
 
 
-def load_measurement(path: str | Path, min_samples: int = MIN_SAMPLES) -> Measurement:
-    """Read and validate a measured closed-loop record from CSV.
+def load_measurement(
+    path: str | Path, min_samples: int = MIN_SAMPLES, family: Family = ROTARY
+) -> Measurement:
+    """Read and validate a measured closed-loop record of ``family`` from CSV.
 
     Parameters
     ----------
-    path : CSV file with a header line naming at least the columns
-        ``t`` [s], ``ref`` [rad], ``theta_load`` [rad]; optionally ``u`` [V]
+    path : CSV file with a header line naming at least the columns ``t`` [s], ``ref``
+        and the family's position (rotary: ``theta_load`` [rad]; cylinder: ``x`` [m]);
+        optionally ``u`` [V] and the family's measured states (cylinder: ``p_A``, ``p_B``)
     min_samples : fewest samples accepted
+    family : the servo family the record is of (default: the rotary servo)
 
     Returns
     -------
@@ -183,16 +255,18 @@ def load_measurement(path: str | Path, min_samples: int = MIN_SAMPLES) -> Measur
         dups = sorted({h for h in header if header.count(h) > 1})
         if dups:
             raise DataError(f"{origin}: duplicate column(s) {dups} in the header")
-        missing = [c for c in REQUIRED if c not in header]
+        required, optional, units = columns(family)
+        missing = [c for c in required if c not in header]
         if missing:
             raise DataError(
                 f"{origin}: missing column(s) {missing}; found {header}; "
-                f"required: {list(REQUIRED)} ({', '.join(f'{c} [{UNITS[c]}]' for c in REQUIRED)}),"
-                f" optional: u [V]"
+                f"required for the {family.name} family: {list(required)} "
+                f"({', '.join(f'{c} [{units[c]}]' for c in required)}), optional: "
+                + ", ".join(f"{c} [{units[c]}]" for c in optional)
             )
-        wanted = list(REQUIRED) + [c for c in OPTIONAL if c in header]
+        wanted = list(required) + [c for c in optional if c in header]
         index = {c: header.index(c) for c in wanted}
-        columns: dict[str, list[float]] = {c: [] for c in [*wanted, "_line"]}
+        values: dict[str, list[float]] = {c: [] for c in [*wanted, "_line"]}
         try:
             for row in reader:
                 line = reader.line_num
@@ -202,23 +276,26 @@ def load_measurement(path: str | Path, min_samples: int = MIN_SAMPLES) -> Measur
                     raise DataError(
                         f"{origin}: line {line}: {len(row)} fields, the header has {len(header)}"
                     )
-                columns["_line"].append(line)
+                values["_line"].append(line)
                 for c in wanted:
                     cell = row[index[c]].strip()
                     try:
-                        columns[c].append(float(cell) if cell else math.nan)
+                        values[c].append(float(cell) if cell else math.nan)
                     except ValueError:
                         raise DataError(
                             f"{origin}: line {line}: column {c!r} = {cell!r} is not a number"
                         ) from None
         except csv.Error as err:
             raise DataError(f"{origin}: line {reader.line_num}: not CSV: {err}") from None
-    lines = columns.pop("_line")
+    lines = values.pop("_line")
+    channels = {c: values[c] for c in optional[1:] if c in values}
     return _validated(
-        columns["t"],
-        columns["ref"],
-        columns["theta_load"],
-        columns.get("u"),
+        family,
+        values["t"],
+        values["ref"],
+        values[required[2]],
+        values.get("u"),
+        channels,
         origin,
         min_samples,
         lambda i: f"line {lines[i]}",

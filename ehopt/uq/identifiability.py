@@ -14,12 +14,11 @@ along it (``COND_LIMIT``); residuals with lag-1 autocorrelation above
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import casadi as ca
 import numpy as np
 from scipy import linalg
-
-from ehopt.model.params import Params
 
 __all__ = [
     "COND_LIMIT",
@@ -67,8 +66,11 @@ def dense(m) -> np.ndarray:
     return np.asarray(ca.DM(m).full()) if not isinstance(m, np.ndarray) else m
 
 
-def identifiability(names, est, rel, corr, A, singular, at_bound):
-    """Per parameter: identifiable or not, and the reasons in words (see the module docstring)."""
+def identifiability(names, est, rel, corr, A, singular, at_bound, unit: Callable[[str], str]):
+    """Per parameter: identifiable or not, and the reasons in words (see the module docstring).
+
+    ``unit(name)`` is the SI unit of a parameter (its family table's `ParamSet.unit`).
+    """
     k = len(names)
     ok = np.ones(k, dtype=bool)
     issues: list[str] = []
@@ -82,11 +84,11 @@ def identifiability(names, est, rel, corr, A, singular, at_bound):
             ok[i] = False
             issues.append(
                 f"{n} is not identifiable from these data: 95 % confidence half-width is "
-                f"{100 * rel[i]:.3g} % of the estimate {est[i]:.4g} {Params.unit(n)}"
+                f"{100 * rel[i]:.3g} % of the estimate {est[i]:.4g} {unit(n)}"
             )
         if at_bound[i]:
             ok[i] = False
-            issues.append(f"{n} = {est[i]:.4g} {Params.unit(n)} ends on its physical bound")
+            issues.append(f"{n} = {est[i]:.4g} {unit(n)} ends on its physical bound")
     for i in range(k):
         for j in range(i + 1, k):
             if abs(corr[i, j]) > CORR_LIMIT:

@@ -1,16 +1,18 @@
-"""Closed-loop parameter identification from measured step / sine responses.
+"""Closed-loop parameter identification from measured step / sine responses, any family.
 
-Chosen parameters (e.g. ``Le, Tc, B, beta, Kh, tau``) are estimated by a
-CasADi NLP: the closed loop (the paper's controller, known gains) on the
-SMOOTH model (`ehopt.model.servo.servo_model` with `Smoothing` widths, the Coulomb
-sign taken as ``erf(omega/w)``: see `_sample_function`), discretised by
-multiple shooting (one node every ``interval`` samples, L-stable linearly
-implicit ROS2 substeps in scaled states for the stiff leakage pole and the
-steep friction slope, the reference linearly interpolated between samples),
-weighted least squares on the measured load angle (and the amplifier voltage
-``u`` when measured, each channel weighted by its model-free noise estimate),
-parameters scaled to O(1) and bounded by physics, solved by IPOPT with the
-constrained Gauss-Newton Hessian ``J^T J``.
+Chosen parameters (rotary: ``Le, Tc, B, beta, Kh, tau``; cylinder: ``Fc, B, Ci, Kh``, ...)
+are estimated by a CasADi NLP: the closed loop (the paper's controller in the family's
+units, known gains) on the family's SMOOTH model (`ehopt.uq.fit_model`: the widths of
+`IdentificationSpec.smoothing`, the Coulomb sign taken as ``erf(speed/w)``), discretised
+by multiple shooting (one node every ``interval`` samples, L-stable linearly implicit
+ROS2 substeps in scaled states for the stiff leakage pole and the steep friction slope,
+the reference linearly interpolated between samples), weighted least squares on the
+measured load position (and the amplifier voltage ``u``, and the family's measured
+states such as the cylinder's chamber pressures, when the record has them; each channel
+weighted by its model-free noise estimate), parameters scaled to O(1) and bounded by
+physics (the table's ``PHYSICAL_BOUNDS`` and the family's caps), solved by IPOPT with
+the constrained Gauss-Newton Hessian ``J^T J``. Each record starts at rest (the
+family's rest state) at an estimated position.
 
 Uncertainty: at the solution the residual Jacobian ``J`` (whitened by the
 noise levels re-estimated from the residuals) and the continuity-constraint
@@ -25,12 +27,13 @@ is nearly singular along it; strongly correlated residuals (lag-1
 autocorrelation > 0.5) are flagged as model mismatch.
 
 Model mismatch: the data come from a plant with true stiction and hard
-corners, the fit uses smooth ones; `DEFAULT_SMOOTHING` keeps the resulting
-bias below the confidence intervals for records without long stalls (fast
-step, slow sine: ``tests/test_identify.py``, ``studies/identify.py``). While
-the exact motor sticks, the smooth one creeps; over a long stall this biases
-Tc and B beyond their (then very narrow) intervals: trim stalled tails or
-read the intervals as lower bounds there.
+corners, the fit uses smooth ones; the family's identification smoothing keeps
+the resulting bias below the confidence intervals for records without long
+stalls (rotary: fast step, slow sine, ``tests/test_identify.py``,
+``studies/identify.py``; cylinder: ``tests/test_identify_cylinder.py`` on a record of
+an independent scipy simulation). While the exact contact sticks, the smooth one
+creeps; over a long stall this biases the friction beyond its (then very narrow)
+interval: trim stalled tails or read the intervals as lower bounds there.
 """
 
 from __future__ import annotations
@@ -45,11 +48,13 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ehopt.model import nonlinear as nl
-from ehopt.model.params import PHYSICAL_BOUNDS, Params
-from ehopt.model.servo import STATE_SCALE, Smoothing, controller_voltage, param_symbols, servo_model
+from ehopt.model.families import ROTARY
+from ehopt.model.family import Family, Smoothing
+from ehopt.model.paramset import ParamSet
+from ehopt.model.presets import family_of
 from ehopt.progress import Progress
 from ehopt.sim.data import Measurement
+from ehopt.uq.fit_model import channels, interval_function, output_function, state_box
 from ehopt.uq.identifiability import (
     MISMATCH_LAG1,
     dense,
@@ -64,20 +69,18 @@ __all__ = [
     "IdentifiabilityWarning",
     "IdentificationError",
     "IdentificationResult",
-    "PHYSICAL_BOUNDS",
+    "fit_smoothing",
     "identify",
 ]
 
-# Narrow corners (saturation, deadband, flow sign, pressure root); for the
-# Coulomb sign, erf(omega/w) (see `_sample_function`) with w = 2e-3 rad/s: the
-# smooth model creeps while the exact one sticks, and at this width the
-# load-angle mismatch after a stalled step is ~5e-5 rad rms (measured), a
-# tenth of a 12-bit sensor's noise; the friction slope ~1.1 Tc/(w J) ~ 4e4 1/s
-# is why the integrator is implicit.
-DEFAULT_SMOOTHING = Smoothing(voltage=1e-3, flow=1e-7, pressure_ratio=1e-3, speed=2e-3)
 
-# Scale for parameters whose nominal value is 0 (decision variable = value / scale).
-_TYPICAL = {"beta": 0.01, "Tc": 0.2, "B": 3e-3, "Le": 3e-11}
+def fit_smoothing(family: Family) -> Smoothing:
+    """The smoothing widths a fit of ``family`` uses by default (its identification's)."""
+    return family.identification.smoothing or family.default_smoothing
+
+
+# The rotary servo's widths (see `ehopt.model.families.rotary`), for its study and callers.
+DEFAULT_SMOOTHING = fit_smoothing(ROTARY)
 
 
 class IdentificationError(ValueError):
@@ -114,9 +117,10 @@ class IdentificationResult:
     identifiable : (k,) per-parameter flag; ``all_identifiable`` their conjunction
     issues : human-readable reasons for every flag (also issued as warnings)
     at_bound : (k,) estimate on a physical bound (the interval is then unreliable)
-    noise_std : estimated noise standard deviation per channel (rad, V)
+    noise_std : estimated noise standard deviation per channel [the channel's SI unit]
     params : the nominal parameters with the estimates substituted
-    fits : per experiment, model load angle (and voltage) at the samples
+    fits : per experiment, the model's channels (position, voltage, measured states) at
+        the samples, by name
     success, status : solver outcome (IPOPT return status)
     stats : iterations, wall time, problem size, smoothing
     """
@@ -133,7 +137,7 @@ class IdentificationResult:
     issues: tuple[str, ...]
     at_bound: np.ndarray
     noise_std: dict[str, float]
-    params: Params
+    params: ParamSet
     fits: tuple[dict, ...]
     success: bool
     status: str
@@ -155,7 +159,7 @@ class IdentificationResult:
         return [
             {
                 "name": n,
-                "unit": Params.unit(n),
+                "unit": type(self.params).unit(n),
                 "initial": float(self.initial[i]),
                 "estimate": float(self.estimate[i]),
                 "std": float(self.std[i]),
@@ -182,103 +186,22 @@ class IdentificationResult:
         }
 
 
-# ----------------------------------------------------------------------------- model pieces
-
-
-@lru_cache(maxsize=16)
-def _sample_function(smoothing: Smoothing, substeps: int, method: str = "ros2") -> ca.Function:
-    """``adv(z[4], w[18], r0, r1, dt) -> z_next``: one sample interval in scaled states."""
-    model = servo_model("flow", smoothing)
-    P = param_symbols(model.p)
-    kp, kd = ca.SX.sym("kp"), ca.SX.sym("kd")
-    r = ca.SX.sym("r")
-    u_cmd = controller_voltage(model.x, r, kp, kd, P)
-    xdot = ca.substitute(model.xdot, ca.vertcat(model.u, model.t_load), ca.vertcat(u_cmd, 0))
-    omega, wv = model.x[1], smoothing.speed
-    # Replace the model's algebraic smooth sign x/sqrt(x^2 + w^2) of the Coulomb
-    # torque by erf(x/w): same steepness at rest, but a motor held below
-    # breakaway (drive torque r*Tc) creeps at w*erfinv(r) instead of
-    # w*r/sqrt(1 - r^2): ~2w instead of 7-22w for r = 0.99-0.999, which is
-    # what biases fits of exact (truly sticking) data.
-    xdot[1] += P["Tc"] * (nl.sign_smooth(omega, wv) - ca.erf(omega / wv)) / P["J"]
-    scale = STATE_SCALE["flow"]
-    f = ca.Function("f", [model.x, r, model.p, kp, kd], [xdot])
-    z = ca.SX.sym("z", 4)
-    w = ca.vertcat(model.p, kp, kd)
-    r0, r1, dt = ca.SX.sym("r0"), ca.SX.sym("r1"), ca.SX.sym("dt")
-    h = dt / substeps
-
-    def rhs(zz, s):  # s in [0, 1]: position in the sample interval (reference FOH)
-        return f(zz * scale, r0 + (r1 - r0) * s, model.p, kp, kd) / scale
-
-    zk = z
-    if method == "rk4":
-        for i in range(substeps):
-            s0 = i / substeps
-            k1 = rhs(zk, s0)
-            k2 = rhs(zk + h / 2 * k1, s0 + 0.5 / substeps)
-            k3 = rhs(zk + h / 2 * k2, s0 + 0.5 / substeps)
-            k4 = rhs(zk + h * k3, s0 + 1.0 / substeps)
-            zk = zk + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    else:
-        # ROS2 (Verwer et al. 1999): two-stage L-stable linearly implicit
-        # Rosenbrock-W method, 2nd order; the 4x4 Jacobian solve handles the
-        # stiff leakage pole and the steep smooth-friction slope Tc/(w J).
-        gamma = 1 + 1 / math.sqrt(2)
-        zs, ss = ca.SX.sym("zs", 4), ca.SX.sym("ss")
-        args = [r0, r1, model.p, kp, kd]
-        jac_fn = ca.Function("rhs_jacobian", [zs, ss, *args], [ca.jacobian(rhs(zs, ss), zs)])
-
-        def jac(zz, s):
-            return jac_fn(zz, s, *args)
-
-        for i in range(substeps):
-            s0 = i / substeps
-            M = ca.SX.eye(4) - gamma * h * jac(zk, s0)
-            k1 = ca.solve(M, rhs(zk, s0))
-            k2 = ca.solve(M, rhs(zk + h * k1, s0 + 1.0 / substeps) - 2 * k1)
-            zk = zk + h * (1.5 * k1 + 0.5 * k2)
-    return ca.Function("adv", [z, w, r0, r1, dt], [zk])
-
-
-@lru_cache(maxsize=16)
-def _output_function(smoothing: Smoothing) -> ca.Function:
-    """``out(z[4], w[18], r) -> [theta_load, u_sat]`` from scaled states."""
-    z, w, r = ca.SX.sym("z", 4), ca.SX.sym("w", 18), ca.SX.sym("r")
-    P = param_symbols(w[:16])
-    x = z * STATE_SCALE["flow"]
-    u = controller_voltage(x, r, w[16], w[17], P)
-    return ca.Function(
-        "out",
-        [z, w, r],
-        [ca.vertcat(x[0] / P["n"], nl.saturation_smooth(u, P["u_max"], smoothing.voltage))],
-    )
-
-
-@lru_cache(maxsize=64)
-def _interval_function(smoothing: Smoothing, substeps: int, k: int) -> ca.Function:
-    """``run(z0, w, R0[1,k], R1[1,k], DT[1,k]) -> Z[4, k]``: states after each of k samples."""
-    adv = _sample_function(smoothing, substeps)
-    acc = adv.mapaccum("acc", k)
-    z0, w = ca.MX.sym("z0", 4), ca.MX.sym("w", 18)
-    R0, R1, DT = ca.MX.sym("R0", 1, k), ca.MX.sym("R1", 1, k), ca.MX.sym("DT", 1, k)
-    run = ca.Function("run", [z0, w, R0, R1, DT], [acc(z0, ca.repmat(w, 1, k), R0, R1, DT)])
-    return run.expand()  # SX: several times faster to evaluate and differentiate
-
-
 # ----------------------------------------------------------------------------- validation
 
 
-def _check_inputs(experiments, nominal: Params, estimate: Sequence[str]) -> tuple[str, ...]:
+def _check_inputs(experiments, nominal: ParamSet, estimate: Sequence[str]) -> tuple[str, ...]:
+    family = family_of(nominal)
+    table = type(nominal).names()
     names = tuple(estimate)
     if not names:
         raise IdentificationError("estimate: name at least one parameter to identify")
     for name in names:
-        if name not in Params.names():
+        if name not in table:
             raise IdentificationError(
-                f"estimate: unknown parameter {name!r}; known: {', '.join(Params.names())}"
+                f"estimate: unknown parameter {name!r} of the {family.name} family; "
+                f"known: {', '.join(table)}"
             )
-        if name in ("Ka", "Kt", "Ks", "n", "u_max"):
+        if name in family.identification.known:
             raise IdentificationError(
                 f"estimate: {name} is an electronics or geometry constant of the controller "
                 "loop, known from the set-up, not identifiable from closed-loop data"
@@ -288,6 +211,7 @@ def _check_inputs(experiments, nominal: Params, estimate: Sequence[str]) -> tupl
         raise IdentificationError(f"estimate: parameter(s) {dups} named twice")
     if not experiments:
         raise IdentificationError("no experiment given")
+    pos = family.position.quantity.name
     for i, e in enumerate(experiments):
         for g in ("kp", "kd"):
             v = getattr(e, g)
@@ -295,24 +219,28 @@ def _check_inputs(experiments, nominal: Params, estimate: Sequence[str]) -> tupl
                 raise IdentificationError(f"experiment {i}: {g} = {v!r} is not a finite number")
             if v < 0:
                 raise IdentificationError(f"experiment {i}: {g} = {v} must be >= 0")
+        if e.data.position_name != pos:
+            raise IdentificationError(
+                f"experiment {i}: the record measures {e.data.position_name!r}, the "
+                f"{family.name} family's position is {pos!r} (load it with family={family.name})"
+            )
     return names
 
 
-def _bounds(name: str, nominal: Params) -> tuple[float, float]:
-    lo, hi = PHYSICAL_BOUNDS.get(name, (None, None))
+def _bounds(name: str, nominal: ParamSet) -> tuple[float, float]:
+    lo, hi = type(nominal).PHYSICAL_BOUNDS.get(name, (None, None))
     value = getattr(nominal, name)
     if lo is None:  # geometry/valve constants: within a factor 10, sign kept
         lo, hi = sorted((value / 10, value * 10))
-    if name == "Tc":
-        hi = min(hi, nominal.Vm * nominal.Ps)
-    if name == "beta":
-        hi = min(hi, 0.9 * nominal.u_max)
+    cap = family_of(nominal).identification.upper(nominal).get(name)
+    if cap is not None:
+        hi = min(hi, cap)
     return lo, hi
 
 
-def _scale(name: str, nominal: Params) -> float:
+def _scale(name: str, nominal: ParamSet) -> float:
     value = abs(getattr(nominal, name))
-    return value if value > 0 else _TYPICAL.get(name, 1.0)
+    return value if value > 0 else dict(family_of(nominal).identification.typical).get(name, 1.0)
 
 
 # ----------------------------------------------------------------------------- the NLP
@@ -320,14 +248,15 @@ def _scale(name: str, nominal: Params) -> float:
 
 def identify(
     experiments: Experiment | Sequence[Experiment],
-    nominal: Params,
-    estimate: Sequence[str] = ("Le", "Tc", "B"),
+    nominal: ParamSet,
+    estimate: Sequence[str] | None = None,
     *,
     initial: dict[str, float] | None = None,
-    smoothing: Smoothing = DEFAULT_SMOOTHING,
+    smoothing: Smoothing | None = None,
     interval: int = 20,
     substeps: int = 8,
     use_u: bool = True,
+    measured: Sequence[str] | None = None,
     max_iter: int = 200,
     tol: float = 1e-8,
     warn: bool = True,
@@ -339,14 +268,19 @@ def identify(
     Parameters
     ----------
     experiments : one or more `Experiment` (record + gains kp, kd); all share
-        the parameters, each starts at rest at an estimated load angle
-    nominal : known parameters; the estimated ones start from here (or ``initial``)
-    estimate : names of the parameters to estimate
+        the parameters, each starts at rest (the family's rest state) at an estimated
+        load position
+    nominal : known parameters of any family (its `ParamSet`); the estimated ones start
+        from here (or ``initial``); the records must be of its family
+    estimate : names of the parameters to estimate (default: the family's
+        `IdentificationSpec.estimate`)
     initial : starting values [SI] for some estimated parameters
-    smoothing : widths of the smooth model used in the fit
+    smoothing : widths of the smooth model used in the fit (default: `fit_smoothing`)
     interval : samples per shooting interval
     substeps : ROS2 steps per sample
     use_u : fit the measured amplifier voltage too, when the record has ``u``
+    measured : which of the family's measured states to fit where the records have them
+        (default: all of `IdentificationSpec.measured`; () : none)
     max_iter, tol : IPOPT limits
     warn : issue `IdentifiabilityWarning` for each identifiability issue
     verbose : print the IPOPT iterations
@@ -363,7 +297,19 @@ def identify(
     if isinstance(experiments, Experiment):
         experiments = [experiments]
     experiments = list(experiments)
+    family = family_of(nominal)
+    spec = family.identification
+    if estimate is None:
+        estimate = spec.estimate
+    smoothing = fit_smoothing(family) if smoothing is None else smoothing
     names = _check_inputs(experiments, nominal, estimate)
+    measured = tuple(spec.measured if measured is None else measured)
+    stray = [c for c in measured if c not in spec.measured]
+    if stray:
+        raise IdentificationError(
+            f"measured: {stray} are not measured states of the {family.name} family "
+            f"(those are {list(spec.measured)})"
+        )
     for opt, v, least in (("interval", interval, 1), ("substeps", substeps, 1)):
         if isinstance(v, bool) or not isinstance(v, int) or v < least:
             raise IdentificationError(f"{opt} = {v!r} must be an integer >= {least}")
@@ -372,59 +318,76 @@ def identify(
     if unknown:
         raise IdentificationError(f"initial: {unknown} are not among the estimated {list(names)}")
     wall = time.perf_counter()
-    idx = [Params.names().index(n) for n in names]
+    table = type(nominal)
+    idx = [table.names().index(n) for n in names]
     scales = np.array([_scale(n, nominal) for n in names])
     bounds = np.array([_bounds(n, nominal) for n in names])
     start = np.array([initial.get(n, getattr(nominal, n)) for n in names], dtype=float)
     for n, v, (lo, hi) in zip(names, start, bounds, strict=True):
         if not (math.isfinite(v) and lo <= v <= hi):
             raise IdentificationError(
-                f"initial {n} = {v:g} {Params.unit(n)} outside the physical range [{lo:g}, {hi:g}]"
+                f"initial {n} = {v:g} {table.unit(n)} outside the physical range [{lo:g}, {hi:g}]"
             )
-    out_fn = _output_function(smoothing)
+    out_fn = output_function(family, smoothing)
+    n_x, n_p = family.n_states, len(table.names())
+    scale_x = family.state_scale
+    i_pos = family.friction.position_state  # the state the estimated start position sets
+    chan = channels(family)  # position, u, measured states: rows of out_fn
+    pos_name = chan[0]
+    started = nominal.with_(**dict(zip(names, start.tolist(), strict=True)))
     theta = ca.MX.sym("theta", len(names))  # scaled parameters
     pvec = ca.MX(ca.DM(nominal.to_vector()))
     for j, i in enumerate(idx):
         pvec[i] = theta[j] * scales[j]
 
     # Noise level per channel: model-free first guess; refined from residuals below.
-    sig0 = {"theta_load": [], "u": []}
+    # Floors: 1e-7 of the channel's scale (1e-6 V for u) for noise-free records.
+    floor = {pos_name: 1e-7 * family.position.quantity.scale, "u": 1e-6}
+    floor |= {c: 1e-7 * scale_x[family.state_names.index(c)] for c in measured}
+    sig0: dict[str, list[float]] = {c: [] for c in (pos_name, "u", *measured)}
     for e in experiments:
-        sig0["theta_load"].append(max(e.data.noise_estimate("theta_load"), 1e-7))
+        sig0[pos_name].append(max(e.data.noise_estimate(pos_name), floor[pos_name]))
         if use_u and e.data.u is not None:
-            sig0["u"].append(max(e.data.noise_estimate("u"), 1e-6))
+            sig0["u"].append(max(e.data.noise_estimate("u"), floor["u"]))
+        for c in measured:
+            if e.data.column(c) is not None:
+                sig0[c].append(max(e.data.noise_estimate(c), floor[c]))
     sigma = {k: float(np.sqrt(np.mean(np.square(v)))) for k, v in sig0.items() if v}
 
     V_parts, lbv, ubv, v0 = [theta], list(bounds[:, 0] / scales), list(bounds[:, 1] / scales), []
     v0 += list(start / scales)
     g_parts, res_parts, chan_parts, fit_builders = [], [], [], []
     w_num = np.concatenate([nominal.to_vector(), [0.0, 0.0]])
+    lim = state_box(family, nominal)  # generous state box (scaled)
     w_num[idx] = start
     n_nodes_total = 0
     for e in experiments:
         d = e.data
         w = ca.vertcat(pvec, e.kp, e.kd)
         w_e = w_num.copy()
-        w_e[16:] = [e.kp, e.kd]
+        w_e[n_p:] = [e.kp, e.kd]
         n = d.n
         cuts = list(range(0, n - 1, interval)) + [n - 1]
         m = len(cuts) - 1
-        th0 = ca.MX.sym("th0")  # initial motor angle (scaled by 1 rad)
-        Z = ca.MX.sym("Z", 4, m - 1) if m > 1 else ca.MX(4, 0)
-        z_init = ca.vertcat(th0, 0, 0, 0)
+        # at rest at the first reading: the position state (scaled) is estimated, the
+        # others are the family's rest state there (the rotary servo: all 0)
+        rest = np.asarray(family.rest_state(started, float(d.position[0])), float) / scale_x
+        th0 = ca.MX.sym("th0")  # initial position state (scaled)
+        Z = ca.MX.sym("Z", n_x, m - 1) if m > 1 else ca.MX(n_x, 0)
+        z_init = ca.vertcat(*(th0 if i == i_pos else rest[i] for i in range(n_x)))
         V_parts += [th0, ca.vec(Z)]
-        th_start = float(d.theta_load[0] * nominal.n)
+        th_start = float(rest[i_pos])
         lbv += [th_start - 10.0]
         ubv += [th_start + 10.0]
         v0 += [th_start]
         # consistent initial guess: simulate the discretised model from rest
-        znum = np.array([th_start, 0, 0, 0])
+        znum = rest.copy()
         guesses = []
         preds, ys = [], []
         for j in range(m):
             a, b = cuts[j], cuts[j + 1]
             k = b - a
-            run = _interval_function(smoothing, substeps, k)
+            run = interval_function(family, smoothing, substeps, k)
             r0, r1 = d.ref[a:b][None, :], d.ref[a + 1 : b + 1][None, :]
             dts = np.diff(d.t[a : b + 1])[None, :]
             z_node = z_init if j == 0 else Z[:, j - 1]
@@ -442,16 +405,17 @@ def identify(
             ys.append(cols)
         for gz in guesses:
             v0 += list(gz)
-        lim = np.array([1e3, 50.0, 3 * nominal.Ps / 1e6, 30.0])  # generous state box (scaled)
         lbv += list(np.tile(-lim, m - 1))
         ubv += list(np.tile(lim, m - 1))
-        Y = ca.horzcat(*preds)  # (2, n)
+        Y = ca.horzcat(*preds)  # (len(chan), n)
         cols = np.concatenate(ys)
-        res_parts.append((Y[0, :] - d.theta_load[cols][None, :]).T)
-        chan_parts.append(("theta_load", n))
-        if "u" in sigma and d.u is not None:
-            res_parts.append((Y[1, :] - d.u[cols][None, :]).T)
-            chan_parts.append(("u", n))
+        res_parts.append((Y[0, :] - d.position[cols][None, :]).T)
+        chan_parts.append((pos_name, n))
+        for row, c in enumerate(chan[1:], start=1):
+            y_c = d.column(c)
+            if c in sigma and y_c is not None:
+                res_parts.append((Y[row, :] - y_c[cols][None, :]).T)
+                chan_parts.append((c, n))
         fit_builders.append(Y)
         n_nodes_total += m
     V = ca.vertcat(*V_parts)
@@ -528,7 +492,7 @@ def identify(
     at_bound = (np.abs(est - bounds[:, 0]) <= 1e-6 * scales) | (
         np.abs(est - bounds[:, 1]) <= 1e-6 * scales
     )
-    ident, issues = identifiability(names, est, rel, corr, A, singular, at_bound)
+    ident, issues = identifiability(names, est, rel, corr, A, singular, at_bound, table.unit)
     n_min = min(e.data.n for e in experiments)
     mismatch = {c: v for c, v in lag1.items() if v > MISMATCH_LAG1}
     for c, v in mismatch.items():
@@ -545,14 +509,9 @@ def identify(
     fitted = nominal.with_(**dict(zip(names, est.tolist(), strict=True))) if success else nominal
     fits, col = [], 0
     for e in experiments:
-        fits.append(
-            {
-                "name": e.name,
-                "t": e.data.t,
-                "theta_load": fitvals[0, col : col + e.data.n],
-                "u": fitvals[1, col : col + e.data.n],
-            }
-        )
+        fit = {"name": e.name, "t": e.data.t}
+        fit |= {c: fitvals[row, col : col + e.data.n] for row, c in enumerate(chan)}
+        fits.append(fit)
         col += e.data.n
     stats = {
         "solver": "ipopt, constrained Gauss-Newton Hessian, multiple shooting",

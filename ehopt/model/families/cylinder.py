@@ -48,6 +48,7 @@ from ehopt.model.family import (
     ExportText,
     Family,
     FrictionElement,
+    IdentificationSpec,
     Limits,
     ModelText,
     MPCSpec,
@@ -468,6 +469,24 @@ def _limits(params: CylinderParams) -> Limits:
     return Limits(position=(0.0, params.stroke), pressure=(0.0, params.Ps), pressure_states=(2, 3))
 
 
+# Identification of the cylinder (`ehopt.uq.identification`): the piston position, u and,
+# when the record has them, the two chamber pressures (what a cylinder servo measures:
+# position and pressure transducers, no velocity sensor) are fitted. The Coulomb sign is
+# erf(v/w) with w = 2e-5 m/s (creep of the smooth piston while the exact one sticks: a
+# few um over a record, below a 16-bit transducer's count over the stroke); the spool
+# sign within 1e-3 of its travel. Caps: no Coulomb force beyond the largest piston force
+# A_A Ps, no deadband beyond 0.9 u_max. The stroke and x0 (the reference origin) are
+# geometry known from the set-up.
+IDENTIFICATION = IdentificationSpec(
+    measured=("p_A", "p_B"),
+    estimate=("Fc", "B", "Ci", "Kh"),
+    known=("Ka", "Ks", "Kt", "u_max", "stroke", "x0"),
+    smoothing=Smoothing(voltage=1e-3, flow=1e-3, pressure_ratio=1e-3, speed=2e-5),
+    inertia="m",
+    typical=(("beta", 0.01), ("Fc", 100.0), ("B", 500.0), ("Ci", 1e-13), ("F_ext", 100.0)),
+    upper=lambda p: {"Fc": p.A_A * p.Ps, "beta": 0.9 * p.u_max},
+)
+
 CYLINDER = Family(
     name="cylinder",
     title="differential cylinder: servovalve and single-rod double-acting cylinder",
@@ -541,4 +560,5 @@ CYLINDER = Family(
         saturation_factor=1.0,  # u_max also normalises the spool drive (Vx/u_max)
         code=CYLINDER_CODE,  # the C export's law and words (ehopt.model.families.cylinder_code)
     ),
+    identification=IDENTIFICATION,
 )

@@ -24,6 +24,7 @@ from ehopt.model.family import (
     ExportText,
     Family,
     FrictionElement,
+    IdentificationSpec,
     Limits,
     ModelText,
     OperatingPointSpec,
@@ -162,6 +163,25 @@ def _limits(params: Params) -> Limits:
 
 
 _scale = STATE_SCALE["flow"]
+
+# Identification of the rotary servo (`ehopt.uq.identification`): the load angle and u are
+# fitted. Narrow corners (saturation, deadband, flow sign, pressure root); for the Coulomb
+# sign, erf(omega/w) with w = 2e-3 rad/s: the smooth model creeps while the exact one
+# sticks, and at this width the load-angle mismatch after a stalled step is ~5e-5 rad rms
+# (measured), a tenth of a 12-bit sensor's noise; the friction slope ~1.1 Tc/(w J) ~ 4e4
+# 1/s is why the fit's integrator is implicit. Caps: no Coulomb torque beyond the largest
+# motor torque Vm*Ps, no deadband beyond 0.9 u_max. Typical scales for parameters that
+# may be 0; a generous box on the scaled states of the shooting nodes.
+IDENTIFICATION = IdentificationSpec(
+    measured=(),
+    estimate=("Le", "Tc", "B"),
+    known=("Ka", "Kt", "Ks", "n", "u_max"),
+    smoothing=Smoothing(voltage=1e-3, flow=1e-7, pressure_ratio=1e-3, speed=2e-3),
+    inertia="J",
+    typical=(("beta", 0.01), ("Tc", 0.2), ("B", 3e-3), ("Le", 3e-11)),
+    upper=lambda p: {"Tc": p.Vm * p.Ps, "beta": 0.9 * p.u_max},
+    state_box=lambda p: np.array([1e3, 50.0, 3 * p.Ps / 1e6, 30.0]),
+)
 ROTARY = Family(
     name="rotary",
     title="rotary servo: servovalve and axial-piston motor (seed paper, Table 1)",
@@ -208,6 +228,7 @@ ROTARY = Family(
     c_law=C_LAW,
     export_text=EXPORT_TEXT,
     model_text=MODEL_TEXT,
+    identification=IDENTIFICATION,
     fixed_step=plant_step_expr,  # the batch scheme its committed results were computed with
     # its own limit (the committed time-optimal results): no generic OCP
     time_optimal=(
