@@ -19,24 +19,39 @@ from ehopt.cli.common import (
     progress_from_args,
 )
 from ehopt.io import dumps
-from ehopt.model.params import Params
-from ehopt.sim.data import REQUIRED, DataError, load_measurement
+from ehopt.model.families import FAMILIES
+from ehopt.model.presets import family_of
+from ehopt.sim.data import DataError, columns, load_measurement
 from ehopt.uq.identification import Experiment, IdentificationError, identify
 
 NAME = "identify"
 HELP = "estimate model parameters from a measured closed-loop record (CSV)"
 DESCRIPTION = (
-    "Fit chosen parameters of the smooth servo model to a measured closed-loop record "
-    "(the paper's controller with the gains given here) by multiple-shooting least squares "
-    "(CasADi + IPOPT, Gauss-Newton Hessian), and print the estimates with 95 % confidence "
-    "intervals from the Fisher information, the noise level estimated from the residuals, "
-    "and a warning for every parameter the data cannot identify. The record starts at rest "
-    "at t = 0."
+    "Fit chosen parameters of the smooth model of the preset's servo family to a measured "
+    "closed-loop record (the paper's controller with the gains given here) by "
+    "multiple-shooting least squares (CasADi + IPOPT, Gauss-Newton Hessian), and print the "
+    "estimates with 95 % confidence intervals from the Fisher information, the noise level "
+    "estimated from the residuals, and a warning for every parameter the data cannot "
+    "identify. The record starts at rest at t = 0."
 )
+
+
+def _columns_text() -> str:
+    parts = []
+    for family in FAMILIES.values():
+        required, optional, units = columns(family)
+        parts.append(
+            f"{family.name}: {', '.join(f'{c} [{units[c]}]' for c in required)}, optionally "
+            + ", ".join(f"{c} [{units[c]}]" for c in optional)
+        )
+    return "; ".join(parts)
+
+
 EPILOG = (
-    f"CSV columns: {', '.join(REQUIRED)} (t [s], ref and theta_load [rad]) and optionally u "
-    "[V] (amplifier voltage after saturation, fitted too). Exit codes: 0 ok (identifiability "
-    "warnings are printed to stderr), 1 the solver failed, 2 bad input."
+    f"CSV columns by family ({_columns_text()}); ref and the position are absolute, u is the "
+    "amplifier voltage after saturation; the optional columns are fitted when present (the "
+    "other columns `ehopt simulate --out` writes are ignored). Exit codes: 0 ok "
+    "(identifiability warnings are printed to stderr), 1 the solver failed, 2 bad input."
 )
 
 
@@ -47,9 +62,10 @@ def register(subparsers) -> None:
     p.add_argument("--kd", type=float, default=0.0, help="velocity gain Kd [1] (default 0)")
     p.add_argument(
         "--estimate",
-        default="Le,Tc,B",
+        default=None,
         metavar="NAMES",
-        help="comma-separated parameters to estimate (default %(default)s), e.g. Le,Tc,B,Kh,tau",
+        help="comma-separated parameters to estimate (default: the family's, rotary "
+        "Le,Tc,B, cylinder Fc,B,Ci,Kh), e.g. Le,Tc,B,Kh,tau",
     )
     p.add_argument(
         "--initial",
@@ -59,6 +75,11 @@ def register(subparsers) -> None:
         help="starting value [SI] of an estimated parameter (repeatable; default: the preset)",
     )
     p.add_argument("--no-u", action="store_true", help="ignore the u column even if present")
+    p.add_argument(
+        "--no-measured",
+        action="store_true",
+        help="ignore the family's other measured columns (cylinder: p_A, p_B) even if present",
+    )
     p.add_argument(
         "--interval", type=int, default=20, help="samples per shooting interval (default 20)"
     )
@@ -70,15 +91,18 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     params = params_from_args(args)
+    family = family_of(params)
+    table = type(params)
     kp, kd = check_gain("--kp", args.kp), check_gain("--kd", args.kd)
-    names = [n.strip() for n in args.estimate.split(",") if n.strip()]
+    text = ",".join(family.identification.estimate) if args.estimate is None else args.estimate
+    names = [n.strip() for n in text.split(",") if n.strip()]
     if not names:
-        raise UsageError(f"--estimate {args.estimate!r}: name at least one parameter")
+        raise UsageError(f"--estimate {text!r}: name at least one parameter")
     for n in names:
-        if n not in Params.names():
+        if n not in table.names():
             raise UsageError(
-                f"--estimate {args.estimate}: unknown parameter {n!r}; "
-                f"known: {', '.join(Params.names())}"
+                f"--estimate {text}: unknown parameter {n!r} of the {family.name} family; "
+                f"known: {', '.join(table.names())}"
             )
     initial: dict[str, float] = {}
     for text in args.initial:
@@ -93,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
     if args.interval < 1:
         raise UsageError(f"--interval {args.interval}: must be >= 1")
     try:
-        data = load_measurement(args.data)
+        data = load_measurement(args.data, family=family)
     except DataError as err:
         raise UsageError(f"DATA {args.data}: {err}") from None
     try:
@@ -103,6 +127,7 @@ def run(args: argparse.Namespace) -> int:
             names,
             initial=initial,
             use_u=not args.no_u,
+            measured=() if args.no_measured else None,
             interval=args.interval,
             warn=False,
             progress=progress_from_args(args, "ehopt identify"),
@@ -112,14 +137,18 @@ def run(args: argparse.Namespace) -> int:
     for msg in res.issues:
         print(f"warning: {msg}", file=sys.stderr)
     if args.json:
-        print(dumps({"command": "identify", "data": str(args.data), **res.to_dict()}), end="")
+        head = {"command": "identify", "data": str(args.data), "family": family.name}
+        print(dumps({**head, **res.to_dict()}), end="")
     else:
+        fitted = ", ".join(res.noise_std)
         print(
-            f"{args.data}: {data.n} samples over {data.duration:g} s; kp = {kp:g}, kd = {kd:g}; "
+            f"{args.data}: {family.name} family ({family.title}); {data.n} samples over "
+            f"{data.duration:g} s, fitted {fitted}; kp = {kp:g}, kd = {kd:g}; "
             f"solver: {res.status} ({res.stats['iterations']} iterations, "
             f"{res.stats['wall_time_s']:.1f} s)"
         )
-        noise = ", ".join(f"{k} {v:.3g}" for k, v in res.noise_std.items())
+        units = columns(family)[2]
+        noise = ", ".join(f"{k} {v:.3g} {units[k]}" for k, v in res.noise_std.items())
         print(f"noise std from residuals: {noise}")
         print(f"{'name':<6} {'estimate':>12} {'95 % CI':>27} {'rel':>8} {'unit':<10} status")
         for row in res.table():

@@ -157,9 +157,7 @@ def measurement(
             f"{origin}: channel(s) {unknown} are not measured states of the {family.name} "
             f"family's identification (those are {list(optional[1:])})"
         )
-    return _validated(
-        family, t, ref, position, u, extra, origin, min_samples, lambda i: f"row {i}"
-    )
+    return _validated(family, t, ref, position, u, extra, origin, min_samples, lambda i: f"row {i}")
 
 
 def _validated(family, t, ref, position, u, channels, origin, min_samples, where) -> Measurement:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ehopt.model.presets import family_of
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.plots import new_figure, styled
 from ehopt.sim.sweep import OVERSHOOT_THRESHOLD_PCT
@@ -60,13 +61,21 @@ def scatter_figure(designs, samples):
     return fig
 
 
-def worst_case_figure(designs, samples, spec, nominal_params, step_rad: float):
-    """The worst draws of each design re-simulated on the exact simulator."""
+def worst_case_figure(designs, samples, spec, nominal_params, amplitude: float):
+    """The worst draws of each design re-simulated on the exact simulator.
+
+    ``amplitude``: the step [the family's position unit], drawn at the family's origin
+    plus it; positions in the family's display unit.
+    """
     fig, axes = new_figure(1, len(designs), size=(4.6 * len(designs), 3.8), sharex=False)
+    family = family_of(nominal_params)
+    q = family.position.quantity
+    k = q.display_factor
+    target = float(family.reference_origin(nominal_params)) + amplitude
     with styled():
         for ax, (mc, name) in zip(axes[0], designs, strict=True):
             res = simulate(nominal_params, mc.kp, mc.kd, spec.reference, spec.t_final)
-            ax.plot(res.t, res.theta_load, "k--", lw=1.0, label="nominal parameters")
+            ax.plot(res.t, k * res.theta_load, "k--", lw=1.0, label="nominal parameters")
             worst: dict[int, list[str]] = {}
             for key, label in (
                 ("overshoot_pct", "max overshoot"),
@@ -77,12 +86,13 @@ def worst_case_figure(designs, samples, spec, nominal_params, step_rad: float):
             for i, labels in worst.items():
                 res = simulate(samples.params(i), mc.kp, mc.kd, spec.reference, spec.t_final)
                 T = samples.temperature[i]
-                ax.plot(res.t, res.theta_load, label=f"{', '.join(labels)}: draw {i}, {T:.0f} degC")
-            ax.axhline(step_rad, color="k", lw=0.6)
+                label = f"{', '.join(labels)}: draw {i}, {T:.0f} degC"
+                ax.plot(res.t, k * res.theta_load, label=label)
+            ax.axhline(k * target, color="k", lw=0.6)
             ax.set_title(f"{name}: Kp {mc.kp:.3g}, Kd {mc.kd:.3g} (exact simulator)")
             ax.set_xlabel("t [s]")
-            ax.set_ylabel("theta_load [rad]")
-            ax.set_xlim(0, 0.8)
+            ax.set_ylabel(f"{q.name} [{q.shown_unit}]")
+            ax.set_xlim(0, min(0.8, spec.t_final))
             ax.legend(fontsize=7)
     return fig
 

@@ -481,7 +481,7 @@ IDENTIFICATION = IdentificationSpec(
     measured=("p_A", "p_B"),
     estimate=("Fc", "B", "Ci", "Kh"),
     known=("Ka", "Ks", "Kt", "u_max", "stroke", "x0"),
-    smoothing=Smoothing(voltage=1e-3, flow=1e-3, pressure_ratio=1e-3, speed=2e-5),
+    smoothing=Smoothing(voltage=1e-3, flow=1e-6, pressure_ratio=1e-3, speed=2e-5),
     inertia="m",
     typical=(("beta", 0.01), ("Fc", 100.0), ("B", 500.0), ("Ci", 1e-13), ("F_ext", 100.0)),
     upper=lambda p: {"Fc": p.A_A * p.Ps, "beta": 0.9 * p.u_max},
