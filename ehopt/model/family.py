@@ -249,6 +249,10 @@ class IdentificationSpec:
         (the largest friction the supply can overcome, ...)
     state_box : ``params -> (n,)`` bounds of ``|x_i / scale_i|`` on the shooting nodes
         (generous, never active at a fit); None: 1e3 on every scaled state
+    substeps : integrator steps per sample of the fit (its default)
+    integration_check : after the fit, estimate the bias its own integrator error puts into
+        the estimates (`ehopt.uq.fit_check`) and warn where it exceeds half a standard
+        deviation
     """
 
     measured: tuple[str, ...] = ()
@@ -259,6 +263,8 @@ class IdentificationSpec:
     typical: tuple[tuple[str, float], ...] = ()
     upper: Callable[[ParamSet], dict[str, float]] = lambda params: {}
     state_box: Callable[[ParamSet], np.ndarray] | None = None
+    substeps: int = 8
+    integration_check: bool = True
 
 
 class FamilyModel(Protocol):

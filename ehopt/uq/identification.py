@@ -53,6 +53,7 @@ from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 from ehopt.progress import Progress
 from ehopt.sim.data import Measurement
+from ehopt.uq.fit_check import BIAS_LIMIT, Layout, integration_bias
 from ehopt.uq.fit_model import channels, interval_function, output_function, state_box
 from ehopt.uq.identifiability import (
     MISMATCH_LAG1,
@@ -253,7 +254,7 @@ def identify(
     initial: dict[str, float] | None = None,
     smoothing: Smoothing | None = None,
     interval: int = 20,
-    substeps: int = 8,
+    substeps: int | None = None,
     use_u: bool = True,
     measured: Sequence[str] | None = None,
     max_iter: int = 200,
@@ -276,7 +277,7 @@ def identify(
     initial : starting values [SI] for some estimated parameters
     smoothing : widths of the smooth model used in the fit (default: `fit_smoothing`)
     interval : samples per shooting interval
-    substeps : ROS2 steps per sample
+    substeps : ROS2 steps per sample (default: the family's `IdentificationSpec.substeps`)
     use_u : fit the measured amplifier voltage too, when the record has ``u``
     measured : which of the family's measured states to fit where the records have them
         (default: all of `IdentificationSpec.measured`; () : none)
@@ -301,6 +302,7 @@ def identify(
     if estimate is None:
         estimate = spec.estimate
     smoothing = fit_smoothing(family) if smoothing is None else smoothing
+    substeps = spec.substeps if substeps is None else substeps
     names = _check_inputs(experiments, nominal, estimate)
     measured = tuple(spec.measured if measured is None else measured)
     stray = [c for c in measured if c not in spec.measured]
@@ -360,6 +362,7 @@ def identify(
     lim = state_box(family, nominal)  # generous state box (scaled)
     w_num[idx] = start
     n_nodes_total = 0
+    layouts, exp_channels, offset = [], [], len(names)
     for e in experiments:
         d = e.data
         w = ca.vertcat(pvec, e.kp, e.kd)
@@ -375,6 +378,8 @@ def identify(
         Z = ca.MX.sym("Z", n_x, m - 1) if m > 1 else ca.MX(n_x, 0)
         z_init = ca.vertcat(*(th0 if i == i_pos else rest[i] for i in range(n_x)))
         V_parts += [th0, ca.vec(Z)]
+        layouts.append((offset, tuple(cuts), rest, e))
+        offset += 1 + n_x * (m - 1)
         th_start = float(rest[i_pos])
         lbv += [th_start - 10.0]
         ubv += [th_start + 10.0]
@@ -410,11 +415,14 @@ def identify(
         cols = np.concatenate(ys)
         res_parts.append((Y[0, :] - d.position[cols][None, :]).T)
         chan_parts.append((pos_name, n))
+        used = [pos_name]
         for row, c in enumerate(chan[1:], start=1):
             y_c = d.column(c)
             if c in sigma and y_c is not None:
                 res_parts.append((Y[row, :] - y_c[cols][None, :]).T)
                 chan_parts.append((c, n))
+                used.append(c)
+        exp_channels.append(used)
         fit_builders.append(Y)
         n_nodes_total += m
     V = ca.vertcat(*V_parts)
@@ -492,6 +500,24 @@ def identify(
         np.abs(est - bounds[:, 1]) <= 1e-6 * scales
     )
     ident, issues = identifiability(names, est, rel, corr, A, singular, at_bound, table.unit)
+    if spec.integration_check and success and not singular:
+        p_est = nominal.to_vector()
+        p_est[idx] = est
+        lays = [
+            Layout(off, cuts, rest, np.concatenate([p_est, [e.kp, e.kd]]))
+            for off, cuts, rest, e in layouts
+        ]
+        bias = scales * integration_bias(
+            family, smoothing, substeps, x_opt, lays, experiments, exp_channels, wts, Jn, Gn, k
+        )
+        for i, n in enumerate(names):
+            if abs(bias[i]) > BIAS_LIMIT * std[i]:
+                issues.append(
+                    f"the fit's integrator error (ROS2, {substeps} steps per sample, estimated "
+                    f"against {2 * substeps}) moves {n} by about {bias[i]:+.3g} "
+                    f"{table.unit(n)}, {abs(bias[i]) / std[i]:.1f} standard deviations: the "
+                    "confidence interval understates the error (fit with more substeps)"
+                )
     n_min = min(e.data.n for e in experiments)
     mismatch = {c: v for c, v in lag1.items() if v > MISMATCH_LAG1}
     for c, v in mismatch.items():

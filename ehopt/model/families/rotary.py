@@ -181,6 +181,10 @@ IDENTIFICATION = IdentificationSpec(
     typical=(("beta", 0.01), ("Tc", 0.2), ("B", 3e-3), ("Le", 3e-11)),
     upper=lambda p: {"Tc": p.Vm * p.Ps, "beta": 0.9 * p.u_max},
     state_box=lambda p: np.array([1e3, 50.0, 3 * p.Ps / 1e6, 30.0]),
+    substeps=8,
+    # off: its committed identification results (results/identify) predate the check, and
+    # its noise-free fits (intervals of a noise floor) would all be flagged by it
+    integration_check=False,
 )
 ROTARY = Family(
     name="rotary",
