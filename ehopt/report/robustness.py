@@ -1,5 +1,10 @@
 """Report of the ``robustness`` study (``results/robustness``), from its saved summary.
 
+Any servo family (the rotary servo's ``results/robustness``, the cylinder's
+``results/robustness_cylinder``): the family is read from the summary's parameter
+names (`ehopt.model.presets.family_of_table`), its parameter units from its table and
+its step unit from its position output.
+
 Probability of overshoot and step-metric distributions of the nominal and the
 two robust PD designs under the same Monte-Carlo parameter draws, the worst
 cases, the check of the batched fixed-step simulator against the
@@ -13,7 +18,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-from ehopt.model.params import Params
+from ehopt.model.families import ROTARY
+from ehopt.model.presets import family_of_table
 from ehopt.report.document import Bullets, Report, Section, Table, Text
 from ehopt.report.sections import (
     assumptions_section,
@@ -44,6 +50,20 @@ _FIGURE_CAPTIONS = {
     "robust_grid": "Worst-case grid search over (Kp, Kd): worst-case rise time where no "
     "scenario overshoots, the overshooting and inadmissible points, the robust gains",
 }
+
+
+def _family(s: Mapping):
+    """The servo family of the saved study (from its parameter names)."""
+    return family_of_table(s["params"])
+
+
+def _unit(s: Mapping, name: str) -> str:
+    return _family(s).params_type.unit(name)
+
+
+def _ratio(new: float, old: float) -> str:
+    """``x new/old`` as the findings show it; n/a from a zero gain."""
+    return f"x {new / old:.3g}" if old else "from 0"
 
 
 def _g(value: float) -> str:
@@ -88,8 +108,8 @@ def _findings(s: Mapping) -> Section:
         r_rob = b["distributions"]["rise_time_s"]["median"]
         items.append(
             f"{name} vs nominal: Kp {_g(nom['kp'])} -> {_g(b['kp'])} "
-            f"(x {b['kp'] / nom['kp']:.3g}), Kd {_g(nom['kd'])} -> {_g(b['kd'])} "
-            f"(x {b['kd'] / nom['kd']:.3g}); P(overshoot) "
+            f"({_ratio(b['kp'], nom['kp'])}), Kd {_g(nom['kd'])} -> {_g(b['kd'])} "
+            f"({_ratio(b['kd'], nom['kd'])}); P(overshoot) "
             f"{_pct(nom['probability_of_overshoot'])} -> {_pct(b['probability_of_overshoot'])}; "
             f"median rise time {_g(r_nom)} s -> {_g(r_rob)} s (x {r_rob / r_nom:.3g})."
         )
@@ -128,7 +148,7 @@ def _findings(s: Mapping) -> Section:
 def _setup(s: Mapping) -> Section:
     unc, ex, batch = s["uncertainty"], s["executor"], s["batch"]
     rows = tuple(
-        (name, Params.unit(name), p["distribution"], p["scale"], p["temperature_law"], p["note"])
+        (name, _unit(s, name), p["distribution"], p["scale"], p["temperature_law"], p["note"])
         for name, p in unc["parameters"].items()
     )
     return Section(
@@ -259,7 +279,7 @@ def _worst_cases(s: Mapping) -> Section:
                     *(w["params"][p] for p in names),
                 )
             )
-    cols = tuple(f"{p} [{Params.unit(p)}]" for p in names)
+    cols = tuple(f"{p} [{_unit(s, p)}]" for p in names)
     return Section(
         "worst_cases",
         "Worst cases",
@@ -303,6 +323,7 @@ def _exact_check(s: Mapping) -> Section:
         for r in s["batch_convergence_vs_exact"]
     )
     diff, batch = s["exact_check_max_abs_difference"], s["batch"]
+    pos = _family(s).position.quantity
     trio = ("batch", "exact", "difference")
     return Section(
         "exact_check",
@@ -340,7 +361,7 @@ def _exact_check(s: Mapping) -> Section:
                     "final error batch [%]",
                     "final error exact [%]",
                     "final error error [%]",
-                    "max |theta_load error| [rad]",
+                    f"max |{pos.name} error| [{pos.unit}]",
                 ),
                 conv,
                 "Convergence of the batch scheme with the substep count, nominal design at the "
@@ -365,7 +386,9 @@ def _robust_tuning(s: Mapping) -> Section:
         )
         for h in rt["scenario_rounds"]
     )
-    varied = sorted({k for sc in nlp["scenarios"] for k in sc["changes"]}, key=Params.names().index)
+    table = _family(s).params_type
+    varied = sorted({k for sc in nlp["scenarios"] for k in sc["changes"]}, key=table.names().index)
+    pos = _family(s).position.quantity
     scen = tuple(
         (sc["name"], sc["amplitude"], *(sc["changes"].get(k) for k in varied))
         for sc in nlp["scenarios"]
@@ -408,10 +431,31 @@ def _robust_tuning(s: Mapping) -> Section:
                 f"{nlp['exit_code']}: {nlp['message']}."
             ),
             Table(
-                ("scenario", "step [rad]", *(f"{k} [{Params.unit(k)}]" for k in varied)),
+                ("scenario", f"step [{pos.unit}]", *(f"{k} [{table.unit(k)}]" for k in varied)),
                 scen,
                 "Scenarios of the tuner's min-max NLP; – = nominal value",
             ),
+        ),
+    )
+
+
+def _family_model(s: Mapping) -> Section:
+    """The family's states and outputs (a family other than the seed's rotary servo)."""
+    family = _family(s)
+    rows = tuple((q.name, q.unit, q.shown_unit, q.description) for q in family.states)
+    pos, speed = family.position, family.speed
+    return Section(
+        "model",
+        "Model",
+        (
+            Text(
+                f"{family.title}. Position output {pos.quantity.name} [{pos.quantity.unit}] "
+                f"(transducer {pos.gain}), speed {speed.quantity.name} [{speed.quantity.unit}] "
+                f"({speed.gain}); Coulomb {family.friction.kind} {family.friction.coulomb} with "
+                "stiction, simulated exactly by stick/slip events; the controller is the "
+                "paper's law in the family's units."
+            ),
+            Table(("state", "SI unit", "shown in", "description"), rows, "States, in order"),
         ),
     )
 
@@ -460,13 +504,24 @@ def build(results_dir: Path, summary: Mapping) -> Report:
         f"and {_g(diff['overshoot_pct'])} % in overshoot."
     ]
     mode = "quick run" if s["quick"] else "full run"
+    family = _family(s)
+    intro = (
+        f"ehopt study robustness ({mode}). Every number below is read from the saved summary.json."
+    )
+    if family is not ROTARY:  # the seed's servo keeps its report as it was
+        intro = (
+            f"ehopt study robustness ({mode}) of the {family.name} family ({family.title}); "
+            f"tuning study {s['tune_study']['source']}, Monte Carlo on its scenario "
+            f"{s['tune_study']['monte_carlo_scenario']}. Every number below is read from the "
+            "saved summary.json."
+        )
     return Report(
         "Robustness of the PD servo under parameter uncertainty",
-        f"ehopt study robustness ({mode}). Every number below is read from the saved summary.json.",
+        intro,
         (
             _findings(s),
             _setup(s),
-            model_section(),
+            model_section() if family is ROTARY else _family_model(s),
             _designs(s),
             _distributions(s),
             _worst_cases(s),

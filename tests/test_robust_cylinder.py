@@ -1,0 +1,69 @@
+"""The robustness study on the differential cylinder (``studies/robustness.py --study``).
+
+The cylinder's tuning study (``results/tune_pd_cylinder``: its pd design, the study file
+it names, the uncertainty its deployable design is certified over) runs through the
+same study as the rotary servo, in ``--quick`` mode into a temporary folder; the report
+names the family and shows its units.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ehopt.tuning.study_file import load_study
+from ehopt.uq.robustness_study import Setting, StudyInputError, run
+
+ROOT = Path(__file__).resolve().parents[1]
+TUNED = ROOT / "results" / "tune_pd_cylinder"
+
+
+def test_setting_takes_the_cylinder_study_and_keeps_the_rotary_default():
+    rotary = Setting.of(None)
+    assert (rotary.amplitude, rotary.t_final) == (1.0, 2.0)
+    assert rotary.kp_range == (0.5, 100.0) and rotary.kd_range == (0.2, 100.0)
+    study = load_study(ROOT / "studies" / "tune_pd_cylinder.toml")
+    cyl = Setting.of(study)
+    first = study.scenario_specs[0]
+    assert (cyl.amplitude, cyl.t_final) == (first.amplitude, first.t_final)
+    assert cyl.kd_range == (study.options.kd_max / 500, study.options.kd_max)
+
+
+def test_an_uncertainty_of_another_family_is_refused():
+    study = load_study(ROOT / "studies" / "tune_pd_cylinder.toml")
+    with pytest.raises(StudyInputError, match="rotary family's, the plant is a cylinder one"):
+        run(quick=True, study=study, uncertainty="uncertainty")
+
+
+@pytest.mark.slow
+def test_robustness_study_quick_on_the_cylinder(tmp_path):
+    out = tmp_path / "rob_cyl"
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "studies" / "robustness.py"), "--quick", "--study",
+         str(TUNED), "--out", str(out), "--scheduler", "threads"],
+        capture_output=True, text=True, env=env, timeout=900, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    s = json.loads((out / "summary.json").read_text())
+    tuned = json.loads((TUNED / "summary.json").read_text())
+    assert s["success"] and s["samples"] == 200 and s["quick"]
+    assert s["tune_study"]["family"] == "cylinder"
+    assert s["uncertainty"]["origin"] == "preset uncertainty_cylinder"
+    assert set(s["uncertainty"]["parameters"]) >= {"m", "Fc", "B", "Ci", "Kh", "air_fraction"}
+    assert s["params"] == tuned["params"]  # the study's plant
+    nominal = s["designs"]["nominal"]
+    assert (nominal["kp"], nominal["kd"]) == (tuned["pd"]["kp"], tuned["pd"]["kd"])
+    assert s["nominal_gains_source"].endswith("tune_pd_cylinder/summary.json")
+    assert s["design_settings"]["step_m"] == 0.05  # the extension of the study, in m
+    assert set(s["designs"]) == {"nominal", "robust_nlp", "robust_grid"}
+    for name in ("histograms", "scatter", "worst_cases", "robust_grid"):
+        assert (out / f"{name}.png").stat().st_size > 1000
+    report = (out / "report.md").read_text()
+    assert "cylinder family" in report and "step [m]" in report and "Fc [N]" in report
+    assert "theta" not in report  # no rotary names in the cylinder's report
