@@ -57,6 +57,9 @@ SOLO = frozenset(
         "test_design_cylinder.py::test_tune_from_here_on_the_cylinder_is_certified",
         "test_design_cylinder.py::test_the_pages_limit_without_quick_is_the_committed_studys",
         "test_mpc_cylinder.py::test_cylinder_study_quick",
+        "test_identify_cylinder.py::test_identifies_friction_leakage_and_bulk_modulus_from_an_independent_record",  # noqa: E501
+        "test_identify_cylinder.py::test_cli_identify_on_a_cylinder_csv",
+        "test_robust_cylinder.py::test_robustness_study_quick_on_the_cylinder",
     }
 )
 

@@ -67,3 +67,17 @@ def test_robustness_study_quick_on_the_cylinder(tmp_path):
     report = (out / "report.md").read_text()
     assert "cylinder family" in report and "step [m]" in report and "Fc [N]" in report
     assert "theta" not in report  # no rotary names in the cylinder's report
+
+
+def test_cli_robustness_on_the_cylinder(capsys):
+    from ehopt.cli import main
+
+    args = ["robustness", "--preset", "cylinder", "--kp", "28", "--samples", "8"]
+    rc = main([*args, "--amplitude", "0.05", "--t-final", "0.5", "--scheduler", "threads"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    assert "preset uncertainty_cylinder; cylinder family" in out.out and "step 0.05 m" in out.out
+    assert main(args) == 2  # a step within the stroke must be given
+    assert "--amplitude: required for the cylinder family" in capsys.readouterr().err
+    assert main([*args, "--amplitude", "0.05", "--uncertainty", "uncertainty"]) == 2
+    assert "the preset is a cylinder one" in capsys.readouterr().err

@@ -39,11 +39,18 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument(
         "--uncertainty",
-        default="uncertainty",
+        default=None,
         metavar="NAME|FILE.toml",
-        help="parameter distributions (default: the shipped 'uncertainty' preset)",
+        help="parameter distributions (default: the preset family's shipped one, "
+        "'uncertainty' for the rotary servo, 'uncertainty_cylinder' for the cylinder)",
     )
-    p.add_argument("--amplitude", type=float, default=1.0, help="step size [rad] (default 1)")
+    p.add_argument(
+        "--amplitude",
+        type=float,
+        default=None,
+        help="step size from the family's origin [its position unit: rad, m] (default 1 for "
+        "a family without a position range; a family with a stroke needs it given)",
+    )
     p.add_argument("--t-final", type=float, default=2.0, help="record length [s] (default 2)")
     p.add_argument(
         "--scheduler",
@@ -59,15 +66,28 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     params = params_from_args(args)
+    from ehopt.model.presets import family_of
     from ehopt.model.references import step
-    from ehopt.model.uncertainty import UncertaintyError, load_uncertainty
+    from ehopt.model.uncertainty import UncertaintyError, load_uncertainty, uncertainty_preset
     from ehopt.sim.sweep import SweepSpec, monte_carlo, sweep_executor
+
+    family = family_of(params)
+    unit = family.position.quantity.unit
+    if args.amplitude is None:
+        if family.limits(params).position is not None:
+            raise UsageError(
+                f"--amplitude: required for the {family.name} family (its position range "
+                f"bounds the step), e.g. --amplitude 0.05 [{unit}]"
+            )
+        args.amplitude = 1.0
+    if args.uncertainty is None:
+        args.uncertainty = uncertainty_preset(family)
 
     kp, kd = check_gain("--kp", args.kp), check_gain("--kd", args.kd)
     if args.samples < 1:
         raise UsageError(f"--samples {args.samples}: must be >= 1")
     if not math.isfinite(args.amplitude) or args.amplitude == 0:
-        raise UsageError(f"--amplitude {args.amplitude}: must be a finite non-zero step [rad]")
+        raise UsageError(f"--amplitude {args.amplitude}: must be a finite non-zero step [{unit}]")
     n_steps = round(args.t_final / 1e-3)
     if not (
         math.isfinite(args.t_final) and n_steps >= 1 and abs(n_steps * 1e-3 - args.t_final) < 1e-9
@@ -75,6 +95,11 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--t-final {args.t_final}: must be a positive multiple of 1 ms")
     try:
         unc = load_uncertainty(args.uncertainty)
+        if unc.params_type is not type(params):
+            raise UncertaintyError(
+                f"its parameters are the {unc.params_type.family.name} family's, the preset "
+                f"is a {family.name} one"
+            )
         samples = unc.sample(params, args.samples, seed=args.seed)
     except UncertaintyError as err:
         raise UsageError(f"--uncertainty {args.uncertainty}: {err}") from None
@@ -104,8 +129,9 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         print(
-            f"{args.samples} draws from {unc.origin}; kp = {kp:g}, kd = {kd:g}; step "
-            f"{args.amplitude:g} rad; {mc.stats['simulations_per_s']:.0f} simulations/s"
+            f"{args.samples} draws from {unc.origin}; {family.name} family; kp = {kp:g}, "
+            f"kd = {kd:g}; step {args.amplitude:g} {unit}; "
+            f"{mc.stats['simulations_per_s']:.0f} simulations/s"
         )
         print(
             f"P(overshoot > {s['overshoot_threshold_pct']:g} %) = "

@@ -49,7 +49,12 @@ from ehopt.linear.loop import rest_margins
 from ehopt.model.params import load_preset
 from ehopt.model.presets import family_of
 from ehopt.model.references import step
-from ehopt.model.uncertainty import Uncertainty, UncertaintyError, load_uncertainty
+from ehopt.model.uncertainty import (
+    Uncertainty,
+    UncertaintyError,
+    load_uncertainty,
+    uncertainty_preset,
+)
 from ehopt.progress import Progress
 from ehopt.sim.batch import convergence_table
 from ehopt.sim.closed_loop import simulate
@@ -301,7 +306,8 @@ def run(
     samples : Monte-Carlo draws per design (default: 4000, quick 200)
     scheduler, workers : where the batches run (`ehopt.sim.sweep.sweep_executor`)
     uncertainty : the distributions (a name, a TOML path or an `Uncertainty`; default: the
-        study's deployable uncertainty when ``study`` has one, else ``"uncertainty"``)
+        study's deployable uncertainty when ``study`` has one, else the family's shipped
+        preset, `ehopt.model.uncertainty.uncertainty_preset`)
     preset : the nominal parameters (name or TOML) without ``study`` (with it: its base)
     seed : Monte-Carlo seed (scenarios: seed + 1000, pool: seed + 2000)
     tune_summary : a saved ``tune_pd`` summary.json with the nominal design (else tuned here)
@@ -324,7 +330,7 @@ def run(
     family = family_of(params)
     if uncertainty is None:
         has = study is not None and study.deployable is not None
-        uncertainty = study.deployable.uncertainty if has else "uncertainty"
+        uncertainty = study.deployable.uncertainty if has else uncertainty_preset(family)
     try:
         unc = uncertainty if isinstance(uncertainty, Uncertainty) else load_uncertainty(uncertainty)
         if unc.params_type is not type(params):
