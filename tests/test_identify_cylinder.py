@@ -37,15 +37,19 @@ NOISE = {"x": 5e-6, "p_A": 2e4, "p_B": 2e4, "u": 2e-3}  # m, Pa, Pa, V (rms)
 FIT = ("Fc", "B", "Ci", "Kh")
 
 
+# the CLI's record: only the friction off the preset (what `--estimate Fc,B` can fit alone)
+FRICTION_ONLY = NOMINAL.with_(Fc=130.0, B=380.0)
+
+
 def _law(p, x):
     """The paper's law in the cylinder's units, the step on from t = 0 (as `simulate`)."""
     return p.Ka * (KP * p.Ks * (p.x0 + STEP - x[0]) - KD * p.Kt * x[1])
 
 
 @functools.cache
-def scipy_record(dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
-    """``(t, X)``: the exact closed loop of ``TRUE`` by scipy Radau with stick/slip events."""
-    p, m = TRUE, CYLINDER.model(None)
+def scipy_record(p=TRUE, dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, X)``: the exact closed loop of ``p`` by scipy Radau with stick/slip events."""
+    m = CYLINDER.model(None)
     f = ca.Function("f", [m.x, m.u, m.mode, m.p], [m.xdot])
     pv, fr = p.to_vector(), CYLINDER.friction
     grid = np.linspace(0.0, T_FINAL, round(T_FINAL / dt) + 1)
@@ -84,12 +88,12 @@ def scipy_record(dt: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
     return grid, out
 
 
-def noisy_columns(seed: int = 1) -> dict[str, np.ndarray]:
+def noisy_columns(seed: int = 1, p=TRUE) -> dict[str, np.ndarray]:
     """The record as `ehopt simulate --out` columns, the measured ones with sensor noise."""
-    t, X = scipy_record()
+    t, X = scipy_record(p)
     rng = np.random.default_rng(seed)
-    u = np.clip([_law(TRUE, x) for x in X], -TRUE.u_max, TRUE.u_max)
-    cols = {"t": t, "ref": np.full(len(t), TRUE.x0 + STEP)}
+    u = np.clip([_law(p, x) for x in X], -p.u_max, p.u_max)
+    cols = {"t": t, "ref": np.full(len(t), p.x0 + STEP)}
     cols |= {q.name: X[:, i] for i, q in enumerate(CYLINDER.states)}
     cols["u"] = np.asarray(u)
     for name, sigma in NOISE.items():
@@ -143,7 +147,7 @@ def test_cli_identify_on_a_cylinder_csv(tmp_path, capsys):
     from ehopt.cli import main
 
     path = tmp_path / "cyl.csv"
-    write_csv(path, noisy_columns(seed=2))
+    write_csv(path, noisy_columns(seed=2, p=FRICTION_ONLY))
     rc = main(["identify", str(path), "--preset", "cylinder", "--kp", str(KP), "--kd", str(KD),
                "--estimate", "Fc,B", "--json"])  # fmt: skip
     out = capsys.readouterr()
@@ -153,7 +157,10 @@ def test_cli_identify_on_a_cylinder_csv(tmp_path, capsys):
     est = {r["name"]: r for r in data["parameters"]}
     assert est["Fc"]["unit"] == "N" and est["B"]["unit"] == "N s/m"
     for name in ("Fc", "B"):
-        assert abs(est[name]["estimate"] / getattr(TRUE, name) - 1) < 0.1
+        truth = getattr(FRICTION_ONLY, name)
+        assert abs(est[name]["estimate"] / truth - 1) < 0.1
+        inside = est[name]["ci95_low"] <= truth <= est[name]["ci95_high"]
+        assert inside or "understate" in out.err, (est[name], out.err)
     assert set(data["noise_std"]) == {"x", "u", "p_A", "p_B"}
 
 
