@@ -47,15 +47,19 @@ def histogram_figure(designs):
 
 
 def scatter_figure(designs, samples):
-    """Overshoot against oil temperature and final error against Coulomb friction."""
+    """Overshoot against oil temperature and final error against Coulomb friction (the
+    family's friction element: the rotary servo's Tc [N m], the cylinder's Fc [N])."""
     fig, axes = new_figure(1, 2, size=(11.0, 3.8), sharex=False)
+    friction = samples.params_type.family.friction
+    coulomb = friction.coulomb
     with styled():
         for mc, name in designs:
             axes[0, 0].scatter(samples.temperature, mc.metrics["overshoot_pct"], s=4, label=name)
-            axes[0, 1].scatter(samples.column("Tc"), mc.metrics["final_error_pct"], s=4, label=name)
+            final = mc.metrics["final_error_pct"]
+            axes[0, 1].scatter(samples.column(coulomb), final, s=4, label=name)
         axes[0, 0].set_xlabel("oil temperature [degC]")
         axes[0, 0].set_ylabel("overshoot [% of step]")
-        axes[0, 1].set_xlabel("Coulomb friction Tc [N m]")
+        axes[0, 1].set_xlabel(f"Coulomb friction {coulomb} [{friction.unit}]")
         axes[0, 1].set_ylabel("final error [% of step]")
         axes[0, 0].legend(fontsize=8, markerscale=3)
     return fig

@@ -61,6 +61,7 @@ from ehopt.sim.closed_loop import simulate
 from ehopt.sim.sweep import (
     OVERSHOOT_THRESHOLD_PCT,
     SweepSpec,
+    family_spec,
     monte_carlo,
     run_sweep,
     sweep_executor,
@@ -349,7 +350,10 @@ def run(
     pm_min = opts.phase_margin_deg
     wall = time.perf_counter()
     with sweep_executor(scheduler, workers) as (executor, info):
-        spec = SweepSpec(step(setting.amplitude), setting.t_final, threads=info["threads_per_task"])
+        # the sweeps of the plant's family (the rotary default: as None meant before)
+        reference = step(setting.amplitude)
+        spec = SweepSpec(reference, setting.t_final, threads=info["threads_per_task"])
+        spec = family_spec(spec, params)
         mc = functools.partial(
             monte_carlo,
             params,
