@@ -47,6 +47,7 @@ progress goes to stderr on a terminal (``--quiet``, ``--progress``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -93,6 +94,8 @@ def tuning_study(given: Path):
         study = load_study(path)
     except (StudyError, OSError) as err:
         raise StudyInputError(f"--study {given}: {err}") from None
+    if path.resolve().is_relative_to(ROOT):  # recorded as the tuning study records it
+        study = dataclasses.replace(study, source=str(path.resolve().relative_to(ROOT)))
     if summary is None:
         summary = ROOT / "results" / study.name / "summary.json"
     return study, summary

@@ -408,7 +408,7 @@ def run(
         "samples": n,
         "seed": seed,
         "scenario_seed": seed + 1000,
-        "reference": spec.reference.describe(),
+        "reference": spec.reference.describe(family.position.quantity.unit),
         "t_final_s": setting.t_final,
         "params": params.to_dict(),
         "params_table": params.table(),
