@@ -79,7 +79,7 @@ def worst_case_figure(designs, samples, spec, nominal_params, amplitude: float):
     with styled():
         for ax, (mc, name) in zip(axes[0], designs, strict=True):
             res = simulate(nominal_params, mc.kp, mc.kd, spec.reference, spec.t_final)
-            ax.plot(res.t, k * res.theta_load, "k--", lw=1.0, label="nominal parameters")
+            ax.plot(res.t, k * res.position, "k--", lw=1.0, label="nominal parameters")
             worst: dict[int, list[str]] = {}
             for key, label in (
                 ("overshoot_pct", "max overshoot"),
@@ -91,7 +91,7 @@ def worst_case_figure(designs, samples, spec, nominal_params, amplitude: float):
                 res = simulate(samples.params(i), mc.kp, mc.kd, spec.reference, spec.t_final)
                 T = samples.temperature[i]
                 label = f"{', '.join(labels)}: draw {i}, {T:.0f} degC"
-                ax.plot(res.t, k * res.theta_load, label=label)
+                ax.plot(res.t, k * res.position, label=label)
             ax.axhline(k * target, color="k", lw=0.6)
             ax.set_title(f"{name}: Kp {mc.kp:.3g}, Kd {mc.kd:.3g} (exact simulator)")
             ax.set_xlabel("t [s]")
@@ -133,18 +133,23 @@ def grid_figure(rg, pm_min_deg: float):
 
 
 def fit_figure(fits):
-    """Measured and fitted load angle of each experiment, and the residuals."""
+    """Measured and fitted load position of each experiment, and the residuals (in the
+    family's display unit; the residuals in a thousandth of it: mrad, um)."""
     fig, axes = new_figure(2, len(fits), size=(4.2 * len(fits), 5.5), sharex=False)
     with styled():
         for j, (name, exp, res) in enumerate(fits):
             f = res.fits[0]
             d = exp.data
-            axes[0, j].plot(d.t, d.theta_load, ".", ms=1.5, label="measured (exact sim + noise)")
-            axes[0, j].plot(f["t"], f["theta_load"], "-", lw=1.2, label="fitted smooth model")
+            q = family_of(res.params).position.quantity
+            k, unit = q.display_factor, q.shown_unit
+            fitted = f[d.position_name]
+            axes[0, j].plot(d.t, k * d.position, ".", ms=1.5, label="measured (exact sim + noise)")
+            axes[0, j].plot(f["t"], k * fitted, "-", lw=1.2, label="fitted smooth model")
             axes[0, j].set_title(name)
-            axes[0, j].set_ylabel("theta_load [rad]")
-            axes[1, j].plot(d.t, 1e3 * (d.theta_load - f["theta_load"]), ".", ms=1.5)
-            axes[1, j].set_ylabel("residual [mrad]")
+            axes[0, j].set_ylabel(f"{d.position_name} [{unit}]")
+            axes[1, j].plot(d.t, 1e3 * k * (d.position - fitted), ".", ms=1.5)
+            small = {"rad": "mrad", "mm": "um", "m": "mm"}.get(unit, f"1e-3 {unit}")
+            axes[1, j].set_ylabel(f"residual [{small}]")
             axes[1, j].set_xlabel("t [s]")
         axes[0, 0].legend(fontsize=8)
     return fig
