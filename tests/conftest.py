@@ -138,13 +138,13 @@ UNIT_SECONDS = {
     "test_export_pd_cylinder.py": 4,
     "test_hybrid_fast.py": 4,
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[8.0-0.3--0.05]": 4,
-    # the cylinder's identification and robustness (single-test runs at a load of about 9,
+    # the cylinder's identification and robustness (single-file runs at a load of about 8,
     # scaled to the table's load of about 5)
-    "test_identify_cylinder.py::test_identifies_friction_leakage_and_bulk_modulus_from_an_independent_record": 86,  # noqa: E501
-    "test_identify_cylinder.py::test_cli_identify_on_a_cylinder_csv": 62,
-    "test_robust_cylinder.py::test_robustness_study_quick_on_the_cylinder": 55,
-    "test_identify_cylinder.py": 25,
-    "test_robust_cylinder.py": 11,
+    "test_identify_cylinder.py::test_identifies_friction_leakage_and_bulk_modulus_from_an_independent_record": 50,  # noqa: E501
+    "test_robust_cylinder.py::test_robustness_study_quick_on_the_cylinder": 27,
+    "test_identify_cylinder.py::test_cli_identify_on_a_cylinder_csv": 20,
+    "test_identify_cylinder.py": 8,
+    "test_robust_cylinder.py": 4,
 }
 
 

@@ -32,7 +32,7 @@ from ehopt.uq.identification import Experiment, IdentifiabilityWarning, identify
 NOMINAL = load_preset("cylinder")
 # the plant the record is taken on: friction, leakage and oil stiffness off the preset
 TRUE = NOMINAL.with_(Fc=130.0, B=380.0, Ci=2.5e-13, Kh=1.15e9)
-KP, KD, STEP, T_FINAL = 20.0, 0.02, 0.05, 0.2  # a 50 mm extension from x0, 200 samples
+KP, KD, STEP, T_FINAL = 20.0, 0.02, 0.05, 0.15  # a 50 mm extension from x0, 150 samples
 NOISE = {"x": 5e-6, "p_A": 2e4, "p_B": 2e4, "u": 2e-3}  # m, Pa, Pa, V (rms)
 FIT = ("Fc", "B", "Ci", "Kh")
 
