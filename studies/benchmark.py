@@ -8,16 +8,18 @@ Topics (each merged into the JSON file under its own key, others kept):
 - ``robustness``: closed-loop simulations per second of the batched Monte
   Carlo (`ehopt.sim.bench.benchmark_sweep`);
 - ``mpc``: NMPC solve time per sample, Python RTI and the compiled C step, against
-  do-mpc (`ehopt.mpc.bench`); beside the rotary servo's, the cylinder's compiled
-  measured-output step (``mpc.measured_cylinder``: the settings of
-  ``results/mpc_compare_cylinder`` when it is there, else the cylinder's defaults);
+  do-mpc (`ehopt.mpc.bench`), for the rotary servo;
+- ``mpc_cylinder``: the cylinder's compiled measured-output step beside it (the
+  settings of ``results/mpc_compare_cylinder`` when it is there, else the cylinder's
+  defaults; its own topic, so that it is measured without re-running do-mpc);
 - ``tune``: the tuning NLP against Nelder-Mead (`ehopt.tuning.bench`);
 - ``families``: a 1 s exact step of each servo family, rotary and cylinder
   (`ehopt.sim.bench_families`).
 
 Usage::
 
-    python studies/benchmark.py [--quick] [--topic simulate|robustness|mpc|tune|families|all]
+    python studies/benchmark.py [--quick]
+        [--topic simulate|robustness|mpc|mpc_cylinder|tune|families|all]
         [--out results/benchmark.json]
 
 Timings are wall-clock on a possibly shared machine: the load average before
@@ -33,7 +35,7 @@ from pathlib import Path
 from ehopt.io import merge_topic, read_topics
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "benchmark.json"
-TOPICS = ("simulate", "robustness", "mpc", "tune", "families")
+TOPICS = ("simulate", "robustness", "mpc", "mpc_cylinder", "tune", "families")
 
 
 def _simulate(quick: bool) -> tuple[dict, str]:
@@ -66,19 +68,23 @@ def _mpc(quick: bool) -> tuple[dict, str]:
 
     # the compiled C step beside the Python RTI (skipped, and said so, without gcc/make)
     block = benchmark_mpc(quick=quick, compiled_builder=compiled_rti_builder)
-    block["measured_cylinder"] = cyl = _cylinder(quick)
-    line = f"mpc: {block['verdict']}"
+    return block, f"mpc: {block['verdict']}"
+
+
+def _mpc_cylinder(quick: bool) -> tuple[dict, str]:
+    cyl = _cylinder(quick)
+    line = f"mpc_cylinder: the C step was not timed ({cyl.get('skipped')})"
     if "c" in cyl:
         c, g = cyl["c"], cyl["goal"]
-        line += (
-            f"\ncylinder measured-output C step (N = {cyl['horizon']}, Ts = "
+        line = (
+            f"mpc_cylinder: measured-output C step (N = {cyl['horizon']}, Ts = "
             f"{1e3 * cyl['dt_s']:g} ms): wall p50 {c['p50_ms']:.3g} ms, p99 {c['p99_ms']:.3g} ms; "
             f"CPU p50 {c['cpu']['p50_ms']:.3g} ms ({'met' if g['p50_met_cpu'] else 'NOT met'}), "
             f"p99 {c['cpu']['p99_ms']:.3g} ms ({'met' if g['p99_met_cpu'] else 'NOT met'}); "
             f"repeats CPU p99 {', '.join(f'{v:.3g}' for v in c['repeats']['cpu_p99_ms'])} ms "
             f"over {c['samples']} samples"
         )
-    return block, line
+    return cyl, line
 
 
 def _cylinder(quick: bool) -> dict:
@@ -127,6 +133,7 @@ RUNNERS = {
     "simulate": _simulate,
     "robustness": _robustness,
     "mpc": _mpc,
+    "mpc_cylinder": _mpc_cylinder,
     "tune": _tune,
     "families": _families,
 }
@@ -159,9 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         # the tune topic takes minutes: in "all" only for full runs (the quick smoke
         # test keeps a sentinel "tune" key)
         topics = (
-            ("tune", "mpc", "robustness", "simulate", "families")
+            ("tune", "mpc", "mpc_cylinder", "robustness", "simulate", "families")
             if not args.quick
-            else ("mpc", "robustness", "simulate", "families")
+            else ("mpc", "mpc_cylinder", "robustness", "simulate", "families")
         )
     for topic in topics:
         block, line = RUNNERS[topic](args.quick)

@@ -46,6 +46,9 @@ def test_benchmark_quick_merges_topic(tmp_path):
     cyl = [c["wall_median_s"] for c in fam["cases"] if c["family"] == "cylinder"]
     assert fam["goal_met"] == (max(cyl) <= fam["goal_cylinder_step_s"])
     assert "families: 1 s exact step" in proc.stdout
+    cyl_mpc = data["mpc_cylinder"]  # the cylinder's C NMPC step, its own topic
+    assert cyl_mpc["family"] == "cylinder" and "measured_cylinder" not in data["mpc"]
+    assert "c" in cyl_mpc or "skipped" in cyl_mpc
 
 
 def test_benchmark_refuses_corrupt_output(tmp_path):
