@@ -169,3 +169,24 @@ def test_committed_cylinder_study_against_the_code(study):
     assert m["overshoot_pct"] == pytest.approx(row["overshoot_pct"], abs=1e-3)
     report = (FOLDER / "report.md").read_text()
     assert "cylinder" in report and "mm" in report
+
+
+@pytest.mark.committed
+def test_committed_benchmark_times_the_cylinders_c_step_of_the_committed_study():
+    """results/benchmark.json, topic mpc_cylinder: the C measured-output step at the committed
+    study's measured-output settings (horizon, Ts, delay), enough samples, goals recomputed
+    from the figures."""
+    root = Path(__file__).resolve().parents[1] / "results"
+    block = json.loads((root / "benchmark.json").read_text())["mpc_cylinder"]
+    summary = json.loads((root / "mpc_compare_cylinder" / "summary.json").read_text())
+    assert block["family"] == "cylinder"
+    assert "results/mpc_compare_cylinder" in block["settings"]
+    assert block["horizon"] == summary["measured"]["config"]["horizon"]
+    assert block["dt_s"] == pytest.approx(summary["measured"]["config"]["dt_s"], rel=1e-12)
+    assert block["delay_samples"] == summary["measured"]["config"]["delay_samples"]
+    c, goal = block["c"], block["goal"]
+    assert c["samples"] >= goal["min_samples"] and len(c["repeats"]["cpu_p99_ms"]) >= 2
+    assert goal["p50_met_cpu"] == (c["cpu"]["p50_ms"] <= goal["p50_ms"])
+    assert goal["p99_met_cpu"] == (c["cpu"]["p99_ms"] <= goal["p99_ms"])
+    assert goal["p99_met"] == (c["p99_ms"] <= goal["p99_ms"])
+    assert set(c["steps"]) == set(summary["steps"])
