@@ -324,3 +324,33 @@ def test_cylinder_runs_speak_in_its_units(tmp_path, capsys):
     assert code == 0 and "ramp 0.1 m/s from t = 0 s from x0 = 0.15 m" in stdout
     assert "IAE" in stdout and " m s\n" in stdout and " m^2 s\n" in stdout and "um" in stdout
     assert "rad" not in stdout.replace("rad/s", "").replace("omega_h", "")
+
+
+def test_converter_ranges_default_to_the_familys_deployable_loop(tmp_path, capsys):
+    """A converter's range belongs to the servo's sensors: --position-bits on the cylinder
+    quantises over its deployable loop's +-0.3 m (not the rotary servo's +-pi rad, which
+    would be a 1.5 mm step at 12 bits); the rotary servo keeps pi rad and 200 rad/s, and a
+    range given on the command line wins."""
+    sampled = ["--t-final", "0.05", "--sample-time", "1e-3", "--position-bits", "12", "--json"]
+    runs = {
+        "cylinder": ["--preset", "cylinder", "--kp", "20", "--amplitude", "0.01"],
+        "rotary": ["--kp", "3", "--kd", "3"],
+        "given": [
+            "--preset",
+            "cylinder",
+            "--kp",
+            "20",
+            "--amplitude",
+            "0.01",
+            "--position-range",
+            "0.5",
+        ],  # fmt: skip
+    }
+    ranges = {}
+    for name, extra in runs.items():
+        args = ["simulate", *extra, *sampled, "--out", tmp_path / f"{name}.csv"]
+        code, stdout, _ = run_cli(capsys, args)
+        assert code == 0
+        imp = json.loads(stdout)["implementation"]
+        ranges[name] = (imp["position_range_rad"], imp["speed_range_rad_s"])
+    assert ranges == {"cylinder": (0.3, 1.0), "rotary": (np.pi, 200.0), "given": (0.5, 1.0)}

@@ -23,7 +23,11 @@ from typing import TextIO
 from ehopt.io import open_output, output_file_problem
 from ehopt.model import references
 from ehopt.model.families import FAMILIES
-from ehopt.model.implementation import Implementation, ImplementationError
+from ehopt.model.implementation import (
+    Implementation,
+    ImplementationError,
+    default_implementation,
+)
 from ehopt.model.params import ParameterError, list_presets, load_preset
 from ehopt.model.paramset import ParamSet
 from ehopt.model.references import Reference, ReferenceError
@@ -367,14 +371,16 @@ _IMPLEMENTATION_OPTIONS = (
         "position_range_rad",
         float,
         "VALUE",
-        "position converter +-range [position unit: rad, m] (pi)",
+        "position converter +-range [position unit: rad, m] (default: the family's "
+        "deployable loop's, pi rad rotary, 0.3 m cylinder)",
     ),
     (
         "--speed-range",
         "speed_range_rad_s",
         float,
         "VALUE",
-        "speed converter +-range [speed unit: rad/s, m/s] (200)",
+        "speed converter +-range [speed unit: rad/s, m/s] (default: the family's "
+        "deployable loop's, 200 rad/s rotary, 1 m/s cylinder)",
     ),
     (
         "--position-noise",
@@ -427,8 +433,28 @@ def add_implementation_options(p: argparse.ArgumentParser) -> None:
         group.add_argument(option, type=kind, default=None, metavar=metavar, help=text)
 
 
-def implementation_from_args(args: argparse.Namespace) -> Implementation | None:
-    """The `Implementation` the options describe, or None for the analog loop."""
+def _converter_ranges(family) -> dict[str, float]:
+    """The converter ranges of ``family``'s deployable loop (a range belongs to the servo's
+    sensors: the rotary servo's pi rad would be a +-3 m range on a 0.3 m stroke); {} for a
+    family without one (the `Implementation` defaults then hold)."""
+    if family is None:
+        return {}
+    try:
+        base = default_implementation(family)
+    except ImplementationError:
+        return {}
+    return {
+        "position_range_rad": base.position_range_rad,
+        "speed_range_rad_s": base.speed_range_rad_s,
+    }
+
+
+def implementation_from_args(args: argparse.Namespace, family=None) -> Implementation | None:
+    """The `Implementation` the options describe, or None for the analog loop.
+
+    ``family``: the servo family the loop is for; the converter ranges not given are its
+    deployable loop's (`ehopt.model.implementation.default_implementation`).
+    """
     given = {
         (option, field): getattr(args, _dest(option))
         for option, field, *_ in _IMPLEMENTATION_OPTIONS
@@ -439,7 +465,7 @@ def implementation_from_args(args: argparse.Namespace) -> Implementation | None:
             (option, _), value = next(iter(given.items()))
             raise UsageError(f"{option} {value}: needs --sample-time (a sampled controller)")
         return None
-    values = {field: value for (_, field), value in given.items()}
+    values = {**_converter_ranges(family), **{field: value for (_, field), value in given.items()}}
     try:
         return Implementation(controller="sampled", sample_time_s=args.sample_time, **values)
     except ImplementationError as err:

@@ -201,7 +201,9 @@ def _design(args: argparse.Namespace):
     for option, value in (("--kp", args.kp), ("--kd", kd)):
         if not math.isfinite(value) or value < 0:
             raise UsageError(f"{option} {value}: must be a finite number >= 0")
-    return design_from_gains(args.kp, kd, _params(args, None), implementation)
+    params = _params(args, None)
+    implementation = implementation_from_args(args, type(params).family)  # its converters
+    return design_from_gains(args.kp, kd, params, implementation)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -230,8 +230,8 @@ def run(args: argparse.Namespace) -> int:
     ref, theta0 = reference_from_args(args)
     out = check_out(args.out)
     check_json_with_stdout(out, args.json)
-    implementation = implementation_from_args(args)
     family = type(params).family
+    implementation = implementation_from_args(args, family)
     form = family.forms[0] if args.form is None else args.form
     if form not in family.forms:
         raise UsageError(f"--form {args.form}: the {family.name} family has forms {family.forms}")
