@@ -248,6 +248,36 @@ def study_settings(
     )
 
 
+def _saved_ocp(cfg: dict, dt: float | None, horizon: int | None, **fields) -> OCPConfig:
+    """The `OCPConfig` a study saved as ``cfg`` (its ``mpc_config`` or ``measured.config``).
+
+    ``dt`` [s] and ``horizon`` override the study's; the integrator substeps and the lead
+    time then follow their defaults for the new sample time. Keys a study of an earlier
+    version (or of another family) did not save take the `OCPConfig` defaults; ``fields``
+    are further `OCPConfig` fields the caller reads itself. Raises KeyError for a missing
+    required key, TypeError or ValueError for a bad value (the callers name the summary).
+    """
+    same_dt = dt is None or dt == cfg["dt_s"]
+    terminal = cfg.get("terminal_scale")
+    return OCPConfig(
+        dt=float(cfg["dt_s"]) if dt is None else dt,
+        horizon=int(cfg["horizon"]) if horizon is None else horizon,
+        integrator=cfg["integrator"],
+        substeps=int(cfg["substeps"]) if same_dt else None,
+        smoothing=Smoothing(**cfg["smoothing"]),
+        weights=Weights(**cfg["weights"]),
+        tail_time=float(cfg["tail_time_s"]),
+        tail_steps=int(cfg["tail_steps"]),
+        tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
+        lead_time=float(cfg["lead_time_s"]) if same_dt else None,
+        tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
+        backoff_rad=float(cfg.get("backoff_rad", 0.0)),
+        terminal_scale=None if terminal is None else float(terminal),
+        bound_unit=float(cfg.get("bound_unit", 1.0)),
+        **fields,
+    )
+
+
 def _family_study_settings(summary, nmpc, label, dt, horizon, delay, kp, kd) -> ExportSettings:
     """`study_settings` of a family study's summary (`ehopt.mpc.family_study`: ``family``,
     ``params``, ``mpc_config``, ``measured.config``, ``measured.estimator``)."""
@@ -263,22 +293,7 @@ def _family_study_settings(summary, nmpc, label, dt, horizon, delay, kp, kd) -> 
         params = family.params_type(**summary["params"])
         key = "mpc_config" if nmpc == "full-state" else "measured"
         cfg = summary[key] if nmpc == "full-state" else summary[key]["config"]
-        same_dt = dt is None or dt == cfg["dt_s"]
-        ocp = OCPConfig(
-            dt=float(cfg["dt_s"]) if dt is None else dt,
-            horizon=int(cfg["horizon"]) if horizon is None else horizon,
-            integrator=cfg["integrator"],
-            substeps=int(cfg["substeps"]) if same_dt else None,
-            smoothing=Smoothing(**cfg["smoothing"]),
-            weights=Weights(**cfg["weights"]),
-            tail_time=float(cfg["tail_time_s"]),
-            tail_steps=int(cfg["tail_steps"]),
-            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
-            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
-            tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
-            terminal_scale=cfg.get("terminal_scale"),
-            bound_unit=float(cfg.get("bound_unit", 1.0)),
-        )
+        ocp = _saved_ocp(cfg, dt, horizon)
         config = MPCConfig(
             ocp=ocp,
             qp_solver=str(cfg.get("qp_solver", "qpoases")),
@@ -327,28 +342,9 @@ def config_from_study(
         params = family.params_type(**values)
     except (TypeError, ValueError) as err:
         raise ValueError(f"params: {err}") from None
-    same_dt = dt is None or dt == cfg.get("dt_s")
     try:
-        ocp = OCPConfig(
-            dt=float(cfg["dt_s"]) if dt is None else dt,
-            horizon=int(cfg["horizon"]) if horizon is None else horizon,
-            integrator=cfg["integrator"],
-            substeps=int(cfg["substeps"]) if same_dt else None,
-            smoothing=Smoothing(**cfg["smoothing"]),
-            weights=Weights(**cfg["weights"]),
-            constraints=cfg["constraints"],
-            tail_time=float(cfg["tail_time_s"]),
-            tail_steps=int(cfg["tail_steps"]),
-            tail_model=tuple((str(n), float(f)) for n, f in cfg.get("tail_model", ())),
-            lead_time=float(cfg["lead_time_s"]) if same_dt else None,
-            tail_lead_time=float(cfg.get("tail_lead_time_s", 0.0)),
-            backoff_rad=float(cfg.get("backoff_rad", 0.0)),
-            **(
-                {"terminal_scale": float(cfg["terminal_scale"])}
-                if cfg.get("terminal_scale") is not None
-                else {}
-            ),
-        )
+        # the rotary study has always saved its constraint form: required here
+        ocp = _saved_ocp(cfg, dt, horizon, constraints=cfg["constraints"])
     except KeyError as err:
         raise ValueError(f"mpc_config has no {err.args[0]!r}") from None
     except (TypeError, ValueError) as err:
