@@ -28,7 +28,6 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from scipy import stats
 
 from ehopt.model.family import Family
 from ehopt.model.params import ParameterError, Params
@@ -88,6 +87,8 @@ class Distribution:
             return a["median"] * np.exp(a["sigma"] * rng.standard_normal(n))
         lo = (a.get("low", -math.inf) - a["mean"]) / a["std"]
         hi = (a.get("high", math.inf) - a["mean"]) / a["std"]
+        from scipy import stats  # imported here: scipy.stats takes ~1 s to import
+
         return stats.truncnorm.rvs(lo, hi, loc=a["mean"], scale=a["std"], size=n, random_state=rng)
 
     def describe(self) -> str:

@@ -43,7 +43,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
 from ehopt.model import references
 from ehopt.model.implementation import Implementation
@@ -176,6 +175,8 @@ def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
     """Exact one-sided upper confidence bound of a probability from ``k`` events in ``n`` draws."""
     if k >= n:
         return 1.0
+    from scipy import stats  # imported here: scipy.stats takes ~1 s to import
+
     return float(stats.beta.ppf(confidence, k + 1, n - k))
 
 

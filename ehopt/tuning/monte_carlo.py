@@ -42,7 +42,6 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 import scipy.linalg
-from scipy import stats
 
 from ehopt.linear.family_linear import FamilyOperatingPoint, linearize_family
 from ehopt.linear.linearization import linearize
@@ -75,6 +74,8 @@ def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> fl
         raise ValueError(f"failures = {failures} of n = {n} draws is not a count")
     if failures == n:
         return 1.0
+    from scipy import stats  # imported here: scipy.stats takes ~1 s to import
+
     return float(stats.beta.ppf(confidence, failures + 1, n - failures))
 
 
