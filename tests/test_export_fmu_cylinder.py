@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -36,8 +37,7 @@ from ehopt.export.fmu_variables import FMI_UNITS
 from ehopt.model.families.cylinder import CylinderParams
 from ehopt.model.implementation import quantize
 from ehopt.model.params import load_preset
-from ehopt.model.references import step
-from ehopt.sim.closed_loop import simulate
+from ehopt.model.paramset import ParameterError
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.sampled import PDLaw, measure
 
@@ -138,8 +138,10 @@ def test_fmus_validate_and_describe_the_cylinder(fmus):
         assert outputs == units, name
         inputs = [(v.name, v.unit) for v in md.modelVariables if v.causality == "input"]
         assert inputs == ([("u", "V")] if name == "plant" else [("x_ref", "m")])
-        assert len(md.derivatives) == 5 and md.numberOfEventIndicators == 2
-        assert float(variables["x_start"].start) == preset.x0
+        # the friction switches and the two ends of the stroke
+        assert len(md.derivatives) == 5 and md.numberOfEventIndicators == 4
+        # x0 is the start position: no second start variable that could disagree with it
+        assert "x_start" not in variables and "starts at rest there" in variables["x0"].description
         assert not any(w in v.name for v in md.modelVariables for w in ("theta", "omega"))
         assert "cylinder" in md.description
     dep = {v.name: v for v in read_model_description(str(paths["deployable"])).modelVariables}
@@ -218,35 +220,137 @@ def test_plant_reproduces_a_saved_sampled_simulation(fmus, fmi_type):
         assert error < 1e-5, (name, error)
 
 
-def test_parameters_and_start_position_through_fmpy_change_the_response_as_predicted(fmus):
-    """F_ext = 3 kN against extension and m = 40 kg, from rest at 100 mm: the library's run."""
-    paths, summary, _ = fmus
-    pd = summary["pd"]
-    params = load_preset("cylinder").with_(F_ext=3000.0, m=40.0)
-    start = {"F_ext": 3000.0, "m": 40.0, "x_start": 0.1}
+# the start (issue 21: x0 was tunable but inert) and the rest state's other parameters
+START = {"x0": 0.1, "F_ext": 3000.0, "Ps": 120e5, "m": 40.0}
+START_CLI = [a for k, v in START.items() for a in ("--set", f"{k}={v!r}")]
+ZERO_U = np.array([(0.0, 0.0)], dtype=[("time", float), ("u", float)])
+
+
+@pytest.mark.parametrize("fmi_type", ["CoSimulation", "ModelExchange"])
+def test_start_follows_x0_and_the_parameters_set_at_initialisation(fmus, fmi_type):
+    """x0 = 100 mm, F_ext = 3 kN against extension, Ps = 120 bar and m = 40 kg set through
+    FMPy: plant and closed loop start at the family's rest state of those values (at x0,
+    the null pressures in force balance), the loop holds it, and its 80 mm step out,
+    against the load, is ``ehopt simulate --preset cylinder --set`` of the same values."""
+    paths, summary, tmp = fmus
+    params = load_preset("cylinder").with_(**START)
     rest = params.family.rest_state(params, 0.1)
-    held = run(paths["pd"], "CoSimulation", ref=0.1, start_values=start, stop=0.05)
-    assert np.all(held["x"] == 0.1) and np.all(held["u"] == 0.0)  # at rest: stuck, no error
-    for i, name in ((2, "p_A"), (3, "p_B")):  # the null pressures, in force balance with F_ext
-        assert held[name][0] == pytest.approx(rest[i], rel=1e-12), name
-    ref = step(0.08, initial=-0.05)  # 0.1 m -> 0.18 m, against the load
-    sim = simulate(params, pd["kp"], pd["kd"], ref, T_FINAL, x0=params.family.rest_state(
-        params, 0.1))  # fmt: skip
-    res = run(paths["pd"], "CoSimulation", ref=0.18, start_values=start)
-    assert np.max(np.abs(res["x"] - sim.theta_load)) < 1e-7
-    nominal = run(paths["pd"], "CoSimulation", ref=0.18, start_values={"x_start": 0.1})
+    assert rest[2] != pytest.approx(load_preset("cylinder").family.rest_state(
+        load_preset("cylinder"), 0.1)[2], rel=1e-3)  # fmt: skip
+    for name, kw in (("plant", {"u": ZERO_U}), ("pd", {"ref": 0.1})):
+        res = run(paths[name], fmi_type, start_values=START, stop=0.05, **kw)
+        first = [float(res[n][0]) for n in ("x", "v", "p_A", "p_B", "s")]
+        np.testing.assert_allclose(first, rest, rtol=1e-12, atol=0, err_msg=name)
+        if name == "pd":  # at rest: stuck, no error, no drive
+            assert np.all(res["x"] == 0.1) and np.all(res["u"] == 0.0)
+    pd = summary["pd"]
+    sim = cli_simulate(tmp, pd["kp"], pd["kd"], 0.08, START_CLI)
+    assert sim["x"][0] == 0.1 and sim["p_A"][0] == pytest.approx(rest[2], rel=1e-9)
+    res = run(paths["pd"], fmi_type, ref=0.18, start_values=START)
+    expected = step_metrics(sim["t"], sim["x"] - 0.1, 0.08)
+    m = step_metrics(res["time"], res["x"] - 0.1, 0.08)
+    assert m.rose and expected.rose and abs(m.rise_time_s / expected.rise_time_s - 1) <= 0.01
+    assert abs(m.overshoot_pct - expected.overshoot_pct) <= 0.1
+    tol = 1e-7 if fmi_type == "CoSimulation" else 2e-5
+    assert np.max(np.abs(res["x"] - sim["x"])) < tol
+    nominal = run(paths["pd"], fmi_type, ref=0.18, start_values={"x0": 0.1})
     assert np.max(np.abs(nominal["x"] - res["x"])) > 1e-3  # the load and mass show
 
 
-def test_leaving_the_stroke_stops_the_fmu_naming_the_time(fmus, capsys):
-    """Full drive out for a second: the piston reaches the end of the 300 mm stroke."""
-    paths, _, _ = fmus
-    u = np.array([(0.0, 10.0)], dtype=[("time", float), ("u", float)])
-    with pytest.raises(Exception, match="fmi2DoStep"):
-        simulate_fmu(str(paths["plant"]), stop_time=1.0, output_interval=DT, input=u,
-                     debug_logging=False)  # fmt: skip
+def stroke_exit_time(path, fmi_type, capsys, **kw) -> float:
+    """Run until the FMU stops at the end of the stroke; the time its error names [s]."""
+    failing = {"CoSimulation": "fmi2DoStep", "ModelExchange": "fmi2NewDiscreteStates"}[fmi_type]
+    with pytest.raises(Exception, match=failing):
+        run(path, fmi_type, stop=1.0, **kw)
     out = capsys.readouterr().out
-    assert "leaves its range [0, 0.3] m at t =" in out and "x = " in out
+    found = re.search(r"x = (\S+) m leaves its range \[0, 0.3\] m at t = (\S+) s", out)
+    assert found, out
+    assert abs(float(found.group(1)) - 0.3) < 1e-5  # stopped at the end, not somewhere past it
+    return float(found.group(2))
+
+
+@pytest.mark.parametrize("kind", ["plant", "pd"])
+def test_leaving_the_stroke_stops_both_interfaces_naming_the_time(fmus, kind, capsys):
+    """Full drive out (plant: u = 10 V; closed loop: a reference 50 mm past the stroke's
+    end): the piston reaches the end of the 300 mm stroke. Co-Simulation stops in the
+    internal step where it leaves; Model Exchange at the state event of the range's
+    indicator (FMPy never calls fmi2CompletedIntegratorStep: the model description says
+    it is not needed), at the same time to within 1e-4 s."""
+    paths, _, _ = fmus
+    kw = {"u": np.array([(0.0, 10.0)], dtype=[("time", float), ("u", float)])}
+    if kind == "pd":
+        kw = {"ref": 0.35}
+    cs = stroke_exit_time(paths[kind], "CoSimulation", capsys, **kw)
+    me = stroke_exit_time(paths[kind], "ModelExchange", capsys, **kw)
+    assert 0.0 < cs < 1.0 and abs(me - cs) < 1e-4, (cs, me)
+
+
+# a table the Python preset refuses, the message the FMU's refusal logs
+REFUSED = [
+    ({"A_B": 0.0019635}, "A_B", "A_B = 0.0019635 m^2 must be below A_A = 0.0019635 m^2"),
+    ({"x0": 0.3}, "x0", "x0 = 0.3 m must lie inside (0, stroke = 0.3) m"),
+    ({"x0": 0.0}, "x0", "x0 = 0 m must lie inside (0, stroke = 0.3) m"),
+    ({"stroke": 0.12}, "x0", "x0 = 0.15 m must lie inside (0, stroke = 0.12) m"),
+    ({"Ps": 1e5}, "Pt", "Pt = 1e+05 Pa must be below Ps = 1e+05 Pa"),
+    ({"air_fraction": 1.0}, "air_fraction", "air_fraction = 1 must be below 1"),
+    ({"F_ext": 1e5}, "F_ext", "F_ext = 1e+05 N: p_A = 47262411.28592047 Pa must lie inside "
+     "(Pt = 1e+05, Ps = 1.4e+07) Pa (F_ext cannot be held at rest"),
+    ({"F_ext": -1e5}, "F_ext", "F_ext = -1e+05 N: p_A = -44362558.718912415 Pa must lie"),
+    ({"beta": 10.0}, "beta", "beta = 10 V must be below u_max = 10 V"),
+    ({"A_A": -1e-3}, "A_A", "A_A = -0.001 must be positive"),
+    ({"x0": -0.01}, "x0", "x0 = -0.01 must be nonnegative"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("bad", "field", "message"), REFUSED, ids=lambda v: str(v)[:24])
+def test_the_fmu_refuses_what_the_preset_refuses_naming_the_parameter(
+    fmus, bad, field, message, capsys
+):
+    """The cylinder table's rules (its sign rules, A_B < A_A, 0 < x0 < stroke, Pt < Ps,
+    beta < u_max, air_fraction < 1, null pressures inside (Pt, Ps)): the Python table
+    refuses the values naming the field, the FMU refuses them when set (a sign rule) or
+    when initialisation ends, logging the parameter and its value; both interfaces."""
+    with pytest.raises(ParameterError, match=field):
+        load_preset("cylinder").with_(**bad)
+    paths, _, _ = fmus
+    # a sign rule is the value's own, checked when set; the others when initialisation ends
+    sign_rule = message.endswith(("positive", "nonnegative"))
+    when = "fmi2SetReal" if sign_rule else "fmi2ExitInitializationMode"
+    for fmi_type in ("CoSimulation", "ModelExchange"):
+        with pytest.raises(Exception, match=when):
+            run(paths["plant"], fmi_type, u=ZERO_U, start_values=bad, stop=0.01)
+        out = capsys.readouterr().out
+        assert f"[ERROR] {message}" in out, out
+
+
+def test_a_parameter_broken_in_step_mode_stops_the_next_step(fmus, capsys):
+    """A tunable parameter changed between steps to a value its rules refuse (A_B = A_A):
+    the next fmi2DoStep is refused with the message, and a corrected value steps on."""
+    from fmpy import extract
+    from fmpy.fmi2 import FMU2Slave
+
+    paths, _, tmp = fmus
+    md = read_model_description(str(paths["plant"]))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    folder = extract(str(paths["plant"]), str(tmp / "unzipped"))
+    ident = md.coSimulation.modelIdentifier
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=folder, modelIdentifier=ident, instanceName="cs")
+    fmu.instantiate()
+    try:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
+        fmu.exitInitializationMode()
+        fmu.doStep(0.0, 1e-3)
+        fmu.setReal([vr["A_B"]], [0.0019635])
+        with pytest.raises(Exception, match="fmi2DoStep"):
+            fmu.doStep(1e-3, 1e-3)
+        assert "A_B = 0.0019635 m^2 must be below A_A = 0.0019635 m^2" in capsys.readouterr().out
+        fmu.setReal([vr["A_B"]], [0.0009456])
+        fmu.doStep(1e-3, 1e-3)
+        assert fmu.getReal([vr["x"]]) == [0.15]
+    finally:
+        fmu.terminate()
+        fmu.freeInstance()
 
 
 def test_cli_refuses_what_does_not_apply_naming_the_option(tmp_path, capsys):

@@ -27,7 +27,18 @@ step, where the step is restarted in the new mode. Model Exchange (on by
 default) hands the states to the importer's integrator with two event
 indicators for the switches, and a time event per controller sample. A family
 with a position range (the cylinder's stroke) stops with an error naming the time
-when the position leaves it.
+when the position leaves it: Co-Simulation after each internal step, Model
+Exchange at a state event of two more indicators (the distances to the ends), since
+its importer need not call ``fmi2CompletedIntegratorStep``
+(``completedIntegratorStepNotNeeded``; FMPy does not).
+
+The FMU starts at rest (`Family.rest_state_expr`) under its parameters as they are
+when initialisation ends, at the family's start parameter (the cylinder's ``x0``,
+`ehopt.export.fmu_variables.start_parameter`) or the FMU's own ``<position>_start``;
+it refuses to leave initialisation, or to step, with a parameter set its table would
+refuse: each value's sign rule when it is set, the deadband below the saturation and
+the family's cross-field rules (`Family.param_rules`) with a message naming the
+parameter and its value.
 
 Not in the model: oil temperature (viscosity, bulk modulus and leakage are
 constants), an external load beyond the family's own parameters (the rotary servo's
@@ -109,8 +120,10 @@ def model_functions(family: Family) -> tuple[ca.Function, ...]:
     controller before and after the amplifier saturation [V]; ``ehopt_friction(x, p) ->
     (drive, level)``: the friction element's driving force or torque and Coulomb level;
     ``ehopt_output(x, p) -> (position, speed)``: the measured outputs;
-    ``ehopt_rest(position, p) -> x``: the rest state; and, where the family's limits
-    bound the position, ``ehopt_range(p) -> (lo, hi)``.
+    ``ehopt_rest(position, p) -> x``: the rest state; where the family's limits
+    bound the position, ``ehopt_range(p) -> (lo, hi)``; and where the family states
+    cross-field rules (`Family.param_rules`), ``ehopt_rules(p) -> (value, lo, hi)``, one
+    entry per rule (a bound the rule does not have is 0 there, unread).
 
     Raises
     ------
@@ -169,7 +182,22 @@ def model_functions(family: Family) -> tuple[ca.Function, ...]:
     bounds = _position_range(family, P)
     if bounds is not None:
         functions.append(ca.Function("ehopt_range", [model.p], list(bounds), ["p"], ["lo", "hi"]))
+    if family.param_rules:
+        functions.append(_rules_function(family, model.p, P))
     return tuple(functions)
+
+
+def _rules_function(family: Family, p: ca.SX, P) -> ca.Function:
+    """``ehopt_rules(p) -> (value, lo, hi)`` of the family's `ParamRule` list."""
+
+    def bound(b):
+        return P[b] if isinstance(b, str) else ca.SX(0.0 if b is None else float(b))
+
+    rules = family.param_rules
+    value = ca.vertcat(*(r.expr(P) if r.expr is not None else P[r.name] for r in rules))
+    lo = ca.vertcat(*(bound(r.lo) for r in rules))
+    hi = ca.vertcat(*(bound(r.hi) for r in rules))
+    return ca.Function("ehopt_rules", [p], [value, lo, hi], ["p"], ["value", "lo", "hi"])
 
 
 def _position_range(family: Family, P) -> tuple[ca.SX, ca.SX] | None:
@@ -340,6 +368,7 @@ def build_fmu(
             sources=list(C_SOURCES),
             generated=generator_line(command).split(" on ")[-1].rstrip("."),
             model_exchange=model_exchange,
+            range_indicators=has_range,
         )
         archive = io.BytesIO()
         with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:

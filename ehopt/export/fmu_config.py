@@ -7,7 +7,9 @@ reference, the position and speed outputs, the start position, the converter fig
 the saturation and deadband parameters), the states' and derivatives' value references,
 the state indices of the friction element, and, for a sampled controller, the family's
 law (`Family.c_law`) as ``ehopt_sampled_law``: the operations of its Python
-``sampled_law`` in their order.
+``sampled_law`` in their order; and the family's cross-field rules (`Family.param_rules`)
+as tables of the words of their messages (names, units, bounds' names, reasons) beside
+``ehopt_rules`` of the generated model, which evaluates them.
 """
 
 from __future__ import annotations
@@ -48,6 +50,49 @@ def _law_function(family, macro: dict[str, str]) -> list[str]:
         "}",
         "#endif",
     ]
+
+
+def _c_string(text: str) -> str:
+    """``text`` as a C string literal (quotes and backslashes escaped)."""
+    return '"' + text.replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _rule_tables(family, macro: dict[str, str], table) -> str:
+    """The words of the family's `ParamRule` messages, one entry per rule (none: nothing)."""
+    rules = family.param_rules
+    if not rules:
+        return ""
+
+    def label(bound) -> str:
+        return bound if isinstance(bound, str) else ""
+
+    def suffix(unit: str) -> str:  # after a number: " m^2"; nothing for a dimensionless one
+        return "" if unit == "1" else " " + unit
+
+    def strings(values) -> tuple[str, list[str]]:
+        return "char *const", [_c_string(v) for v in values]
+
+    def ints(values) -> tuple[str, list[str]]:
+        return "int", [str(v) for v in values]
+
+    rows = {
+        "ehopt_rule_name": strings(r.name for r in rules),
+        "ehopt_rule_unit": strings(suffix(r.unit or table.unit(r.name)) for r in rules),
+        "ehopt_rule_lo_name": strings(label(r.lo) for r in rules),
+        "ehopt_rule_hi_name": strings(label(r.hi) for r in rules),
+        "ehopt_rule_has_lo": ints(int(r.lo is not None) for r in rules),
+        "ehopt_rule_has_hi": ints(int(r.hi is not None) for r in rules),
+        # the value reference of the parameter named first (-1: none)
+        "ehopt_rule_blame": ints(macro[r.blame] if r.blame else -1 for r in rules),
+        "ehopt_rule_blame_unit": strings(
+            suffix(table.unit(r.blame)) if r.blame else "" for r in rules
+        ),
+        "ehopt_rule_why": strings(r.why for r in rules),
+    }
+    return "".join(
+        f"static const {ctype} {name}[] = {{\n    " + ",\n    ".join(values) + "\n};\n"
+        for name, (ctype, values) in rows.items()
+    )
 
 
 def config_header(
@@ -128,6 +173,7 @@ def config_header(
         f"#define EHOPT_SPEED_FROM_POSITION {int(speed_from_position)}",
         f"#define EHOPT_HAS_DEADBAND {int(family.deadband is not None)}",
         f"#define EHOPT_HAS_RANGE {int(has_range)}",
+        f"#define EHOPT_N_RULES {len(family.param_rules)}",
         f'#define EHOPT_SATURATION_NAME "{family.saturation}"',
         f'#define EHOPT_DEADBAND_NAME "{family.deadband or ""}"',
         f'#define EHOPT_POSITION_NAME "{pos.name}"',
@@ -155,6 +201,7 @@ def config_header(
     body += table("int", "ehopt_int_lo", [str(int(max(v.lo, -(2**31 - 1)))) for v in integers])
     body += table("int", "ehopt_int_hi", [str(int(min(v.hi, 2**31 - 1))) for v in integers])
     body += table("char *const", "ehopt_int_name", [f'"{v.name}"' for v in integers])
+    body += _rule_tables(family, macro, family.params_type)
     if sampled:
         body += "\n".join(_law_function(family, macro)) + "\n"
     return body + "#endif\n"

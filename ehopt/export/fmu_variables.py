@@ -21,6 +21,8 @@ import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 
+import casadi as ca
+
 from ehopt.model.implementation import MAX_BITS, MAX_DELAY_SAMPLES, Implementation
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
@@ -33,6 +35,7 @@ __all__ = [
     "model_description",
     "rate_unit",
     "roles",
+    "start_parameter",
 ]
 
 # ehopt unit -> (Modelica unit string, SI base-unit exponents); "1": dimensionless, no unit
@@ -141,7 +144,9 @@ class Roles:
     ----------
     ref : the closed loop's position reference (input); None for the plant
     position, speed : the family's position and speed outputs
-    start : the start position (fixed parameter)
+    start : the start position: the family's parameter that is its reference origin and
+        initial position (`start_parameter`, the cylinder's x0), else the FMU's own fixed
+        parameter ``<position>_start``
     states, derivatives : the variables of the states and of their derivatives, in order
     measured_position, measured_speed : the sampled controller's readings (or None)
     position_range, position_noise, speed_range, speed_noise : converter figures (or None)
@@ -159,6 +164,23 @@ class Roles:
     position_noise: str | None = None
     speed_range: str | None = None
     speed_noise: str | None = None
+
+
+def start_parameter(family) -> str | None:
+    """The parameter that is the family's initial position, or None.
+
+    A family whose reference origin is one of its parameters (`Family.reference_origin`
+    of the symbols is that symbol: the cylinder's ``x0``, the initial piston position)
+    starts there; its FMU starts at rest at that parameter as set at initialisation,
+    with no second start variable that could disagree with it. A family whose origin
+    is a constant (the rotary servo's 0 rad) gets the FMU's ``<position>_start``.
+    """
+    names = family.params_type.names()
+    symbols = family.symbols(ca.SX.sym("p", len(names)))
+    origin = family.reference_origin(symbols)
+    if not isinstance(origin, ca.SX):
+        return None
+    return next((n for n in names if ca.is_equal(origin, symbols[n])), None)
 
 
 def roles(family, kind: str, implementation: Implementation | None) -> Roles:
@@ -181,7 +203,7 @@ def roles(family, kind: str, implementation: Implementation | None) -> Roles:
         ref=f"{pos.name}_ref" if kind == "closed-loop" else None,
         position=pos.name,
         speed=speed.name,
-        start=f"{pos.name}_start",
+        start=start_parameter(family) or f"{pos.name}_start",
         states=states,
         derivatives=tuple(f"der({n})" for n in states),
         **sampled,
@@ -202,7 +224,8 @@ def fmu_variables(
     Then the input (``u`` [V], or the position reference ``<position>_ref``), the outputs
     (the family's position output if it is not a state, its speed output if it is not a
     state, the states but the position state it replaces, and ``u`` of the closed loop),
-    the position state if hidden, the derivatives, the start position and the internal step.
+    the position state if hidden, the derivatives, the start position (unless it is a
+    parameter of the table: `start_parameter`) and the internal step.
     """
     family = family_of(params)
     table = type(params)
@@ -211,6 +234,9 @@ def fmu_variables(
     pos_q, speed_q = family.position.quantity, family.speed.quantity
     i_pos, i_speed = family.friction.position_state, family.friction.speed_state
     states, names = family.states, family.state_names
+    own_start = role.start not in table.names()
+    # the start parameter acts once, at initialisation (a later change moves nothing)
+    starts = f"; the servo starts at rest there ({words.rest}), as set at initialisation"
     reals = [
         _real(
             name,
@@ -218,7 +244,8 @@ def fmu_variables(
             "tunable",
             float(getattr(params, name)),
             table.unit(name),
-            f"{table.description(name)} [{table.unit(name)}]",
+            f"{table.description(name)} [{table.unit(name)}]"
+            + (starts if name == role.start else ""),
             rule=_field_rule(table, name),
         )
         for name in table.names()
@@ -272,15 +299,18 @@ def fmu_variables(
                 derivative=q.name,
             )
         )
+    if own_start:
+        reals.append(
+            _real(
+                role.start,
+                "parameter",
+                "fixed",
+                origin,
+                pos_q.unit,
+                f"initial {words.position_noun}; the servo starts at rest ({words.rest})",
+            )
+        )
     reals += [
-        _real(
-            role.start,
-            "parameter",
-            "fixed",
-            origin,
-            pos_q.unit,
-            f"initial {words.position_noun}; the servo starts at rest ({words.rest})",
-        ),
         _real(
             "h_internal",
             "parameter",
@@ -393,16 +423,19 @@ def model_description(
     sources: list[str],
     generated: str,
     model_exchange: bool,
+    range_indicators: bool = False,
 ) -> str:
     """``modelDescription.xml`` text (FMI 2.0: Co-Simulation, and Model Exchange if asked).
 
     Each output lists what it depends on at the same instant (`output_dependencies`):
     the continuous states it is computed from and, for the analog closed loop's ``u``,
-    the input; so no importer sees a direct feedthrough that is not there.
+    the input; so no importer sees a direct feedthrough that is not there. Model
+    Exchange has two event indicators for the friction switches and, with
+    ``range_indicators`` (a position range, the cylinder's stroke), two for its ends.
     """
     import ehopt
 
-    n_events = 2 if model_exchange else 0
+    n_events = (2 + 2 * range_indicators) if model_exchange else 0
     root = ET.Element(
         "fmiModelDescription",
         {

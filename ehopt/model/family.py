@@ -33,6 +33,7 @@ from ehopt.model.family_stages import (
     ModelText,
     MPCSpec,
     PageOverride,
+    ParamRule,
     default_page_overrides,
 )
 from ehopt.model.paramset import ParamSet
@@ -51,6 +52,7 @@ __all__ = [
     "OperatingPointSpec",
     "Output",
     "PageOverride",
+    "ParamRule",
     "Quantity",
     "Smoothing",
     "default_page_overrides",
@@ -321,6 +323,8 @@ class Family:
         its tunable parameters); None: no FMU of the family
     c_law : the sampled law as C99 (`CLaw`; `ehopt.export.pd`, sampled FMUs); None: no
         C controller of the family
+    param_rules : the table's cross-field rules as the FMU's C checks them (`ParamRule`),
+        beside the deadband-below-saturation rule every FMU checks; () none
     export_text : how generated artefacts speak of the family (`ExportText`); None:
         generic wording from ``title`` and the quantities' descriptions
     model_text : how reports describe its equations and parameters (`ModelText`); None:
@@ -375,6 +379,7 @@ class Family:
     fixed_step: Callable[..., Any] | None = None
     rest_state_expr: Callable[[Mapping[str, Any], Any], Any] | None = None
     c_law: CLaw | None = None
+    param_rules: tuple[ParamRule, ...] = ()
     export_text: ExportText | None = None
     model_text: ModelText | None = None
 
@@ -406,6 +411,11 @@ class Family:
                 f"exact_integrator = {self.exact_integrator!r}: one of {EXACT_INTEGRATORS}"
             )
         self._check_page()
+        for rule in self.param_rules:
+            for name in rule.parameters():
+                if name not in self.params_type.names():
+                    raise ValueError(f"param_rules: {name!r} ({rule.name} rule) is not a "
+                                     f"parameter of {self.params_type.__name__}")  # fmt: skip
         linked = self.params_type.__dict__.get("family")
         if linked is not None and linked.name != self.name:
             raise ValueError(

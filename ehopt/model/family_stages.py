@@ -4,8 +4,9 @@
 limits); a stage that needs a family's own choice reads one of these declarations from
 it: the NMPC its spec (`MPCSpec`: trim, brake voltage, estimated parameter, sensors,
 its C code), the design page its parameter overrides (`PageOverride`), the exported C
-law and artefacts their code and words (`CLaw`, `ExportText`), the reports the model's
-description (`ModelText`). Each is plain frozen data with callables, as the family is.
+law and artefacts their code and words (`CLaw`, `ExportText`) and the cross-field rules
+of the parameters they check (`ParamRule`), the reports the model's description
+(`ModelText`). Each is plain frozen data with callables, as the family is.
 """
 
 from __future__ import annotations
@@ -19,7 +20,15 @@ import numpy as np
 from ehopt.model.mpc_code import MPCCode
 from ehopt.model.paramset import ParamSet
 
-__all__ = ["CLaw", "ExportText", "MPCSpec", "ModelText", "PageOverride", "default_page_overrides"]
+__all__ = [
+    "CLaw",
+    "ExportText",
+    "MPCSpec",
+    "ModelText",
+    "PageOverride",
+    "ParamRule",
+    "default_page_overrides",
+]
 
 
 def _identity(params: ParamSet, value):
@@ -149,6 +158,49 @@ class CLaw:
     temporaries: tuple[str, ...] = ()
     constants: tuple[str, ...] = ()
     shown: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ParamRule:
+    """A rule on more than one parameter, as the exported C checks it (an FMU at
+    initialisation and before each step): ``lo < value < hi``, strict as the table's own
+    `ParamSet.check` rules are. The table's ``check`` stays the Python statement of the
+    rule; a family's rules must reject the same tables (its tests compare them).
+
+    Attributes
+    ----------
+    name : the checked quantity: a parameter, or (with ``expr``) a quantity derived from them
+    lo, hi : the bounds: a parameter's name, a number in the quantity's unit, or None (none)
+    expr : ``P -> SX``, the derived quantity from the ``{name: SX}`` parameters; None: the
+        parameter ``name`` itself
+    unit : the derived quantity's unit (None: the parameter's)
+    blame : the parameter a derived quantity's message names first, with its value (the
+        cylinder's F_ext for its null pressures); None: none
+    why : the reason, stated after the rule
+    """
+
+    name: str
+    lo: str | float | None = None
+    hi: str | float | None = None
+    expr: Callable[[Any], Any] | None = None
+    unit: str | None = None
+    blame: str | None = None
+    why: str = ""
+
+    def __post_init__(self) -> None:
+        if self.lo is None and self.hi is None:
+            raise ValueError(f"ParamRule {self.name!r}: needs a bound (lo or hi)")
+        if (self.expr is None) != (self.unit is None):
+            raise ValueError(
+                f"ParamRule {self.name!r}: a derived quantity (expr) states its unit, a "
+                "parameter takes its table's"
+            )
+
+    def parameters(self) -> tuple[str, ...]:
+        """The parameters it names (the quantity unless derived, the bounds, the blame)."""
+        named = [] if self.expr is not None else [self.name]
+        named += [b for b in (self.lo, self.hi, self.blame) if isinstance(b, str)]
+        return tuple(named)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,14 @@
  * Model Exchange: the importer integrates the states; two event indicators carry the
  * friction switches (slipping: mode*speed and 1; stuck: level - drive and level + drive) and
  * fmi2NewDiscreteStates applies the same rules; a sampled controller is a time event at
- * t0 + k*Ts.
+ * t0 + k*Ts. With a position range (the cylinder's stroke) two more indicators are the
+ * distances to its ends: reaching one is a state event, where fmi2NewDiscreteStates stops
+ * with an error naming the time (the model description says completedIntegratorStepNotNeeded,
+ * so an importer such as FMPy never calls fmi2CompletedIntegratorStep, which checks too).
+ *
+ * Both start at rest (ehopt_rest) under the parameters as set when initialisation ends, and
+ * fmi2ExitInitializationMode refuses a parameter set the family's table refuses (the
+ * deadband below the saturation, the family's cross-field rules), naming the parameter.
  *
  * Memory: one block per instance from the importer's allocateMemory (plus its name); nothing
  * is written outside it, nothing is allocated after fmi2Instantiate. C99, libm and libc only.
@@ -542,6 +549,10 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component comp, fmi2EventInfo *info)
        finder may stop where the indicator is exactly 0 (the drive at the level, the speed at
        0), so a margin of 0 switches too, or the indicator would stay at or below 0 and never
        cross again */
+    if (ehopt_check_range(c, 1) != 0) {   /* at an end of the stroke: the state event */
+        info->terminateSimulation = fmi2True;
+        return ehopt_fail(c);
+    }
     if (ehopt_margin(c, c->x, c->mode) >= 0.0) {
         int before = c->mode;
         c->mode = ehopt_next_mode(c, c->mode, c->x);
@@ -581,7 +592,7 @@ fmi2Status fmi2CompletedIntegratorStep(fmi2Component comp,
     (void) noSetFMUStatePriorToCurrentPoint;
     *enterEventMode = fmi2False;
     *terminateSimulation = fmi2False;
-    if (ehopt_check_range(c) != 0) {   /* the position left its range (the stroke) */
+    if (ehopt_check_range(c, 0) != 0) {   /* the position left its range (the stroke) */
         *terminateSimulation = fmi2True;
         return ehopt_fail(c);
     }
@@ -642,6 +653,12 @@ fmi2Status fmi2GetEventIndicators(fmi2Component comp, fmi2Real z[], size_t ni)
         z[0] = c->mode * c->x[EHOPT_SPEED_STATE];   /* < 0: the speed reversed */
         z[1] = 1.0;
     }
+#if EHOPT_HAS_RANGE
+    if (ehopt_range_margins(c, c->x, &z[2], &z[3]) != 0) {   /* <= 0: at or past an end */
+        snprintf(c->message, MESSAGE_SIZE, "model evaluation failed at t = %.9g s", c->t);
+        return ehopt_fail(c);
+    }
+#endif
     return fmi2OK;
 }
 

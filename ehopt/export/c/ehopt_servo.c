@@ -23,6 +23,7 @@
  */
 #include <math.h>
 #include <stdio.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define EHOPT_WITH_LAW 1   /* ehopt_fmu_config.h: define the family's sampled law here */
@@ -173,17 +174,46 @@ int ehopt_next_mode(Instance *c, int mode, const double *x)
     return (drive > 0.0) - (drive < 0.0);
 }
 
-/* 1 (message set) if the position has left the family's range (its stroke), else 0 */
-int ehopt_check_range(Instance *c)
+/* the position's distances to the ends of its range, > 0 inside (0: no range) */
+int ehopt_range_margins(Instance *c, const double *x, double *above_lo, double *below_hi)
 {
 #if EHOPT_HAS_RANGE
     double position = 0.0, speed = 0.0, lo = 0.0, hi = 0.0;
+    if (eval_output(c, x, &position, &speed) != 0) {
+        return 1;
+    }
+    c->arg[0] = c->r;
+    c->res[0] = &lo;
+    c->res[1] = &hi;
+    if (ehopt_range(c->arg, c->res, c->iw, c->w, 0) != 0) {
+        return 1;
+    }
+    *above_lo = position - lo;
+    *below_hi = hi - position;
+#else
+    (void) c;
+    (void) x;
+    *above_lo = 1.0;
+    *below_hi = 1.0;
+#endif
+    return 0;
+}
+
+/* 1 (message set) if the position has left the family's range (its stroke), else 0; with
+   at_end, reaching an end counts too (model exchange: the importer's root finder stops the
+   integration where a range indicator crosses 0, on it or just past it) */
+int ehopt_check_range(Instance *c, int at_end)
+{
+#if EHOPT_HAS_RANGE
+    double position = 0.0, speed = 0.0, lo = 0.0, hi = 0.0;
+    int out;
     eval_output(c, c->x, &position, &speed);
     c->arg[0] = c->r;
     c->res[0] = &lo;
     c->res[1] = &hi;
     ehopt_range(c->arg, c->res, c->iw, c->w, 0);
-    if (position < lo || position > hi) {
+    out = at_end ? (position <= lo || position >= hi) : (position < lo || position > hi);
+    if (out) {
         snprintf(c->message, MESSAGE_SIZE,
                  "the position %s = %.9g %s leaves its range [%g, %g] %s at t = %.9g s: the "
                  "reference or the gains drive the load past its end stop", EHOPT_POSITION_NAME,
@@ -192,6 +222,7 @@ int ehopt_check_range(Instance *c)
     }
 #else
     (void) c;
+    (void) at_end;
 #endif
     return 0;
 }
@@ -284,7 +315,7 @@ int ehopt_integrate(Instance *c, double t_stop)
             return 1;
         }
         c->t = (i + 1 == n) ? t_stop : c->t + h;
-        if (ehopt_check_range(c) != 0) {
+        if (ehopt_check_range(c, 0) != 0) {
             return 1;
         }
     }
@@ -491,7 +522,82 @@ void ehopt_reset_state(Instance *c)
     ehopt_update_outputs(c);
 }
 
-/* checks that involve more than one variable (each value was checked when set) */
+#if EHOPT_N_RULES > 0
+/* v with the fewest significant digits that read back as v (a message names the value the
+   importer set, as Python's repr does) */
+static void shortest(double v, char *out, size_t size)
+{
+    int digits;
+    for (digits = 1; digits < 17; ++digits) {
+        snprintf(out, size, "%.*g", digits, v);
+        if (strtod(out, NULL) == v) {
+            return;
+        }
+    }
+    snprintf(out, size, "%.17g", v);
+}
+
+/* a bound of a rule's message: "name = value" for a parameter, the number otherwise */
+static void bound_text(const char *name, double v, char *out, size_t size)
+{
+    char number[32];
+    shortest(v, number, sizeof number);
+    if (name[0] != '\0') {
+        snprintf(out, size, "%s = %s", name, number);
+    } else {
+        snprintf(out, size, "%s", number);
+    }
+}
+
+/* the family's cross-field rules (Family.param_rules, lo < value < hi): 1 and the message of
+   the first one broken, else 0 */
+static int check_rules(Instance *c)
+{
+    double value[EHOPT_N_RULES], lo[EHOPT_N_RULES], hi[EHOPT_N_RULES];
+    char v[32], a[96], b[96], blame[96];
+    int k;
+    c->arg[0] = c->r;
+    c->res[0] = value;
+    c->res[1] = lo;
+    c->res[2] = hi;
+    if (ehopt_rules(c->arg, c->res, c->iw, c->w, 0) != 0) {
+        snprintf(c->message, MESSAGE_SIZE, "the parameters' rules could not be evaluated");
+        return 1;
+    }
+    for (k = 0; k < EHOPT_N_RULES; ++k) {
+        int below = !ehopt_rule_has_hi[k] || value[k] < hi[k];
+        int above = !ehopt_rule_has_lo[k] || value[k] > lo[k];
+        if (below && above) {   /* also false for a NaN value: refused */
+            continue;
+        }
+        shortest(value[k], v, sizeof v);
+        bound_text(ehopt_rule_lo_name[k], lo[k], a, sizeof a);
+        bound_text(ehopt_rule_hi_name[k], hi[k], b, sizeof b);
+        blame[0] = '\0';
+        if (ehopt_rule_blame[k] >= 0) {
+            char w[32];
+            shortest(c->r[ehopt_rule_blame[k]], w, sizeof w);
+            snprintf(blame, sizeof blame, "%s = %s%s: ", ehopt_real_name[ehopt_rule_blame[k]],
+                     w, ehopt_rule_blame_unit[k]);
+        }
+        if (ehopt_rule_has_lo[k] && ehopt_rule_has_hi[k]) {
+            snprintf(c->message, MESSAGE_SIZE, "%s%s = %s%s must lie inside (%s, %s)%s (%s)",
+                     blame, ehopt_rule_name[k], v, ehopt_rule_unit[k], a, b, ehopt_rule_unit[k],
+                     ehopt_rule_why[k]);
+        } else {
+            snprintf(c->message, MESSAGE_SIZE, "%s%s = %s%s must be %s %s%s (%s)", blame,
+                     ehopt_rule_name[k], v, ehopt_rule_unit[k], ehopt_rule_has_hi[k] ? "below"
+                     : "above", ehopt_rule_has_hi[k] ? b : a, ehopt_rule_unit[k],
+                     ehopt_rule_why[k]);
+        }
+        return 1;
+    }
+    return 0;
+}
+#endif
+
+/* checks that involve more than one variable (each value was checked when set): the deadband
+   below the saturation, then the family's rules */
 int ehopt_check_combined(Instance *c)
 {
 #if EHOPT_HAS_DEADBAND
@@ -502,9 +608,13 @@ int ehopt_check_combined(Instance *c)
                  EHOPT_SATURATION_NAME, c->r[VRR_SATURATION]);
         return 1;
     }
-#else
-    (void) c;
 #endif
+#if EHOPT_N_RULES > 0
+    if (check_rules(c) != 0) {
+        return 1;
+    }
+#endif
+    (void) c;
     return 0;
 }
 

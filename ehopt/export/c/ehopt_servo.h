@@ -11,7 +11,8 @@
 #include "ehopt_model.h"
 
 #define N_STATES EHOPT_N_STATES
-#define N_EVENT_INDICATORS 2
+/* the friction switches; with a position range (the cylinder's stroke) its two ends */
+#define N_EVENT_INDICATORS (2 + 2 * EHOPT_HAS_RANGE)
 #define MAX_EVENTS_PER_STEP 50
 #define MESSAGE_SIZE 512
 
@@ -59,7 +60,8 @@ int ehopt_derivatives(Instance *c, const double *x, int mode, double *xdot);
 int ehopt_friction_drive(Instance *c, const double *x, double *drive, double *level);
 double ehopt_margin(Instance *c, const double *x, int mode);
 int ehopt_next_mode(Instance *c, int mode, const double *x);
-int ehopt_check_range(Instance *c);
+int ehopt_check_range(Instance *c, int at_end);
+int ehopt_range_margins(Instance *c, const double *x, double *above_lo, double *below_hi);
 int ehopt_integrate(Instance *c, double t_stop);
 void ehopt_update_outputs(Instance *c);
 void ehopt_reset_state(Instance *c);

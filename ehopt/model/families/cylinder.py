@@ -55,6 +55,7 @@ from ehopt.model.family import (
     OperatingPointSpec,
     Output,
     PageOverride,
+    ParamRule,
     Quantity,
     Smoothing,
     state_output,
@@ -145,6 +146,28 @@ class CylinderParams(ParamSet):
                 f"F_ext = {self.F_ext} N cannot be held at rest: the null pressures "
                 f"p_A = {pa:.4g} Pa, p_B = {pb:.4g} Pa leave ({self.Pt:g}, {self.Ps:g}) Pa"
             )
+
+
+# `CylinderParams.check` for the FMU's C (beta < u_max is the deadband rule every FMU
+# checks); tests/test_export_fmu_cylinder.py checks that both reject the same tables
+PARAM_RULES = (
+    ParamRule("A_B", hi="A_A", why="the annulus is the piston area less the rod's"),
+    ParamRule("x0", lo=0.0, hi="stroke", why="the piston starts inside the stroke"),
+    ParamRule("Pt", hi="Ps", why="the supply pressure must be above the tank's"),
+    ParamRule("air_fraction", hi=1.0, why="a volume fraction"),
+    *(
+        ParamRule(
+            name,
+            lo="Pt",
+            hi="Ps",
+            expr=lambda P, i=i: _null(*(P[n] for n in ("A_A", "A_B", "Ps", "Pt", "F_ext")))[i],
+            unit="Pa",
+            blame="F_ext",
+            why="F_ext cannot be held at rest: the null pressure leaves the supply's range",
+        )
+        for i, name in enumerate(("p_A", "p_B"))
+    ),
+)
 
 
 def null_pressures(params: CylinderParams) -> tuple[float, float]:
@@ -522,6 +545,7 @@ CYLINDER = Family(
     rest_state=rest_state,
     rest_state_expr=rest_state_expr,
     c_law=C_LAW,
+    param_rules=PARAM_RULES,
     export_text=EXPORT_TEXT,
     model_text=MODEL_TEXT,
     limits=_limits,
