@@ -274,6 +274,24 @@ def test_parameter_change_through_fmpy_changes_the_response_as_predicted(fmus):
     assert m.final_error_pct < 0.01 < nominal_fe.final_error_pct  # no friction, no stall
 
 
+@pytest.mark.parametrize("fmi_type", ["CoSimulation", "ModelExchange"])
+def test_the_rest_state_follows_the_parameters_set_at_initialisation(fmus, fmi_type):
+    """theta_load_start = 0.2 rad and n = 1.5 set through FMPy: the motor angle starts at
+    n * 0.2 rad, the family's rest state of those values, in both kinds."""
+    paths, _, _ = fmus
+    params = load_preset("paper").with_(n=1.5)
+    rest = params.family.rest_state(params, 0.2)
+    start = {"theta_load_start": 0.2, "n": 1.5}
+    outputs = ["theta", "omega", "p_load", "q", "theta_load"]  # theta: a local (the state)
+    inputs = {"plant": reference_input("u", 0.0), "pd": reference_input("theta_load_ref", 0.2)}
+    for name, signal in inputs.items():
+        res = simulate_fmu(str(paths[name]), stop_time=0.01, output_interval=DT, fmi_type=fmi_type,
+                           input=signal, start_values=start, output=outputs)  # fmt: skip
+        first = [float(res[n][0]) for n in ("theta", "omega", "p_load", "q")]
+        np.testing.assert_array_equal(first, rest, err_msg=name)
+        assert res["theta_load"][0] == pytest.approx(0.2, rel=1e-15)
+
+
 def test_start_angle_and_communication_steps_that_are_not_the_sample_time(fmus):
     """From rest at 1 rad down to 0.35 rad; the sampled FMU at 0.7 ms and 0.25 ms steps."""
     paths, summary, _ = fmus
