@@ -225,3 +225,27 @@ def test_bad_cylinder_identification_input_is_named():
         identify(Experiment(rotary, KP, KD), NOMINAL, ("Fc",))
     with pytest.raises(DataError, match=r"channel\(s\) \['v'\] are not measured states"):
         measurement(cols["t"], cols["ref"], cols["x"], family=CYLINDER, channels={"v": cols["v"]})
+
+
+def test_an_identification_report_of_the_cylinder_states_the_cylinders_model(tmp_path):
+    """The identify report's model section and parameter table are the summary's family's
+    (its ``params`` table): a summary of the cylinder's fit states the cylinder's equations
+    and its parameters' units; the rotary study's committed summary (no ``params``) keeps
+    the rotary servo's (its committed report is byte-checked by test_report_builders)."""
+    from pathlib import Path
+
+    from ehopt.model.families import ROTARY
+    from ehopt.report import identify as report
+    from ehopt.report.sections import model_section
+
+    committed = Path(__file__).resolve().parents[1] / "results" / "identify"
+    rotary = json.loads((committed / "summary.json").read_text())
+    sections = {sec.key: sec for sec in report.build(tmp_path, rotary).sections}
+    assert sections["model"] == model_section(ROTARY)
+    cylinder = {**rotary, "params": NOMINAL.to_dict(), "truth": {n: getattr(TRUE, n) for n in FIT}}
+    sections = {sec.key: sec for sec in report.build(tmp_path, cylinder).sections}
+    assert sections["model"] == model_section(CYLINDER) != model_section(ROTARY)
+    assert CYLINDER.report_text().caption in str(sections["model"])
+    rows = sections["parameters"].blocks[0].rows
+    assert [(r[0], r[2]) for r in rows] == [("Fc", "N"), ("B", "N s/m"), ("Ci", "m^3/s/Pa"),
+                                            ("Kh", "Pa")]  # fmt: skip

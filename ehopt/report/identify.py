@@ -3,7 +3,10 @@
 Estimates with 95 % intervals against the truth, the model-mismatch bias,
 identifiability flags, interval coverage and solver statistics, all read from
 ``summary.json``; the measured records are the CSV files beside it. Nothing is
-fitted or simulated here.
+fitted or simulated here. The model section and the parameter table are the summary's
+family's (`summary_family`: the family of its ``params`` table, the rotary servo for
+the summaries the rotary study writes, which have none); the rest of the wording
+(noise on the load angle, Table 1) is the rotary study's, the only one written so far.
 """
 
 from __future__ import annotations
@@ -11,9 +14,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-from ehopt.model.params import Params
 from ehopt.report.document import Bullets, Report, Section, Table, Text
-from ehopt.report.sections import figure, model_section, provenance_section
+from ehopt.report.sections import figure, model_section, provenance_section, summary_family
 
 _Z95 = 1.96  # the study's 95 % interval: estimate +- 1.96 std
 _FIGURE_CAPTIONS = {
@@ -55,8 +57,9 @@ def _setup(s: Mapping) -> Section:
 
 
 def _parameters(s: Mapping) -> Section:
+    table = summary_family(s).params_type  # units and descriptions of the family's table
     rows = tuple(
-        (name, value, Params.unit(name), Params.description(name))
+        (name, value, table.unit(name), table.description(name))
         for name, value in s["truth"].items()
     )
     return Section(
@@ -251,7 +254,7 @@ def build(results_dir: Path, s: Mapping) -> Report:
     sections = [
         Section("findings", "Findings", (Bullets(tuple(s["findings"])),)),
         _setup(s),
-        model_section(),
+        model_section(summary_family(s)),
         _parameters(s),
         _assumptions(s),
         _estimates(s),
