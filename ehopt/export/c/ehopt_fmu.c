@@ -545,14 +545,14 @@ fmi2Status fmi2NewDiscreteStates(fmi2Component comp, fmi2EventInfo *info)
     if (ehopt_check_combined(c) != 0) {
         return ehopt_refuse(c);
     }
-    /* friction: the importer located a switch (or it is due at this event anyway); its root
-       finder may stop where the indicator is exactly 0 (the drive at the level, the speed at
-       0), so a margin of 0 switches too, or the indicator would stay at or below 0 and never
-       cross again */
     if (ehopt_check_range(c, 1) != 0) {   /* at an end of the stroke: the state event */
         info->terminateSimulation = fmi2True;
         return ehopt_fail(c);
     }
+    /* friction: the importer located a switch (or it is due at this event anyway); its root
+       finder may stop where the indicator is exactly 0 (the drive at the level, the speed at
+       0), so a margin of 0 switches too, or the indicator would stay at or below 0 and never
+       cross again */
     if (ehopt_margin(c, c->x, c->mode) >= 0.0) {
         int before = c->mode;
         c->mode = ehopt_next_mode(c, c->mode, c->x);
