@@ -16,6 +16,13 @@ in the sampled loop an integration error of ~1e-8 m can move one 16-bit position
 (9.2 um) at some sample (observed 2e-5 m; 5e-5 m allowed). The deployable FMU's held
 voltage is the Python law (`PDLaw`, the position difference, its filter, the converters,
 the delay) applied to the FMU's own samples, to the bit.
+
+Issue 21's gaps, each tested through FMPy in both interfaces: the start follows x0 and
+the rest state's parameters as set at initialisation (the same step as ``ehopt simulate
+--set``, to the same tolerances); a table the Python preset refuses is refused at
+initialisation (or, a sign rule, when set) with the parameter and its value, and the
+generated rules reject exactly the tables Python rejects; leaving the stroke stops Model
+Exchange too (a state event on its ends) at the time Co-Simulation names.
 """
 
 from __future__ import annotations
@@ -470,3 +477,35 @@ def test_a_cylinder_with_a_velocity_sensor_gets_its_speed_converter_variables():
         "piston velocity as the controller read it at the last sample"
     )
     assert by_name["u"].depends == () and by_name["x"].depends == ("x",)
+
+
+def test_the_fmus_rules_reject_exactly_the_tables_python_rejects():
+    """`ehopt_rules`, the CasADi function the FMU's C evaluates, on 2000 tables around the
+    preset (areas, stroke, x0, pressures, load, air): a rule is broken exactly when the
+    Python table (`CylinderParams.check`) refuses the table; no build needed."""
+    import casadi as ca
+
+    from ehopt.export.fmu import model_functions
+    from ehopt.model.families import CYLINDER
+
+    rules = next(f for f in model_functions(CYLINDER) if f.name() == "ehopt_rules")
+    preset = load_preset("cylinder")
+    rng = np.random.default_rng(21)
+    spread = {"A_B": (5e-4, 2.5e-3), "stroke": (0.1, 0.4), "x0": (0.0, 0.4), "Pt": (0.0, 2e6),
+              "Ps": (5e5, 2e7), "F_ext": (-4e4, 4e4), "air_fraction": (0.0, 1.2)}  # fmt: skip
+    refused = 0
+    for _ in range(2000):
+        values = {**preset.to_dict(), **{k: rng.uniform(*b) for k, b in spread.items()}}
+        try:
+            CylinderParams(**values)
+            python_refuses = False
+        except ParameterError:
+            python_refuses = True
+        vector = ca.DM([values[n] for n in CylinderParams.names()])
+        value, lo, hi = (v.full().ravel() for v in rules(vector))
+        has_lo = np.array([r.lo is not None for r in CYLINDER.param_rules])
+        has_hi = np.array([r.hi is not None for r in CYLINDER.param_rules])
+        broken = np.any((has_lo & ~(value > lo)) | (has_hi & ~(value < hi)))
+        assert broken == python_refuses, values
+        refused += python_refuses
+    assert 200 < refused < 1800  # both outcomes well represented
