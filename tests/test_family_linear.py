@@ -108,3 +108,18 @@ def test_cli_linearize_cylinder_refuses_the_rotary_study_options(tmp_path, capsy
         assert f"{extra[0]}: not used with the cylinder family" in capsys.readouterr().err
     assert not out.exists()
     assert ROTARY.linear_study == "ehopt.linear.study:run" and CYLINDER.linear_study is None
+
+
+@pytest.mark.parametrize("preset, kp, kd", [("paper", 6.0, 5.0), ("cylinder", 30.0, 0.05)])
+def test_margins_without_bandwidth_are_the_same_margins(preset, kp, kd):
+    """``bandwidth=False`` (the tuners' phase-margin and crossover calls) leaves only the
+    bandwidth out: every other entry is the full call's, bit for bit."""
+    from ehopt.linear.loop import rest_margins
+
+    params = load_preset(preset)
+    full = rest_margins(params, kp, kd)
+    lean = rest_margins(params, kp, kd, bandwidth=False)
+    assert np.isfinite(full["bandwidth_rad_s"]) and np.isnan(lean["bandwidth_rad_s"])
+    assert {k: v for k, v in full.items() if k != "bandwidth_rad_s"} == {
+        k: v for k, v in lean.items() if k != "bandwidth_rad_s"
+    }

@@ -232,10 +232,16 @@ class FamilyMargins:
 
 
 def family_margins(
-    params: ParamSet, kp: float, kd: float, op: str | FamilyOperatingPoint
+    params: ParamSet,
+    kp: float,
+    kd: float,
+    op: str | FamilyOperatingPoint,
+    *,
+    bandwidth: bool = True,
 ) -> FamilyMargins:
     """Gain and phase margins, bandwidth and closed-loop poles of the PD loop at ``op``
-    (a trimmed point or the name of one of the family's operating points)."""
+    (a trimmed point or the name of one of the family's operating points);
+    ``bandwidth=False``: ``bandwidth_rad_s`` NaN (its search costs more than the margins)."""
     for name, g in (("kp", kp), ("kd", kd)):
         if not (isinstance(g, (int, float)) and math.isfinite(g) and g >= 0):
             raise ValueError(f"{name} = {g!r} must be a finite number >= 0")
@@ -247,7 +253,7 @@ def family_margins(
     poles = np.sort_complex(np.linalg.eigvals(a_cl))
     cl = ct.ss(a_cl, plant.B * k_r, plant.C, 0.0)
     stable = bool(np.all(poles.real < 0))
-    bw = float(ct.bandwidth(cl)) if stable and kp > 0 else math.nan
+    bw = float(ct.bandwidth(cl)) if stable and kp > 0 and bandwidth else math.nan
     return FamilyMargins(
         kp=float(kp), kd=float(kd),
         gain_margin=float(gm),

@@ -317,13 +317,16 @@ class Margins:
         return d
 
 
-def margins_of(plant: LinearPlant, kp: float, kd: float) -> Margins:
-    """`Margins` of the paper controller on a linearised plant."""
+def margins_of(plant: LinearPlant, kp: float, kd: float, *, bandwidth: bool = True) -> Margins:
+    """`Margins` of the paper controller on a linearised plant; ``bandwidth=False`` leaves
+    ``bandwidth_rad_s`` NaN (python-control's bandwidth search costs ~60 ms, more than
+    the margins, and callers after a phase margin or a crossover do not need it)."""
     L = loop_transfer(plant, kp, kd)
     gm, pm, sm, wpc, wgc, _ = ct.stability_margins(L)
     poles = np.linalg.eigvals(closed_loop(plant, kp, kd).A)
     loop_open = plant.valve_slope == 0 or plant.friction == "stuck"
-    bw = math.nan if loop_open or kp == 0 else float(ct.bandwidth(reference_path(plant, kp, kd)))
+    skip = loop_open or kp == 0 or not bandwidth
+    bw = math.nan if skip else float(ct.bandwidth(reference_path(plant, kp, kd)))
     gm = float(gm)
     return Margins(
         kp=float(kp),
@@ -351,7 +354,7 @@ def _plant_cached(params: Params, op, scaling: Scaling) -> LinearPlant:
 
 def loop_margins(
     params: Params, kp: float, kd: float, op: OperatingSpec | OperatingPoint | None = None, *,
-    scaling: Scaling = DEFAULT_SCALING,
+    scaling: Scaling = DEFAULT_SCALING, bandwidth: bool = True,
 ) -> Margins:  # fmt: skip
     """Margins of the loop broken at the valve input (amplifier output).
 
@@ -368,6 +371,7 @@ def loop_margins(
     kp, kd : position and velocity-feedback gains (kd = 0: P-control)
     op : operating-point spec or trimmed point (None: nominal, see above)
     scaling : state units used for the linear analysis
+    bandwidth : compute the closed-loop bandwidth (False: NaN, see `margins_of`)
 
     Returns
     -------
@@ -384,7 +388,7 @@ def loop_margins(
         plant = _plant_cached(
             params, op if op is not None else OperatingSpec(name="nominal"), scaling
         )
-    return margins_of(plant, kp, kd)
+    return margins_of(plant, kp, kd, bandwidth=bandwidth)
 
 
 def delayed_phase_margins(

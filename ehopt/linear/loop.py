@@ -86,11 +86,13 @@ def rest_loop(params: ParamSet) -> RestLoop:
     return RestLoop(plant.A, plant.B[:, :1], ka, kb)
 
 
-def rest_margins(params: ParamSet, kp: float, kd: float) -> dict:
-    """Margins, bandwidth and closed-loop poles of the PD loop at rest, as a dict."""
+def rest_margins(params: ParamSet, kp: float, kd: float, *, bandwidth: bool = True) -> dict:
+    """Margins, bandwidth and closed-loop poles of the PD loop at rest, as a dict;
+    ``bandwidth=False``: the bandwidth NaN (for callers after a margin or a crossover:
+    python-control's bandwidth search costs more than the rest)."""
     if family_of(params).name in _OWN:
-        return lin.loop_margins(params, kp, kd).to_dict()
-    return fl.family_margins(params, kp, kd, rest_point(params)).to_dict()
+        return lin.loop_margins(params, kp, kd, bandwidth=bandwidth).to_dict()
+    return fl.family_margins(params, kp, kd, rest_point(params), bandwidth=bandwidth).to_dict()
 
 
 def rest_delayed_phase_margins(

@@ -104,7 +104,10 @@ def penalised_objective(
             viol += max(0.0, float(np.max(y)) - top) + max(0.0, (1 - fe) - float(y[-1]))
         viol += max(0.0, kp_min - kp) / kp_min
         if options.phase_margin_deg is not None:
-            pm = min(rest_margins(q, kp, kd)["phase_margin_deg"] for q in _param_sets(scenarios))
+            pm = min(
+                rest_margins(q, kp, kd, bandwidth=False)["phase_margin_deg"]
+                for q in _param_sets(scenarios)
+            )
             pm = pm if math.isfinite(pm) else 180.0
             viol += max(0.0, options.phase_margin_deg - pm) / options.phase_margin_deg
         return worst + PENALTY * viol, worst, viol

@@ -429,7 +429,7 @@ def solve_gains(
         times = _initial_times(scenarios, kp, kd, first, options.mesh.h_rise)
     if not use_warm and options.phase_margin_deg is not None:
         for params in dict.fromkeys(sc.params for sc in scenarios):
-            wc = rest_margins(params, kp, kd)["gain_crossover_rad_s"]
+            wc = rest_margins(params, kp, kd, bandwidth=False)["gain_crossover_rad_s"]
             crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
     x = lam_g = lam_x = None
     stages: list[dict] = []

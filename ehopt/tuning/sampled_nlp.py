@@ -458,7 +458,7 @@ def solve_sampled_gains(
             if x is None:
                 crossovers = []
                 for params in problem.pm_sets:
-                    wc = rest_margins(params, kp, kd)["gain_crossover_rad_s"]
+                    wc = rest_margins(params, kp, kd, bandwidth=False)["gain_crossover_rad_s"]
                     crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
                 t_pairs = [(t10, t90 - t10) for t10, t90 in times]
                 x = problem.pack(kp, kd, t_pairs, crossovers)

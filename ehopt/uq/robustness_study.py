@@ -96,7 +96,7 @@ class StudyOutput:
 def phase_margin(params, kp: float, kd: float) -> float:
     """Nominal phase margin [deg] of the loop at rest broken at the valve input
     (`ehopt.linear.loop.rest_margins`, any family); -inf if unstable."""
-    m = rest_margins(params, kp, kd)
+    m = rest_margins(params, kp, kd, bandwidth=False)
     pm = m["phase_margin_deg"]
     return pm if m["stable"] and math.isfinite(pm) else -math.inf
 
