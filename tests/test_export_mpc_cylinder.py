@@ -12,14 +12,15 @@ functions; where it is well conditioned both active-set solvers stop at its uniq
 minimiser and the commands agree to rounding (measured: ~1e-14 V over the retraction's
 first 150 samples, the estimates to ~1e-13 scaled); 1e-6 V leaves room for the growth
 of those differences through the plant's stick/slip events (as tests/test_export_mpc.py).
-After 150 samples the piston creeps onto its target at ~mm/s, where the QP's condition
-grows, the two solvers accept points within the study's 1e-4 relative violation
-tolerance and the commands part by up to ~0.2 V: there the test compares the outcome
-(overshoot and final position). On the extension the first samples at full drive pass
-states where the condensed QP's Hessian has a condition number ~1e15 (the smooth
-prediction model's chamber pressures run away over one ROS2 step there), so the two
-solvers return different points from the first switching sample on; there too the
-test compares the outcome, not the samples.
+Both steps' first samples at full drive pass states where the condensed QP's Hessian
+has a condition number ~1e15 (the smooth prediction model's chamber pressures run away
+over one ROS2 step there), so the two solvers return different points from the first
+such sample on (the retraction: sample 8 of draw 2 since the estimator holds the force
+deviation d at the bound, `MPCSpec.hold_saturated`; before, with d jumping there, the
+retraction kept clear of those states for 150 samples). The tests therefore compare
+the samples up to that point (commands and estimates, the saturated stretch where the
+filters hold d included), the filters' hold sample by sample within each loop, and
+the outcome (overshoot and final position) after it.
 """
 
 import ctypes
@@ -127,12 +128,27 @@ def test_folder_builds_c99_with_libm_only_and_static_memory(library):
     assert lib.ehopt_mpc_outputs() == 3 and lib.ehopt_mpc_horizon() == 20
 
 
+@pytest.fixture(scope="module")
+def retraction(library, settings):
+    """The retraction's closed loops of the C step and of its Python twin (one run each)."""
+    return _pair(library, settings, -0.05)
+
+
+def _agreeing_samples(res_c, res_py) -> int:
+    """Samples from the start over which the two commands agree within U_TOL_V."""
+    apart = np.flatnonzero(np.abs(res_c.u - res_py.u) > U_TOL_V)
+    return int(apart[0]) if apart.size else len(res_c.u)
+
+
 @needs_cc
-def test_retraction_matches_the_python_twin_sample_by_sample(library, settings):
-    c, py, res_c, res_py = _pair(library, settings, -0.05)
+def test_retraction_matches_the_python_twin_sample_by_sample(retraction):
+    c, py, res_c, res_py = retraction
     assert (c.N, c.dt, c.delay, c.n_outputs) == (20, 1e-3, 1, 3)
-    k = 150  # the piston's approach at speed (see the module docstring)
-    np.testing.assert_allclose(res_c.u[:k], res_py.u[:k], rtol=0, atol=U_TOL_V)
+    # from the start at full drive (the saturated stretch where d is held) up to the
+    # first sample whose QP the two solvers solve to different points (the module
+    # docstring): the commands to rounding, and the estimates over the same samples
+    k = _agreeing_samples(res_c, res_py)
+    assert k >= 8, k
     xi_c, xi_py = np.array(c.estimates), np.array(py.estimates)
     scale = np.r_[CYL.family.state_scale, 1.0]
     np.testing.assert_allclose(xi_c[:k] / scale, xi_py[:k], rtol=0, atol=1e-9)
@@ -141,6 +157,26 @@ def test_retraction_matches_the_python_twin_sample_by_sample(library, settings):
     # the outcome: both settle on the same position (0.5 % of the step)
     assert abs(res_c.x[-1, 0] - res_py.x[-1, 0]) <= 0.005 * 0.05
     assert np.max(np.abs(res_c.u)) <= CYL.u_max
+
+
+@needs_cc
+def test_both_filters_keep_d_after_a_saturated_sample(retraction):
+    """`MPCSpec.hold_saturated` in C as in Python: the correction after a sample over which
+    the valve held +-u_max leaves the force deviation d as it was (the retraction's full
+    drive: a saturated stretch), the others move it; the two estimates of d are equal."""
+    c, py, res_c, res_py = retraction
+    assert CYL.family.mpc.hold_saturated == 0.999
+    for ctrl, res in ((c, res_c), (py, res_py)):
+        d = np.array(ctrl.estimates)[:, -1]
+        # estimates[k] is corrected with y_k, after the sample [t_(k-1), t_k) under u[k-1]
+        held = np.abs(res.u[: len(d) - 1]) >= 0.999 * CYL.u_max
+        assert held.sum() >= 10 and (~held).sum() >= 10
+        step = np.diff(d)
+        assert np.all(step[held] == 0.0)
+        assert np.count_nonzero(step[~held]) >= 0.9 * (~held).sum()
+    k = _agreeing_samples(res_c, res_py)  # the two loops' common samples (module docstring)
+    d_c, d_py = np.array(c.estimates)[:k, -1], np.array(py.estimates)[:k, -1]
+    np.testing.assert_allclose(d_c, d_py, rtol=0, atol=1e-9)
 
 
 @needs_cc

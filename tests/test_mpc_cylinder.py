@@ -29,7 +29,7 @@ from ehopt.model.implementation import (
 from ehopt.model.presets import load_preset
 from ehopt.model.references import step
 from ehopt.mpc.controller import NMPC, run_closed_loop
-from ehopt.mpc.estimator import EKF, sensor_states
+from ehopt.mpc.estimator import EKF, initial_estimate, sensor_states
 from ehopt.mpc.family_study import load_study, mpc_config, ocp_config
 from ehopt.mpc.measured import estimator_config, rig_implementation, rig_sensor
 from ehopt.mpc.measured_study import SampledPDDesign, run_pd_sampled
@@ -106,6 +106,78 @@ def test_estimator_recovers_speed_and_spool_from_position_and_pressures(study):
     assert np.median(err_v) < 0.02  # m/s (the slew speed is ~0.4 m/s at 6 V)
     assert max(err_p) < 0.5e5  # Pa
     assert np.median(err_s) < 0.05
+
+
+def _ekf_run(params, ekf, u_seq, sensor):
+    """Closed nothing: the filter on the exact plant driven open loop by ``u_seq`` [V];
+    returns the corrected d and its variance per sample and the command held before each."""
+    plant = SampledPlant(params, ekf.ocp.dt)
+    d, var, held = [], [], [None]
+    for k, u in enumerate(u_seq):
+        xi = ekf.correct(sensor(k, plant.x))
+        d.append(xi[-1])
+        var.append(ekf.P[-1, -1])
+        ekf.predict(u)
+        plant.step(u)
+        held.append(u)
+    return np.array(d), np.array(var), held[:-1]
+
+
+def test_cylinder_ekf_keeps_d_after_a_saturated_sample(study):
+    """`MPCSpec.hold_saturated`: a correction after a sample at +-u_max leaves d and its
+    variance as predicted (the consider update), one after an unsaturated sample moves d;
+    on a plant with 30 % more mass (an acceleration error the filter would take for a force)
+    d stays where it was over the whole saturated stretch."""
+    assert CYL.family.mpc.hold_saturated == 0.999
+    imp = rig_implementation(CYLINDER_DEPLOYABLE, 1e-3, 1)
+    ocp = ocp_config(study, CYL, measured=True)
+    est = estimator_config(imp, CYL, **{k: tuple(v) for k, v in study.raw["estimator"].items()})
+    ekf = EKF(CYL, ocp, est)
+    assert ekf.correct_fn.n_in() == 4 and ekf.correct_fn.name_in(3) == "hold"
+    heavy = CYL.with_(m=1.3 * CYL.m)
+    u_seq = np.concatenate([np.full(25, CYL.u_max), np.full(15, 0.6 * CYL.u_max)])
+    d, var, held = _ekf_run(heavy, ekf, u_seq, rig_sensor(imp, heavy, 40, draw=1))
+    q_d = est.process_sigma[-1] ** 2  # the random walk's variance per sample
+    for k in range(1, 26):  # the held command of samples 1..25 was u_max
+        assert d[k] == d[k - 1], k
+        assert var[k] == pytest.approx(var[k - 1] + q_d, rel=1e-9), k
+    moved = np.abs(np.diff(d[26:]))  # unsaturated: the corrections update d
+    assert np.all(moved > 0) and np.max(moved) > 1e-4
+    # the same functions with the flag 0 (no hold) take the mass error for a force
+    plant, sensor = SampledPlant(heavy, 1e-3), rig_sensor(imp, heavy, 40, draw=1)
+    xi0 = initial_estimate(CYL, sensor(0, plant.x))
+    xi, P = (np.asarray(v) for v in ekf.correct_fn(xi0, ekf.P0, sensor(0, plant.x), 0.0))
+    d_free = [float(xi.ravel()[-1])]
+    for k, u in enumerate(u_seq[:25], start=1):
+        plant.step(u)
+        xi, P = ekf.predict_fn(xi, P, u)
+        xi, P = (np.asarray(v) for v in ekf.correct_fn(xi, P, sensor(k, plant.x), 0.0))
+        d_free.append(float(xi.ravel()[-1]))
+    assert np.max(np.abs(d_free)) > 0.05
+
+
+def test_rotary_ekf_has_no_hold():
+    """The rotary servo declares no hold: its correction has three inputs (its C exports'
+    functions) and a saturated sample still updates the leakage deviation."""
+    from ehopt.model.family import MPCSpec
+    from ehopt.mpc.config import OCPConfig
+    from ehopt.mpc.estimator import EstimatorConfig, hold_threshold
+
+    rot = load_preset("paper")
+    assert rot.family.mpc.hold_saturated is None and hold_threshold(rot) is None
+    ekf = EKF(rot, OCPConfig(), EstimatorConfig())
+    assert ekf.correct_fn.n_in() == 3 and ekf._hold_u is None
+    plant = SampledPlant(rot, 2e-3)
+    for _ in range(10):
+        xi = ekf.correct(np.array([plant.x[0] / rot.n, plant.x[1]]))
+        ekf.predict(rot.u_max)
+        plant.step(rot.u_max)
+    assert xi[-1] != 0.0
+    spec = CYL.family.mpc
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="MPCSpec.hold_saturated"):
+            MPCSpec(spec.trim, spec.brake_voltage, spec.disturbance, spec.sensors,
+                    hold_saturated=bad)  # fmt: skip
 
 
 def test_rig_sensor_quantises_the_pressures_and_needs_transducers():

@@ -30,7 +30,7 @@ from ehopt.model.mpc_code import MPCCode
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 from ehopt.mpc.controller import MPCConfig
-from ehopt.mpc.estimator import EstimatorConfig
+from ehopt.mpc.estimator import EstimatorConfig, hold_threshold
 
 __all__ = [
     "code_of",
@@ -129,7 +129,30 @@ def _start_lines(params: ParamSet, family: Family, spec: MPCSpec, code: MPCCode)
     for j, i in enumerate(spec.sensors):
         value = code.from_load.format(f"y[{j}]") if i == ip else f"y[{j}]"
         lines.append(f"        xi[{i}] = {value} / scale[{i}];")
+    if hold_threshold(params) is not None:  # the first correction follows no held command
+        lines.append("        ekf_hold = 0.0;")
     return "\n".join(lines)
+
+
+def _hold_values(params: ParamSet) -> dict[str, str]:
+    """Template values of the estimator's hold of ``d`` after a saturated sample
+    (`MPCSpec.hold_saturated`, `ehopt.mpc.estimator.hold_threshold`): the flag, its use as
+    the correction's fourth argument and its update after the prediction, with the same
+    comparison as the Python filter; empty for a family without it (the rotary servo's
+    driver as its exports have always been generated)."""
+    threshold = hold_threshold(params)
+    if threshold is None:
+        return {"C_EKF_HOLD_DECL": "", "C_EKF_HOLD_ARG": "", "C_EKF_HOLD_SET": ""}
+    return {
+        "C_EKF_HOLD_DECL": (
+            "/* 1: the command held over the last sample was saturated (|u| >= "
+            f"{_num(threshold)} V):\n"
+            "   this correction keeps the deviation d (its gain row is zero) */\n"
+            "static double ekf_hold = 0.0;\n"
+        ),
+        "C_EKF_HOLD_ARG": "    cg_arg[3] = &ekf_hold;\n",
+        "C_EKF_HOLD_SET": f"    ekf_hold = fabs(held) >= {_num(threshold)} ? 1.0 : 0.0;\n",
+    }
 
 
 def _restart_lines(params: ParamSet, family: Family, spec: MPCSpec, code: MPCCode) -> str:
@@ -175,6 +198,7 @@ def render_template(
         "C_Y_NONFINITE": " || ".join(f"!isfinite(y[{j}])" for j in range(ny)),
         "C_EKF_START": _start_lines(params, family, spec, code),
         "C_EKF_RESTART": _restart_lines(params, family, spec, code),
+        **_hold_values(params),
         "EXAMPLE_X0": "{" + ", ".join(_num(v) for v in x0) + "}",
         "EXAMPLE_REF": _num(origin + code.example_step),
         "EXAMPLE_Y": "{"

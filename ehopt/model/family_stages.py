@@ -65,6 +65,17 @@ class MPCSpec:
     code : what the exported C NMPC needs of the family (`ehopt.model.mpc_code.MPCCode`:
         its fallback law and position map as C, its header's words); default the rotary
         servo's
+    hold_saturated : None (default: off) or a fraction ``f`` in (0, 1]: the estimator does
+        not update the deviation ``d`` from a measurement taken after a sample over which
+        the valve held a command with ``|u| >= f u_max`` (a Schmidt "consider" update:
+        the gain row of ``d`` is zero, so ``d`` and its variance are kept while the
+        covariance of the states with it stays consistent). Why: at the input bound the
+        drive no longer responds to the command, so an acceleration the model gets wrong
+        there (a force disturbance acting as a mass or friction error, or the chamber's
+        air near cavitation) is attributed to ``d`` and the estimate jumps; the NMPC then
+        brakes on a wrong force when it leaves the bound. A family whose disturbance is
+        observable at the bound (the rotary servo's leakage: a flow at the load pressure)
+        leaves it off
     """
 
     trim: Callable[..., Any]
@@ -77,8 +88,12 @@ class MPCSpec:
     saturation_factor: float = 10.0
     disturbed_ode: Callable[..., Any] | None = None
     code: MPCCode = MPCCode()
+    hold_saturated: float | None = None
 
     def __post_init__(self) -> None:
+        h = self.hold_saturated
+        if h is not None and not (isinstance(h, (int, float)) and np.isfinite(h) and 0 < h <= 1):
+            raise ValueError(f"MPCSpec.hold_saturated = {h!r}: None or a fraction in (0, 1]")
         name, kind, scale = self.disturbance
         if kind not in ("relative", "additive"):
             raise ValueError(f"MPCSpec.disturbance kind = {kind!r}: 'relative' or 'additive'")

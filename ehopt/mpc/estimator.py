@@ -26,6 +26,17 @@ model that matches the plant in steady state. Method:
   (step^2 / 12); process noise: `EstimatorConfig` (the smooth model's
   errors: stiction and the valve's square-root law near zero, the pressure
   mode at 10^4 rad/s).
+- saturated drive (a family's `MPCSpec.hold_saturated`; the cylinder's): a
+  measurement taken after a sample over which the valve held a saturated command does
+  not update ``d`` (a Schmidt "consider" correction: the gain row of ``d`` is zero, the
+  Joseph form keeps the covariance consistent for that gain, so ``d`` and its variance
+  are kept and the states' covariance with it is updated). At the bound the command no
+  longer moves the valve, the state's response carries no information on the command's
+  effect, and an acceleration the model gets wrong there (the cylinder's: a mass or
+  friction error, the entrained air near cavitation) would be attributed to ``d``,
+  which then jumps and makes the NMPC brake on a wrong force when it leaves the bound.
+  The rotary servo's leakage deviation stays observable at the bound: it keeps the
+  plain correction (and its functions, three inputs).
 - timing (design.md's sampled loop, delay ``D`` samples): at ``t_k`` the
   filter corrects its prediction ``xi_(k|k-1)`` with ``y_k``; the NMPC then plans
   from ``xi_(k|k)`` (and predicts over its delay with the commands in flight);
@@ -66,7 +77,14 @@ from ehopt.mpc.prediction import (
     step_function,
 )
 
-__all__ = ["EKF", "EstimatorConfig", "ekf_functions", "initial_estimate", "measurement_sigma"]
+__all__ = [
+    "EKF",
+    "EstimatorConfig",
+    "ekf_functions",
+    "hold_threshold",
+    "initial_estimate",
+    "measurement_sigma",
+]
 
 NX = 5  # the rotary servo's: scaled state (4) + the leakage deviation (a family: n + 1)
 
@@ -181,16 +199,28 @@ def _output(params: Params, xi, states: tuple[int, ...]):
     return ca.vertcat(*y)
 
 
+def hold_threshold(params: Params) -> float | None:
+    """Command magnitude [V] at and beyond which a held command counts as saturated for the
+    estimator (`MPCSpec.hold_saturated` times the input bound), or None (the family's
+    correction always updates ``d``)."""
+    family, spec = mpc_spec(params)
+    if spec.hold_saturated is None:
+        return None
+    return float(spec.hold_saturated) * float(getattr(params, family.saturation))
+
+
 def ekf_functions(
     params: Params, ocp: OCPConfig, config: EstimatorConfig
 ) -> tuple[ca.Function, ca.Function]:
     """``(correct, predict)``: the EKF's two halves as CasADi functions.
 
-    ``correct(xi (5), P (5, 5), y (ny)) -> (xi+, P+)``: the measurement update with
-    ``y`` = load angle [rad], motor speed [rad/s] (and load pressure [Pa]).
+    ``correct(xi (n + 1), P (n + 1, n + 1), y (ny)) -> (xi+, P+)``: the measurement update
+    with ``y`` the family's sensors (rotary: load angle [rad], motor speed [rad/s] (and
+    load pressure [Pa])). A family with `MPCSpec.hold_saturated` has a fourth input
+    ``hold`` [1]: 1 after a sample with a saturated held command (`hold_threshold`):
+    the gain row of ``d`` is then zero (see the module docstring), 0 the plain update.
     ``predict(xi, P, u) -> (xi+, P+)``: one sample Ts under the valve command ``u`` [V].
-    ``xi = [z (scaled state), d (leakage deviation)]``; ``P`` its covariance
-    (column-major in C).
+    ``xi = [z (scaled state), d (deviation)]``; ``P`` its covariance (column-major in C).
     """
     ny = config.n_outputs
     n = family_of(params).n_states
@@ -208,15 +238,23 @@ def ekf_functions(
     H = ca.jacobian(h, xi)  # constant: outputs are linear in the scaled state
     S = H @ P @ H.T + R
     K = P @ H.T @ ca.inv(S)
+    ins, names = [xi, P, y], ["xi", "P", "y"]
+    if hold_threshold(params) is not None:
+        # consider update of d: its gain row times (1 - hold); the Joseph form below is
+        # the exact covariance of any gain, so P stays consistent with the held d
+        hold = ca.SX.sym("hold")
+        mask = ca.vertcat(ca.SX.ones(n), 1 - hold)
+        K = ca.diag(mask) @ K
+        ins, names = [*ins, hold], [*names, "hold"]
     xi_c = xi + K @ (y - h)
     IKH = ca.SX.eye(nxi) - K @ H
     P_c = IKH @ P @ IKH.T + K @ R @ K.T
     P_c = 0.5 * (P_c + P_c.T)
     correct = ca.Function(
         "ehopt_mpc_ekf_correct",
-        [xi, P, y],
+        ins,
         [ca.densify(xi_c), ca.densify(P_c)],
-        ["xi", "P", "y"],
+        names,
         ["xi_c", "P_c"],
         {"cse": True},
     )
@@ -289,8 +327,13 @@ class EKF:
         nxi = self.n + 1
         xi, P = ca.MX.sym("xi", nxi), ca.MX.sym("P", nxi, nxi)
         u, y = ca.MX.sym("u"), ca.MX.sym("y", self.config.n_outputs)
+        self._hold_u = hold_threshold(params)
+        # the flag of the correction after a sample under u: the C driver's comparison
+        extra = [] if self._hold_u is None else [ca.if_else(ca.fabs(u) >= self._hold_u, 1, 0)]
         self.step_fn = ca.Function(
-            "ehopt_mpc_ekf_step", [xi, P, u, y], self.correct_fn(*self.predict_fn(xi, P, u), y)
+            "ehopt_mpc_ekf_step",
+            [xi, P, u, y],
+            self.correct_fn(*self.predict_fn(xi, P, u), y, *extra),
         ).expand()
         if jit:
             try:
@@ -319,8 +362,8 @@ class EKF:
             raise ValueError(f"y = {y!r} must be {self.config.n_outputs} finite numbers")
         if self.xi is None:
             self.xi = initial_estimate(self.params, y, self._states)
-        if self._u_held is None:
-            xi, P = self.correct_fn(self.xi, self.P, y)
+        if self._u_held is None:  # no sample before this measurement: nothing held
+            xi, P = self.correct_fn(self.xi, self.P, y, *([] if self._hold_u is None else [0.0]))
         else:  # the pending time update first, then the correction
             xi, P = self.step_fn(self.xi, self.P, self._u_held, y)
             self._u_held = None

@@ -562,6 +562,12 @@ CYLINDER = Family(
         disturbance=("F_ext", "additive", MPC_FORCE_SCALE),
         sensors=(0, 2, 3),
         saturation_factor=1.0,  # u_max also normalises the spool drive (Vx/u_max)
+        # the force d is not updated after a sample at the input bound: there the
+        # drive does not respond to the command and the acceleration error of a full
+        # drive (mass, friction, the air near cavitation) would be taken for a force;
+        # "at the bound" is within 0.1 % of it, since the QP reaches the bound only to
+        # rounding (a command of -9.99999999999997 V is saturated as much as -10 V)
+        hold_saturated=0.999,
         code=CYLINDER_CODE,  # the C export's law and words (ehopt.model.families.cylinder_code)
     ),
     identification=IDENTIFICATION,
