@@ -66,7 +66,8 @@ _TEXT = (
         " * corrects its estimate of the state and of the external-force deviation d with the\n"
         " * measured piston position and chamber pressures, the iteration runs from the estimate\n"
         " * with the model's external force F_ext + 1 kN d, and the filter predicts one sample\n"
-        " * ahead (ehopt_mpc_ekf_predict)",
+        " * ahead (ehopt_mpc_ekf_predict; the correction after a sample at the input bound keeps\n"
+        " * d: MPCSpec.hold_saturated)",
     ),
     ("C_START_NOTE", "first sample: position and pressures as read, v = s = d = 0"),
     ("DEVIATION_NOUN", "external-force deviation"),
