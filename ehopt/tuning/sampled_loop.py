@@ -15,7 +15,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from ehopt.linear.loop import rest_loop
 from ehopt.model.implementation import Implementation
+from ehopt.model.paramset import ParamSet
 
 __all__ = [
     "SampledMesh",
@@ -25,6 +27,7 @@ __all__ = [
     "delay_time",
     "differentiates",
     "filter_coefficient",
+    "lowest_crossover",
     "mesh_for",
     "speed_path",
 ]
@@ -83,6 +86,34 @@ def speed_path(implementation: Implementation, w):
         fr, fi = a * dr / mag, -a * di / mag
         re, im = re * fr - im * fi, re * fi + im * fr
     return re, im
+
+
+def lowest_crossover(
+    params: ParamSet, kp: float, kd: float, implementation: Implementation
+) -> float:
+    """The lowest gain crossover [rad/s] of the sampled loop as the NLP models it.
+
+    ``|L(jw)| = |kp La + kd H Lb|`` on the loop at rest (`rest_loop`), ``H`` the speed
+    reading's response (`speed_path`; the delay leaves ``|L|`` alone), first crossing of
+    1 from above on a grid of 200 points per decade over 0.1 rad/s .. 100 krad/s,
+    interpolated in ``log w``; NaN if ``|L|`` never crosses 1. The crossover the phase-
+    margin rows start from where a modulus margin bounds the crossings a resonance adds
+    above it (`rest_margins` reports the crossing of least phase margin: there the
+    resonance's, where the delayed loop's phase has turned past -180 deg and the rows
+    start infeasible).
+    """
+    w = np.geomspace(0.1, 1e5, 1201)
+    loop = rest_loop(params)
+    n = loop.A.shape[0]
+    g = np.stack([np.linalg.solve(1j * wk * np.eye(n) - loop.A, loop.b)[:, 0] for wk in w])
+    hr, hi = speed_path(implementation, w)
+    mag = np.log(np.abs(kp * (g @ loop.ka) + kd * (hr + 1j * hi) * (g @ loop.kb)))
+    down = np.nonzero((mag[:-1] >= 0) & (mag[1:] < 0))[0]
+    if not len(down):
+        return math.nan
+    k = down[0]
+    f = mag[k] / (mag[k] - mag[k + 1])  # where log|L| = 0 between nodes k and k+1
+    return float(math.exp(math.log(w[k]) + f * math.log(w[k + 1] / w[k])))
 
 
 def delay_time(implementation: Implementation) -> float:

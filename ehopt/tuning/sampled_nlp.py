@@ -74,6 +74,7 @@ from ehopt.tuning.sampled_loop import (
     delay_time,
     differentiates,
     filter_coefficient,
+    lowest_crossover,
     mesh_for,
     speed_path,
 )
@@ -458,7 +459,12 @@ def solve_sampled_gains(
             if x is None:
                 crossovers = []
                 for params in problem.pm_sets:
-                    wc = rest_margins(params, kp, kd)["gain_crossover_rad_s"]
+                    # with a modulus margin the phase margin is the lowest crossover's
+                    # (`_margin_rows`): start there, not at a resonance's crossing
+                    if options.modulus_margin is not None:
+                        wc = lowest_crossover(params, kp, kd, implementation)
+                    else:
+                        wc = rest_margins(params, kp, kd)["gain_crossover_rad_s"]
                     crossovers.append(wc if math.isfinite(wc) and wc > 1 else 50.0)
                 t_pairs = [(t10, t90 - t10) for t10, t90 in times]
                 x = problem.pack(kp, kd, t_pairs, crossovers)
