@@ -189,3 +189,24 @@ def test_cylinder_study_rejects_a_rotary_parameter():
     text = _CYL_STUDY.format(amp=0.05, margin=-0.05, mm=0.5) + "[parameters]\nVm = 1e-5\n"
     with pytest.raises(StudyError, match="unknown parameter parameters.Vm"):
         parse_study(text)
+
+
+def test_lowest_crossover_is_the_cylinders_low_frequency_crossing_not_its_resonance():
+    """Issue 20: the sampled NLP's phase-margin crossover starts at the lowest |L| = 1 of
+    the loop it models (speed reading included), ~70 rad/s for the cylinder at the
+    deployable start gains; `rest_margins` reports the resonance's crossing (~865 rad/s),
+    where the delayed loop's rows started infeasible and IPOPT stalled at max_iter."""
+    from ehopt.model.implementation import CYLINDER_DEPLOYABLE
+    from ehopt.tuning.nlp import loop_response
+    from ehopt.tuning.sampled_loop import lowest_crossover, speed_path
+
+    params = load_preset("cylinder")
+    kp, kd = 33.43, 0.005
+    wc = lowest_crossover(params, kp, kd, CYLINDER_DEPLOYABLE)
+    assert 30.0 < wc < 200.0
+    assert rest_margins(params, kp, kd)["gain_crossover_rad_s"] > 500.0
+    ra, ia = (float(v) for v in loop_response(params)(wc, kp, 0.0))
+    rb, ib = (float(v) for v in loop_response(params)(wc, 0.0, kd))
+    hr, hi = (float(v) for v in speed_path(CYLINDER_DEPLOYABLE, wc))
+    assert abs(complex(ra, ia) + complex(rb, ib) * complex(hr, hi)) == pytest.approx(1.0, abs=1e-3)
+    assert np.isnan(lowest_crossover(params, 0.0, 0.0, CYLINDER_DEPLOYABLE))  # |L| = 0

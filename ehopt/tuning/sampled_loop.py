@@ -107,7 +107,8 @@ def lowest_crossover(
     n = loop.A.shape[0]
     g = np.stack([np.linalg.solve(1j * wk * np.eye(n) - loop.A, loop.b)[:, 0] for wk in w])
     hr, hi = speed_path(implementation, w)
-    mag = np.log(np.abs(kp * (g @ loop.ka) + kd * (hr + 1j * hi) * (g @ loop.kb)))
+    with np.errstate(divide="ignore"):  # zero gains: log|L| = -inf, no crossing
+        mag = np.log(np.abs(kp * (g @ loop.ka) + kd * (hr + 1j * hi) * (g @ loop.kb)))
     down = np.nonzero((mag[:-1] >= 0) & (mag[1:] < 0))[0]
     if not len(down):
         return math.nan
