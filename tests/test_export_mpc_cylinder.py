@@ -151,7 +151,9 @@ def test_retraction_matches_the_python_twin_sample_by_sample(retraction):
     assert k >= 8, k
     xi_c, xi_py = np.array(c.estimates), np.array(py.estimates)
     scale = np.r_[CYL.family.state_scale, 1.0]
-    np.testing.assert_allclose(xi_c[:k] / scale, xi_py[:k], rtol=0, atol=1e-9)
+    # rtol: with the cylinder's ROS2 matrix (MPCSpec.w_matrix) the two agree over most of
+    # the step (k ~ 150 samples, not 8), where rounding accumulates to ~2e-8 (7e-8 relative)
+    np.testing.assert_allclose(xi_c[:k] / scale, xi_py[:k], rtol=1e-7, atol=1e-9)
     for res in (res_c, res_py):
         assert res.metrics["step"]["overshoot_pct"] <= 0.1 and res.metrics["step"]["rose"]
     # the outcome: both settle on the same position (0.5 % of the step)

@@ -85,6 +85,13 @@ class MPCSpec:
         brakes on a wrong force when it leaves the bound. A family whose disturbance is
         observable at the bound (the rotary servo's leakage: a flow at the load pressure)
         leaves it off
+    w_matrix : the matrix the prediction's ROS2 steps put in ``W = I - gamma h J``
+        (`ehopt.mpc.prediction.w_jacobian`): ``"jacobian"`` (default) the model's
+        Jacobian, ``"stable_diagonal"`` the Jacobian without its positive diagonal entries
+        (ROS2 is a W-method: second order with any W). For a model with a strongly
+        positive diagonal (the cylinder's air law: a chamber compressed from near
+        cavitation stiffens, ``d p'/d p > 0`` up to thousands of 1/s) whose ``J_ii h``
+        crosses ``1/gamma`` and makes W singular; the rotary servo keeps the Jacobian
     """
 
     trim: Callable[..., Any]
@@ -98,8 +105,13 @@ class MPCSpec:
     disturbed_ode: Callable[..., Any] | None = None
     code: MPCCode = MPCCode()
     hold_saturated: float | None = None
+    w_matrix: str = "jacobian"
 
     def __post_init__(self) -> None:
+        if self.w_matrix not in ("jacobian", "stable_diagonal"):
+            raise ValueError(
+                f"MPCSpec.w_matrix = {self.w_matrix!r}: 'jacobian' or 'stable_diagonal'"
+            )
         h = self.hold_saturated
         if h is not None and not (isinstance(h, (int, float)) and np.isfinite(h) and 0 < h <= 1):
             raise ValueError(f"MPCSpec.hold_saturated = {h!r}: None or a fraction in (0, 1]")

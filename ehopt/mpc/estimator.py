@@ -260,7 +260,9 @@ def ekf_functions(
     )
     # prediction: z+ = Phi(z, u, d) (leakage Le (1 + d)), d+ = d
     f_d = scaled_ode(params, ocp.smoothing, leak_input=True)
-    phi = step_function(f_d, ocp.integrator, ocp.dt, ocp.n_substeps)
+    # the NMPC's own step (MPCSpec.w_matrix: the family's ROS2 matrix)
+    w_matrix = mpc_spec(params)[1].w_matrix
+    phi = step_function(f_d, ocp.integrator, ocp.dt, ocp.n_substeps, w_matrix=w_matrix)
     xi_p = ca.vertcat(phi(xi[:n], u, xi[n]), xi[n])
     F = ca.jacobian(xi_p, xi)
     Q = ca.DM(np.diag(np.square(config.process_sigma)))

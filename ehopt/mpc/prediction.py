@@ -9,7 +9,9 @@ omega = 0), so explicit RK4 needs about 16 substeps per 2 ms to be accurate (8 a
 at its stability limit). The default discretisation is therefore the L-stable,
 linearly implicit Rosenbrock method ROS2 (Verwer et al. 1999, gamma = 1 + 1/sqrt(2)):
 explicit CasADi expressions (one n x n solve per stage), no Newton iterations.
-RK4 is kept as the cross-check.
+RK4 is kept as the cross-check. ROS2 is a W-method (second order for any matrix in W):
+a family may build W without its Jacobian's positive diagonal (`MPCSpec.w_matrix`; the
+cylinder's air law near cavitation, where the exact W turns singular).
 
 What the family declares for the NMPC (`ehopt.model.family.MPCSpec`): the trim at a
 load speed, the brake voltage of the terminal tail, the parameter an estimator
@@ -140,16 +142,20 @@ def _rk4(f: ca.Function, z, u, h: float, steps: int, *extra):
     return z
 
 
-def step_function(f: ca.Function, method: str, h_total: float, steps: int) -> ca.Function:
+def step_function(
+    f: ca.Function, method: str, h_total: float, steps: int, *, w_matrix: str = "jacobian"
+) -> ca.Function:
     """``Phi(z, u) -> z_next``: ``steps`` steps of ``method`` over ``h_total`` [s], u held.
 
     For ``f(z, u, delta)`` (`scaled_ode` with ``leak_input``): ``Phi(z, u, delta)``.
+    ``w_matrix``: the Jacobian ROS2 builds its matrix W from (`MPCSpec.w_matrix`).
     """
     z, u = ca.SX.sym("z", f.size1_in(0)), ca.SX.sym("u")
     extra = [ca.SX.sym("delta")] if f.n_in() == 3 else []
     h = h_total / steps
     if method == "ros2":
-        jac = ca.Function("jac_f", [z, u, *extra], [ca.jacobian(f(z, u, *extra), z)])
+        J = w_jacobian(ca.jacobian(f(z, u, *extra), z), w_matrix)
+        jac = ca.Function("jac_f", [z, u, *extra], [J])
         z_next = _ros2(f, jac, z, u, h, steps, *extra)
     elif method == "rk4":
         z_next = _rk4(f, z, u, h, steps, *extra)
@@ -164,7 +170,9 @@ def brake_voltage(params: ParamSet, side) -> object:
     return mpc_spec(params)[1].brake_voltage(params, side)
 
 
-def tail_function(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca.Function:
+def tail_function(
+    f: ca.Function, params: ParamSet, grid: np.ndarray, *, w_matrix: str = "jacobian"
+) -> ca.Function:
     """``tail(z, side) -> position`` bounds [load unit] along a full-braking prediction.
 
     Point j gives ``to_load(x_j + side*v_j*h_{j+1})`` (rotary: ``(theta_j +
@@ -174,7 +182,7 @@ def tail_function(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca.Func
     spec, scale, (ip, iv) = mpc_spec(params)[1], scale_of(params), load_rows(params)
     n = f.size1_in(0)
     z, side = ca.SX.sym("z", n), ca.SX.sym("side")
-    jac = _jac(f)
+    jac = _jac(f, w_matrix)
     u_b = brake_voltage(params, side)
     zt, out = z, []
     for j, h in enumerate(grid):
@@ -187,7 +195,9 @@ def tail_function(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca.Func
     return ca.Function("tail", [z, side], [theta], ["z", "side"], ["theta_load"])
 
 
-def tail_linearisation(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca.Function:
+def tail_linearisation(
+    f: ca.Function, params: ParamSet, grid: np.ndarray, *, w_matrix: str = "jacobian"
+) -> ca.Function:
     """``tail_lin(z, side, dist) -> (position (M,), d position/dz (M, n))`` of `tail_function`.
 
     The same points, built as an MX chain of one SX brake step ``(z, side, h) ->
@@ -200,7 +210,7 @@ def tail_linearisation(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca
     n = f.size1_in(0)
     z, side, h, d = ca.SX.sym("z", n), ca.SX.sym("side"), ca.SX.sym("h"), ca.SX.sym("dist")
     zs, us = ca.SX.sym("z", n), ca.SX.sym("u")
-    jac = ca.Function("jac_f", [zs, us, d], [ca.jacobian(f(zs, us, d), zs)])
+    jac = ca.Function("jac_f", [zs, us, d], [w_jacobian(ca.jacobian(f(zs, us, d), zs), w_matrix)])
     z_next = _ros2(f, jac, z, brake_voltage(params, side), h, 1, d)
     brake = ca.Function(
         "rti_brake", [z, side, h, d], [z_next, ca.jacobian(z_next, z)], {"cse": True}
@@ -223,9 +233,31 @@ def tail_linearisation(f: ca.Function, params: ParamSet, grid: np.ndarray) -> ca
     )
 
 
-def _jac(f: ca.Function) -> ca.Function:
+def _jac(f: ca.Function, w_matrix: str = "jacobian") -> ca.Function:
     z, u = ca.SX.sym("z", f.size1_in(0)), ca.SX.sym("u")
-    return ca.Function("jac_f", [z, u], [ca.jacobian(f(z, u), z)])
+    return ca.Function("jac_f", [z, u], [w_jacobian(ca.jacobian(f(z, u), z), w_matrix)])
+
+
+W_MATRICES = ("jacobian", "stable_diagonal")
+
+
+def w_jacobian(J: ca.SX, w_matrix: str) -> ca.SX:
+    """The matrix ROS2 takes for the Jacobian in ``W = I - gamma h J`` (`MPCSpec.w_matrix`).
+
+    ``"jacobian"``: ``J`` itself. ``"stable_diagonal"``: ``J - diag(max(J_ii, 0))``, the
+    positive diagonal entries removed. Why this is allowed: ROS2 (Verwer et al. 1999) is
+    a W-method, of order 2 for any matrix in W, so the step stays second order; only its
+    stability is that of the matrix used. Why it is needed: a positive entry
+    ``J_ii h`` near ``1/gamma ~ 0.59`` makes W (nearly) singular and the one-step map and
+    its Jacobian explode (the cylinder: the entrained-air modulus stiffens with pressure,
+    so a chamber compressed from near cavitation has ``d p' / d p > 0`` of thousands of
+    1/s), which condenses into an ill-conditioned QP (``|G| ~ 1e25``) that fails.
+    """
+    if w_matrix == "jacobian":
+        return J
+    if w_matrix == "stable_diagonal":
+        return J - ca.diag(ca.fmax(ca.diag(J), 0))
+    raise ValueError(f"w_matrix = {w_matrix!r} must be one of {W_MATRICES}")
 
 
 # --- steady states and the terminal cost ---------------------------------------------------
@@ -288,14 +320,15 @@ def setup_model(obj, params: ParamSet, config: OCPConfig) -> None:
     obj.u_max = float(getattr(params, family.saturation))
     obj.z_rest = rest_scaled(params, family.reference_origin(params))
     obj.f = scaled_ode(params, config.smoothing)
-    obj.phi = step_function(obj.f, config.integrator, config.dt, config.n_substeps)
+    w = {"w_matrix": obj.spec.w_matrix}  # the family's ROS2 matrix (MPCSpec.w_matrix)
+    obj.phi = step_function(obj.f, config.integrator, config.dt, config.n_substeps, **w)
     f_d = scaled_ode(params, config.smoothing, leak_input=True)
-    obj.phi_d = step_function(f_d, config.integrator, config.dt, config.n_substeps)
+    obj.phi_d = step_function(f_d, config.integrator, config.dt, config.n_substeps, **w)
     tail_params = params.with_(**{n: k * getattr(params, n) for n, k in config.tail_model})
     f_tail = scaled_ode(tail_params, config.smoothing) if config.tail_model else obj.f
-    obj.tail = tail_function(f_tail, params, config.tail_grid)
+    obj.tail = tail_function(f_tail, params, config.tail_grid, **w)
     f_tail_d = scaled_ode(tail_params, config.smoothing, leak_input=True)
-    obj.tail_lin = tail_linearisation(f_tail_d, params, config.tail_grid)
+    obj.tail_lin = tail_linearisation(f_tail_d, params, config.tail_grid, **w)
     obj.n_tail = len(config.tail_grid)
     w = config.weights
     obj.Wz = state_weight(params, w)

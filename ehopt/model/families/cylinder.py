@@ -592,6 +592,9 @@ CYLINDER = Family(
         # "at the bound" is within 0.1 % of it, since the QP reaches the bound only to
         # rounding (a command of -9.99999999999997 V is saturated as much as -10 V)
         hold_saturated=0.999,
+        # ROS2's W without the positive diagonal: the air law's d p'/d p > 0 near
+        # cavitation (h J_ii past 1/gamma) made W singular and the QP explode
+        w_matrix="stable_diagonal",
         code=CYLINDER_CODE,  # the C export's law and words (ehopt.model.families.cylinder_code)
     ),
     identification=IDENTIFICATION,
