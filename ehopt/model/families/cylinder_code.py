@@ -96,7 +96,9 @@ _TEXT = (
 # cost-to-go at null is ill-conditioned), the rows and slack in mm, a 15 ms brake tail;
 # the tightening: leads 3 ms, the tail braking with m x1.3, Fc x0.7, Kh x0.7; the
 # deployable loop's converters with the pressure transducers; the PD fallback the
-# deployable design of results/tune_pd_cylinder (Kp 39.23, Kd 0.0760, rounded)
+# deployable design of results/tune_pd_cylinder (Kp 36.45, Kd 0, rounded). Speed weight
+# 0.5 and a QP violation tolerance of 1e-2: the study's (see its comments); a test keeps
+# these defaults equal to studies/mpc_compare_cylinder.toml
 DEFAULTS = MPCDefaults(
     dt=1e-3,
     horizon=20,
@@ -106,17 +108,17 @@ DEFAULTS = MPCDefaults(
         ("tail_model", (("m", 1.3), ("Fc", 0.7), ("Kh", 0.7))),
     ),
     ocp=(("terminal_scale", 10.0), ("bound_unit", 1e-3), ("tail_time", 0.015), ("tail_steps", 10)),
-    weights=(("theta", 2e5), ("omega", 1.0), ("u", 1e-2), ("du", 1e-2), ("rho", 1e3)),
+    weights=(("theta", 2e5), ("omega", 0.5), ("u", 1e-2), ("du", 1e-2), ("rho", 1e3)),
     implementation="CYLINDER_DEPLOYABLE",
     estimator=(
         ("process_sigma", (1e-5, 5e-3, 0.05, 0.05, 0.02, 1e-3)),
         ("initial_sigma", (1e-3, 0.01, 0.5, 0.5, 0.05, 0.05)),
         ("leak_range", (0.01, 1.99)),
     ),
-    qp_violation_tol=1e-4,
+    qp_violation_tol=1e-2,
     qp_solver="daqp",
-    fallback_kp=39.23,
-    fallback_kd=0.0760,
+    fallback_kp=36.45,
+    fallback_kd=0.0,
     study="mpc_compare_cylinder",
 )
 
