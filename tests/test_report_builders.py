@@ -68,7 +68,7 @@ REQUIRED = {
 # writes its report through `build_report`, and `ehopt report DIR` rewrites it).
 GENERATED = (
     "paper", "linearize", "time_optimal", "mpc_compare", "identify", "tune_pd", "robustness",
-    "tune_pd_cylinder",
+    "tune_pd_cylinder", "robustness_cylinder",
 )  # fmt: skip
 
 # Committed results vs a re-run of the code: the exact model is integrated with

@@ -81,3 +81,39 @@ def test_cli_robustness_on_the_cylinder(capsys):
     assert "--amplitude: required for the cylinder family" in capsys.readouterr().err
     assert main([*args, "--amplitude", "0.05", "--uncertainty", "uncertainty"]) == 2
     assert "the preset is a cylinder one" in capsys.readouterr().err
+
+
+@pytest.mark.committed
+def test_committed_cylinder_robustness_matches_the_tuning_study_and_the_code():
+    """results/robustness_cylinder (``studies/robustness.py --study results/tune_pd_cylinder``):
+    its plant, uncertainty and nominal design are the tuning study's, and each design's
+    worst draws re-simulated on the exact simulator from their saved parameters match the
+    exact re-check the study saved (the tolerances of the rotary servo's committed check:
+    the exact model at rtol 1e-8 reproduces them far inside)."""
+    from ehopt.model import references
+    from ehopt.model.params import load_preset
+    from ehopt.sim.closed_loop import simulate
+
+    s = json.loads((ROOT / "results" / "robustness_cylinder" / "summary.json").read_text())
+    tuned = json.loads((TUNED / "summary.json").read_text())
+    assert s["success"] and not s["quick"] and s["samples"] >= 4000
+    assert s["tune_study"]["family"] == "cylinder" and s["params"] == tuned["params"]
+    assert s["uncertainty"]["origin"] == "preset uncertainty_cylinder"
+    nominal = s["designs"]["nominal"]
+    assert (nominal["kp"], nominal["kd"]) == (tuned["pd"]["kp"], tuned["pd"]["kd"])
+    # a robust NLP that did not converge is reported so, never as a design
+    nlp = s["robust_nlp_tuning"]
+    assert nlp["certified"] or nlp["message"].startswith("FAILED")
+    cyl = load_preset("cylinder")
+    setting = Setting.of(load_study(ROOT / "studies" / "tune_pd_cylinder.toml"))
+    ref = references.step(setting.amplitude)
+    assert ref.describe("m") == s["reference"] and setting.t_final == s["t_final_s"]
+    for name, design in s["designs"].items():
+        for key, worst in design["worst_case"].items():
+            res = simulate(cyl.with_(**worst["params"]), design["kp"], design["kd"], ref,
+                           s["t_final_s"])  # fmt: skip
+            new, old = res.step_metrics().to_dict(), s["exact_check"][name][key]["exact"]
+            what = f"{name} worst {key}"
+            assert new["rise_time_s"] == pytest.approx(old["rise_time_s"], rel=1e-4, abs=1e-6)
+            for k in ("overshoot_pct", "final_error_pct"):
+                assert new[k] == pytest.approx(old[k], abs=1e-4), f"{what} {k}"
