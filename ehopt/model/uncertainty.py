@@ -40,6 +40,7 @@ __all__ = [
     "Samples",
     "Uncertainty",
     "UncertaintyError",
+    "clopper_pearson_upper",
     "default_uncertainty",
     "load_uncertainty",
     "uncertainty_from_mapping",
@@ -542,3 +543,16 @@ def load_uncertainty(
     except tomllib.TOMLDecodeError as err:
         raise UncertaintyError(f"{origin}: invalid TOML: {err}") from None
     return uncertainty_from_mapping(data, origin, family)
+
+
+def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided upper confidence bound (Clopper-Pearson, exact) of a binomial probability from
+    ``failures`` of ``n`` draws: what the Monte-Carlo certificates of the tuning and the NMPC
+    studies state beside their failure rate."""
+    if not 0 <= failures <= n or n < 1:
+        raise ValueError(f"failures = {failures} of n = {n} draws is not a count")
+    if failures == n:
+        return 1.0
+    from scipy import stats  # imported here: scipy.stats takes ~1 s to import
+
+    return float(stats.beta.ppf(confidence, failures + 1, n - failures))

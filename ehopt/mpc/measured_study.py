@@ -49,7 +49,7 @@ from ehopt.model.implementation import Implementation
 from ehopt.model.params import Params as RotaryParams
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.presets import family_of
-from ehopt.model.uncertainty import Uncertainty
+from ehopt.model.uncertainty import Uncertainty, clopper_pearson_upper
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import MPCConfig, run_closed_loop
 from ehopt.mpc.estimator import EstimatorConfig
@@ -169,15 +169,6 @@ def run_pd_sampled(
         dt=imp.sample_time_s,
         noise=noise_realisation(imp, n, draw),
     )
-
-
-def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
-    """Exact one-sided upper confidence bound of a probability from ``k`` events in ``n`` draws."""
-    if k >= n:
-        return 1.0
-    from scipy import stats  # imported here: scipy.stats takes ~1 s to import
-
-    return float(stats.beta.ppf(confidence, k + 1, n - k))
 
 
 def python_measured_factory(

@@ -51,7 +51,7 @@ from ehopt.model.implementation import Implementation
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 from ehopt.model.references import step
-from ehopt.model.uncertainty import Uncertainty
+from ehopt.model.uncertainty import Uncertainty, clopper_pearson_upper
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.sampled import noise_realisation, output_step, simulate_sampled
@@ -66,17 +66,6 @@ __all__ = [
 
 EXACT_CHECKS = 6  # draws closest to failing, re-simulated on the event-driven loop
 MAX_WORST = 20  # failing draws kept in the certificate
-
-
-def clopper_pearson_upper(failures: int, n: int, confidence: float = 0.95) -> float:
-    """One-sided upper confidence bound of a binomial probability from ``failures`` of ``n``."""
-    if not 0 <= failures <= n or n < 1:
-        raise ValueError(f"failures = {failures} of n = {n} draws is not a count")
-    if failures == n:
-        return 1.0
-    from scipy import stats  # imported here: scipy.stats takes ~1 s to import
-
-    return float(stats.beta.ppf(confidence, failures + 1, n - failures))
 
 
 def _rotary_loop(params, kp: float, kd: float):
