@@ -98,3 +98,19 @@ def test_the_report_states_the_cylinders_equations():
     for word in ("theta", "omega", "p_load", "p_L", "Vm", "V_m", "Table 1", "motor"):
         assert word not in model, word
     assert "Table 1 of the paper" not in md and "the paper leaves open" not in md
+
+
+def test_a_tradeoff_point_whose_nlp_stopped_says_so_in_the_summary_and_report(summary):
+    """A trade-off design whose NLP reached its iteration limit is its last iterate,
+    certified by Monte Carlo: its message says so and the report lists it (the
+    cylinder's 2 ms point, whose NLP wanders along a flat optimum, is one)."""
+    rows = summary["sample_time_tradeoff"]
+    stopped = [r for r in rows if "the NLP stopped at" in r["message"]]
+    assert [r["sample_time_s"] for r in stopped] == [0.002]
+    md = (FOLDER / "report.md").read_text()
+    for r in stopped:
+        assert r["certified"] and "not a converged optimum" in r["message"]
+        assert f"Ts = {1e3 * r['sample_time_s']:g} ms: {r['message']}." in md
+    for r in rows:
+        if r["certified"] and r not in stopped:  # converged: no note
+            assert f"Ts = {1e3 * r['sample_time_s']:g} ms: " not in md

@@ -379,10 +379,12 @@ def tradeoff_section(s: Mapping, figs: Mapping[str, Figure]) -> Section | None:
     else:
         blocks.append(Text("No sample time of the curve has a certified design."))
     blocks.append(table)
-    failed = [r for r in rows if not r["certified"]]
-    if failed:
+    # rows without a design, and certified ones whose NLP stopped at its iteration limit
+    # (`ehopt.tuning.deployable` says so in the message)
+    noted = [r for r in rows if not r["certified"] or "the NLP stopped at" in r["message"]]
+    if noted:
         blocks.append(
-            Bullets(tuple(f"Ts = {1e3 * r['sample_time_s']:g} ms: {r['message']}." for r in failed))
+            Bullets(tuple(f"Ts = {1e3 * r['sample_time_s']:g} ms: {r['message']}." for r in noted))
         )
     if "sample_time_tradeoff" in figs:
         blocks.append(figs["sample_time_tradeoff"])

@@ -71,6 +71,9 @@ from ehopt.tuning.sampled_nlp import delay_time, solve_sampled_gains
 
 __all__ = ["DeployableDesign", "DeployableSpec", "design_deployable"]
 
+# how a certified design from an NLP at its iteration limit is described (the report
+# lists the trade-off rows whose message says "the NLP stopped at")
+UNCONVERGED = "the gains are its last iterate, certified but not a converged optimum"
 MARGIN_STEP_PCT = 0.02  # least growth of the margin after a failed certification
 POOL_DRAWS = 10**6  # noise draws of the pool start here (the certification's start at 0)
 # start grid of the NLP (log-spaced), per 100 of the study's kp_max and kd_max
@@ -536,6 +539,11 @@ def design_deployable(
             f"(95 % bound {100 * cert.upper_95:.2f} % <= {100 * spec.max_probability:g} %) over "
             f"{cert.draws} draws"
         )
+        if not nlp.success:  # a usable last iterate (see the loop): say it is no optimum
+            message += (
+                f"; the NLP stopped at {nlp.status} after {nlp.iterations} iterations: "
+                f"{UNCONVERGED}"
+            )
     elif not message:
         bound = "no certification ran"
         if cert is not None:
