@@ -70,8 +70,8 @@ def test_batch_cylinder_matches_the_event_driven_exact_loop(amplitude):
         assert abs(batch["rise_time_s"][i] - m.rise_time_s) < 3e-4
         assert abs(batch["overshoot_pct"][i] - m.overshoot_pct) < 2e-3
         assert abs(batch["final_error_pct"][i] - m.final_error_pct) < 5e-3
-        assert np.max(np.abs(res.theta_load[i] - exact.theta_load)) < 5e-5  # [m]
-        assert res.theta_load[i, 0] == CYL.x0  # from the rest state at x0
+        assert np.max(np.abs(res.position[i] - exact.position)) < 5e-5  # [m]
+        assert res.position[i, 0] == CYL.x0  # from the rest state at x0
 
 
 def test_batch_cylinder_holds_at_rest_and_flags_leaving_the_stroke():
@@ -79,7 +79,7 @@ def test_batch_cylinder_holds_at_rest_and_flags_leaving_the_stroke():
     res = BatchSimulator(ref, 0.2, family=CYLINDER, jit=False).run(CYL, 20.0, 0.05)
     exact = simulate(CYL, 20.0, 0.05, ref, 0.2)
     # the rest state's slow leakage creep (um) as on the exact loop
-    assert np.max(np.abs(res.theta_load[0, :150] - exact.theta_load[:150])) < 1e-8
+    assert np.max(np.abs(res.position[0, :150] - exact.position[:150])) < 1e-8
     out = BatchSimulator(step(0.2), 0.3, family=CYLINDER, jit=False).run(CYL, 20.0, 0.05)
     assert out.left_range.tolist() == [True] and out.success.tolist() == [False]
     assert np.all(np.isnan(out.step_metrics()["rise_time_s"]))
@@ -111,7 +111,7 @@ def test_sampled_batch_cylinder_matches_the_reference_sampled_loop(amplitude):
         noise = noise_realisation(imp, k, draw=int(draws[i]))
         exact = simulate_sampled(CYL, p, d, ref, T_FINAL, imp, dt=1e-3, noise=noise)
         m = exact.step_metrics()
-        assert np.max(np.abs(res.theta_load[i] - exact.theta_load)) < 5e-6  # [m]
+        assert np.max(np.abs(res.position[i] - exact.position)) < 5e-6  # [m]
         assert abs(batch["rise_time_s"][i] - m.rise_time_s) < 1e-4
         assert abs(batch["overshoot_pct"][i] - m.overshoot_pct) < 2e-3
         # the held voltage is the same but where a sub-um difference flips a converter step
@@ -125,7 +125,7 @@ def test_sampled_batch_differences_the_position_on_the_rotary_servo_too():
     res = SampledBatchSimulator(step(1.0), 0.5, imp, jit=False).run(PAPER, 5.0, 2.0, draws=[3])
     noise = noise_realisation(imp, 500, draw=3)
     exact = simulate_sampled(PAPER, 5.0, 2.0, step(1.0), 0.5, imp, dt=1e-3, noise=noise)
-    assert np.max(np.abs(res.theta_load[0] - exact.theta_load)) < 2e-3  # [rad], of 1 rad
+    assert np.max(np.abs(res.position[0] - exact.position)) < 2e-3  # [rad], of 1 rad
     m, b = exact.step_metrics(), res.step_metrics()
     assert abs(b["rise_time_s"][0] - m.rise_time_s) < 2e-3
 

@@ -47,7 +47,7 @@ def test_simulate_step_writes_csv_matching_the_api(tmp_path, capsys):
     params = load_preset("paper")
     direct = simulate(params, 3.0, 3.0, references.step(1.0), 1.5)
     # the CSV keeps 10 significant digits
-    assert theta_load[-1] == pytest.approx(direct.theta_load[-1], rel=1e-9)
+    assert theta_load[-1] == pytest.approx(direct.position[-1], rel=1e-9)
     np.testing.assert_allclose(u, direct.u, atol=1e-9)
 
     # units: omega is the motor speed [rad/s] = d(n*theta_load)/dt; u [V] within ±u_max;
@@ -89,7 +89,7 @@ def test_json_output_parses_and_matches(tmp_path, capsys):
     assert data["params"]["u_max"]["source"] == "user"
     assert data["params"]["beta"]["source"] == "assumption"
     assert data["params"]["Tc"]["source"] == "table1"
-    assert data["final_theta_load_rad"] == pytest.approx(direct.theta_load[-1], rel=1e-12)
+    assert data["final_theta_load_rad"] == pytest.approx(direct.position[-1], rel=1e-12)
     _, csv_data = read_csv(out)
     assert np.max(np.abs(csv_data[:, 6])) <= 0.8 + 1e-12
 
@@ -144,7 +144,7 @@ def test_csv_reference(tmp_path, capsys):
     direct = simulate(
         p, 3, 3, references.from_csv(ref_file), 1.5, x0=np.array([0.1 * p.n, 0, 0, 0])
     )
-    assert data[-1, 2] == pytest.approx(direct.theta_load[-1], rel=1e-9)
+    assert data[-1, 2] == pytest.approx(direct.position[-1], rel=1e-9)
 
 
 def test_eq8_form_recovers_the_valve_flow(tmp_path, capsys):
@@ -155,7 +155,7 @@ def test_eq8_form_recovers_the_valve_flow(tmp_path, capsys):
     assert tuple(header) == CSV_COLUMNS
     p = load_preset()
     direct = simulate(p, 3, 3, references.step(1.0), 1.5, form="eq8")
-    assert data[-1, 2] == pytest.approx(direct.theta_load[-1], rel=1e-9)
+    assert data[-1, 2] == pytest.approx(direct.position[-1], rel=1e-9)
     # the model's own flow -> eq8 map, applied to the CSV's q, gives back the eq8 state p_load'
     flow_state = np.column_stack([data[:, 2] * p.n, data[:, 3], data[:, 4], data[:, 5]])
     dp = flow_to_eq8(flow_state, p)[:, 3]

@@ -66,7 +66,7 @@ def test_smooth_sampled_shooting_approaches_the_exact_sampled_loop():
     exact = simulate(PAPER, 10.0, 7.0, step(1.0), 1.0, dt=1e-3, implementation=IDEAL)
     np.testing.assert_allclose(t, exact.t, atol=1e-12)
     # the smooth model differs at stiction (it creeps at rest): a small gap only
-    assert np.max(np.abs(theta - exact.theta_load)) < 5e-3
+    assert np.max(np.abs(theta - exact.position)) < 5e-3
 
 
 # ----------------------------------------------------------------------------- the NLP

@@ -136,7 +136,7 @@ def test_step_view_is_the_exact_simulation(session, capsys, tmp_path):
         assert block["metrics"] == ref.step_metrics().to_dict()
         assert block["bound"] == amp
         theta = views.unpacked(block["theta_load"])
-        np.testing.assert_allclose(theta, ref.theta_load, atol=1e-6)  # float32 on the wire
+        np.testing.assert_allclose(theta, ref.position, atol=1e-6)  # float32 on the wire
         np.testing.assert_allclose(views.unpacked(block["t"]), ref.t, rtol=1e-6)
         assert block["n"] == len(ref.t)
     # and what `ehopt simulate` prints for the same gains and step
@@ -172,8 +172,8 @@ def test_the_limit_arrives_and_is_drawn_on_the_response_grid(session):
     assert block["limit"]["status"] == "ready"
     theta = views.unpacked(block["limit"]["theta_load"])
     t = views.unpacked(block["t"])
-    np.testing.assert_allclose(theta, np.interp(t, res.t, res.theta_load), atol=1e-6)
-    assert theta[-1] == pytest.approx(res.theta_load[-1], abs=1e-6)  # held after arrival
+    np.testing.assert_allclose(theta, np.interp(t, res.t, res.position), atol=1e-6)
+    assert theta[-1] == pytest.approx(res.position[-1], abs=1e-6)  # held after arrival
     u = views.unpacked(block["limit"]["u"])
     assert np.max(np.abs(u)) <= sc.params.u_max * (1 + 1e-6)
     assert block["limit"]["rise_time_s"] == res.rise_time_s

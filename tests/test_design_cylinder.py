@@ -144,7 +144,7 @@ def test_step_returns_mm_and_both_chamber_pressures(app, session, capsys, tmp_pa
         assert block["metrics"] == ref.step_metrics().to_dict()
         assert block["amplitude"] == amp and block["bound"] == pytest.approx(1e3 * (x0 + amp))
         x_mm = views.unpacked(block["x"])
-        np.testing.assert_allclose(x_mm, 1e3 * ref.theta_load, rtol=1e-6)  # float32 on the wire
+        np.testing.assert_allclose(x_mm, 1e3 * ref.position, rtol=1e-6)  # float32 on the wire
         for i, name in ((2, "p_A"), (3, "p_B")):  # absolute chamber pressures [bar]
             np.testing.assert_allclose(views.unpacked(block["states"][name]),
                                        1e-5 * ref.x[:, i], rtol=1e-6)  # fmt: skip
@@ -171,7 +171,7 @@ def test_sampled_delayed_controller_is_the_sampled_simulation(session):
     ref = simulate(session.nominal, 30.0, 0.01, step(-0.05), 1.0, dt=views.DT,
                    implementation=st.implementation)  # fmt: skip
     assert block["metrics"] == ref.step_metrics().to_dict()
-    np.testing.assert_allclose(views.unpacked(block["x"]), 1e3 * ref.theta_load, rtol=1e-6)
+    np.testing.assert_allclose(views.unpacked(block["x"]), 1e3 * ref.position, rtol=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -240,7 +240,7 @@ def test_the_limit_of_each_direction_in_mm(session):
         assert block["limit"]["status"] == "ready"
         x = views.unpacked(block["limit"]["x"])
         t = views.unpacked(block["t"])
-        np.testing.assert_allclose(x, 1e3 * np.interp(t, res.t, res.theta_load), rtol=1e-6)
+        np.testing.assert_allclose(x, 1e3 * np.interp(t, res.t, res.position), rtol=1e-6)
         assert x[-1] == pytest.approx(1e3 * (0.15 + amp), abs=0.1)  # held at the target
         assert block["limit"]["rise_time_s"] == res.rise_time_s
         rise = block["metrics"]["rise_time_s"]

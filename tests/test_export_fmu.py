@@ -177,7 +177,7 @@ def test_deployable_loop_matches_the_sampled_simulation(fmus, amplitude, fmi_typ
         assert_metrics_match(res["time"], res["theta_load"], amplitude, sim.step_metrics())
         runs.append((res, sim))
     (res, sim), (res_ideal, sim_ideal) = runs
-    assert np.max(np.abs(res_ideal["theta_load"] - sim_ideal.theta_load)) < 1e-5
+    assert np.max(np.abs(res_ideal["theta_load"] - sim_ideal.position)) < 1e-5
     # the controller as built, sample by sample: the law (converters, delay line, output
     # converter) applied to the FMU's own sampled outputs gives the voltage it holds; a
     # co-simulation output at t_k is the value held over the step that ends there,
@@ -301,7 +301,7 @@ def test_start_angle_and_communication_steps_that_are_not_the_sample_time(fmus):
     sim = simulate(params, pd["kp"], pd["kd"], ref, T_FINAL, x0=x0)
     res = run(paths["pd"], "CoSimulation", ref=0.35, start_values={"theta_load_start": 1.0})
     assert res["theta_load"][0] == 1.0
-    assert np.max(np.abs(res["theta_load"] - sim.theta_load)) < 1e-5
+    assert np.max(np.abs(res["theta_load"] - sim.position)) < 1e-5
     # the controller samples at k*Ts whatever the importer's steps: same response
     signal = reference_input("theta_load_ref", 1.0)
     kw = {"stop_time": 0.7, "input": signal, "start_values": NO_NOISE}

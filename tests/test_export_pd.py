@@ -66,15 +66,15 @@ def closed_loop(lib, design, reference, n_samples: int):
     noise = noise_realisation(imp, n_samples)
     line = collections.deque([0.0] * imp.delay_samples)
     out_step = imp.output_step_V(params.u_max)
-    u_c, u_py, theta = [], [], [plant.theta_load]
+    u_c, u_py, theta = [], [], [plant.position]
     for k in range(n_samples):
-        y_theta, y_omega = measure(imp, plant.theta_load, float(plant.x[1]), noise[k])
+        y_theta, y_omega = measure(imp, plant.position, float(plant.x[1]), noise[k])
         ref = float(reference(k * imp.sample_time_s))
         u_c.append(lib.ehopt_pd_step(ctypes.byref(c), ref, y_theta, y_omega))
         u_py.append(law.step(ref, y_theta, y_omega)[0])
         line.append(quantize(u_c[-1], out_step, params.u_max))
         plant.step(line.popleft())
-        theta.append(plant.theta_load)
+        theta.append(plant.position)
     return np.array(u_c), np.array(u_py), np.array(theta)
 
 
@@ -134,7 +134,7 @@ def test_c_law_in_closed_loop_matches_python_law_and_simulator(exported):
     sim = simulate(
         design.params, design.kp, design.kd, ref, n * 1e-3, implementation=design.implementation
     )
-    np.testing.assert_array_equal(theta, sim.theta_load)
+    np.testing.assert_array_equal(theta, sim.position)
     assert abs(theta[-1] - 1.0) < 0.02  # it did its job: within 2 % of the step
 
 

@@ -128,7 +128,7 @@ def test_c_law_in_the_sampled_loop_is_the_librarys_sampled_simulation(exported, 
     assert np.array_equal(np.array(u_c), np.array(u_py))
     assert np.any(np.abs(u_c) == params.u_max)  # the step saturates the valve command
     sim = simulate(params, design.kp, design.kd, step(amplitude), n * 1e-3, implementation=imp)
-    np.testing.assert_array_equal(np.array(x), sim.theta_load)
+    np.testing.assert_array_equal(np.array(x), sim.position)
     assert abs(x[-1] - (params.x0 + amplitude)) < 0.02 * abs(amplitude)
 
 

@@ -36,7 +36,7 @@ def test_cylinder_extend_and_retract_converge_and_differ(rise):
         assert 0 < r.t10_s < r.t90_s < r.arrival_time_s
         assert r.t90_s - r.t10_s == pytest.approx(r.rise_time_s, rel=1e-12)
         assert np.max(np.abs(r.u)) <= CYL.u_max
-        assert r.t.shape == (len(r.u) + 1,) and r.theta_load.shape == r.t.shape
+        assert r.t.shape == (len(r.u) + 1,) and r.position.shape == r.t.shape
         # the node trajectory's own crossings agree with the crossing-time variables
         assert r.ocp_metrics.rise_time_s == pytest.approx(r.rise_time_s, rel=1e-6)
         assert r.ocp_metrics.overshoot_pct < 1e-6  # no overshoot at the nodes

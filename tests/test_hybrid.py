@@ -48,14 +48,14 @@ def test_low_gain_p_loop_stalls_in_band(paper, kp):
     stuck = exact.t > last.t
     assert np.all(exact.x[stuck, 1] == 0.0)  # omega exactly 0
     assert np.all(exact.x[stuck, 0] == exact.x[-1, 0])  # theta frozen
-    e = 1.0 - exact.theta_load[-1]
+    e = 1.0 - exact.position[-1]
     drive = abs(paper.Ka * kp * paper.Ks * e)
     assert drive <= stall_margin(paper)
     assert drive > 0.3 * paper.breakaway_voltage  # measured: 0.70 (kp 0.3), 0.37 (kp 1)
     assert abs(e) > 5e-3  # a real steady-state error (4.4 % and 0.69 % of the step)
 
     smooth = simulate(paper, kp, 0.0, refs.step(1.0), 3.0, smoothing=Smoothing())
-    e_smooth = 1.0 - smooth.theta_load
+    e_smooth = 1.0 - smooth.position
     # the smooth friction is a viscous drag Tc/w near omega = 0: it creeps towards zero error
     assert abs(e_smooth[-1]) < 0.7 * abs(e)  # measured 0.55 (kp 0.3), 0.22 (kp 1) at 3 s
     assert smooth.x[-1, 1] != 0.0
@@ -67,7 +67,7 @@ def test_stall_error_matches_scipy(paper):
     ours = simulate(paper, 0.3, 0.0, refs.step(1.0), 2.0)
     theirs = simulate_scipy(paper, 0.3, 0.0, refs.step(1.0), 2.0, method="BDF")
     assert theirs.modes[-1] == 0
-    assert ours.theta_load[-1] == pytest.approx(theirs.theta_load[-1], abs=1e-6)
+    assert ours.position[-1] == pytest.approx(theirs.position[-1], abs=1e-6)
 
 
 @pytest.mark.parametrize("kp", [0.005, 0.015])
@@ -86,7 +86,7 @@ def test_drive_just_above_breakaway_moves(paper):
     res = simulate(paper, 0.02, 0.0, refs.step(1.0), 1.0)
     assert abs(res.u[0]) > stall_margin(paper)
     assert res.events and res.events[0].mode_before == 0
-    assert res.theta_load[-1] > 0.01
+    assert res.position[-1] > 0.01
 
 
 def test_breakaway_time_analytic(paper):
@@ -113,7 +113,7 @@ def test_zero_coulomb_friction(paper):
     assert ours.events[0].mode_before == 0
     assert all(e.mode_after != 0 for e in ours.events)
     theirs = simulate_scipy(p, 1.0, 0.0, refs.step(1.0), 1.0, method="BDF")
-    assert np.max(np.abs(ours.theta_load - theirs.theta_load)) < 20 * 1e-8 * 1.5
+    assert np.max(np.abs(ours.position - theirs.position)) < 20 * 1e-8 * 1.5
 
 
 # --- failures -----------------------------------------------------------------------

@@ -95,7 +95,7 @@ def test_fast_matches_classic_other_params(paper, params, kp, kd):
     fast = simulate_with({"fast": True, "jit": False}, p, kp, kd, ref, 1.0)
     assert sequence(fast) == sequence(classic)
     assert max(abs(a.t - b.t) for a, b in zip(fast.events, classic.events, strict=True)) < 3e-7
-    assert np.max(np.abs(fast.theta_load - classic.theta_load)) < 20 * 1e-8
+    assert np.max(np.abs(fast.position - classic.position)) < 20 * 1e-8
 
 
 def test_smooth_model_single_call(paper):
@@ -106,7 +106,7 @@ def test_smooth_model_single_call(paper):
         {"fast": False}, paper, 3.0, 3.0, refs.step(1.0), 1.0, smoothing=Smoothing()
     )
     assert fast.stats["integrator_calls"] == 1 and fast.events == ()
-    assert np.max(np.abs(fast.theta_load - classic.theta_load)) < 20 * 1e-8
+    assert np.max(np.abs(fast.position - classic.position)) < 20 * 1e-8
 
 
 def test_coarse_samples_do_not_hide_events(paper):
@@ -118,7 +118,7 @@ def test_coarse_samples_do_not_hide_events(paper):
     classic_coarse = simulate_with({"fast": False}, paper, 1.0, 0.0, ref, 2.0, dt=0.25)
     assert sequence(coarse) == sequence(fine)
     assert max(abs(a.t - b.t) for a, b in zip(coarse.events, fine.events, strict=True)) < 1e-6
-    assert coarse.theta_load[-1] == pytest.approx(fine.theta_load[-1], abs=1e-6)
+    assert coarse.position[-1] == pytest.approx(fine.position[-1], abs=1e-6)
     assert len(classic_coarse.events) < len(fine.events)  # measured 3 of 6
 
 
@@ -140,7 +140,7 @@ def test_fallback_to_classic_on_failure(paper, monkeypatch):
     assert res.stats["path"] == "fast, then classic" and "injected" in res.stats["fallback"]
     assert sequence(res) == sequence(classic)
     # the classic part restarted from a sample the fast path had accepted
-    assert np.max(np.abs(res.theta_load - classic.theta_load)) < 20 * 1e-8
+    assert np.max(np.abs(res.position - classic.position)) < 20 * 1e-8
 
 
 def test_call_override_selects_classic(paper):

@@ -31,7 +31,7 @@ def synthetic(ref, t_final, kp=3.0, kd=3.0, seed=0, noise=True, params=P):
     sim = simulate(params, kp, kd, ref, t_final)
     rng = np.random.default_rng(seed)
     s_th, s_u = (SIGMA_THETA, SIGMA_U) if noise else (1e-7, 1e-6)
-    y = sim.theta_load + s_th * rng.standard_normal(len(sim.t))
+    y = sim.position + s_th * rng.standard_normal(len(sim.t))
     u = sim.u + s_u * rng.standard_normal(len(sim.t))
     return Experiment(measurement(sim.t, sim.ref, y, u, origin="synthetic"), kp, kd)
 
@@ -59,7 +59,7 @@ def test_load_measurement_round_trip(tmp_path):
     e.data.to_csv(path)
     m = load_measurement(path)
     assert m.n == e.data.n
-    np.testing.assert_allclose(m.theta_load, e.data.theta_load, rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(m.position, e.data.position, rtol=1e-11, atol=1e-14)
     np.testing.assert_allclose(m.u, e.data.u, rtol=1e-11, atol=1e-14)
 
 
@@ -69,7 +69,7 @@ def test_load_measurement_reads_simulate_csv(tmp_path):
     path = tmp_path / "sim.csv"
     sim.to_csv(path)
     m = load_measurement(path)
-    np.testing.assert_allclose(m.theta_load, sim.theta_load, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(m.position, sim.position, rtol=1e-9, atol=1e-12)
     assert m.u is not None
 
 

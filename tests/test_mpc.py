@@ -94,7 +94,7 @@ def test_sampled_pd_converges_to_the_continuous_pd_loop():
         res = run_closed_loop(
             SampledPD(PAPER, ref, 3.0, 3.0, dt), SampledPlant(PAPER, dt), ref, t_final
         )
-        errors.append(np.max(np.abs(np.interp(cont.t, res.t, res.theta_load) - cont.theta_load)))
+        errors.append(np.max(np.abs(np.interp(cont.t, res.t, res.position) - cont.position)))
     assert errors[1] < 5e-3
     assert errors[1] < 0.5 * errors[0]  # shrinks with the sample time
 

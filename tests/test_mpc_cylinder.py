@@ -77,7 +77,7 @@ def test_full_state_nmpc_steps_the_exact_cylinder_without_overshoot(study):
     assert m["overshoot_pct"] <= 0.1
     assert limit <= m["rise_time_s"] <= 1.3 * limit
     assert abs(m["final_error_pct"]) <= 0.5
-    assert res.x.shape == (251, 5) and res.theta_load[0] == pytest.approx(CYL.x0)
+    assert res.x.shape == (251, 5) and res.position[0] == pytest.approx(CYL.x0)
 
 
 def test_estimator_recovers_speed_and_spool_from_position_and_pressures(study):

@@ -110,7 +110,7 @@ def test_ramp_with_a_constant_leakage_error_is_tracked_without_offset():
     ):
         ctrl = MeasuredNMPC(PAPER, ref, CONFIG, est)
         res = run_measured(ctrl, p, ref, 0.5, IDEAL)
-        error = res.ref - res.theta_load
+        error = res.ref - res.position
         out[name] = (float(np.mean(error[-75:])), float(np.ptp(error[-75:])), ctrl.estimates[-1][4])
     assert out["leak"][2] == pytest.approx(0.3, abs=0.02)  # the leakage deviation found
     assert out["nominal"][2] == pytest.approx(0.0, abs=0.02)

@@ -44,7 +44,7 @@ def test_replay_matches_scipy_with_breakaway_event():
     mine = run.x[run.t > t_b]
     np.testing.assert_allclose(mine[:, 0], slip.y[0], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(mine[:, 1], slip.y[1], rtol=1e-5, atol=1e-5)
-    assert run.theta_load == pytest.approx(run.x[:, 0] / P.n)
+    assert run.position == pytest.approx(run.x[:, 0] / P.n)
 
 
 def test_replay_rejects_inconsistent_input():

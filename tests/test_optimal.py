@@ -65,7 +65,7 @@ def test_solution_is_consistent_and_replays_on_the_exact_plant(amplitude):
     assert r.ocp_metrics.t90_s == pytest.approx(r.t90_s, rel=1e-6)
     # no overshoot, no undershoot, ends at rest at the reference (IPOPT relaxes
     # bounds by 1e-8 relative)
-    y = r.theta_load / amplitude
+    y = r.position / amplitude
     assert y.min() >= -1e-6 and y.max() <= 1 + 1e-6
     assert y[-1] >= 1 - r.final_error_tol - 1e-6
     assert abs(r.x[-1, 1]) < 1e-6 and abs(P.Vm * r.x[-1, 2]) <= 0.5 * P.Tc * (1 + 1e-6)
@@ -117,7 +117,7 @@ def test_steps_up_and_down_are_mirror_images():
     up = time_optimal_step(P, 0.65, quick=True, exact_check=False)
     down = solve(-0.65)
     assert down.rise_time_s == pytest.approx(up.rise_time_s, rel=1e-5)
-    np.testing.assert_allclose(down.theta_load, -up.theta_load, atol=1e-6)
+    np.testing.assert_allclose(down.position, -up.position, atol=1e-6)
     np.testing.assert_allclose(down.u, -up.u, atol=1e-4)
 
 

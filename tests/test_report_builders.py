@@ -476,7 +476,7 @@ def test_committed_identify_records_are_the_exact_model_plus_the_stated_noise():
     res = simulate(params, s["gains"]["kp"], s["gains"]["kd"], ref, float(t[-1]))
     np.testing.assert_allclose(res.t, t, rtol=0, atol=1e-12)
     for col, sim, sigma in (
-        ("theta_load", res.theta_load, s["noise_std"]["theta_load_rad"]),
+        ("theta_load", res.position, s["noise_std"]["theta_load_rad"]),
         ("u", res.u, s["noise_std"]["u_V"]),
     ):
         noise = data[col] - sim

@@ -71,7 +71,7 @@ def test_batch_error_shrinks_first_order():
 def test_stiction_holds_exactly_below_breakaway():
     # kp = 0.1 on a 0.05 rad step: the valve drive never reaches breakaway
     res = BatchSimulator(references.step(0.05), 0.5).run(P, 0.1, 0.0)
-    assert np.all(res.theta_load[0] == 0.0)
+    assert np.all(res.position[0] == 0.0)
     assert res.stuck_at_end[0]
     exact = simulate(P, 0.1, 0.0, references.step(0.05), 0.5)
     assert np.all(exact.modes == 0)
@@ -93,7 +93,7 @@ def test_step_function_moreau_cases():
 def test_batch_broadcasts_and_rejects_bad_input():
     sim = BatchSimulator(references.step(1.0), 0.2)
     res = sim.run(P, [1.0, 2.0, 3.0], 3.0)
-    assert res.theta_load.shape == (3, 201)
+    assert res.position.shape == (3, 201)
     # independent simulations: higher kp rises faster
     t = res.step_metrics(rise_limits=(0.1, 0.5))["rise_time_s"]
     assert t[0] > t[1] > t[2]

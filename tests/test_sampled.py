@@ -34,7 +34,7 @@ def test_short_sample_time_converges_to_the_analog_loop():
     errors = []
     for ts in (4e-4, 2e-4, 1e-4):
         res = simulate(PAPER, KP, KD, ref, 0.3, dt=1e-4, implementation=sampled(ts))
-        errors.append(np.max(np.abs(res.theta_load - analog.theta_load)))
+        errors.append(np.max(np.abs(res.position - analog.position)))
     # a zero-order hold lags by Ts/2: the error falls in proportion to Ts
     assert errors[0] > errors[1] > errors[2]
     assert errors[2] / errors[0] == pytest.approx(0.25, rel=0.35)
@@ -79,7 +79,7 @@ def test_delay_holds_the_law_value_of_d_samples_before():
     res = simulate(PAPER, KP, KD, ref, 0.2, implementation=imp)  # output grid = samples
     law = PDLaw(PAPER, KP, KD, imp)
     values = np.array(
-        [law.step(1.0, th, w)[0] for th, w in zip(res.theta_load, res.x[:, 1], strict=True)]
+        [law.step(1.0, th, w)[0] for th, w in zip(res.position, res.x[:, 1], strict=True)]
     )
     assert np.all(res.u[:d] == 0.0)  # nothing computed has reached the valve yet
     assert np.array_equal(res.u[d:-1], values[: -d - 1])  # to the bit
@@ -102,7 +102,7 @@ def test_noise_is_reproducible_and_has_the_stated_rms():
     assert np.std(a, axis=0) == pytest.approx([1e-3, 0.5], rel=0.03)
     r1 = simulate(PAPER, 3, 3, references.step(1.0), 0.3, implementation=imp)
     r2 = simulate(PAPER, 3, 3, references.step(1.0), 0.3, implementation=imp)
-    assert np.array_equal(r1.theta_load, r2.theta_load)
+    assert np.array_equal(r1.position, r2.position)
 
 
 def test_speed_filter_is_first_order_at_the_sample_rate():
@@ -154,7 +154,7 @@ def test_cli_sampled_run_writes_the_same_columns(tmp_path, capsys):
     imp = sampled(1e-3, delay_samples=1, speed_noise_rms_rad_s=0.5)
     direct = simulate(PAPER, 3, 3, references.step(1.0), 0.2, implementation=imp)
     data = np.loadtxt(out, delimiter=",", skiprows=1)
-    assert np.allclose(data[:, 2], direct.theta_load, rtol=1e-9, atol=1e-12)
+    assert np.allclose(data[:, 2], direct.position, rtol=1e-9, atol=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -66,7 +66,7 @@ def test_matches_scipy(paper, ehopt_runs, case, method):
     theirs = simulate_scipy(paper, kp, kd, ref, 1.5, method=method, rtol=RTOL, atol=1e-9)
     # Measured (rtol = 1e-8): theta_load 1.4-3.7, omega 2.5-8.5, p_load 6-32, q 5-27
     # (each in units of rtol * max|state|): global error a few times the local tolerance.
-    assert rel_to_tol(ours.theta_load, theirs.theta_load) < 20
+    assert rel_to_tol(ours.position, theirs.position) < 20
     for i in (1, 2, 3):
         assert rel_to_tol(ours.x[:, i], theirs.x[:, i]) < 100, ours.state_names[i]
     assert np.max(np.abs(ours.u - theirs.u)) < 1e-6  # V
@@ -96,7 +96,7 @@ def test_error_follows_tolerance(paper):
     errors = {}
     for rtol in (1e-5, 1e-7):
         ours = simulate(paper, 1.0, 0.0, ref, 1.0, rtol=rtol, atol=rtol / 10)
-        errors[rtol] = rel_to_tol(truth.theta_load, ours.theta_load, rtol)
+        errors[rtol] = rel_to_tol(truth.position, ours.position, rtol)
         assert errors[rtol] < 20, errors  # measured 1.9-7.6 for rtol 1e-5..1e-9
     assert errors[1e-7] * 1e-7 < errors[1e-5] * 1e-5 / 10  # tighter tolerance, smaller error
 
@@ -129,7 +129,7 @@ def test_linear_limit_is_exact(paper):
     assert np.max(np.abs(res.u_command)) < p.u_max
     lin = control.forced_response(linear_closed_loop(p, 3.0, 3.0), res.t, amp * np.ones_like(res.t))
     y = np.squeeze(lin.outputs)
-    assert rel_to_tol(y, res.theta_load) < 20
+    assert rel_to_tol(y, res.position) < 20
 
 
 def test_linear_small_amplitude(paper):
@@ -141,7 +141,7 @@ def test_linear_small_amplitude(paper):
     for amp in (0.01, 0.005):
         res = simulate(p, 3.0, 3.0, refs.step(amp), 1.0)
         y = np.squeeze(control.forced_response(sys, res.t, amp * np.ones_like(res.t)).outputs)
-        rel[amp] = np.max(np.abs(y - res.theta_load)) / amp
+        rel[amp] = np.max(np.abs(y - res.position)) / amp
         assert rel[amp] < np.max(np.abs(res.x[:, 2])) / p.Ps  # measured 0.05 * p/Ps
     assert rel[0.01] / rel[0.005] == pytest.approx(2.0, rel=0.05)  # measured 2.008
 
@@ -188,7 +188,7 @@ def test_step_time_shift(paper):
     shift = 100
     assert np.all(late.x[:shift] == 0.0) and np.all(late.u[:shift] == 0.0)
     assert late.u[shift] == base.u[0]
-    assert rel_to_tol(base.theta_load, late.theta_load[shift:]) < 20
+    assert rel_to_tol(base.position, late.position[shift:]) < 20
     assert late.events[0].t == pytest.approx(base.events[0].t + 0.1, abs=1e-9)
 
 
@@ -216,7 +216,7 @@ def test_deadband_matches_scipy(paper):
     p = paper.with_(beta=0.2)
     ours = simulate(p, 3.0, 3.0, refs.step(1.0), 1.0)
     theirs = simulate_scipy(p, 3.0, 3.0, refs.step(1.0), 1.0, method="BDF")
-    assert rel_to_tol(ours.theta_load, theirs.theta_load) < 20
+    assert rel_to_tol(ours.position, theirs.position) < 20
     # final error: the stall band widens by the deadband, |u| <= beta + breakaway margin
     assert abs(ours.u[-1]) <= p.beta + 1.03 * p.breakaway_voltage
 
@@ -233,7 +233,7 @@ def test_eq8_agrees_for_low_pressure(paper):
         eq8 = simulate(p, 3.0, 3.0, refs.step(amp), 1.0, form="eq8")
         p_max = np.max(np.abs(flow.x[:, 2]))
         assert p_max / p.Ps < 0.06
-        assert np.max(np.abs(flow.theta_load - eq8.theta_load)) / amp < 5e-4  # measured 1.9e-4
+        assert np.max(np.abs(flow.position - eq8.position)) / amp < 5e-4  # measured 1.9e-4
         rel_p[amp] = np.max(np.abs(flow.x[:, 2] - eq8.x[:, 2])) / p_max
         # eq8's 4th state is dp_load/dt: the flow-form states map onto it by eq. 4
         dp = flow_to_eq8(flow.x, p)[:, 3]
@@ -251,7 +251,7 @@ def test_eq8_differs_for_large_saturated_step(paper):
     assert np.max(np.abs(flow.u_command)) > 10 * paper.u_max
     # measured: 14.4 % of peak pressure, 0.40 % of the step in theta_load
     assert np.max(np.abs(flow.x[:, 2] - eq8.x[:, 2])) / p_max > 0.10
-    assert np.max(np.abs(flow.theta_load - eq8.theta_load)) > 1e-3
+    assert np.max(np.abs(flow.position - eq8.position)) > 1e-3
 
 
 # --- references from CSV ---------------------------------------------------------------
@@ -268,8 +268,8 @@ def test_csv_reference_equals_ramp(paper, tmp_path):
     from_file = simulate(paper, 3.0, 3.0, refs.from_csv(f), 1.5)
     ramp = simulate(paper, 3.0, 3.0, refs.ramp(0.2, t_start=0.5), 1.5)
     np.testing.assert_allclose(from_file.ref, ramp.ref, atol=1e-15)
-    assert np.max(np.abs(from_file.theta_load - ramp.theta_load)) < 20 * RTOL * 0.3
-    assert from_file.theta_load[-1] > 0.1  # it moved
+    assert np.max(np.abs(from_file.position - ramp.position)) < 20 * RTOL * 0.3
+    assert from_file.position[-1] > 0.1  # it moved
 
 
 @pytest.mark.parametrize(

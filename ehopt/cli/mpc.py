@@ -236,6 +236,6 @@ def _write_csv(res, fh: TextIO) -> None:
     writer.writerow(COLUMNS)
     for k in range(len(res.t)):
         last = k == len(res.u)
-        row = [res.t[k], res.ref[k], res.theta_load[k], *res.x[k, 1:]]
+        row = [res.t[k], res.ref[k], res.position[k], *res.x[k, 1:]]
         row += ["", ""] if last else [res.u[k], 1e3 * res.solve_times_s[k]]
         writer.writerow([v if v == "" else f"{v:.10g}" for v in row])

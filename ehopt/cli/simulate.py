@@ -132,7 +132,7 @@ def _write_csv(res: SimResult, path: Path) -> int:
         )
     position = family.friction.position_state
     rest = [x[:, i] for i in range(family.n_states) if i != position]
-    table = np.column_stack([res.t, res.ref, res.theta_load, *rest, res.u])
+    table = np.column_stack([res.t, res.ref, res.position, *rest, res.u])
     header = ",".join(name for name, _ in family.csv_columns())
 
     def write(fh: TextIO) -> None:
@@ -293,7 +293,7 @@ def run(args: argparse.Namespace) -> int:
                     "csv_columns": columns,
                     "metrics_kind": kind,
                     "metrics": metrics,
-                    f"final_{pos.name}_{pos.unit.replace('/', '_')}": res.theta_load[-1],
+                    f"final_{pos.name}_{pos.unit.replace('/', '_')}": res.position[-1],
                     "friction_events": len(res.events),
                     "stats": res.stats,
                     "preset": str(args.preset),

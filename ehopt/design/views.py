@@ -105,9 +105,9 @@ def limit_on_grid(limit, t: np.ndarray, name: str, factor: float = 1.0) -> dict:
 
     After its arrival time the trajectory holds the final position at the hold drive.
     ``name`` is the key of the position series (the family's position name), ``factor``
-    its display factor. (``theta_load`` is the results' attribute of the load position.)
+    its display factor.
     """
-    pos = np.interp(t, limit.t, limit.theta_load)  # held at the last node after t_end
+    pos = np.interp(t, limit.t, limit.position)  # held at the last node after t_end
     k = np.searchsorted(limit.t, t, side="right") - 1
     u = np.where(k < len(limit.u), limit.u[np.clip(k, 0, len(limit.u) - 1)], limit.u_hold)
     return {
@@ -142,7 +142,7 @@ def step_view(
             "t_final": sc.t_final,
             "n": len(r.t),
             "t": packed(r.t),
-            q.name: packed(r.theta_load if f == 1.0 else f * r.theta_load),
+            q.name: packed(r.position if f == 1.0 else f * r.position),
             "u": packed(r.u),
             "u_max": getattr(sc.params, family.saturation),
             "bound": f * (origin + sc.amplitude) if origin or f != 1.0 else sc.amplitude,

@@ -154,11 +154,6 @@ class FamilyLimitResult:
     stages: tuple[dict, ...] = field(default=())
 
     @property
-    def theta_load(self) -> np.ndarray:
-        """The load position at the nodes (the rotary result's name for it, read by plots)."""
-        return self.position
-
-    @property
     def ratio_to_slew_bound(self) -> float | None:
         """Rise time over the slew bound (>= 1), None without a bound."""
         return None if self.slew_bound_s is None else self.rise_time_s / self.slew_bound_s
@@ -321,17 +316,17 @@ def _exact_check(params, family, origin, A, t, u, u_hold) -> ExactCheck:
             empty, np.zeros((0, family.n_states)), empty, empty, None, nan, nan, nan, nan,
             hold, 0, False, str(err), {},
         )  # fmt: skip
-    m = step_metrics(run.t, run.theta_load, origin + A, y_start=origin)
+    m = step_metrics(run.t, run.position, origin + A, y_start=origin)
     i_end = int(np.searchsorted(run.t, t[-1] - 1e-12))
     return ExactCheck(
         t=run.t,
         x=run.x,
-        theta_load=run.theta_load,
+        position=run.position,
         u=run.u,
         metrics=m,
         rise_time_s=m.rise_time_s,
         overshoot_pct=m.overshoot_pct,
-        error_at_t_end_pct=float(100 * (origin + A - run.theta_load[i_end]) / A),
+        error_at_t_end_pct=float(100 * (origin + A - run.position[i_end]) / A),
         final_error_pct=m.final_error_pct,
         hold_s=hold,
         friction_events=len(run.events),

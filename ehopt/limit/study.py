@@ -84,18 +84,18 @@ def _trajectory_figure(runs, params):
             t_max = 1.6 * max(arrival.arrival_time_s, rise.arrival_time_s)
             keep = pd.t <= t_max
             ax = axes[0, j]
-            ax.plot(rise.t, rise.theta_load, "-", label=f"min rise (OCP): {rise.rise_time_s:.4f} s")
+            ax.plot(rise.t, rise.position, "-", label=f"min rise (OCP): {rise.rise_time_s:.4f} s")
             ax.plot(
                 arrival.t,
-                arrival.theta_load,
+                arrival.position,
                 "-",
                 label=f"min arrival (OCP): at rest {arrival.arrival_time_s:.4f} s",
             )
             e = rise.exact
-            ax.plot(e.t, e.theta_load, ":", color="k", label="min rise, exact open-loop replay")
+            ax.plot(e.t, e.position, ":", color="k", label="min rise, exact open-loop replay")
             ax.plot(
                 pd.t[keep],
-                pd.theta_load[keep],
+                pd.position[keep],
                 "--",
                 label=f"PD {PD_KP:g}/{PD_KD:g} (exact): {pd.step_metrics().rise_time_s:.4f} s",
             )

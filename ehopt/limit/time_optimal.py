@@ -97,7 +97,7 @@ class ExactCheck:
     Attributes
     ----------
     t : (M+1,) time [s]: the OCP horizon, then a hold of ``hold_s`` at ``u_hold``
-    x : (M+1, 4) states, SI; theta_load : (M+1,) [rad]; u : (M+1,) [V]
+    x : (M+1, 4) states, SI; position : (M+1,) load angle [rad]; u : (M+1,) [V]
     metrics : step metrics of the replay against the target (whole record)
     rise_time_s, overshoot_pct : of the replay (NaN rise if it never reaches 90 %)
     error_at_t_end_pct : ``(A - theta_load(t_end)) / A`` in %
@@ -110,7 +110,7 @@ class ExactCheck:
 
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray
     metrics: StepMetrics | None
     rise_time_s: float
@@ -150,7 +150,7 @@ class TimeOptimalResult:
     rise_time_s, t10_s, t90_s : the crossing-time decision variables [s]
     arrival_time_s : t_end, at rest at the reference from then on [s]
     t : (N+1,) node times [s]; x : (N+1, 4) flow-form states, SI
-    theta_load : (N+1,) load angle [rad]
+    position : (N+1,) load angle [rad]
     u : (N,) amplifier voltage on ``[t_k, t_k+1)`` [V], ``|u| <= u_max``
     u_hold : drive holding the final state [V]
     phase : (N,) phase index 0, 1, 2 of each interval
@@ -180,7 +180,7 @@ class TimeOptimalResult:
     arrival_time_s: float
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray
     u_hold: float
     phase: np.ndarray
@@ -237,7 +237,7 @@ class TimeOptimalResult:
         if arrays:
             d["trajectory"] = {
                 "t": self.t,
-                "theta_load": self.theta_load,
+                "theta_load": self.position,
                 "omega": self.x[:, 1],
                 "p_load": self.x[:, 2],
                 "q": self.x[:, 3],
@@ -318,17 +318,17 @@ def _exact_check(params: Params, A: float, t: np.ndarray, u: np.ndarray, u_hold:
             empty, np.zeros((0, 4)), empty, empty, None, nan, nan, nan, nan, hold, 0, False,
             str(err), {},
         )  # fmt: skip
-    m = step_metrics(run.t, run.theta_load, A, y_start=0.0)
+    m = step_metrics(run.t, run.position, A, y_start=0.0)
     i_end = int(np.searchsorted(run.t, t[-1] - 1e-12))
     return ExactCheck(
         t=run.t,
         x=run.x,
-        theta_load=run.theta_load,
+        position=run.position,
         u=run.u,
         metrics=m,
         rise_time_s=m.rise_time_s,
         overshoot_pct=m.overshoot_pct,
-        error_at_t_end_pct=float(100 * (A - run.theta_load[i_end]) / A),
+        error_at_t_end_pct=float(100 * (A - run.position[i_end]) / A),
         final_error_pct=m.final_error_pct,
         hold_s=hold,
         friction_events=len(run.events),
@@ -496,7 +496,7 @@ def time_optimal_step(
         arrival_time_s=float(T.sum()),
         t=t,
         x=x,
-        theta_load=theta_load,
+        position=theta_load,
         u=U,
         u_hold=u_hold,
         phase=lay.phase_of_interval(),

@@ -217,7 +217,7 @@ def step_comparison(
         else ramp(omega0 / params.n, initial=r0 + amplitude)
     )
     res = simulate(params, kp, kd, ref, t_final, dt=dt, x0=op.x)
-    y_nl = res.theta_load - (op.x[0] + omega0 * res.t) / params.n
+    y_nl = res.position - (op.x[0] + omega0 * res.t) / params.n
     T = reference_path(linearize(params, op), kp, kd)
     y_lin = np.asarray(ct.forced_response(T, res.t, amplitude * np.ones_like(res.t)).outputs)
     err = float(np.max(np.abs(y_nl - y_lin)))

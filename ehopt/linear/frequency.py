@@ -148,7 +148,7 @@ def closed_loop_sweep(
             res = simulate(params, kp, kd, sine(a, f), t_final, dt=dt, rtol=rtol)
             n_sims += 1
             events += len(res.events)
-            t, y, u = res.t[k0:], res.theta_load[k0:], res.u[k0:]
+            t, y, u = res.t[k0:], res.position[k0:], res.u[k0:]
             c_y = first_harmonic(t, y, f)
             c_r = a * np.exp(-0.5j * math.pi)  # a*sin(w t)
             h_ratio[i, j] = c_y / c_r

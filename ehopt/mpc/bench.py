@@ -133,14 +133,14 @@ def _do_mpc_run(do_mpc, params: Params, ocp: OCPConfig, t_final: float) -> dict:
     mpc.x0 = plant.x / SCALE
     mpc.set_initial_guess()
     k_max = round(t_final / ocp.dt)
-    ms, cpu_ms, thetas = [], [], [plant.theta_load]
+    ms, cpu_ms, thetas = [], [], [plant.position]
     for _ in range(k_max):
         start, cpu = time.perf_counter(), time.thread_time()
         u_k = float(np.asarray(mpc.make_step(plant.x / SCALE)).ravel()[0])
         ms.append(1e3 * (time.perf_counter() - start))
         cpu_ms.append(1e3 * (time.thread_time() - cpu))
         plant.step(u_k)
-        thetas.append(plant.theta_load)
+        thetas.append(plant.position)
     out = _times(np.asarray(ms), ocp.dt)
     cpu_t = _times(np.asarray(cpu_ms), ocp.dt)
     out["cpu"] = {k: v for k, v in cpu_t.items() if k != "samples"}

@@ -66,7 +66,7 @@ class ClosedLoopResult:
     ----------
     t : (K+1,) sample times [s]
     x : (K+1, n) plant states, SI units
-    theta_load : (K+1,) load position [rad or m, absolute]
+    position : (K+1,) load position [rad or m, absolute]
     ref : (K+1,) reference [rad or m, absolute]
     u : (K,) command held over ``[t_k, t_k+1)`` [V]
     solve_times_s : (K,) controller wall time per sample [s]
@@ -80,7 +80,7 @@ class ClosedLoopResult:
 
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     ref: np.ndarray
     u: np.ndarray
     solve_times_s: np.ndarray
@@ -154,14 +154,14 @@ def run_closed_loop(
         fallbacks += move.fallback
         statuses[move.status] = statuses.get(move.status, 0) + 1
         xs[k + 1] = plant.step(us[k]).x
-    theta_load = family.position_of(xs, plant.params)
+    position = family.position_of(xs, plant.params)
     ref = absolute(reference(ts), reference_origin(plant.params))
-    metrics = _metrics(ts, theta_load, ref, us, times, cpus, reference, plant.params)
+    metrics = _metrics(ts, position, ref, us, times, cpus, reference, plant.params)
     name = getattr(controller, "name", type(controller).__name__)
     return ClosedLoopResult(
         ts,
         xs,
-        theta_load,
+        position,
         ref,
         us,
         times,
@@ -221,7 +221,7 @@ def closed_loop_cost(result: ClosedLoopResult, params: Params, config: OCPConfig
     r_dot = reference_rate(result.reference, t, dt)
     zref, uref = trim(params, r_dot)
     iv = load_rows(params)[1]
-    e_th = result.theta_load[:-1] - result.ref[:-1]
+    e_th = result.position[:-1] - result.ref[:-1]
     e_w = result.x[:-1, iv] / scale_of(params)[iv] - zref[iv]
     u = result.u
     du = np.diff(np.concatenate([[0.0], u]))

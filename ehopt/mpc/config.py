@@ -68,12 +68,12 @@ class OCPConfig:
         brake tail only: a robust terminal set that assumes weaker braking than the
         nominal model (e.g. ``(("Le", 1.3), ("Tc", 0.7))``, names of a family's
         table); empty = nominal
-    lead_time : the no-overshoot rows constrain ``theta_load + lead_time*omega_load``
+    lead_time : the no-overshoot rows constrain ``position + lead_time*load_speed``
         [s] (default 2 Ts): a back-off proportional to the speed towards the
         reference, zero at rest (so no final error), that absorbs the one-sample
         lag of the real-time iteration when it rides the constraint while braking
     backoff_rad : constant back-off b [rad] of the no-overshoot rows: they keep
-        theta_load at least b on the near side of a step's reference (0: none); an NMPC
+        the position at least b on the near side of a step's reference (0: none); an NMPC
         fed by an estimator sizes it from the estimate's position uncertainty at rest
     tail_lead_time : the brake tail's stopping points must stay ``tail_lead_time *
         omega_load(z_N)`` [s] on the near side of the reference: a back-off of the

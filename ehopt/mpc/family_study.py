@@ -283,9 +283,9 @@ def run_study(
                 "pd_deployable": _row(sim.step_metrics().to_dict()),
             }
             traces[sc] = {
-                "nmpc_full": _trace(full.t, full.theta_load, np.append(full.u, full.u[-1]), origin),
+                "nmpc_full": _trace(full.t, full.position, np.append(full.u, full.u[-1]), origin),
                 "nmpc_measured": _trace(
-                    meas.t, meas.theta_load, np.append(meas.u, meas.u[-1]), origin
+                    meas.t, meas.position, np.append(meas.u, meas.u[-1]), origin
                 ),  # fmt: skip
                 "pd_deployable": _trace(sim.t, family.position_of(sim.x, plant), sim.u, origin),
             }

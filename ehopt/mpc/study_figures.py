@@ -22,13 +22,13 @@ _LABELS = {
 
 
 def _trace(run):
-    """(t, theta_load, t_u, u) of any run object."""
+    """(t, position, t_u, u) of any run object."""
     if isinstance(run, SimResult):
-        return run.t, run.theta_load, run.t, run.u
+        return run.t, run.position, run.t, run.u
     if isinstance(run, ClosedLoopResult):
-        return run.t, run.theta_load, run.t[:-1], run.u
+        return run.t, run.position, run.t[:-1], run.u
     t = np.asarray(run.t)
-    return t, np.asarray(run.theta_load), t[:-1], np.asarray(run.u)
+    return t, np.asarray(run.position), t[:-1], np.asarray(run.u)
 
 
 def figures(raw, nominal, mismatch, mpc: MPCConfig, quick: bool, mc: dict | None = None) -> dict:

@@ -263,8 +263,8 @@ class BatchResult:
     Attributes
     ----------
     t : (N+1,) sample times [s]
-    theta_load : (n, N+1) the family's load position (the name is the rotary servo's:
-        its load angle [rad]; the cylinder's piston position [m], absolute)
+    position : (n, N+1) the family's load position, absolute (the rotary servo's load
+        angle [rad]; the cylinder's piston position [m])
     u : (n, N+1) amplifier voltage after saturation [V]
     stuck_at_end : (n,) the load is at rest (its sliding speed = 0 exactly) at the end
     success : (n,) every sample finite and the position inside the family's range
@@ -275,7 +275,7 @@ class BatchResult:
     """
 
     t: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray
     stuck_at_end: np.ndarray
     success: np.ndarray
@@ -283,11 +283,6 @@ class BatchResult:
     stats: dict = field(default_factory=dict)
     origin: np.ndarray | None = None
     left_range: np.ndarray | None = None
-
-    @property
-    def position(self) -> np.ndarray:
-        """(n, N+1) the load position (`theta_load` by its family-neutral name)."""
-        return self.theta_load
 
     def step_metrics(self, **kwargs) -> dict[str, np.ndarray]:
         """Step metrics of every response: ``{key: (n,) array}`` for `STEP_METRIC_KEYS`.
@@ -310,7 +305,7 @@ class BatchResult:
 
         rows = [
             metrics(y, float(o)) if ok else None
-            for y, ok, o in zip(self.theta_load, self.success, origin, strict=True)
+            for y, ok, o in zip(self.position, self.success, origin, strict=True)
         ]
         out = {
             key: np.array([math.nan if r is None else getattr(r, key) for r in rows])
@@ -555,7 +550,7 @@ def convergence_table(
             row[f"exact_{key}"] = float(getattr(me, key))
             row[f"error_{key}"] = float(mb[key][0] - getattr(me, key))
         row["max_abs_theta_load_error_rad"] = float(
-            np.max(np.abs(res.theta_load[0] - exact.theta_load))
+            np.max(np.abs(res.position[0] - exact.position))
         )
         rows.append(row)
     return rows

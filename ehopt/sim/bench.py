@@ -98,7 +98,7 @@ def bench_single(params, repeats_ehopt: int, repeats_scipy: int) -> dict:
         friction_events=len(res.events),
         step_metrics=res.step_metrics().to_dict(),
     )
-    assert np.array_equal(first.theta_load, res.theta_load)  # repeatable to the bit
+    assert np.array_equal(first.position, res.position)  # repeatable to the bit
 
     scipy = {}
     for method in METHODS:
@@ -107,10 +107,9 @@ def bench_single(params, repeats_ehopt: int, repeats_scipy: int) -> dict:
         walls, cpus, sres = _timed(call, repeats_scipy)
         entry = _summary(walls, cpus)
         entry.update(
-            max_abs_theta_load_diff_rad=float(np.max(np.abs(sres.theta_load - res.theta_load))),
+            max_abs_theta_load_diff_rad=float(np.max(np.abs(sres.position - res.position))),
             max_abs_theta_load_diff_over_rtol=float(
-                np.max(np.abs(sres.theta_load - res.theta_load))
-                / (RTOL * np.max(np.abs(res.theta_load)))
+                np.max(np.abs(sres.position - res.position)) / (RTOL * np.max(np.abs(res.position)))
             ),
             friction_events=len(sres.events),
             event_times_max_diff_s=(
@@ -197,9 +196,7 @@ def _worker_init() -> None:
 
 def _worker_sim(gains: tuple[float, float]) -> np.ndarray:
     kp, kd = gains
-    return simulate(
-        _worker_params(), kp, kd, references.step(STEP_RAD), **_case_kwargs()
-    ).theta_load
+    return simulate(_worker_params(), kp, kd, references.step(STEP_RAD), **_case_kwargs()).position
 
 
 def gain_grid(n_side: int) -> list[tuple[float, float]]:
@@ -215,7 +212,7 @@ def bench_batch(params, n_side: int) -> dict:
     ref = references.step(STEP_RAD)
     simulate(params, KP, KD, ref, **_case_kwargs())  # integrators built before timing
     w = time.perf_counter()
-    serial = [simulate(params, kp, kd, ref, **_case_kwargs()).theta_load for kp, kd in pairs]
+    serial = [simulate(params, kp, kd, ref, **_case_kwargs()).position for kp, kd in pairs]
     serial_s = time.perf_counter() - w
 
     workers = os.cpu_count() or 1

@@ -311,7 +311,7 @@ def simulate(
         t=t,
         x=run.x,
         ref=ref_t if origin == 0.0 else origin + ref_t,
-        theta_load=position,
+        position=position,
         u=u_sat,
         u_command=u_cmd,
         modes=run.modes,

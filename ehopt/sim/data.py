@@ -81,11 +81,6 @@ class Measurement:
     position_name: str = "theta_load"
     channels: Mapping[str, np.ndarray] = field(default_factory=dict)
 
-    @property
-    def theta_load(self) -> np.ndarray:
-        """The position column (the rotary servo's name of it, kept for its callers)."""
-        return self.position
-
     def column(self, name: str) -> np.ndarray | None:
         """The column ``name`` (t, ref, the position, u or a channel), None if not measured."""
         if name == self.position_name:

@@ -33,7 +33,7 @@ class OpenLoopRun:
     ----------
     t : (M+1,) time [s]
     x : (M+1, n) states of the family's exact model, SI units
-    theta_load : (M+1,) load position (the family's position output) [rad or m]
+    position : (M+1,) load position (the family's position output) [rad or m]
     u : (M+1,) amplifier voltage applied on [t_i, t_i+1) (last entry repeated) [V]
     modes : (M+1,) friction mode (-1, 0 stuck, +1)
     events : stick/slip transitions in time order
@@ -42,7 +42,7 @@ class OpenLoopRun:
 
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray
     modes: np.ndarray
     events: tuple[FrictionEvent, ...]
@@ -141,7 +141,7 @@ def replay_open_loop(
     return OpenLoopRun(
         t=np.concatenate(ts),
         x=x_all,
-        theta_load=family.position_of(x_all, params),
+        position=family.position_of(x_all, params),
         u=u_all,
         modes=np.concatenate(modes),
         events=tuple(events),

@@ -252,7 +252,7 @@ def judge_claims(p: Params, sims, pd_sel, kp_p, kp_slow, friction) -> list[dict]
 def _iae_until(res: SimResult, t_end: float) -> float:
     """IAE [rad s] of theta_load against the reference over [0, t_end]."""
     k = int(np.searchsorted(res.t, t_end, side="right"))
-    return tracking_metrics(res.t[:k], res.ref[:k], res.theta_load[:k]).iae
+    return tracking_metrics(res.t[:k], res.ref[:k], res.position[:k]).iae
 
 
 def _saturated(res: SimResult) -> float:

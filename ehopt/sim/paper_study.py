@@ -108,7 +108,7 @@ def _grid_row(res: SimResult) -> dict:
 
 def _steady_at_end(res: SimResult) -> bool:
     """True if theta_load varies by at most STEADY_SPAN_PCT % of the step in the last window."""
-    tail = res.theta_load[res.t >= (1 - STEADY_WINDOW) * res.t[-1]]
+    tail = res.position[res.t >= (1 - STEADY_WINDOW) * res.t[-1]]
     step = abs(res.reference.amplitude)
     return bool(np.ptp(tail) <= STEADY_SPAN_PCT / 100 * step)
 

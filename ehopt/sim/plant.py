@@ -135,5 +135,3 @@ class SampledPlant:
     def position(self) -> float:
         """Current load position (the family's position output) [rad or m]."""
         return float(self.family.position_of(self.x, self.params))
-
-    theta_load = position  # the rotary servo's name for it

@@ -95,7 +95,7 @@ def response_figure(
     with styled():
         _draw_references(ax_y, results, reference_label)
         for res, label in zip(results, labels, strict=True):
-            ax_y.plot(res.t, res.theta_load, label=label)
+            ax_y.plot(res.t, res.position, label=label)
             ax_u.plot(res.t, res.u, label=label)
         if show_limits:
             u_max = results[0].params.u_max

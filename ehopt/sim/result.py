@@ -50,7 +50,8 @@ class SimResult:
     t : (N+1,) time [s]
     x : (N+1, 4) states in SI units, named by `state_names`
     ref : (N+1,) load-angle reference [rad]
-    theta_load : (N+1,) load angle theta/n [rad]
+    position : (N+1,) the family's load position output, absolute (rotary: the load
+        angle theta/n [rad]; cylinder: x [m])
     u : (N+1,) amplifier voltage after saturation [V]
     u_command : (N+1,) controller output before saturation [V]
     modes : (N+1,) friction mode at each sample (-1, 0 stuck, +1)
@@ -65,7 +66,7 @@ class SimResult:
     t: np.ndarray
     x: np.ndarray
     ref: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u: np.ndarray
     u_command: np.ndarray
     modes: np.ndarray
@@ -84,11 +85,6 @@ class SimResult:
     implementation: Implementation | None = None
     reference_origin: float = 0.0
 
-    @property
-    def position(self) -> np.ndarray:
-        """(N+1,) the family's load position output (rotary: theta/n [rad]; cylinder: x [m])."""
-        return self.theta_load
-
     def _absolute(self, value: float) -> float:
         return value if self.reference_origin == 0.0 else self.reference_origin + value
 
@@ -96,13 +92,13 @@ class SimResult:
         """Step metrics of the position against the step reference (see `metrics.step_metrics`)."""
         ref = self.reference
         return step_metrics(
-            self.t, self.theta_load, self._absolute(ref.target),
+            self.t, self.position, self._absolute(ref.target),
             y_start=self._absolute(ref.initial), t_step=ref.t_start, **kwargs,
         )  # fmt: skip
 
     def tracking_metrics(self) -> TrackingMetrics:
-        """Tracking error metrics of theta_load against the reference."""
-        return tracking_metrics(self.t, self.ref, self.theta_load)
+        """Tracking error metrics of the position against the reference."""
+        return tracking_metrics(self.t, self.ref, self.position)
 
     def csv_columns(self) -> tuple[tuple[str, str], ...]:
         """``(name, unit)`` of the CSV columns: t, ref, position, the other states, u."""
@@ -129,7 +125,7 @@ class SimResult:
         """Write the `to_csv` table to the open text stream ``fh``; the family's first form."""
         self._check_form()
         others = np.delete(self.x, family_of(self.params).friction.position_state, axis=1)
-        table = np.column_stack([self.t, self.ref, self.theta_load, others, self.u])
+        table = np.column_stack([self.t, self.ref, self.position, others, self.u])
         writer = csv.writer(fh)
         writer.writerow([name for name, _ in self.csv_columns()])
         for row in table:

@@ -43,15 +43,15 @@ __all__ = ["PDLaw", "measure", "noise_realisation", "output_step", "simulate_sam
 class PDLaw:
     """The paper's PD law as one sampled controller: speed filter, law, saturation.
 
-    ``step(ref, theta_load, omega)`` takes the measured load position and speed (the
+    ``step(ref, position, speed)`` takes the measured load position and speed (the
     rotary servo's load angle [rad] and motor speed [rad/s]; already converted) and
     returns ``(u, u_law)``: the amplifier voltage saturated at ``+-u_max`` and the
     law's value before saturation [V]. ``ref`` is the absolute position reference.
     For the rotary servo the operations and their order are those of the exported C
     (``ehopt_pd_step``):
 
-        y    = y + a*(omega - y)          (a = 1 - exp(-Ts/tau_f); y = omega without filter)
-        e1   = Ks*ref - Ks*theta_load
+        y    = y + a*(speed - y)          (a = 1 - exp(-Ts/tau_f); y = speed without filter)
+        e1   = Ks*ref - Ks*position
         e2   = -Kt*y
         u    = Ka*(kp*e1 + kd*e2),  then clipped to [-u_max, u_max]
 
@@ -83,16 +83,16 @@ class PDLaw:
         self.filtered = 0.0
         self.previous = None
 
-    def step(self, ref: float, theta_load: float, omega: float) -> tuple[float, float]:
+    def step(self, ref: float, position: float, speed: float) -> tuple[float, float]:
         if self.implementation.differentiates_position:
-            before = theta_load if self.previous is None else self.previous
-            omega = (theta_load - before) / self.implementation.sample_time_s
-            self.previous = theta_load
+            before = position if self.previous is None else self.previous
+            speed = (position - before) / self.implementation.sample_time_s
+            self.previous = position
         if self.alpha == 1.0:
-            self.filtered = omega
+            self.filtered = speed
         else:
-            self.filtered = self.filtered + self.alpha * (omega - self.filtered)
-        u = self.family.sampled_law(self.params, self.kp, self.kd, ref, theta_load, self.filtered)
+            self.filtered = self.filtered + self.alpha * (speed - self.filtered)
+        u = self.family.sampled_law(self.params, self.kp, self.kd, ref, position, self.filtered)
         return min(max(u, -self.u_max), self.u_max), u
 
 
@@ -115,13 +115,13 @@ def noise_realisation(
 
 
 def measure(
-    implementation: Implementation, theta_load: float, omega: float, noise: np.ndarray
+    implementation: Implementation, position: float, speed: float, noise: np.ndarray
 ) -> tuple[float, float]:
-    """What the converters deliver for the true load angle [rad] and motor speed [rad/s]."""
+    """What the converters deliver for the true load position and speed (rotary: rad, rad/s)."""
     imp = implementation
-    y_theta = quantize(theta_load + noise[0], imp.position_step_rad, imp.position_range_rad)
-    y_omega = quantize(omega + noise[1], imp.speed_step_rad_s, imp.speed_range_rad_s)
-    return y_theta, y_omega
+    y_position = quantize(position + noise[0], imp.position_step_rad, imp.position_range_rad)
+    y_speed = quantize(speed + noise[1], imp.speed_step_rad_s, imp.speed_range_rad_s)
+    return y_position, y_speed
 
 
 def output_step(sample_time_s: float, dt_max: float = 1e-3) -> float:
@@ -213,9 +213,9 @@ def simulate_sampled(
     for j in range(n_steps):
         if j % per_sample == 0:
             k = j // per_sample
-            y_theta, y_omega = measure(imp, plant.position, float(plant.x[iv]), noise[k])
+            y_position, y_speed = measure(imp, plant.position, float(plant.x[iv]), noise[k])
             r = float(reference(j * h))
-            u, u_law = law.step(r if origin == 0.0 else origin + r, y_theta, y_omega)
+            u, u_law = law.step(r if origin == 0.0 else origin + r, y_position, y_speed)
             line.append((quantize(u, out_step, u_max), u_law))
             held = line.popleft()
         if j % per_output == 0:  # u of a row: the value held from its time on
@@ -240,7 +240,7 @@ def simulate_sampled(
         t=t,
         x=xs,
         ref=reference(t) if origin == 0.0 else origin + reference(t),
-        theta_load=position,
+        position=position,
         u=us,
         u_command=u_cmds,
         modes=modes,

@@ -80,7 +80,7 @@ class ReferenceRun:
     ----------
     t : (N+1,) time [s]
     x : (N+1, 4) states ``[theta, omega, p_load, q]`` in SI units
-    theta_load : (N+1,) load angle theta/n [rad]
+    position : (N+1,) load angle theta/n [rad]
     u_command : (N+1,) controller voltage before saturation [V]
     u : (N+1,) voltage after saturation [V]
     modes : (N+1,) friction mode at each sample (-1, 0 stuck, +1)
@@ -91,7 +91,7 @@ class ReferenceRun:
 
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u_command: np.ndarray
     u: np.ndarray
     modes: np.ndarray
@@ -395,7 +395,7 @@ def simulate_scipy(
     return ReferenceRun(
         t=t_grid,
         x=xs,
-        theta_load=xs[:, 0] / params.n,
+        position=xs[:, 0] / params.n,
         u_command=u_cmd,
         u=u,
         modes=modes,

@@ -162,8 +162,8 @@ def evaluate_chunk(
     values : (n, n_p) parameter sets of the spec's family, SI, the table's order
         (rotary: (n, 16), `Params.names()` order)
     kp, kd : (n,) gains
-    keep : also return the load-position trajectories ``theta_load`` (n, N+1) (the
-        rotary servo's name; the family's position, absolute)
+    keep : also return the load-position trajectories ``position`` (n, N+1) (the
+        family's position, absolute)
     draws : (n,) noise draw indices of a sampled, noisy controller (default 0..n-1)
 
     Returns
@@ -181,7 +181,7 @@ def evaluate_chunk(
         out["left_range"] = res.left_range
     out["wall_time_s"] = np.array([res.stats["wall_time_s"]])
     if keep:
-        out["theta_load"] = res.theta_load
+        out["position"] = res.position
     return out
 
 

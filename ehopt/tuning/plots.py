@@ -25,7 +25,7 @@ def _label(design: dict) -> str:
 def _response(run, origin: float, factor: float) -> np.ndarray:
     """A run's load position relative to the reference origin, in display units."""
     pos = getattr(run, "position", None)
-    pos = run.theta_load if pos is None else pos
+    pos = run.position if pos is None else pos
     return (np.asarray(pos) - origin) * factor if (origin or factor != 1.0) else pos
 
 

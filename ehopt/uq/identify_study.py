@@ -81,7 +81,7 @@ def record(params, ref, t_final, seed, noise=True) -> Experiment:
     sim = simulate(params, KP, KD, ref, t_final)
     rng = np.random.default_rng(seed)
     s_th, s_u = (SIGMA_THETA, SIGMA_U) if noise else (1e-7, 1e-6)
-    y = sim.theta_load + s_th * rng.standard_normal(len(sim.t))
+    y = sim.position + s_th * rng.standard_normal(len(sim.t))
     u = sim.u + s_u * rng.standard_normal(len(sim.t))
     return Experiment(measurement(sim.t, sim.ref, y, u, origin="synthetic"), KP, KD)
 
