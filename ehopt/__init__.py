@@ -45,7 +45,7 @@ _API = {
     "SimulationError": "ehopt.sim.events",
     "SampledPlant": "ehopt.sim.plant",
     "monte_carlo": "ehopt.sim.sweep",
-    "trim": "ehopt.linear.operating_points",
+    "trim": "ehopt.linear.rotary.operating_points",
     "linearize": "ehopt.linear.linearization",
     "loop_margins": "ehopt.linear.linearization",
     "time_optimal_step": "ehopt.limit.time_optimal",

@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ehopt.io import write_results
 from ehopt.report import build_report, write_report
-from ehopt.sim.paper_study import STUDY, run
+from ehopt.sim.rotary.paper_study import STUDY, run
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "paper"
 

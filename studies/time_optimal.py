@@ -15,7 +15,7 @@ Usage::
 
 Writes ``DIR/summary.json``, ``DIR/trajectories.png``, ``DIR/amplitude_sweep.png``
 and the report built from them (``DIR/report.html``, ``DIR/report.md``;
-default ``results/time_optimal``). The study itself is `ehopt.limit.study`.
+default ``results/time_optimal``). The study itself is `ehopt.limit.rotary.study`.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 from ehopt.io import write_results
-from ehopt.limit.study import STUDY, run
+from ehopt.limit.rotary.study import STUDY, run
 from ehopt.report import build_report, write_report
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "time_optimal"

@@ -22,7 +22,7 @@ from ehopt.design.save import check_folder, save_design, study_toml, toml_text
 from ehopt.design.session import DesignSession, Worker
 from ehopt.io import read_summary
 from ehopt.linear.linearization import loop_margins
-from ehopt.linear.operating_points import load_operating_points
+from ehopt.linear.rotary.operating_points import load_operating_points
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.tuning.study_file import default_study, load_study, parse_study

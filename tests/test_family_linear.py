@@ -107,7 +107,7 @@ def test_cli_linearize_cylinder_refuses_the_rotary_study_options(tmp_path, capsy
         assert cli.main(["linearize", "--preset", "cylinder", "--out", str(out), *extra]) == 2
         assert f"{extra[0]}: not used with the cylinder family" in capsys.readouterr().err
     assert not out.exists()
-    assert ROTARY.linear_study == "ehopt.linear.study:run" and CYLINDER.linear_study is None
+    assert ROTARY.linear_study == "ehopt.linear.rotary.study:run" and CYLINDER.linear_study is None
 
 
 @pytest.mark.parametrize("preset, kp, kd", [("paper", 6.0, 5.0), ("cylinder", 30.0, 0.05)])

@@ -15,7 +15,7 @@ import pytest
 from ehopt.linear.analysis import gain_locus, step_comparison
 from ehopt.linear.frequency import closed_loop_sweep, first_harmonic
 from ehopt.linear.linearization import closed_loop, linearize, reference_path
-from ehopt.linear.operating_points import trim
+from ehopt.linear.rotary.operating_points import trim
 from ehopt.model.params import load_preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,7 +113,8 @@ def test_root_locus_matches_closed_loop_eigenvalues(paper, vary, fixed):
 @pytest.mark.slow
 def test_study_quick(tmp_path):
     out = tmp_path / "lin"
-    env = {"MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin"}
+    # a bare environment, but this tree's package (not whichever ehopt is installed)
+    env = {"MPLBACKEND": "Agg", "PATH": "/usr/bin:/bin", "PYTHONPATH": str(ROOT)}
     subprocess.run(
         [sys.executable, str(ROOT / "studies" / "linearize.py"), "--quick", "--out", str(out)],
         check=True,

@@ -22,7 +22,7 @@ from ehopt.model.params import load_preset
 from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, servo_model
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.hybrid import HybridIntegrator, SimulationError
-from ehopt.sim.scipy_reference import simulate_scipy
+from ehopt.sim.rotary.scipy_reference import simulate_scipy
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ from ehopt.linear.linearization import (
     linearize,
     loop_margins,
 )
-from ehopt.linear.operating_points import OperatingSpec, trim
+from ehopt.linear.rotary.operating_points import OperatingSpec, trim
 from ehopt.model.params import load_preset
 from ehopt.model.servo import controller_voltage, param_symbols, servo_model
 

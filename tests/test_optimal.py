@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from ehopt.limit.bangbang import bang_bang_step
+from ehopt.limit.rotary.bangbang import bang_bang_step
 from ehopt.limit.time_optimal import (
     OptimalControlError,
     full_drive_speed,

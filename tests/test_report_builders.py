@@ -16,14 +16,14 @@ import numpy as np
 import pytest
 
 import ehopt.linear.linearization as linearize_module
-import ehopt.linear.operating_points as trim_module
+import ehopt.linear.rotary.operating_points as trim_module
 import ehopt.sim.closed_loop as simulate_module
 from ehopt import cli
 from ehopt.cli import simulate as cli_simulate
 from ehopt.io import read_summary
 from ehopt.linear.analysis import hydraulics
 from ehopt.linear.linearization import linearize, loop_margins
-from ehopt.linear.operating_points import load_operating_points, parse_op, trim
+from ehopt.linear.rotary.operating_points import load_operating_points, parse_op, trim
 from ehopt.model import references
 from ehopt.model.params import load_preset
 from ehopt.report.builders import BUILDERS, ReportError, build_report

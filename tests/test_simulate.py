@@ -1,7 +1,7 @@
 """Tests of `ehopt.sim.closed_loop` against independent truth.
 
 - a second simulator (scipy ``solve_ivp`` Radau/BDF on a numpy re-implementation
-  of the equations with its own stick/slip events, `ehopt.sim.scipy_reference`),
+  of the equations with its own stick/slip events, `ehopt.sim.rotary.scipy_reference`),
   agreement stated relative to the tolerance asked for;
 - the linear closed loop built by hand (python-control), mass balance,
   steady-state balances, time shift, saturation, deadband;
@@ -20,7 +20,7 @@ from ehopt.model import references as refs
 from ehopt.model.params import load_preset
 from ehopt.model.servo import flow_to_eq8
 from ehopt.sim.closed_loop import simulate
-from ehopt.sim.scipy_reference import simulate_scipy
+from ehopt.sim.rotary.scipy_reference import simulate_scipy
 
 RTOL = 1e-8
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ehopt.linear.linearization import linearize
-from ehopt.linear.operating_points import (
+from ehopt.linear.rotary.operating_points import (
     OperatingSpec,
     TrimError,
     load_operating_points,
@@ -93,7 +93,7 @@ def test_deadband_regimes_and_sides(paper):
     edge = trim(p, u=0.05)
     assert edge.regime.valve == "deadband edge"
     # one-sided finite differences of the exact drive agree with the chosen side
-    from ehopt.linear.operating_points import valve_drive_value
+    from ehopt.linear.rotary.operating_points import valve_drive_value
 
     h = 1e-7
     assert (valve_drive_value(0.05 + h, p) - valve_drive_value(0.05, p)) / h == pytest.approx(1.0)

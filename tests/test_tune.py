@@ -15,7 +15,7 @@ import pytest
 from scipy.optimize import brentq
 
 from ehopt.linear.linearization import closed_loop, linearize, loop_margins, reference_path
-from ehopt.linear.operating_points import OperatingSpec
+from ehopt.linear.rotary.operating_points import OperatingSpec
 from ehopt.model.implementation import Implementation
 from ehopt.model.params import load_preset
 from ehopt.model.references import step

@@ -23,7 +23,7 @@ _OWN_STUDY = (("ops_file", "--ops-file"), ("scaling", "--scaling"), ("amplitudes
 
 def register(subparsers) -> None:
     from ehopt.linear.linearization import SCALINGS
-    from ehopt.linear.operating_points import CONDITIONS, SIDES, load_operating_points
+    from ehopt.linear.rotary.operating_points import CONDITIONS, SIDES, load_operating_points
 
     sides = ", ".join(f"{k}={'|'.join(v)}" for k, v in SIDES.items())
     p = subparsers.add_parser(
@@ -87,7 +87,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from ehopt.io import write_results
     from ehopt.linear.linearization import SCALINGS
-    from ehopt.linear.operating_points import TrimError, parse_op
+    from ehopt.linear.rotary.operating_points import TrimError, parse_op
 
     params = params_from_args(args)
     for option, value in (("--kp", args.kp), ("--kd", args.kd)):

@@ -42,7 +42,7 @@ from ehopt.design.inputs import (
 from ehopt.limit.dispatch import rise_limit
 from ehopt.limit.time_optimal import OptimalControlError
 from ehopt.linear.loop import OperatingLoop, operating_loop, operating_points
-from ehopt.linear.operating_points import TrimError
+from ehopt.linear.rotary.operating_points import TrimError
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 from ehopt.progress import Progress

@@ -29,7 +29,7 @@ keeps ``sign(A)*omega >= 0``: the load never moves away from the target.
 Transcription and solver: `ehopt.limit.collocation` (Radau IIA collocation, free
 interval lengths, IPOPT with exact Hessians on scaled states). Warm start: a
 bang-bang trajectory (full drive, full reverse at the switching time that
-stops at the target, `ehopt.limit.bangbang`), else the saturated PD loop. The full
+stops at the target, `ehopt.limit.rotary.bangbang`), else the saturated PD loop. The full
 solve runs on a grid of half the intervals first, then refines it (the
 coarse solution interpolated, IPOPT started close to it); IPOPT finds local
 optima, and the better of the two is returned, so the reported limit is the
@@ -52,7 +52,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from ehopt.limit import collocation as col
-from ehopt.limit.bangbang import bang_bang_step
+from ehopt.limit.rotary.bangbang import bang_bang_step
 from ehopt.model.params import Params
 from ehopt.model.references import step
 from ehopt.model.servo import Smoothing

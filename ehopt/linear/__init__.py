@@ -4,7 +4,7 @@ May import: ehopt.model, ehopt.sim.
 """
 
 from ehopt.linear.linearization import LinearPlant, Margins, linearize, loop_margins
-from ehopt.linear.operating_points import (
+from ehopt.linear.rotary.operating_points import (
     OperatingPoint,
     OperatingSpec,
     TrimError,

@@ -20,7 +20,7 @@ from ehopt.linear.linearization import (
     margins_of,
     reference_path,
 )
-from ehopt.linear.operating_points import OperatingPoint, OperatingSpec, trim
+from ehopt.linear.rotary.operating_points import OperatingPoint, OperatingSpec, trim
 from ehopt.model.params import Params
 from ehopt.model.references import ramp, step
 from ehopt.sim.closed_loop import simulate

@@ -25,7 +25,7 @@ import casadi as ca
 import control as ct
 import numpy as np
 
-from ehopt.linear.operating_points import OperatingPoint, OperatingSpec, trim
+from ehopt.linear.rotary.operating_points import OperatingPoint, OperatingSpec, trim
 from ehopt.model.params import Params
 from ehopt.model.servo import param_symbols
 

@@ -30,7 +30,7 @@ import numpy as np
 
 from ehopt.linear import family_linear as fl
 from ehopt.linear import linearization as lin
-from ehopt.linear.operating_points import OperatingSpec, load_operating_points
+from ehopt.linear.rotary.operating_points import OperatingSpec, load_operating_points
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 

@@ -336,7 +336,7 @@ class Family:
     linear_study : the family's own linearisation study for ``ehopt linearize`` (a callable
         or a ``"module:function"`` path, called as ``f(params, spec, kp, kd, *, quick, sweep,
         amplitudes, frequencies, scaling)`` with ``spec`` a point of
-        `ehopt.linear.operating_points` written as conditions); None: the generic study of
+        `ehopt.linear.rotary.operating_points` written as conditions); None: the generic study of
         the family's named ``operating_points`` (`ehopt.linear.family_study`)
     page_overrides : the parameters the design page offers to override (`PageOverride`);
         None: `default_page_overrides` of the table

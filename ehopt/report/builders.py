@@ -19,10 +19,10 @@ from ehopt.report.document import Report
 # study name -> module of ehopt.report whose ``build(results_dir, summary) -> Report``
 # reports it; imported on use, so one study's report does not import every other's.
 BUILDERS: dict[str, str] = {
-    "reproduce_paper": "paper",
-    "linearize": "linear",
+    "reproduce_paper": "rotary.paper",
+    "linearize": "rotary.linear",
     "linearize_family": "family_linear",  # a family's linearisation (ehopt linearize --preset)
-    "time_optimal": "time_optimal",
+    "time_optimal": "rotary.time_optimal",
     "tune_pd": "tune",
     "mpc_compare": "mpc",  # written with the mpc_compare study
     "identify": "identify",

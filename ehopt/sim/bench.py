@@ -7,7 +7,7 @@ Measures, in one run on this machine:
   states) with `ehopt.sim.closed_loop.simulate`: the first call (which builds the
   CasADi integrators) and the median of repeated calls;
 - the same simulation with scipy ``solve_ivp`` LSODA, BDF and Radau on the same
-  equations, tolerances and stick/slip events (`ehopt.sim.scipy_reference`), the
+  equations, tolerances and stick/slip events (`ehopt.sim.rotary.scipy_reference`), the
   max difference in theta_load against ehopt, and the ratio of the fastest
   scipy method to ehopt (target in issue 2: at least 20x);
 - where ehopt's time goes (cProfile of repeated calls: CVODES calls on the
@@ -42,7 +42,7 @@ from ehopt.model.params import load_preset
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.sim.batch import BatchSimulator
 from ehopt.sim.closed_loop import simulate
-from ehopt.sim.scipy_reference import METHODS, simulate_scipy
+from ehopt.sim.rotary.scipy_reference import METHODS, simulate_scipy
 from ehopt.sim.sweep import SweepSpec, run_sweep, sweep_executor
 
 __all__ = ["TARGET_RATIO", "benchmark_simulate", "benchmark_sweep"]

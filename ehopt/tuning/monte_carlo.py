@@ -45,7 +45,7 @@ import scipy.linalg
 
 from ehopt.linear.family_linear import FamilyOperatingPoint, linearize_family
 from ehopt.linear.linearization import linearize
-from ehopt.linear.operating_points import OperatingSpec
+from ehopt.linear.rotary.operating_points import OperatingSpec
 from ehopt.model.families import ROTARY
 from ehopt.model.implementation import Implementation
 from ehopt.model.paramset import ParamSet

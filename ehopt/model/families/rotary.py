@@ -241,7 +241,7 @@ ROTARY = Family(
     ),
     # its own linearisation (operating points as conditions, sine sweeps, scalings: the
     # committed results/linearize), not the generic study of named points
-    linear_study="ehopt.linear.study:run",
+    linear_study="ehopt.linear.rotary.study:run",
     # the design page's overrides: the parameters users doubt most. u_max has no physical
     # bound in Params: 0.05 V barely opens the valve past the breakaway drive, 10 V is the
     # operational amplifier's output range; Tc stays below the largest motor torque Vm*Ps

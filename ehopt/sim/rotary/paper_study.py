@@ -23,7 +23,8 @@ import numpy as np
 from ehopt.model import references
 from ehopt.model.params import Params, load_preset
 from ehopt.sim.closed_loop import SimResult, simulate
-from ehopt.sim.paper_claims import (
+from ehopt.sim.plots import new_figure, response_figure, styled
+from ehopt.sim.rotary.paper_claims import (
     FASTER_FACTOR,
     LOWER_FACTOR,
     OVERSHOOT_TOL_PCT,
@@ -42,7 +43,6 @@ from ehopt.sim.paper_claims import (
     judge_claims,
     stall_band_rad,
 )
-from ehopt.sim.plots import new_figure, response_figure, styled
 
 __all__ = ["STUDY", "Settings", "StudyOutput", "choose_p_gain", "choose_pd_gains", "run"]
 

@@ -1,7 +1,7 @@
 """The seed paper's claims (Section IV and the Conclusions) judged on the exact model.
 
 Each claim becomes a row ``{claim, paper_value, model_value, reproduced,
-note}`` computed from the runs of `ehopt.sim.paper_study`: what "no
+note}`` computed from the runs of `ehopt.sim.rotary.paper_study`: what "no
 overshoot", "zero error" and "about" mean is fixed by the thresholds below
 and stated in the summary. The friction section explains the P loop's stall:
 at rest the motor breaks away only above the valve voltage Tc*Le/(Vm*|Kx|).

@@ -24,7 +24,6 @@ from ehopt.linear.analysis import (
 )
 from ehopt.linear.frequency import SineSweep, closed_loop_sweep
 from ehopt.linear.linearization import DEFAULT_SCALING, SCALINGS, Scaling, linearize, margins_of
-from ehopt.linear.operating_points import OperatingSpec, trim
 from ehopt.linear.plots import (
     closed_loop_bode_figure,
     open_loop_bode_figure,
@@ -32,6 +31,7 @@ from ehopt.linear.plots import (
     root_locus_figure,
     step_comparison_figure,
 )
+from ehopt.linear.rotary.operating_points import OperatingSpec, trim
 from ehopt.model.params import Params
 
 QUICK_SWEEP = {"amplitudes": (0.01, 1.0), "frequencies": (0.5, 3.0, 20.0), "periods": 2}
