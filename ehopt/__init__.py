@@ -32,9 +32,9 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 # public name -> module that defines it
 _API = {
-    "Params": "ehopt.model.params",
-    "load_preset": "ehopt.model.params",
-    "list_presets": "ehopt.model.params",
+    "Params": "ehopt.model.families.rotary_params",
+    "load_preset": "ehopt.model.presets",
+    "list_presets": "ehopt.model.presets",
     "step": "ehopt.model.references",
     "sine": "ehopt.model.references",
     "ramp": "ehopt.model.references",

@@ -94,7 +94,7 @@ def _cylinder(quick: bool) -> dict:
     from ehopt.export.mpc_runtime import compiled_rti_builder
     from ehopt.export.mpc_settings import default_settings, study_settings
     from ehopt.model.implementation import CYLINDER_DEPLOYABLE
-    from ehopt.model.params import load_preset
+    from ehopt.model.presets import load_preset
     from ehopt.mpc.bench import benchmark_measured_family
 
     folder = DEFAULT_OUT.parent / "mpc_compare_cylinder"

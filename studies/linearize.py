@@ -26,7 +26,7 @@ from pathlib import Path
 from ehopt.io import write_results
 from ehopt.linear.rotary.operating_points import load_operating_points, parse_op
 from ehopt.linear.rotary.study import run
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.report.builders import build_report
 from ehopt.report.document import write_report
 

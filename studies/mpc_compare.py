@@ -42,7 +42,7 @@ from ehopt.export.mpc_runtime import compiled_rti_builder
 from ehopt.io import write_results
 from ehopt.model.families import FAMILIES
 from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.mpc.family_figures import figures as family_figures
 from ehopt.mpc.family_study import load_study, run_study
 from ehopt.mpc.measured_study import SampledPDDesign

@@ -20,6 +20,7 @@ import pytest
 
 from ehopt import load_preset
 from ehopt.model.families import CYLINDER, ROTARY
+from ehopt.model.families.rotary_servo import controller_voltage, param_symbols
 from ehopt.model.families.rotary_step import plant_step_expr
 from ehopt.model.implementation import (
     CYLINDER_ASSUMPTIONS,
@@ -32,7 +33,6 @@ from ehopt.model.implementation import (
     implementation_from_mapping,
 )
 from ehopt.model.references import step
-from ehopt.model.servo import controller_voltage, param_symbols
 from ehopt.model.uncertainty import (
     UncertaintyError,
     default_uncertainty,

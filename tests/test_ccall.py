@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.mpc.ccall import CompiledFunction
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.estimator import EKF

@@ -14,8 +14,9 @@ import pytest
 from ehopt import cli
 from ehopt.cli import simulate as cli_simulate
 from ehopt.model import references
-from ehopt.model.params import Params, load_preset
-from ehopt.model.servo import flow_to_eq8
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.families.rotary_servo import flow_to_eq8
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import CSV_COLUMNS, SimulationError, simulate
 
 BASE = ["simulate", "--kp", "3", "--kd", "3", "--t-final", "1.5"]

@@ -17,7 +17,7 @@ import pytest
 import ehopt.sim.closed_loop as cl
 from ehopt.model import references as refs
 from ehopt.model.families import CYLINDER
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.sim import compiled_hybrid
 
 CYL = load_preset("cylinder")

@@ -17,9 +17,8 @@ from scipy.integrate import solve_ivp
 
 from ehopt.model.families import CYLINDER, FAMILIES
 from ehopt.model.families.cylinder import CylinderParams, effective_bulk_modulus, null_pressures
-from ehopt.model.params import load_preset
 from ehopt.model.paramset import ParameterError
-from ehopt.model.presets import params_from_preset
+from ehopt.model.presets import load_preset, params_from_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.hybrid import SimulationError

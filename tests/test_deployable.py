@@ -15,9 +15,9 @@ import pytest
 
 from ehopt import load_preset
 from ehopt.linear.linearization import delayed_phase_margins, loop_margins
+from ehopt.model.family import Smoothing
 from ehopt.model.implementation import DEPLOYABLE, Implementation
 from ehopt.model.references import step
-from ehopt.model.servo import Smoothing
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.sampled import noise_realisation, simulate_sampled

@@ -148,7 +148,7 @@ def test_sample_time_and_delay_show_the_sampled_loop(page, simulate_json):
 def test_root_locus_and_bode_follow_the_gains_and_the_operating_point(page):
     from ehopt.linear.linearization import loop_margins
     from ehopt.linear.rotary.operating_points import load_operating_points
-    from ehopt.model.params import load_preset
+    from ehopt.model.presets import load_preset
 
     for op in ("slew_30", "rest"):
         page.locator("#op").select_option(op)

@@ -112,7 +112,7 @@ def test_two_clients_at_once_each_get_their_own_gains(server):
 
     with ThreadPoolExecutor(2) as pool:  # two tabs
         results = list(pool.map(one, gains))
-    from ehopt.model.params import load_preset
+    from ehopt.model.presets import load_preset
     from ehopt.model.references import step
     from ehopt.sim.closed_loop import simulate
 

@@ -22,8 +22,9 @@ from fmpy.validation import validate_fmu
 from ehopt.cli import main
 from ehopt.export.cbuild import c_compiler
 from ehopt.export.fmu_variables import FMI_UNITS
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.implementation import DEPLOYABLE, quantize
-from ehopt.model.params import Params, load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.metrics import step_metrics

@@ -29,7 +29,7 @@ from fmpy.validation import validate_fmu
 from ehopt.cli import main
 from ehopt.export.cbuild import c_compiler
 from ehopt.export.fmu import FMU_KINDS, build_fmu
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 
 pytestmark = pytest.mark.skipif(
     c_compiler() is None, reason="no C compiler ($CC, cc, gcc): the FMU cannot be built here"

@@ -43,8 +43,8 @@ from ehopt.export.design import load_design
 from ehopt.export.fmu_variables import FMI_UNITS
 from ehopt.model.families.cylinder import CylinderParams
 from ehopt.model.implementation import quantize
-from ehopt.model.params import load_preset
 from ehopt.model.paramset import ParameterError
+from ehopt.model.presets import load_preset
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.sampled import PDLaw, measure
 

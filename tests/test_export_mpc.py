@@ -23,7 +23,7 @@ from ehopt.cli import main
 from ehopt.export.mpc import c_compiler, config_from_study
 from ehopt.export.mpc_runtime import CompiledNMPC, build_cached
 from ehopt.model import references as refs
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
 from ehopt.sim.plant import SampledPlant

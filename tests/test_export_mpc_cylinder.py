@@ -38,7 +38,7 @@ from ehopt.export.mpc_runtime import CompiledNMPC, build_cached, layout
 from ehopt.export.mpc_settings import default_settings
 from ehopt.model import references as refs
 from ehopt.model.implementation import CYLINDER_DEPLOYABLE
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.mpc.controller import run_closed_loop
 from ehopt.mpc.measured import MeasuredNMPC, rig_implementation, rig_sensor
 from ehopt.sim.plant import SampledPlant

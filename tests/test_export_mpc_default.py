@@ -32,7 +32,7 @@ from ehopt.export.mpc import c_compiler
 from ehopt.export.mpc_runtime import CompiledNMPC
 from ehopt.model import references as refs
 from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.mpc.measured import rig_implementation
 from ehopt.mpc.measured_study import OVERSHOOT_LIMIT_PCT, STEPS, mismatch_plants, run_measured

@@ -14,7 +14,7 @@ from ehopt.limit.dispatch import arrival_limit, limit_solver, rise_limit
 from ehopt.limit.family_limit import family_rise_limit, family_slew_bound
 from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
 from ehopt.model.families import CYLINDER, ROTARY
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 

@@ -17,7 +17,7 @@ from ehopt.linear.family_linear import (
     trim_family,
 )
 from ehopt.model.families import CYLINDER, ROTARY
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 
 CYL = load_preset("cylinder")
 PAPER = load_preset("paper")

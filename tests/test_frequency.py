@@ -16,7 +16,7 @@ from ehopt.linear.analysis import gain_locus, step_comparison
 from ehopt.linear.frequency import closed_loop_sweep, first_harmonic
 from ehopt.linear.linearization import closed_loop, linearize, reference_path
 from ehopt.linear.rotary.operating_points import trim
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,8 +18,9 @@ from scipy.optimize import brentq
 import ehopt.sim.closed_loop as sim
 from ehopt.model import references as refs
 from ehopt.model.families import ROTARY
-from ehopt.model.params import load_preset
-from ehopt.model.servo import Smoothing, controller_voltage, param_symbols, servo_model
+from ehopt.model.families.rotary_servo import controller_voltage, param_symbols, servo_model
+from ehopt.model.family import Smoothing
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.hybrid import HybridIntegrator, SimulationError
 from ehopt.sim.rotary.scipy_reference import simulate_scipy

@@ -17,8 +17,8 @@ import pytest
 import ehopt.sim.closed_loop as sim
 from ehopt.model import references as refs
 from ehopt.model.families import ROTARY
-from ehopt.model.params import load_preset
-from ehopt.model.servo import Smoothing
+from ehopt.model.family import Smoothing
+from ehopt.model.presets import load_preset
 from ehopt.sim import events, fast_path
 from ehopt.sim.hybrid import HybridIntegrator
 

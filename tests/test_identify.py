@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.data import DataError, load_measurement, measurement
 from ehopt.uq.identification import (

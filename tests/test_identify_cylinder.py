@@ -25,7 +25,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from ehopt.model.families import CYLINDER
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.sim.data import DataError, load_measurement, measurement
 from ehopt.uq.identification import Experiment, IdentifiabilityWarning, identify
 

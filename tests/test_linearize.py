@@ -19,8 +19,8 @@ from ehopt.linear.linearization import (
     loop_margins,
 )
 from ehopt.linear.rotary.operating_points import OperatingSpec, trim
-from ehopt.model.params import load_preset
-from ehopt.model.servo import controller_voltage, param_symbols, servo_model
+from ehopt.model.families.rotary_servo import controller_voltage, param_symbols, servo_model
+from ehopt.model.presets import load_preset
 
 
 @pytest.fixture(scope="module")

@@ -4,14 +4,14 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ehopt.model.params import load_preset
-from ehopt.model.servo import (
-    Smoothing,
+from ehopt.model.families.rotary_servo import (
     controller_voltage,
     flow_to_eq8,
     param_symbols,
     servo_model,
 )
+from ehopt.model.family import Smoothing
+from ehopt.model.presets import load_preset
 
 RNG = np.random.default_rng(0)
 

@@ -12,8 +12,8 @@ import pytest
 
 from ehopt.model import references as refs
 from ehopt.model.families import ROTARY
-from ehopt.model.params import load_preset
-from ehopt.model.servo import servo_model
+from ehopt.model.families.rotary_servo import servo_model
+from ehopt.model.presets import load_preset
 from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import (
     NMPC,

@@ -10,7 +10,7 @@ import pytest
 
 from ehopt.model import references as refs
 from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.mpc.controller import MPCConfig, pd_voltage, run_closed_loop
 from ehopt.mpc.estimator import EKF, EstimatorConfig, measurement_sigma

@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from ehopt.limit import collocation as col
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.sim.openloop import replay_open_loop
 
 P = load_preset("paper")

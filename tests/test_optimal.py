@@ -15,9 +15,9 @@ from ehopt.limit.time_optimal import (
     time_optimal_arrival,
     time_optimal_step,
 )
-from ehopt.model.params import load_preset
+from ehopt.model.family import Smoothing
+from ehopt.model.presets import load_preset
 from ehopt.model.references import step
-from ehopt.model.servo import Smoothing
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.openloop import replay_open_loop
 

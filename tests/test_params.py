@@ -4,14 +4,9 @@ import math
 
 import pytest
 
-from ehopt.model.params import (
-    ParameterError,
-    Params,
-    list_presets,
-    load_preset,
-    params_from_mapping,
-    parse_assignment,
-)
+from ehopt.model.families.rotary_params import Params, params_from_mapping, parse_assignment
+from ehopt.model.paramset import ParameterError
+from ehopt.model.presets import list_presets, load_preset
 
 TABLE1 = {
     "tau": 2.3e-3,

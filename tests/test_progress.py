@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.progress import Progress
 from ehopt.sim.sweep import SweepSpec, run_sweep
 

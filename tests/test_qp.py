@@ -23,7 +23,7 @@ import pytest
 from ehopt.export.mpc import c_compiler
 from ehopt.model import references
 from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.mpc.controller import MPCConfig
 from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation
 from ehopt.mpc.measured_study import robust_ocp, run_measured

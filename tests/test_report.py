@@ -9,7 +9,7 @@ from html.parser import HTMLParser
 import matplotlib.pyplot as plt
 import pytest
 
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.report.document import (
     Bullets,
     Equations,

@@ -25,7 +25,7 @@ from ehopt.linear.analysis import hydraulics
 from ehopt.linear.linearization import linearize, loop_margins
 from ehopt.linear.rotary.operating_points import load_operating_points, parse_op, trim
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.report.builders import BUILDERS, ReportError, build_report
 from ehopt.report.document import format_cell, render_markdown
 from ehopt.sim.closed_loop import simulate

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from ehopt.io import read_summary
-from ehopt.model.params import Params, load_preset
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.presets import load_preset
 
 STUDY = Path(__file__).resolve().parents[1] / "studies" / "reproduce_paper.py"
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.uncertainty import UncertaintyError, load_uncertainty, uncertainty_from_mapping
 from ehopt.sim.batch import BatchSimulator, convergence_table, step_function
 from ehopt.sim.closed_loop import simulate

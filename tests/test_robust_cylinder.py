@@ -91,7 +91,7 @@ def test_committed_cylinder_robustness_matches_the_tuning_study_and_the_code():
     exact re-check the study saved (the tolerances of the rotary servo's committed check:
     the exact model at rtol 1e-8 reproduces them far inside)."""
     from ehopt.model import references
-    from ehopt.model.params import load_preset
+    from ehopt.model.presets import load_preset
     from ehopt.sim.closed_loop import simulate
 
     s = json.loads((ROOT / "results" / "robustness_cylinder" / "summary.json").read_text())

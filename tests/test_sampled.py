@@ -16,7 +16,7 @@ from ehopt.model.implementation import (
     implementation_from_mapping,
     quantize,
 )
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import CSV_COLUMNS, simulate
 from ehopt.sim.sampled import PDLaw, measure, noise_realisation, simulate_sampled
 

@@ -17,8 +17,8 @@ import pytest
 from scipy.integrate import simpson
 
 from ehopt.model import references as refs
-from ehopt.model.params import load_preset
-from ehopt.model.servo import flow_to_eq8
+from ehopt.model.families.rotary_servo import flow_to_eq8
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.rotary.scipy_reference import simulate_scipy
 

@@ -15,7 +15,7 @@ from ehopt.linear.rotary.operating_points import (
     parse_op,
     trim,
 )
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 
 
 @pytest.fixture(scope="module")

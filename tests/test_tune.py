@@ -16,10 +16,10 @@ from scipy.optimize import brentq
 
 from ehopt.linear.linearization import closed_loop, linearize, loop_margins, reference_path
 from ehopt.linear.rotary.operating_points import OperatingSpec
+from ehopt.model.family import Smoothing
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.references import step
-from ehopt.model.servo import Smoothing
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.shooting import N_THETA, PAIRS, shooter, simulate_fixed_step, widths_vector

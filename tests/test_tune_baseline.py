@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from ehopt.model.servo import Smoothing
+from ehopt.model.family import Smoothing
 from ehopt.tuning.baseline import nelder_mead_to_target, penalised_objective
 from ehopt.tuning.study_file import default_study
 

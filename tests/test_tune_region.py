@@ -11,7 +11,7 @@ from statistics import NormalDist
 
 import pytest
 
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.report import tune as report_tune
 from ehopt.report.document import render_markdown
 from ehopt.tuning.confidence_region import valid_range

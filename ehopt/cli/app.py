@@ -50,7 +50,7 @@ from ehopt.cli import (
     tune,
 )
 from ehopt.cli.common import PROG, Parser, UsageError
-from ehopt.model.params import ParameterError
+from ehopt.model.paramset import ParameterError
 from ehopt.model.references import ReferenceError
 from ehopt.sim.hybrid import SimulationError
 

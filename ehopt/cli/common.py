@@ -28,8 +28,8 @@ from ehopt.model.implementation import (
     ImplementationError,
     default_implementation,
 )
-from ehopt.model.params import ParameterError, list_presets, load_preset
-from ehopt.model.paramset import ParamSet
+from ehopt.model.paramset import ParameterError, ParamSet
+from ehopt.model.presets import list_presets, load_preset
 from ehopt.model.references import Reference, ReferenceError
 from ehopt.progress import Progress
 

@@ -19,9 +19,9 @@ from ehopt.cli.common import (
 )
 from ehopt.cli.export_pd import warn_uncertified
 from ehopt.io import output_file_problem
-from ehopt.model.params import ParameterError, list_presets, parse_assignment
-from ehopt.model.paramset import ParamSet
-from ehopt.model.presets import family_of
+from ehopt.model.families.rotary_params import parse_assignment
+from ehopt.model.paramset import ParameterError, ParamSet
+from ehopt.model.presets import family_of, list_presets
 
 KIND = "fmu"
 SUMMARY = "the plant or the closed loop as an FMI 2.0 FMU (Co-Simulation and Model Exchange)"

@@ -71,7 +71,7 @@ DT_RANGE = (1e-4, 0.05)
 def register(subparsers) -> None:
     """Declare ``ehopt export mpc`` and its options (units in every help text)."""
     from ehopt.export.mpc import MAX_HORIZON
-    from ehopt.model.params import list_presets
+    from ehopt.model.presets import list_presets
 
     p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG)
     p.add_argument(

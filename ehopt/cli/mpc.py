@@ -135,7 +135,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ehopt mpc`` (validates every option before any solver runs)."""
-    from ehopt.model.params import load_preset
+    from ehopt.model.presets import load_preset
     from ehopt.mpc.config import OCPConfig
     from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
     from ehopt.sim.plant import SampledPlant

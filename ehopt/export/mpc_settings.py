@@ -33,11 +33,10 @@ import dataclasses
 from dataclasses import dataclass
 
 from ehopt.model import implementation as implementations
-from ehopt.model.family import Family
+from ehopt.model.family import Family, Smoothing
 from ehopt.model.mpc_code import MPCDefaults
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.presets import FAMILIES, family_of
-from ehopt.model.servo import Smoothing
 from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import MPCConfig
 from ehopt.mpc.estimator import EstimatorConfig

@@ -32,8 +32,9 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ehopt.model.params import Params
-from ehopt.model.servo import STATE_SCALE, Smoothing, servo_model
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.families.rotary_servo import STATE_SCALE, servo_model
+from ehopt.model.family import Smoothing
 
 DEGREE = 3
 SCALE = STATE_SCALE["flow"]

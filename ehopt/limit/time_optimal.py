@@ -53,9 +53,9 @@ from scipy.optimize import brentq
 
 from ehopt.limit import collocation as col
 from ehopt.limit.rotary.bangbang import bang_bang_step
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.family import Smoothing
 from ehopt.model.references import step
-from ehopt.model.servo import Smoothing
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.hybrid import SimulationError
 from ehopt.sim.metrics import StepMetrics, step_metrics

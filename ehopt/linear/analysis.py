@@ -21,7 +21,7 @@ from ehopt.linear.linearization import (
     reference_path,
 )
 from ehopt.linear.rotary.operating_points import OperatingPoint, OperatingSpec, trim
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.references import ramp, step
 from ehopt.sim.closed_loop import simulate
 

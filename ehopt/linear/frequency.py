@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.references import sine
 from ehopt.sim.closed_loop import simulate
 

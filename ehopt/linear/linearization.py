@@ -26,8 +26,8 @@ import control as ct
 import numpy as np
 
 from ehopt.linear.rotary.operating_points import OperatingPoint, OperatingSpec, trim
-from ehopt.model.params import Params
-from ehopt.model.servo import param_symbols
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.families.rotary_servo import param_symbols
 
 STATE_NAMES = ("theta", "omega", "p_load", "q")
 INPUT_NAMES = ("u", "t_load")

@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.family import Family
-from ehopt.model.params import ParameterError, Params
-from ehopt.model.paramset import ParamSet, unchecked
+from ehopt.model.paramset import ParameterError, ParamSet, unchecked
 from ehopt.model.presets import resolve_family
 
 __all__ = [

@@ -48,8 +48,9 @@ import numpy as np
 
 from ehopt.io import provenance
 from ehopt.model import references
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.implementation import DEPLOYABLE
-from ehopt.model.params import Params, load_preset
+from ehopt.model.presets import load_preset
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import NMPC, MPCConfig, closed_loop_cost, run_closed_loop
 from ehopt.mpc.measured import MeasuredNMPC, estimator_config, rig_implementation

@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ehopt.model.family import Smoothing
 from ehopt.model.presets import FAMILIES
-from ehopt.model.servo import Smoothing
 
 __all__ = ["INTEGRATORS", "OCPConfig", "Weights"]
 

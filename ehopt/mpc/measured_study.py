@@ -45,8 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ehopt.model import references
+from ehopt.model.families.rotary_params import Params as RotaryParams
 from ehopt.model.implementation import Implementation
-from ehopt.model.params import Params as RotaryParams
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.presets import family_of
 from ehopt.model.uncertainty import Uncertainty, clopper_pearson_upper

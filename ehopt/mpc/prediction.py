@@ -26,10 +26,10 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
-from ehopt.model.family import Family, MPCSpec
+from ehopt.model.families.rotary_servo import STATE_SCALE
+from ehopt.model.family import Family, MPCSpec, Smoothing
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
-from ehopt.model.servo import STATE_SCALE, Smoothing
 from ehopt.mpc.config import INTEGRATORS, OCPConfig, Weights
 
 __all__ = [

@@ -51,8 +51,8 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.model import references
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.implementation import DEPLOYABLE, Implementation
-from ehopt.model.params import Params
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.controller import (

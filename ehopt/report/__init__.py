@@ -1,6 +1,6 @@
 """Design reports from saved results folders: document model, shared sections, builders.
 
-May import: ehopt.model.params and ehopt.io; never a solver.
+May import: ehopt.model and ehopt.io; never a solver.
 """
 
 from ehopt.report.builders import ReportError, build_report

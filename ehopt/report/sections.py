@@ -10,9 +10,9 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 from ehopt.model.families import ROTARY
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.family import Family
-from ehopt.model.params import Params, load_preset
-from ehopt.model.presets import family_of_table
+from ehopt.model.presets import family_of_table, load_preset
 from ehopt.report.document import Bullets, Equations, Figure, Section, Table, Text
 
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from ehopt.io import provenance
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.sim.batch import BatchSimulator
 from ehopt.sim.closed_loop import simulate

@@ -29,8 +29,7 @@ import numpy as np
 
 from ehopt.io import provenance
 from ehopt.model import references
-from ehopt.model.params import load_preset
-from ehopt.model.presets import family_of
+from ehopt.model.presets import family_of, load_preset
 from ehopt.sim.closed_loop import _compiled_loop, simulate
 
 __all__ = ["GOAL_S", "benchmark_families"]

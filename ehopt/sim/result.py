@@ -17,11 +17,11 @@ from typing import TextIO
 import numpy as np
 
 from ehopt.io import open_output
+from ehopt.model.family import Smoothing
 from ehopt.model.implementation import Implementation
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.model.presets import family_of
 from ehopt.model.references import Reference
-from ehopt.model.servo import Smoothing
 from ehopt.sim.events import FrictionEvent
 from ehopt.sim.metrics import StepMetrics, TrackingMetrics, step_metrics, tracking_metrics
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from ehopt.model.family import Smoothing
 from ehopt.model.references import step
-from ehopt.model.servo import Smoothing
 from ehopt.sim.closed_loop import SimulationError, simulate
 from ehopt.sim.metrics import StepMetrics
 from ehopt.tuning.gains import Scenario, stall_error_bound

@@ -75,7 +75,7 @@ MARGIN_STEP_PCT = 0.02  # least growth of the margin after a failed certificatio
 POOL_DRAWS = 10**6  # noise draws of the pool start here (the certification's start at 0)
 # start grid of the NLP (log-spaced), per 100 of the study's kp_max and kd_max
 GRID_KP, GRID_KD, GRID_N = (1.0, 60.0), (0.5, 60.0), 8
-# the NLP's smoothing (`ehopt.model.servo.Smoothing().scaled`): the exact Monte Carlo
+# the NLP's smoothing (`ehopt.model.family.Smoothing().scaled`): the exact Monte Carlo
 # certifies, and narrower widths move the gains by < 0.1 % while IPOPT cycles on them at
 # short sample times
 WIDTH_FACTOR = 1.0

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.data import measurement

@@ -46,8 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from ehopt.linear.loop import rest_margins
-from ehopt.model.params import load_preset
-from ehopt.model.presets import family_of
+from ehopt.model.presets import family_of, load_preset
 from ehopt.model.references import step
 from ehopt.model.uncertainty import (
     Uncertainty,

@@ -19,8 +19,9 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from ehopt.model.params import Params
-from ehopt.model.servo import STATE_SCALE, Smoothing, servo_model
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.families.rotary_servo import STATE_SCALE, servo_model
+from ehopt.model.family import Smoothing
 
 __all__ = ["BangBang", "bang_bang_step"]
 

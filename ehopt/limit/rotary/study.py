@@ -26,7 +26,7 @@ from ehopt.limit.time_optimal import (
     full_drive_speed,
     time_optimal_step,
 )
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.plots import new_figure, styled

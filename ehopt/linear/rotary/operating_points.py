@@ -39,8 +39,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from ehopt.model.params import Params
-from ehopt.model.servo import param_symbols
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.families.rotary_servo import param_symbols
 
 CONDITIONS = ("u", "omega", "p_load", "t_load")
 CONDITION_UNITS = {"u": "V", "omega": "rad/s", "p_load": "Pa", "t_load": "N m", "theta": "rad"}

@@ -32,7 +32,7 @@ from ehopt.linear.plots import (
     step_comparison_figure,
 )
 from ehopt.linear.rotary.operating_points import OperatingSpec, trim
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 
 QUICK_SWEEP = {"amplitudes": (0.01, 1.0), "frequencies": (0.5, 3.0, 20.0), "periods": 2}
 FULL_SWEEP = {

@@ -1,11 +1,11 @@
 """The rotary family: the seed paper's servovalve-driven axial-piston motor.
 
-Its equations are `ehopt.model.servo` (flow form, states ``[theta, omega, p_load, q]``)
-and its parameter table is `ehopt.model.params.Params` (Table 1); this module states
-them through the family interface: the motor shaft slides against the Coulomb torque
-``Tc`` driven by ``Vm*p_load``, the load angle is ``theta/n`` read by the position
-transducer ``Ks`` [V/rad], the motor speed by the tachogenerator ``Kt`` [V s/rad],
-the controller is the paper's ``u = Ka*(Kp*(Ks*r - Ks*theta/n) - Kd*Kt*omega)``.
+Its equations are `ehopt.model.families.rotary_servo` (flow form, states ``[theta,
+omega, p_load, q]``) and its parameter table is `ehopt.model.families.rotary_params.Params`
+(Table 1); this module states them through the family interface: the motor shaft slides
+against the Coulomb torque ``Tc`` driven by ``Vm*p_load``, the load angle is ``theta/n``
+read by the position transducer ``Ks`` [V/rad], the motor speed by the tachogenerator
+``Kt`` [V s/rad], the controller is the paper's ``u = Ka*(Kp*(Ks*r - Ks*theta/n) - Kd*Kt*omega)``.
 References are absolute load angles (origin 0); the servo rests with no pressure.
 """
 
@@ -18,6 +18,14 @@ import casadi as ca
 import numpy as np
 
 from ehopt.model.families.rotary_mpc import ROTARY_MPC
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.families.rotary_servo import (
+    FORMS,
+    STATE_SCALE,
+    controller_voltage,
+    eq8_to_flow,
+    servo_model,
+)
 from ehopt.model.families.rotary_step import plant_step_expr
 from ehopt.model.family import (
     CLaw,
@@ -34,8 +42,6 @@ from ehopt.model.family import (
     Smoothing,
     state_output,
 )
-from ehopt.model.params import Params
-from ehopt.model.servo import FORMS, STATE_SCALE, controller_voltage, eq8_to_flow, servo_model
 
 __all__ = ["MODEL_TEXT", "ROTARY", "stall_voltage"]
 

@@ -15,8 +15,8 @@ import math
 import casadi as ca
 import numpy as np
 
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.family import MPCSpec
-from ehopt.model.params import Params
 
 __all__ = ["ROTARY_MPC", "brake_voltage", "leak_ode", "trim"]
 

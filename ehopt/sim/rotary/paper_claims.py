@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 from ehopt.sim.closed_loop import SimResult
 from ehopt.sim.metrics import tracking_metrics
 

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ehopt.model import references
-from ehopt.model.params import Params, load_preset
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import SimResult, simulate
 from ehopt.sim.plots import new_figure, response_figure, styled
 from ehopt.sim.rotary.paper_claims import (

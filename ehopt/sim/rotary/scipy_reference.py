@@ -6,7 +6,7 @@ implementation of the same physics:
 
 - The right-hand side is a **numpy/Python re-implementation** of the flow-form
   equations (paper eqs. 1-5 with the valve lag on the no-load flow ``q``),
-  written from the equations, not from `ehopt.model.servo`. Chosen over evaluating
+  written from the equations, not from `ehopt.model.families.rotary_servo`. Chosen over evaluating
   the CasADi closed-loop Function because (a) a transcription error in the
   symbolic model would then show up as a disagreement instead of being
   copied into the "truth", and (b) a plain Python RHS (with an analytic
@@ -30,7 +30,7 @@ implementation of the same physics:
   times) are phase boundaries as well.
 
 States are integrated scaled by ``scale = [1, 100, 1e6, 1e-4]`` (the same
-nominal magnitudes as ``ehopt.model.servo.STATE_SCALE["flow"]``), so ``atol`` has
+nominal magnitudes as ``ehopt.model.families.rotary_servo.STATE_SCALE["flow"]``), so ``atol`` has
 the same meaning as in `ehopt.sim.closed_loop` (absolute tolerance on scaled states).
 """
 
@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.references import Reference
 
 __all__ = ["METHODS", "ReferenceRun", "ScipyIntegrationError", "ScipyEvent", "simulate_scipy"]

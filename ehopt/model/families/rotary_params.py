@@ -5,7 +5,8 @@ downstream function (model, simulation, tuning) can trust its numbers. It is
 the rotary family's `ehopt.model.paramset.ParamSet`; other families declare
 their own table the same way. Presets are TOML files shipped in
 ``ehopt/presets``; each entry carries its value, unit and source (``table1``,
-``text``, ``assumption`` or ``user``), and the preset names its family.
+``text``, ``assumption`` or ``user``), and the preset names its family
+(`ehopt.model.presets.load_preset` reads one).
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from types import MappingProxyType
 from typing import ClassVar
 
@@ -33,8 +33,6 @@ __all__ = [
     "ParameterError",
     "Params",
     "Source",
-    "list_presets",
-    "load_preset",
     "parse_assignment",
     "params_from_mapping",
 ]
@@ -126,21 +124,3 @@ def parse_assignment(text: str) -> tuple[str, float]:
 def params_from_mapping(data: Mapping[str, object], origin: str = "mapping") -> Params:
     """Build the rotary `Params` from a parsed preset: ``{name: {value, unit, source, note}}``."""
     return _from_mapping(Params, data, origin)
-
-
-def load_preset(name_or_path: str | Path = "paper"):
-    """Load a preset by name (shipped in ``ehopt/presets``) or from a TOML path.
-
-    The preset's ``family`` key picks the parameter table (see `ehopt.model.presets`):
-    `Params` for the rotary servo (``paper``), the cylinder's table for ``cylinder``.
-    """
-    from ehopt.model.presets import load_preset as load  # the families sit above this module
-
-    return load(name_or_path)
-
-
-def list_presets() -> list[str]:
-    """Names of the parameter presets shipped with the package (any family)."""
-    from ehopt.model.presets import list_presets as names
-
-    return names()

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from ehopt.model import nonlinear as nl
+import ehopt.model.nonlinear as nl
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.family import Smoothing
-from ehopt.model.params import Params
 
 FORMS = ("flow", "eq8")
 STATE_NAMES = {
