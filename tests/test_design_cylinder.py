@@ -343,7 +343,7 @@ def test_parse_rejects_what_the_session_cannot_simulate(session):
 @pytest.mark.committed
 def test_the_pages_limit_without_quick_is_the_committed_studys():
     """``ehopt design`` without --quick solves the full limit (coarse grid, then refined:
-    `ehopt.limit.collocation.refine`), as ``studies/tune_pd.py`` did for the committed
+    `ehopt.limit.radau.refine`), as ``studies/tune_pd.py`` did for the committed
     results (a SOLO unit, tests/conftest.py: ~10 s)."""
     s = DesignSession(load_study(STUDY))
     try:

@@ -146,3 +146,59 @@ def test_no_merge_conflict_markers_are_committed():
         if path.is_file() and pattern.search(path.read_text(errors="replace")):
             bad.append(name)
     assert not bad, f"merge-conflict markers in {bad}"
+
+
+# The rotary servo's own names (its state, output and parameter names that no other family
+# has): generic code says position, speed, the family's quantities instead. Only the
+# family files (ehopt/model/families/) and the `rotary` subpackages of each stage use them.
+ROTARY_ONLY_NAMES = {"theta_load", "p_load", "omega_m", "theta_m", "Vm", "Vc", "Kx"}
+ROTARY_HOMES = ("ehopt/model/families/", "/rotary/")
+# Modules outside those homes that still use rotary-only names, each with the reason it
+# could not move yet (the aim is an empty dict):
+ROTARY_NAMES_ALLOWED = {
+    # the rotary minimum-time OCP, at this path because committed reports name
+    # `ehopt.limit.time_optimal`; also holds ExactCheck / OBJECTIVES / OptimalControlError,
+    # which `family_limit` shares
+    "ehopt/limit/time_optimal.py",
+    # the rotary linearisation, at this path because committed reports name
+    # `ehopt.linear.linearization.loop_margins`; LinearPlant and Margins are generic
+    "ehopt/linear/linearization.py",
+    # the rotary hydraulic theory (`hydraulics`) beside the generic root locus (`Locus`)
+    "ehopt/linear/analysis.py",
+    # the rotary linear figures; `open_loop_bode_figure` / `root_locus_figure` are generic
+    "ehopt/linear/plots.py",
+}
+
+
+def _identifiers(tree: ast.AST) -> set[str]:
+    """Names the code itself uses: names, attributes, arguments, keywords, definitions."""
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Name):
+            found.add(node.id)
+        elif isinstance(node, ast.Attribute):
+            found.add(node.attr)
+        elif isinstance(node, ast.arg) or isinstance(node, ast.keyword) and node.arg:
+            found.add(node.arg)
+        elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            found.add(node.name)
+        elif isinstance(node, ast.alias):
+            found.add((node.asname or node.name).rsplit(".", 1)[-1])
+    return found
+
+
+def test_rotary_only_names_stay_in_the_rotary_files():
+    """No module outside the family files and the `rotary` subpackages uses a rotary-only
+    name as an identifier (strings and comments may still name the rotary quantities)."""
+    bad, stale = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if any(home in rel for home in ROTARY_HOMES):
+            continue
+        used = sorted(_identifiers(ast.parse(path.read_text())) & ROTARY_ONLY_NAMES)
+        if used and rel not in ROTARY_NAMES_ALLOWED:
+            bad.append(f"{rel}: {', '.join(used)}")
+        elif not used and rel in ROTARY_NAMES_ALLOWED:
+            stale.append(rel)
+    assert not bad, "rotary-only names outside the rotary files:\n" + "\n".join(bad)
+    assert not stale, f"allowed but clean now, drop from ROTARY_NAMES_ALLOWED: {stale}"

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ehopt.limit import collocation as col
+from ehopt.limit import radau as col
 from ehopt.model.presets import load_preset
 from ehopt.sim.openloop import replay_open_loop
 

@@ -61,7 +61,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ehopt.limit import family_ocp as ocp
-from ehopt.limit.collocation import refine
+from ehopt.limit.radau import refine
 from ehopt.limit.time_optimal import OBJECTIVES, ExactCheck, OptimalControlError
 from ehopt.model.family import Family, Smoothing
 from ehopt.model.paramset import ParamSet

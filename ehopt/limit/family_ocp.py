@@ -1,6 +1,6 @@
 """Three-phase free-time Radau collocation of a step of any family (the NLP of `family_limit`).
 
-The rotary servo's transcription (`ehopt.limit.collocation`) written against the family
+The rotary servo's transcription (`ehopt.limit.rotary.collocation`) written against the family
 interface only: the state count, scales, smooth model, load position and speed outputs,
 friction element and rest state all come from the `Family`.
 
@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from ehopt.limit.collocation import DEGREE, Layout, radau
+from ehopt.limit.radau import DEGREE, Layout, radau
 from ehopt.model.family import Family, Smoothing
 from ehopt.model.paramset import ParamSet
 

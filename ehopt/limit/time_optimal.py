@@ -26,7 +26,7 @@ on the exact plant), ``p_load' = q' = 0`` under a hold drive ``u_hold``
 target at every node and collocation point. ``monotone=True`` (default) also
 keeps ``sign(A)*omega >= 0``: the load never moves away from the target.
 
-Transcription and solver: `ehopt.limit.collocation` (Radau IIA collocation, free
+Transcription and solver: `ehopt.limit.rotary.collocation` (Radau IIA collocation, free
 interval lengths, IPOPT with exact Hessians on scaled states). Warm start: a
 bang-bang trajectory (full drive, full reverse at the switching time that
 stops at the target, `ehopt.limit.rotary.bangbang`), else the saturated PD loop. The full
@@ -51,7 +51,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import brentq
 
-from ehopt.limit import collocation as col
+from ehopt.limit.radau import Layout, refine
+from ehopt.limit.rotary import collocation as col
 from ehopt.limit.rotary.bangbang import bang_bang_step
 from ehopt.model.families.rotary_params import Params
 from ehopt.model.family import Smoothing
@@ -437,13 +438,13 @@ def time_optimal_step(
         sm = target.scaled(factor) if factor != 1.0 else target
         t0 = time.perf_counter()
         solver = col.build_solver(grid, sm, MAX_ITER, warm=v is not None)
-        new = col.Layout(grid)
+        new = Layout(grid)
         lbx, ubx, lbg, ubg = col.bounds(new, A, params, final_error_tol, t_final, monotone)
         if v is None:
             t_s, x_s, u_s, T = _guess(params, A, sm)
             v = col.from_trajectory(new, t_s, x_s, u_s, T, params.u_max)
         elif new != lay:
-            v, lam_x, lam_g = col.refine(lay, v, new), None, None
+            v, lam_x, lam_g = refine(lay, v, new), None, None
         lay = new
         kw = {"x0": np.clip(v, lbx, ubx), "p": par, "lbx": lbx, "ubx": ubx}
         kw.update(lbg=lbg, ubg=ubg)
