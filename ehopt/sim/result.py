@@ -17,6 +17,7 @@ from typing import TextIO
 import numpy as np
 
 from ehopt.io import open_output
+from ehopt.model.families import ROTARY
 from ehopt.model.family import Smoothing
 from ehopt.model.implementation import Implementation
 from ehopt.model.paramset import ParamSet as Params
@@ -34,8 +35,9 @@ __all__ = [
     "time_grid",
 ]
 
-CSV_COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u")
-CSV_UNITS = ("s", "rad", "rad", "rad/s", "Pa", "m^3/s", "V")
+# the rotary servo's record (`SimResult.csv_columns` is any family's): from its declaration
+CSV_COLUMNS = tuple(name for name, _ in ROTARY.csv_columns())
+CSV_UNITS = tuple(unit for _, unit in ROTARY.csv_columns())
 # Output samples one simulation may return: 2 million (e.g. 2000 s at 1 ms) is ~0.2 GB of
 # arrays and CSV; longer records need a coarser output step.
 MAX_OUTPUT_SAMPLES = 2_000_000
