@@ -32,9 +32,9 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 # public name -> module that defines it
 _API = {
-    "Params": "ehopt.model.params",
-    "load_preset": "ehopt.model.params",
-    "list_presets": "ehopt.model.params",
+    "Params": "ehopt.model.families.rotary_params",
+    "load_preset": "ehopt.model.presets",
+    "list_presets": "ehopt.model.presets",
     "step": "ehopt.model.references",
     "sine": "ehopt.model.references",
     "ramp": "ehopt.model.references",
@@ -45,7 +45,7 @@ _API = {
     "SimulationError": "ehopt.sim.events",
     "SampledPlant": "ehopt.sim.plant",
     "monte_carlo": "ehopt.sim.sweep",
-    "trim": "ehopt.linear.operating_points",
+    "trim": "ehopt.linear.rotary.operating_points",
     "linearize": "ehopt.linear.linearization",
     "loop_margins": "ehopt.linear.linearization",
     "time_optimal_step": "ehopt.limit.time_optimal",

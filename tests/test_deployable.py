@@ -15,9 +15,9 @@ import pytest
 
 from ehopt import load_preset
 from ehopt.linear.linearization import delayed_phase_margins, loop_margins
+from ehopt.model.family import Smoothing
 from ehopt.model.implementation import DEPLOYABLE, Implementation
 from ehopt.model.references import step
-from ehopt.model.servo import Smoothing
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.sampled import noise_realisation, simulate_sampled
@@ -66,7 +66,7 @@ def test_smooth_sampled_shooting_approaches_the_exact_sampled_loop():
     exact = simulate(PAPER, 10.0, 7.0, step(1.0), 1.0, dt=1e-3, implementation=IDEAL)
     np.testing.assert_allclose(t, exact.t, atol=1e-12)
     # the smooth model differs at stiction (it creeps at rest): a small gap only
-    assert np.max(np.abs(theta - exact.theta_load)) < 5e-3
+    assert np.max(np.abs(theta - exact.position)) < 5e-3
 
 
 # ----------------------------------------------------------------------------- the NLP

@@ -14,7 +14,7 @@ from ehopt.limit.dispatch import arrival_limit, limit_solver, rise_limit
 from ehopt.limit.family_limit import family_rise_limit, family_slew_bound
 from ehopt.limit.time_optimal import OptimalControlError, time_optimal_arrival, time_optimal_step
 from ehopt.model.families import CYLINDER, ROTARY
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 
@@ -36,7 +36,7 @@ def test_cylinder_extend_and_retract_converge_and_differ(rise):
         assert 0 < r.t10_s < r.t90_s < r.arrival_time_s
         assert r.t90_s - r.t10_s == pytest.approx(r.rise_time_s, rel=1e-12)
         assert np.max(np.abs(r.u)) <= CYL.u_max
-        assert r.t.shape == (len(r.u) + 1,) and r.theta_load.shape == r.t.shape
+        assert r.t.shape == (len(r.u) + 1,) and r.position.shape == r.t.shape
         # the node trajectory's own crossings agree with the crossing-time variables
         assert r.ocp_metrics.rise_time_s == pytest.approx(r.rise_time_s, rel=1e-6)
         assert r.ocp_metrics.overshoot_pct < 1e-6  # no overshoot at the nodes

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ehopt.limit import collocation as col
-from ehopt.model.params import load_preset
+from ehopt.limit import radau as col
+from ehopt.model.presets import load_preset
 from ehopt.sim.openloop import replay_open_loop
 
 P = load_preset("paper")
@@ -44,7 +44,7 @@ def test_replay_matches_scipy_with_breakaway_event():
     mine = run.x[run.t > t_b]
     np.testing.assert_allclose(mine[:, 0], slip.y[0], rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(mine[:, 1], slip.y[1], rtol=1e-5, atol=1e-5)
-    assert run.theta_load == pytest.approx(run.x[:, 0] / P.n)
+    assert run.position == pytest.approx(run.x[:, 0] / P.n)
 
 
 def test_replay_rejects_inconsistent_input():

@@ -16,16 +16,16 @@ import numpy as np
 import pytest
 
 import ehopt.linear.linearization as linearize_module
-import ehopt.linear.operating_points as trim_module
+import ehopt.linear.rotary.operating_points as trim_module
 import ehopt.sim.closed_loop as simulate_module
 from ehopt import cli
 from ehopt.cli import simulate as cli_simulate
 from ehopt.io import read_summary
 from ehopt.linear.analysis import hydraulics
 from ehopt.linear.linearization import linearize, loop_margins
-from ehopt.linear.operating_points import load_operating_points, parse_op, trim
+from ehopt.linear.rotary.operating_points import load_operating_points, parse_op, trim
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.report.builders import BUILDERS, ReportError, build_report
 from ehopt.report.document import format_cell, render_markdown
 from ehopt.sim.closed_loop import simulate
@@ -476,7 +476,7 @@ def test_committed_identify_records_are_the_exact_model_plus_the_stated_noise():
     res = simulate(params, s["gains"]["kp"], s["gains"]["kd"], ref, float(t[-1]))
     np.testing.assert_allclose(res.t, t, rtol=0, atol=1e-12)
     for col, sim, sigma in (
-        ("theta_load", res.theta_load, s["noise_std"]["theta_load_rad"]),
+        ("theta_load", res.position, s["noise_std"]["theta_load_rad"]),
         ("u", res.u, s["noise_std"]["u_V"]),
     ):
         noise = data[col] - sim

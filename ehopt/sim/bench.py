@@ -7,7 +7,7 @@ Measures, in one run on this machine:
   states) with `ehopt.sim.closed_loop.simulate`: the first call (which builds the
   CasADi integrators) and the median of repeated calls;
 - the same simulation with scipy ``solve_ivp`` LSODA, BDF and Radau on the same
-  equations, tolerances and stick/slip events (`ehopt.sim.scipy_reference`), the
+  equations, tolerances and stick/slip events (`ehopt.sim.rotary.scipy_reference`), the
   max difference in theta_load against ehopt, and the ratio of the fastest
   scipy method to ehopt (target in issue 2: at least 20x);
 - where ehopt's time goes (cProfile of repeated calls: CVODES calls on the
@@ -38,11 +38,11 @@ import numpy as np
 
 from ehopt.io import provenance
 from ehopt.model import references
-from ehopt.model.params import load_preset
+from ehopt.model.presets import load_preset
 from ehopt.model.uncertainty import load_uncertainty
 from ehopt.sim.batch import BatchSimulator
 from ehopt.sim.closed_loop import simulate
-from ehopt.sim.scipy_reference import METHODS, simulate_scipy
+from ehopt.sim.rotary.scipy_reference import METHODS, simulate_scipy
 from ehopt.sim.sweep import SweepSpec, run_sweep, sweep_executor
 
 __all__ = ["TARGET_RATIO", "benchmark_simulate", "benchmark_sweep"]
@@ -98,7 +98,7 @@ def bench_single(params, repeats_ehopt: int, repeats_scipy: int) -> dict:
         friction_events=len(res.events),
         step_metrics=res.step_metrics().to_dict(),
     )
-    assert np.array_equal(first.theta_load, res.theta_load)  # repeatable to the bit
+    assert np.array_equal(first.position, res.position)  # repeatable to the bit
 
     scipy = {}
     for method in METHODS:
@@ -107,10 +107,9 @@ def bench_single(params, repeats_ehopt: int, repeats_scipy: int) -> dict:
         walls, cpus, sres = _timed(call, repeats_scipy)
         entry = _summary(walls, cpus)
         entry.update(
-            max_abs_theta_load_diff_rad=float(np.max(np.abs(sres.theta_load - res.theta_load))),
+            max_abs_theta_load_diff_rad=float(np.max(np.abs(sres.position - res.position))),
             max_abs_theta_load_diff_over_rtol=float(
-                np.max(np.abs(sres.theta_load - res.theta_load))
-                / (RTOL * np.max(np.abs(res.theta_load)))
+                np.max(np.abs(sres.position - res.position)) / (RTOL * np.max(np.abs(res.position)))
             ),
             friction_events=len(sres.events),
             event_times_max_diff_s=(
@@ -197,9 +196,7 @@ def _worker_init() -> None:
 
 def _worker_sim(gains: tuple[float, float]) -> np.ndarray:
     kp, kd = gains
-    return simulate(
-        _worker_params(), kp, kd, references.step(STEP_RAD), **_case_kwargs()
-    ).theta_load
+    return simulate(_worker_params(), kp, kd, references.step(STEP_RAD), **_case_kwargs()).position
 
 
 def gain_grid(n_side: int) -> list[tuple[float, float]]:
@@ -215,7 +212,7 @@ def bench_batch(params, n_side: int) -> dict:
     ref = references.step(STEP_RAD)
     simulate(params, KP, KD, ref, **_case_kwargs())  # integrators built before timing
     w = time.perf_counter()
-    serial = [simulate(params, kp, kd, ref, **_case_kwargs()).theta_load for kp, kd in pairs]
+    serial = [simulate(params, kp, kd, ref, **_case_kwargs()).position for kp, kd in pairs]
     serial_s = time.perf_counter() - w
 
     workers = os.cpu_count() or 1

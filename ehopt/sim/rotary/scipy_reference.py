@@ -6,7 +6,7 @@ implementation of the same physics:
 
 - The right-hand side is a **numpy/Python re-implementation** of the flow-form
   equations (paper eqs. 1-5 with the valve lag on the no-load flow ``q``),
-  written from the equations, not from `ehopt.model.servo`. Chosen over evaluating
+  written from the equations, not from `ehopt.model.families.rotary_servo`. Chosen over evaluating
   the CasADi closed-loop Function because (a) a transcription error in the
   symbolic model would then show up as a disagreement instead of being
   copied into the "truth", and (b) a plain Python RHS (with an analytic
@@ -30,7 +30,7 @@ implementation of the same physics:
   times) are phase boundaries as well.
 
 States are integrated scaled by ``scale = [1, 100, 1e6, 1e-4]`` (the same
-nominal magnitudes as ``ehopt.model.servo.STATE_SCALE["flow"]``), so ``atol`` has
+nominal magnitudes as ``ehopt.model.families.rotary_servo.STATE_SCALE["flow"]``), so ``atol`` has
 the same meaning as in `ehopt.sim.closed_loop` (absolute tolerance on scaled states).
 """
 
@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 from ehopt.model.references import Reference
 
 __all__ = ["METHODS", "ReferenceRun", "ScipyIntegrationError", "ScipyEvent", "simulate_scipy"]
@@ -80,7 +80,7 @@ class ReferenceRun:
     ----------
     t : (N+1,) time [s]
     x : (N+1, 4) states ``[theta, omega, p_load, q]`` in SI units
-    theta_load : (N+1,) load angle theta/n [rad]
+    position : (N+1,) load angle theta/n [rad]
     u_command : (N+1,) controller voltage before saturation [V]
     u : (N+1,) voltage after saturation [V]
     modes : (N+1,) friction mode at each sample (-1, 0 stuck, +1)
@@ -91,7 +91,7 @@ class ReferenceRun:
 
     t: np.ndarray
     x: np.ndarray
-    theta_load: np.ndarray
+    position: np.ndarray
     u_command: np.ndarray
     u: np.ndarray
     modes: np.ndarray
@@ -395,7 +395,7 @@ def simulate_scipy(
     return ReferenceRun(
         t=t_grid,
         x=xs,
-        theta_load=xs[:, 0] / params.n,
+        position=xs[:, 0] / params.n,
         u_command=u_cmd,
         u=u,
         modes=modes,

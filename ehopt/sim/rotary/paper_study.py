@@ -21,9 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ehopt.model import references
-from ehopt.model.params import Params, load_preset
+from ehopt.model.families.rotary_params import Params
+from ehopt.model.presets import load_preset
 from ehopt.sim.closed_loop import SimResult, simulate
-from ehopt.sim.paper_claims import (
+from ehopt.sim.plots import new_figure, response_figure, styled
+from ehopt.sim.rotary.paper_claims import (
     FASTER_FACTOR,
     LOWER_FACTOR,
     OVERSHOOT_TOL_PCT,
@@ -42,7 +44,6 @@ from ehopt.sim.paper_claims import (
     judge_claims,
     stall_band_rad,
 )
-from ehopt.sim.plots import new_figure, response_figure, styled
 
 __all__ = ["STUDY", "Settings", "StudyOutput", "choose_p_gain", "choose_pd_gains", "run"]
 
@@ -108,7 +109,7 @@ def _grid_row(res: SimResult) -> dict:
 
 def _steady_at_end(res: SimResult) -> bool:
     """True if theta_load varies by at most STEADY_SPAN_PCT % of the step in the last window."""
-    tail = res.theta_load[res.t >= (1 - STEADY_WINDOW) * res.t[-1]]
+    tail = res.position[res.t >= (1 - STEADY_WINDOW) * res.t[-1]]
     step = abs(res.reference.amplitude)
     return bool(np.ptp(tail) <= STEADY_SPAN_PCT / 100 * step)
 

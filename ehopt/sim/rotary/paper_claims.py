@@ -1,7 +1,7 @@
 """The seed paper's claims (Section IV and the Conclusions) judged on the exact model.
 
 Each claim becomes a row ``{claim, paper_value, model_value, reproduced,
-note}`` computed from the runs of `ehopt.sim.paper_study`: what "no
+note}`` computed from the runs of `ehopt.sim.rotary.paper_study`: what "no
 overshoot", "zero error" and "about" mean is fixed by the thresholds below
 and stated in the summary. The friction section explains the P loop's stall:
 at rest the motor breaks away only above the valve voltage Tc*Le/(Vm*|Kx|).
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ehopt.model.params import Params
+from ehopt.model.families.rotary_params import Params
 from ehopt.sim.closed_loop import SimResult
 from ehopt.sim.metrics import tracking_metrics
 
@@ -252,7 +252,7 @@ def judge_claims(p: Params, sims, pd_sel, kp_p, kp_slow, friction) -> list[dict]
 def _iae_until(res: SimResult, t_end: float) -> float:
     """IAE [rad s] of theta_load against the reference over [0, t_end]."""
     k = int(np.searchsorted(res.t, t_end, side="right"))
-    return tracking_metrics(res.t[:k], res.ref[:k], res.theta_load[:k]).iae
+    return tracking_metrics(res.t[:k], res.ref[:k], res.position[:k]).iae
 
 
 def _saturated(res: SimResult) -> float:
