@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import stat
 from pathlib import Path
 
@@ -156,15 +157,35 @@ def _unit(item) -> str:
     return file
 
 
+# ``results/tune_pd`` named in a test module's source: the folder, not the cylinder's
+# (``tune_pd_cylinder``), the region's or the study files (``tune_pd.py``, ``tune_pd.toml``).
+TUNE_PD_NAMED = re.compile(r"(?<!\w)tune_pd(?![\w.])")
+
+
+def names_tune_pd(path: Path) -> bool:
+    """Whether the test module at ``path`` names the folder ``results/tune_pd``."""
+    return TUNE_PD_NAMED.search(path.read_text()) is not None
+
+
 def pytest_collection_modifyitems(config, items):
     """Mark tests that read ``results/``; group the tests into work units, longest first.
 
     A test that copies the committed tuning study (``make_study``) reads ``results/``. A
-    test outside SOLO gets its file as its ``xdist_group`` (see `SOLO`, `UNIT_SECONDS`).
+    ``committed`` test that uses ``make_study`` or whose module names ``results/tune_pd``
+    is marked ``tune_pd`` too: the tests the main job can affect (run again after it by
+    tests/test_fresh_clone.py). A test outside SOLO gets its file as its ``xdist_group``
+    (see `SOLO`, `UNIT_SECONDS`).
     """
+    named: dict[Path, bool] = {}
     for item in items:
-        if "make_study" in getattr(item, "fixturenames", ()):
+        copies = "make_study" in getattr(item, "fixturenames", ())
+        if copies:
             item.add_marker(pytest.mark.committed)
+        if item.get_closest_marker("committed") is not None:
+            if item.path not in named:
+                named[item.path] = names_tune_pd(item.path)
+            if copies or named[item.path]:
+                item.add_marker(pytest.mark.tune_pd)
         unit = _unit(item)
         if unit == item.path.name:
             item.add_marker(pytest.mark.xdist_group(unit))
