@@ -1,7 +1,8 @@
-"""The build lock of the on-disk caches: a second builder waits for the first."""
+"""The on-disk caches: a second builder waits for the first; compiled objects by content."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import time
@@ -40,3 +41,53 @@ def test_cache_dir_follows_the_environment(monkeypatch, tmp_path):
     monkeypatch.delenv("EHOPT_CACHE")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
     assert jit_cache_dir() == tmp_path / "x" / "ehopt" / "jit"
+
+
+MAKEFILE = """CC = gcc
+all: libx.so
+%.o: %.c x.h
+\t$(CC) -std=c99 -O2 -fPIC $(EXTRA_CFLAGS) -c -o $@ $<
+libx.so: a.o
+\t$(CC) -shared -o $@ a.o
+"""
+
+
+def _folder(path, body: str, header: str = "#define K 2\n"):
+    path.mkdir()
+    (path / "Makefile").write_text(MAKEFILE)
+    (path / "x.h").write_text(header)
+    (path / "a.c").write_text(f'#include "x.h"\nint f(void) {{ return {body}; }}\n')
+    return path
+
+
+@pytest.mark.skipif(
+    shutil.which("gcc") is None or shutil.which("make") is None, reason="no gcc/make"
+)
+def test_make_reuses_the_object_of_identical_sources_only(tmp_path, monkeypatch):
+    """An object is stored after a successful make and put in place for the same sources,
+    flags and headers (make then only links); any other source, header or flag compiles."""
+    from ehopt.export.cbuild import cached_objects, object_cache_dir, store_objects
+
+    monkeypatch.setenv("EHOPT_CACHE", str(tmp_path / "cache"))
+
+    def make(folder, *args):
+        pending = cached_objects(folder, args)
+        done = subprocess.run(["make", "-C", str(folder), *args], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        store_objects(pending)
+        return pending, done.stdout
+
+    pending, out = make(_folder(tmp_path / "one", "K"))
+    assert [p.name for p, _ in pending] == ["a.o"] and " -c " in out  # compiled, stored
+    assert [p.name for p in object_cache_dir().iterdir()] == [pending[0][1].name]
+    pending, out = make(_folder(tmp_path / "two", "K"))
+    assert pending == [] and " -c " not in out and "-shared" in out  # linked only
+    assert (tmp_path / "two" / "a.o").read_bytes() == (tmp_path / "one" / "a.o").read_bytes()
+    for folder, args in (
+        (_folder(tmp_path / "src", "K + 1"), ()),
+        (_folder(tmp_path / "hdr", "K", "#define K 3\n"), ()),
+        (_folder(tmp_path / "flag", "K"), ("EXTRA_CFLAGS=-DX",)),
+    ):
+        pending, out = make(folder, *args)
+        assert len(pending) == 1 and " -c " in out, folder.name
+    assert len(list(object_cache_dir().iterdir())) == 4  # no temporary file left

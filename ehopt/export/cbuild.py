@@ -6,18 +6,38 @@ so the C computes the same bits as the Python it mirrors), position
 independent, into a shared library. The FMU builder ships the library in the
 FMU; the tests load libraries with `load_library` (ctypes) and run them in
 closed loop against the exact plant.
+
+`cached_objects` and `store_objects` keep the objects a ``make`` compiles in the
+JIT cache folder (`ehopt.cache.jit_cache_dir`, ``c_objects``), keyed by a digest of
+what the object is compiled from, so an identical source (the NMPC's generated
+code, tens of seconds of compiler time) is compiled once per machine: ``make`` finds
+the object newer than its sources and only links.
 """
 
 from __future__ import annotations
 
 import ctypes
+import hashlib
+import os
+import shutil
 import subprocess
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from ehopt.cache import jit_cache_dir
 from ehopt.sim.batch import c_compiler
 
-__all__ = ["C99_FLAGS", "CompileError", "c_compiler", "compile_shared", "load_library"]
+__all__ = [
+    "C99_FLAGS",
+    "CompileError",
+    "c_compiler",
+    "cached_objects",
+    "compile_shared",
+    "load_library",
+    "object_cache_dir",
+    "store_objects",
+]
 
 C99_FLAGS = (
     "-std=c99",
@@ -87,3 +107,91 @@ def compile_shared(
 def load_library(path: str | Path) -> ctypes.CDLL:
     """Load a shared library with ctypes (the caller declares argument and result types)."""
     return ctypes.CDLL(str(Path(path).resolve()))
+
+
+def object_cache_dir() -> Path:
+    """The folder of cached objects: ``c_objects`` in `ehopt.cache.jit_cache_dir`."""
+    return jit_cache_dir() / "c_objects"
+
+
+def _tool_identity(name: str) -> bytes:
+    """The program ``name`` on PATH as resolved: its path, size and modification time."""
+    path = shutil.which(name)
+    if path is None:
+        return b"none"
+    real = os.path.realpath(path)
+    st = os.stat(real)
+    return f"{real}:{st.st_size}:{st.st_mtime_ns}".encode()
+
+
+def _object_key(folder: Path, source: Path, make_args: Sequence[str], compiler: str) -> str:
+    """SHA-256 of what ``make`` compiles ``source`` from: the compiler, the make arguments,
+    the Makefile, every header of ``folder`` (names and bytes) and the source itself."""
+    h = hashlib.sha256()
+    for part in (_tool_identity(compiler), "\0".join(make_args).encode()):
+        h.update(part + b"\0")
+    for path in [folder / "Makefile", *sorted(folder.glob("*.h")), source]:
+        h.update(path.name.encode() + b"\0")
+        h.update(path.read_bytes() if path.is_file() else b"absent")
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def cached_objects(
+    folder: Path, make_args: Sequence[str] = (), compiler: str = "gcc"
+) -> list[tuple[Path, Path]]:
+    """Put the cached object of each ``X.c`` of ``folder`` in place as ``X.o``, before ``make``.
+
+    Parameters
+    ----------
+    folder : a C folder with a Makefile that compiles each ``X.c`` into ``X.o`` with
+        ``compiler`` (the name ``make`` runs)
+    make_args : the arguments ``make`` gets besides the folder (``EXTRA_CFLAGS=...``)
+    compiler : the compiler's name on PATH (part of the key: its path, size, mtime)
+
+    Returns
+    -------
+    ``(object in folder, cache entry)`` of the objects not in the cache yet, for
+    `store_objects` once ``make`` succeeded. A cached object is copied in with the
+    current time, so ``make`` sees it newer than the sources just written. Without a
+    usable cache folder nothing is copied or returned (``make`` compiles everything).
+    """
+    folder = Path(folder)
+    try:
+        cache = object_cache_dir()
+        cache.mkdir(parents=True, exist_ok=True)
+        pending = []
+        for source in sorted(folder.glob("*.c")):
+            entry = cache / f"{_object_key(folder, source, make_args, compiler)}.o"
+            target = source.with_suffix(".o")
+            if entry.is_file():
+                shutil.copyfile(entry, target)
+                os.utime(target)  # now: newer than the sources
+            else:
+                pending.append((target, entry))
+        return pending
+    except OSError:
+        return []
+
+
+def store_objects(pending: Sequence[tuple[Path, Path]]) -> None:
+    """Copy the objects ``make`` compiled into the cache (see `cached_objects`).
+
+    Each is written under a temporary name in the cache folder and renamed onto its
+    entry, so a concurrent reader finds a whole object or none; a failure to store
+    is ignored (the next build compiles again).
+    """
+    for target, entry in pending:
+        if not target.is_file():
+            continue
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=".obj.", dir=entry.parent)
+            try:
+                with os.fdopen(fd, "wb") as fh:
+                    fh.write(target.read_bytes())
+                os.replace(tmp, entry)
+            finally:
+                if os.path.exists(tmp):
+                    os.unlink(tmp)
+        except OSError:
+            continue

@@ -55,6 +55,7 @@ from pathlib import Path
 
 import casadi as ca
 
+from ehopt.export.cbuild import cached_objects, store_objects
 from ehopt.export.mpc_settings import (
     config_from_study,
     default_estimator,
@@ -242,9 +243,9 @@ def build(folder: Path, *, timing: bool = False, timeout: float = 900.0) -> Path
     """Run ``make`` in ``folder``; returns ``libehopt_mpc.so``. Raises ExportError on failure."""
     if c_compiler() is None:
         raise ExportError("no C compiler: gcc and make must be on PATH to build the C folder")
-    cmd = ["make", "-s", "-C", str(folder)]
-    if timing:
-        cmd.append("EXTRA_CFLAGS=-DEHOPT_MPC_TIMING")
+    args = ["EXTRA_CFLAGS=-DEHOPT_MPC_TIMING"] if timing else []
+    cmd = ["make", "-s", "-C", str(folder), *args]
+    pending = cached_objects(Path(folder), args)  # objects of identical sources: linked only
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except (OSError, subprocess.SubprocessError) as err:
@@ -252,6 +253,7 @@ def build(folder: Path, *, timing: bool = False, timeout: float = 900.0) -> Path
     if proc.returncode != 0:
         tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
         raise ExportError(f"make in {folder} failed (exit {proc.returncode}):\n{tail}")
+    store_objects(pending)
     return folder / "libehopt_mpc.so"
 
 
