@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -91,3 +92,34 @@ def test_make_reuses_the_object_of_identical_sources_only(tmp_path, monkeypatch)
         pending, out = make(folder, *args)
         assert len(pending) == 1 and " -c " in out, folder.name
     assert len(list(object_cache_dir().iterdir())) == 4  # no temporary file left
+
+
+@pytest.mark.skipif(shutil.which("gcc") is None or shutil.which("sh") is None, reason="no gcc/sh")
+def test_the_jit_compiler_compiles_a_source_once(tmp_path, monkeypatch):
+    """CasADi's jit command (`jit_compiler`): the second compile of the same source with
+    the same arguments copies the stored object; another source or flag compiles."""
+    from ehopt.cache import jit_compiler, jit_name
+
+    monkeypatch.setenv("EHOPT_CACHE", str(tmp_path / "cache"))
+    log = tmp_path / "calls"
+    cc = tmp_path / "cc"
+    cc.write_text(f'#!/bin/sh\necho "$@" >> {log}\nexec gcc "$@"\n')
+    cc.chmod(0o755)
+    command, lead = jit_compiler(str(cc))
+    assert Path(command).parent == jit_cache_dir() / "cc" and lead[0] == str(cc)
+    monkeypatch.chdir(tmp_path)
+
+    def compile_(body: str, out: str, *flags: str) -> bytes:
+        Path("j.c").write_text(f"int f(void) {{ return {body}; }}\n")
+        cmd = [command, *lead, "-O1", *flags, "-fPIC", "-c", "j.c", "-o", str(tmp_path / out)]
+        subprocess.run(cmd, check=True)
+        return (tmp_path / out).read_bytes()
+
+    first = compile_("1", "a.o")
+    assert compile_("1", "b.o") == first and len(log.read_text().splitlines()) == 1
+    compile_("2", "c.o")
+    compile_("1", "d.o", "-DX")
+    assert len(log.read_text().splitlines()) == 3
+    assert not [p for p in (jit_cache_dir() / "cc").iterdir() if p.name.startswith(".")]
+    assert jit_name("p", "code") == jit_name("p", "code") != jit_name("p", "other")
+    assert jit_name("p", None) != jit_name("p", None)

@@ -40,7 +40,6 @@ import math
 import os
 import shutil
 import tempfile
-import uuid
 from collections import OrderedDict
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -48,6 +47,8 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
+from ehopt.cache import jit_compiler
+from ehopt.cache import jit_name as jit_name_of
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.sim.events import (
     MAX_EVENTS_PER_SAMPLE,
@@ -92,14 +93,17 @@ def _compiled_integrator(name: str, dae: dict, tout: list[float], opts: dict):
 
     CasADi's jit writes the C source and objects to ``directory``, a private
     temporary folder removed as soon as the library is loaded (Linux keeps it
-    mapped); ``jit_name`` is unique, and a source file of that name in the working
-    directory (where some CasADi versions write it) is removed as well.
+    mapped); ``jit_name`` derives from the integrator's content (so the object cached by
+    `ehopt.cache.jit_compiler` matches; unique without that cache), and a source file
+    of that name in the working directory (where CasADi writes it) is removed as well.
     """
     cc = c_compiler()
     if cc is None:
         return None
     tmp = tempfile.mkdtemp(prefix="ehopt_jit_")
-    jit_name = f"ehopt_jit_{os.getpid()}_{uuid.uuid4().hex[:12]}"
+    command, lead = jit_compiler(cc)  # objects cached by source (ehopt.cache)
+    content = repr((name, str(dae), tout, sorted(opts.items()))) if lead else None
+    jit_name = jit_name_of("ehopt_jit", content)
     jit_opts = {
         "jit": True,
         "compiler": "shell",
@@ -110,8 +114,8 @@ def _compiled_integrator(name: str, dae: dict, tout: list[float], opts: dict):
         "jit_cleanup": False,
         "jit_options": {
             "directory": tmp + os.sep,
-            "compiler": cc,
-            "flags": list(_JIT_FLAGS),
+            "compiler": command,
+            "flags": [*lead, *_JIT_FLAGS],
             "cleanup": False,
         },
     }
