@@ -72,9 +72,10 @@ SOLO = frozenset(
 # (``--no-loadscope-reorder``). Units not listed follow in collection order. The order
 # decides only which worker runs a unit, never a result.
 UNIT_SECONDS = {
-    "test_fresh_clone.py": 192,
-    "test_design_browser.py": 160,  # 140 before the cylinder page (+ ~20 s)
-    "test_identify.py::test_identify_study_quick": 110,
+    # re-measured 2026-12-20 (full run, load ~4, warm caches): the entries marked "(12-20)"
+    "test_fresh_clone.py": 140,  # (12-20) only the tune_pd tests run again after the main job
+    "test_design_browser.py": 80,  # (12-20)
+    "test_identify.py::test_identify_study_quick": 25,  # (12-20)
     "test_export_mpc_cylinder.py": 80,  # one C build (module fixture) and four closed loops
     "test_mpc.py::test_mpc_compare_study_quick": 47,
     "test_export_mpc_default.py": 45,
@@ -84,7 +85,7 @@ UNIT_SECONDS = {
     "test_export_mpc.py": 38,
     "test_robust.py::test_robustness_study_quick": 35,
     "test_mpc_measured.py": 34,
-    "test_tune.py::test_quick_study_smoke": 34,
+    "test_tune.py::test_quick_study_smoke": 60,  # (12-20)
     "test_identify.py": 32,
     "test_reproduce_paper.py": 32,
     "test_export_fmu.py": 31,
@@ -141,9 +142,9 @@ UNIT_SECONDS = {
     "test_cylinder.py::test_closed_loop_step_matches_scipy_with_events[8.0-0.3--0.05]": 4,
     # the cylinder's identification and robustness (single-file runs at a load of about 8,
     # scaled to the table's load of about 5)
-    "test_identify_cylinder.py::test_identifies_friction_leakage_and_bulk_modulus_from_an_independent_record": 50,  # noqa: E501
-    "test_robust_cylinder.py::test_robustness_study_quick_on_the_cylinder": 27,
-    "test_identify_cylinder.py::test_cli_identify_on_a_cylinder_csv": 20,
+    "test_identify_cylinder.py::test_identifies_friction_leakage_and_bulk_modulus_from_an_independent_record": 38,  # noqa: E501
+    "test_robust_cylinder.py::test_robustness_study_quick_on_the_cylinder": 68,  # (12-20)
+    "test_identify_cylinder.py::test_cli_identify_on_a_cylinder_csv": 48,  # (12-20)
     "test_identify_cylinder.py": 8,
     "test_robust_cylinder.py": 4,
 }
