@@ -41,13 +41,14 @@ import os
 import shutil
 import tempfile
 from collections import OrderedDict
+from contextlib import nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np
 
-from ehopt.cache import jit_compiler
+from ehopt.cache import build_lock, jit_cache_dir, jit_compiler
 from ehopt.cache import jit_name as jit_name_of
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.sim.events import (
@@ -119,12 +120,19 @@ def _compiled_integrator(name: str, dae: dict, tout: list[float], opts: dict):
             "cleanup": False,
         },
     }
+    # CasADi writes the source into the working directory under jit_name: processes
+    # that build the same integrator there (xdist workers) take turns, so none removes
+    # or rewrites the file while another compiles it
+    lock = build_lock(jit_cache_dir() / "cc" / jit_name) if lead else nullcontext()
     try:
-        return ca.integrator(name, "cvodes", dae, 0.0, tout, {**opts, **jit_opts})
-    except RuntimeError:
-        return None
+        with lock:
+            try:
+                return ca.integrator(name, "cvodes", dae, 0.0, tout, {**opts, **jit_opts})
+            except RuntimeError:
+                return None
+            finally:
+                Path(jit_name + ".c").unlink(missing_ok=True)
     finally:
-        Path(jit_name + ".c").unlink(missing_ok=True)
         shutil.rmtree(tmp, ignore_errors=True)
 
 
