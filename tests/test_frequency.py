@@ -12,9 +12,9 @@ import control as ct
 import numpy as np
 import pytest
 
-from ehopt.linear.analysis import gain_locus, step_comparison
 from ehopt.linear.frequency import closed_loop_sweep, first_harmonic
 from ehopt.linear.linearization import closed_loop, linearize, reference_path
+from ehopt.linear.rotary.analysis import gain_locus, step_comparison
 from ehopt.linear.rotary.operating_points import trim
 from ehopt.model.presets import load_preset
 

@@ -163,10 +163,6 @@ ROTARY_NAMES_ALLOWED = {
     # the rotary linearisation, at this path because committed reports name
     # `ehopt.linear.linearization.loop_margins`; LinearPlant and Margins are generic
     "ehopt/linear/linearization.py",
-    # the rotary hydraulic theory (`hydraulics`) beside the generic root locus (`Locus`)
-    "ehopt/linear/analysis.py",
-    # the rotary linear figures; `open_loop_bode_figure` / `root_locus_figure` are generic
-    "ehopt/linear/plots.py",
 }
 
 

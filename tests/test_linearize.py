@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from ehopt.linear.analysis import hold_reference, hydraulics, linearization_record
 from ehopt.linear.linearization import (
     SCALINGS,
     Margins,
@@ -18,6 +17,7 @@ from ehopt.linear.linearization import (
     linearize,
     loop_margins,
 )
+from ehopt.linear.rotary.analysis import hold_reference, hydraulics, linearization_record
 from ehopt.linear.rotary.operating_points import OperatingSpec, trim
 from ehopt.model.families.rotary_servo import controller_voltage, param_symbols, servo_model
 from ehopt.model.presets import load_preset

@@ -21,8 +21,8 @@ import ehopt.sim.closed_loop as simulate_module
 from ehopt import cli
 from ehopt.cli import simulate as cli_simulate
 from ehopt.io import read_summary
-from ehopt.linear.analysis import hydraulics
 from ehopt.linear.linearization import linearize, loop_margins
+from ehopt.linear.rotary.analysis import hydraulics
 from ehopt.linear.rotary.operating_points import load_operating_points, parse_op, trim
 from ehopt.model import references
 from ehopt.model.presets import load_preset

@@ -35,8 +35,9 @@ from ehopt.design import views
 from ehopt.design.inputs import DesignState, FieldError
 from ehopt.io import write_results
 from ehopt.linear.linearization import LinearPlant
+from ehopt.linear.locus import root_locus_figure
 from ehopt.linear.loop import OperatingLoop, operating_margins
-from ehopt.linear.plots import open_loop_bode_figure, root_locus_figure
+from ehopt.linear.rotary.plots import open_loop_bode_figure
 from ehopt.report.builders import build_report
 from ehopt.report.document import write_report
 from ehopt.sim.plots import new_figure, styled

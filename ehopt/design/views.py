@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import control as ct
 import numpy as np
 
-from ehopt.linear.analysis import Locus
+from ehopt.linear.locus import Locus
 from ehopt.linear.loop import OperatingLoop
 from ehopt.model.presets import family_of
 from ehopt.model.references import step
@@ -189,7 +189,8 @@ def kp_locus(loop: OperatingLoop, kd: float, kp_range: tuple[float, float]) -> L
 
 def loop_locus(loop: OperatingLoop, kd: float, gains: np.ndarray) -> Locus:
     """Root locus over Kp (Kd fixed) of the loop: ``1 + kp L0(s) = 0`` with the velocity
-    loop closed inside ``L0`` (`ehopt.linear.analysis.locus_system`, on any family's loop)."""
+    loop closed inside ``L0`` (as `ehopt.linear.rotary.analysis.locus_system`, on any
+    family's loop)."""
     gains = np.asarray(gains, dtype=float)
     if gains.ndim != 1 or gains.size == 0 or np.any(gains < 0) or not np.all(np.isfinite(gains)):
         raise ValueError(f"gains must be a non-empty 1-D array of numbers >= 0, got {gains}")

@@ -16,22 +16,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from ehopt.io import dumps
-from ehopt.linear.analysis import (
+from ehopt.linear.frequency import SineSweep, closed_loop_sweep
+from ehopt.linear.linearization import DEFAULT_SCALING, SCALINGS, Scaling, linearize, margins_of
+from ehopt.linear.locus import root_locus_figure
+from ehopt.linear.rotary.analysis import (
     gain_locus,
     hydraulics,
     linearization_record,
     step_comparison,
 )
-from ehopt.linear.frequency import SineSweep, closed_loop_sweep
-from ehopt.linear.linearization import DEFAULT_SCALING, SCALINGS, Scaling, linearize, margins_of
-from ehopt.linear.plots import (
+from ehopt.linear.rotary.operating_points import OperatingSpec, trim
+from ehopt.linear.rotary.plots import (
     closed_loop_bode_figure,
     open_loop_bode_figure,
     pole_zero_figure,
-    root_locus_figure,
     step_comparison_figure,
 )
-from ehopt.linear.rotary.operating_points import OperatingSpec, trim
 from ehopt.model.families.rotary_params import Params
 
 QUICK_SWEEP = {"amplitudes": (0.01, 1.0), "frequencies": (0.5, 3.0, 20.0), "periods": 2}

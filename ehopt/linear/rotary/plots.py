@@ -1,4 +1,4 @@
-"""Figures of the linear analysis: Bode (with the nonlinear sweep), root loci, poles, steps.
+"""Figures of the rotary servo's linear analysis: Bode (with the nonlinear sweep), poles, steps.
 
 Frequency responses and loci are computed by python-control / `ehopt`
 functions and only drawn here, on plain `Figure` objects (`ehopt.sim.plots` style).
@@ -12,7 +12,6 @@ import control as ct
 import numpy as np
 from matplotlib.figure import Figure
 
-from ehopt.linear.analysis import Locus, StepComparison
 from ehopt.linear.frequency import SineSweep
 from ehopt.linear.linearization import (
     LinearPlant,
@@ -21,6 +20,8 @@ from ehopt.linear.linearization import (
     loop_transfer,
     reference_path,
 )
+from ehopt.linear.locus import axis_view
+from ehopt.linear.rotary.analysis import StepComparison
 from ehopt.sim.plots import new_figure, styled
 
 
@@ -109,52 +110,6 @@ def closed_loop_bode_figure(
     return fig
 
 
-def _view(points: np.ndarray, far: float) -> tuple[tuple[float, float], tuple[float, float]]:
-    """Axis limits around the poles slower than ``far`` rad/s (fast ones are listed instead)."""
-    near = points[np.abs(points) < far]
-    if near.size == 0:
-        near = points
-    re_lo = min(float(np.min(near.real)), -1.0)
-    im = max(float(np.max(np.abs(near.imag))), 0.3 * abs(re_lo))
-    return (1.15 * re_lo, 0.15 * abs(re_lo)), (-1.15 * im, 1.15 * im)
-
-
-def root_locus_figure(locus: Locus, mark: float, *, far: float = 1000.0) -> Figure:
-    """Root locus over one gain; closed-loop poles at the gain ``mark`` highlighted."""
-    fig, axes = new_figure(1, 1, size=(7.0, 5.0))
-    ax = axes[0, 0]
-    other = "Kd" if locus.vary == "kp" else "Kp"
-    name = "Kp" if locus.vary == "kp" else "Kd"
-    with styled():
-        for k in range(locus.loci.shape[1]):
-            branch = locus.loci[:, k]
-            ax.plot(branch.real, branch.imag, "-", lw=1.2, color="C0")
-        ax.plot(locus.open_loop_poles.real, locus.open_loop_poles.imag, "x", ms=8, color="k",
-                label=f"poles at {name} = 0")  # fmt: skip
-        if locus.zeros.size:
-            ax.plot(locus.zeros.real, locus.zeros.imag, "o", mfc="none", ms=7, color="k",
-                    label="zeros")  # fmt: skip
-        i = int(np.argmin(np.abs(locus.gains - mark)))
-        at = locus.loci[i]
-        ax.plot(at.real, at.imag, "s", ms=6, color="C1", label=f"{name} = {locus.gains[i]:g}")
-        pts = np.concatenate([locus.loci.ravel(), locus.open_loop_poles])
-        xl, yl = _view(pts[np.isfinite(pts)], far)
-        ax.set_xlim(*xl)
-        ax.set_ylim(*yl)
-        ax.axvline(0, color="grey", lw=0.8)
-        fast = sorted({round(p.real) for p in locus.open_loop_poles if abs(p) >= far})
-        note = f"off scale: poles at {fast} rad/s" if fast else ""
-        ax.set_title(
-            f"Root locus over {name} ({name} = {locus.gains[0]:g} … {locus.gains[-1]:g}), "
-            f"{other} = {locus.fixed:g}\n{note}",
-            fontsize=10,
-        )
-        ax.set_xlabel("real part [1/s]")
-        ax.set_ylabel("imaginary part [rad/s]")
-        ax.legend(loc="upper left", fontsize=8)
-    return fig
-
-
 def pole_zero_figure(plant: LinearPlant, kp: float, kd: float, *, far: float = 1000.0) -> Figure:
     """Poles and zeros of the plant u -> theta_load and poles of the closed loop."""
     fig, axes = new_figure(1, 1, size=(7.0, 5.0))
@@ -167,7 +122,7 @@ def pole_zero_figure(plant: LinearPlant, kp: float, kd: float, *, far: float = 1
         if zz.size:
             ax.plot(zz.real, zz.imag, "o", mfc="none", ms=8, color="k", label="plant zeros")
         ax.plot(cp.real, cp.imag, "s", ms=6, color="C1", label=f"closed loop Kp={kp:g}, Kd={kd:g}")
-        xl, yl = _view(np.concatenate([pp, cp]), far)
+        xl, yl = axis_view(np.concatenate([pp, cp]), far)
         ax.set_xlim(*xl)
         ax.set_ylim(*yl)
         ax.axvline(0, color="grey", lw=0.8)

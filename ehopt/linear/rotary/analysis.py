@@ -1,7 +1,8 @@
-"""Analyses on a `LinearPlant`: hydraulic theory, root loci, poles/zeros, step checks.
+"""Analyses on the rotary servo's `LinearPlant`: hydraulic theory, root loci, step checks.
 
 Everything here works on the scaled linear model of `ehopt.linear.linearization`; the
-numbers returned are in SI / rad/s.
+numbers returned are in SI / rad/s. The root locus itself (`Locus`) is any family's
+(`ehopt.linear.locus`).
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from ehopt.linear.linearization import (
     margins_of,
     reference_path,
 )
+from ehopt.linear.locus import Locus
 from ehopt.linear.rotary.operating_points import OperatingPoint, OperatingSpec, trim
 from ehopt.model.families.rotary_params import Params
 from ehopt.model.references import ramp, step
@@ -97,26 +99,6 @@ def hydraulics(plant: LinearPlant) -> Hydraulics:
         hydraulic_pole_rad_s=float(roots[0]),
         valve_pole_rad_s=-1.0 / P.tau,
     )
-
-
-@dataclass(frozen=True)
-class Locus:
-    """Closed-loop poles as one gain varies with the other fixed.
-
-    Attributes
-    ----------
-    vary : ``"kp"`` or ``"kd"``; fixed : value of the other gain
-    gains : (n,) values of the varied gain
-    loci : (n, 4) closed-loop poles [rad/s] (python-control root_locus_map)
-    open_loop_poles, zeros : of the root-locus system L0 (1 + gain*L0 = 0)
-    """
-
-    vary: str
-    fixed: float
-    gains: np.ndarray
-    loci: np.ndarray
-    open_loop_poles: np.ndarray
-    zeros: np.ndarray
 
 
 def locus_system(plant: LinearPlant, vary: str, fixed: float) -> ct.StateSpace:
