@@ -40,7 +40,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
-from ehopt.limit.radau import DEGREE, Layout, radau
+from ehopt.limit.radau import DEGREE, Layout, ipopt_options, radau
 from ehopt.model.family import Family, Smoothing
 from ehopt.model.paramset import ParamSet
 
@@ -153,16 +153,7 @@ def build_solver(
     w_rise, w_end, w_grid = par[n_p], par[n_p + 1], par[n_p + 2]
     # [s] / t_unit: the grid term's weight is per second, as the rotary servo's
     obj = w_rise * T[1] + w_end * ca.sum1(T) + w_grid * t_unit * ca.sumsqr(H - mean_h)
-    opts = {
-        "ipopt.max_iter": max_iter,
-        "ipopt.tol": 1e-8,
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
-        "ipopt.mu_strategy": "adaptive",
-        "print_time": False,
-    }
-    if warm:
-        opts.update({"ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8})
+    opts = ipopt_options(max_iter, warm)
     return ca.nlpsol("family_time_optimal", "ipopt", {"x": v, "p": par, "f": obj, "g": g}, opts)
 
 

@@ -5,8 +5,9 @@ The transcription both minimum-time NLPs share, the rotary servo's
 decision vector ``[T(3), H(N), U(N), X(nx, N+1), Z(nx, d, N), u_hold]`` of three
 free-time phases, ``N`` intervals of free length, ``nx`` states at the nodes and at the
 ``d = 3`` Radau IIA points of each interval. `Layout` maps the vector, `radau` gives the
-points and weights, `evaluate` interpolates a solution's collocation polynomials and
-`refine` carries a solution onto a finer layout.
+points and weights, `evaluate` interpolates a solution's collocation polynomials,
+`refine` carries a solution onto a finer layout and `ipopt_options` are the solver
+settings both NLPs use.
 """
 
 from __future__ import annotations
@@ -16,9 +17,25 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-__all__ = ["DEGREE", "Layout", "evaluate", "radau", "refine"]
+__all__ = ["DEGREE", "Layout", "evaluate", "ipopt_options", "radau", "refine"]
 
 DEGREE = 3
+
+
+def ipopt_options(max_iter: int, warm: bool) -> dict:
+    """``nlpsol`` options of a minimum-time NLP: IPOPT to 1e-8, silent; ``warm``: a start
+    from a solution (a small barrier and bound push, so IPOPT stays near it)."""
+    opts = {
+        "ipopt.max_iter": max_iter,
+        "ipopt.tol": 1e-8,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.mu_strategy": "adaptive",
+        "print_time": False,
+    }
+    if warm:
+        opts.update({"ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8})
+    return opts
 
 
 def radau() -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.poly1d]]:

@@ -32,7 +32,7 @@ from functools import lru_cache
 import casadi as ca
 import numpy as np
 
-from ehopt.limit.radau import DEGREE, Layout, radau
+from ehopt.limit.radau import DEGREE, Layout, ipopt_options, radau
 from ehopt.model.families.rotary_params import Params
 from ehopt.model.families.rotary_servo import STATE_SCALE, servo_model
 from ehopt.model.family import Smoothing
@@ -89,16 +89,7 @@ def build_solver(
     g = ca.vertcat(ca.vec(res_all), ca.vec(ends - X[:, 1:]), phase_sum, steady, spread, ca.sum1(T))
     w_rise, w_end, w_grid = par[n_p], par[n_p + 1], par[n_p + 2]
     obj = w_rise * T[1] + w_end * ca.sum1(T) + w_grid * ca.sumsqr(H - mean_h)
-    opts = {
-        "ipopt.max_iter": max_iter,
-        "ipopt.tol": 1e-8,
-        "ipopt.print_level": 0,
-        "ipopt.sb": "yes",
-        "ipopt.mu_strategy": "adaptive",
-        "print_time": False,
-    }
-    if warm:
-        opts.update({"ipopt.mu_init": 1e-6, "ipopt.bound_push": 1e-8, "ipopt.bound_frac": 1e-8})
+    opts = ipopt_options(max_iter, warm)
     return ca.nlpsol("time_optimal", "ipopt", {"x": v, "p": par, "f": obj, "g": g}, opts)
 
 
