@@ -33,7 +33,7 @@ try:
 except ImportError:  # pragma: no cover - not POSIX
     fcntl = None
 
-__all__ = ["build_lock", "jit_cache_dir", "jit_compiler", "jit_name"]
+__all__ = ["build_lock", "c_compiler", "jit_cache_dir", "jit_compiler", "jit_name"]
 
 # $1: the real compiler, $2: its identity, then its arguments (... -c SRC.c -o OUT.o).
 _CC_SCRIPT = r"""#!/bin/sh
@@ -61,6 +61,15 @@ cp "$out" "$tmp" 2>/dev/null && mv -f "$tmp" "$dir/$key.o" 2>/dev/null
 rm -f "$tmp" 2>/dev/null
 exit 0
 """
+
+
+def c_compiler() -> str | None:
+    """Path of the C compiler ehopt's builds and CasADi's jit use (``$CC``, cc or gcc),
+    or None."""
+    for name in (os.environ.get("CC"), "cc", "gcc"):
+        if name and (path := shutil.which(name)):
+            return path
+    return None
 
 
 def jit_cache_dir() -> Path:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import ehopt.sim.closed_loop as sim
+from ehopt.cache import c_compiler
 from ehopt.model import references as refs
 from ehopt.model.families import ROTARY
 from ehopt.model.family import Smoothing
@@ -180,7 +181,7 @@ def test_interpolated_root():
     assert events.interpolated_root(T, kinked, i) is None
 
 
-@pytest.mark.skipif(fast_path.c_compiler() is None, reason="no C compiler")
+@pytest.mark.skipif(c_compiler() is None, reason="no C compiler")
 def test_compiled_integrator_same_bits(paper, tmp_path, monkeypatch, fresh_cache):
     """The third use of a long grid compiles it; results do not change; no files remain."""
     monkeypatch.chdir(tmp_path)

@@ -25,8 +25,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-from ehopt.cache import jit_cache_dir
-from ehopt.sim.batch import c_compiler
+from ehopt.cache import c_compiler, jit_cache_dir
 
 __all__ = [
     "C99_FLAGS",

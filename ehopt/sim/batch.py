@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import os
-import shutil
 import subprocess
 import tempfile
 import time
@@ -50,6 +49,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from ehopt.cache import c_compiler
 from ehopt.model import nonlinear as nl
 from ehopt.model.families import ROTARY
 from ehopt.model.families.rotary_step import plant_step_expr
@@ -175,14 +175,6 @@ def step_function(reference: Reference, h: float, family: Family | None = None) 
     u = _controller(family, reference, s, kp, kd, P)
     s1 = _plant_step(family, s, u, P, p, h)
     return ca.Function("servo_step", [s, w], [s1], ["s", "w"], ["s_next"])
-
-
-def c_compiler() -> str | None:
-    """Path of the C compiler used by `compile_function` (``$CC``, cc or gcc), or None."""
-    for name in (os.environ.get("CC"), "cc", "gcc"):
-        if name and (path := shutil.which(name)):
-            return path
-    return None
 
 
 def compile_function(fn: ca.Function, flags: tuple[str, ...] = ("-O2",)) -> ca.Function:

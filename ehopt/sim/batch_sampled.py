@@ -44,6 +44,7 @@ from types import SimpleNamespace
 import casadi as ca
 import numpy as np
 
+from ehopt.cache import c_compiler
 from ehopt.model.families import ROTARY
 from ehopt.model.family import Family
 from ehopt.model.implementation import Implementation
@@ -54,7 +55,6 @@ from ehopt.sim.batch import (
     _broadcast,
     _plant_step,
     _success,
-    c_compiler,
     compile_function,
     initial_states,
     param_matrix,

@@ -48,7 +48,7 @@ from typing import TYPE_CHECKING
 import casadi as ca
 import numpy as np
 
-from ehopt.cache import build_lock, jit_cache_dir, jit_compiler
+from ehopt.cache import build_lock, c_compiler, jit_cache_dir, jit_compiler
 from ehopt.cache import jit_name as jit_name_of
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.sim.events import (
@@ -65,7 +65,7 @@ from ehopt.sim.events import (
 if TYPE_CHECKING:  # the owner builds this path; no import at run time (no cycle)
     from ehopt.sim.hybrid import HybridIntegrator
 
-__all__ = ["Buffered", "LongCalls", "c_compiler"]
+__all__ = ["Buffered", "LongCalls"]
 
 _SUB = 64  # sub-samples of the first output interval of every fast call
 _SINC_WIDTH = 1.5  # phi(tau) = sinc(tau) * exp(-(tau/width)^2)
@@ -79,14 +79,6 @@ _JIT_AFTER_USES = 3
 _JIT_MIN_LENGTH = 256
 _THETA_BAND = 1e-12  # [rad] relative theta motion that latches an armed phase as moving
 _PREDICT_DT = 1e-6  # [s] Euler look-ahead for the direction a stuck drive torque heads
-
-
-def c_compiler() -> str | None:
-    """Path of a C compiler for CasADi's jit (``$CC``, cc or gcc), or None."""
-    for name in (os.environ.get("CC"), "cc", "gcc"):
-        if name and (path := shutil.which(name)):
-            return path
-    return None
 
 
 def _compiled_integrator(name: str, dae: dict, tout: list[float], opts: dict):

@@ -44,6 +44,7 @@ import casadi as ca
 import numpy as np
 from scipy.optimize import brentq
 
+from ehopt.cache import c_compiler
 from ehopt.model.family import Family
 from ehopt.model.paramset import ParamSet as Params
 from ehopt.sim.events import (
@@ -53,7 +54,7 @@ from ehopt.sim.events import (
     SimulationError,
     initial_mode,
 )
-from ehopt.sim.fast_path import Buffered, LongCalls, c_compiler
+from ehopt.sim.fast_path import Buffered, LongCalls
 
 __all__ = ["FrictionEvent", "HybridIntegrator", "HybridRun", "SimulationError"]
 
