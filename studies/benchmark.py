@@ -13,13 +13,15 @@ Topics (each merged into the JSON file under its own key, others kept):
   settings of ``results/mpc_compare_cylinder`` when it is there, else the cylinder's
   defaults; its own topic, so that it is measured without re-running do-mpc);
 - ``tune``: the tuning NLP against Nelder-Mead (`ehopt.tuning.bench`);
+- ``tune_studies``: the cylinder's whole tuning study, cold and warm, beside the main
+  job (`ehopt.tuning.bench_studies`);
 - ``families``: a 1 s exact step of each servo family, rotary and cylinder
   (`ehopt.sim.bench_families`).
 
 Usage::
 
     python studies/benchmark.py [--quick]
-        [--topic simulate|robustness|mpc|mpc_cylinder|tune|families|all]
+        [--topic simulate|robustness|mpc|mpc_cylinder|tune|tune_studies|families|all]
         [--out results/benchmark.json]
 
 Timings are wall-clock on a possibly shared machine: the load average before
@@ -35,7 +37,7 @@ from pathlib import Path
 from ehopt.io import merge_topic, read_topics
 
 DEFAULT_OUT = Path(__file__).resolve().parents[1] / "results" / "benchmark.json"
-TOPICS = ("simulate", "robustness", "mpc", "mpc_cylinder", "tune", "families")
+TOPICS = ("simulate", "robustness", "mpc", "mpc_cylinder", "tune", "tune_studies", "families")
 
 
 def _simulate(quick: bool) -> tuple[dict, str]:
@@ -122,6 +124,13 @@ def _tune(quick: bool) -> tuple[dict, str]:
     return block, f"tune: {block['verdict']}"
 
 
+def _tune_studies(quick: bool) -> tuple[dict, str]:
+    from ehopt.tuning.bench_studies import benchmark_studies
+
+    block = benchmark_studies(Path(__file__).resolve().parent, quick=quick)
+    return block, f"tune_studies: {block['verdict']}"
+
+
 def _families(quick: bool) -> tuple[dict, str]:
     from ehopt.sim.bench_families import benchmark_families
 
@@ -135,6 +144,7 @@ RUNNERS = {
     "mpc": _mpc,
     "mpc_cylinder": _mpc_cylinder,
     "tune": _tune,
+    "tune_studies": _tune_studies,
     "families": _families,
 }
 
@@ -163,13 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.topic != "all":
         topics = (args.topic,)
     else:
-        # the tune topic takes minutes: in "all" only for full runs (the quick smoke
+        # the tune topics take minutes: in "all" only for full runs (the quick smoke
         # test keeps a sentinel "tune" key)
-        topics = (
-            ("tune", "mpc", "mpc_cylinder", "robustness", "simulate", "families")
-            if not args.quick
-            else ("mpc", "mpc_cylinder", "robustness", "simulate", "families")
-        )
+        quick_topics = ("mpc", "mpc_cylinder", "robustness", "simulate", "families")
+        topics = quick_topics if args.quick else ("tune", "tune_studies", *quick_topics)
     for topic in topics:
         block, line = RUNNERS[topic](args.quick)
         path = merge_topic(args.out, topic, block)

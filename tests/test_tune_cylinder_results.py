@@ -100,17 +100,43 @@ def test_the_report_states_the_cylinders_equations():
     assert "Table 1 of the paper" not in md and "the paper leaves open" not in md
 
 
-def test_a_tradeoff_point_whose_nlp_stopped_says_so_in_the_summary_and_report(summary):
-    """A trade-off design whose NLP reached its iteration limit is its last iterate,
-    certified by Monte Carlo: its message says so and the report lists it (the
-    cylinder's 2 ms point, whose NLP wanders along a flat optimum, is one)."""
+def test_every_tradeoff_point_converged_and_the_report_notes_none(summary):
+    """In the committed run every trade-off NLP converged (the 2 ms point in 113 of its
+    150 iterations; it used to stop at the limit): no row says its NLP stopped, and the
+    report notes no row."""
     rows = summary["sample_time_tradeoff"]
-    stopped = [r for r in rows if "the NLP stopped at" in r["message"]]
-    assert [r["sample_time_s"] for r in stopped] == [0.002]
     md = (FOLDER / "report.md").read_text()
-    for r in stopped:
-        assert r["certified"] and "not a converged optimum" in r["message"]
-        assert f"Ts = {1e3 * r['sample_time_s']:g} ms: {r['message']}." in md
     for r in rows:
-        if r["certified"] and r not in stopped:  # converged: no note
-            assert f"Ts = {1e3 * r['sample_time_s']:g} ms: " not in md
+        assert r["certified"] and "the NLP stopped at" not in r["message"], r["message"]
+        assert f"Ts = {1e3 * r['sample_time_s']:g} ms: " not in md
+
+
+def test_a_design_whose_nlp_stopped_says_so_in_its_message_and_the_report(summary):
+    """A certified design whose NLP reached its iteration limit is its last iterate: its
+    message says so (`certified_message`), and the trade-off section lists such a row."""
+    from types import SimpleNamespace
+
+    from ehopt.report.document import Bullets
+    from ehopt.report.tune_deployable import tradeoff_section
+    from ehopt.tuning.deployable import UNCONVERGED, DeployableSpec, certified_message
+
+    cert = SimpleNamespace(probability_of_overshoot=0.0, upper_95=0.006, draws=500)
+    spec = DeployableSpec(implementation=None)
+    done = SimpleNamespace(success=True, status="Solve_Succeeded", iterations=65)
+    stopped = SimpleNamespace(success=False, status="Maximum_Iterations_Exceeded", iterations=150)
+    converged = certified_message("the loop", 35.2, 0.13, spec, cert, done)
+    assert converged.startswith("certified for the loop: kp = 35.2, kd = 0.13")
+    assert "stopped" not in converged
+    note = certified_message("the loop", 35.2, 0.13, spec, cert, stopped)
+    assert note == (
+        converged + "; the NLP stopped at Maximum_Iterations_Exceeded after 150 iterations: "
+        + UNCONVERGED
+    )  # fmt: skip
+    rows = [dict(r) for r in summary["sample_time_tradeoff"]]
+    rows[1]["message"] = note
+    section = tradeoff_section({**summary, "sample_time_tradeoff": rows}, {})
+    bullets = [b for b in section.blocks if isinstance(b, Bullets)]
+    ts = 1e3 * rows[1]["sample_time_s"]
+    assert [b.items for b in bullets] == [(f"Ts = {ts:g} ms: {note}.",)]
+    plain = tradeoff_section(summary, {})
+    assert not [b for b in plain.blocks if isinstance(b, Bullets)]

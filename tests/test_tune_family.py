@@ -3,7 +3,8 @@
 - the shooting integrator of each family against CVODES on the same smooth model, and
   its carried sensitivities against central differences of the map;
 - the sampled shooting integrator of the cylinder (position-difference speed) against
-  the exact sampled loop;
+  the exact sampled loop, and the gain sensitivities it carries (first and second
+  order) against central differences, on both families;
 - the cylinder's stall voltage: a drive just below it never moves the piston, one
   above it does;
 - the analog NLP on the cylinder: solved, certified on the exact plant, the modulus
@@ -25,7 +26,12 @@ from ehopt.model.presets import family_of, load_preset
 from ehopt.model.references import step
 from ehopt.sim.closed_loop import simulate
 from ehopt.sim.openloop import replay_open_loop
-from ehopt.sim.sampled_shooting import simulate_smooth_sampled
+from ehopt.sim.sampled_shooting import (
+    GAIN_PAIRS,
+    sampled_grid,
+    sampled_shooter,
+    simulate_smooth_sampled,
+)
 from ehopt.sim.shooting import (
     N_THETA,
     position_readout,
@@ -113,6 +119,53 @@ def test_cylinder_sampled_shooting_matches_the_exact_sampled_loop(source):
     ye = np.interp(t, exact.t, exact.position - CYL.x0)
     assert y[0] == 0.0
     assert np.max(np.abs(y - ye)) < 5e-4 * 0.05  # the smoothing's difference only
+
+
+@pytest.mark.parametrize(
+    "params, difference, kp, kd, amp, rel_step",
+    [(PAPER, False, 8.0, 6.0, 1.0, 1e-3), (CYL, True, 20.0, 0.1, -0.05, 1e-5)],
+    ids=["rotary_sensor", "cylinder_position_difference"],
+)
+def test_sampled_sensitivities_are_derivatives_of_the_sampled_map(
+    params, difference, kp, kd, amp, rel_step
+):
+    """dz/d(kp, kd) (sens1, sens2) and d2z/d(kp, kd)2 (sens2) carried by the sampled
+    shooter equal differences of its lower-order maps, over 0.1 s of 0.5 ms steps.
+
+    Fourth-order central differences with a step of ``rel_step`` of the gain: the
+    cylinder's valve saturates within 0.1 s and its smoothed corner needs a small step;
+    the rotary servo's smaller response needs a larger one against round-off.
+    """
+    family = family_of(params)
+    sh = sampled_shooter(1, False, family, difference)
+    h, flag = sampled_grid(1e-3, 0.1, 5e-4)
+    n, p = len(h), params.to_vector()
+    w = widths_vector(family.default_smoothing.scaled(10))
+    alpha = np.array([0.7, 1e3]) if difference else 0.7
+    k = position_readout(params)[0]
+
+    def run(order, gains):
+        fn = sh.trajectory(order, n)
+        za0 = sh.start(params, order)
+        return np.asarray(fn(za0, h[None, :], flag[None, :], amp, *gains, alpha, p, w))[:, -1]
+
+    def derivative(order, a):
+        e = np.zeros(2)
+        e[a] = rel_step * max(abs((kp, kd)[a]), 1.0)
+        f = {j: run(order, np.array([kp, kd]) + j * e) for j in (-2, -1, 1, 2)}
+        return (8 * (f[1] - f[-1]) - (f[2] - f[-2])) / (12 * e[a])
+
+    z2, z1, z0 = run(2, (kp, kd)), run(1, (kp, kd)), run(0, (kp, kd))
+    na = sh.n_states
+    assert np.array_equal(z1[:na], z0) and np.array_equal(z2[:na], z0)
+    assert np.allclose(z2[: len(z1)], z1, rtol=1e-12, atol=0.0)
+    s_rows, q_rows = sh.sensitivity_rows(k, 1), sh.sensitivity_rows(k, 2)
+    for a in range(2):
+        fd = derivative(0, a)[k]
+        assert z1[s_rows[a]] == pytest.approx(fd, rel=1e-6)
+    for j, (a, b) in enumerate(GAIN_PAIRS):
+        fd = derivative(1, b)[s_rows[a]]  # d/d gain_b of the carried d z/d gain_a
+        assert z2[q_rows[j]] == pytest.approx(fd, rel=1e-5)
 
 
 def test_speed_path_is_one_at_dc_and_lags_at_the_resonance():
@@ -210,3 +263,30 @@ def test_lowest_crossover_is_the_cylinders_low_frequency_crossing_not_its_resona
     hr, hi = (float(v) for v in speed_path(CYLINDER_DEPLOYABLE, wc))
     assert abs(complex(ra, ia) + complex(rb, ib) * complex(hr, hi)) == pytest.approx(1.0, abs=1e-3)
     assert np.isnan(lowest_crossover(params, 0.0, 0.0, CYLINDER_DEPLOYABLE))  # |L| = 0
+
+
+def test_modulus_rows_are_the_loop_per_unit_gain_times_the_gains():
+    """The NLP's modulus rows take L = kp L_kp + kd L_kd from numbers computed once
+    (`rest_loop_per_gain`): they equal the symbolic loop (`loop_response`) with its delay
+    and speed reading, and |1 + L|^2 of `rest_modulus_margins`' least distance."""
+    from ehopt.linear.loop import rest_loop_per_gain, rest_modulus_margins
+    from ehopt.tuning.nlp import loop_response
+
+    w = np.array([3.0, 70.0, 870.0, 5e3])
+    imp = Implementation(
+        controller="sampled", sample_time_s=1e-3, delay_samples=1,
+        speed_source="position_difference", speed_filter_s=1e-3,
+    )  # fmt: skip
+    tau, path = 1.5e-3, speed_path(imp, w)
+    l_kp, l_kd = rest_loop_per_gain(CYL, w, tau, path)
+    h = np.asarray(path[0]) + 1j * np.asarray(path[1])
+    for i, wk in enumerate(w):
+        fn = loop_response(CYL)
+        la = complex(*(float(v) for v in fn(wk, 1.0, 0.0)))
+        lb = complex(*(float(v) for v in fn(wk, 0.0, 1.0)))
+        delay = np.exp(-1j * wk * tau)
+        assert l_kp[i] == pytest.approx(la * delay, rel=1e-9)
+        assert l_kd[i] == pytest.approx(lb * h[i] * delay, rel=1e-9)
+    kp, kd = 30.0, 0.1
+    least = rest_modulus_margins(CYL, kp, kd, w, tau, path)[0]
+    assert least == pytest.approx(np.min(np.abs(1 + kp * l_kp + kd * l_kd)), rel=1e-12)

@@ -124,9 +124,27 @@ def rest_modulus_margins(
 ) -> np.ndarray:
     """Least ``|1 + L(jw)|`` over the grid ``w`` [rad/s] of many gains at once, (m,).
 
-    ``L = (kp La + kd H Lb) e^{-jw delay}`` on the loop at rest (`rest_loop`), with ``H``
-    the speed reading's response ``speed_path = (Re, Im)`` on ``w`` (a filter, a
-    position difference; None: the speed itself): the rows the tuning NLPs impose.
+    ``L = kp L_kp + kd L_kd`` of `rest_loop_per_gain`: the rows the tuning NLPs impose.
+    """
+    l_kp, l_kd = rest_loop_per_gain(params, w, delay_s, speed_path)
+    kp, kd = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kd, float))
+    L = kp[:, None] * l_kp[None, :] + kd[:, None] * l_kd[None, :]
+    return np.min(np.abs(1 + L), axis=1)
+
+
+def rest_loop_per_gain(
+    params: ParamSet,
+    w: np.ndarray,
+    delay_s: float = 0.0,
+    speed_path: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The loop at rest (`rest_loop`) per unit gain on the grid ``w`` [rad/s]: complex
+    ``(L_kp, L_kd)``, each (len(w),), with ``L(jw) = kp L_kp + kd L_kd`` (the law is
+    linear in the gains).
+
+    ``L = (kp La + kd H Lb) e^{-jw delay}``, with ``H`` the speed reading's response
+    ``speed_path = (Re, Im)`` on ``w`` (a filter, a position difference; None: the
+    speed itself).
     """
     loop = rest_loop(params)
     w = np.asarray(w, dtype=float)
@@ -135,9 +153,8 @@ def rest_modulus_margins(
     la, lb = g @ loop.ka, g @ loop.kb
     if speed_path is not None:
         lb = lb * (np.asarray(speed_path[0]) + 1j * np.asarray(speed_path[1]))
-    kp, kd = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(kd, float))
-    L = (kp[:, None] * la[None, :] + kd[:, None] * lb[None, :]) * np.exp(-1j * w * delay_s)
-    return np.min(np.abs(1 + L), axis=1)
+    delay = np.exp(-1j * w * delay_s)
+    return la * delay, lb * delay
 
 
 @dataclass(frozen=True)

@@ -19,11 +19,15 @@ sample interval has ``flag = 0`` but the first, so a grid may split an
 interval into steps of any lengths (the NLP puts its free crossing times
 t10 and t90 on grid nodes inside their intervals).
 
-Derivatives: exactly as `ehopt.sim.shooting`, first- and second-order forward
-sensitivities of the discrete map with respect to ``theta = (kp, kd, t3,
-t4)`` by Taylor-mode differentiation of one step, the step length affine in
-theta (``h + dh.d``). The functions are compiled to C once per delay ``d``
-(cached on disk by a hash of their source).
+Derivatives: as `ehopt.sim.shooting`, first- and second-order forward
+sensitivities of the discrete map by Taylor-mode differentiation of one step,
+but with respect to the gains ``(kp, kd)`` only (`GAIN_DIRECTIONS`, the pairs
+`GAIN_PAIRS`): the grid is fixed in time (the samples), so unlike the analog
+NLP's moving mesh no step length depends on the crossing times, and their
+sensitivities would be zeros carried at full cost (the second-order step is
+about half the size, which also lets it compile with optimisation). The
+functions are compiled to C once per delay ``d`` (cached on disk by a hash of
+their source).
 """
 
 from __future__ import annotations
@@ -43,9 +47,6 @@ from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 from ehopt.sim.shooting import (
     _RODAS3,
-    N_SYM,
-    N_THETA,
-    PAIRS,
     _compile,
     _solve_no_pivot,
     _SymbolicWidths,
@@ -54,12 +55,19 @@ from ehopt.sim.shooting import (
 )
 
 __all__ = [
+    "GAIN_DIRECTIONS",
+    "GAIN_PAIRS",
     "SampledShooter",
     "sampled_grid",
     "sampled_shooter",
     "simulate_smooth_sampled",
     "state_size",
 ]
+
+
+# the sensitivity directions: (kp, kd); the second-order pairs (a <= b) in carried order
+GAIN_DIRECTIONS = 2
+GAIN_PAIRS = tuple((a, b) for a in range(GAIN_DIRECTIONS) for b in range(a, GAIN_DIRECTIONS))
 
 
 def state_size(delay_samples: int, family: Family = ROTARY, difference: bool = False) -> int:
@@ -170,29 +178,28 @@ def _build_functions(family: Family, d: int, difference: bool) -> dict[str, ca.F
         ["za_next"],
     )
     funcs = {"step": step}
-    dd = ca.SX.sym("d", N_THETA)
-    S = ca.SX.sym("S", na, N_THETA)
-    Q = ca.SX.sym("Q", na, N_SYM)
-    dh = ca.SX.sym("dh", N_THETA)
+    dd = ca.SX.sym("d", GAIN_DIRECTIONS)
+    S = ca.SX.sym("S", na, GAIN_DIRECTIONS)
+    Q = ca.SX.sym("Q", na, len(GAIN_PAIRS))
     for order in (1, 2):
         z_d = za + ca.mtimes(S, dd)
         if order == 2:
-            for k, (a, b) in enumerate(PAIRS):
+            for k, (a, b) in enumerate(GAIN_PAIRS):
                 z_d = z_d + (0.5 if a == b else 1.0) * Q[:, k] * dd[a] * dd[b]
-        nxt = step(z_d, h + ca.dot(dh, dd), flag, amp, kp + dd[0], kd + dd[1], alpha, p, w)
+        nxt = step(z_d, h, flag, amp, kp + dd[0], kd + dd[1], alpha, p, w)
         outs = [nxt, ca.jacobian(nxt, dd)]
         if order == 2:
             hess = [ca.hessian(nxt[i], dd)[0] for i in range(na)]
-            outs.append(ca.horzcat(*[ca.vertcat(*[H[a, b] for H in hess]) for a, b in PAIRS]))
+            outs.append(ca.horzcat(*[ca.vertcat(*[H[a, b] for H in hess]) for a, b in GAIN_PAIRS]))
         carried = [za, S] + ([Q] if order == 2 else [])
-        taylor = ca.Function("taylor", [dd, *carried, dh, *ins], outs)
-        at_zero = taylor(ca.DM.zeros(N_THETA), *carried, dh, *ins)
+        taylor = ca.Function("taylor", [dd, *carried, *ins], outs)
+        at_zero = taylor(ca.DM.zeros(GAIN_DIRECTIONS), *carried, *ins)
         flat = ca.vertcat(*[ca.vec(v) for v in carried])
         funcs[f"sens{order}"] = ca.Function(
             f"{pre}_sens{order}_d{d}",
-            [flat, h, dh, flag, amp, kp, kd, alpha, p, w],
+            [flat, *ins],
             [ca.vertcat(*[ca.vec(v) for v in at_zero])],
-            ["za", "h", "dh", "flag", "amp", "kp", "kd", "alpha", "p", "w"],
+            ["za", *names],
             ["za_next"],
         )
     return funcs
@@ -208,8 +215,9 @@ class SampledShooter:
     family : the servo family; difference : the speed is the difference of the sampled
         position (``alpha`` is then ``[a, 1/Ts]``), not a speed sensor's reading
     functions : ``step`` ``(za, h, flag, amp, kp, kd, alpha, p, w) -> za_next``;
-        ``sens1`` / ``sens2`` ``(za, h, dh, flag, amp, kp, kd, alpha, p, w) -> za_next``
-        with ``za = [z; vec(S); (vec(Q))]``, ``S = dza/dtheta`` (na x 4), ``Q`` (na x 10)
+        ``sens1`` / ``sens2`` the same with ``za = [z; vec(S); (vec(Q))]``,
+        ``S = dza/d(kp, kd)`` (na x 2), ``Q`` (na x 3) the second derivatives over
+        `GAIN_PAIRS`
     build_info : build and compile times
     """
 
@@ -233,16 +241,18 @@ class SampledShooter:
     def state_size(self, order: int) -> int:
         """Length of the carried state for sensitivity order 0, 1 or 2."""
         na = self.n_states
-        return {0: na, 1: na * (1 + N_THETA), 2: na * (1 + N_THETA + N_SYM)}[order]
+        n_s, n_q = GAIN_DIRECTIONS, len(GAIN_PAIRS)
+        return {0: na, 1: na * (1 + n_s), 2: na * (1 + n_s + n_q)}[order]
 
     def rows(self, order: int, a: int, state: int = 0) -> int:
-        """Row of ``d z[state] / d theta_a`` (order 1) or of the pair ``a`` (order 2) in za."""
+        """Row of ``d z[state] / d gain_a`` (order 1) or of the pair ``a`` of `GAIN_PAIRS`
+        (order 2) in za."""
         na = self.n_states
-        return na + na * a + state if order == 1 else na + na * N_THETA + na * a + state
+        return na + na * a + state if order == 1 else na + na * GAIN_DIRECTIONS + na * a + state
 
     def sensitivity_rows(self, state: int, order: int) -> list[int]:
-        """Rows of ``d z[state]/d theta_a`` (order 1, per a) or over `PAIRS` (order 2)."""
-        count = N_THETA if order == 1 else len(PAIRS)
+        """Rows of ``d z[state]/d gain_a`` (order 1, per a) or over `GAIN_PAIRS` (order 2)."""
+        count = GAIN_DIRECTIONS if order == 1 else len(GAIN_PAIRS)
         return [self.rows(order, a, state) for a in range(count)]
 
     def start(self, params: ParamSet, order: int = 0) -> np.ndarray:
@@ -260,7 +270,7 @@ class SampledShooter:
     def trajectory(self, order: int, n_steps: int) -> ca.Function:
         """``mapaccum`` of the order-``order`` step over ``n_steps`` steps (cached).
 
-        Inputs ``(za0, h (1 x n), [dh (4 x n),] flag (1 x n), amp, kp, kd, alpha, p, w)``.
+        Inputs ``(za0, h (1 x n), flag (1 x n), amp, kp, kd, alpha, p, w)``.
         """
         key = (order, n_steps)
         if key not in self._maps:

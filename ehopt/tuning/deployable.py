@@ -368,6 +368,23 @@ def _nominal_rows(base, kp, kd, imp: Implementation) -> tuple[list[dict], list]:
     return rows, runs
 
 
+def certified_message(shown: str, kp: float, kd: float, spec: DeployableSpec, cert, nlp) -> str:
+    """The message of a certified design: the loop ``shown``, the gains, the certificate
+    (`MonteCarloCertificate`), and, when its NLP (`NlpResult`) stopped short of
+    convergence (a usable last iterate), that the gains are no converged optimum."""
+    message = (
+        f"certified for {shown}: kp = {kp:.6g}, kd = {kd:.6g}; P(overshoot > "
+        f"{spec.threshold_pct:g} %) = {100 * cert.probability_of_overshoot:.2f} % "
+        f"(95 % bound {100 * cert.upper_95:.2f} % <= {100 * spec.max_probability:g} %) over "
+        f"{cert.draws} draws"
+    )
+    if not nlp.success:
+        message += (
+            f"; the NLP stopped at {nlp.status} after {nlp.iterations} iterations: {UNCONVERGED}"
+        )
+    return message
+
+
 def design_deployable(
     base_scenarios,
     spec: DeployableSpec,
@@ -533,17 +550,7 @@ def design_deployable(
         certified = False
         message = "Monte Carlo passed, but " + "; ".join(unmet)
     if certified:
-        message = (
-            f"certified for {shown}: kp = {kp:.6g}, kd = {kd:.6g}; P(overshoot > "
-            f"{spec.threshold_pct:g} %) = {100 * cert.probability_of_overshoot:.2f} % "
-            f"(95 % bound {100 * cert.upper_95:.2f} % <= {100 * spec.max_probability:g} %) over "
-            f"{cert.draws} draws"
-        )
-        if not nlp.success:  # a usable last iterate (see the loop): say it is no optimum
-            message += (
-                f"; the NLP stopped at {nlp.status} after {nlp.iterations} iterations: "
-                f"{UNCONVERGED}"
-            )
+        message = certified_message(shown, kp, kd, spec, cert, nlp)
     elif not message:
         bound = "no certification ran"
         if cert is not None:

@@ -379,6 +379,7 @@ def solve_gains(
     p_only: bool = False,
     final_error: bool = True,
     warm_start: NlpResult | None = None,
+    continues: bool = True,
     raise_on_failure: bool = True,
     progress: Progress | None = None,
 ) -> NlpResult:
@@ -394,6 +395,8 @@ def solve_gains(
         its final error
     warm_start : a previous result on the same scenarios: start from its primal-dual
         point and grid (e.g. to re-solve with a tightened overshoot margin)
+    continues : the result continues ``warm_start`` (a re-solve: its stages, iterations
+        and times are included); False: a problem of its own that only starts there
     raise_on_failure : raise `TuneError` (carrying the result with IPOPT's status
         and last iterate) when a stage fails; else return it with ``success=False``
     progress : a line per continuation stage and every 10 IPOPT iterations (default: none)
@@ -439,10 +442,10 @@ def solve_gains(
         w = warm_start.warm
         x, lam_g, lam_x, meshes = w["x"], w["lam_g"], w["lam_x"], w["meshes"]
         times = list(zip(warm_start.t10_s, warm_start.rise_time_s, strict=True))
-        # this result continues that one: its stages, iterations and times are included
-        stages = [{**st, "continued": True} for st in warm_start.stages]
-        iters, solve_time = warm_start.iterations, warm_start.solve_time_s
-        wall -= warm_start.wall_time_s
+        if continues:  # its stages, iterations and times are included
+            stages = [{**st, "continued": True} for st in warm_start.stages]
+            iters, solve_time = warm_start.iterations, warm_start.solve_time_s
+            wall -= warm_start.wall_time_s
     for stage, factor in enumerate(options.width_factors):
         t_stage = time.perf_counter()
         new = [

@@ -23,7 +23,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from ehopt.linear.loop import rest_loop
+from ehopt.linear.loop import rest_loop, rest_loop_per_gain
 from ehopt.model.paramset import ParamSet
 from ehopt.sim.shooting import N_THETA, PAIRS, position_readout, rest_start
 
@@ -240,22 +240,16 @@ class TuningProblem:
         if s_min is None or not self.mm_sets:
             return ca.MX(0, 1), [], []
         kp, kd = GAIN_SCALE * self.v[0], GAIN_SCALE * self.v[1]
-        w = ca.DM(MODULUS_GRID).T
         rows = []
         for params in self.mm_sets:
-            fn = loop_response(params).map(MODULUS_GRID.size)
-            if speed_path is None:
-                re, im = fn(w, kp, kd)
-            else:
-                ra, ia = fn(w, kp, 0.0)
-                rb, ib = fn(w, 0.0, kd)
-                hr, hi = (ca.DM(np.asarray(v, float)).T for v in speed_path)
-                re, im = ra + rb * hr - ib * hi, ia + rb * hi + ib * hr
-            if delay_s:
-                c, s = np.cos(MODULUS_GRID * delay_s), np.sin(MODULUS_GRID * delay_s)
-                c, s = ca.DM(c).T, ca.DM(s).T
-                re, im = re * c + im * s, im * c - re * s
-            rows.append(((1 + re) ** 2 + im**2).T)
+            # L is linear in the gains: its parts per unit gain are numbers, computed once
+            # (differentiating the frequency responses' solves instead cost most of an
+            # iteration on the grid's 1201 frequencies)
+            l_kp, l_kd = rest_loop_per_gain(params, MODULUS_GRID, delay_s, speed_path)
+            a_re, a_im, b_re, b_im = (
+                ca.DM(v) for v in (l_kp.real, l_kp.imag, l_kd.real, l_kd.imag)
+            )
+            rows.append((1 + kp * a_re + kd * b_re) ** 2 + (kp * a_im + kd * b_im) ** 2)
         n = MODULUS_GRID.size * len(self.mm_sets)
         return ca.vertcat(*rows), [s_min**2] * n, [np.inf] * n
 

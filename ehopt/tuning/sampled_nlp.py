@@ -44,11 +44,13 @@ from ehopt.model.presets import family_of
 from ehopt.progress import Progress
 from ehopt.sim.metrics import step_metrics
 from ehopt.sim.sampled_shooting import (
+    GAIN_DIRECTIONS,
+    GAIN_PAIRS,
     SampledShooter,
     sampled_shooter,
     simulate_smooth_sampled,
 )
-from ehopt.sim.shooting import PAIRS, widths_vector
+from ehopt.sim.shooting import N_THETA, PAIRS, widths_vector
 from ehopt.tuning.gains import (
     KP_MIN,
     SUCCESS,
@@ -126,8 +128,10 @@ class SampledTuningProblem(TuningProblem):
             scenarios, options, sh, meshes, widths, p_only, final_error, kp_min, pm_params
         )
         k = self.readouts[0][0]
-        self.s_rows = [sh.rows(1, a, k) for a in range(4)]
-        self.q_rows = [sh.rows(2, j, k) for j in range(len(PAIRS))]
+        # the shooter carries the gains' sensitivities only (the grid is fixed in time):
+        # theta's crossing-time directions have none, the rows below fill them with zeros
+        self.s_rows = sh.sensitivity_rows(k, 1)
+        self.q_rows = sh.sensitivity_rows(k, 2)
 
     # --- variables and rows -------------------------------------------------------------
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -197,8 +201,7 @@ class SampledTuningProblem(TuningProblem):
         p, w = ca.DM(sc.params.to_vector()), ca.DM(self.widths)
         za0 = ca.DM(self.sh.start(sc.params, order))
         fn = self.sh.trajectory(order, len(h))
-        dh = [] if order == 0 else [ca.DM.zeros(4, len(h))]
-        return fn(za0, ca.DM(h).T, *dh, ca.DM(flag).T, sc.amplitude, kp, kd, self.alpha, p, w)
+        return fn(za0, ca.DM(h).T, ca.DM(flag).T, sc.amplitude, kp, kd, self.alpha, p, w)
 
     def _y_rows(self, s: int):
         o = self.options
@@ -257,8 +260,7 @@ class SampledTuningProblem(TuningProblem):
             y0, y1 = c * Z0[k, :], c * Z1[k, :]
             if shift:
                 y0, y1 = y0 - shift, y1 - shift
-            S = c * Z1[self.s_rows, :]
-            Q = c * Z2[self.q_rows, :]
+            S, Q = _theta_sensitivities(c * Z1[self.s_rows, :], c * Z2[self.q_rows, :])
             g0.append(y0[0, idx].T)
             g1.append(y1[0, idx].T)
             jac.append(ca.mtimes(S[:, idx].T, Ps))
@@ -315,6 +317,18 @@ class SampledTuningProblem(TuningProblem):
             m = step_metrics(t, y, 1.0)
             out.append((m.t10_s, m.t90_s) if m.rose else None)
         return out
+
+
+def _theta_sensitivities(s_gains: ca.MX, q_gains: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """The gains' sensitivities (2 x n and 3 x n over `GAIN_PAIRS`) laid out over theta's
+    four directions (4 x n) and `PAIRS` (10 x n), zero for the crossing times."""
+    n = s_gains.shape[1]
+    S = ca.vertcat(s_gains, ca.MX.zeros(N_THETA - GAIN_DIRECTIONS, n))
+    rows = [
+        q_gains[GAIN_PAIRS.index((a, b)), :] if b < GAIN_DIRECTIONS else ca.MX.zeros(1, n)
+        for a, b in PAIRS
+    ]
+    return S, ca.vertcat(*rows)
 
 
 def _sym(q: ca.MX) -> ca.MX:

@@ -281,10 +281,17 @@ def run(study: Study, *, quick: bool = False, progress: Progress | None = None) 
     if study.p_only:
         t0 = time.perf_counter()
         p_opts = replace(opts, max_iter=P_MAX_ITER[quick])
-        progress.say("P-only baseline NLP")
+        # a PD optimum with Kd at its lower bound 0 is a point of the P-only problem (the
+        # same NLP with Kd held there) that meets its optimality conditions: the P-only
+        # NLP starts from it (primal-dual, its last smoothing stage), not from scratch
+        start = pd if pd.success and pd.kd == 0.0 else None
+        if start is not None:
+            p_opts = replace(p_opts, width_factors=p_opts.width_factors[-1:])
+        progress.say("P-only baseline NLP" + (" from the PD design (Kd = 0)" if start else ""))
         p_nlp = solve_gains(
-            scenarios, p_opts, p_only=True, raise_on_failure=False, progress=progress
-        )
+            scenarios, p_opts, p_only=True, warm_start=start, continues=False,
+            raise_on_failure=False, progress=progress,
+        )  # fmt: skip
         p_cert = _certify(scenarios, p_nlp, opts)
         timing["nlp_p_s"] = time.perf_counter() - t0
 
