@@ -58,3 +58,44 @@ def test_benchmark_refuses_corrupt_output(tmp_path):
     assert proc.returncode != 0
     assert "not valid JSON" in proc.stderr
     assert out.read_text() == "{not json"  # untouched
+
+
+def test_time_command_times_a_run_and_names_a_failing_one():
+    from ehopt.tuning.bench_studies import spread, time_command
+
+    t = time_command([sys.executable, "-c", "sum(range(10**6))"])
+    assert t["wall_s"] > 0 and t["cpu_s"] > 0
+    with pytest.raises(RuntimeError, match=r"failed with exit code 3:\nboom"):
+        time_command([sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"])
+    assert spread([3.0, 1.0, 2.0]) == {"median": 2.0, "min": 1.0, "max": 3.0,
+                                       "values": [3.0, 1.0, 2.0]}  # fmt: skip
+
+
+def test_benchmark_studies_refuses_a_folder_without_the_studies(tmp_path):
+    from ehopt.tuning.bench_studies import benchmark_studies
+
+    with pytest.raises(FileNotFoundError, match="no tune_pd.py there"):
+        benchmark_studies(tmp_path)
+    with pytest.raises(ValueError, match="repeats = 0"):
+        benchmark_studies(tmp_path, repeats=0)
+
+
+@pytest.mark.committed
+def test_committed_tune_studies_block_states_its_goal_from_its_timings():
+    """results/benchmark.json's ``tune_studies`` (the cylinder's study cold and warm beside
+    the main job): a full run, its spread and ratios consistent, the goal judged from
+    the measured times."""
+    data = json.loads((SCRIPT.parents[1] / "results" / "benchmark.json").read_text())
+    block = data["tune_studies"]
+    assert not block["quick"]
+    warm, main = block["cylinder_warm_wall_s"], block["main_job_wall_s"]
+    assert len(warm["values"]) == len(main["values"]) >= 3
+    for s in (warm, main, block["ratio_cylinder_to_main_job"]):
+        assert s["min"] <= s["median"] <= s["max"]
+    ratios = [c / r for c, r in zip(warm["values"], main["values"], strict=True)]
+    assert block["ratio_cylinder_to_main_job"]["values"] == pytest.approx(ratios, rel=1e-12)
+    goal = block["goal"]["cylinder_study_s_below"]
+    assert goal == 120.0
+    met = block["cylinder_cold"]["wall_s"] < goal and warm["max"] < goal
+    assert block["goal_met"] == met
+    assert ("goal 120 s met" if met else "goal 120 s NOT met") in block["verdict"]

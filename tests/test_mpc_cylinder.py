@@ -3,8 +3,9 @@
 The full-state NMPC of the study file in closed loop on the exact plant (no overshoot,
 rise near the time-optimal limit), the estimator from the cylinder's sensors (piston
 position and both chamber pressures: the unmeasured speed and spool are recovered),
-the sensors' converters and the pressure-transducer fields of `Implementation`, the
-quick mode of the study, and the committed ``results/mpc_compare_cylinder`` against
+the sensors' converters and the pressure-transducer fields of `Implementation`,
+``ehopt mpc --preset cylinder`` (the family's columns, start and defaults), the quick
+mode of the study, and the committed ``results/mpc_compare_cylinder`` against
 the code (a case re-simulated, the goals recomputed from its tables).
 """
 
@@ -189,6 +190,49 @@ def test_rig_sensor_quantises_the_pressures_and_needs_transducers():
     with pytest.raises(ValueError, match="pressure transducers"):
         rig_sensor(imp.with_(pressure_bits=0, pressure_range_pa=0.0, pressure_noise_rms_pa=0.0),
                    CYL, 3)  # fmt: skip
+
+
+def test_cli_mpc_runs_the_cylinder_with_its_columns_start_and_defaults(tmp_path, capsys):
+    """``ehopt mpc --preset cylinder``: the family's CSV columns (positions absolute), the
+    plant at rest at x0, the reference x0 + amplitude, the family's NMPC defaults (Ts
+    1 ms, its weights and fallback); the CSV equals the same loop built by hand."""
+    from ehopt.cli import main
+    from ehopt.mpc.config import OCPConfig, Weights
+    from ehopt.mpc.controller import MPCConfig
+
+    out = tmp_path / "cyl.csv"
+    # a deadline of 10 s: no wall-clock fallback, so that both loops are the same numbers
+    args = ["mpc", "--preset", "cylinder", "--amplitude", "0.05", "--t-final", "0.05"]
+    assert main([*args, "--no-jit", "--deadline", "10", "--json", "--out", str(out)]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["dt_s"] == 1e-3 and data["horizon"] == 20 and data["samples"] == 50
+    assert data["failures"] == data["fallbacks"] == 0 and data["plant_params"]["x0"] == CYL.x0
+    rows = out.read_text().splitlines()
+    assert rows[0].split(",") == ["t", "ref", "x", "v", "p_A", "p_B", "s", "u", "solve_ms"]
+    first = [float(v) for v in rows[1].split(",")]
+    assert first[1] == pytest.approx(CYL.x0 + 0.05) and first[2] == CYL.x0 and first[3] == 0.0
+    d = CYLINDER.mpc.code.defaults
+    ocp = OCPConfig(dt=1e-3, horizon=20, smoothing=CYLINDER.default_smoothing,
+                    weights=Weights(**dict(d.weights)), **dict(d.ocp))  # fmt: skip
+    cfg = MPCConfig(ocp=ocp, jit=False, fallback_kp=d.fallback_kp, fallback_kd=d.fallback_kd,
+                    qp_solver=d.qp_solver, qp_violation_tol=d.qp_violation_tol,
+                    deadline_s=10.0)  # fmt: skip
+    res = run_closed_loop(NMPC(CYL, step(0.05), cfg), SampledPlant(CYL, 1e-3), step(0.05), 0.05)
+    csv = np.genfromtxt(out, delimiter=",", skip_header=1)  # 10 significant digits
+    assert np.allclose(csv[:, 2], res.position, rtol=1e-9, atol=0.0)
+    assert np.allclose(csv[:-1, 7], res.u, rtol=1e-9, atol=1e-12)
+    assert res.metrics["step"]["overshoot_pct"] == pytest.approx(
+        data["metrics"]["overshoot_pct"], abs=1e-9
+    )
+
+
+def test_cli_mpc_refuses_a_bad_cylinder_parameter_before_any_solver(tmp_path, capsys):
+    from ehopt.cli import main
+
+    out = tmp_path / "cyl.csv"
+    args = ["mpc", "--preset", "cylinder", "--t-final", "0.05", "--out", str(out)]
+    assert main([*args, "--set", "A_B=1"]) == 2
+    assert "A_B" in capsys.readouterr().err and not out.exists()
 
 
 def test_cylinder_study_quick(tmp_path):

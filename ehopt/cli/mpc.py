@@ -12,8 +12,6 @@ import math
 from pathlib import Path
 from typing import TextIO
 
-import numpy as np
-
 from ehopt.cli.common import (
     UsageError,
     add_param_options,
@@ -33,25 +31,47 @@ NAME = "mpc"
 
 HELP = "nonlinear MPC (real-time iteration or converged) on the exact servo: CSV, metrics, timing"
 DESCRIPTION = (
-    "Run the NMPC of ehopt.mpc.controller in closed loop on the exact plant (stick/slip "
-    "friction, hard saturation, deadband), sampled with a zero-order hold every --dt "
-    "seconds. Prediction "
-    "model: the smoothed servo model with the preset's parameters (with --model-nominal: "
-    "without the --set changes, which then act on the plant only). Full state measured. "
-    "Prints step metrics (step reference) or tracking metrics, and the solve time per sample "
+    "Run the NMPC of ehopt.mpc.controller in closed loop on the exact plant of the preset's "
+    "servo family (stick/slip friction, hard saturation, deadband), sampled with a "
+    "zero-order hold every --dt seconds. Prediction model: the family's smoothed model "
+    "with the preset's parameters (with --model-nominal: without the --set changes, which "
+    "then act on the plant only), the family's default NMPC weights and settings "
+    "(Family.mpc). Full state measured. The plant starts at rest at the reference's "
+    "initial value (relative to the family's reference origin, the cylinder's x0). Prints "
+    "step metrics (step reference) or tracking metrics, and the solve time per sample "
     "with the deadline misses, failures and fallbacks."
 )
-EPILOG = (
-    "CSV columns: t [s], ref [rad], theta_load [rad], omega [rad/s], p_load [Pa], q [m^3/s], "
-    "u [V] (command held over the next sample; empty in the last row), solve_ms [ms]. "
-    "Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing is written)."
-)
-COLUMNS = ("t", "ref", "theta_load", "omega", "p_load", "q", "u", "solve_ms")
+
+
+def columns(family) -> tuple[str, ...]:
+    """The CSV's columns for ``family``: its simulation record's, then ``solve_ms``."""
+    return (*(name for name, _ in family.csv_columns()), "solve_ms")
+
+
+def _epilog() -> str:
+    from ehopt.model.presets import FAMILIES
+
+    shown = "; ".join(
+        f"{f.name}: " + ", ".join(f"{c} [{u}]" for c, u in f.csv_columns()) + ", solve_ms [ms]"
+        for f in FAMILIES.values()
+    )
+    defaults = "; ".join(
+        f"{f.name} {1e3 * d.dt:g} ms, {d.horizon}, {d.fallback_kp:g}, {d.fallback_kd:g}"
+        for f in FAMILIES.values()
+        if f.mpc is not None
+        for d in (f.mpc.code.defaults,)
+    )
+    return (
+        f"CSV columns per family: {shown} (absolute positions; u is the command held over "
+        "the next sample, empty in the last row). Defaults of --dt, --horizon, --kp and --kd "
+        f"are the family's (Family.mpc: {defaults}). "
+        "Exit codes: 0 ok, 1 simulation failed, 2 bad input (nothing is written)."
+    )
 
 
 def register(subparsers) -> None:
     """Declare ``ehopt mpc`` and its options (units in every help text)."""
-    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=EPILOG)
+    p = subparsers.add_parser(NAME, help=HELP, description=DESCRIPTION, epilog=_epilog())
     p.add_argument(
         "--solver",
         choices=("rti", "sqp", "ipopt"),
@@ -72,16 +92,16 @@ def register(subparsers) -> None:
     p.add_argument(
         "--dt",
         type=float,
-        default=2e-3,
+        default=None,
         metavar="SECONDS",
-        help="NMPC sample time Ts [s] (default %(default)g)",
+        help="NMPC sample time Ts [s] (default: the family's)",
     )
     p.add_argument(
         "--horizon",
         type=int,
-        default=20,
+        default=None,
         metavar="N",
-        help="prediction horizon [intervals of --dt] (default %(default)s)",
+        help="prediction horizon [intervals of --dt] (default: the family's)",
     )
     p.add_argument(
         "--constraints",
@@ -104,14 +124,14 @@ def register(subparsers) -> None:
     p.add_argument(
         "--kp",
         type=float,
-        default=3.0,
-        help="Kp [1] of the saturated PD fallback (default %(default)g)",
+        default=None,
+        help="Kp [1] of the saturated PD fallback (default: the family's)",
     )
     p.add_argument(
         "--kd",
         type=float,
-        default=3.0,
-        help="Kd [1] of the saturated PD fallback (default %(default)g)",
+        default=None,
+        help="Kd [1] of the saturated PD fallback (default: the family's)",
     )
     p.add_argument(
         "--model-nominal",
@@ -135,11 +155,20 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Handler of ``ehopt mpc`` (validates every option before any solver runs)."""
-    from ehopt.model.presets import load_preset
-    from ehopt.mpc.config import OCPConfig
+    from ehopt.model.presets import family_of, load_preset
+    from ehopt.mpc.config import OCPConfig, Weights
     from ehopt.mpc.controller import NMPC, MPCConfig, run_closed_loop
     from ehopt.sim.plant import SampledPlant
 
+    plant_params = params_from_args(args)
+    family = family_of(plant_params)
+    if family.mpc is None:
+        raise UsageError(f"--preset {args.preset}: the {family.name} family declares no NMPC")
+    defaults = family.mpc.code.defaults
+    for name in ("dt", "horizon", "kp", "kd"):
+        if getattr(args, name) is None:
+            field = {"kp": "fallback_kp", "kd": "fallback_kd"}.get(name, name)
+            setattr(args, name, getattr(defaults, field))
     for option, value in (("--t-final", args.t_final), ("--dt", args.dt)):
         if not (math.isfinite(value) and value > 0):
             raise UsageError(f"{option} {value}: must be a finite number > 0 s")
@@ -149,13 +178,19 @@ def run(args: argparse.Namespace) -> int:
     if args.deadline is not None and not (math.isfinite(args.deadline) and args.deadline > 0):
         raise UsageError(f"--deadline {args.deadline}: must be > 0 s")
     check_samples(args.t_final, args.dt)
-    plant_params = params_from_args(args)
     model_params = load_preset(args.preset) if args.model_nominal else plant_params
-    ref, theta0 = reference_from_args(args)
+    ref, start = reference_from_args(args)
     out = None if args.out is None else check_out(args.out)
     check_json_with_stdout(out, args.json)
     try:
-        ocp = OCPConfig(dt=args.dt, horizon=args.horizon, constraints=args.constraints)
+        ocp = OCPConfig(
+            dt=args.dt,
+            horizon=args.horizon,
+            constraints=args.constraints,
+            smoothing=family.default_smoothing,
+            **({"weights": Weights(**dict(defaults.weights))} if defaults.weights else {}),
+            **dict(defaults.ocp),
+        )
         cfg = MPCConfig(
             ocp=ocp,
             solver=args.solver,
@@ -163,14 +198,19 @@ def run(args: argparse.Namespace) -> int:
             deadline_s=args.deadline,
             fallback_kp=args.kp,
             fallback_kd=args.kd,
+            qp_solver=defaults.qp_solver,
+            qp_violation_tol=defaults.qp_violation_tol,
         )
     except ValueError as err:
         raise UsageError(str(err)) from None
+    origin = float(family.reference_origin(plant_params))
+    x0 = family.rest_state(plant_params, start if origin == 0.0 else origin + start)
     ctrl = NMPC(model_params, ref, cfg)
-    plant = SampledPlant(plant_params, args.dt, np.array([theta0 * plant_params.n, 0, 0, 0]))
+    plant = SampledPlant(plant_params, args.dt, x0)
     res = run_closed_loop(ctrl, plant, ref, args.t_final)
+    names = columns(family)
     if out is not None:
-        write_output(out, lambda fh: _write_csv(res, fh))
+        write_output(out, lambda fh: _write_csv(res, family, fh))
     kind = "step" if "step" in res.metrics else "tracking"
     metrics = res.metrics[kind]
     if args.json:
@@ -213,7 +253,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if out is not None:
         shown = "standard output" if is_stdout(out) else out
-        print(f"wrote {shown} ({len(res.t)} rows; columns {', '.join(COLUMNS)})", file=info)
+        print(f"wrote {shown} ({len(res.t)} rows; columns {', '.join(names)})", file=info)
     print(f"{kind} metrics:", file=info)
     for key, value in metrics.items():
         print(f"  {key:<18} {'n/a' if value is None else format(value, '.4g')}", file=info)
@@ -230,12 +270,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_csv(res, fh: TextIO) -> None:
-    """The closed loop's CSV (columns `COLUMNS`) to the open text stream ``fh``."""
+def _write_csv(res, family, fh: TextIO) -> None:
+    """The closed loop's CSV (`columns` of ``family``) to the open text stream ``fh``."""
     writer = csv.writer(fh)
-    writer.writerow(COLUMNS)
+    writer.writerow(columns(family))
+    others = [i for i in range(family.n_states) if i != family.friction.position_state]
     for k in range(len(res.t)):
         last = k == len(res.u)
-        row = [res.t[k], res.ref[k], res.position[k], *res.x[k, 1:]]
+        row = [res.t[k], res.ref[k], res.position[k], *res.x[k, others]]
         row += ["", ""] if last else [res.u[k], 1e3 * res.solve_times_s[k]]
         writer.writerow([v if v == "" else f"{v:.10g}" for v in row])
