@@ -4,9 +4,9 @@ Topics (each merged into the JSON file under its own key, others kept):
 
 - ``simulate``: the exact closed-loop simulator against scipy ``solve_ivp``
   (LSODA, BDF, Radau) on the same equations, its profile, batches over
-  processes (`ehopt.sim.bench.benchmark_simulate`);
+  processes (`ehopt.sim.rotary.bench.benchmark_simulate`);
 - ``robustness``: closed-loop simulations per second of the batched Monte
-  Carlo (`ehopt.sim.bench.benchmark_sweep`);
+  Carlo (`ehopt.sim.rotary.bench.benchmark_sweep`);
 - ``mpc``: NMPC solve time per sample, Python RTI and the compiled C step, against
   do-mpc (`ehopt.mpc.bench`), for the rotary servo;
 - ``mpc_cylinder``: the cylinder's compiled measured-output step beside it (the
@@ -41,7 +41,7 @@ TOPICS = ("simulate", "robustness", "mpc", "mpc_cylinder", "tune", "tune_studies
 
 
 def _simulate(quick: bool) -> tuple[dict, str]:
-    from ehopt.sim.bench import benchmark_simulate
+    from ehopt.sim.rotary.bench import benchmark_simulate
 
     block = benchmark_simulate(quick)
     b = block["batch"]
@@ -54,7 +54,7 @@ def _simulate(quick: bool) -> tuple[dict, str]:
 
 
 def _robustness(quick: bool) -> tuple[dict, str]:
-    from ehopt.sim.bench import benchmark_sweep
+    from ehopt.sim.rotary.bench import benchmark_sweep
 
     block = benchmark_sweep(quick)
     line = (

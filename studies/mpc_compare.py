@@ -46,11 +46,11 @@ from ehopt.model.presets import load_preset
 from ehopt.mpc.family_figures import figures as family_figures
 from ehopt.mpc.family_study import load_study, run_study
 from ehopt.mpc.measured_study import SampledPDDesign
-from ehopt.mpc.study import pd_gains, run
+from ehopt.mpc.rotary.study import pd_gains, run
 from ehopt.progress import Progress
 from ehopt.report.document import write_report
-from ehopt.report.mpc import build
 from ehopt.report.mpc_family import build as build_family
+from ehopt.report.rotary.mpc import build
 
 STUDY = "mpc_compare"
 ROOT = Path(__file__).resolve().parents[1]

@@ -246,15 +246,31 @@ def test_study_export_is_the_tested_nmpc(tmp_path):
 
 
 def test_a_family_s_words_must_be_complete():
-    from ehopt.model.mpc_code import ROTARY_TEXT, MPCCode
+    """An `MPCCode` states every field (no family's words stand in for another's), its text
+    every template token, its maps one placeholder, its fallback the command; a family
+    without one has no C export and says so."""
+    import dataclasses
+    from types import SimpleNamespace
 
+    from ehopt.model.families.rotary_code import ROTARY_CODE, ROTARY_TEXT
+    from ehopt.model.mpc_code import TEXT_KEYS, MPCCode, family_code
+
+    assert tuple(key for key, _ in ROTARY_TEXT) == TEXT_KEYS
+    with pytest.raises(TypeError, match="missing"):
+        MPCCode(text=ROTARY_TEXT)
     with pytest.raises(ValueError, match="MPCCode.text: needs each of .*missing: SERVO"):
-        MPCCode(text=tuple(p for p in ROTARY_TEXT if p[0] != "SERVO"))
+        dataclasses.replace(ROTARY_CODE, text=tuple(p for p in ROTARY_TEXT if p[0] != "SERVO"))
     with pytest.raises(ValueError, match="MPCCode.to_load"):
-        MPCCode(to_load="x")
+        dataclasses.replace(ROTARY_CODE, to_load="x")
     with pytest.raises(ValueError, match="MPCCode.fallback"):
-        MPCCode(fallback=("    const double v = 0.0;",))
+        dataclasses.replace(ROTARY_CODE, fallback=("    const double v = 0.0;",))
     assert len(CYL.family.mpc.code.sensors) == len(CYL.family.mpc.sensors) == 3
+    # (a stand-in: a Family built here would register itself as its parameters' family)
+    bare = SimpleNamespace(name="bare", mpc=dataclasses.replace(CYL.family.mpc, code=None))
+    with pytest.raises(ValueError, match="bare family declares no MPCCode \\(MPCSpec.code\\)"):
+        family_code(bare)
+    with pytest.raises(ValueError, match="bare family declares no MPCSpec"):
+        family_code(SimpleNamespace(name="bare", mpc=None))
 
 
 def test_default_settings_are_the_study_files():

@@ -257,9 +257,10 @@ def _provenance(args: argparse.Namespace, settings: ExportSettings, option: str)
 
 def _y_words(params) -> str:
     """The measurement vector in words (`MPCCode.sensors`)."""
+    from ehopt.model.mpc_code import family_code
     from ehopt.model.presets import family_of
 
-    return ", ".join(desc for desc, _, _ in family_of(params).mpc.code.sensors)
+    return ", ".join(desc for desc, _, _ in family_code(family_of(params)).sensors)
 
 
 def run(args: argparse.Namespace) -> int:

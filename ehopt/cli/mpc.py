@@ -58,7 +58,7 @@ def _epilog() -> str:
     defaults = "; ".join(
         f"{f.name} {1e3 * d.dt:g} ms, {d.horizon}, {d.fallback_kp:g}, {d.fallback_kd:g}"
         for f in FAMILIES.values()
-        if f.mpc is not None
+        if f.mpc is not None and f.mpc.code is not None
         for d in (f.mpc.code.defaults,)
     )
     return (
@@ -164,11 +164,18 @@ def run(args: argparse.Namespace) -> int:
     family = family_of(plant_params)
     if family.mpc is None:
         raise UsageError(f"--preset {args.preset}: the {family.name} family declares no NMPC")
-    defaults = family.mpc.code.defaults
+    # the family's default NMPC settings (a family without an MPCCode: the options say all)
+    defaults = None if family.mpc.code is None else family.mpc.code.defaults
     for name in ("dt", "horizon", "kp", "kd"):
         if getattr(args, name) is None:
+            if defaults is None:
+                raise UsageError(
+                    f"--{name}: needed, the {family.name} family states no default NMPC "
+                    "settings (MPCSpec.code)"
+                )
             field = {"kp": "fallback_kp", "kd": "fallback_kd"}.get(name, name)
             setattr(args, name, getattr(defaults, field))
+    weights = () if defaults is None else defaults.weights
     for option, value in (("--t-final", args.t_final), ("--dt", args.dt)):
         if not (math.isfinite(value) and value > 0):
             raise UsageError(f"{option} {value}: must be a finite number > 0 s")
@@ -188,8 +195,8 @@ def run(args: argparse.Namespace) -> int:
             horizon=args.horizon,
             constraints=args.constraints,
             smoothing=family.default_smoothing,
-            **({"weights": Weights(**dict(defaults.weights))} if defaults.weights else {}),
-            **dict(defaults.ocp),
+            **({"weights": Weights(**dict(weights))} if weights else {}),
+            **dict(() if defaults is None else defaults.ocp),
         )
         cfg = MPCConfig(
             ocp=ocp,
@@ -198,8 +205,14 @@ def run(args: argparse.Namespace) -> int:
             deadline_s=args.deadline,
             fallback_kp=args.kp,
             fallback_kd=args.kd,
-            qp_solver=defaults.qp_solver,
-            qp_violation_tol=defaults.qp_violation_tol,
+            **(
+                {}
+                if defaults is None
+                else {
+                    "qp_solver": defaults.qp_solver,
+                    "qp_violation_tol": defaults.qp_violation_tol,
+                }
+            ),
         )
     except ValueError as err:
         raise UsageError(str(err)) from None

@@ -302,7 +302,7 @@ def compiled_rti_builder(
     """``(controller(reference, split=False, measured=False) -> CompiledNMPC, description)``,
     or ``(None, why not)``.
 
-    For studies that run the RTI as C when they can (`ehopt.mpc.study.run`,
+    For studies that run the RTI as C when they can (`ehopt.mpc.rotary.study.run`,
     `ehopt.mpc.bench.benchmark_mpc`): builds once, returns a factory per reference;
     with ``estimator`` (a measured-output library) ``measured=True`` gives the estimator
     + RTI step (``ehopt_mpc_step_measured``), without it only the full-state step exists.

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 
 from ehopt.model import implementation as implementations
 from ehopt.model.family import Family, Smoothing
-from ehopt.model.mpc_code import MPCDefaults
+from ehopt.model.mpc_code import MPCDefaults, family_code
 from ehopt.model.paramset import ParamSet as Params
-from ehopt.model.presets import FAMILIES, family_of
+from ehopt.model.presets import DEFAULT_FAMILY, FAMILIES, family_of
 from ehopt.mpc.config import OCPConfig, Weights
 from ehopt.mpc.controller import MPCConfig
 from ehopt.mpc.estimator import EstimatorConfig
@@ -91,12 +91,9 @@ def nmpc_name(estimator: EstimatorConfig | None) -> str:
 
 
 def _defaults(params: Params | None) -> MPCDefaults:
-    if params is None:
-        return MPCDefaults()
-    family = family_of(params)
-    if family.mpc is None:
-        raise ValueError(f"the {family.name} family declares no MPCSpec (Family.mpc): no NMPC")
-    return family.mpc.code.defaults
+    """The family's `MPCDefaults` (``params`` None: the default family's, the rotary servo)."""
+    family = FAMILIES[DEFAULT_FAMILY] if params is None else family_of(params)
+    return family_code(family).defaults
 
 
 def default_estimator(config: MPCConfig, params: Params | None = None) -> EstimatorConfig:

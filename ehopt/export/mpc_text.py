@@ -26,7 +26,7 @@ from importlib import resources
 
 from ehopt.export.mpc_settings import nmpc_name
 from ehopt.model.family import Family, MPCSpec
-from ehopt.model.mpc_code import MPCCode
+from ehopt.model.mpc_code import MPCCode, family_code
 from ehopt.model.paramset import ParamSet
 from ehopt.model.presets import family_of
 from ehopt.mpc.controller import MPCConfig
@@ -48,10 +48,8 @@ def code_of(params: ParamSet) -> tuple[Family, MPCSpec, MPCCode]:
     """The family of ``params``, its `MPCSpec` and its `MPCCode`; ValueError naming the
     field when the family has no NMPC or its words do not describe its sensors."""
     family = family_of(params)
+    code = family_code(family)  # ValueError naming the field when there is none
     spec = family.mpc
-    if spec is None:
-        raise ValueError(f"the {family.name} family declares no MPCSpec (Family.mpc): no NMPC")
-    code = spec.code
     if len(code.sensors) != len(spec.sensors):
         raise ValueError(
             f"MPCSpec.code.sensors of the {family.name} family describes {len(code.sensors)} "

@@ -72,8 +72,9 @@ class MPCSpec:
         scaled states (None: the generic one from ``disturbance``; the rotary servo keeps
         the form its committed results and C exports were generated with)
     code : what the exported C NMPC needs of the family (`ehopt.model.mpc_code.MPCCode`:
-        its fallback law and position map as C, its header's words); default the rotary
-        servo's
+        its fallback law and position map as C, its header's words, its default NMPC
+        settings); None (default): the family's NMPC runs in Python with settings given,
+        it has no C export
     hold_saturated : None (default: off) or a fraction ``f`` in (0, 1]: the estimator does
         not update the deviation ``d`` from a measurement taken after a sample over which
         the valve held a command with ``|u| >= f u_max`` (a Schmidt "consider" update:
@@ -103,7 +104,7 @@ class MPCSpec:
     form: str | None = None
     saturation_factor: float = 10.0
     disturbed_ode: Callable[..., Any] | None = None
-    code: MPCCode = MPCCode()
+    code: MPCCode | None = None
     hold_saturated: float | None = None
     w_matrix: str = "jacobian"
 

@@ -2,7 +2,7 @@
 
 ``python studies/mpc_compare.py --study studies/mpc_compare_cylinder.toml`` runs it
 (the rotary servo's own ``mpc_compare``, with its sine and ramp and compiled C steps,
-is `ehopt.mpc.study`). For each step of the study file (amplitudes relative to the
+is `ehopt.mpc.rotary.study`). For each step of the study file (amplitudes relative to the
 family's reference origin) on the exact plant:
 
 - ``nmpc_full``: the real-time-iteration NMPC (`ehopt.mpc.controller.NMPC`) on the

@@ -1,6 +1,6 @@
 """The measured-output NMPC on the rig: its robust configuration, mismatch cases, Monte Carlo.
 
-Part of the ``mpc_compare`` study (`ehopt.mpc.study`). The NMPC a user can
+Part of the ``mpc_compare`` study (`ehopt.mpc.rotary.study`). The NMPC a user can
 deploy reads the load angle and the motor speed through the deployable loop's
 converters and noise at its own sample time, with one sample of computation
 delay (`ehopt.mpc.measured`), and estimates the rest (`ehopt.mpc.estimator`).

@@ -24,7 +24,7 @@ BUILDERS: dict[str, str] = {
     "linearize_family": "family_linear",  # a family's linearisation (ehopt linearize --preset)
     "time_optimal": "rotary.time_optimal",
     "tune_pd": "tune",
-    "mpc_compare": "mpc",  # written with the mpc_compare study
+    "mpc_compare": "rotary.mpc",  # written with the mpc_compare study
     "identify": "identify",
     "robustness": "robustness",
     "design": "design",  # a design saved from the interactive page (ehopt design)

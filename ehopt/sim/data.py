@@ -28,13 +28,11 @@ __all__ = [
     "DataError",
     "Measurement",
     "OPTIONAL",
-    "REQUIRED",
     "columns",
     "load_measurement",
     "measurement",
 ]
 
-REQUIRED = ("t", "ref", "theta_load")  # the rotary servo's (`columns` for any family)
 OPTIONAL = ("u",)
 MIN_SAMPLES = 20
 
@@ -68,8 +66,8 @@ class Measurement:
     ref : (N,) absolute position reference [the family's position unit]
     position : (N,) measured load position [the family's position unit]
     u : (N,) measured amplifier voltage after saturation [V], or None
-    origin : file name or description, for messages and reports
     position_name : the family's name of the position column (``theta_load``, ``x``)
+    origin : file name or description, for messages and reports
     channels : other measured states by name, (N,) each [SI] (the cylinder's pressures)
     """
 
@@ -77,8 +75,8 @@ class Measurement:
     ref: np.ndarray
     position: np.ndarray
     u: np.ndarray | None
+    position_name: str
     origin: str = "measurement"
-    position_name: str = "theta_load"
     channels: Mapping[str, np.ndarray] = field(default_factory=dict)
 
     def column(self, name: str) -> np.ndarray | None:

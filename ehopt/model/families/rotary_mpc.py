@@ -15,6 +15,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from ehopt.model.families.rotary_code import ROTARY_CODE
 from ehopt.model.families.rotary_params import Params
 from ehopt.model.family import MPCSpec
 
@@ -71,4 +72,5 @@ ROTARY_MPC = MPCSpec(
     from_load=lambda p, value: p.n * value,
     form="flow",
     disturbed_ode=leak_ode,
+    code=ROTARY_CODE,
 )

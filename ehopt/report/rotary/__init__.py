@@ -1,4 +1,4 @@
-"""Reports of the rotary servo's own studies: the paper's reproduction, linearize, time_optimal.
+"""Reports of the rotary servo's own studies: the paper, linearize, time_optimal, mpc_compare.
 
 May import: ehopt.model and ehopt.io (a part of `ehopt.report`).
 """

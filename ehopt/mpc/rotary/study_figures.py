@@ -1,11 +1,12 @@
-"""Figures of the ``mpc_compare`` study (`ehopt.mpc.study`): responses, solve times, mismatch."""
+"""Figures of the ``mpc_compare`` study (`ehopt.mpc.rotary.study`): responses, solve times,
+mismatch."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ehopt.mpc.controller import ClosedLoopResult, MPCConfig
-from ehopt.mpc.study_summary import CONTROLLERS
+from ehopt.mpc.rotary.study_summary import CONTROLLERS
 from ehopt.sim.plots import new_figure, styled
 from ehopt.sim.result import SimResult
 

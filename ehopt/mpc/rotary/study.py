@@ -73,8 +73,8 @@ from ehopt.mpc.measured_study import (
     run_measured,
     run_pd_sampled,
 )
-from ehopt.mpc.study_figures import figures
-from ehopt.mpc.study_summary import findings_measured, summary
+from ehopt.mpc.rotary.study_figures import figures
+from ehopt.mpc.rotary.study_summary import findings_measured, summary
 from ehopt.progress import Progress
 from ehopt.sim.closed_loop import SimResult, simulate
 from ehopt.sim.plant import SampledPlant

@@ -1,4 +1,5 @@
-"""Summary and findings of the ``mpc_compare`` study (`ehopt.mpc.study`): numbers to sentences."""
+"""Summary and findings of the ``mpc_compare`` study (`ehopt.mpc.rotary.study`): numbers
+to sentences."""
 
 from __future__ import annotations
 
