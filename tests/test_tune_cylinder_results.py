@@ -140,3 +140,19 @@ def test_a_design_whose_nlp_stopped_says_so_in_its_message_and_the_report(summar
     assert [b.items for b in bullets] == [(f"Ts = {ts:g} ms: {note}.",)]
     plain = tradeoff_section(summary, {})
     assert not [b for b in plain.blocks if isinstance(b, Bullets)]
+
+
+def test_the_p_baseline_started_from_the_pd_design_and_the_report_says_so(summary):
+    """The cylinder's PD optimum has Kd at its bound 0, so the P-only NLP starts from it
+    (one warm-started stage at the last width factor, its own iterations) and lands on
+    the same gains; the method section says so."""
+    p, pd = summary["p"], summary["pd"]
+    assert pd["kd"] == 0.0 and p["kd"] == 0.0
+    (stage,) = p["solver"]["stages"]
+    assert (
+        stage["warm_start"] and stage["width_factor"] == pd["solver"]["stages"][-1]["width_factor"]
+    )
+    assert p["solver"]["iterations"] == stage["iterations"] < pd["solver"]["iterations"]
+    assert p["kp"] == pytest.approx(pd["kp"], rel=1e-5)
+    started = "the P-only baseline is the same NLP with Kd = 0, started from the PD design"
+    assert started in (FOLDER / "report.md").read_text()

@@ -298,6 +298,16 @@ def solver_section(s: Mapping) -> Section:
 def method_section(s: Mapping) -> Section:
     pd, o = s["pd"], s["options"]
     factors = ", ".join(f"{st['width_factor']:g}" for st in pd["solver"]["stages"])
+    # a PD design with Kd at 0 starts the P-only NLP (`ehopt.tuning.study.run`): say so
+    p = s.get("p") or {}
+    p_stages = (p.get("solver") or {}).get("stages") or []
+    from_pd = pd.get("kd") == 0.0 and len(p_stages) == 1 and p_stages[0].get("warm_start")
+    p_words = "with Kd = 0" + (
+        ", started from the PD design (its Kd is at the bound 0, so that point meets the "
+        "P-only problem's optimality conditions)"
+        if from_pd
+        else ""
+    )
     opts = [(k, v) for k, v in o.items() if k != "mesh"]
     opts += [(f"mesh.{k}", v) for k, v in o["mesh"].items()]
     return Section(
@@ -323,7 +333,7 @@ def method_section(s: Mapping) -> Section:
                     "stage warm-started from the last.",
                     "Certification on the exact plant with ehopt.sim.closed_loop.simulate "
                     "(event-driven stick/slip on CVODES); the P-only baseline is the same NLP "
-                    "with Kd = 0; the limit is ehopt.limit.time_optimal's minimum-time OCPs.",
+                    f"{p_words}; the limit is ehopt.limit.time_optimal's minimum-time OCPs.",
                 )
             ),
             Table(
