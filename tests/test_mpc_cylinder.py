@@ -306,3 +306,24 @@ def test_committed_benchmark_times_the_cylinders_c_step_of_the_committed_study()
     assert goal["p99_met_cpu"] == (c["cpu"]["p99_ms"] <= goal["p99_ms"])
     assert goal["p99_met"] == (c["p99_ms"] <= goal["p99_ms"])
     assert set(c["steps"]) == set(summary["steps"])
+
+
+@pytest.mark.parametrize(
+    "extra, when",
+    [
+        (["--reference", "sine", "--initial", "0.3", "--amplitude", "0.01"], "at t = 0 s"),
+        (["--amplitude", "0.2"], "at t = 0.2"),  # the reference 0.35 m, past the stroke
+    ],
+    ids=["start_outside", "driven_past_the_end"],
+)
+def test_cli_mpc_names_the_time_the_piston_leaves_its_stroke(tmp_path, capsys, extra, when):
+    """Leaving the stroke is an error naming the time (exit 1, nothing written), never a
+    result: a start outside it is refused before any solve."""
+    from ehopt.cli import main
+
+    out = tmp_path / "cyl.csv"
+    args = ["mpc", "--preset", "cylinder", "--t-final", "0.3", "--no-jit", "--out", str(out)]
+    assert main([*args, *extra]) == 1
+    err = capsys.readouterr().err
+    assert "the piston position leaves its range [0, 0.3] m" in err and when in err, err
+    assert not out.exists()

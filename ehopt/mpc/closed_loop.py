@@ -22,6 +22,7 @@ from ehopt.mpc.config import OCPConfig
 from ehopt.mpc.prediction import load_rows, scale_of, trim
 from ehopt.sim.metrics import step_metrics, tracking_metrics
 from ehopt.sim.plant import SampledPlant
+from ehopt.sim.sampled import check_position_range
 
 __all__ = [
     "ClosedLoopResult",
@@ -124,7 +125,8 @@ def run_closed_loop(
 
     Raises
     ------
-    ValueError for mismatched sample times; `SimulationError` if the plant fails.
+    ValueError for mismatched sample times; `SimulationError` if the plant fails or the
+    load leaves the family's position range (naming the first time).
     """
     dt = plant.dt
     ctrl_dt = getattr(controller, "dt", dt)
@@ -143,6 +145,9 @@ def run_closed_loop(
     us, times, cpus = np.empty(K), np.empty(K), np.empty(K)
     misses = failures = fallbacks = 0
     statuses: dict[str, int] = {}
+    # a load outside the family's position range (the cylinder's stroke) is an error that
+    # names the time, never a result: at the start, before any solve, and over the run
+    check_position_range(family, plant.params, ts[:1], family.position_of(xs[:1], plant.params))
     controller.reset(plant.x.copy(), plant.t)
     for k in range(K):
         y = xs[k].copy() if sensor is None else sensor(k, xs[k].copy())
@@ -155,6 +160,7 @@ def run_closed_loop(
         statuses[move.status] = statuses.get(move.status, 0) + 1
         xs[k + 1] = plant.step(us[k]).x
     position = family.position_of(xs, plant.params)
+    check_position_range(family, plant.params, ts, position)
     ref = absolute(reference(ts), reference_origin(plant.params))
     metrics = _metrics(ts, position, ref, us, times, cpus, reference, plant.params)
     name = getattr(controller, "name", type(controller).__name__)
