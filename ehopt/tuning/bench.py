@@ -45,7 +45,8 @@ GOAL_SPEEDUP = 10.0
 RACE_REL_TOL = 1e-3  # 'equal optimum': worst rise within 0.1 % of the NLP's
 
 
-def _load() -> list[float]:
+def load_average() -> list[float]:
+    """The 1, 5 and 15 minute load averages, rounded (empty where the OS has none)."""
     try:
         return [round(v, 2) for v in os.getloadavg()]
     except OSError:
@@ -94,7 +95,7 @@ def benchmark_tune(quick: bool = False) -> dict:
     from ehopt.tuning.study import run as run_study
 
     study = default_study()
-    load_before = _load()
+    load_before = load_average()
     cold = _cold_compile_s()
     solve_gains(study.scenarios, study.options)  # loads the cached libraries
     repeats = 1 if quick else 3
@@ -217,6 +218,6 @@ def benchmark_tune(quick: bool = False) -> dict:
         "nlp_optimum_equal_or_better": better,
         "goal": {"nlp_wall_s_below": GOAL_NLP_S, "speedup_at_least": GOAL_SPEEDUP},
         "verdict": verdict,
-        "load_average": {"before": load_before, "after": _load()},
+        "load_average": {"before": load_before, "after": load_average()},
         "cpu_count": os.cpu_count(),
     }

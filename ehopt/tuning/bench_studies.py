@@ -27,16 +27,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from ehopt.tuning.bench import load_average
+
 __all__ = ["GOAL_CYLINDER_STUDY_S", "benchmark_studies", "spread", "time_command"]
 
 GOAL_CYLINDER_STUDY_S = 120.0
-
-
-def _load() -> list[float]:
-    try:
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        return []
 
 
 def time_command(
@@ -88,7 +83,7 @@ def benchmark_studies(studies: Path, quick: bool = False, repeats: int = 3) -> d
         cmd = [sys.executable, str(script), *([str(study)] if study is not None else [])]
         return cmd + ["--out", str(out), "--quiet"] + (["--quick"] if quick else [])
 
-    load_before = _load()
+    load_before = load_average()
     env = {**os.environ, "MPLBACKEND": "Agg"}
     with tempfile.TemporaryDirectory(prefix="ehopt_bench_studies_") as tmp:
         tmp = Path(tmp)
@@ -113,7 +108,7 @@ def benchmark_studies(studies: Path, quick: bool = False, repeats: int = 3) -> d
         "main_job_cpu_s": spread([r["cpu_s"] for r in main_job]),
         "ratio_cylinder_to_main_job": spread(ratios),
         "goal": {"cylinder_study_s_below": GOAL_CYLINDER_STUDY_S},
-        "load_average": {"before": load_before, "after": _load()},
+        "load_average": {"before": load_before, "after": load_average()},
         "cpu_count": os.cpu_count(),
     }
     if quick:
